@@ -1,0 +1,66 @@
+"""The mcnd command line: a thin typer shell over the library.
+
+Each command module registers itself on the app; heavy imports (torch,
+open3d, zenoh) happen inside the command bodies so `mcnd --help` is fast.
+Bad input (mcnd.errors.InputError) becomes one line on stderr and exit 2.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from cli import commands
+
+app = typer.Typer(
+    name="mcnd",
+    help="Multi-agent collaborative neural RGB-D SLAM over Eclipse Zenoh.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+commands.register_all(app)
+
+
+@app.callback()
+def _root() -> None:
+    """Multi-agent collaborative neural RGB-D SLAM over Eclipse Zenoh."""
+
+
+@app.command()
+def version() -> None:
+    """Print the mcnd version."""
+    import mcnd
+
+    print(mcnd.__version__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mcnd.errors import InputError
+
+    try:
+        app(args=argv, standalone_mode=False)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except typer.Exit as e:
+        return int(e.exit_code or 0)
+    except SystemExit as e:
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
+    except KeyboardInterrupt:
+        return 130
+    except Exception as e:  # click usage errors and aborts
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            return e.exit_code
+        if isinstance(e, click.exceptions.Abort):
+            return 1
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""Typed configuration: dataclass sections, presets, TOML load/dump, --set overrides.
+
+Each section is a plain dataclass owned by one subsystem; factories read a
+section and pass plain arguments to components (no component holds the root
+config). A preset is a name each section knows how to specialise itself for
+(`Section.for_preset(name)`); TOML files and `--set section.key=value`
+overrides are applied on top, and every key is checked against the schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+from mcnd.errors import InputError
+
+PRESETS = ("cpu", "paper", "gpu")
+
+
+@dataclass
+class FieldConfig:
+    """Hybrid scene representation (mcnd/field/)."""
+
+    use_triplane: bool = True
+    use_hashgrid: bool = True
+    use_oneblob: bool = True
+    triplane_cell_m: float = 0.24
+    triplane_channels: int = 32
+    hash_levels: int = 16
+    hash_log2_size: int = 16
+    hash_features: int = 2
+    hash_base_res: int = 16
+    hash_finest_m: float = 0.02
+    oneblob_bins: int = 16
+    hidden: int = 32
+    feature_dim: int = 15
+    bound_margin_m: float = 0.2
+
+    @classmethod
+    def for_preset(cls, name: str) -> FieldConfig:
+        if name == "cpu":
+            return cls(hash_levels=8, hash_log2_size=15, hash_finest_m=0.04, triplane_channels=16)
+        if name == "paper":
+            return cls(hash_levels=16, hash_log2_size=19)
+        return cls(hash_levels=16, hash_log2_size=19)
+
+
+@dataclass
+class RenderConfig:
+    """Ray sampling and SDF volume rendering (mcnd/render/)."""
+
+    n_stratified: int = 32
+    n_surface: int = 11
+    surface_delta_m: float = 0.05
+    near_m: float = 0.1
+    far_m: float = 8.0
+    beta_init: float = 0.1
+
+    @classmethod
+    def for_preset(cls, name: str) -> RenderConfig:
+        if name == "cpu":
+            return cls(n_stratified=16, n_surface=8)
+        return cls()
+
+
+@dataclass
+class MappingConfig:
+    """Mapper: keyframe database, losses, optimiser (mcnd/mapping/)."""
+
+    iters: int = 10
+    first_iters: int = 200
+    rays: int = 4000
+    lr: float = 0.01
+    optimize_poses: bool = False
+    kf_pixel_stride: int = 4
+    max_keyframes: int = 2000
+    w_rgb: float = 5.0
+    w_depth: float = 0.1
+    w_sdf_middle: float = 200.0
+    w_sdf_tail: float = 30.0
+    w_free: float = 5.0
+    truncation_m: float = 0.1
+    mesh_voxel_m: float = 0.02
+
+    @classmethod
+    def for_preset(cls, name: str) -> MappingConfig:
+        if name == "cpu":
+            return cls(iters=10, first_iters=100, rays=1024)
+        return cls()
+
+
+@dataclass
+class TrackingConfig:
+    """Dense flow + DBA tracker, keyframe graph, loop closure (mcnd/tracking/)."""
+
+    kf_flow_px: float = 4.0
+    downsample: int = 8
+    window: int = 8
+    depth_prior_alpha: float = 0.05
+    iters: int = 4
+    loop_closure: bool = True
+
+    @classmethod
+    def for_preset(cls, name: str) -> TrackingConfig:
+        return cls()
+
+
+@dataclass
+class NetConfig:
+    """Zenoh session and metered links (mcnd/net/)."""
+
+    swarm: str = "default"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    shared_memory: bool = False
+    budget_Bps: float = 250_000.0
+    burst_bytes: float = 64_000.0
+    zenoh_config: str = ""
+    report_period_s: float = 2.0
+
+    @classmethod
+    def for_preset(cls, name: str) -> NetConfig:
+        return cls()
+
+
+@dataclass
+class AgentConfig:
+    """Daemon behaviour (mcnd/agent/)."""
+
+    agent_id: int = 1
+    linger_s: float = 5.0
+
+    @classmethod
+    def for_preset(cls, name: str) -> AgentConfig:
+        return cls()
+
+
+@dataclass
+class Config:
+    """The root config: one section per subsystem. Only factories read it."""
+
+    preset: str = "cpu"
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    net: NetConfig = dataclasses.field(default_factory=NetConfig)
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+
+
+def make_config(preset: str = "cpu") -> Config:
+    """The defaults of one preset (cpu, paper, gpu)."""
+    if preset not in PRESETS:
+        raise InputError("--preset", f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    kwargs: dict[str, Any] = {"preset": preset}
+    for f in fields(Config):
+        if f.name == "preset":
+            continue
+        kwargs[f.name] = get_type_hints(Config)[f.name].for_preset(preset)
+    return Config(**kwargs)
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    origin = get_origin(typ)
+    if origin is list:
+        (inner,) = get_args(typ) or (Any,)
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v] if value else []
+        if not isinstance(value, list):
+            raise InputError(where, f"expected a list, got {value!r}")
+        return [_coerce(v, inner, where) for v in value]
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise InputError(where, f"expected true or false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise InputError(where, f"expected an integer, got {value!r}")
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError):
+            raise InputError(where, f"expected an integer, got {value!r}") from None
+    if typ is float:
+        if isinstance(value, bool):
+            raise InputError(where, f"expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise InputError(where, f"expected a number, got {value!r}") from None
+    if typ is str:
+        return str(value)
+    return value
+
+
+def _set(cfg: Config, dotted: str, value: Any, where: str) -> None:
+    parts = dotted.split(".")
+    obj: Any = cfg
+    for p in parts[:-1]:
+        if not is_dataclass(obj) or p not in {f.name for f in fields(obj)}:
+            raise InputError(where, f"unknown config section {p!r} in {dotted!r}")
+        obj = getattr(obj, p)
+    key = parts[-1]
+    if not is_dataclass(obj) or key not in {f.name for f in fields(obj)}:
+        raise InputError(where, f"unknown config key {dotted!r}")
+    hints = get_type_hints(type(obj))
+    if is_dataclass(hints[key]):
+        raise InputError(where, f"{dotted!r} is a section, not a key")
+    setattr(obj, key, _coerce(value, hints[key], f"{where} {dotted}"))
+
+
+def _flatten(d: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out += _flatten(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
+def load_config(
+    preset: str | None = None, path: str | Path | None = None, overrides: list[str] | None = None
+) -> Config:
+    """Preset defaults, then a TOML file, then `key=value` overrides.
+
+    A TOML file may name its own `preset`; `preset` given here wins.
+    """
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputError(p, "config file not found") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise InputError(p, f"invalid TOML: {e}") from None
+    chosen = preset or data.get("preset") or "cpu"
+    cfg = make_config(chosen)
+    for key, value in _flatten({k: v for k, v in data.items() if k != "preset"}):
+        _set(cfg, key, value, str(path))
+    for item in overrides or []:
+        if "=" not in item:
+            raise InputError("--set", f"expected section.key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        _set(cfg, key.strip(), value.strip(), "--set")
+    return cfg
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_config(cfg: Config) -> str:
+    """TOML text of a resolved config (loads back to an equal Config)."""
+    lines = [f"preset = {_toml_value(cfg.preset)}"]
+    for f in fields(cfg):
+        section = getattr(cfg, f.name)
+        if not is_dataclass(section):
+            continue
+        lines.append(f"\n[{f.name}]")
+        for sf in fields(section):
+            lines.append(f"{sf.name} = {_toml_value(getattr(section, sf.name))}")
+    return "\n".join(lines) + "\n"
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(dumps_config(cfg))
