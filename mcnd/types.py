@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -52,3 +53,38 @@ class Frame:
     rgb: np.ndarray
     depth: np.ndarray
     pose: np.ndarray | None = None
+
+
+@dataclass
+class TrackResult:
+    """What a pose source (the tracker, or GT poses) says about one frame.
+
+    pose: (4, 4) camera-to-world estimate of this frame; keyframe_id: the id
+    of the keyframe this frame became, or None; updated_keyframes: keyframe
+    id -> refined (4, 4) camera-to-world pose, for keyframes whose pose
+    changed in this step (window BA, loop closure); loop_closed: a loop
+    closure ran in this step.
+    """
+
+    pose: np.ndarray
+    keyframe_id: int | None = None
+    updated_keyframes: dict[int, np.ndarray] | None = None
+    loop_closed: bool = False
+
+    @property
+    def is_keyframe(self) -> bool:
+        return self.keyframe_id is not None
+
+
+class PoseSource(Protocol):
+    """Gives every frame a pose and decides keyframes: the tracker, or GT poses."""
+
+    def track(self, frame: Frame) -> TrackResult: ...
+
+    def trajectory(self) -> np.ndarray:
+        """(N, 4, 4) camera-to-world poses of every frame so far, re-anchored to keyframes."""
+        ...
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        """Keyframe id -> current (4, 4) camera-to-world pose."""
+        ...
