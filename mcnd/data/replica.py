@@ -1,20 +1,111 @@
 """Replica / NICE-SLAM layout: results/frame%06d.jpg, results/depth%06d.png, traj.txt.
 
 traj.txt holds one camera-to-world pose a line, 16 numbers row-major.
-Intrinsics come from cam.json / cam_params.json in the folder or its parent.
+Intrinsics come from cam.json / cam_params.json in the folder or its parent
+(flat or Replica form, see camera.py); depth is uint16 at 6553.5 units per
+metre unless the camera file says otherwise. Replica has no timestamps:
+frame k is at k / 30 s.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from mcnd.data.camera import find_camera_file, read_camera_file
+from mcnd.data.files import FileSequence, FrameFiles, check_pose
+from mcnd.errors import InputError
 from mcnd.types import Frame, Intrinsics
 
 REPLICA_DEPTH_SCALE = 6553.5
+REPLICA_FPS = 30.0
+_NUMBERED = re.compile(r"^(frame|depth)(\d+)\.(jpg|jpeg|png)$", re.IGNORECASE)
+
+
+def is_replica(path: Path) -> bool:
+    """A folder with results/frame*.jpg (or .png) and results/depth*.png."""
+    res = path / "results"
+    return res.is_dir() and any(res.glob("frame*")) and any(res.glob("depth*"))
+
+
+def read_traj(path: Path) -> list[np.ndarray]:
+    """Camera-to-world poses of a 16-numbers-a-line file; InputError on bad lines."""
+    poses = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            vals = [float(v) for v in line.split()]
+        except ValueError:
+            raise InputError(path, f"line {n}: not a list of numbers") from None
+        if len(vals) != 16:
+            raise InputError(path, f"line {n}: expected 16 numbers, got {len(vals)}")
+        poses.append(check_pose(np.array(vals).reshape(4, 4), path, f"line {n}"))
+    return poses
+
+
+def open_replica(
+    path: str | Path,
+    *,
+    stride: int = 1,
+    max_frames: int | None = None,
+    resize: tuple[int, int] | None = None,
+    camera: str | Path | None = None,
+) -> FileSequence:
+    """Open a Replica-layout folder; counts, poses and camera are checked here."""
+    path = Path(path)
+    res = path / "results"
+    if not res.is_dir():
+        raise InputError(path, "not a Replica folder (no results/ inside)")
+    colour: dict[int, Path] = {}
+    depth: dict[int, Path] = {}
+    for f in res.iterdir():
+        m = _NUMBERED.match(f.name)
+        if m:
+            (colour if m.group(1).lower() == "frame" else depth)[int(m.group(2))] = f
+    for idx in sorted(set(colour) ^ set(depth)):
+        have, lack = ("frame", "depth") if idx in colour else ("depth", "frame")
+        raise InputError(
+            res,
+            f"{have} {idx} has no matching {lack} image ({len(colour)} colour, {len(depth)} depth images)",
+        )
+    ids = sorted(colour)
+    if not ids:
+        raise InputError(res, "no frame*.jpg / depth*.png images")
+
+    traj = path / "traj.txt"
+    poses: list[np.ndarray | None] = [None] * len(ids)
+    if traj.is_file():
+        read = read_traj(traj)
+        if len(read) != len(ids):
+            raise InputError(traj, f"{len(read)} poses for {len(ids)} frames (counts must match)")
+        poses = list(read)
+
+    cam_path = Path(camera) if camera is not None else find_camera_file(path)
+    if cam_path is None:
+        raise InputError(
+            path, "no cam.json or cam_params.json in the folder or its parent (give --camera FILE)"
+        )
+    spec = read_camera_file(cam_path)
+    scale = spec.depth_scale if spec.depth_scale is not None else REPLICA_DEPTH_SCALE
+    frames = [
+        FrameFiles(rgb=colour[k], depth=depth[k], timestamp=k / REPLICA_FPS, pose=poses[j])
+        for j, k in enumerate(ids)
+    ]
+    return FileSequence(
+        path,
+        "replica",
+        frames,
+        spec.intrinsics,
+        scale,
+        stride=stride,
+        max_frames=max_frames,
+        resize=resize,
+    )
 
 
 def write_cam_json(path: str | Path, intr: Intrinsics, depth_scale: float) -> None:
