@@ -89,6 +89,12 @@ def check_pose(pose: np.ndarray, where: Path | str, what: str) -> np.ndarray:
     return pose
 
 
+def require_empty_dir(out: Path) -> None:
+    """InputError unless `out` is absent or an empty folder (writers never mix sequences)."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, "output exists and is not an empty folder")
+
+
 class FileSequence(Sequence):
     """Frames from a table of files, with stride / max-frames / resize applied.
 

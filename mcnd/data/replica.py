@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Iterable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from mcnd.data.camera import find_camera_file, read_camera_file
-from mcnd.data.files import FileSequence, FrameFiles, check_pose
+from mcnd.data.files import FileSequence, FrameFiles, check_pose, require_empty_dir
+from mcnd.data.sequence import Sequence
 from mcnd.errors import InputError
 from mcnd.types import Frame, Intrinsics
 
@@ -171,3 +173,31 @@ class ReplicaWriter:
                 f.write(" ".join(f"{v:.10f}" for v in T.reshape(-1)) + "\n")
         if self.write_cam:
             write_cam_json(self.out / "cam.json", self.intr, self.depth_scale)
+
+
+def write_replica_sequence(
+    seq: Sequence, out_dir: str | Path, indices: Iterable[int] | None = None
+) -> Path:
+    """Write frames of `seq` (all, or `indices`) in the Replica layout with cam.json.
+
+    A Replica traj.txt needs a pose for every frame: a source with no GT at
+    all is written without traj.txt; one with some frames lacking GT is an
+    InputError (a made-up pose would pass for ground truth).
+    """
+    idx = list(range(len(seq))) if indices is None else list(indices)
+    poses = seq.gt_poses()
+    missing = [i for i in idx if poses[i] is None]
+    if missing and len(missing) < len(idx):
+        raise InputError(
+            seq.path,
+            f"{len(missing)} of {len(idx)} frames have no GT pose (first: frame {missing[0]}); "
+            "the Replica layout needs one for every frame or none",
+        )
+    out = Path(out_dir)
+    require_empty_dir(out)
+    with ReplicaWriter(out, seq.intrinsics) as w:
+        for i in idx:
+            w.write(seq.frame(i))
+    if missing:
+        (out / "traj.txt").unlink()
+    return out

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mcnd.data.camera import read_camera_file, tum_intrinsics_for
-from mcnd.data.files import FileSequence, FrameFiles
+from mcnd.data.files import FileSequence, FrameFiles, require_empty_dir
 from mcnd.data.sequence import Sequence
 from mcnd.errors import InputError
 
@@ -198,6 +198,7 @@ def write_tum_sequence(
     from mcnd.data.replica import write_cam_json
 
     out = Path(out_dir)
+    require_empty_dir(out)
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
     header = "# written by mcnd\n# timestamp filename\n"
