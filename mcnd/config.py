@@ -113,14 +113,19 @@ class NetConfig:
     """Zenoh session and metered links (mcnd/net/)."""
 
     swarm: str = "default"
+    mode: str = "peer"
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     shared_memory: bool = False
+    lease_s: float = 10.0
     budget_Bps: float = 250_000.0
     burst_bytes: float = 64_000.0
+    peer_budgets: list[str] = field(default_factory=list)  # "AGENT=RATE[@BURST]", e.g. "2=100kB/s@32kB"
+    chunk_bytes: int = 16_000
     zenoh_config: str = ""
     report_period_s: float = 2.0
+    stats_period_s: float = 2.0
 
     @classmethod
     def for_preset(cls, name: str) -> NetConfig:
@@ -133,6 +138,9 @@ class AgentConfig:
 
     agent_id: int = 1
     linger_s: float = 5.0
+    weights_period_s: float = 3.0
+    pose_period_s: float = 1.0
+    query_timeout_s: float = 60.0
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:
