@@ -1,0 +1,138 @@
+"""One deterministic instance of every protocol message (shared by the protocol tests)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.messages import (
+    AlignmentResult,
+    ChannelCount,
+    CheckPacket,
+    DeltaEntry,
+    Hello,
+    KeyframeDescriptors,
+    LinkStats,
+    LoopRequest,
+    PeerLink,
+    PoseUpdates,
+    WeightsDelta,
+    WeightsFull,
+)
+
+
+def _poses(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(n):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        out[i, :3, :3] = q * np.sign(np.linalg.det(q))
+        out[i, :3, 3] = rng.normal(size=3)
+    return out
+
+
+def sample_messages() -> dict[str, object]:
+    rng = np.random.default_rng(0)
+    n = 3
+    return {
+        "hello": Hello(
+            agent=1,
+            swarm="default",
+            host="robot1",
+            pid=4242,
+            started_unix=1.75e9,
+            preset="cpu",
+            map_version=7,
+            n_keyframes=12,
+            budget_Bps=250000.0,
+            software="mcnd 0.1.0",
+        ),
+        "kf_desc": KeyframeDescriptors(
+            kf_ids=np.arange(n, dtype=np.int64),
+            frame_indices=np.array([0, 9, 17], dtype=np.int64),
+            timestamps=np.array([0.0, 0.3, 0.5667]),
+            descriptors=rng.integers(0, 256, (n, 512), dtype=np.uint8),
+            poses=_poses(n, 1),
+            method="test-desc",
+        ),
+        "pose_upd": PoseUpdates(
+            version=4,
+            kf_ids=np.array([0, 2], dtype=np.int64),
+            poses=np.array(
+                [[0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0], [1.0, -1.0, 0.5, 0.6, 0.0, 0.0, 0.8]],
+                dtype=np.float32,
+            ),
+        ),
+        "loop_req": LoopRequest(request_id=5, query_kf=11, target_kf=3, score=0.83),
+        "check_pkt": CheckPacket(
+            request_id=5,
+            kf_id=3,
+            width=640,
+            height=480,
+            intrinsics=np.array([600.0, 600.0, 319.5, 239.5]),
+            pose=_poses(1, 2)[0],
+            keypoints=rng.uniform(0, 480, (16, 2)).astype(np.float32),
+            points=rng.uniform(-2, 2, (16, 3)).astype(np.float32),
+            features=rng.integers(0, 256, (16, 32), dtype=np.uint8),
+        ),
+        "align_res": AlignmentResult(
+            request_id=5,
+            src_kf=11,
+            dst_kf=3,
+            transform=_poses(1, 3)[0],
+            inliers=120,
+            rmse_m=0.012,
+            accepted=True,
+        ),
+        "weights_full": WeightsFull(
+            version=1,
+            tensors={
+                "grid": rng.normal(0, 1e-2, (64, 2)).astype(np.float32),
+                "mlp.w": rng.normal(0, 0.3, (4, 8)).astype(np.float32),
+                "beta": np.array(0.1, dtype=np.float32),
+            },
+        ),
+        "weights_delta": WeightsDelta(
+            base_version=1,
+            version=2,
+            block=4,
+            entries=[
+                DeltaEntry(
+                    name="grid",
+                    shape=[64, 2],
+                    row_len=2,
+                    rows_kind="index",
+                    rows=np.array([3, 10], dtype=np.uint32),
+                    scales=np.array([0.01], dtype=np.float32),
+                    values=np.array([127, -3, 0, 64], dtype=np.int8),
+                ),
+                DeltaEntry(
+                    name="mlp.w",
+                    shape=[4, 8],
+                    row_len=8,
+                    rows_kind="mask",
+                    rows=np.packbits(np.array([0, 1, 0, 0], dtype=np.uint8)),
+                    scales=np.array([0.5, 0.25], dtype=np.float32),
+                    values=np.array([1, 2, 3, 4, 5, 6, 7, -8], dtype=np.int8),
+                ),
+            ],
+        ),
+        "link_stats": LinkStats(
+            agent=1,
+            t_s=12.5,
+            links=[
+                PeerLink(
+                    peer=2,
+                    budget_Bps=100000.0,
+                    burst_bytes=64000.0,
+                    sent_bytes=123456,
+                    recv_bytes=65432,
+                    deferred_bytes=1000,
+                    dropped_msgs=0,
+                    channels=[
+                        ChannelCount("desc", 4000, 10, 3900, 9),
+                        ChannelCount("pose", 800, 10, 780, 10),
+                    ],
+                )
+            ],
+        ),
+    }
