@@ -51,6 +51,7 @@ def info(
 ) -> None:
     """Describe a sequence: layout, frames, resolution, intrinsics, depth scale, GT poses."""
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(seq)
+    sequence.frame(0)  # the first frame decodes and matches the camera, or InputError
     d = describe(sequence)
     if as_json:
         print(json.dumps(d, indent=2))

@@ -131,6 +131,10 @@ class FileSequence(Sequence):
         picked = list(frames)[::stride]
         self._frames = picked[:max_frames] if max_frames is not None else picked
         self._source = list(range(0, len(frames), stride))[: len(self._frames)]
+        for f in self._frames:  # a stat per file; decoding waits for frame(i)
+            for file, what in ((f.rgb, "colour"), (f.depth, "depth")):
+                if not file.is_file():
+                    raise InputError(file, f"{what} image is missing")
         self.resize = (
             None
             if resize is None or tuple(resize) == (native.width, native.height)

@@ -111,11 +111,13 @@ def interpolate_poses(
     if len(gt_t) == 0:
         return out
     if len(gt_t) == 1:
-        inside = np.abs(t - gt_t[0]) <= 1e-9
+        inside = np.abs(t - gt_t[0]) <= 1e-6
         k = np.zeros(len(t), dtype=int)
     else:
         k = np.clip(np.searchsorted(gt_t, t, side="right") - 1, 0, len(gt_t) - 2)
-        inside = (t >= gt_t[0]) & (t <= gt_t[-1]) & (gt_t[k + 1] - gt_t[k] <= max_gap)
+        on_sample = np.minimum(np.abs(t - gt_t[k]), np.abs(gt_t[k + 1] - t)) <= 1e-6
+        short_gap = gt_t[k + 1] - gt_t[k] <= max_gap
+        inside = (t >= gt_t[0]) & (t <= gt_t[-1]) & (short_gap | on_sample)
     rots = Rotation.from_quat(gt[:, 3:7])  # scipy order is x y z w, as TUM's
     for i in np.nonzero(inside)[0]:
         k0 = int(k[i])
