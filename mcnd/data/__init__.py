@@ -29,21 +29,20 @@ def detect_layout(path: str | Path) -> str:
         raise InputError(path, "no such file or folder")
     if not path.is_dir():
         raise InputError(path, "a sequence is a folder, this is a file")
-    found = [
-        name
-        for name, test in (("replica", is_replica), ("tum", is_tum), ("scannet", is_scannet))
-        if test(path)
-    ]
+    tests = (("replica", is_replica), ("tum", is_tum), ("scannet", is_scannet))
+    found = [name for name, test in tests if test(path)]
     if len(found) == 1:
         return found[0]
     if found:
         raise InputError(
             path, f"matches several layouts ({', '.join(found)}); pick one with --layout"
         )
+    inside = sorted(d.name for d in path.iterdir() if d.is_dir() and any(t(d) for _, t in tests))
+    hint = f"; sequences inside it: {', '.join(inside[:5])}" if inside else ""
     raise InputError(
         path,
         "unknown layout: expected results/ + traj.txt (replica), rgb.txt + depth.txt (tum), "
-        "or color/ depth/ pose/ intrinsic/ (scannet)",
+        f"or color/ depth/ pose/ intrinsic/ (scannet){hint}",
     )
 
 

@@ -99,6 +99,7 @@ def test_count_mismatch_images_poses(capsys, replica, tmp_path):
 def test_unknown_layout(capsys, tmp_path, replica):
     (tmp_path / "empty").mkdir()
     expect_error(capsys, ["info", tmp_path / "empty"], "empty", "unknown layout")
+    expect_error(capsys, ["info", tmp_path], "unknown layout", "sequences inside it: seq")
     expect_error(
         capsys, ["info", replica, "--layout", "kitti"], "--layout", "unknown layout 'kitti'"
     )
