@@ -19,6 +19,7 @@ key back into a :class:`ParsedKey` and rejects anything else with
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from urllib.parse import parse_qsl
 
@@ -145,22 +146,28 @@ def weights_query(since: int, for_peer: int) -> str:
     return f"since={since}&for={validate_agent(for_peer)}"
 
 
-def parse_weights_query(params: str) -> tuple[int, int]:
+def parse_weights_query(params: str | Mapping[str, str]) -> tuple[int, int]:
     """``since=<ver>&for=<peer>`` -> (since, peer); ``since`` defaults to 0.
 
-    Accepts the parameters with or without a leading ``?``; ``for`` is
-    required; unknown or repeated parameters raise ProtocolError.
+    Accepts the parameter string (with or without a leading ``?``) or a
+    mapping of already split parameters; ``for`` is required; unknown or
+    repeated parameters raise ProtocolError.
     """
-    if not isinstance(params, str):
-        raise ProtocolError("weights query parameters must be a string")
-    text = params[1:] if params.startswith("?") else params
-    try:
-        pairs = parse_qsl(text, keep_blank_values=True, strict_parsing=bool(text), separator="&")
-    except ValueError as e:
-        raise ProtocolError(f"malformed weights query {params!r}: {e}") from None
+    if isinstance(params, Mapping):
+        pairs = list(params.items())
+    elif isinstance(params, str):
+        text = params[1:] if params.startswith("?") else params
+        try:
+            pairs = parse_qsl(
+                text, keep_blank_values=True, strict_parsing=bool(text), separator="&"
+            )
+        except ValueError as e:
+            raise ProtocolError(f"malformed weights query {params!r}: {e}") from None
+    else:
+        raise ProtocolError("weights query parameters must be a string or a mapping")
     seen: dict[str, str] = {}
     for k, v in pairs:
-        if k not in ("since", "for") or k in seen:
+        if not isinstance(v, str) or k not in ("since", "for") or k in seen:
             raise ProtocolError(f"unexpected parameter {k!r} in weights query {params!r}")
         seen[k] = v
     if "for" not in seen:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from protocol.messages import (
@@ -136,3 +138,23 @@ def sample_messages() -> dict[str, object]:
             ],
         ),
     }
+
+
+def assert_same(a, b):
+    assert type(a) is type(b)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape
+            np.testing.assert_array_equal(x, y)
+        elif isinstance(x, dict):
+            assert list(x) == list(y)
+            for k in x:
+                assert x[k].dtype == y[k].dtype
+                np.testing.assert_array_equal(x[k], y[k])
+        elif isinstance(x, list) and x and dataclasses.is_dataclass(x[0]):
+            assert len(x) == len(y)
+            for u, v in zip(x, y, strict=True):
+                assert_same(u, v)
+        else:
+            assert x == y

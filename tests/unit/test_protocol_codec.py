@@ -6,33 +6,13 @@ import pytest
 import zstandard
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from protocol_samples import _poses, sample_messages
+from protocol_samples import _poses, assert_same, sample_messages
 
 from protocol import ProtocolError, decode, encode
 from protocol.codec import CHANNEL_MAX_BYTES, ZSTD_LEVEL, unpack_frame
 from protocol.messages import MESSAGE_TYPES, Channel, PoseUpdates, pose_to_vec7, vec7_to_pose
 
 SAMPLES = sample_messages()
-
-
-def assert_same(a, b):
-    assert type(a) is type(b)
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
-            assert x.dtype == y.dtype and x.shape == y.shape
-            np.testing.assert_array_equal(x, y)
-        elif isinstance(x, dict):
-            assert list(x) == list(y)
-            for k in x:
-                assert x[k].dtype == y[k].dtype
-                np.testing.assert_array_equal(x[k], y[k])
-        elif isinstance(x, list) and x and dataclasses.is_dataclass(x[0]):
-            assert len(x) == len(y)
-            for u, v in zip(x, y, strict=True):
-                assert_same(u, v)
-        else:
-            assert x == y
 
 
 def test_every_message_type_has_a_sample():

@@ -73,6 +73,9 @@ def test_weights_query():
     assert keys.parse_weights_query("since=3&for=2") == (3, 2)
     assert keys.parse_weights_query("?for=4&since=0") == (0, 4)
     assert keys.parse_weights_query("for=4") == (0, 4)
+    assert keys.parse_weights_query({"since": "5", "for": "1"}) == (5, 1)
+    with pytest.raises(ProtocolError):
+        keys.parse_weights_query({"since": "5"})
     for bad in (
         "",
         "since=3",
