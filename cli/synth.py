@@ -1,0 +1,58 @@
+"""`mcnd synth`: generate a synthetic multi-agent RGB-D scene with ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder (agent1..N/, mesh.ply, cam.json).")],
+    agents: Annotated[int, typer.Option("--agents", help="Number of agents.")] = 2,
+    frames: Annotated[int, typer.Option("--frames", help="Frames per agent.")] = 100,
+    scene: Annotated[
+        str, typer.Option("--scene", help="room, apartment (2-3 rooms) or corridor.")
+    ] = "room",
+    size: Annotated[str, typer.Option("--size", metavar="WxH", help="Image size.")] = "320x240",
+    noise: Annotated[
+        str, typer.Option("--noise", help="none, or kinect (depth noise, holes; RGB noise).")
+    ] = "none",
+    overlap: Annotated[
+        float,
+        typer.Option("--overlap", help="Fraction of viewed area shared by neighbouring agents."),
+    ] = 0.3,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same files).")] = 0,
+) -> None:
+    """Render a procedural indoor scene for N agents in the Replica layout, with the GT mesh."""
+    from mcnd.data.camera import parse_size
+    from mcnd.data.synth import SynthSpec, generate
+
+    w, h = parse_size(size, "--size")
+    spec = SynthSpec(
+        agents=agents,
+        frames=frames,
+        scene=scene,
+        width=w,
+        height=h,
+        noise=noise,
+        overlap=overlap,
+        seed=seed,
+    ).validate()
+    r = generate(out, spec)
+    for d in r.agent_dirs:
+        print(f"{d}: {r.frames} frames {w}x{h} (results/, traj.txt, cam.json)")
+    print(f"{r.out_dir / 'mesh.ply'}: GT mesh, {r.triangles} triangles; {r.out_dir / 'cam.json'}")
+    if r.overlaps:
+        ov = ", ".join(f"{o:.2f}" for o in r.overlaps)
+        print(f"overlap of neighbouring agents (asked {overlap:.2f}): {ov}")
+    print(
+        f"motion per frame: mean {r.mean_step_cm:.2f} cm / {r.mean_step_deg:.2f} deg, "
+        f"max {r.max_step_cm:.2f} cm / {r.max_step_deg:.2f} deg; "
+        f"depth 5-95%: {r.depth_range_m[0]:.2f}-{r.depth_range_m[1]:.2f} m; {r.seconds:.1f} s"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(synth)

@@ -1,0 +1,1227 @@
+"""Procedural multi-agent indoor RGB-D scenes with exact ground truth.
+
+A scene (`build_scene`) is a triangle mesh of walls, floors, ceilings and
+furniture (boxes, tables, chairs, shelves, cabinets, sofas, cylinders,
+lamps, spheres, pictures), each surface with a procedural texture: a sum of
+sinusoids of the world position (multi-frequency noise, stripes, checkers),
+band-limited per hit point by the pixel footprint so nothing aliases at low
+resolution. Shading is Lambert from point lights near the ceiling plus
+ambient, view-independent, so brightness constancy holds.
+
+Scenes carry a *tour*: a smooth path of camera poses through free space
+(kept clear of furniture), parametrised by "effort" (one unit = 1.5 cm of
+travel or 1.5 degrees of rotation, whichever is larger). Every agent sweeps
+its own section of the tour out and back (a closed loop in pose space, so
+it returns to its start); neighbouring sections are shifted so that the
+area the two agents see overlaps by the asked fraction (measured on
+rendered depth and calibrated by bisection).
+
+World frame: z up, floor at z = 0. Poses are camera-to-world, OpenCV axes
+(x right, y down, z forward). Depth is z-depth in metres (0 = no hit).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mcnd.errors import InputError
+from mcnd.types import Frame, Intrinsics
+
+SCENES = ("room", "apartment", "corridor")
+NOISES = ("none", "kinect")
+
+EFFORT_M = 0.015  # one effort unit of travel (m)
+EFFORT_RAD = np.deg2rad(1.5)  # one effort unit of rotation
+MAX_STEP_M = 0.02  # hard per-frame bounds the trajectories are checked against
+MAX_STEP_RAD = np.deg2rad(2.0)
+MAX_DEPTH_M = 10.0  # beyond this a ray counts as no return
+FPS = 30.0
+CELL_M = 0.1  # mesh tessellation of planar surfaces
+N_WAVES = 16  # sinusoid components per material
+OVERLAP_VOXEL_M = 0.05
+
+
+@dataclass(frozen=True)
+class SynthSpec:
+    """What to generate. overlap: fraction of viewed area shared by neighbouring agents."""
+
+    agents: int = 2
+    frames: int = 100
+    scene: str = "room"
+    width: int = 320
+    height: int = 240
+    noise: str = "none"
+    overlap: float = 0.3
+    seed: int = 0
+    fov_deg: float = 70.0
+
+    def validate(self) -> SynthSpec:
+        if self.scene not in SCENES:
+            raise InputError(
+                "--scene", f"unknown scene {self.scene!r} (known: {', '.join(SCENES)})"
+            )
+        if self.noise not in NOISES:
+            raise InputError(
+                "--noise", f"unknown noise {self.noise!r} (known: {', '.join(NOISES)})"
+            )
+        if not 1 <= self.agents <= 16:
+            raise InputError("--agents", f"must be in 1..16, got {self.agents}")
+        if self.frames < 8:
+            raise InputError("--frames", f"must be at least 8, got {self.frames}")
+        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
+            raise InputError("--size", f"{self.width}x{self.height} is out of 16..4096")
+        if not 0.0 <= self.overlap < 1.0:
+            raise InputError("--overlap", f"must be in [0, 1), got {self.overlap}")
+        if not 20.0 <= self.fov_deg <= 120.0:
+            raise InputError("fov_deg", f"must be in 20..120, got {self.fov_deg}")
+        return self
+
+    def intrinsics(self) -> Intrinsics:
+        """Square-pixel pinhole with the given horizontal field of view, centred."""
+        f = 0.5 * self.width / np.tan(np.deg2rad(self.fov_deg) / 2)
+        return Intrinsics(
+            self.width, self.height, float(f), float(f), (self.width - 1) / 2, (self.height - 1) / 2
+        )
+
+
+# --------------------------------------------------------------------------- materials
+
+
+@dataclass
+class Materials:
+    """Procedural textures: albedo(p) = base + sum_j amp_j * sin(k_j . p + phase_j).
+
+    base: (M, 3); k: (M, J, 3) wave vectors (rad/m); phase: (M, J); amp: (M, J, 3).
+    """
+
+    base: np.ndarray
+    k: np.ndarray
+    phase: np.ndarray
+    amp: np.ndarray
+
+
+class _MaterialBank:
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def new(self, style: str = "noise", plane: tuple[int, int] | None = None, light=False) -> int:
+        """A new material id. style: noise | stripes | checker | wood; plane: two world axes."""
+        rng = self.rng
+        h = rng.uniform(0, 1)
+        s = rng.uniform(0.15, 0.6)
+        v = rng.uniform(0.55, 0.8) if light else rng.uniform(0.35, 0.7)
+        base = _hsv_to_rgb(h, s, v)
+        ks, amps = [], []
+
+        def wave(kvec, a):
+            tint = 1.0 + 0.3 * rng.normal(size=3)
+            ks.append(kvec)
+            amps.append(a * tint)
+
+        def axis_dir(ax):
+            d = np.zeros(3)
+            d[ax] = 1.0
+            return d
+
+        if plane is None:
+            plane = tuple(rng.choice(3, size=2, replace=False))
+        contrast = rng.uniform(0.12, 0.22)
+        if style == "stripes" or style == "wood":
+            ax = plane[0] if rng.uniform() < 0.5 else plane[1]
+            lam = rng.uniform(0.08, 0.3) if style == "stripes" else rng.uniform(0.12, 0.25)
+            d = axis_dir(ax)
+            for n in (1, 3, 5):
+                wave(d * 2 * np.pi * n / lam, contrast * 1.2 / n)
+        elif style == "checker":
+            lam = rng.uniform(0.15, 0.5)
+            d1, d2 = axis_dir(plane[0]), axis_dir(plane[1])
+            for m in (1, 3):
+                for n in (1, 3):
+                    for sgn in (1, -1):
+                        wave((m * d1 + sgn * n * d2) * 2 * np.pi / lam, contrast * 1.3 / (m * n))
+        while len(ks) < N_WAVES:  # multi-frequency noise fills the rest
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            lam = np.exp(rng.uniform(np.log(0.025), np.log(0.9)))
+            scale = 0.6 if style == "noise" else 0.3
+            wave(d * 2 * np.pi / lam, scale * contrast * (lam / 0.9) ** 0.35)
+        k = np.array(ks[:N_WAVES])
+        amp = np.array(amps[:N_WAVES])
+        phase = rng.uniform(0, 2 * np.pi, size=N_WAVES)
+        self.rows.append((base, k, phase, amp))
+        return len(self.rows) - 1
+
+    def freeze(self) -> Materials:
+        b, k, p, a = (np.array(x) for x in zip(*self.rows, strict=True))
+        return Materials(b, k, p, a)
+
+
+def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
+    i = int(h * 6) % 6
+    f = h * 6 - int(h * 6)
+    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
+    return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
+
+
+def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, footprint):
+    """Band-limited albedo at surface points.
+
+    mat_id: (N,) int; p, n: (N, 3) world points and unit normals; footprint:
+    (N,) or scalar, the surface length one pixel covers (m). Each wave is
+    attenuated by exp(-0.5 (|k_t| * 0.4 footprint)^2), k_t its component
+    along the surface, i.e. the texture is Gaussian-prefiltered at pixel
+    scale. Returns (N, 3) float in [0, 1].
+    """
+    out = np.empty((len(p), 3), np.float32)
+    fp = np.broadcast_to(np.asarray(footprint, dtype=np.float32), (len(p),))
+    p32, n32 = p.astype(np.float32), n.astype(np.float32)
+    order = np.argsort(mat_id, kind="stable")
+    ids, starts = np.unique(mat_id[order], return_index=True)
+    bounds = list(starts[1:]) + [len(order)]
+    for m, a, b in zip(ids, starts, bounds, strict=True):
+        idx = order[a:b]
+        k = mats.k[m].astype(np.float32)  # (J, 3)
+        kp = np.einsum("nc,jc->nj", p32[idx], k)  # (n, J)
+        kn = np.einsum("nc,jc->nj", n32[idx], k)
+        kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
+        att = np.exp(-0.5 * kt2 * (0.4 * fp[idx, None]) ** 2)
+        s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
+        out[idx] = mats.base[m][None, :] + np.einsum("nj,jc->nc", s, mats.amp[m].astype(np.float32))
+    return np.clip(out, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+class _MeshBuilder:
+    """Accumulates triangles with one material id per triangle."""
+
+    def __init__(self):
+        self.verts: list[np.ndarray] = []
+        self.tris: list[np.ndarray] = []
+        self.mats: list[np.ndarray] = []
+        self.nv = 0
+
+    def add(self, v: np.ndarray, t: np.ndarray, mat: int) -> None:
+        self.verts.append(np.asarray(v, np.float64))
+        self.tris.append(np.asarray(t, np.int64) + self.nv)
+        self.mats.append(np.full(len(t), mat, np.int32))
+        self.nv += len(v)
+
+    def quad(self, origin, u, v, mat: int) -> None:
+        """Rectangle origin + a u + b v, a, b in [0, 1], tessellated; normal along u x v."""
+        origin, u, v = (np.asarray(x, np.float64) for x in (origin, u, v))
+        nu = max(1, int(np.ceil(np.linalg.norm(u) / CELL_M)))
+        nv = max(1, int(np.ceil(np.linalg.norm(v) / CELL_M)))
+        a, b = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="ij")
+        pts = origin + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+        i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+        v00 = (i * (nv + 1) + j).reshape(-1)
+        v10, v01, v11 = v00 + nv + 1, v00 + 1, v00 + nv + 2
+        t = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+        self.add(pts, t, mat)
+
+    def box(self, lo, hi, mat: int, skip: tuple[str, ...] = ()) -> None:
+        """Axis-aligned box, outward normals; skip faces named like '-z', '+x'."""
+        x0, y0, z0 = lo
+        x1, y1, z1 = hi
+        dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
+        faces = {
+            "-z": ((x0, y0, z0), (0, dy, 0), (dx, 0, 0)),
+            "+z": ((x0, y0, z1), (dx, 0, 0), (0, dy, 0)),
+            "-y": ((x0, y0, z0), (dx, 0, 0), (0, 0, dz)),
+            "+y": ((x0, y1, z0), (0, 0, dz), (dx, 0, 0)),
+            "-x": ((x0, y0, z0), (0, 0, dz), (0, dy, 0)),
+            "+x": ((x1, y0, z0), (0, dy, 0), (0, 0, dz)),
+        }
+        for name, (o, u, v) in faces.items():
+            if name not in skip:
+                self.quad(o, u, v, mat)
+
+    def o3d_shape(self, mesh, mat: int, translate) -> None:
+        self.add(np.asarray(mesh.vertices) + np.asarray(translate), np.asarray(mesh.triangles), mat)
+
+    def cylinder(self, x, y, z0, r, h, mat: int) -> None:
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh.create_cylinder(
+            radius=r, height=h, resolution=max(16, int(2 * np.pi * r / 0.03)), split=4
+        )
+        self.o3d_shape(m, mat, (x, y, z0 + h / 2))
+
+    def cone(self, x, y, z0, r, h, mat: int) -> None:
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh.create_cone(radius=r, height=h, resolution=32, split=2)
+        self.o3d_shape(m, mat, (x, y, z0))
+
+    def sphere(self, x, y, z, r, mat: int) -> None:
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=12)
+        self.o3d_shape(m, mat, (x, y, z))
+
+
+@dataclass
+class Room:
+    """Interior box of one room: [x0, x1] x [y0, y1] x [0, height]."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    height: float
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.array([(self.x0 + self.x1) / 2, (self.y0 + self.y1) / 2])
+
+
+@dataclass
+class Tour:
+    """Dense camera path through free space, sampled every 0.25 effort units.
+
+    pos: (M, 3) world positions; yaw, pitch: (M,) radians (yaw about world z
+    from +x; pitch up positive); closed: the path is a loop (wraps around).
+    """
+
+    pos: np.ndarray
+    yaw: np.ndarray
+    pitch: np.ndarray
+    closed: bool
+    yaw_period: float = 0.0  # yaw gained over one loop of a closed tour (2 pi k)
+    step: float = 0.25
+
+    @property
+    def length(self) -> float:
+        """Total effort; for a closed tour, the period."""
+        n = len(self.pos)
+        return self.step * (n if self.closed else n - 1)
+
+    def at(self, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linear interpolation at effort values e (N,) -> pos (N, 3), yaw (N,), pitch (N,)."""
+        n = len(self.pos)
+        x = np.asarray(e, np.float64) / self.step
+        if self.closed:
+            i0 = np.floor(x).astype(np.int64)
+            w = x - i0
+            turns = np.floor_divide(i0, n)
+            i0 = i0 - turns * n
+            i1 = (i0 + 1) % n
+            wrap = (i1 == 0).astype(np.float64)  # crossing the seam: yaw continues by 2 pi k
+            y1 = self.yaw[i1] + wrap * self.yaw_period
+            yaw = (1 - w) * self.yaw[i0] + w * y1 + turns * self.yaw_period
+        else:
+            x = np.clip(x, 0, n - 1)
+            i0 = np.minimum(np.floor(x).astype(np.int64), n - 2)
+            w = x - i0
+            i1 = i0 + 1
+            yaw = (1 - w) * self.yaw[i0] + w * self.yaw[i1]
+        pos = (1 - w)[:, None] * self.pos[i0] + w[:, None] * self.pos[i1]
+        pitch = (1 - w) * self.pitch[i0] + w * self.pitch[i1]
+        return pos, yaw, pitch
+
+
+@dataclass
+class Scene:
+    """A built scene: triangles with per-triangle material, lights, rooms, tour, raycaster."""
+
+    kind: str
+    vertices: np.ndarray  # (V, 3) float64
+    triangles: np.ndarray  # (T, 3) int64
+    tri_material: np.ndarray  # (T,) int32
+    materials: Materials
+    lights: np.ndarray  # (L, 3) positions
+    light_rooms: list[Room]  # the room each light shines into
+    rooms: list[Room]
+    tour: Tour
+    raycaster: object = field(repr=False, default=None)
+
+    def __post_init__(self):
+        if self.raycaster is None:
+            import open3d as o3d
+
+            rc = o3d.t.geometry.RaycastingScene()
+            rc.add_triangles(
+                o3d.core.Tensor(self.vertices.astype(np.float32)),
+                o3d.core.Tensor(self.triangles.astype(np.uint32)),
+            )
+            self.raycaster = rc
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices.min(0), self.vertices.max(0)
+
+    def shade(self, p: np.ndarray, n: np.ndarray, alb: np.ndarray) -> np.ndarray:
+        """Lambert from the room lights plus ambient; n faces the viewer. (N, 3) in [0, 1]."""
+        light = 0.32 + 0.08 * n[:, 2]
+        for pos, room in zip(self.lights, self.light_rooms, strict=True):
+            inside = (
+                (p[:, 0] > room.x0 - 0.05)
+                & (p[:, 0] < room.x1 + 0.05)
+                & (p[:, 1] > room.y0 - 0.05)
+                & (p[:, 1] < room.y1 + 0.05)
+            )
+            d = pos[None, :] - p
+            dist2 = (d * d).sum(1)
+            cos = np.maximum((d * n).sum(1) / np.sqrt(dist2 + 1e-12), 0.0)
+            light = light + inside * 0.75 * cos / (1.0 + dist2 / 6.0)
+        return np.clip(alb * light[:, None], 0.0, 1.0)
+
+    def mesh(self):
+        """The GT mesh as an open3d legacy TriangleMesh with shaded vertex colours."""
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.triangles)
+        )
+        m.compute_vertex_normals()
+        n = np.asarray(m.vertex_normals)
+        vmat = np.zeros(len(self.vertices), np.int64)
+        vmat[self.triangles.reshape(-1)] = np.repeat(self.tri_material, 3)
+        col = self.shade(self.vertices, n, albedo(self.materials, vmat, self.vertices, n, 0.03))
+        m.vertex_colors = o3d.utility.Vector3dVector(col)
+        return m
+
+
+# --------------------------------------------------------------------------- scene layouts
+
+
+class _Furnisher:
+    """Places furniture in a room away from the tour (camera clearance) and each other."""
+
+    CLEARANCE = 0.7
+
+    def __init__(self, b: _MeshBuilder, mats: _MaterialBank, rng, tour_xy: np.ndarray):
+        self.b, self.mats, self.rng, self.tour_xy = b, mats, rng, tour_xy
+        self.taken: list[tuple[float, float, float, float]] = []
+
+    def free(self, rect, room: Room, clearance: float | None = None) -> bool:
+        x0, y0, x1, y1 = rect
+        if x0 < room.x0 - 1e-9 or y0 < room.y0 - 1e-9 or x1 > room.x1 + 1e-9 or y1 > room.y1 + 1e-9:
+            return False
+        c = self.CLEARANCE if clearance is None else clearance
+        t = self.tour_xy
+        near = (t[:, 0] > x0 - c) & (t[:, 0] < x1 + c) & (t[:, 1] > y0 - c) & (t[:, 1] < y1 + c)
+        if near.any():
+            return False
+        for a0, b0, a1, b1 in self.taken:
+            if x0 < a1 + 0.1 and a0 < x1 + 0.1 and y0 < b1 + 0.1 and b0 < y1 + 0.1:
+                return False
+        return True
+
+    def spot(self, room: Room, w: float, d: float, wall: bool, tries: int = 40):
+        """A free footprint (x0, y0, x1, y1, side) of width w (along the wall) and depth d."""
+        rng = self.rng
+        for _ in range(tries):
+            if wall:
+                side = int(rng.integers(4))
+                if side in (0, 1):  # walls at y0 / y1, width along x
+                    x0 = rng.uniform(room.x0, room.x1 - w)
+                    rect = (
+                        (x0, room.y0, x0 + w, room.y0 + d)
+                        if side == 0
+                        else (x0, room.y1 - d, x0 + w, room.y1)
+                    )
+                else:  # walls at x0 / x1, width along y
+                    y0 = rng.uniform(room.y0, room.y1 - w)
+                    rect = (
+                        (room.x0, y0, room.x0 + d, y0 + w)
+                        if side == 2
+                        else (room.x1 - d, y0, room.x1, y0 + w)
+                    )
+            else:
+                side = -1
+                if rng.uniform() < 0.5:
+                    w, d = d, w
+                x0 = rng.uniform(room.x0 + 0.3, room.x1 - 0.3 - w)
+                y0 = rng.uniform(room.y0 + 0.3, room.y1 - 0.3 - d)
+                rect = (x0, y0, x0 + w, y0 + d)
+            if self.free(rect, room):
+                self.taken.append(rect)
+                return (*rect, side)
+        return None
+
+    # each piece: footprint, then geometry inside it
+    def table(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        s = self.spot(room, rng.uniform(0.8, 1.4), rng.uniform(0.6, 0.9), wall=False)
+        if s is None:
+            return
+        x0, y0, x1, y1, _ = s
+        h = rng.uniform(0.7, 0.78)
+        m = self.mats.new("wood" if rng.uniform() < 0.5 else "noise", plane=(0, 1))
+        b.box((x0, y0, h - 0.04), (x1, y1, h), m)
+        legs = self.mats.new("noise")
+        for lx, ly in ((x0 + 0.04, y0 + 0.04), (x1 - 0.09, y0 + 0.04), (x0 + 0.04, y1 - 0.09)):
+            b.box((lx, ly, 0), (lx + 0.05, ly + 0.05, h - 0.04), legs, skip=("-z", "+z"))
+        b.box((x1 - 0.09, y1 - 0.09, 0), (x1 - 0.04, y1 - 0.04, h - 0.04), legs, skip=("-z", "+z"))
+        self.small_items(x0, y0, x1, y1, h, int(rng.integers(1, 4)))
+
+    def small_items(self, x0, y0, x1, y1, z, n) -> None:
+        rng, b = self.rng, self.b
+        for _ in range(n):
+            kind = rng.integers(3)
+            cx, cy = rng.uniform(x0 + 0.15, x1 - 0.15), rng.uniform(y0 + 0.15, y1 - 0.15)
+            m = self.mats.new("noise")
+            if kind == 0:
+                b.sphere(cx, cy, z + 0.1, rng.uniform(0.06, 0.1), m)
+            elif kind == 1:
+                b.cylinder(cx, cy, z, rng.uniform(0.04, 0.08), rng.uniform(0.1, 0.3), m)
+            else:
+                w, d, h = rng.uniform(0.1, 0.25, size=3)
+                b.box((cx - w / 2, cy - d / 2, z), (cx + w / 2, cy + d / 2, z + h), m, skip=("-z",))
+
+    def chair(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        s = self.spot(room, 0.45, 0.45, wall=False)
+        if s is None:
+            return
+        x0, y0, x1, y1, _ = s
+        m = self.mats.new("noise")
+        seat = 0.45
+        b.box((x0, y0, seat - 0.04), (x1, y1, seat), m)
+        for lx, ly in ((x0, y0), (x1 - 0.04, y0), (x0, y1 - 0.04), (x1 - 0.04, y1 - 0.04)):
+            b.box((lx, ly, 0), (lx + 0.04, ly + 0.04, seat - 0.04), m, skip=("-z", "+z"))
+        side = rng.integers(4)
+        back = [
+            ((x0, y0, seat), (x1, y0 + 0.04, seat + 0.45)),
+            ((x0, y1 - 0.04, seat), (x1, y1, seat + 0.45)),
+            ((x0, y0, seat), (x0 + 0.04, y1, seat + 0.45)),
+            ((x1 - 0.04, y0, seat), (x1, y1, seat + 0.45)),
+        ][side]
+        b.box(*back, m, skip=("-z",))
+
+    def shelf(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        d = rng.uniform(0.3, 0.4)
+        s = self.spot(room, rng.uniform(0.8, 1.6), d, wall=True)
+        if s is None:
+            return
+        x0, y0, x1, y1, side = s
+        h = rng.uniform(1.2, 2.0)
+        m = self.mats.new("wood" if rng.uniform() < 0.6 else "noise")
+        t = 0.025
+        along_x = side in (0, 1)
+        n_boards = int(rng.integers(3, 6))
+        zs = np.linspace(0.05, h - t, n_boards)
+        if along_x:
+            b.box((x0, y0, 0), (x0 + t, y1, h), m, skip=("-z",))
+            b.box((x1 - t, y0, 0), (x1, y1, h), m, skip=("-z",))
+            for z in zs:
+                b.box((x0 + t, y0, z), (x1 - t, y1, z + t), m)
+                if z < h - 0.3:
+                    self.shelf_items(x0 + t, y0, x1 - t, y1, z + t, along_x)
+        else:
+            b.box((x0, y0, 0), (x1, y0 + t, h), m, skip=("-z",))
+            b.box((x0, y1 - t, 0), (x1, y1, h), m, skip=("-z",))
+            for z in zs:
+                b.box((x0, y0 + t, z), (x1, y1 - t, z + t), m)
+                if z < h - 0.3:
+                    self.shelf_items(x0, y0 + t, x1, y1 - t, z + t, along_x)
+
+    def shelf_items(self, x0, y0, x1, y1, z, along_x) -> None:
+        rng, b = self.rng, self.b
+        u = x0 + 0.02 if along_x else y0 + 0.02
+        end = x1 if along_x else y1
+        while True:
+            w = rng.uniform(0.06, 0.25)
+            if u + w > end - 0.02:
+                break
+            if rng.uniform() < 0.7:
+                h = rng.uniform(0.1, 0.25)
+                m = self.mats.new("stripes" if rng.uniform() < 0.3 else "noise")
+                if along_x:
+                    b.box((u, y0 + 0.03, z), (u + w, y1 - 0.03, z + h), m, skip=("-z",))
+                else:
+                    b.box((x0 + 0.03, u, z), (x1 - 0.03, u + w, z + h), m, skip=("-z",))
+            u += w + rng.uniform(0.01, 0.12)
+
+    def cabinet(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        s = self.spot(room, rng.uniform(0.6, 1.3), rng.uniform(0.4, 0.6), wall=True)
+        if s is None:
+            return
+        x0, y0, x1, y1, _ = s
+        h = rng.uniform(0.6, 1.1)
+        b.box(
+            (x0, y0, 0),
+            (x1, y1, h),
+            self.mats.new("checker" if rng.uniform() < 0.3 else "noise"),
+            skip=("-z",),
+        )
+        self.small_items(x0, y0, x1, y1, h, int(rng.integers(0, 3)))
+
+    def sofa(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        s = self.spot(room, rng.uniform(1.4, 2.0), 0.85, wall=True)
+        if s is None:
+            return
+        x0, y0, x1, y1, side = s
+        m = self.mats.new("noise")
+        b.box((x0, y0, 0), (x1, y1, 0.42), m, skip=("-z",))
+        back = {
+            0: ((x0, y0, 0.42), (x1, y0 + 0.2, 0.85)),
+            1: ((x0, y1 - 0.2, 0.42), (x1, y1, 0.85)),
+            2: ((x0, y0, 0.42), (x0 + 0.2, y1, 0.85)),
+            3: ((x1 - 0.2, y0, 0.42), (x1, y1, 0.85)),
+        }[side]
+        b.box(*back, self.mats.new("stripes"), skip=("-z",))
+
+    def column(self, room: Room) -> None:
+        rng, b = self.rng, self.b
+        r = rng.uniform(0.15, 0.3)
+        s = self.spot(room, 2 * r, 2 * r, wall=False)
+        if s is None:
+            return
+        x0, y0, x1, y1, _ = s
+        m = self.mats.new("stripes" if rng.uniform() < 0.4 else "noise")
+        h = room.height if rng.uniform() < 0.3 else rng.uniform(0.5, 1.0)
+        b.cylinder((x0 + x1) / 2, (y0 + y1) / 2, 0, r, h, m)
+        if h < room.height and rng.uniform() < 0.6:
+            b.sphere((x0 + x1) / 2, (y0 + y1) / 2, h + 0.12, 0.12, self.mats.new("noise"))
+
+    def lamp(self, room: Room) -> None:
+        b = self.b
+        s = self.spot(room, 0.4, 0.4, wall=False)
+        if s is None:
+            return
+        x0, y0, x1, y1, _ = s
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        m = self.mats.new("noise")
+        b.cylinder(cx, cy, 0, 0.18, 0.04, m)
+        b.cylinder(cx, cy, 0.04, 0.02, 1.3, m)
+        b.cone(cx, cy, 1.25, 0.2, 0.3, self.mats.new("noise", light=True))
+
+    def pictures(self, room: Room, n: int) -> None:
+        """Thin framed panels on the walls at eye height (high-contrast texture)."""
+        rng, b = self.rng, self.b
+        for _ in range(n):
+            w, h = rng.uniform(0.4, 1.2), rng.uniform(0.3, 0.8)
+            z0 = rng.uniform(1.0, max(1.05, room.height - h - 0.3))
+            side = int(rng.integers(4))
+            t = 0.02
+            m = self.mats.new(["noise", "checker", "stripes"][int(rng.integers(3))])
+            if side in (0, 1):
+                x = rng.uniform(room.x0 + 0.1, room.x1 - w - 0.1)
+                y = room.y0 if side == 0 else room.y1 - t
+                b.box((x, y, z0), (x + w, y + t, z0 + h), m)
+            else:
+                y = rng.uniform(room.y0 + 0.1, room.y1 - w - 0.1)
+                x = room.x0 if side == 2 else room.x1 - t
+                b.box((x, y, z0), (x + t, y + w, z0 + h), m)
+
+    def furnish(self, room: Room, n: int) -> None:
+        pieces = [
+            self.table,
+            self.chair,
+            self.shelf,
+            self.cabinet,
+            self.sofa,
+            self.column,
+            self.lamp,
+        ]
+        extra = self.rng.integers(len(pieces), size=max(0, n - len(pieces)))
+        order = list(self.rng.permutation(len(pieces))) + list(extra)
+        for i in order[:n]:
+            pieces[i](room)
+        self.pictures(room, int(self.rng.integers(2, 5)))
+
+
+def _walls(
+    b: _MeshBuilder,
+    mats: _MaterialBank,
+    rooms: list[Room],
+    doors: list[tuple[float, float]],
+    t: float,
+) -> None:
+    """Floors, ceilings, outer walls (inward quads) and shared walls with doorways.
+
+    rooms are in a row along x with equal y extents; doors[i] = (y_lo, y_hi)
+    of the doorway between room i and i + 1 (2.1 m high), wall thickness t.
+    """
+    door_h = 2.1
+    for r in rooms:
+        dx, dy = r.x1 - r.x0, r.y1 - r.y0
+        b.quad(
+            (r.x0, r.y0, 0),
+            (dx, 0, 0),
+            (0, dy, 0),
+            mats.new(["wood", "checker", "noise"][int(mats.rng.integers(3))], plane=(0, 1)),
+        )
+        b.quad(
+            (r.x0, r.y0, r.height),
+            (0, dy, 0),
+            (dx, 0, 0),
+            mats.new("noise", plane=(0, 1), light=True),
+        )
+        b.quad(
+            (r.x0, r.y0, 0),
+            (0, 0, r.height),
+            (dx, 0, 0),
+            mats.new("noise", plane=(0, 2), light=True),
+        )
+        b.quad(
+            (r.x0, r.y1, 0),
+            (dx, 0, 0),
+            (0, 0, r.height),
+            mats.new("stripes" if mats.rng.uniform() < 0.4 else "noise", plane=(0, 2), light=True),
+        )
+    first, last = rooms[0], rooms[-1]
+    b.quad(
+        (first.x0, first.y0, 0),
+        (0, first.y1 - first.y0, 0),
+        (0, 0, first.height),
+        mats.new("noise", plane=(1, 2), light=True),
+    )
+    b.quad(
+        (last.x1, last.y0, 0),
+        (0, 0, last.height),
+        (0, last.y1 - last.y0, 0),
+        mats.new("noise", plane=(1, 2), light=True),
+    )
+    for i, (ylo, yhi) in enumerate(doors):
+        a, c = rooms[i], rooms[i + 1]
+        h = min(a.height, c.height)
+        wx0, wx1 = a.x1, c.x0
+        m = mats.new("noise", plane=(1, 2), light=True)
+        b.box((wx0, a.y0, 0), (wx1, ylo, h), m, skip=("-z", "+z", "-y"))
+        b.box((wx0, yhi, 0), (wx1, a.y1, h), m, skip=("-z", "+z", "+y"))
+        b.box((wx0, ylo, door_h), (wx1, yhi, h), m, skip=("+z", "-y", "+y"))
+        dy = (0, a.y1 - a.y0, 0)
+        if a.height > c.height:  # the taller room sees the step in the ceiling
+            b.quad((a.x1, a.y0, h), (0, 0, a.height - h), dy, m)
+        elif c.height > a.height:
+            b.quad((c.x0, a.y0, h), dy, (0, 0, c.height - h), m)
+
+
+# --------------------------------------------------------------------------- tours
+
+
+def _segment_line(p0, p1, yaw0, yaw1) -> tuple[np.ndarray, np.ndarray]:
+    """Samples every 0.25 effort from p0 to p1 (2D) with yaw from yaw0 to yaw1."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    eff = max(np.linalg.norm(p1 - p0) / EFFORT_M, abs(yaw1 - yaw0) / EFFORT_RAD)
+    n = max(2, int(np.ceil(eff / 0.25)))
+    s = np.linspace(0, 1, n, endpoint=False)
+    return p0 + s[:, None] * (p1 - p0), yaw0 + s * (yaw1 - yaw0)
+
+
+def _segment_ellipse(c, a, b, phi0, phi1, bias) -> tuple[np.ndarray, np.ndarray]:
+    """Samples along an ellipse arc (2D), camera looking outward rotated by bias."""
+    phi = np.linspace(phi0, phi1, 20000)
+    xy = np.asarray(c, float) + np.stack([a * np.cos(phi), b * np.sin(phi)], 1)
+    d = np.r_[
+        0,
+        np.cumsum(
+            np.maximum(
+                np.linalg.norm(np.diff(xy, axis=0), axis=1) / EFFORT_M,
+                np.abs(np.diff(phi)) / EFFORT_RAD,
+            )
+        ),
+    ]
+    n = max(2, int(np.ceil(d[-1] / 0.25)))
+    target = np.linspace(0, d[-1], n, endpoint=False)
+    ph = np.interp(target, d, phi)
+    xy = np.asarray(c, float) + np.stack([a * np.cos(ph), b * np.sin(ph)], 1)
+    return xy, ph + bias
+
+
+def _finish_tour(parts, closed: bool, rng, base_h: float) -> Tour:
+    """Concatenate 2D segments, unwrap yaw, smooth, resample uniformly in effort, add height/pitch."""
+    from scipy.ndimage import gaussian_filter1d
+
+    xy = np.concatenate([p for p, _ in parts])
+    yaws = []
+    prev = None
+    for _, y in parts:
+        if prev is not None:
+            y = y + 2 * np.pi * np.round((prev - y[0]) / (2 * np.pi))
+        yaws.append(y)
+        prev = y[-1]
+    yaw = np.concatenate(yaws)
+    mode = "wrap" if closed else "nearest"
+    sig = 12.0
+    yaw_period = 0.0
+    if closed:
+        yaw_period = 2 * np.pi * np.round((yaw[-1] - yaw[0]) / (2 * np.pi))
+        trend = np.linspace(0, yaw_period, len(yaw), endpoint=False)
+        yaw = gaussian_filter1d(yaw - trend, sig, mode=mode) + trend
+    else:
+        yaw = gaussian_filter1d(yaw, sig, mode=mode)
+    xy = gaussian_filter1d(xy, sig, axis=0, mode=mode)
+    # resample so consecutive samples are exactly 0.25 effort apart
+    if closed:  # close the loop so the seam is resampled like any other step
+        xy = np.concatenate([xy, xy[:1]])
+        yaw = np.r_[yaw, yaw[0] + yaw_period]
+    step = np.maximum(
+        np.linalg.norm(np.diff(xy, axis=0), axis=1) / EFFORT_M, np.abs(np.diff(yaw)) / EFFORT_RAD
+    )
+    d = np.r_[0, np.cumsum(step)]
+    n = max(2, int(round(d[-1] / 0.25)) + (0 if closed else 1))
+    target = np.arange(n) * (d[-1] / (n if closed else n - 1))
+    xy = np.stack([np.interp(target, d, xy[:, 0]), np.interp(target, d, xy[:, 1])], 1)
+    yaw = np.interp(target, d, yaw)
+    e = np.arange(n) * 0.25
+    period = e[-1] + 0.25 if closed else None
+    h = base_h + _slow(e, period, 160.0, 0.08, rng)
+    pitch = np.deg2rad(-12.0) + _slow(e, period, 110.0, np.deg2rad(7.0), rng)
+    return Tour(np.concatenate([xy, h[:, None]], 1), yaw, pitch, closed, yaw_period)
+
+
+def _slow(e, period, wavelength, amp, rng) -> np.ndarray:
+    """A slow sinusoid of effort e (periodic with `period` when given)."""
+    if period is not None:
+        cycles = max(1, int(round(period / wavelength)))
+        wavelength = period / cycles
+    return amp * np.sin(2 * np.pi * e / wavelength + rng.uniform(0, 2 * np.pi))
+
+
+def _layout_room(rng, mats, b):
+    W, D, H = rng.uniform(5.0, 7.0), rng.uniform(4.0, 5.5), rng.uniform(2.6, 3.0)
+    room = Room(-W / 2, -D / 2, W / 2, D / 2, H)
+    c = room.center + rng.uniform(-0.3, 0.3, size=2)
+    a, bb = rng.uniform(0.45, 0.65), rng.uniform(0.35, 0.5)
+    bias = np.deg2rad(rng.uniform(15, 30))
+    tour = _finish_tour([_segment_ellipse(c, a, bb, 0.0, 2 * np.pi, bias)], True, rng, 1.45)
+    _walls(b, mats, [room], [], 0.12)
+    f = _Furnisher(b, mats, rng, tour.pos[:, :2])
+    f.furnish(room, int(rng.integers(8, 12)))
+    return [room], tour
+
+
+def _layout_apartment(rng, mats, b):
+    n = int(rng.integers(2, 4))
+    D = rng.uniform(4.0, 5.0)
+    t = 0.12
+    rooms, x = [], 0.0
+    for _ in range(n):
+        W = rng.uniform(4.0, 5.5)
+        rooms.append(Room(x, 0.0, x + W, D, rng.uniform(2.6, 2.9)))
+        x += W + t
+    doors = []
+    for _ in range(n - 1):
+        lo = rng.uniform(0.9, D - 0.9 - 1.1)
+        doors.append((lo, lo + 1.1))
+    parts = []
+    bias = np.deg2rad(rng.uniform(15, 30))
+    centers = [r.center + rng.uniform(-0.25, 0.25, size=2) for r in rooms]
+    ax, ay = 0.5, 0.4
+    for i, r in enumerate(rooms):
+        c = centers[i]
+        if i > 0:  # walk in from the doorway to the loop's +x point
+            ylo, yhi = doors[i - 1]
+            yd = (ylo + yhi) / 2
+            entry = np.array([r.x0 + 0.8, yd])
+            parts.append(_segment_line(entry, c + [ax, 0], 0.0, bias))
+        parts.append(_segment_ellipse(c, ax, ay, 0.0, 2 * np.pi, bias))
+        if i + 1 < n:  # to the doorway and through it
+            ylo, yhi = doors[i]
+            yd = (ylo + yhi) / 2
+            p_loop = c + [ax, 0]
+            p_pre = np.array([r.x1 - 0.8, yd])
+            heading = np.arctan2(p_pre[1] - p_loop[1], p_pre[0] - p_loop[0])
+            parts.append(_segment_line(p_loop, p_pre, bias, heading))
+            parts.append(_segment_line(p_pre, np.array([rooms[i + 1].x0 + 0.8, yd]), heading, 0.0))
+    tour = _finish_tour(parts, False, rng, 1.45)
+    _walls(b, mats, rooms, doors, t)
+    f = _Furnisher(b, mats, rng, tour.pos[:, :2])
+    for r in rooms:
+        f.furnish(r, int(rng.integers(5, 8)))
+    return rooms, tour
+
+
+def _layout_corridor(rng, mats, b):
+    L, Wd, H = rng.uniform(9.0, 11.0), rng.uniform(2.3, 2.7), rng.uniform(2.6, 2.9)
+    room = Room(0.0, 0.0, L, Wd, H)
+    yc = Wd / 2
+    amp = np.deg2rad(rng.uniform(30, 40))
+    xs = np.array([1.3, L - 1.3])
+    parts = []
+    # out along -y side looking at the +y wall, turn, back looking at the -y wall
+    out_xy, _ = _segment_line((xs[0], yc - 0.2), (xs[1], yc - 0.2), 0, 0)
+    yaw_out = np.pi / 2 + amp * np.sin(2 * np.pi * out_xy[:, 0] / 3.0)
+    parts.append((out_xy, yaw_out))
+    parts.append(
+        _segment_line((xs[1], yc - 0.2), (xs[1] + 0.2, yc), yaw_out[-1], yaw_out[-1] - np.pi / 2)
+    )
+    parts.append(
+        _segment_line((xs[1] + 0.2, yc), (xs[1], yc + 0.2), yaw_out[-1] - np.pi / 2, -np.pi / 2)
+    )
+    back_xy, _ = _segment_line((xs[1], yc + 0.2), (xs[0], yc + 0.2), 0, 0)
+    yaw_back = -np.pi / 2 + amp * np.sin(2 * np.pi * back_xy[:, 0] / 3.0)
+    parts.append((back_xy, yaw_back))
+    y0 = yaw_back[-1]
+    parts.append(_segment_line((xs[0], yc + 0.2), (xs[0] - 0.2, yc), y0, y0 - np.pi / 2))
+    parts.append(
+        _segment_line((xs[0] - 0.2, yc), (xs[0], yc - 0.2), y0 - np.pi / 2, yaw_out[0] - 2 * np.pi)
+    )
+    tour = _finish_tour(parts, True, rng, 1.45)
+    _walls(b, mats, [room], [], 0.12)
+    f = _Furnisher(b, mats, rng, tour.pos[:, :2])
+    f.CLEARANCE = 0.55
+    # shallow pieces along the walls: shelves, cabinets, columns; many pictures
+    for _ in range(int(rng.integers(8, 12))):
+        [f.shelf, f.cabinet, f.column, f.cabinet][int(rng.integers(4))](room)
+    f.pictures(room, int(rng.integers(6, 10)))
+    return [room], tour
+
+
+def build_scene(spec: SynthSpec) -> Scene:
+    """The scene of a spec (depends on scene kind and seed only)."""
+    spec.validate()
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 1]))
+    mats = _MaterialBank(rng)
+    b = _MeshBuilder()
+    layout = {"room": _layout_room, "apartment": _layout_apartment, "corridor": _layout_corridor}
+    rooms, tour = layout[spec.scene](rng, mats, b)
+    lights, light_rooms = [], []
+    for r in rooms:
+        for _ in range(2):
+            lights.append(
+                [
+                    rng.uniform(r.x0 + 0.5, r.x1 - 0.5),
+                    rng.uniform(r.y0 + 0.5, r.y1 - 0.5),
+                    r.height - 0.4,
+                ]
+            )
+            light_rooms.append(r)
+    verts, tris = _weld(np.concatenate(b.verts), np.concatenate(b.tris))
+    return Scene(
+        kind=spec.scene,
+        vertices=verts,
+        triangles=tris,
+        tri_material=np.concatenate(b.mats),
+        materials=mats.freeze(),
+        lights=np.array(lights),
+        light_rooms=light_rooms,
+        rooms=rooms,
+        tour=tour,
+    )
+
+
+def _weld(v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge duplicate vertices (tessellated quads share their borders)."""
+    key = np.round(v / 1e-6).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # keep first-seen order for determinism and readability
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return v[first[order]], rank[inv.reshape(-1)][t]
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def pixel_rays(intr: Intrinsics, pose: np.ndarray) -> np.ndarray:
+    """(H, W, 6) float32 rays: origin, direction R K^-1 [u, v, 1] (z-component 1 in camera)."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
+    dw = d @ pose[:3, :3].T
+    o = np.broadcast_to(pose[:3, 3], dw.shape)
+    return np.concatenate([o, dw], -1).astype(np.float32)
+
+
+def _cast(scene: Scene, intr: Intrinsics, pose: np.ndarray):
+    import open3d as o3d
+
+    rays = pixel_rays(intr, pose)
+    ans = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t) & (t < MAX_DEPTH_M)
+    return rays, t, hit, ans
+
+
+def render_depth(scene: Scene, intr: Intrinsics, pose: np.ndarray) -> np.ndarray:
+    """(H, W) float32 z-depth in metres, 0 where nothing is hit within 10 m."""
+    _, t, hit, _ = _cast(scene, intr, pose)
+    return np.where(hit, t, 0.0).astype(np.float32)
+
+
+def render(scene: Scene, intr: Intrinsics, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free RGB (H, W, 3) uint8 and z-depth (H, W) float32 of a camera-to-world pose."""
+    rays, t, hit, ans = _cast(scene, intr, pose)
+    H, W = t.shape
+    rgb = np.zeros((H, W, 3), np.float64)
+    idx = np.flatnonzero(hit.reshape(-1))
+    r = rays.reshape(-1, 6)[idx].astype(np.float64)
+    z = t.reshape(-1)[idx].astype(np.float64)
+    p = r[:, :3] + z[:, None] * r[:, 3:]
+    n = ans["primitive_normals"].numpy().reshape(-1, 3)[idx].astype(np.float64)
+    dnorm = r[:, 3:] / np.linalg.norm(r[:, 3:], axis=1, keepdims=True)
+    cos = (n * dnorm).sum(1)
+    n = np.where(cos[:, None] > 0, -n, n)  # face the viewer
+    tri = ans["primitive_ids"].numpy().reshape(-1)[idx].astype(np.int64)
+    footprint = z / intr.fx / np.maximum(np.abs(cos), 0.25)
+    col = scene.shade(p, n, albedo(scene.materials, scene.tri_material[tri], p, n, footprint))
+    rgb.reshape(-1, 3)[idx] = col
+    depth = np.where(hit, t, 0.0).astype(np.float32)
+    return np.round(rgb * 255).astype(np.uint8), depth
+
+
+def kinect_noise(
+    rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kinect-like corruption: depth sigma 0.0012 + 0.0019 (z - 0.4)^2 m, holes at depth
+    edges (jump > 4 cm + 3 % of z, dilated by a pixel, 80 % dropped), 0.3 % random
+    dropouts, nothing under 0.3 m; RGB gets Gaussian noise of 2 levels."""
+    import cv2
+
+    z = depth.astype(np.float64)
+    valid = z > 0
+    sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2
+    zn = z + rng.normal(size=z.shape) * sigma
+    pad = np.pad(z, 1, mode="edge")
+    jump = np.zeros_like(z)
+    for dy, dx in ((0, 1), (1, 0), (2, 1), (1, 2)):
+        jump = np.maximum(jump, np.abs(pad[dy : dy + z.shape[0], dx : dx + z.shape[1]] - z))
+    edge = (jump > 0.04 + 0.03 * z) | ~valid
+    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    drop = (edge & (rng.uniform(size=z.shape) < 0.8)) | (rng.uniform(size=z.shape) < 0.003)
+    zn = np.where(valid & ~drop & (zn > 0.3), zn, 0.0).astype(np.float32)
+    noisy = np.clip(np.round(rgb.astype(np.float64) + rng.normal(0, 2.0, rgb.shape)), 0, 255)
+    return noisy.astype(np.uint8), zn
+
+
+# --------------------------------------------------------------------------- trajectories
+
+
+def look_pose(pos: np.ndarray, yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """Camera-to-world (4, 4), OpenCV axes, looking along (yaw, pitch) in a z-up world."""
+    f = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    c, s = np.cos(roll), np.sin(roll)
+    r, d = c * r + s * d, -s * r + c * d
+    T = np.eye(4)
+    T[:3, :3] = np.stack([r, d, f], 1)
+    T[:3, 3] = pos
+    return T
+
+
+@dataclass
+class _Motion:
+    """Per-agent hand-held motion parameters (fixed per seed; calibration moves sections only)."""
+
+    dh: float
+    dyaw: float
+    dpitch: float
+    jitter_amp: np.ndarray  # (6, 2) x y z yaw pitch roll for harmonics 2 and 3
+    jitter_phase: np.ndarray  # (6, 2)
+
+
+def _agent_poses(tour: Tour, start: float, span: float, frames: int, mo: _Motion) -> np.ndarray:
+    """Out along [start, start + span] of the tour and back, as a closed loop; (F, 4, 4)."""
+    theta = 2 * np.pi * np.arange(frames) / frames
+    e = start + span * (1 - np.cos(theta)) / 2
+    pos, yaw, pitch = tour.at(e)
+    sin = np.sin(theta)
+    jit = np.zeros((frames, 6))
+    for h, n in enumerate((2, 3)):
+        jit += mo.jitter_amp[:, h] * np.sin(n * theta[:, None] + mo.jitter_phase[:, h])
+    pos = pos + jit[:, :3]
+    pos[:, 2] += mo.dh * sin
+    yaw = yaw + mo.dyaw * sin + jit[:, 3]
+    pitch = pitch + mo.dpitch * sin + jit[:, 4]
+    return np.stack([look_pose(pos[i], yaw[i], pitch[i], jit[i, 5]) for i in range(frames)])
+
+
+def motion_steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame translation (m) and rotation angle (rad) between consecutive poses."""
+    dt = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return dt, np.arccos(cos)
+
+
+def _sections(tour: Tour, n: int, span: float, shift_frac: float, u0: float) -> list[float]:
+    """Start effort of each agent's section; neighbours shifted by shift_frac * span.
+
+    The group of sections is centred at a seed-fixed place of the tour (kept
+    inside an open tour where it fits), so changing the shift moves the
+    agents apart symmetrically.
+    """
+    shift = shift_frac * span
+    total = span + (n - 1) * shift
+    centre = span / 2 + u0 * max(0.0, tour.length - span)
+    s0 = centre - total / 2
+    if not tour.closed:
+        s0 = min(max(s0, 0.0), max(0.0, tour.length - total))
+    return [s0 + k * shift for k in range(n)]
+
+
+def _voxels(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
+    """Sorted unique 5 cm voxel keys of all surface points the poses see."""
+    keys = []
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    for T in poses:
+        z = render_depth(scene, intr, T)
+        m = z > 0
+        pc = np.stack(
+            [(u[m] - intr.cx) / intr.fx * z[m], (v[m] - intr.cy) / intr.fy * z[m], z[m]], 1
+        )
+        pw = pc @ T[:3, :3].T + T[:3, 3]
+        q = np.floor(pw / OVERLAP_VOXEL_M).astype(np.int64) + (1 << 20)
+        keys.append((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2])
+    return np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.int64)
+
+
+def measure_overlap(
+    scene: Scene,
+    trajectories: list[np.ndarray],
+    intr: Intrinsics | None = None,
+    max_views: int = 20,
+) -> list[float]:
+    """Shared viewed area of neighbouring agents (k, k+1): Dice of their 5 cm voxel sets.
+
+    Surfaces are sampled by rendering every few poses (at most max_views per
+    agent) at 160x120 (or intr); returns one value per neighbour pair.
+    """
+    if intr is None:
+        f = 0.5 * 160 / np.tan(np.deg2rad(35.0))
+        intr = Intrinsics(160, 120, f, f, 79.5, 59.5)
+    sets = []
+    for poses in trajectories:
+        step = max(1, int(np.ceil(len(poses) / max_views)))
+        sets.append(_voxels(scene, intr, poses[::step]))
+    out = []
+    for a, b in zip(sets[:-1], sets[1:], strict=True):
+        inter = np.intersect1d(a, b, assume_unique=True).size
+        out.append(2.0 * inter / max(1, a.size + b.size))
+    return out
+
+
+def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
+    """Camera-to-world poses (F, 4, 4) of every agent: motion bounded by 2 cm and 2 degrees
+    a frame, each a loop, neighbours' viewed areas overlapping by about spec.overlap."""
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 2]))
+    F, N = spec.frames, spec.agents
+    span0 = F / np.pi  # peak rate of the cosine profile is pi * span / F effort units a frame
+    scale = min(1.0, span0 / 30.0)
+    motions = [
+        _Motion(
+            dh=0.04 * scale * rng.uniform(0.7, 1.0),
+            dyaw=np.deg2rad(4.0) * scale * rng.uniform(-1, 1),
+            dpitch=np.deg2rad(3.0) * scale * rng.uniform(-1, 1),
+            jitter_amp=np.array([0.004, 0.004, 0.003, 0.005, 0.005, 0.005])[:, None]
+            * min(1.0, F / 60)
+            * rng.uniform(0.5, 1.0, size=(6, 2))
+            / np.array([[2.0, 3.0]]),
+            jitter_phase=rng.uniform(0, 2 * np.pi, size=(6, 2)),
+        )
+        for _ in range(N)
+    ]
+    u0 = rng.uniform()
+
+    def trajs(span, shift_frac):
+        starts = _sections(scene.tour, N, span, shift_frac, u0)
+        return [
+            _agent_poses(scene.tour, s, span, F, mo) for s, mo in zip(starts, motions, strict=True)
+        ]
+
+    # slowest common speed that keeps every agent inside the per-frame bounds
+    span = span0
+    if not scene.tour.closed:
+        span = min(span, scene.tour.length / max(1.0, 1 + (N - 1) * 0.5))
+    for _ in range(30):
+        worst = 0.0
+        for P in trajs(span, 1.0):
+            dt, dr = motion_steps(P)
+            worst = max(worst, dt.max() / (0.95 * MAX_STEP_M), dr.max() / (0.95 * MAX_STEP_RAD))
+        if worst <= 1.0:
+            break
+        span *= 0.97 / worst
+    if N == 1:
+        return trajs(span, 1.0)
+    # bisection on the section shift (fraction of span; > 1 leaves a gap) for the asked overlap
+    if scene.tour.closed:  # spread at most evenly around the loop
+        hi_shift = max(1.0, scene.tour.length / (N * span))
+    else:
+        hi_shift = max(1.0, (scene.tour.length - span) / ((N - 1) * span))
+    lo, hi = 0.0, hi_shift
+    best = (np.inf, hi)
+    for _ in range(10):
+        mid = (lo + hi) / 2
+        ov = float(np.mean(measure_overlap(scene, trajs(span, mid), max_views=12)))
+        best = min(best, (abs(ov - spec.overlap), mid))
+        if ov > spec.overlap:
+            lo = mid
+        else:
+            hi = mid
+    return trajs(span, best[1])
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass
+class SynthResult:
+    """What generate() wrote and measured."""
+
+    out_dir: Path
+    agent_dirs: list[Path]
+    frames: int
+    intrinsics: Intrinsics
+    overlaps: list[float]  # neighbour pairs (k, k+1), Dice of viewed 5 cm voxels
+    mean_step_cm: float
+    max_step_cm: float
+    mean_step_deg: float
+    max_step_deg: float
+    depth_range_m: tuple[float, float]  # 5th and 95th percentile of valid depth
+    triangles: int
+    seconds: float
+
+
+def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
+    """Build the scene, plan the agents, render and write every agent in the Replica layout,
+    the GT mesh (mesh.ply, vertex colours) and cam.json into out_dir."""
+    import open3d as o3d
+
+    from mcnd.data.replica import REPLICA_DEPTH_SCALE, ReplicaWriter, write_cam_json
+
+    t0 = time.perf_counter()
+    spec.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = build_scene(spec)
+    trajs = agent_trajectories(scene, spec)
+    intr = spec.intrinsics()
+    seeds = np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 3]).spawn(spec.agents)
+    dirs, depths = [], []
+    for k, poses in enumerate(trajs):
+        d = out / f"agent{k + 1}"
+        rng = np.random.default_rng(seeds[k])
+        with ReplicaWriter(d, intr, REPLICA_DEPTH_SCALE) as w:
+            for i, T in enumerate(poses):
+                rgb, depth = render(scene, intr, T)
+                if spec.noise == "kinect":
+                    rgb, depth = kinect_noise(rgb, depth, rng)
+                if i % 5 == 0:
+                    depths.append(depth[depth > 0][::7])
+                w.write(Frame(i, i / FPS, rgb, depth, T))
+        dirs.append(d)
+    write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
+    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
+    steps = [motion_steps(P) for P in trajs]
+    dt = np.concatenate([s[0] for s in steps])
+    dr = np.rad2deg(np.concatenate([s[1] for s in steps]))
+    alld = np.concatenate(depths) if depths else np.zeros(1)
+    return SynthResult(
+        out_dir=out,
+        agent_dirs=dirs,
+        frames=spec.frames,
+        intrinsics=intr,
+        overlaps=measure_overlap(scene, trajs) if spec.agents > 1 else [],
+        mean_step_cm=float(dt.mean() * 100),
+        max_step_cm=float(dt.max() * 100),
+        mean_step_deg=float(dr.mean()),
+        max_step_deg=float(dr.max()),
+        depth_range_m=(float(np.percentile(alld, 5)), float(np.percentile(alld, 95))),
+        triangles=len(scene.triangles),
+        seconds=time.perf_counter() - t0,
+    )
