@@ -141,6 +141,9 @@ class AgentConfig:
     weights_period_s: float = 3.0
     pose_period_s: float = 1.0
     query_timeout_s: float = 60.0
+    wait_peers: int = 0  # start SLAM once this many peers are live (or wait_peers_s passed)
+    wait_peers_s: float = 30.0
+    delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:
