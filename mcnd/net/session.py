@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -53,6 +54,21 @@ def _priority(channel: str):
         "weights": z.Priority.DATA_LOW,
         "stats": z.Priority.BACKGROUND,
     }.get(channel, z.Priority.DATA)
+
+
+def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n distinct TCP ports free on `host` now (the OS picks them; bind soon after)."""
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind((host, 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
 
 
 def make_zenoh_config(

@@ -2,21 +2,9 @@
 
 from __future__ import annotations
 
-import socket
 import time
 
-
-def free_ports(n: int) -> list[int]:
-    """n distinct TCP ports free on 127.0.0.1 right now (the OS picks them)."""
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
+from mcnd.net.session import free_tcp_ports as free_ports  # noqa: F401
 
 
 def wait_for(pred, timeout: float, what: str = "condition", interval: float = 0.05):

@@ -1,0 +1,355 @@
+"""Multi-agent commands: `mcnd start`, `mcnd launch`, `mcnd status`, `mcnd report`."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from cli.options import CameraOpt, LayoutOpt, LoaderOptions, MaxFramesOpt, ResizeOpt, StrideOpt
+
+_NET = "Network"
+_CFG = "Configuration"
+
+SwarmOpt = Annotated[
+    str,
+    typer.Option("--swarm", help="Swarm name (key prefix mcnd/<swarm>/).", rich_help_panel=_NET),
+]
+PresetOpt = Annotated[
+    str | None,
+    typer.Option("--preset", help="Config preset: cpu, paper or gpu.", rich_help_panel=_CFG),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", metavar="FILE", help="TOML config file.", rich_help_panel=_CFG),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="Override one config key (repeatable).",
+        rich_help_panel=_CFG,
+    ),
+]
+BudgetOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--budget",
+        metavar="RATE",
+        help="Per-link send budget: 250kB/s, 1MB/s, 2Mbit/s, 100000 (bytes/s) or unlimited.",
+        rich_help_panel=_NET,
+    ),
+]
+BurstOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--burst",
+        metavar="SIZE",
+        help="Token-bucket burst: 64kB, 1MiB, 65536.",
+        rich_help_panel=_NET,
+    ),
+]
+LingerOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--linger", metavar="SECONDS", help="Keep serving this long after the sequence ends."
+    ),
+]
+GtOpt = Annotated[
+    bool, typer.Option("--gt-poses", help="Use the sequence's GT poses instead of the tracker.")
+]
+ZenohOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config", metavar="FILE", help="Zenoh JSON5 config merged in.", rich_help_panel=_NET
+    ),
+]
+
+
+def _logging() -> None:
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def start(
+    agent: Annotated[int, typer.Option("--agent", help="This agent's id (1, 2, ...).")],
+    data: Annotated[
+        Path, typer.Option("--data", metavar="SEQ", help="This agent's sequence folder.")
+    ],
+    swarm: SwarmOpt = "default",
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            metavar="RUN",
+            help="Run folder; this agent writes RUN/agent<K>/ (default runs/<swarm>).",
+        ),
+    ] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen",
+            metavar="EP",
+            help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--connect",
+            metavar="EP",
+            help="Zenoh endpoint of a peer or router (repeatable).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
+    budget: BudgetOpt = None,
+    burst: BurstOpt = None,
+    linger: LingerOpt = None,
+    gt_poses: GtOpt = False,
+    zenoh_config: ZenohOpt = None,
+    layout: LayoutOpt = None,
+    stride: StrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
+    resize: ResizeOpt = None,
+    camera: CameraOpt = None,
+) -> None:
+    """Run one agent daemon: SLAM on SEQ, talking to its peers over zenoh under a budget."""
+    from mcnd.agent.daemon import run_agent
+    from mcnd.config import load_config
+    from mcnd.errors import InputError
+    from mcnd.net.links import parse_rate, parse_size
+
+    cfg = load_config(preset, config, set_ or [])
+    if agent < 0:
+        raise InputError("--agent", "agent ids are non-negative integers")
+    cfg.agent.agent_id = agent
+    cfg.net.swarm = swarm
+    if listen:
+        cfg.net.listen = list(listen)
+    if connect:
+        cfg.net.connect = list(connect)
+    if budget is not None:
+        cfg.net.budget_Bps = parse_rate(budget, "--budget")
+    if burst is not None:
+        cfg.net.burst_bytes = parse_size(burst, "--burst")
+    if linger is not None:
+        if linger < 0:
+            raise InputError("--linger", "must be >= 0 seconds")
+        cfg.agent.linger_s = linger
+    if zenoh_config is not None:
+        cfg.net.zenoh_config = str(zenoh_config)
+    sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
+    _logging()
+    run = out if out is not None else Path("runs") / swarm
+    rc = run_agent(cfg, sequence, run / f"agent{agent}", gt_poses=gt_poses)
+    raise typer.Exit(rc)
+
+
+def launch(
+    agents: Annotated[int, typer.Option("--agents", help="Number of agents (daemons).")],
+    data: Annotated[
+        Path,
+        typer.Option("--data", metavar="DIR", help="Folder with agent1/ .. agentN/ sequences."),
+    ],
+    budget: BudgetOpt = None,
+    burst: BurstOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", metavar="RUN", help="Run folder (default runs/launch).")
+    ] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    linger: LingerOpt = None,
+    gt_poses: GtOpt = False,
+    swarm: SwarmOpt = "default",
+    zenoh_config: ZenohOpt = None,
+    layout: LayoutOpt = None,
+    stride: StrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
+    resize: ResizeOpt = None,
+) -> None:
+    """Start N daemons on this machine on loopback, follow them, print per-link totals."""
+    from mcnd.agent.launch import launch_agents
+    from mcnd.config import load_config
+    from mcnd.eval.linkreport import build_report, format_totals
+    from mcnd.net.links import parse_rate, parse_size
+
+    load_config(preset, config, set_ or [])  # bad config fails here, not in N daemons
+    args: list[str] = ["--swarm", swarm]
+    if budget is not None:
+        parse_rate(budget, "--budget")
+        args += ["--budget", budget]
+    if burst is not None:
+        parse_size(burst, "--burst")
+        args += ["--burst", burst]
+    if preset is not None:
+        args += ["--preset", preset]
+    if config is not None:
+        args += ["--config", str(config.resolve())]
+    for s in set_ or []:
+        args += ["--set", s]
+    if linger is not None:
+        args += ["--linger", str(linger)]
+    if gt_poses:
+        args += ["--gt-poses"]
+    if zenoh_config is not None:
+        args += ["--zenoh-config", str(zenoh_config.resolve())]
+    if layout is not None:
+        args += ["--layout", layout]
+    if stride != 1:
+        args += ["--stride", str(stride)]
+    if max_frames is not None:
+        args += ["--max-frames", str(max_frames)]
+    if resize is not None:
+        args += ["--resize", resize]
+    run = out if out is not None else Path("runs") / "launch"
+    res = launch_agents(agents, data, run, args)
+    print()
+    try:
+        print(format_totals(build_report(run)))
+    except Exception as e:  # a run where every daemon died early has no links.json
+        print(f"no link report: {e}")
+    died = {k: rc for k, rc in res.exit_codes.items() if rc != 0}
+    if died:
+        print(
+            "daemons that failed: " + ", ".join(f"agent {k} (exit {rc})" for k, rc in died.items())
+        )
+    raise typer.Exit(0 if not died else 1)
+
+
+def status(
+    swarm: SwarmOpt = "default",
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--connect",
+            metavar="EP",
+            help="Endpoint of an agent or router (repeatable).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
+    run: Annotated[
+        Path | None,
+        typer.Option(
+            "--run",
+            metavar="RUN",
+            help="Connect to the agents of a `mcnd launch` run (RUN/endpoints.json).",
+        ),
+    ] = None,
+    scout: Annotated[
+        bool | None,
+        typer.Option(
+            "--scout/--no-scout",
+            help="Multicast scouting (default: on unless endpoints are given).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
+    timeout: Annotated[float, typer.Option("--timeout", help="Seconds to wait for stats.")] = 3.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    zenoh_config: ZenohOpt = None,
+) -> None:
+    """Live agents of a swarm (liveliness) and their current link stats."""
+    from mcnd.agent.launch import swarm_status
+    from mcnd.errors import InputError
+    from mcnd.net.links import format_bytes
+    from mcnd.net.session import open_session
+
+    eps = list(connect or [])
+    if run is not None:
+        f = run / "endpoints.json"
+        try:
+            eps += list(json.loads(f.read_text()).values())
+        except (OSError, json.JSONDecodeError) as e:
+            raise InputError(f, f"cannot read endpoints: {e}") from None
+    with open_session(
+        connect=eps,
+        listen=["tcp/127.0.0.1:0"] if eps else None,
+        multicast_scouting=(not eps) if scout is None else scout,
+        config_file=zenoh_config,
+    ) as t:
+        live = swarm_status(t, swarm, timeout)
+    if as_json:
+        out = []
+        for a in live:
+            s = a.stats
+            out.append(
+                {
+                    "agent": a.agent,
+                    "t_s": getattr(s, "t_s", None),
+                    "links": [
+                        {
+                            "peer": l.peer,
+                            "budget_Bps": l.budget_Bps,
+                            "sent_bytes": l.sent_bytes,
+                            "recv_bytes": l.recv_bytes,
+                            "deferred_bytes": l.deferred_bytes,
+                            "channels": {
+                                c.channel: {k: v for k, v in vars(c).items() if k != "channel"}
+                                for c in l.channels
+                            },
+                        }
+                        for l in (s.links if s is not None else [])
+                    ],
+                }
+            )
+        print(json.dumps(out, indent=1))
+        return
+    if not live:
+        print(f"no live agents in swarm {swarm!r} (within {timeout:g} s)")
+        raise typer.Exit(1)
+    for a in live:
+        s = a.stats
+        if s is None:
+            print(f"agent {a.agent}: alive, no stats yet")
+            continue
+        print(f"agent {a.agent}: alive, up {s.t_s:.1f} s")
+        for l in s.links:
+            per = ", ".join(
+                f"{c.channel} {format_bytes(c.sent_bytes)}" for c in l.channels if c.sent_bytes
+            )
+            print(
+                f"  -> {l.peer}: sent {format_bytes(l.sent_bytes)} recv {format_bytes(l.recv_bytes)}"
+                f" deferred {format_bytes(l.deferred_bytes)} budget {format_bytes(l.budget_Bps)}/s"
+                + (f"  ({per})" if per else "")
+            )
+
+
+def report(
+    run: Annotated[
+        Path, typer.Argument(metavar="RUN", help="Run folder (RUN/agent<k>/links.json).")
+    ],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
+    no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the plots.")] = False,
+) -> None:
+    """Per-link tables (bytes by channel, average and peak rate vs budget, deferred) and plots."""
+    from mcnd.eval.linkreport import build_report, format_tables, write_plots
+    from mcnd.net.links import write_json_atomic
+
+    rep = build_report(run)
+    write_json_atomic(run / "link_report.json", rep.to_json())
+    plots = [] if no_plots else write_plots(rep, run / "plots")
+    if as_json:
+        print(json.dumps(rep.to_json(), indent=1))
+        return
+    print(format_tables(rep))
+    if plots:
+        print(f"\nplots: {', '.join(str(p) for p in plots)}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(start)
+    app.command()(launch)
+    app.command()(status)
+    app.command()(report)

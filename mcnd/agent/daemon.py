@@ -1,0 +1,742 @@
+"""The agent daemon: one agent, one process, the SLAM pipeline wired to the swarm.
+
+Threads:
+
+- SLAM: runs the single-agent pipeline frame by frame; for every new
+  keyframe computes its global descriptor and queues it, with the keyframe
+  pose, to every live peer; after optimisation moved keyframe poses, queues
+  pose updates (at most every `pose_period_s`); keeps a snapshot of the
+  field weights (version, arrays) for the weight server.
+- net: the only consumer of the inbox that zenoh callbacks fill (they only
+  enqueue): peer joins and leaves, received messages (decoded here, bad
+  ones counted and dropped), weight queries (answered with a delta since the
+  version the asking peer holds, one DeltaEncoder per peer).
+- weights: every `weights_period_s` asks each live peer for its weights
+  since the version held, and applies the answer.
+- report: rewrites links.json, peers/agent<K>.json and status.json in the
+  run folder every `report_period_s` and publishes link stats on the stats
+  key every `stats_period_s`.
+
+At the end of the sequence the pipeline's outputs are written and the daemon
+keeps serving for `linger_s`, then exits 0. SIGINT/SIGTERM stop the SLAM
+loop between frames, flush everything and exit 0. Nothing here fakes SLAM:
+poses, keyframes and weights are the pipeline's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcnd.net.links import Links, write_json_atomic
+from mcnd.net.peers import PeerEvent, Peers
+from mcnd.net.transport import Message as WireMessage
+from mcnd.net.transport import Request, Transport
+
+log = logging.getLogger("mcnd.daemon")
+
+POSE_EPS = 1e-6  # translation (m) / rotation-matrix entry change that counts as "moved"
+
+
+@dataclass
+class PeerRecord:
+    """What this agent received from one peer."""
+
+    agent: int
+    live: bool = False
+    joins: int = 0
+    leaves: int = 0
+    hello: dict | None = None
+    msgs: dict[str, int] = field(default_factory=dict)
+    bad_msgs: int = 0
+    bad_reasons: list[str] = field(default_factory=list)
+    kf_desc: dict[int, np.ndarray] = field(default_factory=dict)
+    kf_poses: dict[int, np.ndarray] = field(default_factory=dict)
+    kf_frames: dict[int, tuple[int, float]] = field(default_factory=dict)
+    desc_method: str = ""
+    pose_version: int = 0
+    weights: Any = None  # protocol.deltas.WeightsState
+    weights_updates: int = 0
+    weights_failures: int = 0
+    weights_bytes: int = 0
+    last_weights_s: float | None = None
+
+    def bad(self, reason: str) -> None:
+        self.bad_msgs += 1
+        if len(self.bad_reasons) < 20:
+            self.bad_reasons.append(reason[:200])
+
+    def to_json(self) -> dict:
+        w = self.weights
+        return {
+            "agent": self.agent,
+            "live": self.live,
+            "joins": self.joins,
+            "leaves": self.leaves,
+            "hello": self.hello,
+            "msgs": dict(self.msgs),
+            "bad_msgs": self.bad_msgs,
+            "bad_reasons": list(self.bad_reasons),
+            "keyframes": len(self.kf_desc),
+            "descriptor_method": self.desc_method,
+            "descriptor_bytes": int(next(iter(self.kf_desc.values())).nbytes)
+            if self.kf_desc
+            else 0,
+            "pose_version": self.pose_version,
+            "kf_poses": {str(k): np.asarray(v).round(6).tolist() for k, v in self.kf_poses.items()},
+            "kf_frames": {str(k): list(v) for k, v in self.kf_frames.items()},
+            "weights_version": int(w.version) if w is not None else 0,
+            "weights_tensors": len(w.tensors) if w is not None else 0,
+            "weights_updates": self.weights_updates,
+            "weights_failures": self.weights_failures,
+            "weights_bytes": self.weights_bytes,
+            "last_weights_s": self.last_weights_s,
+        }
+
+
+@dataclass
+class Progress:
+    state: str = "starting"  # starting, waiting, running, lingering, stopping, done, failed
+    frame: int = 0
+    n_frames: int = 0
+    keyframes: int = 0
+    pose_updates_sent: int = 0
+    map_version: int = 0
+    error: str = ""
+
+
+class Daemon:
+    """One agent: pipeline + metered links + peers. Build with `run_agent` from a Config."""
+
+    def __init__(
+        self,
+        *,
+        agent: int,
+        swarm: str,
+        transport: Transport,
+        links: Links,
+        pipeline: Any,
+        sequence: Any,
+        describe: Callable[[np.ndarray], np.ndarray],
+        descriptor_method: str,
+        delta_encoder: Callable[[], Any],
+        run_dir: Path,
+        preset: str = "",
+        linger_s: float = 5.0,
+        weights_period_s: float = 3.0,
+        pose_period_s: float = 1.0,
+        report_period_s: float = 2.0,
+        stats_period_s: float = 2.0,
+        query_timeout_s: float = 60.0,
+        wait_peers: int = 0,
+        wait_peers_s: float = 30.0,
+    ):
+        from protocol import keys
+
+        self.keys = keys
+        self.agent, self.swarm = agent, swarm
+        self.transport, self.links = transport, links
+        self.pipeline, self.sequence = pipeline, sequence
+        self.describe, self.descriptor_method = describe, descriptor_method
+        self.new_encoder = delta_encoder
+        self.run_dir = Path(run_dir)
+        self.preset = preset
+        self.linger_s = linger_s
+        self.weights_period_s = weights_period_s
+        self.pose_period_s = pose_period_s
+        self.report_period_s = report_period_s
+        self.stats_period_s = stats_period_s
+        self.query_timeout_s = query_timeout_s
+        self.wait_peers, self.wait_peers_s = wait_peers, wait_peers_s
+
+        self.t0 = time.monotonic()
+        self.started_unix = time.time()
+        self.inbox: queue.Queue = queue.Queue()
+        self.stop = threading.Event()  # SIGINT/SIGTERM: stop SLAM, flush, exit
+        self.finished = threading.Event()  # everything winds down
+        self.lock = threading.RLock()
+        self.progress = Progress(n_frames=len(sequence))
+        self.records: dict[int, PeerRecord] = {}
+        self.encoders: dict[int, Any] = {}
+        self._seq: dict[tuple[int, str], int] = {}
+        # our keyframes: id -> (frame index, timestamp, descriptor); poses as last sent
+        self.my_kfs: dict[int, tuple[int, float, np.ndarray]] = {}
+        self.sent_poses: dict[int, np.ndarray] = {}
+        self.pose_version = 0
+        self._last_pose_send = 0.0
+        self.snapshot: tuple[int, dict[str, np.ndarray]] | None = None
+        self.bad_unknown = 0
+        self.queries_answered = 0
+        self.queries_empty = 0
+        self._handles: list[Any] = []
+        self.peers: Peers | None = None
+
+    # ------------------------------------------------------------------ util
+    def record(self, agent: int) -> PeerRecord:
+        with self.lock:
+            r = self.records.get(agent)
+            if r is None:
+                r = self.records[agent] = PeerRecord(agent)
+            return r
+
+    def _next_seq(self, peer: int, channel: str) -> int:
+        with self.lock:
+            n = self._seq.get((peer, channel), 0) + 1
+            self._seq[(peer, channel)] = n
+            return n
+
+    def _send(self, peer: int, msg: Any) -> None:
+        from protocol import encode
+
+        channel = str(msg.CHANNEL)
+        payload = encode(msg, src=self.agent, seq=self._next_seq(peer, channel))
+        key = self.keys.link_key(self.swarm, self.agent, peer, channel)
+        self.links.get(peer).send(channel, key, payload)
+
+    def live_peers(self) -> list[int]:
+        return self.peers.live() if self.peers is not None else []
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        """Run to the end (or a stop signal); the process exit code."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "peers").mkdir(exist_ok=True)
+        k = self.keys
+        self._handles.append(
+            self.transport.subscribe(k.inbox_pattern(self.swarm, self.agent), self._on_sample)
+        )
+        self._handles.append(
+            self.transport.serve(k.weights_key(self.swarm, self.agent), self._on_query)
+        )
+        self.peers = Peers(self.transport, self.swarm, self.agent, self.inbox)
+        threads = [
+            threading.Thread(target=self._net_loop, name="net", daemon=True),
+            threading.Thread(target=self._weights_loop, name="weights", daemon=True),
+            threading.Thread(target=self._report_loop, name="report", daemon=True),
+        ]
+        for t in threads:
+            t.start()
+        slam = threading.Thread(target=self._slam, name="slam", daemon=True)
+        slam.start()
+        while slam.is_alive():
+            slam.join(timeout=0.2)
+        failed = self.progress.state == "failed"
+        if not failed and not self.stop.is_set():
+            self._set_state("lingering")
+            log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
+            self.stop.wait(self.linger_s)
+        self._set_state("stopping")
+        self.finished.set()
+        self.inbox.put(None)
+        for l in self.links.all():
+            l.flush(1.0)
+        self.peers.close()
+        for h in self._handles:
+            h.close()
+        for t in threads:
+            t.join(timeout=2.0)
+        self._set_state("failed" if failed else "done")
+        self.write_reports(final=True)
+        self.links.close()
+        return 1 if failed else 0
+
+    def _set_state(self, state: str) -> None:
+        with self.lock:
+            self.progress.state = state
+        self.write_status()
+
+    # ------------------------------------------------------------------ SLAM
+    def _slam(self) -> None:
+        try:
+            if self.wait_peers > 0:
+                self._set_state("waiting")
+                deadline = time.monotonic() + self.wait_peers_s
+                while (
+                    len(self.live_peers()) < self.wait_peers
+                    and time.monotonic() < deadline
+                    and not self.stop.is_set()
+                ):
+                    time.sleep(0.05)
+            self._set_state("running")
+            for i in range(len(self.sequence)):
+                if self.stop.is_set():
+                    break
+                frame = self.sequence.frame(i)
+                res = self.pipeline.step(frame)
+                with self.lock:
+                    self.progress.frame = i + 1
+                if res.keyframe_id is not None:
+                    self._on_keyframe(frame, res.keyframe_id)
+                self._send_pose_updates(force=False)
+            self._send_pose_updates(force=True)
+            self._take_snapshot()
+            self.pipeline.write_outputs(self.run_dir)
+        except Exception as e:
+            log.exception("agent %d: SLAM failed", self.agent)
+            with self.lock:
+                self.progress.state = "failed"
+                self.progress.error = f"{type(e).__name__}: {e}"
+            try:
+                self.pipeline.write_outputs(self.run_dir)
+            except Exception:
+                log.exception("agent %d: writing outputs after the failure failed", self.agent)
+
+    def _on_keyframe(self, frame: Any, kf_id: int) -> None:
+        desc = np.asarray(self.describe(frame.rgb))
+        pose = np.asarray(self.pipeline.keyframe_poses()[kf_id], dtype=np.float64)
+        with self.lock:
+            self.my_kfs[kf_id] = (int(frame.index), float(frame.timestamp), desc)
+            self.sent_poses[kf_id] = pose.copy()
+            self.progress.keyframes = len(self.my_kfs)
+        msg = self._kf_batch([kf_id])
+        for peer in self.live_peers():
+            self._send(peer, msg)
+        self._take_snapshot()
+
+    def _kf_batch(self, ids: list[int]) -> Any:
+        from protocol.messages import KeyframeDescriptors
+
+        with self.lock:
+            rows = [(k, *self.my_kfs[k]) for k in ids]
+            poses = np.stack([self.sent_poses[k] for k in ids])
+        return KeyframeDescriptors(
+            kf_ids=np.array([r[0] for r in rows], dtype=np.int64),
+            frame_indices=np.array([r[1] for r in rows], dtype=np.int64),
+            timestamps=np.array([r[2] for r in rows], dtype=np.float64),
+            descriptors=np.stack([r[3] for r in rows]),
+            poses=poses,
+            method=self.descriptor_method,
+        )
+
+    def _send_pose_updates(self, force: bool) -> None:
+        """Queue the keyframe poses that optimisation moved since they were last sent."""
+        from protocol.messages import PoseUpdates
+
+        now = time.monotonic()
+        if not force and now - self._last_pose_send < self.pose_period_s:
+            return
+        current = self.pipeline.keyframe_poses()
+        with self.lock:
+            moved = [
+                k
+                for k, T in current.items()
+                if k in self.sent_poses
+                and np.max(np.abs(np.asarray(T) - self.sent_poses[k])) > POSE_EPS
+            ]
+            if not moved:
+                return
+            for k in moved:
+                self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
+            self.pose_version += 1
+            self.progress.pose_updates_sent += 1
+            msg = PoseUpdates(
+                version=self.pose_version,
+                kf_ids=np.array(moved, dtype=np.int64),
+                poses=np.stack([self.sent_poses[k] for k in moved]),
+            )
+        self._last_pose_send = now
+        for peer in self.live_peers():
+            self._send(peer, msg)
+
+    def _take_snapshot(self) -> None:
+        version = int(self.pipeline.field_version())
+        with self.lock:
+            if self.snapshot is not None and self.snapshot[0] == version:
+                return
+        if version < 1:
+            return
+        state = {k: np.array(v, copy=True) for k, v in self.pipeline.field_state().items()}
+        with self.lock:
+            self.snapshot = (version, state)
+            self.progress.map_version = version
+
+    # ------------------------------------------------------------------ net
+    def _on_sample(self, m: WireMessage) -> None:
+        """zenoh callback: count, reassemble, enqueue."""
+        try:
+            pk = self.keys.parse_key(m.key)
+        except Exception:
+            with self.lock:
+                self.bad_unknown += 1
+            return
+        if pk.dst != self.agent or pk.swarm != self.swarm:
+            return
+        payload = self.links.get(pk.src).receive(pk.channel, m)
+        if payload is not None:
+            self.inbox.put(("msg", pk.src, pk.channel, payload))
+
+    def _on_query(self, req: Request) -> None:
+        """zenoh callback: enqueue."""
+        self.inbox.put(("query", req))
+
+    def _net_loop(self) -> None:
+        while True:
+            item = self.inbox.get()
+            if item is None:
+                return
+            try:
+                if isinstance(item, PeerEvent):
+                    self._on_peer(item)
+                elif item[0] == "msg":
+                    self._on_message(*item[1:])
+                elif item[0] == "query":
+                    self._on_weights_query(item[1])
+            except Exception:
+                log.exception("agent %d: net worker", self.agent)
+
+    def _on_peer(self, ev: PeerEvent) -> None:
+        from protocol.messages import Hello
+
+        rec = self.record(ev.agent)
+        link = self.links.get(ev.agent)
+        if ev.joined:
+            log.info("agent %d: peer %d joined", self.agent, ev.agent)
+            with self.lock:
+                rec.live, rec.joins = True, rec.joins + 1
+            link.up()
+            with self.lock:
+                hello = Hello(
+                    agent=self.agent,
+                    swarm=self.swarm,
+                    host=socket.gethostname(),
+                    pid=os.getpid(),
+                    started_unix=self.started_unix,
+                    preset=self.preset,
+                    map_version=self.progress.map_version,
+                    n_keyframes=len(self.my_kfs),
+                    budget_Bps=float(min(link.rate, 1e15)),
+                    software=_version(),
+                )
+                backlog = sorted(self.my_kfs)
+            self._send(ev.agent, hello)
+            if backlog:
+                self._send(ev.agent, self._kf_batch(backlog))
+        else:
+            log.info("agent %d: peer %d left; its transfers are abandoned", self.agent, ev.agent)
+            with self.lock:
+                rec.live, rec.leaves = False, rec.leaves + 1
+                self.encoders.pop(ev.agent, None)  # it will ask from its own version again
+            link.down()
+
+    def _on_message(self, src: int, channel: str, payload: bytes) -> None:
+        from protocol import CHANNEL_MAX_BYTES, ProtocolError, decode
+        from protocol.messages import (
+            Hello,
+            KeyframeDescriptors,
+            PoseUpdates,
+        )
+
+        rec = self.record(src)
+        try:
+            env = decode(payload, max_bytes=CHANNEL_MAX_BYTES[channel], channel=channel)
+            if env.src != src:
+                raise ProtocolError(f"frame says src {env.src}, key says {src}")
+        except ProtocolError as e:
+            with self.lock:
+                rec.bad(str(e))
+            log.warning(
+                "agent %d: dropped a bad %s message from %d: %s", self.agent, channel, src, e
+            )
+            return
+        msg = env.msg
+        with self.lock:
+            rec.msgs[msg.TYPE] = rec.msgs.get(msg.TYPE, 0) + 1
+            if isinstance(msg, Hello):
+                rec.hello = {k: getattr(msg, k) for k in msg.__dataclass_fields__}
+            elif isinstance(msg, KeyframeDescriptors):
+                from protocol.messages import poses_as_matrices
+
+                poses = poses_as_matrices(msg.poses)
+                rec.desc_method = msg.method
+                for j, kf in enumerate(msg.kf_ids.tolist()):
+                    rec.kf_desc[kf] = msg.descriptors[j].copy()
+                    rec.kf_poses[kf] = poses[j]
+                    rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
+            elif isinstance(msg, PoseUpdates):
+                from protocol.messages import poses_as_matrices
+
+                if msg.version > rec.pose_version:
+                    rec.pose_version = msg.version
+                    for kf, T in zip(
+                        msg.kf_ids.tolist(), poses_as_matrices(msg.poses), strict=True
+                    ):
+                        rec.kf_poses[kf] = T
+            # loop messages are recorded (counted) only: inter-agent loop closure
+            # consumes them once mcnd/collab has it.
+
+    def _on_weights_query(self, req: Request) -> None:
+        from protocol import ProtocolError, encode
+
+        try:
+            since, peer = self.keys.parse_weights_query(
+                {k: v for k, v in req.params.items() if k in ("since", "for")}
+            )
+        except ProtocolError as e:
+            with self.lock:
+                self.bad_unknown += 1
+            log.warning("agent %d: bad weights query %s: %s", self.agent, req.params, e)
+            req.finish()
+            return
+        link = self.links.get(peer)
+        link.count_received(
+            "control", len(req.key) + sum(len(k) + len(v) + 2 for k, v in req.params.items())
+        )
+        with self.lock:
+            snap = self.snapshot
+            enc = self.encoders.get(peer)
+            if enc is None:
+                enc = self.encoders[peer] = self.new_encoder()
+        if snap is None:
+            with self.lock:
+                self.queries_empty += 1
+            req.finish()  # nothing mapped yet: no reply, the peer asks again later
+            return
+        version, state = snap
+        # the coarser form where one exists: a float16 full snapshot when a float32
+        # one could not cross the link within a weights period
+        fp32_bytes = sum(4 * np.size(v) for v in state.values())
+        enc.full_dtype = "float16" if fp32_bytes / link.rate > self.weights_period_s else "float32"
+        msg = enc.encode(state, version=version, since=since)
+        payload = encode(msg, src=self.agent, seq=self._next_seq(peer, "weights"))
+        link.reply(req, "weights", self.keys.weights_key(self.swarm, self.agent), payload)
+        with self.lock:
+            self.queries_answered += 1
+
+    # ------------------------------------------------------------------ weights
+    def _weights_loop(self) -> None:
+        while not self.finished.wait(self.weights_period_s):
+            for peer in self.live_peers():
+                if self.finished.is_set():
+                    return
+                self._pull_weights(peer)
+
+    def _pull_weights(self, peer: int) -> None:
+        from protocol import CHANNEL_MAX_BYTES, ProtocolError, decode
+        from protocol.deltas import apply
+
+        rec = self.record(peer)
+        held = rec.weights
+        since = int(held.version) if held is not None else 0
+        link = self.links.get(peer)
+        key = self.keys.weights_key(self.swarm, peer)
+        params = {"since": str(since), "for": str(self.agent)}
+        for payload in link.request(key, params, "weights", timeout_s=self.query_timeout_s):
+            try:
+                env = decode(payload, max_bytes=CHANNEL_MAX_BYTES["weights"], channel="weights")
+                if env.src != peer:
+                    raise ProtocolError(f"weights from {env.src}, asked {peer}")
+                new = apply(held, env.msg)
+            except ProtocolError as e:
+                with self.lock:
+                    rec.bad(str(e))
+                    rec.weights_failures += 1
+                    rec.weights = None  # ask for a full snapshot next time
+                log.warning("agent %d: weights from %d rejected: %s", self.agent, peer, e)
+                return
+            with self.lock:
+                rec.msgs[env.msg.TYPE] = rec.msgs.get(env.msg.TYPE, 0) + 1
+                if new.version != since:
+                    rec.weights_updates += 1
+                rec.weights = new
+                rec.weights_bytes += len(payload)
+                rec.last_weights_s = round(self.elapsed(), 3)
+            held = new
+
+    # ------------------------------------------------------------------ reports
+    def _report_loop(self) -> None:
+        next_stats = 0.0
+        while not self.finished.wait(self.report_period_s):
+            try:
+                self.write_reports(final=False)
+                if self.elapsed() >= next_stats:
+                    self.publish_stats()
+                    next_stats = self.elapsed() + self.stats_period_s
+            except Exception:
+                log.exception("agent %d: report", self.agent)
+
+    def status_doc(self) -> dict:
+        with self.lock:
+            p = self.progress
+            tot = [l.totals() for l in self.links.all()]
+            return {
+                "agent": self.agent,
+                "swarm": self.swarm,
+                "pid": os.getpid(),
+                "state": p.state,
+                "frame": p.frame,
+                "n_frames": p.n_frames,
+                "keyframes": p.keyframes,
+                "map_version": p.map_version,
+                "pose_updates_sent": p.pose_updates_sent,
+                "peers": self.live_peers(),
+                "sent_bytes": sum(t.sent_bytes for t in tot),
+                "recv_bytes": sum(t.recv_bytes for t in tot),
+                "t_s": round(self.elapsed(), 3),
+                "error": p.error,
+            }
+
+    def write_status(self) -> None:
+        write_json_atomic(self.run_dir / "status.json", self.status_doc())
+
+    def write_reports(self, final: bool) -> None:
+        doc = self.links.report(self.agent)
+        doc["final"] = final
+        write_json_atomic(self.run_dir / "links.json", doc)
+        with self.lock:
+            recs = {a: r.to_json() for a, r in self.records.items()}
+            extra = {
+                "queries_answered": self.queries_answered,
+                "queries_empty": self.queries_empty,
+                "bad_unknown": self.bad_unknown,
+            }
+        for a, r in recs.items():
+            write_json_atomic(self.run_dir / "peers" / f"agent{a}.json", r)
+        write_json_atomic(self.run_dir / "peers" / "summary.json", {"agent": self.agent, **extra})
+        self.write_status()
+        if final:
+            self._save_peer_arrays()
+
+    def _save_peer_arrays(self) -> None:
+        with self.lock:
+            recs = list(self.records.values())
+        for r in recs:
+            if r.kf_desc:
+                ids = sorted(r.kf_desc)
+                np.savez(
+                    self.run_dir / "peers" / f"agent{r.agent}_keyframes.npz",
+                    kf_ids=np.array(ids, dtype=np.int64),
+                    descriptors=np.stack([r.kf_desc[k] for k in ids]),
+                    poses=np.stack([r.kf_poses[k] for k in ids]),
+                )
+            if r.weights is not None:
+                np.savez(
+                    self.run_dir / "peers" / f"agent{r.agent}_weights.npz",
+                    version=np.int64(r.weights.version),
+                    **{f"t_{k}": v for k, v in r.weights.tensors.items()},
+                )
+
+    def publish_stats(self) -> None:
+        from protocol import encode
+        from protocol.messages import ChannelCount, LinkStats, PeerLink
+
+        links = []
+        for l in self.links.all():
+            t = l.totals()
+            links.append(
+                PeerLink(
+                    peer=t.remote,
+                    budget_Bps=float(min(t.budget_Bps, 1e15)),
+                    burst_bytes=float(t.burst_bytes),
+                    sent_bytes=t.sent_bytes,
+                    recv_bytes=t.recv_bytes,
+                    deferred_bytes=t.deferred_bytes,
+                    dropped_msgs=t.incomplete_msgs,
+                    channels=[ChannelCount(channel=c, **vars(v)) for c, v in t.channels.items()],
+                )
+            )
+        msg = LinkStats(agent=self.agent, t_s=round(self.elapsed(), 3), links=links)
+        payload = encode(msg, src=self.agent, seq=self._next_seq(-1, "stats"))
+        self.transport.put(self.keys.stats_key(self.swarm, self.agent), payload, channel="stats")
+
+
+def _version() -> str:
+    import mcnd
+
+    return f"mcnd {mcnd.__version__}"
+
+
+def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = False) -> int:
+    """Build a Daemon from a Config (the factory) and run it; the process exit code.
+
+    Opens the zenoh session of `cfg.net`, one metered link per peer with the
+    budget of `cfg.net` (per-peer overrides from `net.peer_budgets`), the
+    pipeline of the landed single-agent SLAM with the tracker (or the
+    sequence's GT poses with `gt_poses`), and installs SIGINT/SIGTERM
+    handlers that stop it cleanly.
+    """
+    import signal
+
+    from mcnd.agent.pipeline import Pipeline, make_pose_source
+    from mcnd.collab import descriptors
+    from mcnd.config import save_config
+    from mcnd.errors import InputError
+    from mcnd.net.links import parse_peer_budgets
+    from mcnd.net.session import session_from_config
+    from protocol import keys
+    from protocol.deltas import DeltaEncoder
+    from protocol.errors import ProtocolError
+
+    net, ag = cfg.net, cfg.agent
+    try:
+        keys.validate_swarm(net.swarm)
+        keys.validate_agent(ag.agent_id)
+    except ProtocolError as e:
+        raise InputError("--swarm/--agent", str(e)) from None
+    if gt_poses and not sequence.has_gt_poses:
+        raise InputError(
+            getattr(sequence, "path", "--data"), "--gt-poses: the sequence has no GT poses"
+        )
+    overrides = parse_peer_budgets(net.peer_budgets)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / "config.toml")
+
+    pose_source = make_pose_source(
+        cfg, sequence.intrinsics, sequence.gt_poses() if gt_poses else None
+    )
+    pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
+    descriptor = descriptors.default_model()
+    with session_from_config(net) as transport:
+        links = Links(
+            transport,
+            ag.agent_id,
+            net.budget_Bps,
+            net.burst_bytes,
+            overrides=overrides,
+            chunk_bytes=net.chunk_bytes,
+        )
+        daemon = Daemon(
+            agent=ag.agent_id,
+            swarm=net.swarm,
+            transport=transport,
+            links=links,
+            pipeline=pipeline,
+            sequence=sequence,
+            describe=descriptor.describe,
+            descriptor_method=descriptor.name,
+            delta_encoder=lambda: DeltaEncoder(mode=ag.delta_mode),
+            run_dir=run_dir,
+            preset=cfg.preset,
+            linger_s=ag.linger_s,
+            weights_period_s=ag.weights_period_s,
+            pose_period_s=ag.pose_period_s,
+            report_period_s=net.report_period_s,
+            stats_period_s=net.stats_period_s,
+            query_timeout_s=ag.query_timeout_s,
+            wait_peers=ag.wait_peers,
+            wait_peers_s=ag.wait_peers_s,
+        )
+
+        def on_signal(signum, _frame):
+            log.info("agent %d: signal %d, stopping", ag.agent_id, signum)
+            daemon.stop.set()
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            return daemon.run()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
