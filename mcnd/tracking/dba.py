@@ -1,0 +1,307 @@
+"""Dense bundle adjustment over keyframe poses and per-pixel inverse depth.
+
+Pure functions in torch (float64; CPU, or CUDA when the inputs live there):
+`linearise` builds the Gauss-Newton normal equations, `solve` eliminates the
+diagonal depth block with the Schur complement, `retract` applies the step.
+
+Conventions. N keyframes with world-to-camera poses G (N, 4, 4); each
+keyframe owns M grid points (full-resolution pixel coordinates, the same grid
+for every keyframe) with inverse depth z (N, M). An edge e = (i, j) says: the
+grid point m of keyframe i was seen by flow at target[e, m] in frame j. The
+residual is r = target - pi(G_j G_i^-1 pi^-1(grid_m, z_im)) (pixels), weighted
+by the flow confidence (a diagonal Mahalanobis weight) and a Huber factor;
+the sensor depth adds alpha * (f * (z - z_sensor))^2 where the sensor is valid
+(f = fx: inverse depth in "pixels per metre of baseline"). Poses are updated
+on the left, G <- exp(xi) G, with twists (rho, phi) as in mcnd.geometry.se3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from mcnd.geometry import se3
+
+MIN_Z = 1e-2  # inverse depth bounds: 100 m .. 5 cm
+MAX_Z = 20.0
+
+
+@dataclass
+class Camera:
+    """Pinhole intrinsics as floats (full resolution)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def rays(self, grid: torch.Tensor) -> torch.Tensor:
+        """(M, 2) pixel coordinates -> (M, 3) rays [x/z, y/z, 1]."""
+        x = (grid[:, 0] - self.cx) / self.fx
+        y = (grid[:, 1] - self.cy) / self.fy
+        return torch.stack([x, y, torch.ones_like(x)], dim=-1)
+
+
+@dataclass
+class Edges:
+    """E flow edges. ii, jj: (E,) long keyframe indices (source, target);
+    target: (E, M, 2) pixel coordinates in j; weight: (E, M) confidence >= 0."""
+
+    ii: torch.Tensor
+    jj: torch.Tensor
+    target: torch.Tensor
+    weight: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.ii.numel())
+
+
+@dataclass
+class Projection:
+    """Reprojection of every edge. uv: (E, M, 2); valid: (E, M) bool;
+    Ji, Jj: (E, M, 2, 6) d uv / d xi_i, d xi_j; Jz: (E, M, 2) d uv / d z_i."""
+
+    uv: torch.Tensor
+    valid: torch.Tensor
+    Ji: torch.Tensor
+    Jj: torch.Tensor
+    Jz: torch.Tensor
+
+
+@dataclass
+class NormalEquations:
+    """Gauss-Newton system over N poses (6 each) and N x M inverse depths.
+
+    B: (6N, 6N) pose block; v: (6N,) pose gradient; C: (N, M) depth diagonal;
+    w: (N, M) depth gradient; Eb: (nb, M, 6) pose-depth coupling blocks, block
+    b couples pose block_pose[b] with the depths of keyframe block_src[b];
+    cost: weighted squared error before the step (float).
+    """
+
+    B: torch.Tensor
+    v: torch.Tensor
+    C: torch.Tensor
+    w: torch.Tensor
+    Eb: torch.Tensor
+    block_pose: torch.Tensor
+    block_src: torch.Tensor
+    cost: float
+
+
+def project(
+    G: torch.Tensor,
+    z: torch.Tensor,
+    rays: torch.Tensor,
+    cam: Camera,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+) -> Projection:
+    """Project the grid of keyframes ii into frames jj, with Jacobians.
+
+    G: (N, 4, 4) world-to-camera; z: (N, M) inverse depth; rays: (M, 3).
+    """
+    Gji = G[jj] @ se3.inv(G[ii])  # (E, 4, 4)
+    zi = z[ii]  # (E, M)
+    Rr = rays[None] @ Gji[:, :3, :3].transpose(-1, -2)  # (E, M, 3) = R ray
+    Xj = Rr / zi[..., None] + Gji[:, None, :3, 3]
+    X, Y, Z = Xj.unbind(-1)
+    valid = (Z > 0.05) & (zi > 0)
+    iz = 1.0 / torch.where(valid, Z, torch.ones_like(Z))
+    x, y = X * iz, Y * iz
+    fx, fy = cam.fx, cam.fy
+    uv = torch.stack([fx * x + cam.cx, fy * y + cam.cy], dim=-1)
+    o = torch.zeros_like(Z)
+    # d uv / d xi_j for G_j <- exp(xi_j) G_j, twists (rho, phi)
+    Jj = torch.stack(
+        [
+            torch.stack([fx * iz, o, -fx * x * iz, -fx * x * y, fx * (1 + x * x), -fx * y], -1),
+            torch.stack([o, fy * iz, -fy * y * iz, -fy * (1 + y * y), fy * x * y, fy * x], -1),
+        ],
+        dim=-2,
+    )  # (E, M, 2, 6)
+    E, M = Z.shape
+    # Xj = exp(-Ad(Gji) xi_i) Gji Xi  =>  d uv / d xi_i = -Jj Ad(Gji)
+    Ji = -(Jj.reshape(E, 2 * M, 6) @ se3.adjoint(Gji)).reshape(E, M, 2, 6)
+    # d Xj / d z_i = -R ray / z^2
+    s = -1.0 / (zi * zi)
+    dX, dY, dZ = (Rr * s[..., None]).unbind(-1)
+    Jz = torch.stack([fx * iz * (dX - x * dZ), fy * iz * (dY - y * dZ)], dim=-1)
+    return Projection(uv, valid, Ji, Jj, Jz)
+
+
+def residual_weights(
+    r: torch.Tensor, weight: torch.Tensor, valid: torch.Tensor, huber_px: float
+) -> torch.Tensor:
+    """(E, M, 2) residual, (E, M) confidence, (E, M) valid -> (E, M) IRLS weight (Huber)."""
+    n = r.norm(dim=-1)
+    hub = torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp(min=1e-12))
+    return weight * hub * valid
+
+
+def linearise(
+    G: torch.Tensor,
+    z: torch.Tensor,
+    rays: torch.Tensor,
+    cam: Camera,
+    edges: Edges,
+    z_prior: torch.Tensor,
+    prior_valid: torch.Tensor,
+    alpha: float,
+    huber_px: float = 2.0,
+) -> NormalEquations:
+    """Normal equations of the flow-reprojection + depth-prior cost at (G, z).
+
+    G: (N, 4, 4); z, z_prior: (N, M); prior_valid: (N, M) bool; rays (M, 3).
+    """
+    N, M = z.shape
+    P = project(G, z, rays, cam, edges.ii, edges.jj)
+    r = edges.target - P.uv
+    w = residual_weights(r, edges.weight, P.valid, huber_px)  # (E, M)
+    wr = w[..., None] * r  # (E, M, 2)
+    cost = float((w[..., None] * r * r).sum())
+    ii, jj = edges.ii, edges.jj
+    E = len(edges)
+    w2 = w[..., None].expand(E, M, 2).reshape(E, 2 * M, 1)
+    Ji2, Jj2 = P.Ji.reshape(E, 2 * M, 6), P.Jj.reshape(E, 2 * M, 6)
+    WJi, WJj = Ji2 * w2, Jj2 * w2
+    Hii = WJi.transpose(1, 2) @ Ji2  # (E, 6, 6)
+    Hij = WJi.transpose(1, 2) @ Jj2
+    Hjj = WJj.transpose(1, 2) @ Jj2
+    r2 = r.reshape(E, 2 * M, 1)
+    vi = (WJi.transpose(1, 2) @ r2)[..., 0]  # (E, 6)
+    vj = (WJj.transpose(1, 2) @ r2)[..., 0]
+    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
+    B.index_put_((ii, ii), Hii, accumulate=True)
+    B.index_put_((ii, jj), Hij, accumulate=True)
+    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    B.index_put_((jj, jj), Hjj, accumulate=True)
+    B = B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
+    v.index_add_(0, ii, vi)
+    v.index_add_(0, jj, vj)
+    # depth block (diagonal) and gradient
+    Cz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
+    wz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
+    Cz.index_add_(0, ii, (w * (P.Jz * P.Jz).sum(-1)))
+    wz.index_add_(0, ii, (P.Jz * wr).sum(-1))
+    a = alpha * cam.fx * cam.fx * prior_valid.to(G.dtype)
+    Cz = Cz + a
+    wz = wz + a * (z_prior - z)
+    cost += float((a * (z_prior - z) ** 2).sum())
+    # pose-depth coupling: edge e touches depths of ii[e] from poses ii[e] and jj[e]
+    wJz = P.Jz * w[..., None]  # (E, M, 2)
+    Ei = (P.Ji * wJz[..., None]).sum(2)  # (E, M, 6)
+    Ej = (P.Jj * wJz[..., None]).sum(2)
+    keys = torch.cat([ii * N + ii, jj * N + ii])
+    uniq, inv = torch.unique(keys, return_inverse=True)
+    Eb = torch.zeros(uniq.numel(), M, 6, dtype=G.dtype, device=G.device)
+    Eb.index_add_(0, inv, torch.cat([Ei, Ej]))
+    return NormalEquations(B, v.reshape(-1), Cz, wz, Eb, uniq // N, uniq % N, cost)
+
+
+def solve(
+    eq: NormalEquations,
+    fixed_poses: torch.Tensor,
+    fixed_depths: bool = False,
+    depth_damping: float = 1e-4,
+    pose_damping: float = 1e-4,
+    chunk: int = 256,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One damped Gauss-Newton step -> (dxi (N, 6), dz (N, M)).
+
+    fixed_poses: (N,) bool, poses held fixed (the gauge); fixed_depths: solve
+    the poses only (motion-only). Depths are eliminated by the Schur
+    complement S = B - E C^-1 E^T, rhs = v - E C^-1 w, then back-substituted
+    dz = C^-1 (w - E^T dxi). Damping: C + depth_damping * C + 1e-9 and
+    S + pose_damping * diag(S) + 1e-9.
+    """
+    N, M = eq.C.shape
+    dev, dt = eq.B.device, eq.B.dtype
+    S = eq.B.clone()
+    rhs = eq.v.clone()
+    Cinv = 1.0 / (eq.C * (1 + depth_damping) + 1e-9)
+    free_block = ~fixed_poses[eq.block_pose]
+    if not fixed_depths:
+        Eb, bp, bs = eq.Eb[free_block], eq.block_pose[free_block], eq.block_src[free_block]
+        F = Eb * Cinv[bs][..., None]  # (nb, M, 6) = E C^-1
+        # rhs -= E C^-1 w
+        rhs_b = (F * eq.w[bs][..., None]).sum(1)  # (nb, 6)
+        rhs6 = rhs.reshape(N, 6).clone()
+        rhs6.index_add_(0, bp, -rhs_b)
+        rhs = rhs6.reshape(-1)
+        # S -= sum over block pairs with the same source of F_b1^T E_b2
+        same = bs[:, None] == bs[None, :]
+        b1, b2 = same.nonzero(as_tuple=True)
+        S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).clone()
+        for k in range(0, b1.numel(), chunk):
+            p1, p2 = b1[k : k + chunk], b2[k : k + chunk]
+            blk = F[p1].transpose(1, 2) @ Eb[p2]  # (P, 6, 6)
+            S4.index_put_((bp[p1], bp[p2]), -blk, accumulate=True)
+        S = S4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    free = (~fixed_poses).repeat_interleave(6)
+    dxi = torch.zeros(6 * N, dtype=dt, device=dev)
+    if bool(free.any()):
+        Sf = S[free][:, free]
+        Sf = Sf + torch.diag(pose_damping * torch.diagonal(Sf) + 1e-9)
+        L, info = torch.linalg.cholesky_ex(Sf)
+        if int(info) == 0:
+            dxi[free] = torch.cholesky_solve(rhs[free][:, None], L)[:, 0]
+        else:
+            dxi[free] = torch.linalg.lstsq(Sf, rhs[free][:, None]).solution[:, 0]
+    dxi = dxi.reshape(N, 6)
+    dz = torch.zeros_like(eq.C)
+    if not fixed_depths:
+        back = (eq.Eb * dxi[eq.block_pose][:, None, :]).sum(-1)  # (nb, M)
+        t = eq.w.clone()
+        t.index_add_(0, eq.block_src, -back)
+        dz = Cinv * t
+    return dxi, dz
+
+
+def retract(
+    G: torch.Tensor, z: torch.Tensor, dxi: torch.Tensor, dz: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Apply a step: G <- exp(dxi) G (N, 4, 4), z <- clamp(z + dz) (N, M)."""
+    return se3.exp(dxi) @ G, (z + dz).clamp(MIN_Z, MAX_Z)
+
+
+def bundle_adjust(
+    G: torch.Tensor,
+    z: torch.Tensor,
+    rays: torch.Tensor,
+    cam: Camera,
+    edges: Edges,
+    z_prior: torch.Tensor,
+    prior_valid: torch.Tensor,
+    fixed_poses: torch.Tensor,
+    alpha: float,
+    iters: int,
+    fixed_depths: bool = False,
+    huber_px: float = 2.0,
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """`iters` Gauss-Newton steps; returns (G, z, final cost). Shapes as in `linearise`."""
+    cost = float("nan")
+    for _ in range(iters):
+        eq = linearise(G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px)
+        dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
+        G, z = retract(G, z, dxi, dz)
+        cost = eq.cost
+    return G, z, cost
+
+
+def dense_normal_matrix(eq: NormalEquations) -> tuple[torch.Tensor, torch.Tensor]:
+    """The full (6N + NM) system [[B, E], [E^T, C]] and rhs [v, w] (for tests)."""
+    N, M = eq.C.shape
+    n = 6 * N + N * M
+    H = torch.zeros(n, n, dtype=eq.B.dtype)
+    H[: 6 * N, : 6 * N] = eq.B
+    for b in range(eq.Eb.shape[0]):
+        p, s = int(eq.block_pose[b]), int(eq.block_src[b])
+        rows = slice(6 * p, 6 * p + 6)
+        cols = 6 * N + s * M + torch.arange(M)
+        H[rows, cols] += eq.Eb[b].T
+        H[cols, rows] += eq.Eb[b]
+    idx = 6 * N + torch.arange(N * M)
+    H[idx, idx] = eq.C.reshape(-1)
+    return H, torch.cat([eq.v, eq.w.reshape(-1)])

@@ -1,0 +1,154 @@
+"""Dense optical flow (OpenCV DIS) with a forward-backward consistency confidence.
+
+DIS takes the role of the learned flow network (RAFT weights cannot be
+downloaded here). Flow is computed at `scale` of the input resolution and
+returned in full-resolution pixels, sampled on the reduced DBA grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+def to_gray(rgb: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (h, w) uint8 grey, resized by `scale` (area filter)."""
+    g = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+    if scale != 1.0:
+        h, w = g.shape
+        g = cv2.resize(g, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+    return g
+
+
+@dataclass
+class GridFlow:
+    """Flow from image i to image j on the DBA grid.
+
+    target: (M, 2) float32 full-resolution pixel coordinates in j of the grid
+    points of i; weight: (M,) float32 confidence in [0, 1] (0 = rejected);
+    fb_err: (M,) float32 forward-backward error in full-resolution pixels.
+    """
+
+    target: np.ndarray
+    weight: np.ndarray
+    fb_err: np.ndarray
+
+    def mean_flow(self, grid: np.ndarray) -> float:
+        """Mean flow magnitude (full-res px) over confident points; inf when none."""
+        ok = self.weight > 0
+        if not ok.any():
+            return float("inf")
+        return float(np.linalg.norm(self.target[ok] - grid[ok], axis=1).mean())
+
+
+class DenseFlow:
+    """DIS flow between grey images at a reduced resolution.
+
+    Images passed to `dense` / `grid_flow` are already reduced grey images
+    (`to_gray(rgb, scale)`); `scale` converts their pixels to full resolution.
+    """
+
+    def __init__(self, scale: float = 0.5, preset: str = "medium", fb_sigma_px: float = 1.0):
+        if preset not in _PRESETS:
+            raise ValueError(f"unknown DIS preset {preset!r}")
+        self.scale = float(scale)
+        self.fb_sigma_px = float(fb_sigma_px)
+        self._dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
+        self._dis.setUseSpatialPropagation(True)
+
+    def dense(self, gi: np.ndarray, gj: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """(h, w) uint8 x2 -> (h, w, 2) float32 flow i -> j in reduced pixels.
+
+        init: optional (h, w, 2) float32 initial flow (e.g. the rigid flow
+        predicted by the current poses), which lets DIS follow large motions.
+        """
+        if init is None:
+            return self._dis.calc(gi, gj, None)
+        # DIS starts from the flow passed in when it has the image's size, CV_32FC2
+        return self._dis.calc(gi, gj, np.array(init, dtype=np.float32, order="C"))
+
+    def grid_flow(
+        self,
+        gi: np.ndarray,
+        gj: np.ndarray,
+        grid: np.ndarray,
+        init_ij: np.ndarray | None = None,
+        init_ji: np.ndarray | None = None,
+    ) -> tuple[GridFlow, GridFlow]:
+        """Flows i -> j and j -> i sampled on `grid` (M, 2) full-res pixel coordinates.
+
+        Returns (flow_ij, flow_ji), each with its own forward-backward confidence
+        w = exp(-(e / sigma)^2), zero where the target leaves the image.
+        """
+        f_ij = self.dense(gi, gj, init_ij)
+        f_ji = self.dense(gj, gi, init_ji)
+        return self._sample(f_ij, f_ji, grid), self._sample(f_ji, f_ij, grid)
+
+    def _sample(self, f_fw: np.ndarray, f_bw: np.ndarray, grid: np.ndarray) -> GridFlow:
+        s = self.scale
+        h, w = f_fw.shape[:2]
+        # full-res pixel u -> reduced pixel (u + 0.5) * s - 0.5 (pixel-centre aware)
+        g = (grid + 0.5) * s - 0.5
+        fw = _bilinear(f_fw, g)  # reduced px
+        p = g + fw
+        bw = _bilinear(f_bw, p)
+        err = np.linalg.norm(fw + bw, axis=1) / s
+        inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+        weight = np.exp(-((err / self.fb_sigma_px) ** 2)) * inside
+        target = grid + fw / s
+        return GridFlow(
+            target.astype(np.float32), weight.astype(np.float32), err.astype(np.float32)
+        )
+
+
+def _bilinear(img: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Sample (h, w, C) at (M, 2) float pixel coordinates (clamped) -> (M, C)."""
+    h, w = img.shape[:2]
+    x = np.clip(p[:, 0], 0, w - 1.001)
+    y = np.clip(p[:, 1], 0, h - 1.001)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    ax = (x - x0)[:, None]
+    ay = (y - y0)[:, None]
+    a = img[y0, x0]
+    b = img[y0, x0 + 1]
+    c = img[y0 + 1, x0]
+    d = img[y0 + 1, x0 + 1]
+    return (a * (1 - ax) + b * ax) * (1 - ay) + (c * (1 - ax) + d * ax) * ay
+
+
+def rigid_dense_flow(
+    depth: np.ndarray, K: np.ndarray, Gji: np.ndarray, step: int = 4
+) -> np.ndarray:
+    """Dense flow predicted by a pose: (h, w) depth (m, 0 invalid) of image i at
+    the flow resolution, its 3x3 K, (4, 4) G_j G_i^-1 -> (h, w, 2) float32 flow.
+
+    Computed every `step` pixels and upsampled (it only initialises DIS);
+    invalid pixels get the mean flow of the valid ones.
+    """
+    h, w = depth.shape
+    d = depth[step // 2 :: step, step // 2 :: step].astype(np.float64)
+    v, u = np.meshgrid(
+        np.arange(step // 2, h, step, dtype=np.float64),
+        np.arange(step // 2, w, step, dtype=np.float64),
+        indexing="ij",
+    )
+    ok = d > 0
+    d = np.where(ok, d, 1.0)
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], -1)
+    Xj = X @ Gji[:3, :3].T + Gji[:3, 3]
+    ok &= Xj[..., 2] > 1e-3
+    Zj = np.where(ok, Xj[..., 2], 1.0)
+    flow = np.stack(
+        [K[0, 0] * Xj[..., 0] / Zj + K[0, 2] - u, K[1, 1] * Xj[..., 1] / Zj + K[1, 2] - v], -1
+    )
+    flow[~ok] = flow[ok].mean(0) if ok.any() else 0.0
+    return cv2.resize(flow.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)

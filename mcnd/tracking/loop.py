@@ -1,0 +1,90 @@
+"""Intra-agent loop closure: find historical keyframes covisible again, and
+the global correction (pose graph, then global DBA) when a loop edge
+disagrees with the current estimate."""
+
+from __future__ import annotations
+
+import torch
+
+from mcnd.geometry import se3
+from mcnd.tracking import dba
+from mcnd.tracking.covisibility import rigid_flow, suppress_neighbours
+from mcnd.tracking.posegraph import pose_graph_optimise
+
+
+def loop_candidates(
+    G: torch.Tensor,
+    z: torch.Tensor,
+    rays: torch.Tensor,
+    grid: torch.Tensor,
+    cam: dba.Camera,
+    new: int,
+    historical: list[int],
+    width: int,
+    height: int,
+    max_flow_px: float,
+    radius: int,
+    limit: int,
+) -> list[int]:
+    """Historical keyframe ids covisible with keyframe `new` (mean rigid flow
+    below max_flow_px in both directions), best first, neighbour-suppressed."""
+    if not historical:
+        return []
+    h = torch.tensor(historical, dtype=torch.long, device=G.device)
+    n = torch.full_like(h, new)
+    fwd = rigid_flow(G, z, rays, grid, cam, n, h, width, height)
+    bwd = rigid_flow(G, z, rays, grid, cam, h, n, width, height)
+    score = torch.maximum(fwd.mean_flow, bwd.mean_flow)
+    cands = [
+        (float(s), k) for s, k in zip(score.tolist(), historical, strict=True) if s < max_flow_px
+    ]
+    return suppress_neighbours(cands, radius, limit)
+
+
+def loop_correction(G_new_meas: torch.Tensor, G_new: torch.Tensor) -> tuple[float, float]:
+    """(metres, degrees) between a measured and the current (4, 4) pose."""
+    D = se3.log(G_new_meas @ se3.inv(G_new))
+    return float(D[:3].norm()), float(D[3:].norm()) * 180.0 / torch.pi
+
+
+def global_solve(
+    G: torch.Tensor,
+    z: torch.Tensor,
+    rays: torch.Tensor,
+    cam: dba.Camera,
+    edges: dba.Edges,
+    odom_ii: torch.Tensor,
+    odom_jj: torch.Tensor,
+    loop_ii: torch.Tensor,
+    loop_jj: torch.Tensor,
+    loop_Z: torch.Tensor,
+    z_prior: torch.Tensor,
+    prior_valid: torch.Tensor,
+    alpha: float,
+    ba_iters: int,
+    sigma_t: float = 0.01,
+    sigma_r: float = 0.01,
+    huber_px: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose graph over all keyframes, then `ba_iters` global DBA iterations.
+
+    G: (N, 4, 4) w2c; odometry edges keep the current relative poses of
+    (odom_ii, odom_jj); loop edges (loop_ii, loop_jj) carry measured relative
+    poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge.
+    """
+    N = G.shape[0]
+    Z_odom = G[odom_jj] @ se3.inv(G[odom_ii])
+    ii = torch.cat([odom_ii, loop_ii])
+    jj = torch.cat([odom_jj, loop_jj])
+    Z = torch.cat([Z_odom, loop_Z])
+    info = torch.diag(
+        torch.tensor([1 / sigma_t**2] * 3 + [1 / sigma_r**2] * 3, dtype=G.dtype, device=G.device)
+    ).expand(len(ii), 6, 6)
+    fixed = torch.zeros(N, dtype=torch.bool, device=G.device)
+    fixed[0] = True
+    G = pose_graph_optimise(G, ii, jj, Z, info, fixed, iters=10)
+    if ba_iters > 0:
+        G, z, _ = dba.bundle_adjust(
+            G, z, rays, cam, edges, z_prior, prior_valid, fixed, alpha, ba_iters, huber_px=huber_px
+        )
+    return G, z
