@@ -97,11 +97,22 @@ class TrackingConfig:
     """Dense flow + DBA tracker, keyframe graph, loop closure (mcnd/tracking/)."""
 
     kf_flow_px: float = 4.0
-    downsample: int = 8
-    window: int = 8
-    depth_prior_alpha: float = 0.05
-    iters: int = 4
+    downsample: int = 8  # DBA grid stride (1/8 resolution)
+    window: int = 8  # keyframes in the sliding BA window
+    depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
+    iters: int = 4  # window BA Gauss-Newton iterations per new keyframe
+    motion_iters: int = 4  # motion-only iterations per frame
+    flow_scale: float = 1.0  # DIS flow resolution relative to the input
+    flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
+    fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence
+    huber_px: float = 1.0
+    neighbours: int = 3  # flow edges from a new keyframe to window keyframes
     loop_closure: bool = True
+    loop_radius: int = 10  # keyframes closer than this in id are not loop candidates
+    loop_max_flow_px: float = 40.0  # mean rigid flow below which a historical KF is covisible
+    loop_min_inliers: float = 0.5  # fraction of flow-consistent points to accept a loop edge
+    max_loop_edges: int = 200
+    global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
 
     @classmethod
     def for_preset(cls, name: str) -> TrackingConfig:
