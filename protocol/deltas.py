@@ -30,6 +30,7 @@ to float32; e.g. ``{k: t.detach().cpu().numpy() for k, t in sd.items()}``).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,7 +179,8 @@ class DeltaEncoder:
     residual); full_dtype: ``float32`` (exact) or ``float16`` for full
     snapshots. The encoder keeps the mirrors of at most two versions: the
     base of the last delta and its result, so a lost reply can be re-sent
-    from the base the peer still holds.
+    from the base the peer still holds. Calls are serialised by a lock, so
+    queries of one peer answered on several threads cannot interleave.
     """
 
     def __init__(
@@ -199,6 +201,7 @@ class DeltaEncoder:
         self.skip_below = float(skip_below)
         self.full_dtype = full_dtype
         self._mirrors: dict[int, WeightsState] = {}
+        self._lock = threading.Lock()
 
     @property
     def versions(self) -> list[int]:
@@ -213,7 +216,8 @@ class DeltaEncoder:
 
     def reset(self) -> None:
         """Forget the peer (it left): the next encode sends a full snapshot."""
-        self._mirrors.clear()
+        with self._lock:
+            self._mirrors.clear()
 
     def encode(
         self, current: dict[str, np.ndarray], version: int, since: int | None = None
@@ -230,6 +234,12 @@ class DeltaEncoder:
         """
         if isinstance(version, bool) or not isinstance(version, int) or version < 1:
             raise ValueError(f"version must be an int >= 1, got {version!r}")
+        with self._lock:
+            return self._encode(current, version, since)
+
+    def _encode(
+        self, current: dict[str, np.ndarray], version: int, since: int | None
+    ) -> WeightsDelta | WeightsFull:
         base_v = max(self._mirrors) if since is None and self._mirrors else since
         base = self._mirrors.get(base_v) if base_v else None
         if base is not None and version < base.version:
