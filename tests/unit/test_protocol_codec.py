@@ -234,3 +234,34 @@ def test_mutated_frames_never_crash(name, data):
     except ProtocolError:
         return
     assert type(env.msg).TYPE in MESSAGE_TYPES  # survived mutation: still a valid message
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 40),
+    st.sampled_from(["uint8", "float16"]),
+    st.integers(1, 64),
+    st.sampled_from([(np.float64, False), (np.float32, True), (np.float64, True)]),
+    st.integers(0, 2**31 - 1),
+)
+def test_random_valid_messages_round_trip(n, ddtype, d, pose_kind, seed):
+    from protocol.messages import KeyframeDescriptors
+
+    rng = np.random.default_rng(seed)
+    dtype, vec7 = pose_kind
+    T = _poses(n, seed)
+    msg = KeyframeDescriptors(
+        kf_ids=rng.integers(0, 1 << 40, n),
+        frame_indices=rng.integers(0, 1 << 20, n),
+        timestamps=rng.uniform(0, 1e4, n),
+        descriptors=(
+            rng.integers(0, 256, (n, d)).astype(np.uint8)
+            if ddtype == "uint8"
+            else rng.normal(size=(n, d)).astype(np.float16)
+        ),
+        poses=(pose_to_vec7(T) if vec7 else T).astype(dtype),
+        method="m" * (seed % 50),
+    )
+    env = decode(encode(msg, seed, n), channel="desc")
+    assert_same(env.msg, msg)
+    assert (env.src, env.seq) == (seed, n)
