@@ -188,9 +188,11 @@ def unpack_frame(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_
     """Decompress and unpack a frame to its raw msgpack map, with size limits; no schema checks."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise ProtocolError(f"frame must be bytes, got {type(data).__name__}")
+    if memoryview(data).nbytes > max_bytes:
+        raise ProtocolError(
+            f"frame of {memoryview(data).nbytes} bytes exceeds the limit of {max_bytes}"
+        )
     data = bytes(data)
-    if len(data) > max_bytes:
-        raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes}")
     try:
         params = zstandard.get_frame_parameters(data)
     except Exception as e:  # zstandard.ZstdError, or anything odd about the header
@@ -237,6 +239,8 @@ def decode(
         raise
     except Exception as e:  # a bug in a validate() must not escape as anything else
         raise ProtocolError(f"invalid message: {type(e).__name__}: {e}") from None
+    if channel is not None and channel not in set(Channel):
+        raise ProtocolError(f"unknown channel {channel!r}")
     if channel is not None and type(env.msg).CHANNEL != Channel(channel):
         raise ProtocolError(
             f"{type(env.msg).TYPE} belongs to channel {type(env.msg).CHANNEL}, arrived on {channel}"

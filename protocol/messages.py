@@ -18,6 +18,7 @@ qz, qw]`` (float32 or float64); :func:`poses_as_matrices` reads both.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -386,7 +387,7 @@ class DeltaEntry(Record):
     @property
     def n_rows(self) -> int:
         """Rows of the whole tensor."""
-        return int(np.prod(self.shape, dtype=np.int64)) // self.row_len
+        return math.prod(self.shape) // self.row_len
 
     def selected_rows(self) -> np.ndarray:
         """(K,) int64 indices of the rows whose change travels."""
@@ -400,7 +401,7 @@ class DeltaEntry(Record):
     def validate(self) -> None:
         if len(self.shape) > 4 or any(s < 0 or s > 2**31 for s in self.shape):
             raise ProtocolError(f"delta {self.name!r}: bad shape {self.shape}")
-        total = int(np.prod(self.shape, dtype=np.int64))
+        total = math.prod(self.shape)
         if self.row_len < 1 or total % self.row_len:
             raise ProtocolError(
                 f"delta {self.name!r}: row_len {self.row_len} vs shape {self.shape}"

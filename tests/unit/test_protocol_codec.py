@@ -191,6 +191,16 @@ def test_delta_entry_consistency_rejected():
     o["body"]["entries"][1]["rows_kind"] = "all"
     with pytest.raises(ProtocolError):
         decode(_frame(o))
+    for shape in ([2**31] * 4, [2**31, 2**31, 2**31, 2]):  # products beyond int64
+        o = _obj("weights_delta")
+        o["body"]["entries"][1]["shape"] = shape
+        with pytest.raises(ProtocolError):
+            decode(_frame(o))
+
+
+def test_unknown_channel_argument_rejected():
+    with pytest.raises(ProtocolError, match="channel"):
+        decode(encode(SAMPLES["hello"], 1, 1), channel="bogus")
 
 
 def test_pose_vec7_round_trip():
