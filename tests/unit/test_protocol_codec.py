@@ -275,3 +275,15 @@ def test_random_valid_messages_round_trip(n, ddtype, d, pose_kind, seed):
     env = decode(encode(msg, seed, n), channel="desc")
     assert_same(env.msg, msg)
     assert (env.src, env.seq) == (seed, n)
+
+
+def test_protocol_depends_on_numpy_msgpack_zstandard_only():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import protocol, protocol.deltas, protocol.keys; "
+        "bad = [m for m in ('torch', 'zenoh', 'mcnd', 'cv2', 'open3d') if m in sys.modules]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
