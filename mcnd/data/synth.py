@@ -42,7 +42,8 @@ MAX_DEPTH_M = 10.0  # beyond this a ray counts as no return
 FPS = 30.0
 CELL_M = 0.1  # mesh tessellation of planar surfaces
 N_WAVES = 16  # sinusoid components per material
-OVERLAP_VOXEL_M = 0.05
+OVERLAP_VOXEL_M = 0.02  # surface sampling for the overlap measure
+OVERLAP_RADIUS_M = 0.05  # a point is shared when the other agent saw surface this close
 
 
 @dataclass(frozen=True)
@@ -1055,9 +1056,9 @@ def _sections(tour: Tour, n: int, span: float, shift_frac: float, u0: float) -> 
     return [s0 + k * shift for k in range(n)]
 
 
-def _voxels(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
-    """Sorted unique 5 cm voxel keys of all surface points the poses see."""
-    keys = []
+def _surface(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
+    """(P, 3) surface points the poses see, one per 2 cm voxel (first hit kept)."""
+    pts = []
     u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
     for T in poses:
         z = render_depth(scene, intr, T)
@@ -1065,10 +1066,18 @@ def _voxels(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
         pc = np.stack(
             [(u[m] - intr.cx) / intr.fx * z[m], (v[m] - intr.cy) / intr.fy * z[m], z[m]], 1
         )
-        pw = pc @ T[:3, :3].T + T[:3, 3]
-        q = np.floor(pw / OVERLAP_VOXEL_M).astype(np.int64) + (1 << 20)
-        keys.append((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2])
-    return np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.int64)
+        pts.append(pc @ T[:3, :3].T + T[:3, 3])
+    if not pts:
+        return np.zeros((0, 3))
+    p = np.concatenate(pts)
+    return p[np.sort(voxel_first(p, OVERLAP_VOXEL_M))]
+
+
+def voxel_first(p: np.ndarray, size: float) -> np.ndarray:
+    """Indices of the first point in every occupied voxel of edge `size` (p: (N, 3), |p| < 20 km)."""
+    q = np.floor(p / size).astype(np.int64) + (1 << 20)
+    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    return np.unique(key, return_index=True)[1]
 
 
 def measure_overlap(
@@ -1077,22 +1086,31 @@ def measure_overlap(
     intr: Intrinsics | None = None,
     max_views: int = 20,
 ) -> list[float]:
-    """Shared viewed area of neighbouring agents (k, k+1): Dice of their 5 cm voxel sets.
+    """Shared viewed surface of neighbouring agents (k, k+1), one value per pair.
 
-    Surfaces are sampled by rendering every few poses (at most max_views per
-    agent) at 160x120 (or intr); returns one value per neighbour pair.
+    The fraction of one agent's surface (points one per 2 cm voxel) that lies
+    within 5 cm of the other agent's surface, averaged over both directions.
+    Surfaces are sampled by rendering depth of every few poses (at most
+    max_views per agent) at 120x90, 70 degrees (or intr).
     """
+    from scipy.spatial import cKDTree
+
     if intr is None:
-        f = 0.5 * 160 / np.tan(np.deg2rad(35.0))
-        intr = Intrinsics(160, 120, f, f, 79.5, 59.5)
-    sets = []
+        f = 0.5 * 120 / np.tan(np.deg2rad(35.0))
+        intr = Intrinsics(120, 90, f, f, 59.5, 44.5)
+    surf = []
     for poses in trajectories:
         step = max(1, int(np.ceil(len(poses) / max_views)))
-        sets.append(_voxels(scene, intr, poses[::step]))
+        surf.append(_surface(scene, intr, poses[::step]))
     out = []
-    for a, b in zip(sets[:-1], sets[1:], strict=True):
-        inter = np.intersect1d(a, b, assume_unique=True).size
-        out.append(2.0 * inter / max(1, a.size + b.size))
+    r = OVERLAP_RADIUS_M
+    for a, b in zip(surf[:-1], surf[1:], strict=True):
+        if len(a) == 0 or len(b) == 0:
+            out.append(0.0)
+            continue
+        ab = np.mean(cKDTree(b).query(a, distance_upper_bound=r)[0] < r)
+        ba = np.mean(cKDTree(a).query(b, distance_upper_bound=r)[0] < r)
+        out.append(float((ab + ba) / 2))
     return out
 
 
@@ -1147,7 +1165,7 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
     best = (np.inf, hi)
     for _ in range(10):
         mid = (lo + hi) / 2
-        ov = float(np.mean(measure_overlap(scene, trajs(span, mid), max_views=12)))
+        ov = float(np.mean(measure_overlap(scene, trajs(span, mid), max_views=10)))
         best = min(best, (abs(ov - spec.overlap), mid))
         if ov > spec.overlap:
             lo = mid
@@ -1167,7 +1185,7 @@ class SynthResult:
     agent_dirs: list[Path]
     frames: int
     intrinsics: Intrinsics
-    overlaps: list[float]  # neighbour pairs (k, k+1), Dice of viewed 5 cm voxels
+    overlaps: list[float]  # neighbour pairs (k, k+1), see measure_overlap
     mean_step_cm: float
     max_step_cm: float
     mean_step_deg: float
