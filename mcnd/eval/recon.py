@@ -1,0 +1,210 @@
+"""Reconstruction metrics: Accuracy, Completion, Completion ratio (NICE-SLAM's protocol).
+
+N points (200k by default) are sampled uniformly by area on each mesh (a
+point cloud is used as is, subsampled to N). Accuracy is the mean distance
+from reconstructed points to their nearest GT point, Completion the mean
+distance from GT points to the nearest reconstructed point, both in cm;
+Completion ratio the percentage of GT points within 5 cm of the
+reconstruction. With GT cameras (intrinsics + camera-to-world poses), GT
+points are first limited to what the cameras saw: inside some camera's
+frustum and not occluded there (the GT mesh is raycast at <= 320 px width
+from every `stride`-th camera; a point is seen when it is no further than
+the rendered depth + 3 cm + 1.5 pixel footprints). By default
+(cull="both") the reconstruction is culled the same way, occluded by its
+own surface (a point cloud: frustum only), as Co-SLAM does, so parts of the
+scene no camera saw do not count against Accuracy; cull="gt" culls GT only.
+Sampling alone puts a floor under both distances (about 1.6 cm for a room at
+200k points): compare a mesh against itself to see it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mcnd.errors import InputError
+from mcnd.types import Intrinsics
+
+THRESHOLD_M = 0.05
+
+
+@dataclass
+class Geometry:
+    """vertices (V, 3) float64; triangles (T, 3) int64, or None for a point cloud."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray | None
+    path: Path | None = None
+
+
+def load_geometry(path: str | Path) -> Geometry:
+    """A triangle mesh or, when it has no faces, a point cloud (ply, obj, off, stl, pcd ...)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "mesh file not found")
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    t = np.asarray(mesh.triangles, dtype=np.int64)
+    if len(t) == 0:
+        pc = o3d.io.read_point_cloud(str(path))
+        v = np.asarray(pc.points, dtype=np.float64)
+        t = None
+    if len(v) == 0:
+        raise InputError(path, "no vertices or points (empty or not a mesh / point cloud file)")
+    if not np.all(np.isfinite(v)):
+        raise InputError(path, "non-finite vertex coordinates")
+    return Geometry(v, t, path)
+
+
+def sample_surface(geom: Geometry, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) points uniform by area on the triangles (or n of the points of a cloud)."""
+    if geom.triangles is None:
+        v = geom.vertices
+        return v if len(v) <= n else v[rng.choice(len(v), n, replace=False)]
+    tri = geom.vertices[geom.triangles]  # (T, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise InputError(geom.path, "mesh has zero surface area")
+    pick = rng.choice(len(tri), size=n, p=area / total)
+    r1, r2 = rng.uniform(size=(2, n))
+    s = np.sqrt(r1)
+    a, b, c = 1 - s, s * (1 - r2), s * r2
+    t = tri[pick]
+    return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
+
+
+def visible_mask(
+    points: np.ndarray,
+    occluder: Geometry,
+    intr: Intrinsics,
+    poses: list[np.ndarray],
+    stride: int = 5,
+    tol_m: float = 0.03,
+    max_width: int = 320,
+    far_m: float = 10.0,
+) -> np.ndarray:
+    """(N,) bool: the point is in some camera's frustum and not occluded by `occluder`.
+
+    poses: camera-to-world (4, 4), OpenCV axes; every `stride`-th is used.
+    An occluder without triangles (a point cloud) occludes nothing.
+    """
+    import open3d as o3d
+
+    rc = None
+    if occluder.triangles is not None:
+        rc = o3d.t.geometry.RaycastingScene()
+        rc.add_triangles(
+            o3d.core.Tensor(occluder.vertices.astype(np.float32)),
+            o3d.core.Tensor(occluder.triangles.astype(np.uint32)),
+        )
+    if intr.width > max_width:
+        intr = intr.scaled(max_width, max(1, round(intr.height * max_width / intr.width)))
+    W, H = intr.width, intr.height
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    dirs_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
+    seen = np.zeros(len(points), bool)
+    for T in poses[::stride]:
+        todo = np.flatnonzero(~seen)
+        if len(todo) == 0:
+            break
+        R, c = T[:3, :3], T[:3, 3]
+        if rc is not None:
+            rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), dirs_cam @ R.T], -1)
+            depth = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        else:
+            depth = np.full((H, W), np.inf)
+        pc = (points[todo] - c) @ R  # camera coordinates
+        z = pc[:, 2]
+        front = (z > 1e-3) & (z < far_m)
+        zs = np.where(front, z, 1.0)
+        pu = np.round(intr.fx * pc[:, 0] / zs + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * pc[:, 1] / zs + intr.cy).astype(np.int64)
+        inside = front & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        idx = np.flatnonzero(inside)
+        d = depth[pv[idx], pu[idx]]
+        ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
+        seen[todo[idx[ok]]] = True
+    return seen
+
+
+@dataclass
+class MeshResult:
+    """Accuracy / Completion (cm), Completion ratio (% of GT points within threshold)."""
+
+    accuracy_cm: float
+    completion_cm: float
+    completion_ratio_pct: float
+    threshold_cm: float
+    points: int  # asked per mesh
+    rec_points: int  # used
+    gt_points: int  # used (after culling)
+    culled: str  # none, gt, or both
+    cameras: int  # cameras used for culling (0 without)
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def mesh_metrics(
+    rec_pts: np.ndarray, gt_pts: np.ndarray, threshold_m: float = THRESHOLD_M, **info
+) -> MeshResult:
+    """Metrics between two point sets (N, 3) and (M, 3)."""
+    from scipy.spatial import cKDTree
+
+    if len(rec_pts) == 0 or len(gt_pts) == 0:
+        raise InputError("mesh", "no points to compare (empty reconstruction or all GT culled)")
+    d_acc = cKDTree(gt_pts).query(rec_pts)[0]
+    d_comp = cKDTree(rec_pts).query(gt_pts)[0]
+    return MeshResult(
+        accuracy_cm=float(d_acc.mean() * 100),
+        completion_cm=float(d_comp.mean() * 100),
+        completion_ratio_pct=float(np.mean(d_comp < threshold_m) * 100),
+        threshold_cm=threshold_m * 100,
+        rec_points=len(rec_pts),
+        gt_points=len(gt_pts),
+        **info,
+    )
+
+
+def evaluate_mesh(
+    rec: str | Path | Geometry,
+    gt: str | Path | Geometry,
+    points: int = 200_000,
+    cameras: tuple[Intrinsics, list[np.ndarray]] | None = None,
+    cull_stride: int = 5,
+    cull: str = "both",
+    threshold_m: float = THRESHOLD_M,
+    seed: int = 0,
+) -> MeshResult:
+    """Accuracy, Completion, Completion ratio of a reconstruction against GT (see module doc)."""
+    if points < 1:
+        raise InputError("--points", f"must be positive, got {points}")
+    if cull not in ("both", "gt"):
+        raise InputError("--cull", f"must be both or gt, got {cull!r}")
+    rec_g = rec if isinstance(rec, Geometry) else load_geometry(rec)
+    gt_g = gt if isinstance(gt, Geometry) else load_geometry(gt)
+    rng = np.random.default_rng(seed)
+    rec_pts = sample_surface(rec_g, points, rng)
+    gt_pts = sample_surface(gt_g, points, rng)
+    n_cams = 0
+    if cameras is not None:
+        intr, poses = cameras
+        n_cams = len(poses[::cull_stride])
+        if gt_g.triangles is None:
+            raise InputError(gt_g.path, "culling by cameras needs a GT mesh, got a point cloud")
+        gt_pts = gt_pts[visible_mask(gt_pts, gt_g, intr, poses, stride=cull_stride)]
+        if cull == "both":
+            rec_pts = rec_pts[visible_mask(rec_pts, rec_g, intr, poses, stride=cull_stride)]
+    return mesh_metrics(
+        rec_pts,
+        gt_pts,
+        threshold_m,
+        points=points,
+        culled="none" if cameras is None else cull,
+        cameras=n_cams,
+    )
