@@ -149,10 +149,13 @@ def linearise(
     prior_valid: torch.Tensor,
     alpha: float,
     huber_px: float = 2.0,
+    with_depth: bool = True,
 ) -> NormalEquations:
     """Normal equations of the flow-reprojection + depth-prior cost at (G, z).
 
     G: (N, 4, 4); z, z_prior: (N, M); prior_valid: (N, M) bool; rays (M, 3).
+    with_depth=False builds the pose block only (C, w zero, no coupling blocks),
+    for motion-only solves.
     """
     N, M = z.shape
     P = project(G, z, rays, cam, edges.ii, edges.jj)
@@ -180,6 +183,11 @@ def linearise(
     v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
     v.index_add_(0, ii, vi)
     v.index_add_(0, jj, vj)
+    if not with_depth:
+        zero = torch.zeros(N, M, dtype=G.dtype, device=G.device)
+        empty = torch.zeros(0, dtype=torch.long, device=G.device)
+        Eb = torch.zeros(0, M, 6, dtype=G.dtype, device=G.device)
+        return NormalEquations(B, v.reshape(-1), zero, zero, Eb, empty, empty, cost)
     # depth block (diagonal) and gradient
     Cz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
     wz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
@@ -283,7 +291,9 @@ def bundle_adjust(
     """`iters` Gauss-Newton steps; returns (G, z, final cost). Shapes as in `linearise`."""
     cost = float("nan")
     for _ in range(iters):
-        eq = linearise(G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px)
+        eq = linearise(
+            G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px, not fixed_depths
+        )
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost

@@ -56,11 +56,20 @@ class DenseFlow:
     (`to_gray(rgb, scale)`); `scale` converts their pixels to full resolution.
     """
 
-    def __init__(self, scale: float = 0.5, preset: str = "medium", fb_sigma_px: float = 1.0):
+    def __init__(
+        self,
+        scale: float = 0.5,
+        preset: str = "medium",
+        fb_sigma_px: float = 1.0,
+        lk_win: int = 11,
+        lk_max_px: float = 1.0,
+    ):
         if preset not in _PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}")
         self.scale = float(scale)
         self.fb_sigma_px = float(fb_sigma_px)
+        self.lk_win = int(lk_win)
+        self.lk_max_px = float(lk_max_px)
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
         self._dis.setUseSpatialPropagation(True)
 
@@ -86,11 +95,39 @@ class DenseFlow:
         """Flows i -> j and j -> i sampled on `grid` (M, 2) full-res pixel coordinates.
 
         Returns (flow_ij, flow_ji), each with its own forward-backward confidence
-        w = exp(-(e / sigma)^2), zero where the target leaves the image.
+        w = exp(-(e / sigma)^2), zero where the target leaves the image. With
+        lk_win > 0 the grid targets are refined by a single-level Lucas-Kanade
+        step started from the DIS flow (DIS's smoothing biases sub-pixel
+        flow; LK on a small window is unbiased on textured points); points
+        where LK moves more than lk_max_px from DIS or fails are rejected.
         """
         f_ij = self.dense(gi, gj, init_ij)
         f_ji = self.dense(gj, gi, init_ji)
-        return self._sample(f_ij, f_ji, grid), self._sample(f_ji, f_ij, grid)
+        a, b = self._sample(f_ij, f_ji, grid), self._sample(f_ji, f_ij, grid)
+        if self.lk_win > 0:
+            a, b = self._refine(gi, gj, grid, a), self._refine(gj, gi, grid, b)
+        return a, b
+
+    def _refine(self, gi: np.ndarray, gj: np.ndarray, grid: np.ndarray, f: GridFlow) -> GridFlow:
+        s = self.scale
+        p0 = ((grid + 0.5) * s - 0.5).astype(np.float32).reshape(-1, 1, 2)
+        p1 = ((f.target + 0.5) * s - 0.5).astype(np.float32).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-3)
+        p1r, st, _ = cv2.calcOpticalFlowPyrLK(
+            gi,
+            gj,
+            p0,
+            p1.copy(),
+            winSize=(self.lk_win, self.lk_win),
+            maxLevel=0,
+            criteria=crit,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        t = (p1r.reshape(-1, 2) + 0.5) / s - 0.5
+        moved = np.linalg.norm(t - f.target, axis=1)
+        ok = (st.reshape(-1) == 1) & (moved <= self.lk_max_px) & np.isfinite(t).all(1)
+        target = np.where(ok[:, None], t, f.target).astype(np.float32)
+        return GridFlow(target, (f.weight * ok).astype(np.float32), f.fb_err)
 
     def _sample(self, f_fw: np.ndarray, f_bw: np.ndarray, grid: np.ndarray) -> GridFlow:
         s = self.scale

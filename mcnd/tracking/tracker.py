@@ -455,7 +455,13 @@ class Tracker:
 
 def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
     """The tracker a TrackingConfig describes (CUDA when available)."""
-    flow = DenseFlow(scale=cfg.flow_scale, preset=cfg.flow_preset, fb_sigma_px=cfg.fb_sigma_px)
+    flow = DenseFlow(
+        scale=cfg.flow_scale,
+        preset=cfg.flow_preset,
+        fb_sigma_px=cfg.fb_sigma_px,
+        lk_win=cfg.lk_win,
+        lk_max_px=cfg.lk_max_px,
+    )
     return Tracker(
         intrinsics,
         flow,

@@ -1,0 +1,210 @@
+"""Tracking benchmark: mcnd's flow + DBA tracker vs Open3D frame-to-frame RGB-D odometry.
+
+Both run on the same frames (preloaded, so file reading is not timed):
+(a) a synthetic room at 320x240 with kinect noise (Replica layout; the
+tour goes out and back, so it has loops), (b) the same kind of sequence,
+another seed, converted to the TUM layout and read back through the TUM
+loader; plus an ablation row of mcnd without loop closure. ATE RMSE is
+after SE(3) Umeyama alignment (mcnd.eval.trajectory). Open3D uses
+compute_rgbd_odometry with RGBDOdometryJacobianFromHybridTerm, each frame
+against the previous one, chained.
+
+    .venv/bin/python bench/tracking.py [--frames 600] [--threads 2] [--work /tmp/mcnd_bench_tracking]
+    .venv/bin/python bench/tracking.py --data SEQ   # any loader layout with GT poses
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Row:
+    sequence: str
+    method: str
+    frames: int
+    ate_rmse_cm: float
+    ate_max_cm: float
+    ms_per_frame: float
+    cpu_ms_per_frame: float
+    keyframes: int = 0
+    loop_closures: int = 0
+    edges: int = 0
+
+    @property
+    def fps(self) -> float:
+        return 1000.0 / self.ms_per_frame
+
+
+def _ate(poses: np.ndarray, frames) -> tuple[float, float]:
+    from mcnd.eval.trajectory import Trajectory, ate
+
+    gt = np.stack([f.pose for f in frames])
+    r = ate(Trajectory(poses), Trajectory(gt))
+    return r.rmse_cm, r.max_cm
+
+
+def run_mcnd(name: str, frames, intrinsics, loop_closure: bool) -> Row:
+    from mcnd.config import TrackingConfig
+    from mcnd.tracking.tracker import make_tracker
+
+    tracker = make_tracker(TrackingConfig(loop_closure=loop_closure), intrinsics)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for f in frames:
+        tracker.track(f)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rmse, mx = _ate(tracker.trajectory(), frames)
+    s = tracker.stats
+    method = "mcnd flow+DBA" + ("" if loop_closure else " (no loop closure)")
+    n = len(frames)
+    return Row(
+        name,
+        method,
+        n,
+        rmse,
+        mx,
+        1000 * wall / n,
+        1000 * cpu / n,
+        s.keyframes,
+        s.loop_closures,
+        s.edges,
+    )
+
+
+def run_open3d(name: str, frames, intrinsics) -> Row:
+    import open3d as o3d
+
+    K = o3d.camera.PinholeCameraIntrinsic(
+        intrinsics.width,
+        intrinsics.height,
+        intrinsics.fx,
+        intrinsics.fy,
+        intrinsics.cx,
+        intrinsics.cy,
+    )
+    option = o3d.pipelines.odometry.OdometryOption()
+    jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
+
+    def rgbd(f):
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(f.rgb)),
+            o3d.geometry.Image(np.ascontiguousarray(f.depth, dtype=np.float32)),
+            depth_scale=1.0,
+            depth_trunc=10.0,
+            convert_rgb_to_intensity=True,
+        )
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    poses = [frames[0].pose.copy()]
+    prev = rgbd(frames[0])
+    step = np.eye(4)
+    for f in frames[1:]:
+        cur = rgbd(f)
+        # T maps points of the current camera into the previous camera
+        ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(cur, prev, K, step, jac, option)
+        step = T if ok else step
+        poses.append(poses[-1] @ step)
+        prev = cur
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rmse, mx = _ate(np.stack(poses), frames)
+    n = len(frames)
+    return Row(
+        name, "Open3D f2f RGB-D odometry (hybrid)", n, rmse, mx, 1000 * wall / n, 1000 * cpu / n
+    )
+
+
+def synth_sequence(work: Path, frames: int, seed: int) -> Path:
+    """A one-agent synthetic room, 320x240, kinect noise (generated once, cached in work/)."""
+    from mcnd.data.synth import SynthSpec, generate
+
+    out = work / f"room_{frames}_kinect_s{seed}"
+    if not (out / "agent1").is_dir():
+        generate(out, SynthSpec(agents=1, frames=frames, scene="room", noise="kinect", seed=seed))
+    return out / "agent1"
+
+
+def tum_sequence(work: Path, src: Path) -> Path:
+    from mcnd.data import open_sequence
+    from mcnd.data.tum import write_tum_sequence
+
+    out = work / f"{src.parent.name}_tum"
+    if not (out / "rgb.txt").is_file():
+        write_tum_sequence(open_sequence(src), out)
+    return out
+
+
+def bench(name: str, path: Path, frames: int, skip_ablation: bool = False) -> list[Row]:
+    from mcnd.data import open_sequence
+
+    seq = open_sequence(path, max_frames=frames)
+    fs = [seq.frame(i) for i in range(len(seq))]
+    if any(f.pose is None for f in fs):
+        raise SystemExit(f"{path}: every frame needs a GT pose for the ATE")
+    label = f"{name} ({seq.layout}, {len(fs)} fr, {seq.intrinsics.width}x{seq.intrinsics.height})"
+    rows = [run_mcnd(label, fs, seq.intrinsics, True)]
+    print(fmt_row(rows[-1]), flush=True)
+    if not skip_ablation:
+        rows.append(run_mcnd(label, fs, seq.intrinsics, False))
+        print(fmt_row(rows[-1]), flush=True)
+    rows.append(run_open3d(label, fs, seq.intrinsics))
+    print(fmt_row(rows[-1]), flush=True)
+    return rows
+
+
+HEADER = (
+    "| sequence | method | ATE RMSE cm | ATE max cm | ms/frame | fps | CPU ms/frame | KFs | loops |"
+)
+
+
+def fmt_row(r: Row) -> str:
+    return (
+        f"| {r.sequence} | {r.method} | {r.ate_rmse_cm:.2f} | {r.ate_max_cm:.2f} | "
+        f"{r.ms_per_frame:.1f} | {r.fps:.1f} | {r.cpu_ms_per_frame:.1f} | "
+        f"{r.keyframes or '-'} | {r.loop_closures if r.keyframes else '-'} |"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--frames", type=int, default=600, help="frames per sequence")
+    ap.add_argument(
+        "--data", type=Path, help="benchmark this sequence instead of the synthetic ones"
+    )
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_tracking"))
+    ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
+    ap.add_argument("--no-tum", action="store_true", help="skip the TUM-layout sequence")
+    ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
+    args = ap.parse_args()
+
+    import cv2
+    import torch
+
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    args.work.mkdir(parents=True, exist_ok=True)
+    print(HEADER)
+    print("|" + "---|" * 9)
+    rows: list[Row] = []
+    if args.data is not None:
+        rows += bench(args.data.name, args.data, args.frames)
+    else:
+        rows += bench(
+            "(a) synth room kinect", synth_sequence(args.work, args.frames, seed=0), args.frames
+        )
+        if not args.no_tum:
+            tum = tum_sequence(args.work, synth_sequence(args.work, args.frames, seed=1))
+            rows += bench("(b) synth room kinect", tum, args.frames)
+    if args.json:
+        args.json.write_text(json.dumps([asdict(r) | {"fps": r.fps} for r in rows], indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Dense bundle adjustment kernels: Jacobians, Schur solve, pose recovery on rendered frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.geometry import se3
+from mcnd.tracking import dba
+from mcnd.tracking.flow import DenseFlow, to_gray
+
+CAM = dba.Camera(250.0, 250.0, 159.5, 119.5)
+
+
+def _random_problem(N=3, M=12, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    grid = torch.rand(M, 2, generator=g, dtype=torch.float64) * torch.tensor([320.0, 240.0])
+    rays = CAM.rays(grid)
+    G = se3.exp(torch.randn(N, 6, generator=g, dtype=torch.float64) * 0.05)
+    z = 0.4 + torch.rand(N, M, generator=g, dtype=torch.float64)
+    ii = torch.tensor([0, 1, 1, 2, 0, 2])
+    jj = torch.tensor([1, 0, 2, 1, 2, 0])
+    P = dba.project(G, z, rays, CAM, ii, jj)
+    target = P.uv + torch.randn(P.uv.shape, generator=g, dtype=torch.float64) * 0.5
+    weight = 0.5 + torch.rand(len(ii), M, generator=g, dtype=torch.float64)
+    edges = dba.Edges(ii, jj, target, weight)
+    z_prior = z + 0.01 * torch.randn(z.shape, generator=g, dtype=torch.float64)
+    return G, z, rays, edges, z_prior
+
+
+def test_jacobians_match_finite_differences():
+    G, z, rays, edges, _ = _random_problem()
+    P = dba.project(G, z, rays, CAM, edges.ii, edges.jj)
+    eps = 1e-6
+    for k in range(6):
+        d = torch.zeros(6, dtype=torch.float64)
+        d[k] = eps
+        # perturb pose 1 (appears as i and as j in different edges)
+        Gp = G.clone()
+        Gp[1] = se3.exp(d) @ G[1]
+        Pp = dba.project(Gp, z, rays, CAM, edges.ii, edges.jj)
+        num = (Pp.uv - P.uv) / eps
+        ana = torch.where((edges.ii == 1)[:, None, None], P.Ji[..., k], 0) + torch.where(
+            (edges.jj == 1)[:, None, None], P.Jj[..., k], 0
+        )
+        assert torch.allclose(num, ana, atol=1e-3, rtol=1e-4)
+    zp = z.clone()
+    zp[0] += eps
+    Pp = dba.project(G, zp, rays, CAM, edges.ii, edges.jj)
+    num = (Pp.uv - P.uv) / eps
+    ana = torch.where((edges.ii == 0)[:, None, None], P.Jz, 0)
+    assert torch.allclose(num, ana, atol=1e-3, rtol=1e-4)
+
+
+def test_schur_solve_equals_dense_solve():
+    G, z, rays, edges, z_prior = _random_problem()
+    valid = torch.ones_like(z, dtype=torch.bool)
+    valid[1, :3] = False
+    eq = dba.linearise(G, z, rays, CAM, edges, z_prior, valid, alpha=0.05, huber_px=1e9)
+    fixed = torch.tensor([True, False, False])
+    dxi, dz = dba.solve(eq, fixed, depth_damping=0.0, pose_damping=0.0)
+    H, b = dba.dense_normal_matrix(eq)
+    keep = torch.cat([torch.arange(6, 18), torch.arange(18, H.shape[0])])
+    x = torch.linalg.solve(H[keep][:, keep], b[keep])
+    assert torch.allclose(dxi[0], torch.zeros(6, dtype=torch.float64))
+    assert torch.allclose(dxi[1:].reshape(-1), x[:12], rtol=1e-6, atol=1e-9)
+    assert torch.allclose(dz.reshape(-1), x[12:], rtol=1e-6, atol=1e-9)
+
+
+def test_motion_only_solve_equals_pose_block_solve():
+    G, z, rays, edges, z_prior = _random_problem()
+    eq = dba.linearise(G, z, rays, CAM, edges, z_prior, z > 0, alpha=0.0, huber_px=1e9)
+    fixed = torch.tensor([True, False, True])
+    dxi, dz = dba.solve(eq, fixed, fixed_depths=True, pose_damping=0.0)
+    x = torch.linalg.solve(eq.B[6:12, 6:12], eq.v[6:12])
+    assert torch.allclose(dxi[1], x, rtol=1e-6, atol=1e-10)
+    assert bool((dz == 0).all())
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    from tests.tracking_scene import INTR, Room, orbit
+
+    room = Room(seed=1)
+    poses = orbit(240)[:3]
+    return INTR, [room.render(T, INTR, i) for i, T in enumerate(poses)]
+
+
+def test_dba_recovers_pose_perturbation(rendered):
+    intr, frames = rendered
+    s = 8
+    v, u = np.meshgrid(
+        np.arange(s // 2, intr.height, s), np.arange(s // 2, intr.width, s), indexing="ij"
+    )
+    grid = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+    flow = DenseFlow(scale=1.0)
+    grays = [to_gray(f.rgb) for f in frames]
+    ii, jj, tg, wt = [], [], [], []
+    for a, b in [(0, 1), (1, 2), (0, 2)]:
+        fab, fba = flow.grid_flow(grays[a], grays[b], grid)
+        for (i, j), f in (((a, b), fab), ((b, a), fba)):
+            ii.append(i)
+            jj.append(j)
+            tg.append(f.target)
+            wt.append(f.weight)
+    edges = dba.Edges(
+        torch.tensor(ii),
+        torch.tensor(jj),
+        torch.tensor(np.stack(tg), dtype=torch.float64),
+        torch.tensor(np.stack(wt), dtype=torch.float64),
+    )
+    gi = grid.astype(int)
+    d = np.stack([f.depth[gi[:, 1], gi[:, 0]] for f in frames]).astype(np.float64)
+    valid = torch.tensor(d > 0)
+    z0 = torch.tensor(1.0 / np.where(d > 0, d, 1.0))
+    G_true = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames]))
+    G = G_true.clone()
+    G[1] = (
+        se3.exp(torch.tensor([0.03, -0.01, 0.02, 0.02, -0.01, 0.015], dtype=torch.float64)) @ G[1]
+    )
+    G[2] = se3.exp(torch.tensor([-0.02, 0.02, 0.01, -0.01, 0.02, 0.01], dtype=torch.float64)) @ G[2]
+    z = (z0 * 1.05).clamp(dba.MIN_Z, dba.MAX_Z)  # depths off by 5 % too
+    fixed = torch.tensor([True, False, False])
+    rays = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy).rays(torch.tensor(grid))
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    G, z, _ = dba.bundle_adjust(G, z, rays, cam, edges, z0, valid, fixed, alpha=0.05, iters=10)
+    for k in (1, 2):
+        D = (se3.inv(G[k]) @ G_true[k]).numpy()
+        assert np.linalg.norm(D[:3, 3]) < 1e-3
+        assert se3.rotation_angle_deg(D) < 0.05

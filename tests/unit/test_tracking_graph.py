@@ -1,0 +1,90 @@
+"""Keyframe graph: pose graph with a loop edge, covisibility, neighbour suppression."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mcnd.geometry import se3
+from mcnd.tracking.covisibility import rigid_flow, suppress_neighbours
+from mcnd.tracking.dba import Camera
+from mcnd.tracking.posegraph import pose_graph_optimise
+
+
+def _circle(n: int) -> torch.Tensor:
+    """n world-to-camera poses around a circle of radius 1 m (a closed loop)."""
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        xi = torch.tensor(
+            [np.cos(a), 0.1 * np.sin(3 * a), np.sin(a), 0.0, a, 0.0], dtype=torch.float64
+        )
+        T = se3.exp(torch.cat([torch.zeros(3, dtype=torch.float64), xi[3:]]))
+        T[:3, 3] = xi[:3]
+        out.append(se3.inv(T))
+    return torch.stack(out)
+
+
+def test_drifted_graph_with_loop_edge_is_pulled_back():
+    n = 24
+    G_true = _circle(n)
+    rng = np.random.default_rng(0)
+    # odometry measurements with a constant bias (drift) + noise
+    ii = torch.arange(n - 1)
+    jj = ii + 1
+    Z = G_true[jj] @ se3.inv(G_true[ii])
+    bias = torch.tensor([0.002, -0.001, 0.001, 0.0, 0.0, 0.0], dtype=torch.float64)
+    noise = torch.tensor(rng.normal(size=(n - 1, 6)) * 3e-3)
+    Z_odom = se3.exp(bias + noise) @ Z
+    # dead reckoning: the drifted graph
+    G = [G_true[0]]
+    for k in range(n - 1):
+        G.append(Z_odom[k] @ G[-1])
+    G = torch.stack(G)
+    drift0 = float((se3.inv(G)[:, :3, 3] - se3.inv(G_true)[:, :3, 3]).norm(dim=-1).max())
+    assert drift0 > 0.05
+    # a loop edge from the last keyframe back to the first, measured exactly
+    loop_ii, loop_jj = torch.tensor([n - 1]), torch.tensor([0])
+    Z_loop = G_true[loop_jj] @ se3.inv(G_true[loop_ii])
+    info = torch.eye(6, dtype=torch.float64).expand(n, 6, 6).clone()
+    info[-1] *= 100.0
+    fixed = torch.zeros(n, dtype=torch.bool)
+    fixed[0] = True
+    G_opt = pose_graph_optimise(
+        G,
+        torch.cat([ii, loop_ii]),
+        torch.cat([jj, loop_jj]),
+        torch.cat([Z_odom, Z_loop]),
+        info,
+        fixed,
+    )
+    err = (se3.inv(G_opt)[:, :3, 3] - se3.inv(G_true)[:, :3, 3]).norm(dim=-1)
+    err0 = (se3.inv(G)[:, :3, 3] - se3.inv(G_true)[:, :3, 3]).norm(dim=-1)
+    rms = lambda e: float(e.square().mean().sqrt())
+    assert rms(err) < 0.6 * rms(err0)
+    assert float(err[-1]) < 0.05 * float(err0[-1])
+    # the loop closes: last keyframe lands where the loop edge says
+    D = se3.log(se3.inv(Z_loop[0]) @ G_opt[0] @ se3.inv(G_opt[n - 1]))
+    assert float(D.norm()) < 0.01
+    assert torch.equal(G_opt[0], G[0])
+
+
+def test_rigid_flow_and_covisibility():
+    cam = Camera(250.0, 250.0, 159.5, 119.5)
+    v, u = torch.meshgrid(torch.arange(4.0, 240, 8), torch.arange(4.0, 320, 8), indexing="ij")
+    grid = torch.stack([u.reshape(-1), v.reshape(-1)], -1).double()
+    rays = cam.rays(grid)
+    z = torch.full((3, grid.shape[0]), 0.5, dtype=torch.float64)  # 2 m away
+    G = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    G[1, 0, 3] = -0.08  # camera 1 moved 8 cm right: flow 250 * 0.08 / 2 = 10 px
+    G[2] = se3.exp(torch.tensor([0, 0, 0, 0, np.pi, 0], dtype=torch.float64))  # facing backwards
+    cov = rigid_flow(G, z, rays, grid, cam, torch.tensor([0, 0]), torch.tensor([1, 2]), 320, 240)
+    assert abs(float(cov.mean_flow[0]) - 10.0) < 1e-6
+    assert float(cov.inview[0]) > 0.9
+    assert torch.isinf(cov.mean_flow[1]) and float(cov.inview[1]) == 0.0
+
+
+def test_neighbour_suppression_bounds_and_spreads_picks():
+    cands = [(1.0, 10), (1.1, 11), (1.2, 12), (2.0, 30), (3.0, 50), (0.5, 31)]
+    assert suppress_neighbours(cands, radius=3, limit=2) == [31, 10]
+    assert suppress_neighbours(cands, radius=3, limit=10) == [31, 10, 50]
