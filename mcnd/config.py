@@ -106,6 +106,8 @@ class TrackingConfig:
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
     fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence
     huber_px: float = 1.0
+    lk_win: int = 11  # Lucas-Kanade refinement window of the grid flow (0 = off)
+    lk_max_px: float = 1.0  # reject grid points LK moves farther than this from DIS
     neighbours: int = 3  # flow edges from a new keyframe to window keyframes
     loop_closure: bool = True
     loop_radius: int = 10  # keyframes closer than this in id are not loop candidates
