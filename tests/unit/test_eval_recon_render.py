@@ -1,0 +1,203 @@
+"""Mesh and rendering metrics on cases with known answers; `mcnd eval mesh|render`."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from mcnd.errors import InputError
+from mcnd.eval.recon import Geometry, evaluate_mesh, visible_mask
+from mcnd.eval.render import evaluate_render, psnr, ssim
+from mcnd.types import Intrinsics
+
+
+def _plane(z: float = 0.0, size: float = 2.0, n: int = 20) -> Geometry:
+    """A size x size square at height z, tessellated n x n."""
+    g = np.linspace(-size / 2, size / 2, n + 1)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).ravel()
+    t = np.concatenate([np.stack([a, a + n + 1, a + n + 2], 1), np.stack([a, a + n + 2, a + 1], 1)])
+    return Geometry(v, t)
+
+
+def _save(path, g: Geometry) -> None:
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(g.vertices), o3d.utility.Vector3iVector(g.triangles)
+    )
+    o3d.io.write_triangle_mesh(str(path), m)
+
+
+def test_mesh_against_itself_is_below_the_sampling_floor():
+    g = _plane()
+    r = evaluate_mesh(g, g, points=20000)
+    # 20k points on 4 m^2: nearest-neighbour spacing about 0.5 / sqrt(5000 / m^2) = 0.7 cm
+    assert r.accuracy_cm < 0.8 and r.completion_cm < 0.8
+    assert r.completion_ratio_pct == 100.0 and r.culled == "none"
+
+
+def test_mesh_shifted_by_3cm_scores_3cm():
+    r = evaluate_mesh(_plane(0.03), _plane(0.0), points=20000)
+    assert r.accuracy_cm == pytest.approx(3.0, abs=0.15)
+    assert r.completion_cm == pytest.approx(3.0, abs=0.15)
+    assert r.completion_ratio_pct > 99.0
+    assert evaluate_mesh(_plane(0.06), _plane(0.0), points=5000).completion_ratio_pct == 0.0
+
+
+def test_culling_keeps_what_the_camera_saw():
+    """A camera 1 m above a 4 m floor sees its middle; a box on the floor hides what is under."""
+    floor = _plane(0.0, size=6.0, n=60)
+    box = o3d.geometry.TriangleMesh.create_box(0.4, 0.4, 0.2).translate((-0.2, -0.2, 0.0))
+    v = np.concatenate([floor.vertices, np.asarray(box.vertices)])
+    t = np.concatenate([floor.triangles, np.asarray(box.triangles) + len(floor.vertices)])
+    scene = Geometry(v, t)
+    intr = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down -z, image x along +x
+    T[:3, 3] = [0, 0, 1.0]
+    pts = np.array([[0.0, 0.0, 0.0], [0.3, 0.3, 0.0], [1.9, 1.9, 0.0], [0.0, 0.0, 0.2]])
+    seen = visible_mask(pts, scene, intr, [T], stride=1)
+    # under the box: hidden; beside it: seen; far corner: outside the frustum; box top: seen
+    assert seen.tolist() == [False, True, False, True]
+    # a reconstruction of what the camera sees (+-0.8 x +-0.6 m of floor, and the box)
+    # completes the culled GT, not the whole floor
+    part = _plane(0.0, size=2.0, n=20)
+    part = Geometry(
+        np.concatenate([part.vertices, np.asarray(box.vertices)]),
+        np.concatenate([part.triangles, np.asarray(box.triangles) + len(part.vertices)]),
+    )
+    full = evaluate_mesh(part, scene, points=20000)
+    culled = evaluate_mesh(part, scene, points=20000, cameras=(intr, [T]), cull_stride=1)
+    assert full.completion_ratio_pct < 20
+    assert culled.completion_ratio_pct > 99 and culled.culled == "both"
+
+
+def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
+    from mcnd.data.camera import read_camera_file
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = [
+        T for a in ("agent1", "agent2") for T in read_trajectory(tiny_scene / a / "traj.txt").poses
+    ]
+    m = tiny_scene / "mesh.ply"
+    r = evaluate_mesh(m, m, points=200_000, cameras=(intr, poses))
+    # the sampling floor of a room at 200k points is about 1.3-1.6 cm
+    assert r.accuracy_cm < 1.6 and r.completion_cm < 1.6 and r.completion_ratio_pct > 99.5
+    assert 0.02 * 200_000 < r.gt_points < 0.9 * 200_000  # a part of the room, not all of it
+
+
+def test_cli_mesh(tmp_path, tiny_scene, capsys):
+    from cli.main import main
+
+    _save(tmp_path / "a.ply", _plane(0.03))
+    _save(tmp_path / "b.ply", _plane(0.0))
+    out = tmp_path / "m.json"
+    args = ["eval", "mesh", str(tmp_path / "a.ply"), str(tmp_path / "b.ply")]
+    assert main([*args, "--points", "20000", "--json", str(out)]) == 0
+    assert "Accuracy" in capsys.readouterr().out
+    assert json.loads(out.read_text())["accuracy_cm"] == pytest.approx(3.0, abs=0.2)
+    cams = ["--cams", str(tiny_scene / "cam.json"), "--traj"]
+    t1, t2 = (str(tiny_scene / a / "traj.txt") for a in ("agent1", "agent2"))
+    m = str(tiny_scene / "mesh.ply")
+    assert main(["eval", "mesh", m, m, *cams, t1, t2, "--points", "5000", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["culled"] == "both" and d["cameras"] == 12  # 2 x 30 poses, every 5th
+    assert main([*args, "--cams", str(tiny_scene / "cam.json")]) == 2
+    assert "--traj" in capsys.readouterr().err
+    assert main(["eval", "mesh", str(tmp_path / "nope.ply"), str(tmp_path / "b.ply")]) == 2
+    assert "nope.ply" in capsys.readouterr().err
+    (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    assert main(["eval", "mesh", str(tmp_path / "empty.ply"), str(tmp_path / "b.ply")]) == 2
+    assert "empty.ply" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- render
+
+
+def _image(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.integers(30, 220, (h, w, 3)).astype(np.uint8)
+
+
+def test_psnr_ssim_known_values():
+    a = _image(0)
+    assert psnr(a, a) == float("inf") and ssim(a, a) == pytest.approx(1.0)
+    b = a + 10  # no overflow: a <= 220
+    assert psnr(a, b) == pytest.approx(20 * np.log10(255 / 10))
+    rng = np.random.default_rng(1)
+    noisy = [np.clip(a + rng.normal(0, s, a.shape), 0, 255).astype(np.uint8) for s in (5, 20, 60)]
+    vals = [ssim(a, x) for x in noisy]
+    assert 1 > vals[0] > vals[1] > vals[2] > 0
+    assert psnr(a, noisy[0]) == pytest.approx(20 * np.log10(255 / 5), abs=0.3)
+
+
+def _write_replica(root, rgbs, depths, scale=6553.5):
+    (root / "results").mkdir(parents=True)
+    for i, (c, d) in enumerate(zip(rgbs, depths, strict=True)):
+        cv2.imwrite(str(root / "results" / f"frame{i:06d}.png"), c[:, :, ::-1])
+        cv2.imwrite(
+            str(root / "results" / f"depth{i:06d}.png"), np.round(d * scale).astype(np.uint16)
+        )
+
+
+def test_render_folders_known_values(tmp_path):
+    rgbs = [_image(i) for i in range(3)]
+    depths = [np.full((48, 64), 1.5 + 0.1 * i, np.float32) for i in range(3)]
+    depths[0][:10] = 0  # invalid GT pixels do not count
+    _write_replica(tmp_path / "gt", rgbs, depths)
+    same = evaluate_render(tmp_path / "gt", tmp_path / "gt")
+    assert same.psnr_db == float("inf") and same.ssim == pytest.approx(1.0)
+    assert same.depth_l1_cm == 0.0 and same.rgb_frames == 3 and same.depth_frames == 3
+    # flat folder prediction: +10 grey levels, +5 cm depth, depth in mm (cam.json scale 1000)
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    (pred / "cam.json").write_text(
+        json.dumps(dict(width=64, height=48, fx=50, fy=50, cx=31.5, cy=23.5, depth_scale=1000))
+    )
+    for i in range(3):
+        cv2.imwrite(str(pred / f"frame{i:06d}.png"), (rgbs[i] + 10)[:, :, ::-1])
+        cv2.imwrite(
+            str(pred / f"depth{i:06d}.png"), np.round((depths[i] + 0.05) * 1000).astype(np.uint16)
+        )
+    r = evaluate_render(pred, tmp_path / "gt")
+    assert r.psnr_db == pytest.approx(20 * np.log10(255 / 10))
+    assert r.depth_l1_cm == pytest.approx(5.0, abs=0.01)
+    # --pred-depth-scale overrides the folder's camera file: mm read as Replica units
+    r2 = evaluate_render(pred, tmp_path / "gt", pred_depth_scale=6553.5)
+    assert r2.depth_l1_cm > 50
+
+
+def test_cli_render(tmp_path, capsys):
+    from cli.main import main
+
+    rgbs = [_image(i) for i in range(2)]
+    depths = [np.full((48, 64), 2.0, np.float32)] * 2
+    _write_replica(tmp_path / "gt", rgbs, depths)
+    out = tmp_path / "r.json"
+    assert (
+        main(["eval", "render", str(tmp_path / "gt"), str(tmp_path / "gt"), "--json", str(out)])
+        == 0
+    )
+    assert "inf" in capsys.readouterr().out
+    d = json.loads(out.read_text())
+    assert d["psnr_db"] is None and d["psnr_inf"] and d["ssim"] == pytest.approx(1.0)
+    other = tmp_path / "other"
+    other.mkdir()
+    cv2.imwrite(str(other / "x.png"), rgbs[0])
+    assert main(["eval", "render", str(other), str(tmp_path / "gt")]) == 2
+    assert "no file names in common" in capsys.readouterr().err
+    small = tmp_path / "small"
+    _write_replica(small, [c[:20] for c in rgbs], [x[:20] for x in depths])
+    assert main(["eval", "render", str(small), str(tmp_path / "gt")]) == 2
+    assert "differs" in capsys.readouterr().err
+    (tmp_path / "gt" / "results" / "frame000001.png").write_bytes(b"not a png")
+    assert main(["eval", "render", str(tmp_path / "gt"), str(tmp_path / "gt")]) == 2
+    assert "frame000001.png" in capsys.readouterr().err
+    with pytest.raises(InputError):
+        evaluate_render(tmp_path / "missing", tmp_path / "gt")
