@@ -13,7 +13,8 @@ randomly initialised arrays of the same shapes if mcnd.field is missing),
 lets a mapper-like optimiser (Adam, lr from the preset) fit an analytic
 room region by region, one region per round, and after every round syncs
 a peer three ways: a full fp32 snapshot each round, and DeltaEncoder
-deltas (int8, fp16, int8 skipping rows that moved less than 1e-5).
+deltas: int8, fp16, int8 skipping rows that moved at most 1e-4 in the
+round, and int8 after a float16 (not float32) first snapshot.
 Reported after rounds 1, 5 and 20: cumulative MB on the wire (including
 the initial snapshot the peer needs in every scheme) and the peer's
 relative error ||held - sender|| / ||sender||.
@@ -247,6 +248,13 @@ class _SizesOnly:
             )
 
 
+def _values_sent(msg) -> int:
+    """Parameter values a WeightsDelta carries (all of them for a WeightsFull)."""
+    if hasattr(msg, "entries"):
+        return sum(e.values.size for e in msg.entries)
+    return sum(v.size for v in msg.tensors.values())
+
+
 def weights_exchange(preset: str, rounds: int, iters: int, points: int) -> dict:
     try:
         mapper: _Mapper | _SizesOnly = _Mapper(preset, iters, points)
@@ -255,7 +263,8 @@ def weights_exchange(preset: str, rounds: int, iters: int, points: int) -> dict:
     schemes = {
         "int8": DeltaEncoder(mode="int8"),
         "fp16": DeltaEncoder(mode="fp16"),
-        "int8 skip<1e-5": DeltaEncoder(mode="int8", skip_below=1e-5),
+        "int8 skip<1e-4": DeltaEncoder(mode="int8", skip_below=1e-4),
+        "int8, fp16 first": DeltaEncoder(mode="int8", full_dtype="float16"),
     }
     state = mapper.state()
     n_params = sum(v.size for v in state.values())
@@ -285,6 +294,7 @@ def weights_exchange(preset: str, rounds: int, iters: int, points: int) -> dict:
                 "MB": sent[k] / MB,
                 "rel_err": relative_error(held[k], state),
                 "round_MB": len(data) / MB,
+                "values_sent": _values_sent(msg) / n_params,
             }
         rows.append(row)
     return {
@@ -331,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{w['params']} parameters = {w['raw_fp32_MB']:.2f} MB fp32; one full frame "
         f"{w['full_frame_MB']:.2f} MB; {w['iters_per_round']} mapping iterations of "
         f"{w['points_per_iter']} samples per round; every scheme starts with one full "
-        f"snapshot (round 0). Cumulative MB on the wire, and the peer's relative error:\n"
+        f"snapshot (round 0, fp32 unless named). Cumulative MB on the wire, and the peer's "
+        f"relative error:\n"
     )
     schemes = [k for k in w["rounds"][0] if k != "round"]
     print("| after round | " + " | ".join(f"{s} MB | {s} rel err" for s in schemes) + " |")
@@ -342,7 +353,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {row['round']} | {cells} |")
     last = w["rounds"][-1]
     print("\nlast round alone: " + ", ".join(
-        f"{s} {last[s]['round_MB']:.3f} MB" for s in schemes if "round_MB" in last[s]
+        f"{s} {last[s]['round_MB']:.3f} MB ({100 * last[s]['values_sent']:.0f} % of values)"
+        for s in schemes
+        if "round_MB" in last[s]
     ) + f"; full fp32 {w['full_frame_MB']:.3f} MB")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps({"keyframe": kf_rows, "weights": w}, indent=1))
