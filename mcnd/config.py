@@ -34,15 +34,26 @@ class FieldConfig:
     hash_features: int = 2
     hash_base_res: int = 16
     hash_finest_m: float = 0.02
+    hash_color_levels: int = 16
+    hash_color_log2_size: int = 16
     oneblob_bins: int = 16
     hidden: int = 32
     feature_dim: int = 15
     bound_margin_m: float = 0.2
+    bounds: list[float] = field(default_factory=list)  # xmin,ymin,zmin,xmax,ymax,zmax; [] = auto
+    submap_half_extent_m: float = 4.0
 
     @classmethod
     def for_preset(cls, name: str) -> FieldConfig:
         if name == "cpu":
-            return cls(hash_levels=8, hash_log2_size=15, hash_finest_m=0.04, triplane_channels=16)
+            return cls(
+                hash_levels=8,
+                hash_log2_size=15,
+                hash_finest_m=0.04,
+                hash_color_levels=4,
+                hash_color_log2_size=14,
+                triplane_channels=16,
+            )
         if name == "paper":
             return cls(hash_levels=16, hash_log2_size=19)
         return cls(hash_levels=16, hash_log2_size=19)
@@ -57,7 +68,8 @@ class RenderConfig:
     surface_delta_m: float = 0.05
     near_m: float = 0.1
     far_m: float = 8.0
-    beta_init: float = 0.1
+    beta_init: float = 0.02  # metres
+    beta_min: float = 0.001
 
     @classmethod
     def for_preset(cls, name: str) -> RenderConfig:
@@ -73,10 +85,17 @@ class MappingConfig:
     iters: int = 10
     first_iters: int = 200
     rays: int = 4000
+    current_frame_frac: float = 0.25
     lr: float = 0.01
+    decoder_lr: float = 0.005
     optimize_poses: bool = False
+    pose_lr: float = 0.001
     kf_pixel_stride: int = 4
     max_keyframes: int = 2000
+    kf_every: int = 5
+    kf_translation_m: float = 0.15
+    kf_rotation_deg: float = 10.0
+    device: str = "auto"  # auto (cuda when available), cpu, cuda
     w_rgb: float = 5.0
     w_depth: float = 0.1
     w_sdf_middle: float = 200.0
@@ -89,7 +108,9 @@ class MappingConfig:
     def for_preset(cls, name: str) -> MappingConfig:
         if name == "cpu":
             return cls(iters=10, first_iters=100, rays=1024)
-        return cls()
+        if name == "paper":
+            return cls()
+        return cls(iters=15, first_iters=300, rays=4000, kf_every=4)
 
 
 @dataclass

@@ -1,1 +1,1 @@
-
+"""Meshes from the neural field (marching cubes, culling)."""

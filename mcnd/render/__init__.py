@@ -1,1 +1,1 @@
-
+"""Ray sampling and SDF volume rendering."""

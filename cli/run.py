@@ -1,0 +1,95 @@
+"""`mcnd run`: map one RGB-D sequence with one agent and write its run folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from cli.options import CameraOpt, LayoutOpt, LoaderOptions, MaxFramesOpt, ResizeOpt, StrideOpt
+from mcnd.errors import InputError
+
+
+def run(
+    data: Annotated[Path, typer.Option("--data", help="RGB-D sequence folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Run folder to write.")],
+    gt_poses: Annotated[
+        bool, typer.Option("--gt-poses", help="Map with the sequence's GT poses (no tracking).")
+    ] = False,
+    preset: Annotated[
+        str | None, typer.Option("--preset", help="cpu (default), paper or gpu.")
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", metavar="FILE.toml", help="Config file.")
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", metavar="K=V", help="Override a config key, e.g. mapping.iters=20."),
+    ] = None,
+    threads: Annotated[
+        int | None, typer.Option("--threads", help="torch CPU threads (default: torch's).")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    layout: LayoutOpt = None,
+    stride: StrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
+    resize: ResizeOpt = None,
+    camera: CameraOpt = None,
+) -> None:
+    """Track (or take GT poses), map into the hybrid neural field, write mesh and report."""
+    import json
+    import time
+
+    from mcnd.config import load_config, save_config
+
+    cfg = load_config(preset, config, set_ or [])
+    seq = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
+    if gt_poses and not seq.has_gt_poses:
+        raise InputError(data, "--gt-poses given but the sequence has no GT poses")
+
+    import torch
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mcnd.agent.pipeline import Pipeline, make_pose_source
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.toml")
+    source = make_pose_source(cfg, seq.intrinsics, gt_poses)
+    pipe = Pipeline.from_config(cfg, seq.intrinsics, source)
+    t0 = time.perf_counter()
+    loss = None
+    with Progress(
+        TextColumn("mapping"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[fps]:.2f} frames/s  loss {task.fields[loss]}"),
+        TimeElapsedColumn(),
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task("run", total=len(seq), fps=0.0, loss="-")
+        for i in range(len(seq)):
+            r = pipe.step(seq.frame(i))
+            if r.loss is not None:
+                loss = r.loss
+            el = time.perf_counter() - t0
+            bar.update(
+                task,
+                advance=1,
+                fps=(i + 1) / max(el, 1e-9),
+                loss=f"{loss:.4f}" if loss is not None else "-",
+            )
+    pipe.write_outputs(out)
+    rep = json.loads((out / "report.json").read_text())
+    print(
+        f"{out}: {rep['frames']} frames, {rep['keyframes']} keyframes, "
+        f"map {rep['map_size_mb']:.2f} MB, {rep['map_time_per_keyframe_s']:.2f} s/keyframe, "
+        f"PSNR {rep.get('psnr_db') or float('nan'):.2f} dB, mesh {rep['mesh_vertices']} vertices"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(run)

@@ -1,0 +1,91 @@
+"""Run-folder persistence: atomic writes of field weights, keyframes, poses, versions,
+and TUM trajectory files.
+
+Every file is written to a temporary sibling and moved into place with
+os.replace, so a crash leaves either the old or the new file, never half.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write bytes to path atomically (tmp file in the same folder + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def save_npz_atomic(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    write_atomic(path, npz_bytes(arrays))
+
+
+def load_npz(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def save_json_atomic(path: str | Path, obj) -> None:
+    write_atomic(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def tum_lines(stamps: list[float], poses: np.ndarray) -> str:
+    """TUM text: 'timestamp tx ty tz qx qy qz qw' per (4, 4) c2w pose."""
+    from scipy.spatial.transform import Rotation
+
+    lines = []
+    for t, T in zip(stamps, poses, strict=True):
+        q = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()  # x y z w
+        p = np.asarray(T)[:3, 3]
+        lines.append(
+            f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}"
+        )
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def write_tum(path: str | Path, stamps: list[float], poses: np.ndarray) -> None:
+    write_atomic(path, tum_lines(stamps, poses).encode())
+
+
+def save_checkpoint(
+    ckpt_dir: str | Path,
+    field_state: dict[str, np.ndarray],
+    keyframes: dict[str, np.ndarray],
+    versions: dict[str, int],
+) -> None:
+    """checkpoint/: field.npz (named float32 arrays), keyframes.npz (ids, submaps, poses,
+    pixels), versions.json. Each file is atomic; versions.json is written last."""
+    d = Path(ckpt_dir)
+    save_npz_atomic(d / "field.npz", field_state)
+    save_npz_atomic(d / "keyframes.npz", keyframes)
+    save_json_atomic(d / "versions.json", versions)
+
+
+def load_checkpoint(ckpt_dir: str | Path):
+    """-> (field_state, keyframes, versions) as saved by save_checkpoint."""
+    d = Path(ckpt_dir)
+    versions = json.loads((d / "versions.json").read_text())
+    return load_npz(d / "field.npz"), load_npz(d / "keyframes.npz"), versions

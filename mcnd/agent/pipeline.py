@@ -1,0 +1,504 @@
+"""The per-frame loop of one agent: track -> keyframe? -> map, as named steps.
+
+`Pipeline.step(frame)` is all the daemon and the CLI call per frame; no I/O
+happens here except in `write_outputs`. Poses come from a PoseSource: the
+GT poses (`GTPoseSource`) or the tracker (mcnd.tracking.tracker).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mcnd.config import Config, MappingConfig
+from mcnd.errors import InputError
+from mcnd.field.bounds import Box, box_from_frame, box_from_list
+from mcnd.field.hybrid import SubmapChain
+from mcnd.geometry.se3 import rotation_angle_deg
+from mcnd.mapping.keyframes import KeyframeStore
+from mcnd.mapping.losses import LossWeights
+from mcnd.mapping.mapper import Mapper
+from mcnd.mesh.extract import Mesh, ViewSet, extract_mesh
+from mcnd.render.renderer import Renderer, make_renderer
+from mcnd.types import Frame, Intrinsics, PoseSource, TrackResult
+
+# --------------------------------------------------------------------------- pose sources
+
+
+class GTPoseSource:
+    """PoseSource from the sequence's GT poses; keyframe every `every` frames or when the
+    camera moved more than `translation_m` / rotated more than `rotation_deg` since the
+    last keyframe."""
+
+    def __init__(self, every: int, translation_m: float, rotation_deg: float):
+        self.every, self.translation_m, self.rotation_deg = every, translation_m, rotation_deg
+        self._poses: list[np.ndarray] = []
+        self._kf: dict[int, np.ndarray] = {}
+        self._last_kf: tuple[int, np.ndarray] | None = None
+
+    def track(self, frame: Frame) -> TrackResult:
+        if frame.pose is None:
+            raise InputError(f"frame {frame.index}", "no GT pose (run without --gt-poses)")
+        pose = np.asarray(frame.pose, np.float64)
+        n = len(self._poses)
+        self._poses.append(pose)
+        if self._last_kf is None:
+            new_kf = True
+        else:
+            last_n, last_pose = self._last_kf
+            rel = np.linalg.inv(last_pose) @ pose
+            new_kf = (
+                (self.every > 0 and n - last_n >= self.every)
+                or np.linalg.norm(rel[:3, 3]) > self.translation_m
+                or rotation_angle_deg(rel[:3, :3]) > self.rotation_deg
+            )
+        kf_id = None
+        if new_kf:
+            kf_id = len(self._kf)
+            self._kf[kf_id] = pose
+            self._last_kf = (n, pose)
+        return TrackResult(pose=pose, keyframe_id=kf_id)
+
+    def trajectory(self) -> np.ndarray:
+        return np.stack(self._poses) if self._poses else np.zeros((0, 4, 4))
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        return {k: v.copy() for k, v in self._kf.items()}
+
+
+def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> PoseSource:
+    """GT poses (gt_poses=True) or the tracker of mcnd.tracking."""
+    if gt_poses:
+        m = cfg.mapping
+        return GTPoseSource(m.kf_every, m.kf_translation_m, m.kf_rotation_deg)
+    try:
+        from mcnd.tracking.tracker import make_tracker
+    except ImportError:
+        raise InputError("--gt-poses", "tracking not available yet") from None
+    return make_tracker(cfg.tracking, intrinsics)
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass
+class StepTimings:
+    track_s: float = 0.0
+    keyframe_s: float = 0.0
+    map_s: float = 0.0
+    total_s: float = 0.0
+
+
+@dataclass
+class StepResult:
+    index: int
+    pose: np.ndarray
+    keyframe_id: int | None
+    map_iters: int
+    loss: float | None
+    timings: StepTimings
+    submap: int = 0
+
+
+@dataclass
+class EvalView:
+    """A keyframe kept at full resolution for renders and PSNR on training views."""
+
+    kf_id: int
+    frame: Frame
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise InputError("mapping.device", f"expected auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("mapping.device", "cuda asked for but no CUDA device is available")
+    return torch.device(name)
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of two float images in [0, 1]."""
+    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+    return float("inf") if mse == 0 else float(-10 * np.log10(mse))
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+class Pipeline:
+    """One agent's SLAM loop over a SubmapChain, a KeyframeStore and a Mapper."""
+
+    def __init__(
+        self,
+        chain: SubmapChain,
+        renderer: Renderer,
+        store: KeyframeStore,
+        mapper: Mapper,
+        pose_source: PoseSource,
+        intrinsics: Intrinsics,
+        mapping: MappingConfig,
+        fixed_box: Box | None,
+        bound_margin_m: float,
+        submap_half_extent_m: float,
+        max_eval_views: int = 5,
+    ):
+        self.chain, self.renderer, self.store, self.mapper = chain, renderer, store, mapper
+        self.pose_source, self.intrinsics, self.mcfg = pose_source, intrinsics, mapping
+        self.fixed_box, self.margin, self.half_extent = (
+            fixed_box,
+            bound_margin_m,
+            submap_half_extent_m,
+        )
+        self.max_eval_views = max_eval_views
+        self.active = -1
+        self._mapped_submaps: set[int] = set()
+        self._version = 0
+        self._stamps: list[float] = []
+        self._kf_stamps: dict[int, float] = {}
+        self.eval_views: list[EvalView] = []
+        self.kf_log: list[dict] = []
+        self.steps: list[StepResult] = []
+
+    @classmethod
+    def from_config(cls, cfg: Config, intrinsics: Intrinsics, pose_source: PoseSource) -> Pipeline:
+        device = resolve_device(cfg.mapping.device)
+        chain = SubmapChain(cfg.field, device)
+        renderer = make_renderer(cfg.render, cfg.mapping.truncation_m).to(device)
+        store = KeyframeStore(
+            intrinsics, cfg.mapping.kf_pixel_stride, cfg.mapping.max_keyframes, device
+        )
+        m = cfg.mapping
+        mapper = Mapper(
+            chain,
+            renderer,
+            store,
+            intrinsics.K,
+            LossWeights.from_config(m),
+            rays=m.rays,
+            current_frame_frac=m.current_frame_frac,
+            lr=m.lr,
+            decoder_lr=m.decoder_lr,
+            optimize_poses=m.optimize_poses,
+            pose_lr=m.pose_lr,
+        )
+        fixed = box_from_list(cfg.field.bounds) if cfg.field.bounds else None
+        return cls(
+            chain,
+            renderer,
+            store,
+            mapper,
+            pose_source,
+            intrinsics,
+            m,
+            fixed,
+            cfg.field.bound_margin_m,
+            cfg.field.submap_half_extent_m,
+        )
+
+    # ---- the loop -------------------------------------------------------------------
+
+    def step(self, frame: Frame) -> StepResult:
+        """Track -> keyframe? -> map, for one frame."""
+        t0 = time.perf_counter()
+        tr = self._track(frame)
+        t1 = time.perf_counter()
+        self._apply_keyframe_updates(tr.updated_keyframes)
+        submap = self._ensure_submap(frame, tr.pose)
+        if tr.keyframe_id is not None:
+            self._add_keyframe(tr.keyframe_id, frame, tr.pose, submap)
+        t2 = time.perf_counter()
+        iters, loss = self._map(frame, tr, submap)
+        t3 = time.perf_counter()
+        timings = StepTimings(t1 - t0, t2 - t1, t3 - t2, t3 - t0)
+        self._stamps.append(frame.timestamp)
+        res = StepResult(frame.index, tr.pose, tr.keyframe_id, iters, loss, timings, submap)
+        self.steps.append(res)
+        return res
+
+    def _track(self, frame: Frame) -> TrackResult:
+        return self.pose_source.track(frame)
+
+    def _apply_keyframe_updates(self, updated: dict[int, np.ndarray] | None) -> None:
+        for kf_id, pose in (updated or {}).items():
+            self.store.set_pose(kf_id, pose)
+
+    def _ensure_submap(self, frame: Frame, pose: np.ndarray) -> int:
+        """Start the first submap, or a new one when the camera left the active box."""
+        if self.active >= 0 and self.chain.boxes[self.active].contains(pose[:3, 3], self.margin):
+            return self.active
+        if self.active >= 0 and self.fixed_box is not None:
+            return self.active  # a configured box is never chained
+        if self.fixed_box is not None:
+            box = self.fixed_box
+        else:
+            box = box_from_frame(frame.depth, self.intrinsics, pose, self.margin, self.half_extent)
+        self.active = self.chain.add(box)
+        return self.active
+
+    def _add_keyframe(self, kf_id: int, frame: Frame, pose: np.ndarray, submap: int) -> None:
+        self.store.add(kf_id, frame, pose, submap)
+        self._kf_stamps[kf_id] = frame.timestamp
+        n_kf = len(self._kf_stamps)
+        every = max(1, self.mcfg.kf_every)
+        if len(self.eval_views) < self.max_eval_views and (n_kf - 1) % (every * 2) == 0:
+            self.eval_views.append(EvalView(kf_id, frame))
+
+    def _map(self, frame: Frame, tr: TrackResult, submap: int) -> tuple[int, float | None]:
+        if tr.keyframe_id is None:
+            return 0, None
+        first = submap not in self._mapped_submaps
+        iters = self.mcfg.first_iters if first else self.mcfg.iters
+        res = self.mapper.map(frame, tr.pose, submap, iters)
+        self._mapped_submaps.add(submap)
+        self._version += 1
+        self.kf_log.append(
+            {
+                "kf_id": tr.keyframe_id,
+                "frame": frame.index,
+                "submap": submap,
+                "iters": iters,
+                "map_s": res.seconds,
+                "loss": res.loss,
+            }
+        )
+        return iters, res.loss
+
+    # ---- state ----------------------------------------------------------------------
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        return self.store.poses()
+
+    def field_state(self) -> dict[str, np.ndarray]:
+        out = self.chain.state()
+        out["renderer.log_beta"] = self.renderer.log_beta.detach().cpu().float().numpy().reshape(1)
+        return out
+
+    def load_field_state(self, state: dict[str, np.ndarray]) -> None:
+        self.chain.load_state({k: v for k, v in state.items() if k.startswith("submap")})
+        if "renderer.log_beta" in state:
+            with torch.no_grad():
+                self.renderer.log_beta.fill_(float(state["renderer.log_beta"][0]))
+        self.mapper._opts.clear()
+        self.active = len(self.chain) - 1
+        self._version += 1
+
+    def field_version(self) -> int:
+        return self._version
+
+    def map_bytes(self) -> int:
+        """Bytes of the neural map (all submaps' parameters and beta)."""
+        return self.chain.size_bytes() + 4
+
+    # ---- outputs --------------------------------------------------------------------
+
+    def _views(self) -> ViewSet | None:
+        if not len(self.store):
+            return None
+        dev = self.chain.device
+        w2c = torch.tensor(
+            np.linalg.inv(np.stack([self.store.pose(i) for i in range(len(self.store))])),
+            dtype=torch.float32,
+            device=dev,
+        )
+        depth = torch.stack([self.store.depth_image(i) for i in range(len(self.store))])
+        K = torch.tensor(self.intrinsics.K, dtype=torch.float32, device=dev)
+        return ViewSet(K, w2c, depth, self.store.stride, self.store.stride // 2)
+
+    def extract_mesh(self, voxel: float | None = None) -> Mesh:
+        """Culled marching-cubes mesh of every submap, vertex-coloured."""
+        voxel = voxel or self.mcfg.mesh_voxel_m
+        views = self._views()
+        if views is None:
+            return Mesh.concat([])
+        pts = self._observed_points()
+        meshes = []
+        for k, box in enumerate(self.chain.boxes):
+            lo = np.maximum(box.lo, pts.min(0) - 2 * voxel) if len(pts) else box.lo
+            hi = np.minimum(box.hi, pts.max(0) + 2 * voxel) if len(pts) else box.hi
+            if np.any(hi <= lo):
+                continue
+            sub = Box(lo, hi)
+
+            def sdf_fn(p, k=k):
+                return self.chain.query(p, k, with_color=False).sdf
+
+            def color_fn(p, k=k):
+                return self.chain.query(p, k).rgb
+
+            keep = None
+            if len(self.chain) > 1:
+                from mcnd.field.bounds import owner
+
+                def keep(p, k=k):
+                    return owner(self.chain.boxes, p) == k
+
+            meshes.append(
+                extract_mesh(
+                    sdf_fn,
+                    color_fn,
+                    sub,
+                    voxel,
+                    views,
+                    self.mcfg.truncation_m,
+                    keep=keep,
+                    device=self.chain.device,
+                )
+            )
+        return Mesh.concat(meshes)
+
+    def _observed_points(self) -> np.ndarray:
+        from mcnd.field.bounds import backproject
+
+        pts = []
+        for i in range(len(self.store)):
+            d = self.store.depth_image(i).cpu().numpy()
+            s, o = self.store.stride, self.store.stride // 2
+            intr = Intrinsics(
+                d.shape[1],
+                d.shape[0],
+                self.intrinsics.fx / s,
+                self.intrinsics.fy / s,
+                (self.intrinsics.cx - o) / s,
+                (self.intrinsics.cy - o) / s,
+            )
+            pts.append(backproject(d, intr, self.store.pose(i), stride=2))
+        return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+    def render_view(self, frame: Frame, pose: np.ndarray):
+        """Render (rgb (H, W, 3) float, depth (H, W)) at pose, surface samples from frame depth."""
+        dev = self.chain.device
+        K = torch.tensor(self.intrinsics.K, dtype=torch.float32, device=dev)
+        c2w = torch.tensor(pose, dtype=torch.float32, device=dev)
+        depth = torch.from_numpy(np.asarray(frame.depth, np.float32)).to(dev)
+
+        def query(x, with_color=True, color_mask=None):
+            return self.chain.query(x, None, with_color, color_mask)
+
+        out = self.renderer.render_image(query, K, c2w, depth)
+        return out.rgb.cpu().numpy(), out.depth.cpu().numpy()
+
+    def evaluate_views(self) -> list[dict]:
+        """PSNR and depth L1 on the kept training keyframes."""
+        res = []
+        poses = self.store.poses()
+        for v in self.eval_views:
+            pose = poses.get(v.kf_id)
+            if pose is None:
+                continue
+            rgb, depth = self.render_view(v.frame, pose)
+            gt = v.frame.rgb.astype(np.float64) / 255.0
+            valid = v.frame.depth > 0
+            l1 = float(np.abs(depth - v.frame.depth)[valid].mean()) if valid.any() else None
+            res.append(
+                {
+                    "kf_id": v.kf_id,
+                    "frame": v.frame.index,
+                    "psnr_db": psnr(rgb, gt),
+                    "depth_l1_m": l1,
+                    "rgb": rgb,
+                    "depth": depth,
+                }
+            )
+        return res
+
+    def report(self, views: list[dict] | None = None) -> dict:
+        map_s = [k["map_s"] for k in self.kf_log]
+        later = [k["map_s"] for k in self.kf_log if k["iters"] == self.mcfg.iters]
+        totals = [s.timings.total_s for s in self.steps]
+        last = self.mapper_last_terms()
+        rep = {
+            "frames": len(self.steps),
+            "keyframes": len(self.kf_log),
+            "submaps": len(self.chain),
+            "boxes": [b.to_list() for b in self.chain.boxes],
+            "map_iterations": self.mapper.total_iters,
+            "field_version": self._version,
+            "map_size_mb": self.map_bytes() / 1e6,
+            "keyframe_db_mb": self.store.nbytes() / 1e6,
+            "keyframes_evicted": self.store.evicted,
+            "time_per_frame_s": float(np.mean(totals)) if totals else None,
+            "map_time_per_keyframe_s": float(np.mean(map_s)) if map_s else None,
+            "map_time_per_keyframe_s_excluding_first": float(np.mean(later)) if later else None,
+            "beta_m": float(self.renderer.beta),
+            "final_loss": last,
+            "per_keyframe": self.kf_log,
+            "device": str(self.chain.device),
+        }
+        if views is not None:
+            rep["psnr_db"] = float(np.mean([v["psnr_db"] for v in views])) if views else None
+            rep["views"] = [
+                {k: v[k] for k in ("kf_id", "frame", "psnr_db", "depth_l1_m")} for v in views
+            ]
+        return rep
+
+    def mapper_last_terms(self) -> dict | None:
+        t = self.mapper.last_terms
+        return asdict(t) if t is not None else None
+
+    def write_outputs(self, run_dir: Path) -> None:
+        """mesh.ply, checkpoint/, traj.txt, kf_traj.txt, report.json, renders/ into run_dir."""
+        from mcnd.agent import checkpoint as ck
+
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.write_checkpoint(run_dir / "checkpoint")
+        traj = self.pose_source.trajectory()
+        ck.write_tum(run_dir / "traj.txt", self._stamps[: len(traj)], traj)
+        kfp = self.keyframe_poses()
+        ids = sorted(kfp)
+        ck.write_tum(
+            run_dir / "kf_traj.txt",
+            [self._kf_stamps.get(i, float(i)) for i in ids],
+            np.stack([kfp[i] for i in ids]) if ids else np.zeros((0, 4, 4)),
+        )
+        t0 = time.perf_counter()
+        mesh = self.extract_mesh()
+        mesh_s = time.perf_counter() - t0
+        tmp = run_dir / ".mesh.tmp.ply"
+        mesh.write_ply(tmp)
+        tmp.replace(run_dir / "mesh.ply")
+        views = self.evaluate_views()
+        write_renders(run_dir / "renders", views, self.eval_views)
+        rep = self.report(views)
+        rep["mesh_s"] = mesh_s
+        rep["mesh_vertices"] = int(len(mesh.vertices))
+        ck.save_json_atomic(run_dir / "report.json", rep)
+
+    def write_checkpoint(self, ckpt_dir: Path) -> None:
+        from mcnd.agent import checkpoint as ck
+
+        ck.save_checkpoint(
+            ckpt_dir,
+            self.field_state(),
+            self.store.to_arrays(),
+            {
+                "field_version": self._version,
+                "keyframes": len(self.store),
+                "frames": len(self.steps),
+            },
+        )
+
+
+def write_renders(out_dir: Path, views: list[dict], eval_views: list[EvalView]) -> None:
+    """renders/kf<id>.png: input RGB | rendered RGB | input depth | rendered depth."""
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames = {v.kf_id: v.frame for v in eval_views}
+    for v in views:
+        f = frames[v["kf_id"]]
+        dmax = max(float(f.depth.max()), 1e-3)
+
+        def dimg(d, dmax=dmax):
+            g = (np.clip(d / dmax, 0, 1) * 255).astype(np.uint8)
+            return cv2.applyColorMap(g, cv2.COLORMAP_VIRIDIS)[..., ::-1]
+
+        rgb = (np.clip(v["rgb"], 0, 1) * 255).astype(np.uint8)
+        img = np.concatenate([f.rgb, rgb, dimg(f.depth), dimg(v["depth"])], 1)
+        cv2.imwrite(str(out_dir / f"kf{v['kf_id']:04d}.png"), img[..., ::-1])

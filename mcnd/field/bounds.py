@@ -1,0 +1,99 @@
+"""Scene boxes: a submap's axis-aligned box in world metres, normalised to [-1, 1]^3.
+
+A box comes from config or from the first frame's back-projected depth plus
+a margin, grown to at least `half_extent` around the camera. For unbounded
+scenes a chain of boxes (submaps) is kept; a point belongs to the box it is
+deepest inside (`owner`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mcnd.errors import InputError
+from mcnd.types import Intrinsics
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned box [lo, hi] in world metres (float64 (3,) arrays)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (self.lo + self.hi) / 2
+
+    @property
+    def extent(self) -> np.ndarray:
+        return self.hi - self.lo
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3) world metres -> (N, 3), the box mapped onto [-1, 1]^3 per axis."""
+        c = torch.as_tensor(self.centre, dtype=x.dtype, device=x.device)
+        h = torch.as_tensor(self.extent / 2, dtype=x.dtype, device=x.device)
+        return (x - c) / h
+
+    def denormalize(self, xn: torch.Tensor) -> torch.Tensor:
+        """(N, 3) in [-1, 1] -> world metres."""
+        c = torch.as_tensor(self.centre, dtype=xn.dtype, device=xn.device)
+        h = torch.as_tensor(self.extent / 2, dtype=xn.dtype, device=xn.device)
+        return xn * h + c
+
+    def depth_inside(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3) world -> (N,) metres to the nearest face (negative outside)."""
+        lo = torch.as_tensor(self.lo, dtype=x.dtype, device=x.device)
+        hi = torch.as_tensor(self.hi, dtype=x.dtype, device=x.device)
+        return torch.minimum(x - lo, hi - x).min(-1).values
+
+    def contains(self, p: np.ndarray, shrink: float = 0.0) -> bool:
+        """Whether world point p (3,) lies inside the box shrunk by `shrink` metres."""
+        return bool(np.all(p >= self.lo + shrink) and np.all(p <= self.hi - shrink))
+
+    def to_list(self) -> list[float]:
+        return [float(v) for v in (*self.lo, *self.hi)]
+
+
+def box_from_list(values: list[float], where: str = "field.bounds") -> Box:
+    """[xmin, ymin, zmin, xmax, ymax, zmax] -> Box, checked."""
+    if len(values) != 6:
+        raise InputError(where, f"expected 6 numbers xmin,ymin,zmin,xmax,ymax,zmax, got {values}")
+    lo, hi = np.array(values[:3], float), np.array(values[3:], float)
+    if not np.all(hi > lo):
+        raise InputError(where, f"max must exceed min on every axis, got {values}")
+    return Box(lo, hi)
+
+
+def backproject(depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, stride: int = 1):
+    """Valid depth pixels (every `stride`) -> (M, 3) world points (float64)."""
+    d = depth[::stride, ::stride].astype(np.float64)
+    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
+    m = d > 0
+    z = d[m]
+    x = (u[m] - intr.cx) / intr.fx * z
+    y = (v[m] - intr.cy) / intr.fy * z
+    pts = np.stack([x, y, z], -1)
+    return pts @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def box_from_frame(
+    depth: np.ndarray, intr: Intrinsics, c2w: np.ndarray, margin: float, half_extent: float
+) -> Box:
+    """Box around a frame: its depth points plus `margin`, grown to camera +- half_extent."""
+    cam = c2w[:3, 3]
+    lo, hi = cam - half_extent, cam + half_extent
+    pts = backproject(depth, intr, c2w, stride=4)
+    if len(pts):
+        lo = np.minimum(lo, np.percentile(pts, 0.5, axis=0) - margin)
+        hi = np.maximum(hi, np.percentile(pts, 99.5, axis=0) + margin)
+    return Box(lo, hi)
+
+
+def owner(boxes: list[Box], x: torch.Tensor) -> torch.Tensor:
+    """(N, 3) world points -> (N,) int64 index of the box each is deepest inside."""
+    depths = torch.stack([b.depth_inside(x) for b in boxes], dim=0)  # (B, N)
+    return depths.argmax(0)

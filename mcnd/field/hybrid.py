@@ -1,0 +1,239 @@
+"""The hybrid field of one submap (tri-plane + hash grid + one-blob -> SDF, RGB),
+and the chain of submaps that routes world queries to their owner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from mcnd.config import FieldConfig
+from mcnd.errors import InputError
+from mcnd.field.bounds import Box, owner
+from mcnd.field.decoders import ColorDecoder, GeometryDecoder
+from mcnd.field.hashgrid import HashGrid
+from mcnd.field.oneblob import oneblob
+from mcnd.field.triplane import TriPlane
+
+
+@dataclass
+class FieldOutput:
+    """sdf: (N,) in truncation units (tanh, +1 = free); rgb: (N, 3) in [0, 1] or None."""
+
+    sdf: torch.Tensor
+    rgb: torch.Tensor | None
+
+
+class HybridField(nn.Module):
+    """SDF + colour over normalised coordinates [-1, 1]^3 of one box.
+
+    Encodings (each can be switched off): tri-planes (geometry, colour),
+    hash grids (geometry, colour), one-blob. Geometry decoder on [blob,
+    tri geo, grid geo] -> sdf, z; colour decoder on [blob, z, tri colour,
+    tri geo, grid colour, grid geo] -> rgb.
+    """
+
+    def __init__(
+        self,
+        extent_m: np.ndarray,
+        *,
+        use_triplane: bool,
+        use_hashgrid: bool,
+        use_oneblob: bool,
+        triplane_cell_m: float,
+        triplane_channels: int,
+        hash_levels: int,
+        hash_log2_size: int,
+        hash_features: int,
+        hash_base_res: int,
+        hash_finest_m: float,
+        hash_color_levels: int,
+        hash_color_log2_size: int,
+        oneblob_bins: int,
+        hidden: int,
+        feature_dim: int,
+        naive_hash: bool = False,
+    ):
+        super().__init__()
+        if not (use_triplane or use_hashgrid or use_oneblob):
+            raise InputError("field", "at least one of use_triplane/use_hashgrid/use_oneblob")
+        ext = np.asarray(extent_m, float)
+        self.bins = oneblob_bins if use_oneblob else 0
+        blob = 3 * self.bins
+        self.tri_geo = self.tri_col = self.grid_geo = self.grid_col = None
+        tri = grid_g = grid_c = 0
+        if use_triplane:
+            res = tuple(int(math.ceil(e / triplane_cell_m)) + 1 for e in ext)
+            self.tri_geo = TriPlane(res, triplane_channels)
+            self.tri_col = TriPlane(res, triplane_channels)
+            tri = triplane_channels
+        if use_hashgrid:
+            finest = int(math.ceil(ext.max() / hash_finest_m))
+            self.grid_geo = HashGrid(
+                hash_levels, hash_log2_size, hash_features, hash_base_res, finest, naive_hash
+            )
+            grid_g = self.grid_geo.out_dim
+            if hash_color_levels > 0:
+                self.grid_col = HashGrid(
+                    hash_color_levels,
+                    hash_color_log2_size,
+                    hash_features,
+                    hash_base_res,
+                    finest,
+                    naive_hash,
+                )
+                grid_c = self.grid_col.out_dim
+        self.geo = GeometryDecoder(blob + tri + grid_g, hidden, feature_dim)
+        self.col = ColorDecoder(blob + feature_dim + 2 * tri + grid_c + grid_g, hidden)
+
+    def _geometry(self, xn: torch.Tensor):
+        parts, geo_feats = [], []
+        if self.bins:
+            parts.append(oneblob(xn, self.bins))
+        if self.tri_geo is not None:
+            geo_feats.append(self.tri_geo(xn))
+        if self.grid_geo is not None:
+            geo_feats.append(self.grid_geo(xn))
+        sdf, z = self.geo(torch.cat(parts + geo_feats, -1))
+        return sdf, z, parts, geo_feats
+
+    def sdf(self, xn: torch.Tensor) -> torch.Tensor:
+        """(N, 3) normalised -> (N,) sdf in truncation units."""
+        return self._geometry(xn)[0]
+
+    def forward(
+        self, xn: torch.Tensor, with_color: bool = True, color_mask: torch.Tensor | None = None
+    ) -> FieldOutput:
+        """(N, 3) normalised -> FieldOutput.
+
+        color_mask: (N,) bool; colour is decoded only there (0 elsewhere), which
+        saves the colour encodings on samples that carry no rendering weight.
+        """
+        sdf, z, blob, geo_feats = self._geometry(xn)
+        if not with_color:
+            return FieldOutput(sdf, None)
+        if color_mask is not None:
+            xc = xn[color_mask]
+            feats = [t[color_mask] for t in blob + [z]]
+            geo = [t[color_mask] for t in geo_feats]
+        else:
+            xc, feats, geo = xn, blob + [z], geo_feats
+        col = []
+        if self.tri_col is not None:
+            col.append(self.tri_col(xc))
+        if self.grid_col is not None:
+            col.append(self.grid_col(xc))
+        rgb = self.col(torch.cat(feats + col + geo, -1))
+        if color_mask is not None:
+            full = torch.zeros(xn.shape[0], 3, dtype=rgb.dtype, device=rgb.device)
+            rgb = full.index_put((color_mask,), rgb)
+        return FieldOutput(sdf, rgb)
+
+
+def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False) -> HybridField:
+    """A HybridField for `box` from the field config section."""
+    return HybridField(
+        box.extent,
+        use_triplane=cfg.use_triplane,
+        use_hashgrid=cfg.use_hashgrid,
+        use_oneblob=cfg.use_oneblob,
+        triplane_cell_m=cfg.triplane_cell_m,
+        triplane_channels=cfg.triplane_channels,
+        hash_levels=cfg.hash_levels,
+        hash_log2_size=cfg.hash_log2_size,
+        hash_features=cfg.hash_features,
+        hash_base_res=cfg.hash_base_res,
+        hash_finest_m=cfg.hash_finest_m,
+        hash_color_levels=cfg.hash_color_levels,
+        hash_color_log2_size=cfg.hash_color_log2_size,
+        oneblob_bins=cfg.oneblob_bins,
+        hidden=cfg.hidden,
+        feature_dim=cfg.feature_dim,
+        naive_hash=naive_hash,
+    )
+
+
+class SubmapChain(nn.Module):
+    """Submaps (box + field) in world metres; queries go to the owning submap."""
+
+    def __init__(self, cfg: FieldConfig, device: torch.device | str = "cpu"):
+        super().__init__()
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.boxes: list[Box] = []
+        self.fields = nn.ModuleList()
+
+    def add(self, box: Box) -> int:
+        """Start a new submap on `box`; returns its index."""
+        self.boxes.append(box)
+        self.fields.append(make_field(self.cfg, box).to(self.device))
+        return len(self.boxes) - 1
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def query(
+        self,
+        x: torch.Tensor,
+        submap: int | None = None,
+        with_color: bool = True,
+        color_mask: torch.Tensor | None = None,
+    ):
+        """(N, 3) world -> FieldOutput; `submap` forces one submap, else route by owner.
+
+        Points outside the (owning) box get sdf = +1 (free space).
+        """
+        if submap is not None:
+            return self._query_one(submap, x, with_color, color_mask)
+        if len(self.boxes) == 1:
+            return self._query_one(0, x, with_color, color_mask)
+        own = owner(self.boxes, x)
+        sdf = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
+        rgb = torch.zeros(x.shape[0], 3, dtype=x.dtype, device=x.device) if with_color else None
+        for k in range(len(self.boxes)):
+            m = own == k
+            if bool(m.any()):
+                out = self._query_one(k, x[m], with_color)
+                sdf = sdf.index_put((m,), out.sdf)
+                if with_color:
+                    rgb = rgb.index_put((m,), out.rgb)
+        return FieldOutput(sdf, rgb)
+
+    def _query_one(
+        self, k: int, x: torch.Tensor, with_color: bool, color_mask: torch.Tensor | None = None
+    ) -> FieldOutput:
+        xn = self.boxes[k].normalize(x)
+        inside = (xn.abs() <= 1).all(-1)
+        out = self.fields[k](xn.clamp(-1, 1), with_color, color_mask)
+        sdf = torch.where(inside, out.sdf, torch.ones_like(out.sdf))
+        return FieldOutput(sdf, out.rgb)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """All parameters as named float32 arrays (submap<k>.<param>), plus boxes."""
+        out: dict[str, np.ndarray] = {}
+        for k, (box, f) in enumerate(zip(self.boxes, self.fields, strict=True)):
+            out[f"submap{k}.box"] = np.asarray(box.to_list(), np.float32)
+            for name, p in f.state_dict().items():
+                out[f"submap{k}.{name}"] = p.detach().cpu().float().numpy().copy()
+        return out
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        """Inverse of `state`: rebuild submaps from their boxes, then load parameters."""
+        ks = sorted({int(n.split(".")[0][6:]) for n in state if n.startswith("submap")})
+        self.boxes, self.fields = [], nn.ModuleList()
+        for k in ks:
+            b = state[f"submap{k}.box"].astype(np.float64)
+            self.add(Box(b[:3], b[3:]))
+            sd = {
+                n.split(".", 1)[1]: torch.from_numpy(v)
+                for n, v in state.items()
+                if n.startswith(f"submap{k}.") and not n.endswith(".box")
+            }
+            self.fields[k].load_state_dict(sd)
+
+    def size_bytes(self) -> int:
+        return sum(p.numel() * p.element_size() for p in self.parameters())

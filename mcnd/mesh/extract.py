@@ -1,0 +1,195 @@
+"""Mesh extraction: marching cubes on the field's SDF, coloured by the colour decoder,
+with unobserved space culled (a voxel must lie inside some keyframe frustum, in
+front of or just behind the depth that keyframe observed).
+
+The SDF is evaluated coarse-to-fine: block corners first, then only the voxels
+of blocks near a surface, so a room at 2 cm costs a fraction of its full grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mcnd.field.bounds import Box
+
+
+@dataclass
+class Mesh:
+    """vertices (V, 3) float64 world metres, faces (F, 3) int32, colors (V, 3) float64 [0, 1]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+
+    def to_open3d(self):
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh()
+        m.vertices = o3d.utility.Vector3dVector(self.vertices)
+        m.triangles = o3d.utility.Vector3iVector(self.faces.astype(np.int32))
+        m.vertex_colors = o3d.utility.Vector3dVector(np.clip(self.colors, 0, 1))
+        return m
+
+    def write_ply(self, path) -> None:
+        import open3d as o3d
+
+        o3d.io.write_triangle_mesh(str(path), self.to_open3d(), write_ascii=False)
+
+    @staticmethod
+    def concat(meshes: list[Mesh]) -> Mesh:
+        vs, fs, cs, off = [], [], [], 0
+        for m in meshes:
+            vs.append(m.vertices), fs.append(m.faces + off), cs.append(m.colors)
+            off += len(m.vertices)
+        if not vs:
+            return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3)))
+        return Mesh(np.concatenate(vs), np.concatenate(fs).astype(np.int32), np.concatenate(cs))
+
+
+@dataclass
+class ViewSet:
+    """Cameras that observed the scene: K (3, 3), w2c (V, 4, 4), depth (V, h, w) at the
+    downsampled grid with pixel (i, j) at full-res (offset + j * stride, offset + i * stride)."""
+
+    K: torch.Tensor
+    w2c: torch.Tensor
+    depth: torch.Tensor
+    stride: int
+    offset: int
+
+
+def observed_mask(points: torch.Tensor, views: ViewSet, truncation: float) -> torch.Tensor:
+    """(N, 3) world points -> (N,) bool: inside some view's frustum with valid depth there
+    and no further than depth + truncation (space behind observed surfaces is unseen)."""
+    N = points.shape[0]
+    seen = torch.zeros(N, dtype=torch.bool, device=points.device)
+    h, w = views.depth.shape[1:]
+    for i in range(views.w2c.shape[0]):
+        pc = points @ views.w2c[i, :3, :3].T + views.w2c[i, :3, 3]
+        z = pc[:, 2]
+        zs = z.clamp(min=1e-6)
+        u = (pc[:, 0] / zs * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
+        v = (pc[:, 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
+        ui, vi = u.round().long(), v.round().long()
+        inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        d = torch.zeros_like(z)
+        d[inside] = views.depth[i][vi[inside], ui[inside]]
+        seen |= inside & (d > 0) & (z <= d + truncation)
+    return seen
+
+
+def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
+    return [np.arange(lo, hi + 1e-9, voxel) for lo, hi in zip(box.lo, box.hi, strict=True)]
+
+
+@torch.no_grad()
+def extract_mesh(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    color_fn: Callable[[torch.Tensor], torch.Tensor] | None,
+    box: Box,
+    voxel: float,
+    views: ViewSet | None = None,
+    truncation: float = 0.1,
+    keep: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    block: int = 8,
+    chunk: int = 65536,
+    device: torch.device | str = "cpu",
+) -> Mesh:
+    """Marching cubes of sdf_fn's zero level inside `box` at `voxel` metres.
+
+    sdf_fn: (M, 3) world -> (M,) sdf (any positive scale, 0 at surfaces);
+    color_fn: (M, 3) world -> (M, 3) rgb or None; views: cull unobserved
+    voxels; keep: (M, 3) -> (M,) bool extra ownership mask (submaps).
+    """
+    from skimage.measure import marching_cubes
+
+    axes = _grid_axes(box, voxel)
+    dims = [len(a) for a in axes]
+    if min(dims) < 2:
+        return Mesh.concat([])
+
+    def evaluate(pts: np.ndarray) -> np.ndarray:
+        out = []
+        for i in range(0, len(pts), chunk):
+            p = torch.as_tensor(pts[i : i + chunk], dtype=torch.float32, device=device)
+            out.append(sdf_fn(p).float().cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+    # coarse pass on block corners
+    cidx = [np.unique(np.r_[np.arange(0, n, block), n - 1]) for n in dims]
+    cg = np.stack(np.meshgrid(*[a[i] for a, i in zip(axes, cidx, strict=True)], indexing="ij"), -1)
+    cs = evaluate(cg.reshape(-1, 3)).reshape(cg.shape[:3])
+    near = np.abs(cs) < 0.95
+    pos, neg = cs > 0, cs <= 0
+
+    # a block (between consecutive coarse corners) is active if any corner is near or signs differ
+    def corners_any(m):
+        return (
+            m[:-1, :-1, :-1]
+            | m[1:, :-1, :-1]
+            | m[:-1, 1:, :-1]
+            | m[:-1, :-1, 1:]
+            | m[1:, 1:, :-1]
+            | m[1:, :-1, 1:]
+            | m[:-1, 1:, 1:]
+            | m[1:, 1:, 1:]
+        )
+
+    active = corners_any(near) | (corners_any(pos) & corners_any(neg))
+    # dilate by one block
+    a = np.pad(active, 1)
+    dil = np.zeros_like(active)
+    for dx in range(3):
+        for dy in range(3):
+            for dz in range(3):
+                dil |= a[
+                    dx : dx + active.shape[0], dy : dy + active.shape[1], dz : dz + active.shape[2]
+                ]
+    # unevaluated voxels take their nearest block corner's value (keeps signs consistent)
+    near_c = [
+        np.searchsorted(c, np.arange(n) - block / 2).clip(0, len(c) - 1)
+        for c, n in zip(cidx, dims, strict=True)
+    ]
+    vol = cs[np.ix_(*near_c)].astype(np.float32)
+    mask = np.zeros(dims, bool)
+    for bi, bj, bk in np.argwhere(dil):
+        sl = tuple(slice(c[b], c[b + 1] + 1) for c, b in zip(cidx, (bi, bj, bk), strict=True))
+        mask[sl] = True
+    sel = np.argwhere(mask)
+    if len(sel) == 0:
+        return Mesh.concat([])
+    pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
+    vol[mask] = evaluate(pts)
+    ok = np.ones(len(pts), bool)
+    if views is not None or keep is not None:
+        for i in range(0, len(pts), chunk * 4):
+            p = torch.as_tensor(pts[i : i + chunk * 4], dtype=torch.float32, device=device)
+            m = torch.ones(p.shape[0], dtype=torch.bool, device=device)
+            if views is not None:
+                m &= observed_mask(p, views, truncation)
+            if keep is not None:
+                m &= keep(p)
+            ok[i : i + chunk * 4] = m.cpu().numpy()
+    mc_mask = np.zeros(dims, bool)
+    mc_mask[tuple(sel[ok].T)] = True
+    if vol.min() > 0 or vol.max() < 0 or not mc_mask.any():
+        return Mesh.concat([])
+    try:
+        verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(voxel,) * 3, mask=mc_mask)
+    except (ValueError, RuntimeError):
+        return Mesh.concat([])
+    verts = verts + box.lo
+    if len(faces) == 0:
+        return Mesh.concat([])
+    colors = np.full((len(verts), 3), 0.5)
+    if color_fn is not None:
+        cl = []
+        for i in range(0, len(verts), chunk):
+            p = torch.as_tensor(verts[i : i + chunk], dtype=torch.float32, device=device)
+            cl.append(color_fn(p).float().cpu().numpy())
+        colors = np.concatenate(cl).astype(np.float64)
+    return Mesh(verts.astype(np.float64), faces.astype(np.int32), colors)

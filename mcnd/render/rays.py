@@ -1,0 +1,64 @@
+"""Camera rays of pixels, stratified and depth-guided samples along them.
+
+Rays are parametrised by z-depth: point = origin + t * dir with dir =
+R K^-1 [u, v, 1], so t equals the camera-frame depth of the sample.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def pixel_rays(uv: torch.Tensor, K: torch.Tensor, c2w: torch.Tensor):
+    """uv: (R, 2) pixel coords; K: (3, 3); c2w: (R, 4, 4) or (4, 4).
+
+    Returns origins (R, 3), dirs (R, 3) with camera-frame z = 1.
+    """
+    d_cam = torch.stack(
+        [(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], torch.ones_like(uv[:, 0])],
+        -1,
+    )
+    if c2w.dim() == 2:
+        c2w = c2w.expand(uv.shape[0], 4, 4)
+    dirs = (c2w[:, :3, :3] @ d_cam[..., None])[..., 0]
+    return c2w[:, :3, 3], dirs
+
+
+def sample_depths(
+    depth: torch.Tensor,
+    n_stratified: int,
+    n_surface: int,
+    delta: float,
+    near: float,
+    far: float,
+    truncation: float,
+    perturb: bool = True,
+) -> torch.Tensor:
+    """Sorted sample depths per ray.
+
+    depth: (R,) sensor depth, 0 = invalid. Stratified samples cover [near,
+    d + truncation] where depth is valid (else [near, far]); n_surface
+    samples lie in [d - delta, d + delta] (at stratified positions for
+    invalid rays). Returns t: (R, n_stratified + n_surface), ascending.
+    """
+    R = depth.shape[0]
+    valid = depth > 0
+    hi = torch.where(valid, depth + truncation, torch.full_like(depth, far)).clamp(min=near + 1e-3)
+    bins = torch.linspace(0, 1, n_stratified + 1, dtype=depth.dtype, device=depth.device)
+    jitter = torch.rand(R, n_stratified, dtype=depth.dtype, device=depth.device) if perturb else 0.5
+    s = bins[:-1] + (bins[1:] - bins[:-1]) * jitter
+    t_strat = near + (hi - near)[:, None] * s
+    if n_surface > 0:
+        if perturb:
+            off = (torch.rand(R, n_surface, dtype=depth.dtype, device=depth.device) * 2 - 1) * delta
+        else:
+            off = torch.linspace(-delta, delta, n_surface, dtype=depth.dtype, device=depth.device)
+            off = off.expand(R, n_surface)
+        t_surf = (depth[:, None] + off).clamp(min=near)
+        u = torch.rand(R, n_surface, dtype=depth.dtype, device=depth.device) if perturb else 0.5
+        t_fill = near + (hi - near)[:, None] * u
+        t_surf = torch.where(valid[:, None], t_surf, t_fill)
+        t = torch.cat([t_strat, t_surf], -1)
+    else:
+        t = t_strat
+    return t.sort(-1).values

@@ -1,0 +1,204 @@
+"""Encodings: shapes, gradients; the fast hash grid equals the naive one; sphere SDF mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.config import FieldConfig
+from mcnd.errors import InputError
+from mcnd.field.bounds import Box, box_from_frame, box_from_list, owner
+from mcnd.field.hashgrid import HashGrid, hash_encode, hash_encode_naive, level_resolutions
+from mcnd.field.hybrid import SubmapChain, make_field
+from mcnd.field.oneblob import oneblob
+from mcnd.field.triplane import TriPlane
+from mcnd.mesh.extract import extract_mesh
+from mcnd.types import Intrinsics
+
+
+def _grid(levels=4, log2=10, F=2, base=4, finest=64) -> HashGrid:
+    torch.manual_seed(0)
+    g = HashGrid(levels, log2, F, base, finest).double()
+    with torch.no_grad():
+        g.table.normal_()
+    return g
+
+
+def test_level_resolutions_geometric():
+    r = level_resolutions(8, 16, 512)
+    assert (
+        r[0] == 16 and abs(r[-1] - 512) <= 1 and all(a < b for a, b in zip(r, r[1:], strict=False))
+    )
+
+
+@pytest.mark.parametrize("levels, log2", [(4, 10), (6, 12), (1, 8)])
+def test_fast_hash_equals_naive_values_and_gradients(levels, log2):
+    g = _grid(levels, log2)
+    if levels > 1:
+        assert bool(g.dense.any()) and not bool(g.dense.all())  # both index kinds
+    x = (torch.rand(700, 3, dtype=torch.float64) * 2.2 - 1.1).requires_grad_()
+    a = hash_encode_naive(x, g.table, g.res, g.dense)
+    b = hash_encode(x, g.table, g.res, g.dense)
+    assert a.shape == b.shape == (700, levels * 2)
+    torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    w = torch.randn_like(a)
+    ga = torch.autograd.grad((a * w).sum(), [x, g.table])
+    gb = torch.autograd.grad((b * w).sum(), [x, g.table])
+    torch.testing.assert_close(ga[1], gb[1], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(ga[0], gb[0], rtol=1e-9, atol=1e-9)
+
+
+def test_fast_hash_gradcheck():
+    g = _grid(3, 9, 2, 4, 32)
+    x = (torch.rand(20, 3, dtype=torch.float64) * 1.8 - 0.9).requires_grad_()
+    table = g.table.detach().clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x, t: hash_encode(x, t, g.res, g.dense), (x, table))
+
+
+def test_hash_collisions_are_real():
+    g = _grid(2, 6, 1, 16, 64)  # 64 entries, far fewer than the finest grid's vertices
+    assert not bool(g.dense[-1])
+    x = torch.rand(5000, 3, dtype=torch.float64) * 2 - 1
+    assert hash_encode(x, g.table, g.res, g.dense).shape == (5000, 2)
+
+
+@pytest.mark.gpu
+def test_fast_hash_on_cuda():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA")
+    g = _grid().cuda()
+    x = (torch.rand(300, 3, dtype=torch.float64, device="cuda") * 2 - 1).requires_grad_()
+    a = hash_encode_naive(x, g.table, g.res, g.dense)
+    b = hash_encode(x, g.table, g.res, g.dense)
+    torch.testing.assert_close(a, b)
+    ga = torch.autograd.grad(a.sum(), g.table)[0]
+    gb = torch.autograd.grad(b.sum(), g.table)[0]
+    torch.testing.assert_close(ga, gb)
+
+
+def test_oneblob_shape_and_peak():
+    x = torch.tensor([[-1.0, 0.0, 1.0]])
+    e = oneblob(x, 16)
+    assert e.shape == (1, 48)
+    assert int(e[0, :16].argmax()) == 0 and int(e[0, 16:32].argmax()) in (7, 8)
+    assert int(e[0, 32:].argmax()) == 15
+
+
+def test_triplane_shape_and_gradients():
+    torch.manual_seed(0)
+    tp = TriPlane((5, 4, 3), 8)
+    x = (torch.rand(50, 3) * 2 - 1).requires_grad_()
+    y = tp(x)
+    assert y.shape == (50, 8)
+    y.sum().backward()
+    assert tp.xy.grad is not None and tp.xy.grad.abs().sum() > 0
+    assert x.grad is not None and torch.isfinite(x.grad).all()
+
+
+def test_triplane_bilinear_at_vertices():
+    tp = TriPlane((3, 3, 3), 1)
+    with torch.no_grad():
+        for p in (tp.xy, tp.xz, tp.yz):
+            p.zero_()
+        tp.xy[0, 0, 2, 0] = 1.0  # y = +1, x = -1
+    assert float(tp(torch.tensor([[-1.0, 1.0, 0.3]]))) == pytest.approx(1.0)
+    assert float(tp(torch.tensor([[-1.0, 0.5, 0.3]]))) == pytest.approx(0.5)
+    assert float(tp(torch.tensor([[-1.0, 0.0, 0.3]]))) == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    "switch", [{}, {"use_triplane": False}, {"use_hashgrid": False}, {"use_oneblob": False}]
+)
+def test_hybrid_field_ablations(switch):
+    cfg = FieldConfig(**{**vars(FieldConfig.for_preset("cpu")), **switch})
+    f = make_field(cfg, Box(np.zeros(3), np.ones(3) * 2))
+    x = torch.rand(64, 3) * 2 - 1
+    out = f(x)
+    assert out.sdf.shape == (64,) and out.rgb.shape == (64, 3)
+    assert (out.sdf.abs() <= 1).all() and (out.rgb >= 0).all() and (out.rgb <= 1).all()
+    (out.sdf.sum() + out.rgb.sum()).backward()
+    assert all(p.grad is not None for p in f.geo.parameters())
+    m = torch.rand(64) > 0.5
+    part = f(x, color_mask=m)
+    torch.testing.assert_close(part.rgb[m], out.rgb[m])
+    assert (part.rgb[~m] == 0).all()
+
+
+def test_hybrid_needs_an_encoding():
+    cfg = FieldConfig(use_triplane=False, use_hashgrid=False, use_oneblob=False)
+    with pytest.raises(InputError):
+        make_field(cfg, Box(np.zeros(3), np.ones(3)))
+
+
+def test_bounds_normalise_and_owner():
+    b = box_from_list([0, 0, 0, 2, 4, 6])
+    x = torch.tensor([[0.0, 0.0, 0.0], [2.0, 4.0, 6.0], [1.0, 2.0, 3.0]])
+    torch.testing.assert_close(b.normalize(x), torch.tensor([[-1.0] * 3, [1.0] * 3, [0.0] * 3]))
+    torch.testing.assert_close(b.denormalize(b.normalize(x)), x)
+    b2 = box_from_list([1.5, 0, 0, 5, 4, 6])
+    assert owner([b, b2], torch.tensor([[0.5, 2, 3], [4.0, 2, 3]])).tolist() == [0, 1]
+    with pytest.raises(InputError):
+        box_from_list([0, 0, 0, 1, 1])
+    with pytest.raises(InputError):
+        box_from_list([0, 0, 0, 1, -1, 1])
+
+
+def test_box_from_frame_covers_depth_and_camera():
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    depth = np.full((24, 32), 3.0, np.float32)
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 2.0, 0.0]
+    b = box_from_frame(depth, intr, pose, margin=0.1, half_extent=1.0)
+    assert b.contains(pose[:3, 3]) and b.hi[2] >= 3.1 - 1e-6 and b.lo[0] <= 0.0
+
+
+def test_submap_chain_routes_and_round_trips():
+    torch.manual_seed(0)
+    cfg = FieldConfig.for_preset("cpu")
+    chain = SubmapChain(cfg)
+    chain.add(box_from_list([0, 0, 0, 2, 2, 2]))
+    chain.add(box_from_list([1.8, 0, 0, 4, 2, 2]))
+    x = torch.tensor([[0.5, 1, 1], [3.5, 1, 1], [9.0, 1, 1]])
+    out = chain.query(x)
+    torch.testing.assert_close(out.sdf[0], chain.query(x[:1], 0).sdf[0])
+    torch.testing.assert_close(out.sdf[1], chain.query(x[1:2], 1).sdf[0])
+    assert float(out.sdf[2]) == 1.0  # outside every box: free space
+    state = chain.state()
+    assert all(v.dtype == np.float32 for v in state.values())
+    other = SubmapChain(cfg)
+    other.load_state(state)
+    torch.testing.assert_close(other.query(x).sdf, out.sdf)
+
+
+def test_sphere_sdf_fit_gives_mesh_within_1cm():
+    torch.manual_seed(0)
+    cfg = FieldConfig(
+        hash_levels=6,
+        hash_log2_size=14,
+        hash_finest_m=0.02,
+        hash_color_levels=0,
+        triplane_cell_m=0.1,
+        triplane_channels=8,
+    )
+    box = Box(np.full(3, -0.5), np.full(3, 0.5))
+    field = make_field(cfg, box)
+    r, tr = 0.3, 0.1
+    opt = torch.optim.Adam(field.parameters(), lr=0.01)
+    for _ in range(150):
+        x = torch.cat(
+            [
+                torch.rand(1024, 3) - 0.5,
+                torch.nn.functional.normalize(torch.randn(2048, 3), dim=-1)
+                * (r + 0.03 * torch.randn(2048, 1)),
+            ]
+        )
+        target = ((x.norm(dim=-1) - r) / tr).clamp(-1, 1)
+        loss = ((field.sdf(box.normalize(x)) - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    mesh = extract_mesh(lambda p: field.sdf(box.normalize(p)), None, box, 0.01)
+    rad = np.linalg.norm(mesh.vertices, axis=1)
+    assert len(mesh.faces) > 1000
+    assert np.abs(rad - r).mean() < 0.01 and np.percentile(np.abs(rad - r), 95) < 0.01
