@@ -83,7 +83,7 @@ def test_synthetic_scene_retrieval():
             synth.render(scene, intr, synth.look_pose(pos[i] + off, yaw[i] + turn, pitch[i]))[0]
         )
     recall, same, diff = _recall(default_model(), db, queries)
-    # chance is 1/16; a 16x12 colour thumbnail gets about 0.75 on these views
+    # chance is 1/16; VLAD gets 1.0 here, a 16x12 colour thumbnail 0.875
     assert recall >= 0.8
     assert same > diff
 
