@@ -154,7 +154,7 @@ def start(
     _logging()
     run = out if out is not None else Path("runs") / swarm
     rc = run_agent(cfg, sequence, run / f"agent{agent}", gt_poses=gt_poses)
-    raise typer.Exit(rc)
+    sys.exit(rc)  # typer.Exit would be swallowed with standalone_mode=False (cli/main.py)
 
 
 def launch(
@@ -226,7 +226,7 @@ def launch(
         print(
             "daemons that failed: " + ", ".join(f"agent {k} (exit {rc})" for k, rc in died.items())
         )
-    raise typer.Exit(0 if not died else 1)
+    sys.exit(0 if not died else 1)
 
 
 def status(
@@ -308,7 +308,7 @@ def status(
         return
     if not live:
         print(f"no live agents in swarm {swarm!r} (within {timeout:g} s)")
-        raise typer.Exit(1)
+        sys.exit(1)
     for a in live:
         s = a.stats
         if s is None:

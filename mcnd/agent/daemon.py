@@ -25,6 +25,7 @@ poses, keyframes and weights are the pipeline's.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
@@ -110,7 +111,7 @@ class Progress:
     frame: int = 0
     n_frames: int = 0
     keyframes: int = 0
-    pose_updates_sent: int = 0
+    pose_update_batches: int = 0
     map_version: int = 0
     error: str = ""
 
@@ -341,7 +342,7 @@ class Daemon:
             for k in moved:
                 self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
             self.pose_version += 1
-            self.progress.pose_updates_sent += 1
+            self.progress.pose_update_batches += 1
             msg = PoseUpdates(
                 version=self.pose_version,
                 kf_ids=np.array(moved, dtype=np.int64),
@@ -455,7 +456,7 @@ class Daemon:
         with self.lock:
             rec.msgs[msg.TYPE] = rec.msgs.get(msg.TYPE, 0) + 1
             if isinstance(msg, Hello):
-                rec.hello = {k: getattr(msg, k) for k in msg.__dataclass_fields__}
+                rec.hello = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
             elif isinstance(msg, KeyframeDescriptors):
                 from protocol.messages import poses_as_matrices
 
@@ -580,7 +581,7 @@ class Daemon:
                 "n_frames": p.n_frames,
                 "keyframes": p.keyframes,
                 "map_version": p.map_version,
-                "pose_updates_sent": p.pose_updates_sent,
+                "pose_update_batches": p.pose_update_batches,
                 "peers": self.live_peers(),
                 "sent_bytes": sum(t.sent_bytes for t in tot),
                 "recv_bytes": sum(t.recv_bytes for t in tot),
@@ -694,9 +695,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / "config.toml")
 
-    pose_source = make_pose_source(
-        cfg, sequence.intrinsics, sequence.gt_poses() if gt_poses else None
-    )
+    pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
     descriptor = descriptors.default_model()
     with session_from_config(net) as transport:

@@ -253,7 +253,10 @@ def write_plots(rep: LinkReport, out_dir: str | Path, bin_s: float = 1.0) -> lis
     for l in rep.links:
         fig, ax = plt.subplots(figsize=(7, 3.2))
         t_end = l.duration_s
-        for series, label in ((l.series, "sent"), (l.recv_series, "received")):
+        for series, label in (
+            (l.series, f"sent {l.src} -> {l.dst}"),
+            (l.recv_series, f"received {l.dst} -> {l.src}"),
+        ):
             x, y = binned_rate(series, bin_s, t_end)
             if x:
                 ax.step(x, [v / 1e3 for v in y], where="mid", label=label)
