@@ -187,12 +187,12 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
     for m, a, b in zip(ids, starts, bounds, strict=True):
         idx = order[a:b]
         k = mats.k[m].astype(np.float32)  # (J, 3)
-        kp = np.einsum("nc,jc->nj", p32[idx], k)  # (n, J)
-        kn = np.einsum("nc,jc->nj", n32[idx], k)
+        kp = p32[idx] @ k.T  # (n, J)
+        kn = n32[idx] @ k.T
         kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
         att = np.exp(-0.5 * kt2 * (0.4 * fp[idx, None]) ** 2)
         s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
-        out[idx] = mats.base[m][None, :] + np.einsum("nj,jc->nc", s, mats.amp[m].astype(np.float32))
+        out[idx] = mats.base[m][None, :] + s @ mats.amp[m].astype(np.float32)
     return np.clip(out, 0.0, 1.0)
 
 
@@ -359,18 +359,17 @@ class Scene:
 
     def shade(self, p: np.ndarray, n: np.ndarray, alb: np.ndarray) -> np.ndarray:
         """Lambert from the room lights plus ambient; n faces the viewer. (N, 3) in [0, 1]."""
+        p = p.astype(np.float32)
+        n = n.astype(np.float32)
         light = 0.32 + 0.08 * n[:, 2]
         for pos, room in zip(self.lights, self.light_rooms, strict=True):
-            inside = (
-                (p[:, 0] > room.x0 - 0.05)
-                & (p[:, 0] < room.x1 + 0.05)
-                & (p[:, 1] > room.y0 - 0.05)
-                & (p[:, 1] < room.y1 + 0.05)
-            )
-            d = pos[None, :] - p
-            dist2 = (d * d).sum(1)
-            cos = np.maximum((d * n).sum(1) / np.sqrt(dist2 + 1e-12), 0.0)
-            light = light + inside * 0.75 * cos / (1.0 + dist2 / 6.0)
+            x, y = p[:, 0], p[:, 1]
+            inside = (x > room.x0 - 0.05) & (x < room.x1 + 0.05)
+            inside &= (y > room.y0 - 0.05) & (y < room.y1 + 0.05)
+            d = pos.astype(np.float32)[None, :] - p
+            dist2 = np.einsum("nc,nc->n", d, d)
+            cos = np.maximum(np.einsum("nc,nc->n", d, n) / np.sqrt(dist2 + 1e-12), 0.0)
+            light += inside * (0.75 * cos / (1.0 + dist2 / 6.0))
         return np.clip(alb * light[:, None], 0.0, 1.0)
 
     def mesh(self):
