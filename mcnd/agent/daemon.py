@@ -11,8 +11,8 @@ Threads:
   enqueue): peer joins and leaves, received messages (decoded here, bad
   ones counted and dropped), weight queries (answered with a delta since the
   version the asking peer holds, one DeltaEncoder per peer).
-- weights: every `weights_period_s` asks each live peer for its weights
-  since the version held, and applies the answer.
+- weights-<peer>: one per live peer; every `weights_period_s` asks that
+  peer for its weights since the version held, and applies the answer.
 - report: rewrites links.json, peers/agent<K>.json and status.json in the
   run folder every `report_period_s` and publishes link stats on the stats
   key every `stats_period_s`.
@@ -180,6 +180,7 @@ class Daemon:
         self.queries_answered = 0
         self.queries_empty = 0
         self._handles: list[Any] = []
+        self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
 
     # ------------------------------------------------------------------ util
@@ -225,7 +226,6 @@ class Daemon:
         self.peers = Peers(self.transport, self.swarm, self.agent, self.inbox)
         threads = [
             threading.Thread(target=self._net_loop, name="net", daemon=True),
-            threading.Thread(target=self._weights_loop, name="weights", daemon=True),
             threading.Thread(target=self._report_loop, name="report", daemon=True),
         ]
         for t in threads:
@@ -409,6 +409,17 @@ class Daemon:
                 rec.live, rec.joins = True, rec.joins + 1
             link.up()
             with self.lock:
+                t = self._pullers.get(ev.agent)
+                if t is None or not t.is_alive():
+                    t = threading.Thread(
+                        target=self._weights_loop,
+                        args=(ev.agent,),
+                        name=f"weights-{ev.agent}",
+                        daemon=True,
+                    )
+                    self._pullers[ev.agent] = t
+                    t.start()
+            with self.lock:
                 hello = Hello(
                     agent=self.agent,
                     swarm=self.swarm,
@@ -517,12 +528,14 @@ class Daemon:
             self.queries_answered += 1
 
     # ------------------------------------------------------------------ weights
-    def _weights_loop(self) -> None:
+    def _weights_loop(self, peer: int) -> None:
+        """One puller per live peer, so a peer that vanishes mid-transfer stalls only itself."""
+        rec = self.record(peer)
         while not self.finished.wait(self.weights_period_s):
-            for peer in self.live_peers():
-                if self.finished.is_set():
+            with self.lock:
+                if not rec.live or self._pullers.get(peer) is not threading.current_thread():
                     return
-                self._pull_weights(peer)
+            self._pull_weights(peer)
 
     def _pull_weights(self, peer: int) -> None:
         from protocol import CHANNEL_MAX_BYTES, ProtocolError, decode

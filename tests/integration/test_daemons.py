@@ -57,6 +57,17 @@ def log_tail(run: Path, k: int) -> str:
     return p.read_text()[-3000:] if p.exists() else "(no log)"
 
 
+def inject_garbage(endpoint: str, key: str) -> None:
+    """A stranger (agent 9) puts bytes that are no mcnd frame on a daemon's inbox."""
+    from mcnd.net.links import CHUNK_HEADER
+    from mcnd.net.session import open_session
+
+    with open_session(connect=[endpoint]) as t:
+        wait_for(lambda: t.tokens("mcnd/default/1/alive"), 30, "agent 1's token")
+        t.put(key, b"\x28\xb5\x2f\xfd not a frame", CHUNK_HEADER.pack(1, 0, 1), channel="desc")
+        t.put(key + "x", b"junk", None, channel="desc")  # not even an mcnd key
+
+
 def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
     data = synth_scene(agents=2, frames=16, width=160, height=120)
     run = tmp_path / "run"
@@ -94,6 +105,7 @@ def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
 
         for k, p in procs.items():
             assert p.poll() is None, log_tail(run, k)
+        inject_garbage(e1, "mcnd/default/9/to/1/desc")
         wait_for(exchanged, 200, "both agents to hold the other's keyframes and a weight delta")
         for p in procs.values():
             p.send_signal(signal.SIGTERM)
@@ -134,6 +146,10 @@ def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
         arrays = np.load(d / "peers" / f"agent{b}_weights.npz")
         assert int(arrays["version"]) >= 1 and len(arrays.files) > 1
 
+    # the garbage was counted and dropped; the daemon went on
+    stranger = read_json(run / "agent1" / "peers" / "agent9.json")
+    assert stranger["bad_msgs"] == 1 and stranger["keyframes"] == 0
+
     # mcnd report renders the run: tables and one plot per directed link
     r = subprocess.run(MCND + ["report", str(run)], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
@@ -165,6 +181,15 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
 
     try:
         wait_for(all_met, 200, "three agents to exchange keyframe descriptors")
+        # mcnd status sees the three of them and their link stats
+        r = subprocess.run(
+            MCND + ["status", "--run", str(run), "--json", "--timeout", "10"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        live = {a["agent"]: a for a in json.loads(r.stdout)}
+        assert sorted(live) == [1, 2, 3], r.stdout
+        assert all(len(a["links"]) == 2 for a in live.values()), r.stdout
         pid3 = status(3)["pid"]
         os.kill(pid3, signal.SIGKILL)
         # the others notice within a lease and go on
