@@ -1039,22 +1039,6 @@ def motion_steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dt, np.arccos(cos)
 
 
-def _sections(tour: Tour, n: int, span: float, shift_frac: float, u0: float) -> list[float]:
-    """Start effort of each agent's section; neighbours shifted by shift_frac * span.
-
-    The group of sections is centred at a seed-fixed place of the tour (kept
-    inside an open tour where it fits), so changing the shift moves the
-    agents apart symmetrically.
-    """
-    shift = shift_frac * span
-    total = span + (n - 1) * shift
-    centre = span / 2 + u0 * max(0.0, tour.length - span)
-    s0 = centre - total / 2
-    if not tour.closed:
-        s0 = min(max(s0, 0.0), max(0.0, tour.length - total))
-    return [s0 + k * shift for k in range(n)]
-
-
 def _surface(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
     """(P, 3) surface points the poses see, one per 2 cm voxel (first hit kept)."""
     pts = []
@@ -1079,6 +1063,27 @@ def voxel_first(p: np.ndarray, size: float) -> np.ndarray:
     return np.unique(key, return_index=True)[1]
 
 
+def _overlap_intrinsics() -> Intrinsics:
+    f = 0.5 * 120 / np.tan(np.deg2rad(35.0))
+    return Intrinsics(120, 90, f, f, 59.5, 44.5)
+
+
+def _views(poses: np.ndarray, max_views: int) -> np.ndarray:
+    return poses[:: max(1, int(np.ceil(len(poses) / max_views)))]
+
+
+def _pair_overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean over both directions of the fraction of one surface within 5 cm of the other."""
+    from scipy.spatial import cKDTree
+
+    if len(a) == 0 or len(b) == 0:
+        return 0.0
+    r = OVERLAP_RADIUS_M
+    ab = np.mean(cKDTree(b).query(a, distance_upper_bound=r)[0] < r)
+    ba = np.mean(cKDTree(a).query(b, distance_upper_bound=r)[0] < r)
+    return float((ab + ba) / 2)
+
+
 def measure_overlap(
     scene: Scene,
     trajectories: list[np.ndarray],
@@ -1092,25 +1097,9 @@ def measure_overlap(
     Surfaces are sampled by rendering depth of every few poses (at most
     max_views per agent) at 120x90, 70 degrees (or intr).
     """
-    from scipy.spatial import cKDTree
-
-    if intr is None:
-        f = 0.5 * 120 / np.tan(np.deg2rad(35.0))
-        intr = Intrinsics(120, 90, f, f, 59.5, 44.5)
-    surf = []
-    for poses in trajectories:
-        step = max(1, int(np.ceil(len(poses) / max_views)))
-        surf.append(_surface(scene, intr, poses[::step]))
-    out = []
-    r = OVERLAP_RADIUS_M
-    for a, b in zip(surf[:-1], surf[1:], strict=True):
-        if len(a) == 0 or len(b) == 0:
-            out.append(0.0)
-            continue
-        ab = np.mean(cKDTree(b).query(a, distance_upper_bound=r)[0] < r)
-        ba = np.mean(cKDTree(a).query(b, distance_upper_bound=r)[0] < r)
-        out.append(float((ab + ba) / 2))
-    return out
+    intr = intr or _overlap_intrinsics()
+    surf = [_surface(scene, intr, _views(P, max_views)) for P in trajectories]
+    return [_pair_overlap(a, b) for a, b in zip(surf[:-1], surf[1:], strict=True)]
 
 
 def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
@@ -1134,43 +1123,52 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
         for _ in range(N)
     ]
     u0 = rng.uniform()
+    tour = scene.tour
 
-    def trajs(span, shift_frac):
-        starts = _sections(scene.tour, N, span, shift_frac, u0)
-        return [
-            _agent_poses(scene.tour, s, span, F, mo) for s, mo in zip(starts, motions, strict=True)
-        ]
+    def poses(k: int, start: float, span: float) -> np.ndarray:
+        return _agent_poses(tour, start, span, F, motions[k])
 
     # slowest common speed that keeps every agent inside the per-frame bounds
-    span = span0
-    if not scene.tour.closed:
-        span = min(span, scene.tour.length / max(1.0, 1 + (N - 1) * 0.5))
+    span = span0 if tour.closed else min(span0, tour.length / max(1.0, (N + 1) / 2))
     for _ in range(30):
         worst = 0.0
-        for P in trajs(span, 1.0):
-            dt, dr = motion_steps(P)
+        for k in range(N):
+            dt, dr = motion_steps(poses(k, k * span, span))
             worst = max(worst, dt.max() / (0.95 * MAX_STEP_M), dr.max() / (0.95 * MAX_STEP_RAD))
         if worst <= 1.0:
             break
         span *= 0.97 / worst
+    centre = span / 2 + u0 * max(0.0, tour.length - span)
     if N == 1:
-        return trajs(span, 1.0)
-    # bisection on the section shift (fraction of span; > 1 leaves a gap) for the asked overlap
-    if scene.tour.closed:  # spread at most evenly around the loop
-        hi_shift = max(1.0, scene.tour.length / (N * span))
-    else:
-        hi_shift = max(1.0, (scene.tour.length - span) / ((N - 1) * span))
-    lo, hi = 0.0, hi_shift
-    best = (np.inf, hi)
-    for _ in range(10):
-        mid = (lo + hi) / 2
-        ov = float(np.mean(measure_overlap(scene, trajs(span, mid), max_views=10)))
-        best = min(best, (abs(ov - spec.overlap), mid))
-        if ov > spec.overlap:
-            lo = mid
-        else:
-            hi = mid
-    return trajs(span, best[1])
+        return [poses(0, centre - span / 2, span)]
+    # place agents one after the other, each shifted along the tour from the previous one by
+    # bisection so that the pair overlaps as asked; then centre the group and do it again
+    intr = _overlap_intrinsics()
+    total = N * span  # first guess: sections end to end
+    for _ in range(2):
+        s0 = centre - total / 2
+        if not tour.closed:
+            s0 = min(max(s0, 0.0), max(0.0, tour.length - total))
+        starts = [s0]
+        for k in range(1, N):
+            prev = _surface(scene, intr, _views(poses(k - 1, starts[-1], span), 10))
+            if tour.closed:  # at most an even spread around the loop
+                hi = max(1.0, tour.length / (N * span))
+            else:
+                hi = max(0.0, (tour.length - span - starts[-1]) / span)
+            lo, best = 0.0, (np.inf, hi)
+            for _ in range(10):
+                mid = (lo + hi) / 2
+                cur = _surface(scene, intr, _views(poses(k, starts[-1] + mid * span, span), 10))
+                ov = _pair_overlap(prev, cur)
+                best = min(best, (abs(ov - spec.overlap), mid))
+                lo, hi = (mid, hi) if ov > spec.overlap else (lo, mid)
+            starts.append(starts[-1] + best[1] * span)
+        new_total = starts[-1] + span - starts[0]
+        if abs(new_total - total) < 0.25 * span:
+            break
+        total = new_total
+    return [poses(k, st, span) for k, st in enumerate(starts)]
 
 
 # --------------------------------------------------------------------------- writing
