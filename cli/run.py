@@ -28,7 +28,8 @@ def run(
         typer.Option("--set", metavar="K=V", help="Override a config key, e.g. mapping.iters=20."),
     ] = None,
     threads: Annotated[
-        int | None, typer.Option("--threads", help="torch CPU threads (default: torch's).")
+        int | None,
+        typer.Option("--threads", help="torch CPU threads (default: mapping.threads)."),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     layout: LayoutOpt = None,
@@ -53,8 +54,11 @@ def run(
 
     from mcnd.agent.pipeline import Pipeline, make_pose_source
 
-    if threads:
-        torch.set_num_threads(threads)
+    n_threads = threads if threads is not None else cfg.mapping.threads
+    if n_threads < 0:
+        raise InputError("--threads", f"must be >= 0, got {n_threads}")
+    if n_threads:
+        torch.set_num_threads(n_threads)
     torch.manual_seed(0)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.toml")

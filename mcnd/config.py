@@ -74,7 +74,7 @@ class RenderConfig:
     @classmethod
     def for_preset(cls, name: str) -> RenderConfig:
         if name == "cpu":
-            return cls(n_stratified=16, n_surface=8)
+            return cls(n_stratified=12, n_surface=8)
         return cls()
 
 
@@ -96,6 +96,7 @@ class MappingConfig:
     kf_translation_m: float = 0.15
     kf_rotation_deg: float = 10.0
     device: str = "auto"  # auto (cuda when available), cpu, cuda
+    threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     w_rgb: float = 5.0
     w_depth: float = 0.1
     w_sdf_middle: float = 200.0
@@ -107,7 +108,7 @@ class MappingConfig:
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
         if name == "cpu":
-            return cls(iters=10, first_iters=100, rays=1024)
+            return cls(iters=10, first_iters=100, rays=1024, threads=1)
         if name == "paper":
             return cls()
         return cls(iters=15, first_iters=300, rays=4000, kf_every=4)

@@ -265,6 +265,7 @@ class Pipeline:
                 "iters": iters,
                 "map_s": res.seconds,
                 "loss": res.loss,
+                "loss_first": res.loss_first,
             }
         )
         return iters, res.loss

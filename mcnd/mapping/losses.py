@@ -80,7 +80,6 @@ def mapping_loss(
         + w.sdf_tail * l_tail
         + w.free * l_free
     )
-    terms = LossTerms(
-        float(total), float(l_rgb), float(l_depth), float(l_mid), float(l_tail), float(l_free)
-    )
+    vals = torch.stack([total, l_rgb, l_depth, l_mid, l_tail, l_free]).detach().tolist()
+    terms = LossTerms(*vals)
     return total, terms

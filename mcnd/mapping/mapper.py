@@ -28,6 +28,7 @@ from mcnd.types import Frame
 class MapResult:
     iters: int
     loss: float | None
+    loss_first: float | None
     terms: LossTerms | None
     seconds: float
     pose_updates: dict[int, np.ndarray] = field(default_factory=dict)
@@ -72,7 +73,7 @@ class Mapper:
             if enc:
                 groups.append({"params": enc, "lr": self.lr})
             groups.append({"params": [self.renderer.log_beta], "lr": self.decoder_lr})
-            self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99))
+            self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), foreach=True)
         return self._opts[submap]
 
     def _current_rays(self, frame: Frame, n: int):
@@ -104,6 +105,7 @@ class Mapper:
             x, submap, with_color, color_mask
         )
         last: LossTerms | None = None
+        first_loss: float | None = None
         for _ in range(iters):
             uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur)
             o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
@@ -118,6 +120,8 @@ class Mapper:
             o, d, rgb, dep = (torch.cat(a) for a in (o, d, rgb, dep))
             batch = self.renderer.render(query, o, d, dep, perturb=True)
             loss, last = mapping_loss(batch, rgb, dep, self.weights)
+            if first_loss is None:
+                first_loss = last.total
             opt.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)
@@ -139,6 +143,7 @@ class Mapper:
         return MapResult(
             iters=iters,
             loss=last.total if last else None,
+            loss_first=first_loss,
             terms=last,
             seconds=time.perf_counter() - t0,
             pose_updates=updates,

@@ -67,9 +67,13 @@ def observed_mask(points: torch.Tensor, views: ViewSet, truncation: float) -> to
     and no further than depth + truncation (space behind observed surfaces is unseen)."""
     N = points.shape[0]
     seen = torch.zeros(N, dtype=torch.bool, device=points.device)
+    todo = torch.arange(N, device=points.device)  # points not yet seen by any view
     h, w = views.depth.shape[1:]
     for i in range(views.w2c.shape[0]):
-        pc = points @ views.w2c[i, :3, :3].T + views.w2c[i, :3, 3]
+        if todo.numel() == 0:
+            break
+        p = points[todo]
+        pc = p @ views.w2c[i, :3, :3].T + views.w2c[i, :3, 3]
         z = pc[:, 2]
         zs = z.clamp(min=1e-6)
         u = (pc[:, 0] / zs * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
@@ -78,7 +82,9 @@ def observed_mask(points: torch.Tensor, views: ViewSet, truncation: float) -> to
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
         d = torch.zeros_like(z)
         d[inside] = views.depth[i][vi[inside], ui[inside]]
-        seen |= inside & (d > 0) & (z <= d + truncation)
+        ok = inside & (d > 0) & (z <= d + truncation)
+        seen[todo[ok]] = True
+        todo = todo[~ok]
     return seen
 
 
@@ -95,7 +101,7 @@ def extract_mesh(
     views: ViewSet | None = None,
     truncation: float = 0.1,
     keep: Callable[[torch.Tensor], torch.Tensor] | None = None,
-    block: int = 8,
+    block: int = 4,
     chunk: int = 65536,
     device: torch.device | str = "cpu",
 ) -> Mesh:
@@ -140,15 +146,9 @@ def extract_mesh(
         )
 
     active = corners_any(near) | (corners_any(pos) & corners_any(neg))
-    # dilate by one block
-    a = np.pad(active, 1)
-    dil = np.zeros_like(active)
-    for dx in range(3):
-        for dy in range(3):
-            for dz in range(3):
-                dil |= a[
-                    dx : dx + active.shape[0], dy : dy + active.shape[1], dz : dz + active.shape[2]
-                ]
+    # a block's half-diagonal must stay under the truncation so that any surface in it
+    # leaves some corner with |sdf| < 1; no dilation is needed then
+    dil = active
     # unevaluated voxels take their nearest block corner's value (keeps signs consistent)
     near_c = [
         np.searchsorted(c, np.arange(n) - block / 2).clip(0, len(c) - 1)

@@ -1,0 +1,81 @@
+"""On a tiny synthetic scene the mapper lowers its loss and its mesh lies near the GT mesh."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.agent.checkpoint import load_checkpoint
+from mcnd.agent.pipeline import GTPoseSource, Pipeline, make_pose_source
+from mcnd.config import load_config
+from mcnd.data import open_sequence
+from mcnd.eval.recon import evaluate_mesh
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_gt_pose_source_keyframes_every_k_and_on_motion():
+    src = GTPoseSource(every=3, translation_m=0.5, rotation_deg=90)
+    from mcnd.types import Frame
+
+    kfs = []
+    for i in range(7):
+        T = np.eye(4)
+        T[0, 3] = 0.0 if i < 5 else 1.0  # a jump at frame 5
+        r = src.track(Frame(i, i / 30, np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2)), T))
+        kfs.append(r.keyframe_id)
+    assert kfs == [0, None, None, 1, None, 2, None]
+    assert src.trajectory().shape == (7, 4, 4) and sorted(src.keyframe_poses()) == [0, 1, 2]
+
+
+def test_mapper_lowers_loss_and_mesh_near_gt(tiny_scene, tmp_path, one_thread):
+    torch.manual_seed(0)
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "mapping.first_iters=80",
+            "mapping.iters=10",
+            "mapping.kf_every=4",
+            "mapping.mesh_voxel_m=0.03",
+            "mapping.rays=768",
+        ],
+    )
+    pipe = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, True))
+    versions = []
+    for i in range(len(seq)):
+        r = pipe.step(seq.frame(i))
+        versions.append(pipe.field_version())
+        assert r.index == i and r.pose.shape == (4, 4)
+    log = pipe.kf_log
+    assert len(log) >= 5 and versions == sorted(versions) and versions[-1] == len(log)
+    assert log[-1]["loss"] < 0.5 * log[0]["loss_first"]
+    pipe.write_outputs(tmp_path / "run")
+    for name in ("mesh.ply", "traj.txt", "kf_traj.txt", "report.json", "checkpoint/field.npz"):
+        assert (tmp_path / "run" / name).exists(), name
+    rep = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert rep["keyframes"] == len(log) and rep["psnr_db"] > 15 and rep["map_size_mb"] > 0
+    assert len((tmp_path / "run" / "traj.txt").read_text().splitlines()) == len(seq)
+    res = evaluate_mesh(
+        tmp_path / "run" / "mesh.ply",
+        tiny_scene / "mesh.ply",
+        points=50_000,
+        cameras=(seq.intrinsics, seq.gt_poses()),
+    )
+    assert res.accuracy_cm < 4.0 and res.completion_cm < 5.0 and res.completion_ratio_pct > 80
+    # the checkpoint round-trips into a fresh pipeline with the same field
+    state, kfs, ver = load_checkpoint(tmp_path / "run" / "checkpoint")
+    assert ver["field_version"] == pipe.field_version() and len(kfs["ids"]) == len(log)
+    other = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, True))
+    other.load_field_state(state)
+    x = torch.tensor(np.asarray(pipe.chain.boxes[0].centre, np.float32)[None])
+    torch.testing.assert_close(other.chain.query(x).sdf, pipe.chain.query(x).sdf)
