@@ -47,6 +47,11 @@ def synth(
     if r.overlaps:
         ov = ", ".join(f"{o:.2f}" for o in r.overlaps)
         print(f"overlap of neighbouring agents (asked {overlap:.2f}): {ov}")
+        if max(abs(o - overlap) for o in r.overlaps) > 0.1:
+            print(
+                "note: this scene cannot place the agents that far apart (or close); "
+                "fewer frames, fewer agents or a larger --scene (apartment, corridor) help"
+            )
     print(
         f"motion per frame: mean {r.mean_step_cm:.2f} cm / {r.mean_step_deg:.2f} deg, "
         f"max {r.max_step_cm:.2f} cm / {r.max_step_deg:.2f} deg; "
