@@ -535,7 +535,10 @@ class Daemon:
             with self.lock:
                 if not rec.live or self._pullers.get(peer) is not threading.current_thread():
                     return
-            self._pull_weights(peer)
+            try:
+                self._pull_weights(peer)
+            except Exception:  # a transport error: try again next period
+                log.exception("agent %d: pulling weights from %d", self.agent, peer)
 
     def _pull_weights(self, peer: int) -> None:
         from protocol import CHANNEL_MAX_BYTES, ProtocolError, decode

@@ -2,11 +2,13 @@
 
     python -m tests.integration.netns_peer send LISTEN_EP N_BYTES BUDGET OUT.json
     python -m tests.integration.netns_peer recv CONNECT_EP N_BYTES OUT.json
+    python -m tests.integration.netns_peer listen|dial EP LEASE_S OUT.json STOP_FILE
 
 The sender waits for the receiver's liveliness token, pushes N_BYTES in
 100 kB messages through a metered Link, and writes its link totals once the
 receiver has left; the receiver counts what arrives and leaves when all of
-it is in.
+it is in. listen/dial hold a liveliness token and log the other's joins and
+leaves (the partition test).
 """
 
 from __future__ import annotations
@@ -68,9 +70,31 @@ def recv(ep: str, n_bytes: int, out: str) -> None:
         links.close()
 
 
+def watch(role: str, ep: str, lease_s: float, out: str, stop_file: str) -> None:
+    """Hold a token and log peer joins/leaves (t since start) until stop_file exists."""
+    import os
+
+    me = 1 if role == "listen" else 2
+    kw = {"listen": [ep]} if role == "listen" else {"connect": [ep]}
+    t0 = time.monotonic()
+    with open_session(lease_s=lease_s, **kw) as t:
+        peers = Peers(t, "nstest", me)
+        events = []
+        while not os.path.exists(stop_file):
+            try:
+                ev = peers.events.get(timeout=0.05)
+            except Exception:
+                continue
+            events.append([round(time.monotonic() - t0, 3), ev.agent, ev.joined])
+            write_json_atomic(out, {"events": events})
+        peers.close()
+
+
 if __name__ == "__main__":
     role = sys.argv[1]
-    if role == "send":
+    if role in ("listen", "dial"):
+        watch(role, sys.argv[2], float(sys.argv[3]), sys.argv[4], sys.argv[5])
+    elif role == "send":
         send(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     else:
         recv(sys.argv[2], int(sys.argv[3]), sys.argv[4])

@@ -12,9 +12,12 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+
+from tests.integration.netutil import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "deployments" / "faults" / "netns.sh"
@@ -109,3 +112,54 @@ def test_counted_bytes_agree_with_tbf(netns, tmp_path):
     assert recv["payload"] == n_bytes
     assert recv["recv_bytes"] == sent["sent_bytes"]
     assert abs(ratio - 1.0) <= 0.10
+
+
+def test_partition_drops_peer_within_lease_and_heals(netns, tmp_path):
+    ns, subnet, env = netns
+    lease = 2.0
+    ep = f"tcp/{subnet}.1:7448"
+    stop = tmp_path / "stop"
+    outs = {r: tmp_path / f"{r}.json" for r in ("listen", "dial")}
+    procs = [
+        subprocess.Popen(
+            [
+                "bash",
+                str(SCRIPT),
+                "exec",
+                side,
+                sys.executable,
+                "-m",
+                "tests.integration.netns_peer",
+                role,
+                ep,
+                str(lease),
+                str(outs[role]),
+                str(stop),
+            ],
+            cwd=ROOT,
+            env=env,
+        )  # fmt: skip
+        for side, role in (("a", "listen"), ("b", "dial"))
+    ]
+
+    def events(role):
+        try:
+            return json.loads(outs[role].read_text())["events"]
+        except (OSError, json.JSONDecodeError):
+            return []
+
+    try:
+        wait_for(lambda: events("listen") and events("dial"), 30, "the two to meet")
+        ns("partition")
+        t_cut = time.monotonic()
+        wait_for(lambda: any(not e[2] for e in events("listen")), 10 * lease, "agent 1 to drop 2")
+        dropped_after = time.monotonic() - t_cut
+        ns("heal")
+        wait_for(lambda: sum(e[2] for e in events("listen")) >= 2, 60, "agent 2 to rejoin")
+    finally:
+        stop.write_text("")
+        for p in procs:
+            p.wait(timeout=30)
+    print(f"dropped {dropped_after:.1f} s after the partition (lease {lease} s)")
+    assert dropped_after <= 2 * lease + 2.0
+    assert [e[1:] for e in events("listen")][:3] == [[2, True], [2, False], [2, True]]
