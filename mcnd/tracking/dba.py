@@ -134,7 +134,7 @@ def residual_weights(
     r: torch.Tensor, weight: torch.Tensor, valid: torch.Tensor, huber_px: float
 ) -> torch.Tensor:
     """(E, M, 2) residual, (E, M) confidence, (E, M) valid -> (E, M) IRLS weight (Huber)."""
-    n = r.norm(dim=-1)
+    n = (r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1]).sqrt()
     hub = torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp(min=1e-12))
     return weight * hub * valid
 
@@ -161,8 +161,8 @@ def linearise(
     P = project(G, z, rays, cam, edges.ii, edges.jj)
     r = edges.target - P.uv
     w = residual_weights(r, edges.weight, P.valid, huber_px)  # (E, M)
-    wr = w[..., None] * r  # (E, M, 2)
-    cost = float((w[..., None] * r * r).sum())
+    r0, r1 = r[..., 0], r[..., 1]
+    cost = float((w * (r0 * r0 + r1 * r1)).sum())
     ii, jj = edges.ii, edges.jj
     E = len(edges)
     w2 = w[..., None].expand(E, M, 2).reshape(E, 2 * M, 1)
@@ -191,16 +191,17 @@ def linearise(
     # depth block (diagonal) and gradient
     Cz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
     wz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
-    Cz.index_add_(0, ii, (w * (P.Jz * P.Jz).sum(-1)))
-    wz.index_add_(0, ii, (P.Jz * wr).sum(-1))
+    Jz0, Jz1 = P.Jz[..., 0], P.Jz[..., 1]
+    Cz.index_add_(0, ii, w * (Jz0 * Jz0 + Jz1 * Jz1))
+    wz.index_add_(0, ii, w * (Jz0 * r0 + Jz1 * r1))
     a = alpha * cam.fx * cam.fx * prior_valid.to(G.dtype)
     Cz = Cz + a
     wz = wz + a * (z_prior - z)
     cost += float((a * (z_prior - z) ** 2).sum())
     # pose-depth coupling: edge e touches depths of ii[e] from poses ii[e] and jj[e]
-    wJz = P.Jz * w[..., None]  # (E, M, 2)
-    Ei = (P.Ji * wJz[..., None]).sum(2)  # (E, M, 6)
-    Ej = (P.Jj * wJz[..., None]).sum(2)
+    wJz0, wJz1 = (w * Jz0)[..., None], (w * Jz1)[..., None]
+    Ei = P.Ji[:, :, 0] * wJz0 + P.Ji[:, :, 1] * wJz1  # (E, M, 6)
+    Ej = P.Jj[:, :, 0] * wJz0 + P.Jj[:, :, 1] * wJz1
     keys = torch.cat([ii * N + ii, jj * N + ii])
     uniq, inv = torch.unique(keys, return_inverse=True)
     Eb = torch.zeros(uniq.numel(), M, 6, dtype=G.dtype, device=G.device)
@@ -214,7 +215,6 @@ def solve(
     fixed_depths: bool = False,
     depth_damping: float = 1e-4,
     pose_damping: float = 1e-4,
-    chunk: int = 256,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One damped Gauss-Newton step -> (dxi (N, 6), dz (N, M)).
 
@@ -234,18 +234,21 @@ def solve(
         Eb, bp, bs = eq.Eb[free_block], eq.block_pose[free_block], eq.block_src[free_block]
         F = Eb * Cinv[bs][..., None]  # (nb, M, 6) = E C^-1
         # rhs -= E C^-1 w
-        rhs_b = (F * eq.w[bs][..., None]).sum(1)  # (nb, 6)
+        rhs_b = (F.transpose(1, 2) @ eq.w[bs][..., None])[..., 0]  # (nb, 6)
         rhs6 = rhs.reshape(N, 6).clone()
         rhs6.index_add_(0, bp, -rhs_b)
         rhs = rhs6.reshape(-1)
-        # S -= sum over block pairs with the same source of F_b1^T E_b2
-        same = bs[:, None] == bs[None, :]
-        b1, b2 = same.nonzero(as_tuple=True)
+        # S -= E C^-1 E^T: blocks sharing a source keyframe couple their poses;
+        # one (6k x M) @ (M x 6k) product per source keyframe with k blocks
         S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).clone()
-        for k in range(0, b1.numel(), chunk):
-            p1, p2 = b1[k : k + chunk], b2[k : k + chunk]
-            blk = F[p1].transpose(1, 2) @ Eb[p2]  # (P, 6, 6)
-            S4.index_put_((bp[p1], bp[p2]), -blk, accumulate=True)
+        for src in torch.unique(bs).tolist():
+            idx = (bs == src).nonzero()[:, 0]
+            k = idx.numel()
+            Fm = F[idx].permute(1, 0, 2).reshape(M, 6 * k)
+            Em = Eb[idx].permute(1, 0, 2).reshape(M, 6 * k)
+            blk = (Fm.T @ Em).reshape(k, 6, k, 6).permute(0, 2, 1, 3)
+            p = bp[idx]
+            S4.index_put_((p[:, None].expand(k, k), p[None, :].expand(k, k)), -blk, accumulate=True)
         S = S4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     free = (~fixed_poses).repeat_interleave(6)
     dxi = torch.zeros(6 * N, dtype=dt, device=dev)
@@ -260,7 +263,7 @@ def solve(
     dxi = dxi.reshape(N, 6)
     dz = torch.zeros_like(eq.C)
     if not fixed_depths:
-        back = (eq.Eb * dxi[eq.block_pose][:, None, :]).sum(-1)  # (nb, M)
+        back = (eq.Eb @ dxi[eq.block_pose][..., None])[..., 0]  # (nb, M)
         t = eq.w.clone()
         t.index_add_(0, eq.block_src, -back)
         dz = Cinv * t
@@ -287,8 +290,11 @@ def bundle_adjust(
     iters: int,
     fixed_depths: bool = False,
     huber_px: float = 2.0,
+    tol: float = 1e-6,
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """`iters` Gauss-Newton steps; returns (G, z, final cost). Shapes as in `linearise`."""
+    """Up to `iters` Gauss-Newton steps, stopping early once no pose moves more
+    than `tol` (twist norm); returns (G, z, cost before the last step).
+    Shapes as in `linearise`."""
     cost = float("nan")
     for _ in range(iters):
         eq = linearise(
@@ -297,6 +303,8 @@ def bundle_adjust(
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost
+        if float(dxi.norm(dim=-1).max()) < tol:
+            break
     return G, z, cost
 
 

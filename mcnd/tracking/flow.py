@@ -49,12 +49,18 @@ class GridFlow:
         return float(np.linalg.norm(self.target[ok] - grid[ok], axis=1).mean())
 
 
-class DenseFlow:
-    """DIS flow between grey images at a reduced resolution.
+@dataclass
+class FlowImage:
+    """A frame prepared for flow: small (h, w) uint8 grey at the flow
+    resolution (DIS), full (H, W) uint8 grey at the input resolution (LK)."""
 
-    Images passed to `dense` / `grid_flow` are already reduced grey images
-    (`to_gray(rgb, scale)`); `scale` converts their pixels to full resolution.
-    """
+    small: np.ndarray
+    full: np.ndarray
+
+
+class DenseFlow:
+    """DIS flow between grey images at a reduced resolution (`scale`), refined
+    on the DBA grid by Lucas-Kanade at the full resolution."""
 
     def __init__(
         self,
@@ -73,6 +79,17 @@ class DenseFlow:
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
         self._dis.setUseSpatialPropagation(True)
 
+    def prepare(self, rgb: np.ndarray) -> FlowImage:
+        """(H, W, 3) uint8 RGB -> FlowImage."""
+        full = to_gray(rgb)
+        if self.scale == 1.0:
+            return FlowImage(full, full)
+        h, w = full.shape
+        small = cv2.resize(
+            full, (round(w * self.scale), round(h * self.scale)), interpolation=cv2.INTER_AREA
+        )
+        return FlowImage(small, full)
+
     def dense(self, gi: np.ndarray, gj: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
         """(h, w) uint8 x2 -> (h, w, 2) float32 flow i -> j in reduced pixels.
 
@@ -86,32 +103,32 @@ class DenseFlow:
 
     def grid_flow(
         self,
-        gi: np.ndarray,
-        gj: np.ndarray,
+        a: FlowImage,
+        b: FlowImage,
         grid: np.ndarray,
-        init_ij: np.ndarray | None = None,
-        init_ji: np.ndarray | None = None,
+        init_ab: np.ndarray | None = None,
+        init_ba: np.ndarray | None = None,
     ) -> tuple[GridFlow, GridFlow]:
-        """Flows i -> j and j -> i sampled on `grid` (M, 2) full-res pixel coordinates.
+        """Flows a -> b and b -> a sampled on `grid` (M, 2) full-res pixel coordinates.
 
-        Returns (flow_ij, flow_ji), each with its own forward-backward confidence
+        Returns (flow_ab, flow_ba), each with its own forward-backward confidence
         w = exp(-(e / sigma)^2), zero where the target leaves the image. With
         lk_win > 0 the grid targets are refined by a single-level Lucas-Kanade
-        step started from the DIS flow (DIS's smoothing biases sub-pixel
-        flow; LK on a small window is unbiased on textured points); points
-        where LK moves more than lk_max_px from DIS or fails are rejected.
+        step on the full-resolution images, started from the DIS flow (DIS's
+        smoothing biases sub-pixel flow; LK on a small window is unbiased on
+        textured points); points where LK moves more than lk_max_px from DIS,
+        or fails, are rejected.
         """
-        f_ij = self.dense(gi, gj, init_ij)
-        f_ji = self.dense(gj, gi, init_ji)
-        a, b = self._sample(f_ij, f_ji, grid), self._sample(f_ji, f_ij, grid)
+        f_ab = self.dense(a.small, b.small, init_ab)
+        f_ba = self.dense(b.small, a.small, init_ba)
+        fa, fb = self._sample(f_ab, f_ba, grid), self._sample(f_ba, f_ab, grid)
         if self.lk_win > 0:
-            a, b = self._refine(gi, gj, grid, a), self._refine(gj, gi, grid, b)
-        return a, b
+            fa, fb = self._refine(a.full, b.full, grid, fa), self._refine(b.full, a.full, grid, fb)
+        return fa, fb
 
     def _refine(self, gi: np.ndarray, gj: np.ndarray, grid: np.ndarray, f: GridFlow) -> GridFlow:
-        s = self.scale
-        p0 = ((grid + 0.5) * s - 0.5).astype(np.float32).reshape(-1, 1, 2)
-        p1 = ((f.target + 0.5) * s - 0.5).astype(np.float32).reshape(-1, 1, 2)
+        p0 = grid.astype(np.float32).reshape(-1, 1, 2)
+        p1 = f.target.astype(np.float32).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-3)
         p1r, st, _ = cv2.calcOpticalFlowPyrLK(
             gi,
@@ -123,7 +140,7 @@ class DenseFlow:
             criteria=crit,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )
-        t = (p1r.reshape(-1, 2) + 0.5) / s - 0.5
+        t = p1r.reshape(-1, 2)
         moved = np.linalg.norm(t - f.target, axis=1)
         ok = (st.reshape(-1) == 1) & (moved <= self.lk_max_px) & np.isfinite(t).all(1)
         target = np.where(ok[:, None], t, f.target).astype(np.float32)

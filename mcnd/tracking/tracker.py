@@ -26,7 +26,7 @@ from mcnd.config import TrackingConfig
 from mcnd.geometry import se3
 from mcnd.tracking import dba
 from mcnd.tracking.covisibility import rigid_flow
-from mcnd.tracking.flow import DenseFlow, GridFlow, rigid_dense_flow, to_gray
+from mcnd.tracking.flow import DenseFlow, FlowImage, GridFlow, rigid_dense_flow
 from mcnd.tracking.loop import global_solve, loop_candidates, loop_correction
 from mcnd.types import Frame, Intrinsics, TrackResult
 
@@ -34,7 +34,7 @@ from mcnd.types import Frame, Intrinsics, TrackResult
 @dataclass
 class _Keyframe:
     frame_index: int
-    gray: np.ndarray  # (h, w) uint8 at flow resolution
+    image: FlowImage  # grey images for flow
     depth_small: np.ndarray  # (h, w) float32 m at flow resolution
     z_prior: torch.Tensor  # (M,) inverse depth from the sensor
     prior_valid: torch.Tensor  # (M,) bool
@@ -45,6 +45,7 @@ class _Edge:
     target: torch.Tensor  # (M, 2)
     weight: torch.Tensor  # (M,)
     loop: bool = False
+    rel: torch.Tensor | None = None  # loop edges: measured G_j G_i^-1 (4, 4)
 
 
 @dataclass
@@ -126,21 +127,21 @@ class Tracker:
     # ------------------------------------------------------------------ per frame
     def track(self, frame: Frame) -> TrackResult:
         """Estimate the pose of `frame`; add a keyframe when the flow says so."""
-        gray = to_gray(frame.rgb, self.flow.scale)
+        image = self.flow.prepare(frame.rgb)
         z_s, z_ok = self._grid_inverse_depth(frame.depth)
         self.stats.frames += 1
         if not self.kfs:
             c2w = frame.pose if frame.pose is not None else np.eye(4)
             G0 = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
-            kid = self._add_keyframe(frame, gray, z_s, z_ok, G0)
+            kid = self._add_keyframe(frame, image, z_s, z_ok, G0)
             return self._finish(G0, kid, {}, False)
         k = len(self.kfs) - 1
         G_pred = self._predict()
-        G_cur, f_kc, f_ck = self._motion_only(k, gray, frame.depth, z_s, z_ok, G_pred)
+        G_cur, f_kc, f_ck = self._motion_only(k, image, frame.depth, z_s, z_ok, G_pred)
         if f_kc.mean_flow(self.grid_np) < self.kf_flow_px:
             return self._finish(G_cur, None, {}, False)
         before = self.G.clone()
-        kid = self._add_keyframe(frame, gray, z_s, z_ok, G_cur)
+        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur)
         self._put_edge(k, kid, f_kc)
         self._put_edge(kid, k, f_ck)
         self._connect_window(kid)
@@ -189,11 +190,13 @@ class Tracker:
         init_ji = rigid_dense_flow(dj, self.K_small, Gi @ np.linalg.inv(Gj))
         return self.flow.grid_flow(gi, gj, self.grid_np, init_ij, init_ji)
 
-    def _motion_only(self, k, gray, depth, z_s, z_ok, G_pred):
+    def _motion_only(self, k, image, depth, z_s, z_ok, G_pred):
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy()
-        f_kc, f_ck = self._flow(kf.gray, gray, kf.depth_small, self._small_depth(depth), Gk, G_pred)
+        f_kc, f_ck = self._flow(
+            kf.image, image, kf.depth_small, self._small_depth(depth), Gk, G_pred
+        )
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
             torch.tensor([0, 1], device=self.dev),
@@ -221,8 +224,8 @@ class Tracker:
         return G[1].cpu().numpy(), f_kc, f_ck
 
     # ------------------------------------------------------------------ keyframes
-    def _add_keyframe(self, frame, gray, z_s, z_ok, G) -> int:
-        self.kfs.append(_Keyframe(frame.index, gray, self._small_depth(frame.depth), z_s, z_ok))
+    def _add_keyframe(self, frame, image, z_s, z_ok, G) -> int:
+        self.kfs.append(_Keyframe(frame.index, image, self._small_depth(frame.depth), z_s, z_ok))
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])
@@ -266,8 +269,8 @@ class Tracker:
     def _pair_edges(self, i: int, j: int, loop: bool = False) -> tuple[GridFlow, GridFlow]:
         a, b = self.kfs[i], self.kfs[j]
         f_ij, f_ji = self._flow(
-            a.gray,
-            b.gray,
+            a.image,
+            b.image,
             a.depth_small,
             b.depth_small,
             self.G[i].cpu().numpy(),
@@ -299,10 +302,11 @@ class Tracker:
         )
         ids = hist + win
         local = {g: n for n, g in enumerate(ids)}
+        free = set(win[1:])  # the oldest window keyframe fixes the gauge
         keys = [
             k
             for k in self.edges
-            if k[0] in local and k[1] in local and (k[0] in win or k[1] in win)
+            if k[0] in local and k[1] in local and (k[0] in free or k[1] in free)
         ]
         if not keys:
             return
@@ -359,6 +363,7 @@ class Tracker:
             self._put_edge(kid, h, f_kh, loop=True)
             # the new keyframe's pose as the loop edge alone measures it
             G_meas = self._pair_pose(h, kid)
+            self.edges[(h, kid)].rel = G_meas @ se3.inv(self.G[h])
             dt_m, dr_deg = loop_correction(G_meas, self.G[kid])
             self.stats.loop_log.append((h, kid, dt_m, dr_deg))
             if dt_m > self.loop_min_correction[0] or dr_deg > self.loop_min_correction[1]:
@@ -371,8 +376,8 @@ class Tracker:
     def _pair_edges_probe(self, i: int, j: int) -> tuple[GridFlow, GridFlow]:
         a, b = self.kfs[i], self.kfs[j]
         return self._flow(
-            a.gray,
-            b.gray,
+            a.image,
+            b.image,
             a.depth_small,
             b.depth_small,
             self.G[i].cpu().numpy(),
@@ -407,7 +412,7 @@ class Tracker:
         """Pose graph (loop edges measured, others at their current relative pose), then global BA."""
         odom = [k for k, e in self.edges.items() if not e.loop and k[0] < k[1]]
         loops = [k for k, e in self.edges.items() if e.loop and k[0] < k[1]]
-        Z = torch.stack([self._pair_pose(i, j) @ se3.inv(self.G[i]) for i, j in loops])
+        Z = torch.stack([self.edges[k].rel for k in loops])
         t = lambda ks, n: torch.tensor([k[n] for k in ks], dtype=torch.long, device=self.dev)
         N = len(self.kfs)
         allkeys = list(self.edges)

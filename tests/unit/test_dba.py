@@ -8,7 +8,7 @@ import torch
 
 from mcnd.geometry import se3
 from mcnd.tracking import dba
-from mcnd.tracking.flow import DenseFlow, to_gray
+from mcnd.tracking.flow import DenseFlow
 
 CAM = dba.Camera(250.0, 250.0, 159.5, 119.5)
 
@@ -94,11 +94,11 @@ def test_dba_recovers_pose_perturbation(rendered):
         np.arange(s // 2, intr.height, s), np.arange(s // 2, intr.width, s), indexing="ij"
     )
     grid = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
-    flow = DenseFlow(scale=1.0)
-    grays = [to_gray(f.rgb) for f in frames]
+    flow = DenseFlow(scale=0.5)
+    images = [flow.prepare(f.rgb) for f in frames]
     ii, jj, tg, wt = [], [], [], []
     for a, b in [(0, 1), (1, 2), (0, 2)]:
-        fab, fba = flow.grid_flow(grays[a], grays[b], grid)
+        fab, fba = flow.grid_flow(images[a], images[b], grid)
         for (i, j), f in (((a, b), fab), ((b, a), fba)):
             ii.append(i)
             jj.append(j)
