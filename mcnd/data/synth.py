@@ -1192,9 +1192,40 @@ class SynthResult:
     seconds: float
 
 
+def _clear_previous_output(out: Path) -> None:
+    """Make `out` ready: absent, empty, or an earlier synth output (whose files are removed).
+
+    Anything else is an InputError: nothing but what generate() writes is deleted.
+    """
+    import re
+    import shutil
+
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError(out, "output exists and is not a folder")
+    ours = {"mesh.ply", "cam.json"}
+    agent_files = {"results", "traj.txt", "cam.json"}
+    entries = list(out.iterdir())
+    for e in entries:
+        if e.name in ours and e.is_file():
+            continue
+        if re.fullmatch(r"agent\d+", e.name) and e.is_dir():
+            if {c.name for c in e.iterdir()} <= agent_files:
+                continue
+        raise InputError(out, f"not empty and {e.name} is not from mcnd synth; use a new folder")
+    for e in entries:
+        if e.is_dir():
+            shutil.rmtree(e)
+        else:
+            e.unlink()
+
+
 def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
     """Build the scene, plan the agents, render and write every agent in the Replica layout,
-    the GT mesh (mesh.ply, vertex colours) and cam.json into out_dir."""
+    the GT mesh (mesh.ply, vertex colours) and cam.json into out_dir.
+
+    out_dir must be new, empty, or an earlier synth output (which is replaced)."""
     import open3d as o3d
 
     from mcnd.data.replica import REPLICA_DEPTH_SCALE, ReplicaWriter, write_cam_json
@@ -1202,6 +1233,7 @@ def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
     t0 = time.perf_counter()
     spec.validate()
     out = Path(out_dir)
+    _clear_previous_output(out)
     out.mkdir(parents=True, exist_ok=True)
     scene = build_scene(spec)
     trajs = agent_trajectories(scene, spec)

@@ -194,12 +194,23 @@ def test_cli_synth(tmp_path, capsys):
     from cli.main import main
 
     assert (
-        main(["synth", str(tmp_path / "s"), "--agents", "1", "--frames", "8", "--size", "48x36"])
+        main(["synth", str(tmp_path / "s"), "--agents", "1", "--frames", "12", "--size", "48x36"])
         == 0
     )
-    assert "8 frames 48x36" in capsys.readouterr().out
-    assert (tmp_path / "s" / "agent1" / "results" / "frame000007.jpg").is_file()
+    assert "12 frames 48x36" in capsys.readouterr().out
+    assert (tmp_path / "s" / "agent1" / "results" / "frame000011.jpg").is_file()
     assert main(["synth", str(tmp_path / "t"), "--scene", "castle"]) == 2
     assert "--scene" in capsys.readouterr().err
     assert main(["synth", str(tmp_path / "t"), "--size", "big"]) == 2
     assert not (tmp_path / "t").exists()
+    # a re-run replaces an earlier output (fewer frames leave no stale files) ...
+    assert (
+        main(["synth", str(tmp_path / "s"), "--agents", "1", "--frames", "8", "--size", "32x24"])
+        == 0
+    )
+    assert len(list((tmp_path / "s" / "agent1" / "results").iterdir())) == 16
+    # ... but never a folder with other things in it
+    (tmp_path / "s" / "notes.txt").write_text("mine")
+    assert main(["synth", str(tmp_path / "s"), "--agents", "1", "--frames", "8"]) == 2
+    assert "notes.txt" in capsys.readouterr().err
+    assert (tmp_path / "s" / "notes.txt").read_text() == "mine"
