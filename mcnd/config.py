@@ -179,6 +179,7 @@ class AgentConfig:
     wait_peers: int = 0  # start SLAM once this many peers are live (or wait_peers_s passed)
     wait_peers_s: float = 30.0
     delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
+    stop_grace_s: float = 30.0  # after SIGINT/SIGTERM, wait this long for the pipeline step
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:

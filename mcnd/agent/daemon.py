@@ -19,7 +19,9 @@ Threads:
 
 At the end of the sequence the pipeline's outputs are written and the daemon
 keeps serving for `linger_s`, then exits 0. SIGINT/SIGTERM stop the SLAM
-loop between frames, flush everything and exit 0. Nothing here fakes SLAM:
+loop between frames, flush everything and exit 0; a step (or the pipeline's
+output writing) still running `stop_grace_s` after the signal is abandoned:
+the network reports are flushed, the pipeline's outputs are not. Nothing here fakes SLAM:
 poses, keyframes and weights are the pipeline's.
 """
 
@@ -141,6 +143,7 @@ class Daemon:
         query_timeout_s: float = 60.0,
         wait_peers: int = 0,
         wait_peers_s: float = 30.0,
+        stop_grace_s: float = 30.0,
     ):
         from protocol import keys
 
@@ -159,6 +162,7 @@ class Daemon:
         self.stats_period_s = stats_period_s
         self.query_timeout_s = query_timeout_s
         self.wait_peers, self.wait_peers_s = wait_peers, wait_peers_s
+        self.stop_grace_s = stop_grace_s
 
         self.t0 = time.monotonic()
         self.started_unix = time.time()
@@ -232,8 +236,23 @@ class Daemon:
             t.start()
         slam = threading.Thread(target=self._slam, name="slam", daemon=True)
         slam.start()
+        stop_deadline = None
         while slam.is_alive():
             slam.join(timeout=0.2)
+            if self.stop.is_set() and stop_deadline is None:
+                stop_deadline = time.monotonic() + self.stop_grace_s
+            if stop_deadline is not None and time.monotonic() > stop_deadline:
+                log.warning(
+                    "agent %d: the pipeline did not stop within %.0f s of the signal;"
+                    " exiting without its outputs",
+                    self.agent,
+                    self.stop_grace_s,
+                )
+                with self.lock:
+                    self.progress.error = (
+                        "stopped by a signal before the pipeline wrote its outputs"
+                    )
+                break
         failed = self.progress.state == "failed"
         if not failed and not self.stop.is_set():
             self._set_state("lingering")
@@ -743,6 +762,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
             query_timeout_s=ag.query_timeout_s,
             wait_peers=ag.wait_peers,
             wait_peers_s=ag.wait_peers_s,
+            stop_grace_s=ag.stop_grace_s,
         )
 
         def on_signal(signum, _frame):
