@@ -17,8 +17,9 @@ peer goes through that peer's Link, which
 - drains one send queue by priority (control > pose > loop > desc >
   weights, FIFO within a class) from its own sender thread. A send that does
   not fit waits in the queue, never dropped: the bytes that had to wait are
-  counted as deferred. Producers that have a coarser form (weights) read
-  `backlog_s()` and choose it. When the peer vanishes, `down()` abandons the
+  counted as deferred. A producer that has a coarser form chooses it from
+  the link's `rate` and `backlog_s()` (the daemon answers with a float16
+  full snapshot when a float32 one could not cross within a weights period). When the peer vanishes, `down()` abandons the
   queued sends (counted) and ends pending replies so nothing stalls.
 
 Rates are bytes per second: `parse_rate("250kB/s")`, sizes `parse_size("64kB")`.
