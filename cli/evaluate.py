@@ -52,6 +52,14 @@ def traj(
     max_dt: Annotated[
         float, typer.Option("--max-dt", help="Timestamp association tolerance (s).")
     ] = 0.02,
+    fps: Annotated[
+        float,
+        typer.Option(
+            "--fps",
+            help="When only one file has timestamps and the lengths differ, the other's "
+            "pose i is stamped i/fps (0: never).",
+        ),
+    ] = 30.0,
     json_out: JsonOpt = None,
 ) -> None:
     """ATE (cm) of estimated trajectories against ground truth."""
@@ -64,12 +72,12 @@ def traj(
         raise InputError("--align", f"unknown alignment {align!r} (known: {', '.join(ALIGNMENTS)})")
     trajs = [read_trajectory(p) for p in files]
     ests, gts = trajs[0::2], trajs[1::2]
-    total, per = global_ate(ests, gts, align, max_dt)
+    total, per = global_ate(ests, gts, align, max_dt, fps or None)
     rows, out = [], {"align": align, "agents": []}
     names = [str(p) for p in files[0::2]]
     for k, (name, r) in enumerate(zip(names, per, strict=True)):
         # each agent with its own alignment; the global row aligns all at once
-        own = global_ate([ests[k]], [gts[k]], align, max_dt)[0] if len(per) > 1 else r
+        own = global_ate([ests[k]], [gts[k]], align, max_dt, fps or None)[0] if len(per) > 1 else r
         rows.append(_ate_row(name, own))
         out["agents"].append({"est": name, **own.to_dict(), "in_global_cm": r.rmse_cm})
     if len(per) > 1:
@@ -161,8 +169,10 @@ def mesh(
         rec, gt, points=points, cameras=cameras, cull_stride=stride, cull=cull, seed=seed
     )
     what = {"none": "not culled", "gt": "GT culled", "both": "both culled"}[r.culled]
+    if r.culled != "none":
+        what += f" by {r.cameras} cameras"
     _table(
-        f"{rec} vs {gt} ({r.points} points each, {what} by {r.cameras} cameras)",
+        f"{rec} vs {gt} ({r.points} points each, {what})",
         ["metric", "value"],
         [
             ["Accuracy (cm)", f"{r.accuracy_cm:.3f}"],

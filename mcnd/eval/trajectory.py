@@ -6,7 +6,9 @@ Trajectory files, one pose a line ('#' comments and blank lines skipped):
   or 17: a timestamp then the 16.
 Estimate and GT are associated by nearest timestamp (within max_dt, each
 estimate to its closest GT stamp, evo's `matching_time_indices`) when both
-have timestamps, else by index (equal lengths required).
+have timestamps; when only one has them and the lengths differ, the other's
+pose i is stamped i / 30 s (the Replica / mcnd frame clock, `fps`); else by
+index (equal lengths required).
 
 Alignment of the estimate onto GT: `se3` (Umeyama, rotation + translation),
 `sim3` (Umeyama with scale), `origin` (the first matched estimate pose put
@@ -25,6 +27,7 @@ from mcnd.errors import InputError
 
 ALIGNMENTS = ("se3", "sim3", "origin", "none")
 MAX_DT_S = 0.02
+FPS = 30.0
 
 
 @dataclass
@@ -126,15 +129,29 @@ def _nearest(a: np.ndarray, b: np.ndarray, max_dt: float) -> tuple[np.ndarray, n
     return np.flatnonzero(ok), pick[ok]
 
 
+def _stamped(t: Trajectory, fps: float) -> Trajectory:
+    """t itself if it has timestamps, else a copy with pose i stamped i / fps."""
+    if t.timestamps is not None:
+        return t
+    return Trajectory(t.poses, np.arange(len(t)) / fps, t.path)
+
+
 def associate(
-    est: Trajectory, gt: Trajectory, max_dt: float = MAX_DT_S
+    est: Trajectory, gt: Trajectory, max_dt: float = MAX_DT_S, fps: float | None = FPS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Matched indices (i_est, i_gt).
 
     With timestamps on both sides: every pose of the shorter trajectory is
     matched to the nearest stamp of the longer within max_dt (evo's
-    associate_trajectories). Without: by index, lengths must agree.
+    associate_trajectories). When only one side has them: by index if the
+    lengths agree, else (fps given) the other side's pose i is stamped
+    i / fps (Replica's traj.txt lists every frame of a 30 fps sequence, and
+    mcnd stamps frame i at i / 30). Without timestamps: by index, lengths
+    must agree.
     """
+    one_sided = (est.timestamps is None) != (gt.timestamps is None)
+    if one_sided and fps and len(est) != len(gt):
+        est, gt = _stamped(est, fps), _stamped(gt, fps)
     if est.timestamps is not None and gt.timestamps is not None:
         if len(gt) > len(est):
             return _nearest(est.timestamps, gt.timestamps, max_dt)
@@ -239,13 +256,23 @@ def _stats(e_m: np.ndarray, **kw) -> AteResult:
     )
 
 
-def ate(est: Trajectory, gt: Trajectory, align: str = "se3", max_dt: float = MAX_DT_S) -> AteResult:
+def ate(
+    est: Trajectory,
+    gt: Trajectory,
+    align: str = "se3",
+    max_dt: float = MAX_DT_S,
+    fps: float | None = FPS,
+) -> AteResult:
     """ATE of one estimate against its GT."""
-    return global_ate([est], [gt], align, max_dt)[0]
+    return global_ate([est], [gt], align, max_dt, fps)[0]
 
 
 def global_ate(
-    ests: list[Trajectory], gts: list[Trajectory], align: str = "se3", max_dt: float = MAX_DT_S
+    ests: list[Trajectory],
+    gts: list[Trajectory],
+    align: str = "se3",
+    max_dt: float = MAX_DT_S,
+    fps: float | None = FPS,
 ) -> tuple[AteResult, list[AteResult]]:
     """Several agents' estimates (in one shared frame) aligned to GT with ONE transform.
 
@@ -257,7 +284,7 @@ def global_ate(
         raise InputError("trajectories", "give estimate and GT trajectories in pairs")
     E, G, counts = [], [], []
     for e, g in zip(ests, gts, strict=True):
-        ie, ig = associate(e, g, max_dt)
+        ie, ig = associate(e, g, max_dt, fps)
         if len(ie) < (1 if align in ("origin", "none") else 3):
             raise InputError(e.path, f"only {len(ie)} poses match {g.path} (max dt {max_dt} s)")
         E.append(e.poses[ie])

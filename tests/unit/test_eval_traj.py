@@ -112,7 +112,11 @@ def test_tum_roundtrip_and_timestamp_association(tmp_path):
     M = read_trajectory(tmp_path / "m.txt")
     assert M.timestamps is None and ate(M, G).rmse_cm < 1e-5  # G has 9 decimals
     with pytest.raises(InputError, match="no timestamps"):
-        ate(M, E)
+        ate(M, E, fps=None)
+    # a stamped estimate (frame i at i / 30 s, every other frame) against an unstamped GT
+    write_tum(tmp_path / "half.txt", gt[::2], np.arange(0, 90, 2) / 30)
+    r = ate(read_trajectory(tmp_path / "half.txt"), M)
+    assert r.matched == 45 and r.rmse_cm < 1e-5
 
 
 def test_global_ate_uses_one_alignment():
