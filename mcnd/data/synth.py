@@ -174,7 +174,7 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
 
     mat_id: (N,) int; p, n: (N, 3) world points and unit normals; footprint:
     (N,) or scalar, the surface length one pixel covers (m). Each wave is
-    attenuated by exp(-0.5 (|k_t| * 0.4 footprint)^2), k_t its component
+    attenuated by exp(-0.5 (|k_t| * 0.5 footprint)^2), k_t its component
     along the surface, i.e. the texture is Gaussian-prefiltered at pixel
     scale. Returns (N, 3) float in [0, 1].
     """
@@ -190,7 +190,7 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
         kp = p32[idx] @ k.T  # (n, J)
         kn = n32[idx] @ k.T
         kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
-        att = np.exp(-0.5 * kt2 * (0.4 * fp[idx, None]) ** 2)
+        att = np.exp(-0.5 * kt2 * (0.5 * fp[idx, None]) ** 2)
         s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
         out[idx] = mats.base[m][None, :] + s @ mats.amp[m].astype(np.float32)
     return np.clip(out, 0.0, 1.0)
