@@ -102,6 +102,7 @@ class StepResult:
     loss: float | None
     timings: StepTimings
     submap: int = 0
+    refined_keyframes: dict[int, np.ndarray] | None = None  # mapping-side BA, when enabled
 
 
 @dataclass
@@ -213,11 +214,13 @@ class Pipeline:
         if tr.keyframe_id is not None:
             self._add_keyframe(tr.keyframe_id, frame, tr.pose, submap)
         t2 = time.perf_counter()
-        iters, loss = self._map(frame, tr, submap)
+        iters, loss, refined = self._map(frame, tr, submap)
         t3 = time.perf_counter()
         timings = StepTimings(t1 - t0, t2 - t1, t3 - t2, t3 - t0)
         self._stamps.append(frame.timestamp)
-        res = StepResult(frame.index, tr.pose, tr.keyframe_id, iters, loss, timings, submap)
+        res = StepResult(
+            frame.index, tr.pose, tr.keyframe_id, iters, loss, timings, submap, refined or None
+        )
         self.steps.append(res)
         return res
 
@@ -249,9 +252,11 @@ class Pipeline:
         if len(self.eval_views) < self.max_eval_views and (n_kf - 1) % (every * 2) == 0:
             self.eval_views.append(EvalView(kf_id, frame))
 
-    def _map(self, frame: Frame, tr: TrackResult, submap: int) -> tuple[int, float | None]:
+    def _map(
+        self, frame: Frame, tr: TrackResult, submap: int
+    ) -> tuple[int, float | None, dict[int, np.ndarray]]:
         if tr.keyframe_id is None:
-            return 0, None
+            return 0, None, {}
         first = submap not in self._mapped_submaps
         iters = self.mcfg.first_iters if first else self.mcfg.iters
         res = self.mapper.map(frame, tr.pose, submap, iters)
@@ -268,7 +273,7 @@ class Pipeline:
                 "loss_first": res.loss_first,
             }
         )
-        return iters, res.loss
+        return iters, res.loss, res.pose_updates
 
     # ---- state ----------------------------------------------------------------------
 
@@ -426,7 +431,7 @@ class Pipeline:
             "time_per_frame_s": float(np.mean(totals)) if totals else None,
             "map_time_per_keyframe_s": float(np.mean(map_s)) if map_s else None,
             "map_time_per_keyframe_s_excluding_first": float(np.mean(later)) if later else None,
-            "beta_m": float(self.renderer.beta),
+            "beta_m": float(self.renderer.beta.detach()),
             "final_loss": last,
             "per_keyframe": self.kf_log,
             "device": str(self.chain.device),

@@ -88,29 +88,45 @@ def _fused_index_weights(x: torch.Tensor, res: torch.Tensor, size: int, dense: t
     pos = u[None] * scale[:, None, None]  # (L, 3, N)
     cellf = torch.minimum(pos.floor(), (res - 1).to(x.dtype)[:, None, None])
     frac = pos - cellf
-    v = cellf.int()[:, :, None, :] + torch.arange(2, device=x.device, dtype=torch.int32)[:, None]
-    # v: (L, 3, 2, N) vertex coordinate per axis
+    cell = cellf.int()  # (L, 3, N)
     n_dense = int(dense.sum())
-    parts = []
-    if n_dense:
-        vd = v[:n_dense]
-        r1 = (res[:n_dense] + 1).int()[:, None, None]
-        ix, iy, iz = vd[:, 0], vd[:, 1] * r1, vd[:, 2] * (r1 * r1)
-        parts.append(iz[:, :, None, None] + iy[:, None, :, None] + ix[:, None, None, :])
-    if n_dense < L:
-        vh = v[n_dense:]
-        hx, hy, hz = vh[:, 0] * _PRIMES[0], vh[:, 1] * _PRIMES[1], vh[:, 2] * _PRIMES[2]
-        h = hz[:, :, None, None] ^ hy[:, None, :, None] ^ hx[:, None, None, :]
-        parts.append(h & (size - 1))
-    idx = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-    idx = (
-        idx.reshape(L, 8, N)
-        + (torch.arange(L, device=x.device, dtype=torch.int32) * size)[:, None, None]
-    )
-    wa = torch.stack([1 - frac, frac], dim=2)  # (L, 3, 2, N)
-    w = (wa[:, 2, :, None, None] * wa[:, 1, None, :, None] * wa[:, 0, None, None, :]).reshape(
-        L, 8, N
-    )
+    offset = (torch.arange(L, device=x.device, dtype=torch.int32) * size)[:, None]
+    # per-axis terms of the lower (0) and upper (1) vertex, (L, N) each, contiguous
+    terms = []
+    r1 = (res + 1).int()[:, None]
+    stride = torch.ones(L, 1, dtype=torch.int32, device=x.device)
+    primes = torch.tensor(_PRIMES, dtype=torch.int64).to(torch.int32)  # wrapped like uint32
+    for d in range(3):
+        c0 = cell[:, d]
+        lo = torch.empty_like(c0)
+        hi = torch.empty_like(c0)
+        if n_dense:
+            torch.mul(c0[:n_dense], stride[:n_dense], out=lo[:n_dense])
+            torch.add(lo[:n_dense], stride[:n_dense], out=hi[:n_dense])
+        if n_dense < L:
+            torch.mul(c0[n_dense:], primes[d], out=lo[n_dense:])
+            torch.add(lo[n_dense:], primes[d], out=hi[n_dense:])
+        terms.append((lo, hi))
+        stride = stride * r1
+    idx = torch.empty(L, 8, N, dtype=torch.int32, device=x.device)
+    w = torch.empty(L, 8, N, dtype=x.dtype, device=x.device)
+    wa = [(1 - frac[:, d], frac[:, d]) for d in range(3)]
+    mask = size - 1
+    for c in range(8):
+        bx, by, bz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+        tx, ty, tz = terms[0][bx], terms[1][by], terms[2][bz]
+        o = idx[:, c]
+        if n_dense:
+            od = o[:n_dense]
+            torch.add(tx[:n_dense], ty[:n_dense], out=od)
+            od.add_(tz[:n_dense])
+        if n_dense < L:
+            oh = o[n_dense:]
+            torch.bitwise_xor(tx[n_dense:], ty[n_dense:], out=oh)
+            oh.bitwise_xor_(tz[n_dense:]).bitwise_and_(mask)
+        o.add_(offset)
+        torch.mul(wa[0][bx], wa[1][by], out=w[:, c])
+        w[:, c].mul_(wa[2][bz])
     return idx, w, frac, scale * 0.5
 
 
@@ -135,10 +151,12 @@ class _HashEncode(torch.autograd.Function):
         idx, w, frac, scale = _fused_index_weights(x, res, T, dense)
         flat_idx = idx.reshape(-1)
         table_f = table.detach().permute(2, 0, 1).reshape(F, L * T)  # feature-major copy
-        out = torch.stack(
-            [(table_f[f].index_select(0, flat_idx).view(L, 8, N) * w).sum(1) for f in range(F)],
-            dim=1,
-        )  # (L, F, N)
+        out = torch.zeros(L, F, N, dtype=x.dtype, device=x.device)
+        for f in range(F):
+            vals = table_f[f].index_select(0, flat_idx).view(L, 8, N)
+            acc = out[:, f]
+            for c in range(8):  # accumulate in place: no (L, 8, N) product is formed
+                acc.addcmul_(vals[:, c], w[:, c])
         ctx.save_for_backward(flat_idx, w, frac, scale, x)
         ctx.table_f = table_f if ctx.needs_input_grad[0] else None
         ctx.shape = (L, T, F)

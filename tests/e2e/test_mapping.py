@@ -79,3 +79,129 @@ def test_mapper_lowers_loss_and_mesh_near_gt(tiny_scene, tmp_path, one_thread):
     other.load_field_state(state)
     x = torch.tensor(np.asarray(pipe.chain.boxes[0].centre, np.float32)[None])
     torch.testing.assert_close(other.chain.query(x).sdf, pipe.chain.query(x).sdf)
+
+
+def test_cli_run_writes_run_folder(tiny_scene, tmp_path, one_thread):
+    from cli.main import main
+
+    out = tmp_path / "run"
+    rc = main(
+        [
+            "run",
+            "--data",
+            str(tiny_scene / "agent1"),
+            "--gt-poses",
+            "--out",
+            str(out),
+            "--max-frames",
+            "8",
+            "--quiet",
+            "--set",
+            "mapping.first_iters=5",
+            "--set",
+            "mapping.iters=2",
+            "--set",
+            "mapping.rays=256",
+            "--set",
+            "mapping.mesh_voxel_m=0.05",
+        ]
+    )
+    assert rc == 0
+    for name in (
+        "config.toml",
+        "mesh.ply",
+        "traj.txt",
+        "kf_traj.txt",
+        "report.json",
+        "checkpoint/versions.json",
+    ):
+        assert (out / name).exists(), name
+    assert list((out / "renders").glob("kf*.png"))
+    from mcnd.config import load_config
+
+    assert load_config(path=out / "config.toml").mapping.iters == 2
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--set", "mapping.nope=1"], "unknown config key"),
+        (["--set", "field.bounds=1,2,3"], "field.bounds"),
+        (["--set", "mapping.device=tpu"], "mapping.device"),
+    ],
+)
+def test_cli_run_bad_input_is_one_line_exit_2(tiny_scene, tmp_path, capsys, extra, needle):
+    from cli.main import main
+
+    rc = main(
+        [
+            "run",
+            "--data",
+            str(tiny_scene / "agent1"),
+            "--gt-poses",
+            "--out",
+            str(tmp_path / "r"),
+            "--max-frames",
+            "8",
+            "--quiet",
+            *extra,
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and needle in err and len(err.splitlines()) == 1
+
+
+def test_cli_run_missing_data(tmp_path, capsys):
+    from cli.main import main
+
+    rc = main(
+        ["run", "--data", str(tmp_path / "nothing"), "--gt-poses", "--out", str(tmp_path / "r")]
+    )
+    assert rc == 2 and capsys.readouterr().err.startswith("error:")
+
+
+class _ScriptedSource:
+    """A PoseSource that replays GT poses and, at one frame, revises keyframe 0's pose."""
+
+    def __init__(self, revise_at: int, revised: np.ndarray):
+        self.inner = GTPoseSource(every=2, translation_m=10, rotation_deg=180)
+        self.revise_at, self.revised = revise_at, revised
+
+    def track(self, frame):
+        r = self.inner.track(frame)
+        if frame.index == self.revise_at:
+            r.updated_keyframes = {0: self.revised}
+        return r
+
+    def trajectory(self):
+        return self.inner.trajectory()
+
+    def keyframe_poses(self):
+        return self.inner.keyframe_poses()
+
+
+def test_tracker_keyframe_updates_and_mapping_ba(tiny_scene, one_thread):
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "mapping.first_iters=5",
+            "mapping.iters=3",
+            "mapping.rays=256",
+            "mapping.optimize_poses=true",
+            "mapping.pose_lr=0.01",
+        ],
+    )
+    revised = seq.frame(0).pose.copy()
+    revised[:3, 3] += 0.01
+    pipe = Pipeline.from_config(cfg, seq.intrinsics, _ScriptedSource(3, revised))
+    results = [pipe.step(seq.frame(i)) for i in range(7)]
+    kf = pipe.keyframe_poses()
+    assert sorted(kf) == [0, 1, 2, 3]
+    np.testing.assert_allclose(kf[0], revised)  # the tracker's revision reached the database
+    refined = [r.refined_keyframes for r in results if r.refined_keyframes]
+    assert refined and all(0 not in r for r in refined)  # BA moves all but the anchor
+    moved = max(np.abs(kf[k] - seq.frame(2 * k).pose).max() for k in (1, 2))
+    assert 0 < moved < 0.05
+    for T in kf.values():
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
