@@ -41,8 +41,10 @@ def traj(
     files: Annotated[
         list[Path],
         typer.Argument(
-            help="EST GT [EST2 GT2 ...]: pairs of trajectories (TUM or 16 numbers a line). "
-            "With several pairs, each agent's ATE and the global ATE (one alignment for all)."
+            metavar="EST GT [EST2 GT2 ...]",
+            help="Pairs of trajectories (TUM or 16 numbers a line; "
+            "a folder means its traj.txt). "
+            "With several pairs, each agent's ATE and the global ATE (one alignment for all).",
         ),
     ],
     align: Annotated[str, typer.Option("--align", help="se3, sim3, origin or none.")] = "se3",
@@ -116,7 +118,9 @@ def _ate_row(name: str, r) -> list[str]:
 def mesh(
     files: Annotated[
         list[Path],
-        typer.Argument(help="REC GT: reconstructed and GT meshes (or point clouds for REC)."),
+        typer.Argument(
+            metavar="REC GT", help="Reconstructed and GT meshes (REC may be a point cloud)."
+        ),
     ],
     cams: Annotated[
         Path | None,

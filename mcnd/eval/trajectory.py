@@ -59,10 +59,17 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def read_trajectory(path: str | Path) -> Trajectory:
-    """Read a TUM-format or 16-numbers-a-line file; InputError naming the file and line."""
+    """Read a TUM-format or 16-numbers-a-line file (a folder: its traj.txt).
+
+    InputError naming the file and line on anything unreadable.
+    """
     from mcnd.data.files import check_pose
 
     path = Path(path)
+    if path.is_dir():  # a sequence or run folder: its traj.txt
+        if not (path / "traj.txt").is_file():
+            raise InputError(path, "folder has no traj.txt")
+        path = path / "traj.txt"
     if not path.is_file():
         raise InputError(path, "trajectory file not found")
     try:

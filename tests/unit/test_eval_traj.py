@@ -110,6 +110,9 @@ def test_tum_roundtrip_and_timestamp_association(tmp_path):
         "\n".join(" ".join(f"{v:.12f}" for v in T.reshape(-1)) for T in gt) + "\n"
     )
     M = read_trajectory(tmp_path / "m.txt")
+    (tmp_path / "seq").mkdir()
+    (tmp_path / "seq" / "traj.txt").write_text((tmp_path / "m.txt").read_text())
+    assert np.array_equal(read_trajectory(tmp_path / "seq").poses, M.poses)
     assert M.timestamps is None and ate(M, G).rmse_cm < 1e-5  # G has 9 decimals
     with pytest.raises(InputError, match="no timestamps"):
         ate(M, E, fps=None)
