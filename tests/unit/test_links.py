@@ -256,3 +256,20 @@ def test_peers_join_and_leave():
     assert (ev.agent, ev.joined) == (2, False)
     assert pa.live() == []
     pa.close()
+
+
+def test_per_peer_budget_overrides():
+    bus = MemoryBus()
+    links = Links(
+        MemoryTransport(bus, "a"),
+        1,
+        250_000,
+        64_000,
+        overrides=parse_peer_budgets(["2=100kB/s@32kB", "3=1MB/s"]),
+    )
+    l2, l3, l4 = links.get(2), links.get(3), links.get(4)
+    assert (l2.rate, l2.burst) == (100_000, 32_000)
+    assert (l3.rate, l3.burst) == (1_000_000, 64_000)
+    assert (l4.rate, l4.burst) == (250_000, 64_000)
+    assert links.report()["links"]["2"]["budget_Bps"] == 100_000
+    links.close()
