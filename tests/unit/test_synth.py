@@ -95,6 +95,9 @@ def test_motion_bounds_loops_and_clearance(tiny_scene):
         dt, dr = motion_steps(P)
         assert dt.max() <= MAX_STEP_M and dr.max() <= MAX_STEP_RAD
         assert dt.mean() > 0.002  # it moves
+        # smooth: small second differences of position and of the viewing direction
+        assert np.linalg.norm(np.diff(P[:, :3, 3], 2, axis=0), axis=1).max() < 0.004
+        assert np.linalg.norm(np.diff(P[:, :3, 2], 2, axis=0), axis=1).max() < np.deg2rad(0.5)
         R = P[:, :3, :3]
         assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-6)
         assert np.allclose(np.linalg.det(R), 1.0)
