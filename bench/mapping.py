@@ -60,6 +60,7 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path) -> dict:
     return {
         "time_per_frame_s": wall / len(seq),
         "map_s_per_kf": rep["map_time_per_keyframe_s_excluding_first"],
+        "map_cpu_s_per_kf": rep["map_cpu_time_per_keyframe_s_excluding_first"],
         "keyframes": rep["keyframes"],
         "map_mb": rep["map_size_mb"],
         "psnr_db": rep.get("psnr_db"),
@@ -98,6 +99,7 @@ def run_tsdf(seq, voxel: float, out: Path) -> dict:
     return {
         "time_per_frame_s": wall / len(seq),
         "map_s_per_kf": None,
+        "map_cpu_s_per_kf": None,
         "keyframes": None,
         "map_mb": n_vox
         * (4 + 4 + 3)
@@ -151,14 +153,15 @@ def main() -> None:
     print(
         f"\nsynthetic room, {args.frames} frames 320x240, GT poses; mesh metrics at {args.points} points, culled"
     )
-    hdr = f"| {'method':<26} | Acc cm | Comp cm | Comp % | PSNR dB | s/frame | map s/KF | KFs | map MB |"
+    hdr = f"| {'method':<26} | Acc cm | Comp cm | Comp % | PSNR dB | s/frame | map s/KF (cpu s) | KFs | map MB |"
     print(hdr)
     print("|" + "|".join("-" * (len(c)) for c in hdr.split("|")[1:-1]) + "|")
     for r in rows:
         print(
             f"| {r['label']:<26} | {r['acc']:6.2f} | {r['comp']:7.2f} | {r['ratio']:6.2f} | "
             f"{fmt(r['psnr_db'], '7.2f'):>7} | {r['time_per_frame_s']:7.3f} | "
-            f"{fmt(r['map_s_per_kf'], '8.2f'):>8} | {fmt(r['keyframes'], 'd'):>3} | {r['map_mb']:6.2f} |"
+            f"{fmt(r['map_s_per_kf'], '6.2f'):>6} ({fmt(r['map_cpu_s_per_kf'], '5.2f'):>5})   | "
+            f"{fmt(r['keyframes'], 'd'):>3} | {r['map_mb']:6.2f} |"
         )
 
 

@@ -49,9 +49,9 @@ class FieldConfig:
             return cls(
                 hash_levels=8,
                 hash_log2_size=15,
-                hash_finest_m=0.04,
-                hash_color_levels=4,
-                hash_color_log2_size=14,
+                hash_finest_m=0.03,
+                hash_color_levels=8,
+                hash_color_log2_size=15,
                 triplane_channels=16,
             )
         if name == "paper":

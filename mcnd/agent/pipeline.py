@@ -269,6 +269,7 @@ class Pipeline:
                 "submap": submap,
                 "iters": iters,
                 "map_s": res.seconds,
+                "map_cpu_s": res.cpu_seconds,
                 "loss": res.loss,
                 "loss_first": res.loss_first,
             }
@@ -416,6 +417,7 @@ class Pipeline:
     def report(self, views: list[dict] | None = None) -> dict:
         map_s = [k["map_s"] for k in self.kf_log]
         later = [k["map_s"] for k in self.kf_log if k["iters"] == self.mcfg.iters]
+        later_cpu = [k["map_cpu_s"] for k in self.kf_log if k["iters"] == self.mcfg.iters]
         totals = [s.timings.total_s for s in self.steps]
         last = self.mapper_last_terms()
         rep = {
@@ -431,6 +433,9 @@ class Pipeline:
             "time_per_frame_s": float(np.mean(totals)) if totals else None,
             "map_time_per_keyframe_s": float(np.mean(map_s)) if map_s else None,
             "map_time_per_keyframe_s_excluding_first": float(np.mean(later)) if later else None,
+            "map_cpu_time_per_keyframe_s_excluding_first": (
+                float(np.mean(later_cpu)) if later_cpu else None
+            ),
             "beta_m": float(self.renderer.beta.detach()),
             "final_loss": last,
             "per_keyframe": self.kf_log,

@@ -31,6 +31,7 @@ class MapResult:
     loss_first: float | None
     terms: LossTerms | None
     seconds: float
+    cpu_seconds: float
     pose_updates: dict[int, np.ndarray] = field(default_factory=dict)
 
 
@@ -86,7 +87,7 @@ class Mapper:
 
     def map(self, frame: Frame, pose: np.ndarray, submap: int, iters: int) -> MapResult:
         """Run `iters` iterations on submap `submap`; frame/pose: the current frame."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         slots = self.store.slots_of_submap(submap)
         opt = self._optimizer(submap)
         n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
@@ -146,5 +147,6 @@ class Mapper:
             loss_first=first_loss,
             terms=last,
             seconds=time.perf_counter() - t0,
+            cpu_seconds=time.process_time() - c0,
             pose_updates=updates,
         )
