@@ -169,6 +169,15 @@ def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
     return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
 
 
+def mul3(x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """x @ M.T for x (..., 3) and M (J, 3), as three broadcast products.
+
+    Not BLAS on purpose: OpenBLAS threads spin on these skinny products and,
+    on a few shared cores, double the CPU time of rendering.
+    """
+    return x[..., 0:1] * M[:, 0] + x[..., 1:2] * M[:, 1] + x[..., 2:3] * M[:, 2]
+
+
 def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, footprint):
     """Band-limited albedo at surface points.
 
@@ -187,12 +196,12 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
     for m, a, b in zip(ids, starts, bounds, strict=True):
         idx = order[a:b]
         k = mats.k[m].astype(np.float32)  # (J, 3)
-        kp = p32[idx] @ k.T  # (n, J)
-        kn = n32[idx] @ k.T
+        kp = mul3(p32[idx], k)  # (n, J)
+        kn = mul3(n32[idx], k)
         kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
         att = np.exp(-0.5 * kt2 * (0.5 * fp[idx, None]) ** 2)
         s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
-        out[idx] = mats.base[m][None, :] + s @ mats.amp[m].astype(np.float32)
+        out[idx] = mats.base[m][None, :] + np.einsum("nj,jc->nc", s, mats.amp[m].astype(np.float32))
     return np.clip(out, 0.0, 1.0)
 
 
@@ -921,7 +930,7 @@ def pixel_rays(intr: Intrinsics, pose: np.ndarray) -> np.ndarray:
     """(H, W, 6) float32 rays: origin, direction R K^-1 [u, v, 1] (z-component 1 in camera)."""
     u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
     d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
-    dw = d @ pose[:3, :3].T
+    dw = mul3(d, pose[:3, :3])
     o = np.broadcast_to(pose[:3, 3], dw.shape)
     return np.concatenate([o, dw], -1).astype(np.float32)
 
@@ -1049,7 +1058,7 @@ def _surface(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
         pc = np.stack(
             [(u[m] - intr.cx) / intr.fx * z[m], (v[m] - intr.cy) / intr.fy * z[m], z[m]], 1
         )
-        pts.append(pc @ T[:3, :3].T + T[:3, 3])
+        pts.append(mul3(pc, T[:3, :3]) + T[:3, 3])
     if not pts:
         return np.zeros((0, 3))
     p = np.concatenate(pts)

@@ -95,6 +95,8 @@ def visible_mask(
     """
     import open3d as o3d
 
+    from mcnd.data.synth import mul3
+
     rc = None
     if occluder.triangles is not None:
         rc = o3d.t.geometry.RaycastingScene()
@@ -114,11 +116,11 @@ def visible_mask(
             break
         R, c = T[:3, :3], T[:3, 3]
         if rc is not None:
-            rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), dirs_cam @ R.T], -1)
+            rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), mul3(dirs_cam, R)], -1)
             depth = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
         else:
             depth = np.full((H, W), np.inf)
-        pc = (points[todo] - c) @ R  # camera coordinates
+        pc = mul3(points[todo] - c, R.T)  # camera coordinates
         z = pc[:, 2]
         front = (z > 1e-3) & (z < far_m)
         zs = np.where(front, z, 1.0)
