@@ -291,7 +291,7 @@ class Pipeline:
         if "renderer.log_beta" in state:
             with torch.no_grad():
                 self.renderer.log_beta.fill_(float(state["renderer.log_beta"][0]))
-        self.mapper._opts.clear()
+        self.mapper.reset_optimizers()
         self.active = len(self.chain) - 1
         self._version += 1
 
@@ -313,7 +313,7 @@ class Pipeline:
             dtype=torch.float32,
             device=dev,
         )
-        depth = torch.stack([self.store.depth_image(i) for i in range(len(self.store))])
+        depth = self.store.depth_images()
         K = torch.tensor(self.intrinsics.K, dtype=torch.float32, device=dev)
         return ViewSet(K, w2c, depth, self.store.stride, self.store.stride // 2)
 

@@ -42,8 +42,10 @@ class KeyframeStore:
         self.uv = self.uv.to(self.device)
         self.ids: list[int] = []
         self.submaps: list[int] = []
-        self._rgb: list[torch.Tensor] = []  # (P, 3) uint8
-        self._depth: list[torch.Tensor] = []  # (P,) float32
+        P = self.uv.shape[0]
+        # growing buffers (capacity doubles), rows in slot order
+        self._rgb = torch.zeros(0, P, 3, dtype=torch.uint8, device=self.device)
+        self._depth = torch.zeros(0, P, dtype=torch.float32, device=self.device)
         self._poses: list[np.ndarray] = []  # (4, 4) float64 c2w
         self.evicted = 0
         self._rng = np.random.default_rng(0)
@@ -56,15 +58,24 @@ class KeyframeStore:
         o, s = self.stride // 2, self.stride
         rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb[o::s, o::s])).reshape(-1, 3)
         dep = torch.from_numpy(np.ascontiguousarray(frame.depth[o::s, o::s], np.float32))
+        n = len(self.ids)
+        if n == self._rgb.shape[0]:
+            cap = max(8, 2 * n)
+            P = self.uv.shape[0]
+            self._rgb = torch.cat([self._rgb, self._rgb.new_zeros(cap - n, P, 3)])
+            self._depth = torch.cat([self._depth, self._depth.new_zeros(cap - n, P)])
+        self._rgb[n] = rgb.to(self.device)
+        self._depth[n] = dep.reshape(-1).to(self.device)
         self.ids.append(int(kf_id))
         self.submaps.append(int(submap))
-        self._rgb.append(rgb.to(self.device))
-        self._depth.append(dep.reshape(-1).to(self.device))
         self._poses.append(np.asarray(pose, np.float64).copy())
         if len(self.ids) > self.max_keyframes:
             victim = int(self._rng.integers(1, len(self.ids) - 1))
-            for lst in (self.ids, self.submaps, self._rgb, self._depth, self._poses):
+            for lst in (self.ids, self.submaps, self._poses):
                 del lst[victim]
+            keep = [i for i in range(n + 1) if i != victim]
+            self._rgb[:n] = self._rgb[keep].clone()
+            self._depth[:n] = self._depth[keep].clone()
             self.evicted += 1
 
     def slot_of(self, kf_id: int) -> int | None:
@@ -95,6 +106,10 @@ class KeyframeStore:
         """(h, w) downsampled depth of one keyframe."""
         return self._depth[slot].view(*self.grid_hw)
 
+    def depth_images(self) -> torch.Tensor:
+        """(K, h, w) downsampled depth of every keyframe, slot order."""
+        return self._depth[: len(self.ids)].view(len(self.ids), *self.grid_hw)
+
     def slots_of_submap(self, submap: int) -> list[int]:
         return [i for i, s in enumerate(self.submaps) if s == submap]
 
@@ -104,24 +119,26 @@ class KeyframeStore:
         pick = torch.randint(0, len(slots), (n,), generator=gen)
         slot = torch.as_tensor(slots, dtype=torch.int64)[pick].to(self.device)
         pix = torch.randint(0, P, (n,), generator=gen).to(self.device)
-        rgb = torch.stack(self._rgb)[slot, pix].float() / 255.0
-        depth = torch.stack(self._depth)[slot, pix]
+        rgb = self._rgb[slot, pix].float() / 255.0
+        depth = self._depth[slot, pix]
         return RaySample(slot, self.uv[pix], rgb, depth)
 
     def nbytes(self) -> int:
         """Bytes held by keyframe pixels and poses."""
-        per = sum(t.numel() * t.element_size() for t in self._rgb[:1] + self._depth[:1])
-        return len(self.ids) * (per + 16 * 8)
+        return (
+            self._rgb.numel() * self._rgb.element_size()
+            + self._depth.numel() * self._depth.element_size()
+            + len(self._poses) * 16 * 8
+        )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """ids (K,), submaps (K,), poses (K, 4, 4), rgb (K, P, 3) uint8, depth (K, P), uv (P, 2)."""
         K = len(self.ids)
-        P = self.uv.shape[0]
         return {
             "ids": np.asarray(self.ids, np.int64),
             "submaps": np.asarray(self.submaps, np.int64),
             "poses": np.stack(self._poses) if K else np.zeros((0, 4, 4)),
-            "rgb": torch.stack(self._rgb).cpu().numpy() if K else np.zeros((0, P, 3), np.uint8),
-            "depth": torch.stack(self._depth).cpu().numpy() if K else np.zeros((0, P), np.float32),
+            "rgb": self._rgb[:K].cpu().numpy(),
+            "depth": self._depth[:K].cpu().numpy(),
             "uv": self.uv.cpu().numpy(),
         }

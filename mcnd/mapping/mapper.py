@@ -77,6 +77,10 @@ class Mapper:
             self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), foreach=True)
         return self._opts[submap]
 
+    def reset_optimizers(self) -> None:
+        """Forget Adam state (after the field's parameters were replaced)."""
+        self._opts.clear()
+
     def _current_rays(self, frame: Frame, n: int):
         H, W = frame.depth.shape
         idx = torch.randint(0, H * W, (n,), generator=self.gen)

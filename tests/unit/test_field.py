@@ -102,6 +102,7 @@ def test_triplane_bilinear_at_vertices():
         for p in (tp.xy, tp.xz, tp.yz):
             p.zero_()
         tp.xy[0, 0, 2, 0] = 1.0  # y = +1, x = -1
+    tp.requires_grad_(False)
     assert float(tp(torch.tensor([[-1.0, 1.0, 0.3]]))) == pytest.approx(1.0)
     assert float(tp(torch.tensor([[-1.0, 0.5, 0.3]]))) == pytest.approx(0.5)
     assert float(tp(torch.tensor([[-1.0, 0.0, 0.3]]))) == pytest.approx(0.0)

@@ -1,0 +1,56 @@
+"""Keyframe database: stride grid, bounded memory, sampling, pose updates; checkpoint I/O."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mcnd.agent.checkpoint import load_checkpoint, save_checkpoint, tum_lines, write_atomic
+from mcnd.mapping.keyframes import KeyframeStore
+from mcnd.types import Frame, Intrinsics
+
+
+def _frame(i: int, h=24, w=32) -> Frame:
+    rgb = np.full((h, w, 3), i, np.uint8)
+    depth = np.full((h, w), 1.0 + i, np.float32)
+    return Frame(i, i / 30.0, rgb, depth, np.eye(4))
+
+
+def test_store_bounded_and_samples():
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    st = KeyframeStore(intr, stride=4, max_keyframes=5)
+    assert st.grid_hw == (6, 8)
+    for i in range(12):
+        T = np.eye(4)
+        T[0, 3] = i
+        st.add(i, _frame(i), T)
+        assert len(st) <= 5
+    assert st.evicted == 7 and st.ids[0] == 0 and st.ids[-1] == 11
+    nb = st.nbytes()
+    for i in range(12, 40):
+        st.add(i, _frame(i % 200), np.eye(4))
+    assert st.nbytes() == nb  # memory stays bounded
+    s = st.sample(100, list(range(len(st))), torch.Generator().manual_seed(0))
+    assert s.uv.shape == (100, 2) and s.rgb.shape == (100, 3) and s.depth.shape == (100,)
+    # each sampled pixel's colour/depth belongs to the keyframe of its slot
+    ids = torch.tensor(st.ids)[s.slot]
+    torch.testing.assert_close(s.depth, 1.0 + (ids % 200).float())
+    assert st.set_pose(st.ids[2], np.diag([1.0, 1, 1, 1]) * 2) and not st.set_pose(999, np.eye(4))
+    assert st.depth_images().shape == (5, 6, 8)
+
+
+def test_checkpoint_round_trip_and_atomic(tmp_path):
+    state = {"submap0.w": np.arange(6, dtype=np.float32).reshape(2, 3)}
+    kfs = {"ids": np.array([0, 3]), "poses": np.stack([np.eye(4)] * 2)}
+    save_checkpoint(tmp_path / "ck", state, kfs, {"field_version": 4})
+    s2, k2, v2 = load_checkpoint(tmp_path / "ck")
+    np.testing.assert_array_equal(s2["submap0.w"], state["submap0.w"])
+    assert v2 == {"field_version": 4} and list(k2["ids"]) == [0, 3]
+    write_atomic(tmp_path / "x.txt", b"abc")
+    assert (tmp_path / "x.txt").read_bytes() == b"abc"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".x.txt")]
+
+
+def test_tum_lines_identity():
+    line = tum_lines([1.5], np.eye(4)[None]).strip().split()
+    assert [float(v) for v in line] == [1.5, 0, 0, 0, 0, 0, 0, 1]
