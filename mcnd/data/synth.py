@@ -607,22 +607,30 @@ class _Furnisher:
         b.cone(cx, cy, 1.25, 0.2, 0.3, self.mats.new("noise", light=True))
 
     def pictures(self, room: Room, n: int) -> None:
-        """Thin framed panels on the walls at eye height (high-contrast texture)."""
+        """Thin framed panels on the walls at eye height (high-contrast texture).
+
+        Kept off doorways and wall furniture: a panel's footprint must be free
+        like any piece's, with 0.4 m clearance from the tour.
+        """
         rng, b = self.rng, self.b
+        t = 0.02
         for _ in range(n):
             w, h = rng.uniform(0.4, 1.2), rng.uniform(0.3, 0.8)
             z0 = rng.uniform(1.0, max(1.05, room.height - h - 0.3))
             side = int(rng.integers(4))
-            t = 0.02
             m = self.mats.new(["noise", "checker", "stripes"][int(rng.integers(3))])
             if side in (0, 1):
                 x = rng.uniform(room.x0 + 0.1, room.x1 - w - 0.1)
                 y = room.y0 if side == 0 else room.y1 - t
-                b.box((x, y, z0), (x + w, y + t, z0 + h), m)
+                lo, hi = (x, y, z0), (x + w, y + t, z0 + h)
             else:
                 y = rng.uniform(room.y0 + 0.1, room.y1 - w - 0.1)
                 x = room.x0 if side == 2 else room.x1 - t
-                b.box((x, y, z0), (x + t, y + w, z0 + h), m)
+                lo, hi = (x, y, z0), (x + t, y + w, z0 + h)
+            rect = (lo[0], lo[1], hi[0], hi[1])
+            if self.free(rect, room, clearance=0.4):
+                self.taken.append(rect)
+                b.box(lo, hi, m)
 
     def furnish(self, room: Room, n: int) -> None:
         pieces = [

@@ -108,10 +108,16 @@ def test_motion_bounds_loops_and_clearance(tiny_scene):
 
 
 @pytest.mark.parametrize("kind", ["room", "apartment", "corridor"])
-def test_scene_kinds_render_sensible_depth(kind):
-    spec = SynthSpec(scene=kind, width=80, height=60, frames=20, seed=1)
+@pytest.mark.parametrize("seed", [1, 4])
+def test_scene_kinds_render_sensible_depth(kind, seed):
+    import open3d as o3d
+
+    spec = SynthSpec(scene=kind, width=80, height=60, frames=20, seed=seed)
     scene = build_scene(spec)
     assert len(np.unique(scene.tri_material)) >= 15  # many distinct surfaces
+    # the whole tour keeps clear of walls, doorways and furniture
+    pos = o3d.core.Tensor(scene.tour.pos.astype(np.float32))
+    assert scene.raycaster.compute_distance(pos).numpy().min() > 0.45
     intr = spec.intrinsics()
     tour = scene.tour
     e = np.linspace(0, tour.length, 6, endpoint=False)
