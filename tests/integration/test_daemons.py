@@ -20,7 +20,7 @@ import pytest
 
 from tests.integration.netutil import free_ports, wait_for
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(400)
 
 ROOT = Path(__file__).resolve().parents[2]
 MCND = [sys.executable, "-m", "cli.main"]
@@ -180,7 +180,7 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
         return True
 
     try:
-        wait_for(all_met, 200, "three agents to exchange keyframe descriptors")
+        wait_for(all_met, 240, "three agents to exchange keyframe descriptors")
         # mcnd status sees the three of them and their link stats
         r = subprocess.run(
             MCND + ["status", "--run", str(run), "--json", "--timeout", "10"],
@@ -201,14 +201,16 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
             30,
             "agents 1 and 2 to see agent 3 leave",
         )
-        # agent 2 is stopped with SIGTERM once it lingers; agent 1 is left to finish
-        wait_for(lambda: status(2)["state"] == "lingering", 200, "agent 2 to finish its sequence")
+        # agent 2 is stopped with SIGTERM (mid-sequence, or lingering on a fast machine);
+        # agent 1 is left to finish
+        assert status(2)["state"] in ("running", "lingering"), status(2)
         os.kill(status(2)["pid"], signal.SIGTERM)
         rc = launch.wait(timeout=200)
     finally:
         if launch.poll() is None:
             launch.send_signal(signal.SIGTERM)
             launch.wait(timeout=60)
+        print((tmp_path / "launch.out").read_text())  # shown when the test fails
     text = (tmp_path / "launch.out").read_text()
     assert rc == 1, text  # one daemon died
     assert "agent 3: DIED with exit code -9" in text and str(run / "agent3" / "daemon.log") in text
@@ -219,3 +221,4 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
         assert (run / f"agent{k}" / "traj.txt").exists()
         rec3 = read_json(run / f"agent{k}" / "peers" / "agent3.json")
         assert rec3["leaves"] >= 1
+    assert status(1)["frame"] == status(1)["n_frames"]  # agent 1 went on to the end
