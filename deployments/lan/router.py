@@ -20,7 +20,9 @@ from mcnd.net.session import open_session
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--listen", action="append", help="endpoint (repeatable); default tcp/0.0.0.0:7447")
+    ap.add_argument(
+        "--listen", action="append", help="endpoint (repeatable); default tcp/0.0.0.0:7447"
+    )
     ap.add_argument("--config", help="zenoh JSON5 config file")
     args = ap.parse_args()
     listen = args.listen or (None if args.config else ["tcp/0.0.0.0:7447"])
@@ -28,7 +30,9 @@ def main() -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     with open_session(mode="router", listen=listen, config_file=args.config) as t:
-        print(f"zenoh router {t.zid} listening on {listen or 'the config file endpoints'}", flush=True)
+        print(
+            f"zenoh router {t.zid} listening on {listen or 'the config file endpoints'}", flush=True
+        )
         stop.wait()
     return 0
 
