@@ -30,7 +30,10 @@ def _table(title: str, columns: list[str], rows: list[list[str]]) -> None:
 
     t = Table(title=title)
     for i, c in enumerate(columns):
-        t.add_column(c, justify="left" if i == 0 else "right")
+        if i == 0:
+            t.add_column(c, justify="left", overflow="fold")
+        else:
+            t.add_column(c, justify="right", no_wrap=True)
     for r in rows:
         t.add_row(*r)
     Console().print(t)
