@@ -96,9 +96,14 @@ def traj(
     if plot is not None:
         from mcnd.eval.plots import plot_trajectories
 
+        labels = [
+            p.name if p.is_dir() else (p.parent.name if p.name == "traj.txt" else p.stem)
+            for p in files[0::2]
+        ]
+        if len(set(labels)) < len(labels):
+            labels = [f"{i + 1}: {lab}" for i, lab in enumerate(labels)]
         tracks = [
-            (Path(n).parent.name or n, r.gt_positions, r.est_positions)
-            for n, r in zip(names, per, strict=True)
+            (lab, r.gt_positions, r.est_positions) for lab, r in zip(labels, per, strict=True)
         ]
         plot_trajectories(plot, tracks, f"ATE RMSE {total.rmse_cm:.2f} cm ({align})")
         print(f"plot: {plot}")
