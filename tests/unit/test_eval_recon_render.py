@@ -168,6 +168,17 @@ def test_render_folders_known_values(tmp_path):
     r = evaluate_render(pred, tmp_path / "gt")
     assert r.psnr_db == pytest.approx(20 * np.log10(255 / 10))
     assert r.depth_l1_cm == pytest.approx(5.0, abs=0.01)
+    # rgb/ + depth/ subfolders, depth as float metres in .npy
+    sub = tmp_path / "sub"
+    (sub / "rgb").mkdir(parents=True)
+    (sub / "depth").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(sub / "rgb" / f"frame{i:06d}.jpg"), rgbs[i][:, :, ::-1])
+        np.save(sub / "depth" / f"depth{i:06d}.npy", depths[i] - 0.02)
+    r3 = evaluate_render(sub, tmp_path / "gt")
+    assert r3.rgb_frames == 2 and r3.depth_frames == 2
+    assert r3.depth_l1_cm == pytest.approx(2.0, abs=0.01)
+    assert 10 < r3.psnr_db < 40  # jpg (of per-pixel noise) against png
     # --pred-depth-scale overrides the folder's camera file: mm read as Replica units
     r2 = evaluate_render(pred, tmp_path / "gt", pred_depth_scale=6553.5)
     assert r2.depth_l1_cm > 50
