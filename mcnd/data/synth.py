@@ -654,12 +654,12 @@ def _walls(
     mats: _MaterialBank,
     rooms: list[Room],
     doors: list[tuple[float, float]],
-    t: float,
 ) -> None:
     """Floors, ceilings, outer walls (inward quads) and shared walls with doorways.
 
     rooms are in a row along x with equal y extents; doors[i] = (y_lo, y_hi)
-    of the doorway between room i and i + 1 (2.1 m high), wall thickness t.
+    of the doorway between room i and i + 1 (2.1 m high); the shared wall fills
+    the gap between the rooms' x extents.
     """
     door_h = 2.1
     for r in rooms:
@@ -805,7 +805,7 @@ def _layout_room(rng, mats, b):
     a, bb = rng.uniform(0.45, 0.65), rng.uniform(0.35, 0.5)
     bias = np.deg2rad(rng.uniform(15, 30))
     tour = _finish_tour([_segment_ellipse(c, a, bb, 0.0, 2 * np.pi, bias)], True, rng, 1.45)
-    _walls(b, mats, [room], [], 0.12)
+    _walls(b, mats, [room], [])
     f = _Furnisher(b, mats, rng, tour.pos[:, :2])
     f.furnish(room, int(rng.integers(8, 12)))
     return [room], tour
@@ -845,7 +845,7 @@ def _layout_apartment(rng, mats, b):
             parts.append(_segment_line(p_loop, p_pre, bias, heading))
             parts.append(_segment_line(p_pre, np.array([rooms[i + 1].x0 + 0.8, yd]), heading, 0.0))
     tour = _finish_tour(parts, False, rng, 1.45)
-    _walls(b, mats, rooms, doors, t)
+    _walls(b, mats, rooms, doors)
     f = _Furnisher(b, mats, rng, tour.pos[:, :2])
     for r in rooms:
         f.furnish(r, int(rng.integers(5, 8)))
@@ -878,7 +878,7 @@ def _layout_corridor(rng, mats, b):
         _segment_line((xs[0] - 0.2, yc), (xs[0], yc - 0.2), y0 - np.pi / 2, yaw_out[0] - 2 * np.pi)
     )
     tour = _finish_tour(parts, True, rng, 1.45)
-    _walls(b, mats, [room], [], 0.12)
+    _walls(b, mats, [room], [])
     f = _Furnisher(b, mats, rng, tour.pos[:, :2])
     f.CLEARANCE = 0.55
     # shallow pieces along the walls: shelves, cabinets, columns; many pictures
