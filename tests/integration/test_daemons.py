@@ -163,7 +163,7 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
     data = synth_scene(agents=3, frames=16, width=160, height=120)
     run = tmp_path / "run"
     cmd = MCND + ["launch", "--agents", "3", "--data", str(data), "--out", str(run)]
-    cmd += ["--budget", "200kB/s", "--linger", "8", "--gt-poses"] + CHEAP
+    cmd += ["--budget", "200kB/s", "--linger", "20", "--gt-poses"] + CHEAP
     out = open(tmp_path / "launch.out", "w")  # noqa: SIM115
     launch = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
 
@@ -201,9 +201,15 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
             30,
             "agents 1 and 2 to see agent 3 leave",
         )
-        # agent 2 is stopped with SIGTERM (mid-sequence, or lingering on a fast machine);
-        # agent 1 is left to finish
-        assert status(2)["state"] in ("running", "lingering"), status(2)
+        # agent 2 is stopped with SIGTERM while it lingers (serving its peers after its
+        # sequence); agent 1 is left to finish on its own
+
+        def agent2_lingers():
+            st = status(2)
+            assert st["state"] not in ("failed", "done"), st
+            return st["state"] == "lingering"
+
+        wait_for(agent2_lingers, 200, "agent 2 to finish its sequence")
         os.kill(status(2)["pid"], signal.SIGTERM)
         rc = launch.wait(timeout=200)
     finally:
