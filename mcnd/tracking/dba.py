@@ -291,15 +291,20 @@ def bundle_adjust(
     fixed_depths: bool = False,
     huber_px: float = 2.0,
     tol: float = 1e-6,
+    photo: PhotoTerm | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Up to `iters` Gauss-Newton steps, stopping early once no pose moves more
     than `tol` (twist norm); returns (G, z, cost before the last step).
-    Shapes as in `linearise`."""
+    photo: an optional photometric term added to the pose block. Shapes as
+    in `linearise`."""
     cost = float("nan")
     for _ in range(iters):
         eq = linearise(
             G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px, not fixed_depths
         )
+        if photo is not None:
+            Bp, vp, cp = photometric_normal_equations(G, cam, photo)
+            eq.B, eq.v, eq.cost = eq.B + Bp, eq.v + vp, eq.cost + cp
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost
@@ -323,3 +328,81 @@ def dense_normal_matrix(eq: NormalEquations) -> tuple[torch.Tensor, torch.Tensor
     idx = 6 * N + torch.arange(N * M)
     H[idx, idx] = eq.C.reshape(-1)
     return H, torch.cat([eq.v, eq.w.reshape(-1)])
+
+
+@dataclass
+class PhotoTerm:
+    """Dense photometric residuals that refine poses (depth fixed at the sensor's).
+
+    For an edge (i, j): r = J_j(pi(G_j G_i^-1 X_i)) - I_i(p), over keyframe i's
+    sample pixels p with sensor inverse depth. images: (N * H * W, 3) float32
+    [grey, d/du, d/dv] per pixel, frames stacked (channels last), of frames
+    H x W;
+    rays: (P, 3); z: (N, P) inverse depth (fixed); ref: (N, P) grey at the
+    points; valid: (N, P) bool; ii, jj: (E,) edges; weight: scalar weight of
+    a squared intensity residual relative to a squared flow pixel; huber: in
+    grey levels. The term only adds to the pose block, so the Schur
+    elimination of the flow depths is unchanged.
+    """
+
+    images: torch.Tensor
+    height: int
+    width: int
+    rays: torch.Tensor
+    z: torch.Tensor
+    ref: torch.Tensor
+    valid: torch.Tensor
+    ii: torch.Tensor
+    jj: torch.Tensor
+    weight: float
+    huber: float = 10.0
+
+
+def photometric_normal_equations(
+    G: torch.Tensor, cam: Camera, term: PhotoTerm
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Pose block (6N, 6N), gradient (6N,) and cost of the photometric term at G (N, 4, 4)."""
+    N = G.shape[0]
+    ii, jj = term.ii, term.jj
+    z = term.z.to(G.dtype)
+    P = project(G, z, term.rays.to(G.dtype), cam, ii, jj)
+    H, W = term.height, term.width
+    uv = P.uv
+    # bilinear sampling by flat gathers (no per-edge image copies)
+    x = uv[..., 0].clamp(0, W - 1.001)
+    y = uv[..., 1].clamp(0, H - 1.001)
+    x0, y0 = x.floor(), y.floor()
+    ax, ay = (x - x0).to(term.images.dtype), (y - y0).to(term.images.dtype)
+    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()  # (E, P)
+    flat = term.images
+    a00, a01 = flat[base], flat[base + 1]
+    a10, a11 = flat[base + W], flat[base + W + 1]
+    ax, ay = ax[..., None], ay[..., None]
+    s = ((a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay).to(G.dtype)
+    s = s.permute(0, 2, 1)  # (E, 3, P)
+    inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
+    r = term.ref[ii].to(G.dtype) - s[:, 0]  # target - prediction (E, P)
+    ok = P.valid & inside & term.valid[ii]
+    a = r.abs()
+    hub = torch.where(a <= term.huber, torch.ones_like(a), term.huber / a.clamp(min=1e-12))
+    w = term.weight * hub * ok
+    cost = float((w * r * r).sum())
+    # d intensity / d xi = grad(u, v) . d uv / d xi
+    gu, gv = s[:, 1, :, None], s[:, 2, :, None]  # (E, P, 1)
+    Ji = gu * P.Ji[:, :, 0] + gv * P.Ji[:, :, 1]  # (E, P, 6)
+    Jj = gu * P.Jj[:, :, 0] + gv * P.Jj[:, :, 1]
+    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
+    Hii = WJi.transpose(1, 2) @ Ji
+    Hij = WJi.transpose(1, 2) @ Jj
+    Hjj = WJj.transpose(1, 2) @ Jj
+    vi = (WJi * r[..., None]).sum(1)
+    vj = (WJj * r[..., None]).sum(1)
+    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
+    B.index_put_((ii, ii), Hii, accumulate=True)
+    B.index_put_((ii, jj), Hij, accumulate=True)
+    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    B.index_put_((jj, jj), Hjj, accumulate=True)
+    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
+    v.index_add_(0, ii, vi)
+    v.index_add_(0, jj, vj)
+    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1), cost

@@ -206,3 +206,13 @@ def rigid_dense_flow(
     )
     flow[~ok] = flow[ok].mean(0) if ok.any() else 0.0
     return cv2.resize(flow.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def photometric_image(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> (3, H, W) float32 [grey, d/du, d/dv] (grey lightly smoothed,
+    central differences) for the dense photometric term."""
+    g = cv2.cvtColor(np.ascontiguousarray(rgb).astype(np.float32), cv2.COLOR_RGB2GRAY)
+    g = cv2.GaussianBlur(g, (3, 3), 0.7)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    return np.stack([g, gx, gy])

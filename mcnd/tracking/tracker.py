@@ -26,7 +26,13 @@ from mcnd.config import TrackingConfig
 from mcnd.geometry import se3
 from mcnd.tracking import dba
 from mcnd.tracking.covisibility import rigid_flow
-from mcnd.tracking.flow import DenseFlow, FlowImage, GridFlow, rigid_dense_flow
+from mcnd.tracking.flow import (
+    DenseFlow,
+    FlowImage,
+    GridFlow,
+    photometric_image,
+    rigid_dense_flow,
+)
 from mcnd.tracking.loop import global_solve, loop_candidates, loop_correction
 from mcnd.types import Frame, Intrinsics, TrackResult
 
@@ -38,6 +44,18 @@ class _Keyframe:
     depth_small: np.ndarray  # (h, w) float32 m at flow resolution
     z_prior: torch.Tensor  # (M,) inverse depth from the sensor
     prior_valid: torch.Tensor  # (M,) bool
+    photo: _PhotoFrame | None = None
+
+
+@dataclass
+class _PhotoFrame:
+    """A frame's data for the photometric term: image (H * W, 3) [grey, du, dv];
+    ref, z: (P,) grey and sensor inverse depth at the photometric points; valid (P,)."""
+
+    image: torch.Tensor
+    ref: torch.Tensor
+    z: torch.Tensor
+    valid: torch.Tensor
 
 
 @dataclass
@@ -84,6 +102,8 @@ class Tracker:
         max_loop_edges: int = 200,
         global_ba_iters: int = 2,
         loop_min_correction: tuple[float, float] = (0.005, 0.2),
+        photo_weight: float = 0.0,
+        photo_stride: int = 4,
         device: str = "cpu",
     ):
         self.intr = intrinsics
@@ -112,6 +132,11 @@ class Tracker:
         self.grid = torch.tensor(self.grid_np, dtype=self.dt, device=self.dev)
         self.cam = dba.Camera(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         self.rays = self.cam.rays(self.grid)
+        self.photo_weight = photo_weight
+        ps = photo_stride
+        v, u = np.meshgrid(np.arange(ps // 2, H, ps), np.arange(ps // 2, W, ps), indexing="ij")
+        self.photo_px = np.stack([u.ravel(), v.ravel()], 1).astype(np.int64)
+        self.photo_rays = self.cam.rays(torch.tensor(self.photo_px, dtype=self.dt, device=self.dev))
         fw, fh = round(W * flow.scale), round(H * flow.scale)
         self.flow_size = (fw, fh)
         self.K_small = intrinsics.scaled(fw, fh).K
@@ -129,19 +154,20 @@ class Tracker:
         """Estimate the pose of `frame`; add a keyframe when the flow says so."""
         image = self.flow.prepare(frame.rgb)
         z_s, z_ok = self._grid_inverse_depth(frame.depth)
+        photo = self._photo_frame(frame) if self.photo_weight > 0 else None
         self.stats.frames += 1
         if not self.kfs:
             c2w = frame.pose if frame.pose is not None else np.eye(4)
             G0 = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
-            kid = self._add_keyframe(frame, image, z_s, z_ok, G0)
+            kid = self._add_keyframe(frame, image, z_s, z_ok, G0, photo)
             return self._finish(G0, kid, {}, False)
         k = len(self.kfs) - 1
         G_pred = self._predict()
-        G_cur, f_kc, f_ck = self._motion_only(k, image, frame.depth, z_s, z_ok, G_pred)
+        G_cur, f_kc, f_ck = self._motion_only(k, image, frame.depth, z_s, z_ok, G_pred, photo)
         if f_kc.mean_flow(self.grid_np) < self.kf_flow_px:
             return self._finish(G_cur, None, {}, False)
         before = self.G.clone()
-        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur)
+        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo)
         self._put_edge(k, kid, f_kc)
         self._put_edge(kid, k, f_ck)
         self._connect_window(kid)
@@ -190,7 +216,35 @@ class Tracker:
         init_ji = rigid_dense_flow(dj, self.K_small, Gi @ np.linalg.inv(Gj))
         return self.flow.grid_flow(gi, gj, self.grid_np, init_ij, init_ji)
 
-    def _motion_only(self, k, image, depth, z_s, z_ok, G_pred):
+    def _photo_frame(self, frame: Frame) -> _PhotoFrame:
+        img = photometric_image(frame.rgb)
+        px = self.photo_px
+        d = frame.depth[px[:, 1], px[:, 0]].astype(np.float64)
+        grad = np.hypot(img[1][px[:, 1], px[:, 0]], img[2][px[:, 1], px[:, 0]])
+        ok = np.isfinite(d) & (d > 0.05) & (grad > 1.0)
+        t = lambda a, dt=self.dt: torch.as_tensor(a, dtype=dt, device=self.dev)
+        return _PhotoFrame(
+            t(img.reshape(3, -1).T, torch.float32).contiguous(),
+            t(img[0][px[:, 1], px[:, 0]]),
+            t(1.0 / np.where(ok, d, 1.0)),
+            torch.as_tensor(ok, device=self.dev),
+        )
+
+    def _photo_term(self, frames: list[_PhotoFrame], ii, jj) -> dba.PhotoTerm:
+        return dba.PhotoTerm(
+            torch.cat([f.image for f in frames]),
+            self.intr.height,
+            self.intr.width,
+            self.photo_rays,
+            torch.stack([f.z for f in frames]),
+            torch.stack([f.ref for f in frames]),
+            torch.stack([f.valid for f in frames]),
+            ii,
+            jj,
+            self.photo_weight,
+        )
+
+    def _motion_only(self, k, image, depth, z_s, z_ok, G_pred, photo=None):
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy()
@@ -220,12 +274,17 @@ class Tracker:
             self.motion_iters,
             fixed_depths=True,
             huber_px=self.huber_px,
+            photo=None
+            if photo is None
+            else self._photo_term([kf.photo, photo], edges.ii, edges.jj),
         )
         return G[1].cpu().numpy(), f_kc, f_ck
 
     # ------------------------------------------------------------------ keyframes
-    def _add_keyframe(self, frame, image, z_s, z_ok, G) -> int:
-        self.kfs.append(_Keyframe(frame.index, image, self._small_depth(frame.depth), z_s, z_ok))
+    def _add_keyframe(self, frame, image, z_s, z_ok, G, photo=None) -> int:
+        self.kfs.append(
+            _Keyframe(frame.index, image, self._small_depth(frame.depth), z_s, z_ok, photo)
+        )
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])
@@ -328,6 +387,9 @@ class Tracker:
             self.alpha,
             self.iters,
             huber_px=self.huber_px,
+            photo=None
+            if self.photo_weight <= 0
+            else self._photo_term([self.kfs[i].photo for i in ids], edges.ii, edges.jj),
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]
         self.z[idx] = z
@@ -484,5 +546,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         loop_min_inliers=cfg.loop_min_inliers,
         max_loop_edges=cfg.max_loop_edges,
         global_ba_iters=cfg.global_ba_iters,
+        photo_weight=cfg.photo_weight,
+        photo_stride=cfg.photo_stride,
         device="cuda" if torch.cuda.is_available() else "cpu",
     )

@@ -129,3 +129,57 @@ def test_dba_recovers_pose_perturbation(rendered):
         D = (se3.inv(G[k]) @ G_true[k]).numpy()
         assert np.linalg.norm(D[:3, 3]) < 1e-3
         assert se3.rotation_angle_deg(D) < 0.05
+
+
+def test_photometric_term_alone_recovers_small_perturbation(rendered):
+    from mcnd.tracking.flow import photometric_image
+
+    intr, frames = rendered
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    v, u = np.meshgrid(np.arange(2, intr.height, 4), np.arange(2, intr.width, 4), indexing="ij")
+    px = np.stack([u.ravel(), v.ravel()], 1)
+    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
+    imgs = [photometric_image(f.rgb) for f in frames[:2]]
+    d = np.stack([f.depth[px[:, 1], px[:, 0]] for f in frames[:2]]).astype(np.float64)
+    term = dba.PhotoTerm(
+        images=torch.cat([torch.tensor(im.reshape(3, -1).T.copy()) for im in imgs]),
+        height=intr.height,
+        width=intr.width,
+        rays=rays,
+        z=torch.tensor(1.0 / np.where(d > 0, d, 1.0)),
+        ref=torch.tensor(np.stack([im[0][px[:, 1], px[:, 0]] for im in imgs]), dtype=torch.float64),
+        valid=torch.tensor(d > 0),
+        ii=torch.tensor([0, 1]),
+        jj=torch.tensor([1, 0]),
+        weight=1.0,
+    )
+    G_true = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames[:2]]))
+    G = G_true.clone()
+    G[1] = (
+        se3.exp(torch.tensor([0.004, -0.003, 0.002, 0.002, -0.001, 0.002], dtype=torch.float64))
+        @ G[1]
+    )
+    no_flow = dba.Edges(
+        torch.tensor([0]),
+        torch.tensor([1]),
+        torch.zeros(1, len(px), 2, dtype=torch.float64),
+        torch.zeros(1, len(px), dtype=torch.float64),
+    )
+    z = term.z
+    G, _, _ = dba.bundle_adjust(
+        G,
+        z,
+        rays,
+        cam,
+        no_flow,
+        z,
+        term.valid,
+        torch.tensor([True, False]),
+        0.0,
+        15,
+        fixed_depths=True,
+        photo=term,
+    )
+    D = (se3.inv(G[1]) @ G_true[1]).numpy()
+    assert np.linalg.norm(D[:3, 3]) < 5e-4
+    assert se3.rotation_angle_deg(D) < 0.02
