@@ -122,21 +122,23 @@ class TrackingConfig:
     downsample: int = 8  # DBA grid stride (1/8 resolution)
     window: int = 8  # keyframes in the sliding BA window
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
-    iters: int = 4  # window BA Gauss-Newton iterations per new keyframe
+    iters: int = 2  # window BA Gauss-Newton iterations per new keyframe
     motion_iters: int = 4  # motion-only iterations per frame
-    flow_scale: float = 1.0  # DIS flow resolution relative to the input
+    flow_scale: float = 0.5  # DIS flow resolution relative to the input
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
     fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence
     huber_px: float = 1.0
     lk_win: int = 11  # Lucas-Kanade refinement window of the grid flow (0 = off)
     lk_max_px: float = 1.0  # reject grid points LK moves farther than this from DIS
-    neighbours: int = 3  # flow edges from a new keyframe to window keyframes
+    neighbours: int = 2  # flow edges from a new keyframe to window keyframes
     loop_closure: bool = True
     loop_radius: int = 10  # keyframes closer than this in id are not loop candidates
     loop_max_flow_px: float = 40.0  # mean rigid flow below which a historical KF is covisible
     loop_min_inliers: float = 0.5  # fraction of flow-consistent points to accept a loop edge
     max_loop_edges: int = 200
     global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
+    photo_weight: float = 0.25  # dense photometric pose term (per grey level^2 vs flow px^2); 0 = off
+    photo_stride: int = 8  # pixel stride of the photometric points
 
     @classmethod
     def for_preset(cls, name: str) -> TrackingConfig:
