@@ -123,6 +123,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     ap.add_argument("--points", type=int, default=200_000)
+    ap.add_argument(
+        "--eval-only",
+        action="store_true",
+        help="re-score the meshes of an earlier run of the same rows (e.g. at --points 1000000)",
+    )
     args = ap.parse_args()
 
     from mcnd.data import open_sequence
@@ -134,7 +139,11 @@ def main() -> None:
     rows = []
     for name in [r.strip() for r in args.rows.split(",") if r.strip()]:
         out = args.work / f"run_{args.frames}f_{args.preset}_{name}"
-        if name == "tsdf":
+        if args.eval_only:
+            r = json.loads((out / "bench.json").read_text())
+            r["mesh"] = out / "mesh.ply"
+            label = r["label"]
+        elif name == "tsdf":
             r = run_tsdf(seq, args.voxel, out)
             label = f"Open3D TSDF {args.voxel * 100:.0f} cm"
         elif name in ABLATIONS:
@@ -145,6 +154,8 @@ def main() -> None:
         m = evaluate_mesh(r["mesh"], scene / "mesh.ply", points=args.points, cameras=cams)
         r.update(label=label, acc=m.accuracy_cm, comp=m.completion_cm, ratio=m.completion_ratio_pct)
         rows.append(r)
+        if not args.eval_only:
+            (out / "bench.json").write_text(json.dumps({k: v for k, v in r.items() if k != "mesh"}))
         print(
             f"{label}: {json.dumps({k: v for k, v in r.items() if k != 'mesh'}, default=str)}",
             flush=True,
