@@ -205,3 +205,41 @@ def test_tracker_keyframe_updates_and_mapping_ba(tiny_scene, one_thread):
     assert 0 < moved < 0.05
     for T in kf.values():
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
+
+
+def test_camera_leaving_the_box_starts_a_new_submap(one_thread):
+    """A camera sliding 3 m along a wall outgrows its first box; queries go to the owner."""
+    from mcnd.types import Frame, Intrinsics
+
+    intr = Intrinsics(32, 24, 24.0, 24.0, 15.5, 11.5)
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "field.submap_half_extent_m=0.6",
+            "field.bound_margin_m=0.2",
+            "mapping.first_iters=20",
+            "mapping.iters=2",
+            "mapping.rays=128",
+            "mapping.kf_every=2",
+            "mapping.mesh_voxel_m=0.05",
+        ],
+    )
+    pipe = Pipeline.from_config(cfg, intr, make_pose_source(cfg, intr, True))
+    u = np.arange(32)[None, :].repeat(24, 0)
+    subs = []
+    for i in range(16):
+        T = np.eye(4)
+        T[0, 3] = 0.2 * i
+        rgb = np.stack([((u + 4 * i) % 8 * 30).astype(np.uint8)] * 3, -1)
+        r = pipe.step(Frame(i, i / 30, rgb, np.full((24, 32), 1.0, np.float32), T))
+        subs.append(r.submap)
+    assert len(pipe.chain) >= 2 and subs == sorted(subs) and subs[-1] == len(pipe.chain) - 1
+    for k, box in enumerate(pipe.chain.boxes):  # each submap's camera positions lie in its box
+        for i, s in enumerate(subs):
+            if s == k:
+                assert box.contains(np.array([0.2 * i, 0, 0]), shrink=0.0)
+    state = pipe.field_state()
+    assert {n.split(".")[0] for n in state if n.startswith("submap")} == {
+        f"submap{k}" for k in range(len(pipe.chain))
+    }
+    assert len(pipe.extract_mesh().vertices) > 0
