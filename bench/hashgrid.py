@@ -40,7 +40,7 @@ def main() -> None:
     x = torch.rand(args.points, 3) * 2 - 1
     scale = 100_000 / args.points
     rows = []
-    for preset in ("cpu", "paper"):
+    for preset in ("cpu", "paper", "gpu"):
         c = FieldConfig.for_preset(preset)
         finest = int(math.ceil(args.extent_m / c.hash_finest_m))
         for nt in args.threads:

@@ -55,8 +55,9 @@ class FieldConfig:
                 triplane_channels=16,
             )
         if name == "paper":
-            return cls(hash_levels=16, hash_log2_size=19)
-        return cls(hash_levels=16, hash_log2_size=19)
+            # 2^17 geometry + 2^16 colour entries: about 25 MB, the paper's 24.73 MB map
+            return cls(hash_levels=16, hash_log2_size=17, hash_color_log2_size=16)
+        return cls(hash_levels=16, hash_log2_size=19, hash_color_log2_size=17)
 
 
 @dataclass
