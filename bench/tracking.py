@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -183,6 +184,7 @@ def main() -> None:
     ap.add_argument("--no-tum", action="store_true", help="skip the TUM-layout sequence")
     ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
     args = ap.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))  # before open3d loads
 
     import cv2
     import torch
@@ -201,7 +203,7 @@ def main() -> None:
         )
         if not args.no_tum:
             tum = tum_sequence(args.work, synth_sequence(args.work, args.frames, seed=1))
-            rows += bench("(b) synth room kinect", tum, args.frames)
+            rows += bench("(b) synth room kinect", tum, args.frames, skip_ablation=True)
     if args.json:
         args.json.write_text(json.dumps([asdict(r) | {"fps": r.fps} for r in rows], indent=1))
 

@@ -32,6 +32,8 @@ def loop_candidates(
         return []
     h = torch.tensor(historical, dtype=torch.long, device=G.device)
     n = torch.full_like(h, new)
+    sub = slice(None, None, 4)  # every 4th grid point is plenty for a mean flow
+    z, rays, grid = z[:, sub], rays[sub], grid[sub]
     fwd = rigid_flow(G, z, rays, grid, cam, n, h, width, height)
     bwd = rigid_flow(G, z, rays, grid, cam, h, n, width, height)
     score = torch.maximum(fwd.mean_flow, bwd.mean_flow)

@@ -387,12 +387,19 @@ class Tracker:
             self.alpha,
             self.iters,
             huber_px=self.huber_px,
-            photo=None
-            if self.photo_weight <= 0
-            else self._photo_term([self.kfs[i].photo for i in ids], edges.ii, edges.jj),
+            photo=self._window_photo(ids, keys, local),
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]
         self.z[idx] = z
+
+    def _window_photo(self, ids, keys, local) -> dba.PhotoTerm | None:
+        """Photometric edges of the window BA: the same pairs as the flow edges."""
+        if self.photo_weight <= 0:
+            return None
+        pk = keys
+        ii = torch.tensor([local[i] for i, _ in pk], device=self.dev)
+        jj = torch.tensor([local[j] for _, j in pk], device=self.dev)
+        return self._photo_term([self.kfs[i].photo for i in ids], ii, jj)
 
     # ------------------------------------------------------------------ loops
     def _close_loops(self, kid: int) -> bool:
