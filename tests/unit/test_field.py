@@ -164,7 +164,7 @@ def test_submap_chain_routes_and_round_trips():
     out = chain.query(x)
     torch.testing.assert_close(out.sdf[0], chain.query(x[:1], 0).sdf[0])
     torch.testing.assert_close(out.sdf[1], chain.query(x[1:2], 1).sdf[0])
-    assert float(out.sdf[2]) == 1.0  # outside every box: free space
+    assert float(out.sdf[2].detach()) == 1.0  # outside every box: free space
     state = chain.state()
     assert all(v.dtype == np.float32 for v in state.values())
     other = SubmapChain(cfg)
