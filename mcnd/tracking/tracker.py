@@ -7,6 +7,12 @@ and a keyframe decision (mean flow >= kf_flow_px). A new keyframe gets flow
 edges to its covisible window neighbours, a window BA (oldest window
 keyframe fixed), and a loop check against historical keyframes.
 
+The flow (DIS, then Lucas-Kanade on the grid) underestimates motion by
+about 0.5 % on smooth textures, which biased translation by 1-1.5 %; a
+dense photometric term (depth fixed at the sensor's, pose block only, so
+the Schur elimination is unchanged) rides along in the motion-only and
+window solves (photo_weight; 0 turns it off) and removes that bias.
+
 Frames are stored relative to their reference keyframe, so `trajectory()`
 follows every later keyframe refinement (re-anchoring). The first frame's
 pose is its GT pose when the frame carries one (so estimates are expressed
