@@ -138,7 +138,7 @@ class TrackingConfig:
     loop_min_inliers: float = 0.5  # fraction of flow-consistent points to accept a loop edge
     max_loop_edges: int = 200
     global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
-    photo_weight: float = 0.25  # dense photometric pose term (per grey level^2 vs flow px^2); 0 = off
+    photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points
 
     @classmethod
