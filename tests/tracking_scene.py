@@ -40,7 +40,9 @@ class Room:
         s = np.sin(np.einsum("...k,cfk->...cf", p, self.freq) + self.phase).mean(-1)
         return np.clip(127.5 + 300 * s, 0, 255).astype(np.uint8)
 
-    def render(self, c2w: np.ndarray, intr: Intrinsics, index: int = 0, noise: float = 0.0, rng=None) -> Frame:
+    def render(
+        self, c2w: np.ndarray, intr: Intrinsics, index: int = 0, noise: float = 0.0, rng=None
+    ) -> Frame:
         """RGB-D frame seen from camera-to-world pose c2w (OpenCV axes)."""
         u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
         d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
