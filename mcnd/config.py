@@ -121,7 +121,7 @@ class TrackingConfig:
 
     kf_flow_px: float = 4.0
     downsample: int = 8  # DBA grid stride (1/8 resolution)
-    window: int = 8  # keyframes in the sliding BA window
+    window: int = 5  # keyframes in the sliding BA window
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
     iters: int = 2  # window BA Gauss-Newton iterations per new keyframe
     motion_iters: int = 4  # motion-only iterations per frame
