@@ -92,8 +92,12 @@ def _check_poses(poses: np.ndarray, what: str) -> None:
     if np.max(np.abs(p[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0]))) > 1e-6:
         raise ProtocolError(f"{what}: last row of a pose is not [0 0 0 1]")
     r = p[..., :3, :3]
+    # Entries of a rotation are within [-1, 1]; checking that first keeps the
+    # product below from overflowing (inf - inf = NaN would compare False).
+    if np.max(np.abs(r)) > 1.0 + 1e-3:
+        raise ProtocolError(f"{what}: rotation is not orthonormal")
     err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3))
-    if np.max(err) > 1e-3:
+    if not np.max(err) <= 1e-3:
         raise ProtocolError(f"{what}: rotation is not orthonormal")
 
 
