@@ -29,16 +29,42 @@ from mcnd.types import Frame, Intrinsics, PoseSource, TrackResult
 # --------------------------------------------------------------------------- pose sources
 
 
-class GTPoseSource:
-    """PoseSource from the sequence's GT poses; keyframe every `every` frames or when the
-    camera moved more than `translation_m` / rotated more than `rotation_deg` since the
-    last keyframe."""
+class KeyframeRule:
+    """Selects frames: every `every` frames (0 = never by count), or sooner when the
+    camera moved more than `translation_m` or turned more than `rotation_deg` since
+    the last selected frame. The first frame is always selected."""
 
     def __init__(self, every: int, translation_m: float, rotation_deg: float):
         self.every, self.translation_m, self.rotation_deg = every, translation_m, rotation_deg
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def due(self, n: int, pose: np.ndarray) -> bool:
+        """Would frame number n (0-based count of frames seen) with this pose be selected?"""
+        if self._last is None:
+            return True
+        last_n, last_pose = self._last
+        rel = np.linalg.inv(last_pose) @ pose
+        return bool(
+            (self.every > 0 and n - last_n >= self.every)
+            or np.linalg.norm(rel[:3, 3]) > self.translation_m
+            or rotation_angle_deg(rel[:3, :3]) > self.rotation_deg
+        )
+
+    def accept(self, n: int, pose: np.ndarray) -> None:
+        self._last = (n, np.asarray(pose, np.float64).copy())
+
+    @classmethod
+    def from_config(cls, m: MappingConfig) -> KeyframeRule:
+        return cls(m.kf_every, m.kf_translation_m, m.kf_rotation_deg)
+
+
+class GTPoseSource:
+    """PoseSource from the sequence's GT poses; keyframes chosen by a KeyframeRule."""
+
+    def __init__(self, rule: KeyframeRule):
+        self.rule = rule
         self._poses: list[np.ndarray] = []
         self._kf: dict[int, np.ndarray] = {}
-        self._last_kf: tuple[int, np.ndarray] | None = None
 
     def track(self, frame: Frame) -> TrackResult:
         if frame.pose is None:
@@ -46,21 +72,11 @@ class GTPoseSource:
         pose = np.asarray(frame.pose, np.float64)
         n = len(self._poses)
         self._poses.append(pose)
-        if self._last_kf is None:
-            new_kf = True
-        else:
-            last_n, last_pose = self._last_kf
-            rel = np.linalg.inv(last_pose) @ pose
-            new_kf = (
-                (self.every > 0 and n - last_n >= self.every)
-                or np.linalg.norm(rel[:3, 3]) > self.translation_m
-                or rotation_angle_deg(rel[:3, :3]) > self.rotation_deg
-            )
         kf_id = None
-        if new_kf:
+        if self.rule.due(n, pose):
             kf_id = len(self._kf)
             self._kf[kf_id] = pose
-            self._last_kf = (n, pose)
+            self.rule.accept(n, pose)
         return TrackResult(pose=pose, keyframe_id=kf_id)
 
     def trajectory(self) -> np.ndarray:
@@ -73,8 +89,7 @@ class GTPoseSource:
 def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> PoseSource:
     """GT poses (gt_poses=True) or the tracker of mcnd.tracking."""
     if gt_poses:
-        m = cfg.mapping
-        return GTPoseSource(m.kf_every, m.kf_translation_m, m.kf_rotation_deg)
+        return GTPoseSource(KeyframeRule.from_config(cfg.mapping))
     try:
         from mcnd.tracking.tracker import make_tracker
     except ImportError:
@@ -157,6 +172,7 @@ class Pipeline:
             submap_half_extent_m,
         )
         self.max_eval_views = max_eval_views
+        self.map_rule = KeyframeRule.from_config(mapping)
         self.active = -1
         self._mapped_submaps: set[int] = set()
         self._version = 0
@@ -258,6 +274,14 @@ class Pipeline:
         if tr.keyframe_id is None:
             return 0, None, {}
         first = submap not in self._mapped_submaps
+        # The tracker makes a keyframe at every 4 px of mean flow (most frames of
+        # hand-held motion); all of them enter the keyframe store, but the field is
+        # optimised only at those the mapping rule selects, so mapping cost follows
+        # the scene coverage, not the tracker's graph density.
+        n = len(self.steps)
+        if not first and not self.map_rule.due(n, tr.pose):
+            return 0, None, {}
+        self.map_rule.accept(n, tr.pose)
         iters = self.mcfg.first_iters if first else self.mcfg.iters
         res = self.mapper.map(frame, tr.pose, submap, iters)
         self._mapped_submaps.add(submap)

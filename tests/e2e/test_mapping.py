@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from mcnd.agent.checkpoint import load_checkpoint
-from mcnd.agent.pipeline import GTPoseSource, Pipeline, make_pose_source
+from mcnd.agent.pipeline import GTPoseSource, KeyframeRule, Pipeline, make_pose_source
 from mcnd.config import load_config
 from mcnd.data import open_sequence
 from mcnd.eval.recon import evaluate_mesh
+from mcnd.types import Frame, Intrinsics
 
 
 @pytest.fixture
@@ -24,7 +25,7 @@ def one_thread():
 
 
 def test_gt_pose_source_keyframes_every_k_and_on_motion():
-    src = GTPoseSource(every=3, translation_m=0.5, rotation_deg=90)
+    src = GTPoseSource(KeyframeRule(every=3, translation_m=0.5, rotation_deg=90))
     from mcnd.types import Frame
 
     kfs = []
@@ -164,7 +165,7 @@ class _ScriptedSource:
     """A PoseSource that replays GT poses and, at one frame, revises keyframe 0's pose."""
 
     def __init__(self, revise_at: int, revised: np.ndarray):
-        self.inner = GTPoseSource(every=2, translation_m=10, rotation_deg=180)
+        self.inner = GTPoseSource(KeyframeRule(every=2, translation_m=10, rotation_deg=180))
         self.revise_at, self.revised = revise_at, revised
 
     def track(self, frame):
@@ -243,3 +244,49 @@ def test_camera_leaving_the_box_starts_a_new_submap(one_thread):
         f"submap{k}" for k in range(len(pipe.chain))
     }
     assert len(pipe.extract_mesh().vertices) > 0
+
+
+def test_mapping_rule_thins_dense_tracker_keyframes():
+    """Every frame a tracker keyframe: all enter the store, the field is optimised every 3rd."""
+
+    class EveryFrameKeyframe:
+        def __init__(self):
+            self.inner = GTPoseSource(KeyframeRule(every=1, translation_m=10, rotation_deg=180))
+
+        def track(self, frame):
+            return self.inner.track(frame)
+
+        def trajectory(self):
+            return self.inner.trajectory()
+
+        def keyframe_poses(self):
+            return self.inner.keyframe_poses()
+
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "mapping.first_iters=2",
+            "mapping.iters=1",
+            "mapping.rays=64",
+            "mapping.kf_every=3",
+            "mapping.kf_translation_m=10",
+            "mapping.kf_rotation_deg=180",
+        ],
+    )
+    frames = [
+        Frame(
+            i,
+            i / 30,
+            np.full((12, 16, 3), 128, np.uint8),
+            np.full((12, 16), 2.0, np.float32),
+            np.eye(4),
+        )
+        for i in range(7)
+    ]
+    intr = Intrinsics(16, 12, 14.0, 14.0, 7.5, 5.5)
+    pipe = Pipeline.from_config(cfg, intr, EveryFrameKeyframe())
+    steps = [pipe.step(f) for f in frames]
+    assert all(s.keyframe_id is not None for s in steps)
+    assert len(pipe.keyframe_poses()) == 7
+    assert [s.map_iters > 0 for s in steps] == [True, False, False, True, False, False, True]
+    assert pipe.field_version() == 3
