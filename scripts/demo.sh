@@ -1,10 +1,32 @@
 #!/usr/bin/env bash
-# The main job on the embedded default: a synthetic 2-agent scene, agents on loopback.
+# The main job on the embedded default: a synthetic 2-agent scene, two agent
+# daemons on loopback (real tracking + mapping, real zenoh links under a
+# budget), then the per-link report and the scores against the ground truth.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/demo}
+FRAMES=${DEMO_FRAMES:-100}
+BUDGET=${DEMO_BUDGET:-250kB/s}
 MCND=.venv/bin/mcnd
+export OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1}
 mkdir -p "$OUT"
-echo "== synthesising a 2-agent room scene under $OUT/scene"
-$MCND synth "$OUT/scene" --agents 2 --frames 60 --size 320x240 --seed 0
-for a in "$OUT"/scene/agent*; do $MCND info "$a"; done
+
+echo "== 1/4 synthesising a 2-agent room ($FRAMES frames each, 320x240, kinect-like depth noise) under $OUT/scene"
+$MCND synth "$OUT/scene" --agents 2 --frames "$FRAMES" --size 320x240 --noise kinect --seed 0
+
+echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link (tracker + mapper, descriptors, poses, weight deltas)"
+rm -rf "$OUT/swarm"
+$MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10
+
+echo "== 3/4 per-link bandwidth report (plots under $OUT/swarm/plots/)"
+$MCND report "$OUT/swarm"
+
+echo "== 4/4 scores against the ground truth"
+for k in 1 2; do
+  echo "-- agent $k trajectory (ATE, SE(3)-aligned)"
+  $MCND eval traj "$OUT/swarm/agent$k/traj.txt" "$OUT/scene/agent$k/traj.txt"
+  echo "-- agent $k mesh (culled to what its GT cameras saw)"
+  $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt"
+done
+echo "== done: $OUT/swarm/agent1, $OUT/swarm/agent2 (traj.txt, mesh.ply, links.json, report.json), $OUT/swarm/plots/"
