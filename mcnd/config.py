@@ -159,7 +159,9 @@ class NetConfig:
     lease_s: float = 10.0
     budget_Bps: float = 250_000.0
     burst_bytes: float = 64_000.0
-    peer_budgets: list[str] = field(default_factory=list)  # "AGENT=RATE[@BURST]", e.g. "2=100kB/s@32kB"
+    peer_budgets: list[str] = field(
+        default_factory=list
+    )  # "AGENT=RATE[@BURST]", e.g. "2=100kB/s@32kB"
     chunk_bytes: int = 16_000
     zenoh_config: str = ""
     report_period_s: float = 2.0
