@@ -115,6 +115,8 @@ def test_counted_bytes_agree_with_tbf(netns, tmp_path):
 
 
 def test_partition_drops_peer_within_lease_and_heals(netns, tmp_path):
+    if shutil.which("nft") is None:
+        pytest.skip("needs nft (apt-get install nftables) to partition the link")
     ns, subnet, env = netns
     lease = 2.0
     ep = f"tcp/{subnet}.1:7448"
