@@ -15,9 +15,26 @@ from cli.options import CameraOpt, LayoutOpt, LoaderOptions, MaxFramesOpt, Resiz
 _NET = "Network"
 _CFG = "Configuration"
 
+
+def _check_swarm(name: str) -> str:
+    """A swarm name that is not a valid key chunk is a usage error (exit 2), not a traceback."""
+    from protocol.errors import ProtocolError
+    from protocol.keys import validate_swarm
+
+    try:
+        return validate_swarm(name)
+    except ProtocolError as e:
+        raise typer.BadParameter(str(e), param_hint="--swarm") from None
+
+
 SwarmOpt = Annotated[
     str,
-    typer.Option("--swarm", help="Swarm name (key prefix mcnd/<swarm>/).", rich_help_panel=_NET),
+    typer.Option(
+        "--swarm",
+        help="Swarm name (key prefix mcnd/<swarm>/).",
+        rich_help_panel=_NET,
+        callback=_check_swarm,
+    ),
 ]
 PresetOpt = Annotated[
     str | None,
