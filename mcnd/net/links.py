@@ -31,7 +31,6 @@ import heapq
 import itertools
 import json
 import math
-import os
 import re
 import struct
 import threading
@@ -41,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcnd.errors import InputError
+from mcnd.fileio import write_atomic
 from mcnd.net.transport import CHANNEL_PRIORITY, CHANNELS, Message, Request, Transport
 
 # Per-message bytes counted beyond payload and attachment: a zenoh frame
@@ -619,8 +619,4 @@ class Links:
 
 def write_json_atomic(path: str | Path, doc: dict) -> None:
     """Write JSON to path via a temporary file and rename (readers never see half a file)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, p)
+    write_atomic(path, json.dumps(doc, indent=1).encode())
