@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from mcnd.agent.checkpoint import save_npz_atomic
 from mcnd.net.links import Links, write_json_atomic
 from mcnd.net.peers import PeerEvent, Peers
 from mcnd.net.transport import Message as WireMessage
@@ -252,6 +253,7 @@ class Daemon:
                     self.progress.error = (
                         "stopped by a signal before the pipeline wrote its outputs"
                     )
+                    self.progress.state = "failed"  # outputs are missing: not a clean exit
                 break
         failed = self.progress.state == "failed"
         if not failed and not self.stop.is_set():
@@ -540,8 +542,12 @@ class Daemon:
         # one could not cross the link within a weights period
         fp32_bytes = sum(4 * np.size(v) for v in state.values())
         enc.full_dtype = "float16" if fp32_bytes / link.rate > self.weights_period_s else "float32"
-        msg = enc.encode(state, version=version, since=since)
-        payload = encode(msg, src=self.agent, seq=self._next_seq(peer, "weights"))
+        try:
+            msg = enc.encode(state, version=version, since=since)
+            payload = encode(msg, src=self.agent, seq=self._next_seq(peer, "weights"))
+        except Exception:
+            req.finish()  # end the query now rather than leave the peer waiting its timeout
+            raise
         link.reply(req, "weights", self.keys.weights_key(self.swarm, self.agent), payload)
         with self.lock:
             self.queries_answered += 1
@@ -651,17 +657,21 @@ class Daemon:
         for r in recs:
             if r.kf_desc:
                 ids = sorted(r.kf_desc)
-                np.savez(
+                save_npz_atomic(
                     self.run_dir / "peers" / f"agent{r.agent}_keyframes.npz",
-                    kf_ids=np.array(ids, dtype=np.int64),
-                    descriptors=np.stack([r.kf_desc[k] for k in ids]),
-                    poses=np.stack([r.kf_poses[k] for k in ids]),
+                    {
+                        "kf_ids": np.array(ids, dtype=np.int64),
+                        "descriptors": np.stack([r.kf_desc[k] for k in ids]),
+                        "poses": np.stack([r.kf_poses[k] for k in ids]),
+                    },
                 )
             if r.weights is not None:
-                np.savez(
+                save_npz_atomic(
                     self.run_dir / "peers" / f"agent{r.agent}_weights.npz",
-                    version=np.int64(r.weights.version),
-                    **{f"t_{k}": v for k, v in r.weights.tensors.items()},
+                    {
+                        "version": np.int64(r.weights.version),
+                        **{f"t_{k}": v for k, v in r.weights.tensors.items()},
+                    },
                 )
 
     def publish_stats(self) -> None:
