@@ -332,15 +332,7 @@ class Tracker:
             self._pair_edges(i, kid)
 
     def _pair_edges(self, i: int, j: int, loop: bool = False) -> tuple[GridFlow, GridFlow]:
-        a, b = self.kfs[i], self.kfs[j]
-        f_ij, f_ji = self._flow(
-            a.image,
-            b.image,
-            a.depth_small,
-            b.depth_small,
-            self.G[i].cpu().numpy(),
-            self.G[j].cpu().numpy(),
-        )
+        f_ij, f_ji = self._pair_edges_probe(i, j)
         self._put_edge(i, j, f_ij, loop)
         self._put_edge(j, i, f_ji, loop)
         return f_ij, f_ji
@@ -449,6 +441,7 @@ class Tracker:
         return need_global
 
     def _pair_edges_probe(self, i: int, j: int) -> tuple[GridFlow, GridFlow]:
+        """Flow both ways between keyframes i and j under the current poses (no edges added)."""
         a, b = self.kfs[i], self.kfs[j]
         return self._flow(
             a.image,
