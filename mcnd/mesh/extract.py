@@ -35,9 +35,29 @@ class Mesh:
         return m
 
     def write_ply(self, path) -> None:
-        import open3d as o3d
+        """Binary little-endian PLY: float xyz, uchar rgb per vertex, int32 triangles.
 
-        o3d.io.write_triangle_mesh(str(path), self.to_open3d(), write_ascii=False)
+        Written here rather than by open3d, which refuses (writes nothing) for a
+        mesh with no vertices, a legitimate result of an untrained field.
+        """
+        v = np.asarray(self.vertices, dtype="<f4").reshape(-1, 3)
+        f = np.asarray(self.faces, dtype="<i4").reshape(-1, 3)
+        c = np.clip(np.rint(np.asarray(self.colors).reshape(-1, 3) * 255), 0, 255)
+        vert = np.empty(len(v), dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
+        vert["xyz"], vert["rgb"] = v, c.astype(np.uint8)
+        face = np.empty(len(f), dtype=[("n", "u1"), ("idx", "<i4", 3)])
+        face["n"], face["idx"] = 3, f
+        header = (
+            "ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(v)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+        )
+        with open(path, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            fh.write(vert.tobytes())
+            fh.write(face.tobytes())
 
     @staticmethod
     def concat(meshes: list[Mesh]) -> Mesh:
