@@ -24,6 +24,15 @@ def synth(
         typer.Option("--overlap", help="Fraction of viewed area shared by neighbouring agents."),
     ] = 0.3,
     seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same files).")] = 0,
+    path: Annotated[
+        str,
+        typer.Option(
+            "--path",
+            help="out-and-back (each agent sweeps its section and returns), or loop (once "
+            "around the room/corridor tour, drift builds up until the start is seen again; "
+            "--overlap does not apply).",
+        ),
+    ] = "out-and-back",
 ) -> None:
     """Render a procedural indoor scene for N agents in the Replica layout, with the GT mesh."""
     from mcnd.data.camera import parse_size
@@ -39,12 +48,13 @@ def synth(
         noise=noise,
         overlap=overlap,
         seed=seed,
+        path=path,
     ).validate()
     r = generate(out, spec)
     for d in r.agent_dirs:
         print(f"{d}: {r.frames} frames {w}x{h} (results/, traj.txt, cam.json)")
     print(f"{r.out_dir / 'mesh.ply'}: GT mesh, {r.triangles} triangles; {r.out_dir / 'cam.json'}")
-    if r.overlaps:
+    if r.overlaps and path == "out-and-back":
         ov = ", ".join(f"{o:.2f}" for o in r.overlaps)
         print(f"overlap of neighbouring agents (asked {overlap:.2f}): {ov}")
         if max(abs(o - overlap) for o in r.overlaps) > 0.1:

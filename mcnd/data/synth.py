@@ -33,6 +33,7 @@ from mcnd.types import Frame, Intrinsics
 
 SCENES = ("room", "apartment", "corridor")
 NOISES = ("none", "kinect")
+PATHS = ("out-and-back", "loop")
 
 EFFORT_M = 0.015  # one effort unit of travel (m)
 EFFORT_RAD = np.deg2rad(1.5)  # one effort unit of rotation
@@ -59,6 +60,7 @@ class SynthSpec:
     overlap: float = 0.3
     seed: int = 0
     fov_deg: float = 70.0
+    path: str = "out-and-back"  # or "loop": once around a closed tour, back to the start
 
     def validate(self) -> SynthSpec:
         if self.scene not in SCENES:
@@ -69,6 +71,8 @@ class SynthSpec:
             raise InputError(
                 "--noise", f"unknown noise {self.noise!r} (known: {', '.join(NOISES)})"
             )
+        if self.path not in PATHS:
+            raise InputError("--path", f"unknown path {self.path!r} (known: {', '.join(PATHS)})")
         if not 1 <= self.agents <= 16:
             raise InputError("--agents", f"must be in 1..16, got {self.agents}")
         if self.frames < 8:
@@ -1032,10 +1036,16 @@ class _Motion:
     jitter_phase: np.ndarray  # (6, 2)
 
 
-def _agent_poses(tour: Tour, start: float, span: float, frames: int, mo: _Motion) -> np.ndarray:
-    """Out along [start, start + span] of the tour and back, as a closed loop; (F, 4, 4)."""
+def _agent_poses(
+    tour: Tour, start: float, span: float, frames: int, mo: _Motion, around: bool = False
+) -> np.ndarray:
+    """Out along [start, start + span] of the tour and back, as a closed loop; (F, 4, 4).
+
+    around: instead go once around the tour (closed, span = its length) at constant speed,
+    so the camera comes back to its start only at the end: drift builds up over the
+    whole loop (what loop closure is for)."""
     theta = 2 * np.pi * np.arange(frames) / frames
-    e = start + span * (1 - np.cos(theta)) / 2
+    e = start + (span * theta / (2 * np.pi) if around else span * (1 - np.cos(theta)) / 2)
     pos, yaw, pitch = tour.at(e)
     sin = np.sin(theta)
     jit = np.zeros((frames, 6))
@@ -1143,7 +1153,10 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
     tour = scene.tour
 
     def poses(k: int, start: float, span: float) -> np.ndarray:
-        return _agent_poses(tour, start, span, F, motions[k])
+        return _agent_poses(tour, start, span, F, motions[k], around=spec.path == "loop")
+
+    if spec.path == "loop":
+        return _loop_trajectories(spec, tour, poses, u0)
 
     # slowest common speed that keeps every agent inside the per-frame bounds
     span = span0 if tour.closed else min(span0, tour.length / max(1.0, (N + 1) / 2))
@@ -1186,6 +1199,24 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
             break
         total = new_total
     return [poses(k, st, span) for k, st in enumerate(starts)]
+
+
+def _loop_trajectories(spec: SynthSpec, tour: Tour, poses, u0: float) -> list[np.ndarray]:
+    """Every agent once around the closed tour, starts spread evenly (overlap not planned)."""
+    if not tour.closed:
+        raise InputError("--path", f"the {spec.scene} tour is open; a loop needs room or corridor")
+    starts = [(u0 + k / spec.agents) * tour.length for k in range(spec.agents)]
+    trajs = [poses(k, st, tour.length) for k, st in enumerate(starts)]
+    worst = 0.0
+    for P in trajs:
+        dt, dr = motion_steps(np.concatenate([P, P[:1]]))  # the step back to the start too
+        worst = max(worst, dt.max() / MAX_STEP_M, dr.max() / MAX_STEP_RAD)
+    if worst > 1.0:
+        need = int(np.ceil(spec.frames * worst / 0.95))
+        raise InputError(
+            "--frames", f"one loop of the {spec.scene} tour needs at least {need} frames"
+        )
+    return trajs
 
 
 # --------------------------------------------------------------------------- writing

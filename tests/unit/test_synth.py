@@ -190,6 +190,29 @@ def test_kinect_noise_grows_with_depth():
     assert 0.5 < np.std(noisy_rgb.astype(float) - 128) < 4
 
 
+def test_loop_path_goes_once_around_and_back_to_the_start():
+    from mcnd.data.synth import agent_trajectories
+
+    spec = SynthSpec(agents=2, frames=240, width=64, height=48, seed=1, path="loop")
+    trajs = agent_trajectories(build_scene(spec), spec)
+    assert len(trajs) == 2
+    for P in trajs:
+        dt, dr = motion_steps(np.concatenate([P, P[:1]]))  # including the step back to frame 0
+        assert dt.max() <= MAX_STEP_M and dr.max() <= MAX_STEP_RAD
+        # far from the start half-way, back at it at the end: a loop, not out-and-back
+        half = len(P) // 2
+        fwd = P[:, :3, 2]
+        assert np.degrees(np.arccos(np.clip(fwd[0] @ fwd[half], -1, 1))) > 120
+        heading = np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0]))
+        assert abs(heading[-1] - heading[0]) > np.deg2rad(300)  # one full turn
+    assert not np.allclose(trajs[0][0], trajs[1][0])  # agents start apart
+    with pytest.raises(InputError, match="--frames"):
+        agent_trajectories(build_scene(spec), SynthSpec(**{**vars(spec), "frames": 40}))
+    apt = SynthSpec(agents=1, frames=240, scene="apartment", path="loop")
+    with pytest.raises(InputError, match="--path"):
+        agent_trajectories(build_scene(apt), apt)
+
+
 def test_bad_spec_is_input_error():
     with pytest.raises(InputError, match="--scene"):
         SynthSpec(scene="castle").validate()
@@ -197,6 +220,8 @@ def test_bad_spec_is_input_error():
         SynthSpec(overlap=1.5).validate()
     with pytest.raises(InputError, match="--frames"):
         SynthSpec(frames=2).validate()
+    with pytest.raises(InputError, match="--path"):
+        SynthSpec(path="spiral").validate()
 
 
 def test_cli_synth(tmp_path, capsys):
