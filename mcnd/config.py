@@ -136,7 +136,8 @@ class TrackingConfig:
     loop_radius: int = 10  # keyframes closer than this in id are not loop candidates
     loop_max_flow_px: float = 40.0  # mean rigid flow below which a historical KF is covisible
     loop_min_inliers: float = 0.5  # fraction of flow-consistent points to accept a loop edge
-    max_loop_edges: int = 200
+    max_loop_edges: int = 200  # directed loop edges kept (two per keyframe pair)
+    loop_spacing: int = 5  # no new loop edge within this many keyframes of one at both ends
     global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
     photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points

@@ -67,12 +67,15 @@ def global_solve(
     sigma_t: float = 0.01,
     sigma_r: float = 0.01,
     huber_px: float = 1.0,
+    photo: dba.PhotoTerm | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose graph over all keyframes, then `ba_iters` global DBA iterations.
 
     G: (N, 4, 4) w2c; odometry edges keep the current relative poses of
     (odom_ii, odom_jj); loop edges (loop_ii, loop_jj) carry measured relative
-    poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge.
+    poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge. photo: the
+    photometric pose term of the BA (give it whenever tracking uses one: flow alone
+    under-estimates motion, and a global BA without it pulls the poses back to that bias).
     """
     N = G.shape[0]
     Z_odom = G[odom_jj] @ se3.inv(G[odom_ii])
@@ -87,6 +90,17 @@ def global_solve(
     G = pose_graph_optimise(G, ii, jj, Z, info, fixed, iters=10)
     if ba_iters > 0:
         G, z, _ = dba.bundle_adjust(
-            G, z, rays, cam, edges, z_prior, prior_valid, fixed, alpha, ba_iters, huber_px=huber_px
+            G,
+            z,
+            rays,
+            cam,
+            edges,
+            z_prior,
+            prior_valid,
+            fixed,
+            alpha,
+            ba_iters,
+            huber_px=huber_px,
+            photo=photo,
         )
     return G, z

@@ -11,7 +11,14 @@ The flow (DIS, then Lucas-Kanade on the grid) underestimates motion by
 about 0.5 % on smooth textures, which biased translation by 1-1.5 %; a
 dense photometric term (depth fixed at the sensor's, pose block only, so
 the Schur elimination is unchanged) rides along in the motion-only and
-window solves (photo_weight; 0 turns it off) and removes that bias.
+window solves (photo_weight; 0 turns it off) and removes that bias; the
+global BA after a loop closure carries it too (without it, the global BA
+pulls the poses back to the flow's bias).
+
+Loop edges are kept sparse: a revisit gets one loop edge pair every
+loop_spacing keyframes (at both ends), so the bounded loop-edge budget
+(max_loop_edges) lasts for long sequences instead of filling up on the
+first revisit.
 
 Frames are stored relative to their reference keyframe, so `trajectory()`
 follows every later keyframe refinement (re-anchoring). The first frame's
@@ -106,6 +113,7 @@ class Tracker:
         loop_max_flow_px: float = 40.0,
         loop_min_inliers: float = 0.5,
         max_loop_edges: int = 200,
+        loop_spacing: int = 1,
         global_ba_iters: int = 2,
         loop_min_correction: tuple[float, float] = (0.005, 0.2),
         photo_weight: float = 0.0,
@@ -126,6 +134,7 @@ class Tracker:
         self.loop_max_flow_px = loop_max_flow_px
         self.loop_min_inliers = loop_min_inliers
         self.max_loop_edges = max_loop_edges
+        self.loop_spacing = loop_spacing
         self.global_ba_iters = global_ba_iters
         self.loop_min_correction = loop_min_correction
         self.dev = torch.device(device)
@@ -421,7 +430,7 @@ class Tracker:
             limit=2,
         )
         need_global = False
-        for h in cands:
+        for h in self._unspaced(cands, kid):
             f_hk, f_kh = self._pair_edges_probe(h, kid)
             inl = min(float((f_hk.weight > 0.5).mean()), float((f_kh.weight > 0.5).mean()))
             if inl < self.loop_min_inliers:
@@ -439,6 +448,16 @@ class Tracker:
             self._global_solve()
             self.stats.loop_closures += 1
         return need_global
+
+    def _unspaced(self, cands: list[int], kid: int) -> list[int]:
+        """Candidates with no loop edge yet near both (candidate, kid): a revisit keeps one
+        loop edge every loop_spacing keyframes, so the bounded edge budget lasts."""
+        near = [
+            i
+            for (i, j), e in self.edges.items()
+            if e.loop and i < j and kid - j < self.loop_spacing
+        ]
+        return [h for h in cands if all(abs(h - i) >= self.loop_spacing for i in near)]
 
     def _pair_edges_probe(self, i: int, j: int) -> tuple[GridFlow, GridFlow]:
         """Flow both ways between keyframes i and j under the current poses (no edges added)."""
@@ -487,6 +506,9 @@ class Tracker:
         edges = self._stack_edges(allkeys, {i: i for i in range(N)})
         zp = torch.stack([kf.z_prior for kf in self.kfs])
         pv = torch.stack([kf.prior_valid for kf in self.kfs])
+        photo = None
+        if self.photo_weight > 0 and self.global_ba_iters > 0:
+            photo = self._photo_term([kf.photo for kf in self.kfs], edges.ii, edges.jj)
         self.G, self.z = global_solve(
             self.G,
             self.z,
@@ -503,6 +525,7 @@ class Tracker:
             self.alpha,
             self.global_ba_iters,
             huber_px=self.huber_px,
+            photo=photo,
         )
         self.stats.global_solves += 1
 
@@ -551,6 +574,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         loop_max_flow_px=cfg.loop_max_flow_px,
         loop_min_inliers=cfg.loop_min_inliers,
         max_loop_edges=cfg.max_loop_edges,
+        loop_spacing=cfg.loop_spacing,
         global_ba_iters=cfg.global_ba_iters,
         photo_weight=cfg.photo_weight,
         photo_stride=cfg.photo_stride,

@@ -88,3 +88,20 @@ def test_neighbour_suppression_bounds_and_spreads_picks():
     cands = [(1.0, 10), (1.1, 11), (1.2, 12), (2.0, 30), (3.0, 50), (0.5, 31)]
     assert suppress_neighbours(cands, radius=3, limit=2) == [31, 10]
     assert suppress_neighbours(cands, radius=3, limit=10) == [31, 10, 50]
+
+
+def test_loop_edges_are_spaced_so_the_edge_budget_lasts():
+    from mcnd.tracking.flow import DenseFlow
+    from mcnd.tracking.tracker import Tracker, _Edge
+    from mcnd.types import Intrinsics
+
+    tr = Tracker(Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5), DenseFlow(), loop_spacing=5)
+    e = torch.zeros(1, 2, dtype=torch.float64)
+    tr.edges = {(3, 40): _Edge(e, e[:, 0], True), (40, 3): _Edge(e, e[:, 0], True)}
+    tr.edges[(41, 42)] = _Edge(e, e[:, 0], False)  # odometry edges do not count
+    # a revisit of keyframe ~3 right after the loop edge (3, 40): only far candidates pass
+    assert tr._unspaced([2, 7, 8, 20], kid=42) == [8, 20]
+    # five keyframes on, the same historical keyframes may get a loop edge again
+    assert tr._unspaced([2, 7, 8, 20], kid=45) == [2, 7, 8, 20]
+    tr.loop_spacing = 1  # spacing 1: every candidate
+    assert tr._unspaced([2, 3, 4], kid=41) == [2, 3, 4]
