@@ -4,8 +4,12 @@ Both run on the same frames (preloaded, so file reading is not timed):
 (a) a synthetic room at 320x240 with kinect noise (Replica layout; the
 tour goes out and back, so it has loops), (b) the same kind of sequence,
 another seed, converted to the TUM layout and read back through the TUM
-loader; plus an ablation row of mcnd without loop closure. ATE RMSE is
-after SE(3) Umeyama alignment (mcnd.eval.trajectory). Open3D uses
+loader, (c) the room once around (`--path loop`: the start is seen again
+only at the end, so loop closure has a whole loop's drift to remove); plus
+ablation rows of mcnd without loop closure, and on (c) without the
+photometric term (flow alone, which drifts more). ATE RMSE is after SE(3)
+Umeyama alignment (mcnd.eval.trajectory); "origin" aligns on the first pose
+only, so it shows the drift that the SE(3) fit partly hides. Open3D uses
 compute_rgbd_odometry with RGBDOdometryJacobianFromHybridTerm, each frame
 against the previous one, chained.
 
@@ -32,6 +36,7 @@ class Row:
     frames: int
     ate_rmse_cm: float
     ate_max_cm: float
+    ate_origin_cm: float
     ms_per_frame: float
     cpu_ms_per_frame: float
     keyframes: int = 0
@@ -43,26 +48,32 @@ class Row:
         return 1000.0 / self.ms_per_frame
 
 
-def _ate(poses: np.ndarray, frames) -> tuple[float, float]:
+def _ate(poses: np.ndarray, frames) -> tuple[float, float, float]:
+    """(SE(3)-aligned RMSE, its max, origin-aligned RMSE) in cm."""
     from mcnd.eval.trajectory import Trajectory, ate
 
     gt = np.stack([f.pose for f in frames])
     r = ate(Trajectory(poses), Trajectory(gt))
-    return r.rmse_cm, r.max_cm
+    o = ate(Trajectory(poses), Trajectory(gt), align="origin")
+    return r.rmse_cm, r.max_cm, o.rmse_cm
 
 
-def run_mcnd(name: str, frames, intrinsics, loop_closure: bool) -> Row:
+def run_mcnd(name: str, frames, intrinsics, loop_closure: bool, photo: bool = True) -> Row:
     from mcnd.config import TrackingConfig
     from mcnd.tracking.tracker import make_tracker
 
-    tracker = make_tracker(TrackingConfig(loop_closure=loop_closure), intrinsics)
+    cfg = TrackingConfig(loop_closure=loop_closure)
+    if not photo:
+        cfg.photo_weight = 0.0
+    tracker = make_tracker(cfg, intrinsics)
     t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:
         tracker.track(f)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rmse, mx = _ate(tracker.trajectory(), frames)
+    rmse, mx, org = _ate(tracker.trajectory(), frames)
     s = tracker.stats
-    method = "mcnd flow+DBA" + ("" if loop_closure else " (no loop closure)")
+    off = [w for w, on in (("photometric term", photo), ("loop closure", loop_closure)) if not on]
+    method = "mcnd flow+DBA" + (f" (no {', no '.join(off)})" if off else "")
     n = len(frames)
     return Row(
         name,
@@ -70,6 +81,7 @@ def run_mcnd(name: str, frames, intrinsics, loop_closure: bool) -> Row:
         n,
         rmse,
         mx,
+        org,
         1000 * wall / n,
         1000 * cpu / n,
         s.keyframes,
@@ -113,20 +125,34 @@ def run_open3d(name: str, frames, intrinsics) -> Row:
         poses.append(poses[-1] @ step)
         prev = cur
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rmse, mx = _ate(np.stack(poses), frames)
+    rmse, mx, org = _ate(np.stack(poses), frames)
     n = len(frames)
     return Row(
-        name, "Open3D f2f RGB-D odometry (hybrid)", n, rmse, mx, 1000 * wall / n, 1000 * cpu / n
+        name,
+        "Open3D f2f RGB-D odometry (hybrid)",
+        n,
+        rmse,
+        mx,
+        org,
+        1000 * wall / n,
+        1000 * cpu / n,
     )
 
 
-def synth_sequence(work: Path, frames: int, seed: int) -> Path:
-    """A one-agent synthetic room, 320x240, kinect noise (generated once, cached in work/)."""
+def synth_sequence(work: Path, frames: int, seed: int, path: str = "out-and-back") -> Path:
+    """A one-agent synthetic room, 320x240, kinect noise (generated once, cached in work/).
+
+    path: out-and-back (revisits at once, on the way back) or loop (once around the
+    room: the start is seen again only at the end, after the drift of the whole loop)."""
     from mcnd.data.synth import SynthSpec, generate
 
-    out = work / f"room_{frames}_kinect_s{seed}"
+    tag = "" if path == "out-and-back" else f"_{path}"
+    out = work / f"room_{frames}_kinect_s{seed}{tag}"
     if not (out / "agent1").is_dir():
-        generate(out, SynthSpec(agents=1, frames=frames, scene="room", noise="kinect", seed=seed))
+        spec = SynthSpec(
+            agents=1, frames=frames, scene="room", noise="kinect", seed=seed, path=path
+        )
+        generate(out, spec)
     return out / "agent1"
 
 
@@ -140,7 +166,9 @@ def tum_sequence(work: Path, src: Path) -> Path:
     return out
 
 
-def bench(name: str, path: Path, frames: int, skip_ablation: bool = False) -> list[Row]:
+def bench(
+    name: str, path: Path, frames: int, skip_ablation: bool = False, photo_ablation: bool = False
+) -> list[Row]:
     from mcnd.data import open_sequence
 
     seq = open_sequence(path, max_frames=frames)
@@ -153,19 +181,25 @@ def bench(name: str, path: Path, frames: int, skip_ablation: bool = False) -> li
     if not skip_ablation:
         rows.append(run_mcnd(label, fs, seq.intrinsics, False))
         print(fmt_row(rows[-1]), flush=True)
+    if photo_ablation:
+        for lc in (True, False):
+            rows.append(run_mcnd(label, fs, seq.intrinsics, lc, photo=False))
+            print(fmt_row(rows[-1]), flush=True)
     rows.append(run_open3d(label, fs, seq.intrinsics))
     print(fmt_row(rows[-1]), flush=True)
     return rows
 
 
 HEADER = (
-    "| sequence | method | ATE RMSE cm | ATE max cm | ms/frame | fps | CPU ms/frame | KFs | loops |"
+    "| sequence | method | ATE RMSE cm | ATE max cm | ATE origin cm | ms/frame | fps "
+    "| CPU ms/frame | KFs | loops |"
 )
 
 
 def fmt_row(r: Row) -> str:
     return (
         f"| {r.sequence} | {r.method} | {r.ate_rmse_cm:.2f} | {r.ate_max_cm:.2f} | "
+        f"{r.ate_origin_cm:.2f} | "
         f"{r.ms_per_frame:.1f} | {r.fps:.1f} | {r.cpu_ms_per_frame:.1f} | "
         f"{r.keyframes or '-'} | {r.loop_closures if r.keyframes else '-'} |"
     )
@@ -182,6 +216,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_tracking"))
     ap.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
     ap.add_argument("--no-tum", action="store_true", help="skip the TUM-layout sequence")
+    ap.add_argument("--no-loop", action="store_true", help="skip the once-around-the-room sequence")
     ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))  # before open3d loads
@@ -193,7 +228,7 @@ def main() -> None:
     cv2.setNumThreads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
     print(HEADER)
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 10)
     rows: list[Row] = []
     if args.data is not None:
         rows += bench(args.data.name, args.data, args.frames)
@@ -201,6 +236,9 @@ def main() -> None:
         rows += bench(
             "(a) synth room kinect", synth_sequence(args.work, args.frames, seed=0), args.frames
         )
+        if not args.no_loop:
+            loop = synth_sequence(args.work, args.frames, seed=0, path="loop")
+            rows += bench("(c) synth room kinect, one loop", loop, args.frames, photo_ablation=True)
         if not args.no_tum:
             tum = tum_sequence(args.work, synth_sequence(args.work, args.frames, seed=1))
             rows += bench("(b) synth room kinect", tum, args.frames, skip_ablation=True)
