@@ -8,9 +8,13 @@ session per spec) any other SynthSpec; keep those small too.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
+
+# tests/unit's layout writers (data_fixtures) serve the e2e tests too, whichever runs first
+sys.path.insert(0, str(Path(__file__).parent / "unit"))
 
 TINY_SPEC = dict(agents=2, frames=30, width=160, height=120, noise="none", overlap=0.3, seed=0)
 
@@ -46,3 +50,14 @@ def tiny_spec():
     from mcnd.data.synth import SynthSpec
 
     return SynthSpec(**TINY_SPEC)
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one thread for the test (mapping timings and results do not depend on it)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

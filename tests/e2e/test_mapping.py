@@ -16,14 +16,6 @@ from mcnd.eval.recon import evaluate_mesh
 from mcnd.types import Frame, Intrinsics
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_gt_pose_source_keyframes_every_k_and_on_motion():
     src = GTPoseSource(KeyframeRule(every=3, translation_m=0.5, rotation_deg=90))
     from mcnd.types import Frame

@@ -172,14 +172,6 @@ def test_submap_chain_routes_and_round_trips():
     torch.testing.assert_close(other.query(x).sdf, out.sdf)
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # fastest on small ops and shared cores
-    yield
-    torch.set_num_threads(n)
-
-
 def test_sphere_sdf_fit_gives_mesh_within_1cm(one_thread):
     torch.manual_seed(0)
     cfg = FieldConfig(
