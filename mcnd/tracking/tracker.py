@@ -62,10 +62,14 @@ class _Keyframe:
 
 @dataclass
 class _PhotoFrame:
-    """A frame's data for the photometric term: image (H * W, 3) [grey, du, dv];
-    ref, z: (P,) grey and sensor inverse depth at the photometric points; valid (P,)."""
+    """A frame's data for the photometric term: rgb (H, W, 3) uint8, from which
+    `image` (H * W, 3) float32 [grey, du, dv] is derived (kept only while the
+    keyframe is in the window: 4x the bytes of rgb; rebuilt, identical, when
+    a loop or the global BA needs it); ref, z: (P,) grey and sensor inverse
+    depth at the photometric points; valid (P,)."""
 
-    image: torch.Tensor
+    rgb: np.ndarray
+    image: torch.Tensor | None
     ref: torch.Tensor
     z: torch.Tensor
     valid: torch.Tensor
@@ -239,15 +243,26 @@ class Tracker:
         ok = np.isfinite(d) & (d > 0.05) & (grad > 1.0)
         t = lambda a, dt=self.dt: torch.as_tensor(a, dtype=dt, device=self.dev)
         return _PhotoFrame(
-            t(img.reshape(3, -1).T, torch.float32).contiguous(),
+            np.array(frame.rgb, dtype=np.uint8),  # a copy: the caller may reuse its buffer
+            self._photo_image(img),
             t(img[0][px[:, 1], px[:, 0]]),
             t(1.0 / np.where(ok, d, 1.0)),
             torch.as_tensor(ok, device=self.dev),
         )
 
+    def _photo_image(self, img: np.ndarray) -> torch.Tensor:
+        """(3, H, W) photometric_image -> (H * W, 3) float32 tensor on the device."""
+        t = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32, device=self.dev)
+        return t.contiguous()
+
     def _photo_term(self, frames: list[_PhotoFrame], ii, jj) -> dba.PhotoTerm:
+        """The photometric term over `frames` (images rebuilt where evicted, not kept)."""
+        images = [
+            f.image if f.image is not None else self._photo_image(photometric_image(f.rgb))
+            for f in frames
+        ]
         return dba.PhotoTerm(
-            torch.cat([f.image for f in frames]),
+            torch.cat(images),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
@@ -300,6 +315,9 @@ class Tracker:
         self.kfs.append(
             _Keyframe(frame.index, image, self._small_depth(frame.depth), z_s, z_ok, photo)
         )
+        old = len(self.kfs) - self.window - 1  # just left the window: drop its derived image
+        if old >= 0 and self.kfs[old].photo is not None:
+            self.kfs[old].photo.image = None
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])

@@ -105,3 +105,26 @@ def test_loop_edges_are_spaced_so_the_edge_budget_lasts():
     assert tr._unspaced([2, 7, 8, 20], kid=45) == [2, 7, 8, 20]
     tr.loop_spacing = 1  # spacing 1: every candidate
     assert tr._unspaced([2, 3, 4], kid=41) == [2, 3, 4]
+
+
+def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
+    from mcnd.config import TrackingConfig
+    from mcnd.data import open_sequence
+    from mcnd.tracking.flow import photometric_image
+    from mcnd.tracking.tracker import make_tracker
+
+    seq = open_sequence(tiny_scene / "agent1")
+    tr = make_tracker(TrackingConfig(kf_flow_px=2.0), seq.intrinsics)
+    for i in range(len(seq)):
+        tr.track(seq.frame(i))
+    cached = [k for k, kf in enumerate(tr.kfs) if kf.photo.image is not None]
+    assert len(tr.kfs) > tr.window + 2
+    assert cached == list(range(len(tr.kfs) - tr.window, len(tr.kfs)))
+    # an evicted keyframe's image is rebuilt from its own frame, as it was first made
+    old = tr.kfs[0]
+    term = tr._photo_term([old.photo, tr.kfs[-1].photo], torch.tensor([0]), torch.tensor([1]))
+    img = photometric_image(seq.frame(old.frame_index).rgb)
+    expect = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32)
+    n = seq.intrinsics.width * seq.intrinsics.height
+    assert torch.equal(term.images[:n], expect)
+    assert torch.equal(term.images[n:], tr.kfs[-1].photo.image)
