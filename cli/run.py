@@ -49,17 +49,14 @@ def run(
     if gt_poses and not seq.has_gt_poses:
         raise InputError(data, "--gt-poses given but the sequence has no GT poses")
 
-    import torch
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from mcnd.agent.pipeline import Pipeline, make_pose_source
+    from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
 
-    n_threads = threads if threads is not None else cfg.mapping.threads
-    if n_threads < 0:
-        raise InputError("--threads", f"must be >= 0, got {n_threads}")
-    if n_threads:
-        torch.set_num_threads(n_threads)
-    torch.manual_seed(0)
+    if threads is not None:
+        setup_torch(threads, where="--threads")
+    else:
+        setup_torch(cfg.mapping.threads)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.toml")
     source = make_pose_source(cfg, seq.intrinsics, gt_poses)

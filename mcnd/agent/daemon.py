@@ -715,7 +715,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
     """
     import signal
 
-    from mcnd.agent.pipeline import Pipeline, make_pose_source
+    from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.config import save_config
     from mcnd.errors import InputError
@@ -740,6 +740,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / "config.toml")
 
+    setup_torch(cfg.mapping.threads)
     pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
     descriptor = descriptors.default_model()

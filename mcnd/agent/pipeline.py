@@ -90,10 +90,8 @@ def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> Pos
     """GT poses (gt_poses=True) or the tracker of mcnd.tracking."""
     if gt_poses:
         return GTPoseSource(KeyframeRule.from_config(cfg.mapping))
-    try:
-        from mcnd.tracking.tracker import make_tracker
-    except ImportError:
-        raise InputError("--gt-poses", "tracking not available yet") from None
+    from mcnd.tracking.tracker import make_tracker
+
     return make_tracker(cfg.tracking, intrinsics)
 
 
@@ -126,6 +124,16 @@ class EvalView:
 
     kf_id: int
     frame: Frame
+
+
+def setup_torch(threads: int, seed: int = 0, where: str = "mapping.threads") -> None:
+    """torch's CPU threads (0 = torch's default) and its global RNG seed (the field's
+    initialisation and the ray jitter draw from it): one input, one result on one machine."""
+    if threads < 0:
+        raise InputError(where, f"must be >= 0, got {threads}")
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
 
 
 def resolve_device(name: str) -> torch.device:

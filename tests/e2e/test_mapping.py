@@ -121,6 +121,8 @@ def test_cli_run_writes_run_folder(tiny_scene, tmp_path, one_thread):
         (["--set", "mapping.nope=1"], "unknown config key"),
         (["--set", "field.bounds=1,2,3"], "field.bounds"),
         (["--set", "mapping.device=tpu"], "mapping.device"),
+        (["--threads", "-1"], "--threads"),
+        (["--set", "mapping.threads=-2"], "mapping.threads"),
     ],
 )
 def test_cli_run_bad_input_is_one_line_exit_2(tiny_scene, tmp_path, capsys, extra, needle):
@@ -282,3 +284,25 @@ def test_mapping_rule_thins_dense_tracker_keyframes():
     assert len(pipe.keyframe_poses()) == 7
     assert [s.map_iters > 0 for s in steps] == [True, False, False, True, False, False, True]
     assert pipe.field_version() == 3
+
+
+def test_same_input_same_map(tiny_scene, one_thread):
+    """setup_torch seeds torch's global RNG (field init, ray jitter): two runs agree."""
+    from mcnd.agent.pipeline import setup_torch
+
+    seq = open_sequence(tiny_scene / "agent1", max_frames=2)
+    cfg = load_config("cpu", overrides=["mapping.first_iters=3", "mapping.rays=128"])
+
+    def run():
+        setup_torch(1)
+        pipe = Pipeline.from_config(
+            cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, True)
+        )
+        for i in range(len(seq)):
+            pipe.step(seq.frame(i))
+        return pipe.field_state()
+
+    a, b = run(), run()
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
