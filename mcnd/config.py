@@ -186,6 +186,7 @@ class AgentConfig:
     wait_peers_s: float = 30.0
     delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
     stop_grace_s: float = 30.0  # after SIGINT/SIGTERM, wait this long for the pipeline step
+    fps: float = 0.0  # replay at this frame rate, like a live camera (0 = as fast as SLAM runs)
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:

@@ -145,6 +145,7 @@ class Daemon:
         wait_peers: int = 0,
         wait_peers_s: float = 30.0,
         stop_grace_s: float = 30.0,
+        fps: float = 0.0,
     ):
         from protocol import keys
 
@@ -164,6 +165,7 @@ class Daemon:
         self.query_timeout_s = query_timeout_s
         self.wait_peers, self.wait_peers_s = wait_peers, wait_peers_s
         self.stop_grace_s = stop_grace_s
+        self.fps = fps
 
         self.t0 = time.monotonic()
         self.started_unix = time.time()
@@ -293,7 +295,11 @@ class Daemon:
                 ):
                     time.sleep(0.05)
             self._set_state("running")
+            t_start = time.monotonic()
             for i in range(len(self.sequence)):
+                # a live camera delivers frame i at i / fps; SLAM slower than that just lags
+                if self.fps > 0 and self.stop.wait(t_start + i / self.fps - time.monotonic()):
+                    break
                 if self.stop.is_set():
                     break
                 frame = self.sequence.frame(i)
@@ -731,6 +737,8 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
         keys.validate_agent(ag.agent_id)
     except ProtocolError as e:
         raise InputError("--swarm/--agent", str(e)) from None
+    if not (np.isfinite(ag.fps) and ag.fps >= 0):
+        raise InputError("agent.fps", f"must be >= 0 (0 = as fast as SLAM runs), got {ag.fps}")
     if gt_poses and not sequence.has_gt_poses:
         raise InputError(
             getattr(sequence, "path", "--data"), "--gt-poses: the sequence has no GT poses"
@@ -774,6 +782,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
             wait_peers=ag.wait_peers,
             wait_peers_s=ag.wait_peers_s,
             stop_grace_s=ag.stop_grace_s,
+            fps=ag.fps,
         )
 
         def on_signal(signum, _frame):

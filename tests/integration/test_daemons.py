@@ -74,16 +74,14 @@ def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
     run.mkdir()
     p1, p2 = free_ports(2)
     e1, e2 = f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"
-    # agent 1 leaves only after it holds a delta from 2: linger is long, SIGTERM ends it
+    # agent 1 leaves only after it holds a delta from 2: linger is long, SIGTERM ends it.
+    # Both replay at 4 frames/s (a live camera), so each map still moves on after the
+    # other has pulled its first snapshot (unpaced, a GT-pose agent maps 16 frames in
+    # under a second and its first snapshot can already be its last: no delta to see)
+    extra = ["--linger", "60", "--budget", "250kB/s", "--set", "agent.wait_peers=1"]
+    extra += ["--set", "agent.fps=4"]
     procs = {
-        k: start(
-            k,
-            data,
-            run,
-            ep,
-            [other],
-            ["--linger", "60", "--budget", "250kB/s", "--set", "agent.wait_peers=1"] + gt,
-        )
+        k: start(k, data, run, ep, [other], extra + gt)
         # agent 1 tracks (its window BA moves keyframes: pose updates), agent 2 uses GT poses
         for k, ep, other, gt in ((1, e1, e2, []), (2, e2, e1, ["--gt-poses"]))
     }

@@ -112,3 +112,10 @@ def test_cli_bad_input_is_one_line_exit_2(argv, needle, capsys, tmp_path, monkey
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1
+
+
+def test_start_rejects_a_negative_replay_rate(tiny_scene, tmp_path, capsys):
+    argv = ["start", "--agent", "1", "--data", str(tiny_scene / "agent1")]
+    assert main(argv + ["--out", str(tmp_path / "r"), "--set", "agent.fps=-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "agent.fps" in err and len(err.splitlines()) == 1
