@@ -46,13 +46,15 @@ def load_geometry(path: str | Path) -> Geometry:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "mesh file not found")
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    t = np.asarray(mesh.triangles, dtype=np.int64)
-    if len(t) == 0:
-        pc = o3d.io.read_point_cloud(str(path))
-        v = np.asarray(pc.points, dtype=np.float64)
-        t = None
+    # open3d's own warnings (e.g. on an empty PLY) would precede our one-line error
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        t = np.asarray(mesh.triangles, dtype=np.int64)
+        if len(t) == 0:
+            pc = o3d.io.read_point_cloud(str(path))
+            v = np.asarray(pc.points, dtype=np.float64)
+            t = None
     if len(v) == 0:
         raise InputError(path, "no vertices or points (empty or not a mesh / point cloud file)")
     if not np.all(np.isfinite(v)):

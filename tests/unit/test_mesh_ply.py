@@ -26,3 +26,16 @@ def test_write_ply_empty_mesh_is_a_valid_file(tmp_path):
     assert b"element vertex 0" in path.read_bytes()
     m = o3d.io.read_triangle_mesh(str(path))
     assert len(m.vertices) == 0 and len(m.triangles) == 0
+
+
+def test_eval_of_an_empty_mesh_is_one_line_exit_2(tmp_path, capfd):
+    from cli.main import main
+
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3)))
+    empty.write_ply(tmp_path / "e.ply")
+    Mesh(np.eye(3), np.array([[0, 1, 2]], np.int32), np.ones((3, 3))).write_ply(tmp_path / "g.ply")
+    assert main(["eval", "mesh", str(tmp_path / "e.ply"), str(tmp_path / "g.ply")]) == 2
+    cap = capfd.readouterr()  # fd level: open3d prints its own warnings to stdout
+    err = cap.err.strip()
+    assert cap.out.strip() == "", cap.out
+    assert "e.ply" in err and "no vertices" in err and len(err.splitlines()) == 1, err
