@@ -1,5 +1,5 @@
-"""Run-folder persistence: atomic writes of field weights, keyframes, poses, versions,
-and TUM trajectory files.
+"""Run-folder persistence: atomic writes of field weights, keyframes, poses and versions
+(TUM trajectory files: mcnd.eval.trajectory.write_tum).
 
 Every file is written to a temporary sibling and moved into place with
 os.replace, so a crash leaves either the old or the new file, never half.
@@ -33,24 +33,6 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
 
 def save_json_atomic(path: str | Path, obj) -> None:
     write_atomic(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
-
-
-def tum_lines(stamps: list[float], poses: np.ndarray) -> str:
-    """TUM text: 'timestamp tx ty tz qx qy qz qw' per (4, 4) c2w pose."""
-    from scipy.spatial.transform import Rotation
-
-    lines = []
-    for t, T in zip(stamps, poses, strict=True):
-        q = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()  # x y z w
-        p = np.asarray(T)[:3, 3]
-        lines.append(
-            f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}"
-        )
-    return "\n".join(lines) + ("\n" if lines else "")
-
-
-def write_tum(path: str | Path, stamps: list[float], poses: np.ndarray) -> None:
-    write_atomic(path, tum_lines(stamps, poses).encode())
 
 
 def save_checkpoint(

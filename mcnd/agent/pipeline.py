@@ -487,18 +487,19 @@ class Pipeline:
     def write_outputs(self, run_dir: Path) -> None:
         """mesh.ply, checkpoint/, traj.txt, kf_traj.txt, report.json, renders/ into run_dir."""
         from mcnd.agent import checkpoint as ck
+        from mcnd.eval.trajectory import write_tum
 
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.write_checkpoint(run_dir / "checkpoint")
         traj = self.pose_source.trajectory()
-        ck.write_tum(run_dir / "traj.txt", self._stamps[: len(traj)], traj)
+        write_tum(run_dir / "traj.txt", traj, self._stamps[: len(traj)])
         kfp = self.keyframe_poses()
         ids = sorted(kfp)
-        ck.write_tum(
+        write_tum(
             run_dir / "kf_traj.txt",
-            [self._kf_stamps.get(i, float(i)) for i in ids],
             np.stack([kfp[i] for i in ids]) if ids else np.zeros((0, 4, 4)),
+            [self._kf_stamps.get(i, float(i)) for i in ids],
         )
         t0 = time.perf_counter()
         mesh = self.extract_mesh()

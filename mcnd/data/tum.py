@@ -187,6 +187,11 @@ def pose_to_tum(T: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(T, np.float64)[:3, 3], q])
 
 
+def tum_line(t: float, T: np.ndarray) -> str:
+    """One `timestamp tx ty tz qx qy qz qw` line for a (4, 4) camera-to-world pose."""
+    return f"{t:.6f} " + " ".join(f"{v:.9f}" for v in pose_to_tum(T)) + "\n"
+
+
 def write_tum_sequence(
     seq: Sequence, out_dir: str | Path, depth_scale: float = TUM_DEPTH_SCALE
 ) -> Path:
@@ -220,7 +225,7 @@ def write_tum_sequence(
         rgb_lines.append(f"{t:.6f} rgb/{name}\n")
         depth_lines.append(f"{t:.6f} depth/{name}\n")
         if f.pose is not None:
-            gt_lines.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in pose_to_tum(f.pose)) + "\n")
+            gt_lines.append(tum_line(t, f.pose))
     (out / "rgb.txt").write_text("".join(rgb_lines))
     (out / "depth.txt").write_text("".join(depth_lines))
     if len(gt_lines) > 1:

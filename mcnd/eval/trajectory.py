@@ -118,13 +118,13 @@ def read_trajectory(path: str | Path) -> Trajectory:
     return Trajectory(np.stack(poses), t, path)
 
 
-def write_tum(path: str | Path, poses: np.ndarray, timestamps: np.ndarray) -> None:
-    """Write (N, 4, 4) camera-to-world poses as `t tx ty tz qx qy qz qw` lines."""
-    from mcnd.data.tum import pose_to_tum
+def write_tum(path: str | Path, poses: np.ndarray, timestamps) -> None:
+    """Write (N, 4, 4) camera-to-world poses as `t tx ty tz qx qy qz qw` lines (atomic)."""
+    from mcnd.data.tum import tum_line
+    from mcnd.fileio import write_atomic
 
-    with open(path, "w") as f:
-        for t, T in zip(timestamps, poses, strict=True):
-            f.write(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in pose_to_tum(T)) + "\n")
+    text = "".join(tum_line(t, T) for t, T in zip(timestamps, poses, strict=True))
+    write_atomic(path, text.encode())
 
 
 def _nearest(a: np.ndarray, b: np.ndarray, max_dt: float) -> tuple[np.ndarray, np.ndarray]:

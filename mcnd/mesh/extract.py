@@ -25,15 +25,6 @@ class Mesh:
     faces: np.ndarray
     colors: np.ndarray
 
-    def to_open3d(self):
-        import open3d as o3d
-
-        m = o3d.geometry.TriangleMesh()
-        m.vertices = o3d.utility.Vector3dVector(self.vertices)
-        m.triangles = o3d.utility.Vector3iVector(self.faces.astype(np.int32))
-        m.vertex_colors = o3d.utility.Vector3dVector(np.clip(self.colors, 0, 1))
-        return m
-
     def write_ply(self, path) -> None:
         """Binary little-endian PLY: float xyz, uchar rgb per vertex, int32 triangles.
 

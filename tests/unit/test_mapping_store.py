@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mcnd.agent.checkpoint import load_checkpoint, save_checkpoint, tum_lines, write_atomic
+from mcnd.agent.checkpoint import load_checkpoint, save_checkpoint, write_atomic
 from mcnd.mapping.keyframes import KeyframeStore
 from mcnd.types import Frame, Intrinsics
 
@@ -51,6 +51,9 @@ def test_checkpoint_round_trip_and_atomic(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".x.txt")]
 
 
-def test_tum_lines_identity():
-    line = tum_lines([1.5], np.eye(4)[None]).strip().split()
+def test_tum_writer_identity(tmp_path):
+    from mcnd.eval.trajectory import write_tum
+
+    write_tum(tmp_path / "t.txt", np.eye(4)[None], [1.5])
+    line = (tmp_path / "t.txt").read_text().strip().split()
     assert [float(v) for v in line] == [1.5, 0, 0, 0, 0, 0, 0, 1]
