@@ -10,10 +10,19 @@ from typing import Annotated
 
 import typer
 
-from cli.options import CameraOpt, LayoutOpt, LoaderOptions, MaxFramesOpt, ResizeOpt, StrideOpt
+from cli.options import (
+    CameraOpt,
+    ConfigOpt,
+    LayoutOpt,
+    LoaderOptions,
+    MaxFramesOpt,
+    PresetOpt,
+    ResizeOpt,
+    SetOpt,
+    StrideOpt,
+)
 
 _NET = "Network"
-_CFG = "Configuration"
 
 
 def _check_swarm(name: str) -> str:
@@ -34,23 +43,6 @@ SwarmOpt = Annotated[
         help="Swarm name (key prefix mcnd/<swarm>/).",
         rich_help_panel=_NET,
         callback=_check_swarm,
-    ),
-]
-PresetOpt = Annotated[
-    str | None,
-    typer.Option("--preset", help="Config preset: cpu, paper or gpu.", rich_help_panel=_CFG),
-]
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option("--config", metavar="FILE", help="TOML config file.", rich_help_panel=_CFG),
-]
-SetOpt = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--set",
-        metavar="SECTION.KEY=VALUE",
-        help="Override one config key (repeatable).",
-        rich_help_panel=_CFG,
     ),
 ]
 BudgetOpt = Annotated[

@@ -1,4 +1,6 @@
-"""Loader options shared by every command that reads an RGB-D sequence.
+"""Options shared by the commands: the loader options of every command that reads an
+RGB-D sequence, and the configuration options (--preset, --config, --set) of those
+that run SLAM.
 
 Use in a command:
 
@@ -59,6 +61,29 @@ CameraOpt = Annotated[
         metavar="FILE",
         help="cam.json overriding the intrinsics (and depth scale, when it gives one).",
         rich_help_panel=_PANEL,
+    ),
+]
+
+
+_CFG = "Configuration"
+
+PresetOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--preset", help="Config preset: cpu (default), paper or gpu.", rich_help_panel=_CFG
+    ),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", metavar="FILE", help="TOML config file.", rich_help_panel=_CFG),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="Override one config key (repeatable), e.g. mapping.iters=20.",
+        rich_help_panel=_CFG,
     ),
 ]
 

@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-from cli.options import CameraOpt, LayoutOpt, LoaderOptions, MaxFramesOpt, ResizeOpt, StrideOpt
+from cli.options import (
+    CameraOpt,
+    ConfigOpt,
+    LayoutOpt,
+    LoaderOptions,
+    MaxFramesOpt,
+    PresetOpt,
+    ResizeOpt,
+    SetOpt,
+    StrideOpt,
+)
 from mcnd.errors import InputError
 
 
@@ -17,16 +27,9 @@ def run(
     gt_poses: Annotated[
         bool, typer.Option("--gt-poses", help="Map with the sequence's GT poses (no tracking).")
     ] = False,
-    preset: Annotated[
-        str | None, typer.Option("--preset", help="cpu (default), paper or gpu.")
-    ] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", metavar="FILE.toml", help="Config file.")
-    ] = None,
-    set_: Annotated[
-        list[str] | None,
-        typer.Option("--set", metavar="K=V", help="Override a config key, e.g. mapping.iters=20."),
-    ] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
     threads: Annotated[
         int | None,
         typer.Option("--threads", help="torch CPU threads (default: mapping.threads)."),
