@@ -326,9 +326,10 @@ class Tracker:
 
     def _put_edge(self, i: int, j: int, f: GridFlow, loop: bool = False) -> None:
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
+        prev = self.edges.get((i, j))
         self.edges[(i, j)] = _Edge(t(f.target), t(f.weight), loop)
         self.stats.edges = len(self.edges)
-        self.stats.loop_edges = sum(e.loop for e in self.edges.values())
+        self.stats.loop_edges += int(loop) - int(prev is not None and prev.loop)
 
     def _window_ids(self, kid: int) -> list[int]:
         return list(range(max(0, kid - self.window + 1), kid + 1))
