@@ -341,11 +341,30 @@ def report(
     ],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
     no_plots: Annotated[bool, typer.Option("--no-plots", help="Skip the plots.")] = False,
+    html: Annotated[
+        bool,
+        typer.Option("--html", help="Also write RUN/report.html: one self-contained page."),
+    ] = False,
+    gt: Annotated[
+        Path | None,
+        typer.Option(
+            "--gt",
+            metavar="SCENE",
+            help="Ground truth for the page: SCENE/agent<k>/ (traj.txt or groundtruth.txt).",
+        ),
+    ] = None,
 ) -> None:
     """Per-link tables (bytes by channel, average and peak rate vs budget, deferred) and plots."""
+    from mcnd.errors import InputError
     from mcnd.eval.linkreport import build_report, format_tables, write_plots
     from mcnd.net.links import write_json_atomic
 
+    if gt is not None and not html:
+        raise InputError("--gt", "only used with --html")
+    if html:
+        from mcnd.eval.htmlreport import write_html
+
+        page = write_html(run, gt)
     rep = build_report(run)
     write_json_atomic(run / "link_report.json", rep.to_json())
     plots = [] if no_plots else write_plots(rep, run / "plots")
@@ -355,6 +374,8 @@ def report(
     print(format_tables(rep))
     if plots:
         print(f"\nplots: {', '.join(str(p) for p in plots)}")
+    if html:
+        print(f"page: {page}")
 
 
 def register(app: typer.Typer) -> None:

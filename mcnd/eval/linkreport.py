@@ -85,6 +85,8 @@ class LinkRow:
     channels: list[ChannelRow]
     series: list[list[float]] = field(repr=False, default_factory=list)
     recv_series: list[list[float]] = field(repr=False, default_factory=list)
+    # channel -> cumulative sent series [[t_s, bytes], ...] (links.json "channel_series")
+    channel_series: dict[str, list[list[float]]] = field(repr=False, default_factory=dict)
 
     @property
     def bound_5s_bytes(self) -> float | None:
@@ -102,7 +104,11 @@ class LinkReport:
     def to_json(self) -> dict:
         out = []
         for l in self.links:
-            d = {k: v for k, v in vars(l).items() if k not in ("series", "recv_series", "channels")}
+            d = {
+                k: v
+                for k, v in vars(l).items()
+                if k not in ("series", "recv_series", "channel_series", "channels")
+            }
             d["channels"] = [vars(c) for c in l.channels]
             d["bound_5s_bytes"] = l.bound_5s_bytes
             out.append(d)
@@ -180,6 +186,7 @@ def build_report(run: str | Path) -> LinkReport:
                     ],
                     series=series,
                     recv_series=l.get("recv_series", []),
+                    channel_series=l.get("channel_series", {}) or {},
                 )
             )
     return LinkReport(Path(run), agents, rows)

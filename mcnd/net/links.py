@@ -221,6 +221,7 @@ class LinkTotals:
     channels: dict[str, ChannelCounters]
     series: list[list[float]]
     recv_series: list[list[float]]
+    channel_series: dict[str, list[list[float]]] = field(default_factory=dict)  # sent, by channel
 
     def to_json(self) -> dict:
         return {
@@ -241,6 +242,7 @@ class LinkTotals:
             "channels": {c: vars(v).copy() for c, v in self.channels.items()},
             "series": self.series,
             "recv_series": self.recv_series,
+            "channel_series": self.channel_series,
         }
 
 
@@ -288,6 +290,7 @@ class Link:
         self._recv_total = 0
         self.series: list[list[float]] = [[0.0, 0]]
         self.recv_series: list[list[float]] = [[0.0, 0]]
+        self.channel_series: dict[str, list[list[float]]] = {c: [[0.0, 0]] for c in CHANNELS}
         self._thread = threading.Thread(
             target=self._run, name=f"link-{local}-{remote}", daemon=True
         )
@@ -436,7 +439,9 @@ class Link:
             c.sent_bytes += n
             c.sent_msgs += 1 if first else 0
             self._sent_total += n
-            _append(self.series, self.clock() - self.t0, self._sent_total)
+            t = self.clock() - self.t0
+            _append(self.series, t, self._sent_total)
+            _append(self.channel_series[channel], t, c.sent_bytes)
 
     # ---- receiving -----------------------------------------------------
     def receive(self, channel: str, msg: Message) -> bytes | None:
@@ -552,6 +557,9 @@ class Link:
                 channels={c: ChannelCounters(**vars(v)) for c, v in self.counters.items()},
                 series=[list(p) for p in self.series],
                 recv_series=[list(p) for p in self.recv_series],
+                channel_series={
+                    c: [list(p) for p in s] for c, s in self.channel_series.items() if len(s) > 1
+                },
             )
 
 
