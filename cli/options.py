@@ -116,3 +116,52 @@ class LoaderOptions:
             resize=self.resize_wh(),
             camera=self.camera,
         )
+
+
+_VIEW = "Live view"
+
+ViewerOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--viewer",
+        help="Stream to a live viewer: rerun (pip install 'mcnd[viewer]').",
+        rich_help_panel=_VIEW,
+    ),
+]
+ViewerAddrOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--viewer-addr",
+        metavar="URL",
+        help="The Rerun viewer to stream to (default: a local `rerun`).",
+        rich_help_panel=_VIEW,
+    ),
+]
+RrdOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--rrd",
+        metavar="FILE",
+        help="Save the live view as a Rerun recording (open it with `rerun FILE`).",
+        rich_help_panel=_VIEW,
+    ),
+]
+ViewerImagesOpt = Annotated[
+    int,
+    typer.Option(
+        "--viewer-images",
+        metavar="N",
+        help="Log RGB and depth every N frames (0: none).",
+        rich_help_panel=_VIEW,
+    ),
+]
+ViewerMeshOpt = Annotated[
+    int,
+    typer.Option(
+        "--viewer-mesh-every",
+        metavar="N",
+        help="A coarse mesh snapshot every N mapped keyframes (0: the final mesh only; "
+        "each snapshot costs SLAM time).",
+        rich_help_panel=_VIEW,
+    ),
+]

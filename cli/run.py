@@ -15,8 +15,13 @@ from cli.options import (
     MaxFramesOpt,
     PresetOpt,
     ResizeOpt,
+    RrdOpt,
     SetOpt,
     StrideOpt,
+    ViewerAddrOpt,
+    ViewerImagesOpt,
+    ViewerMeshOpt,
+    ViewerOpt,
 )
 from mcnd.errors import InputError
 
@@ -40,14 +45,21 @@ def run(
     max_frames: MaxFramesOpt = None,
     resize: ResizeOpt = None,
     camera: CameraOpt = None,
+    viewer: ViewerOpt = None,
+    viewer_addr: ViewerAddrOpt = None,
+    rrd: RrdOpt = None,
+    viewer_images: ViewerImagesOpt = 10,
+    viewer_mesh_every: ViewerMeshOpt = 0,
 ) -> None:
     """Track (or take GT poses), map into the hybrid neural field, write mesh and report."""
     import json
     import time
 
     from mcnd.config import load_config, save_config
+    from mcnd.viz.rerun_view import check_view_flags, open_view
 
     cfg = load_config(preset, config, set_ or [])
+    check_view_flags(viewer, rrd, viewer_addr, viewer_images)
     seq = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     if gt_poses and not seq.has_gt_poses:
         raise InputError(data, "--gt-poses given but the sequence has no GT poses")
@@ -64,6 +76,10 @@ def run(
     save_config(cfg, out / "config.toml")
     source = make_pose_source(cfg, seq.intrinsics, gt_poses)
     pipe = Pipeline.from_config(cfg, seq.intrinsics, source)
+    view = open_view(viewer, 0, rrd, viewer_addr, viewer_images)
+    if view is not None:
+        from mcnd.viz.rerun_view import log_step
+    mapped = 0
     t0 = time.perf_counter()
     loss = None
     with Progress(
@@ -76,7 +92,13 @@ def run(
     ) as bar:
         task = bar.add_task("run", total=len(seq), fps=0.0, loss="-")
         for i in range(len(seq)):
-            r = pipe.step(seq.frame(i))
+            frame = seq.frame(i)
+            r = pipe.step(frame)
+            if view is not None:
+                log_step(view, frame, r, seq.intrinsics.K)
+                mapped += r.map_iters > 0
+                if viewer_mesh_every and r.map_iters and mapped % viewer_mesh_every == 0:
+                    view.mesh(r.index, pipe.extract_mesh(voxel=0.05))
             if r.loss is not None:
                 loss = r.loss
             el = time.perf_counter() - t0
@@ -88,6 +110,12 @@ def run(
             )
     pipe.write_outputs(out)
     rep = json.loads((out / "report.json").read_text())
+    if view is not None:
+        view.mesh_file(len(seq), out / "mesh.ply")
+        view.close()
+        print(
+            f"view: {rrd or viewer_addr or 'rerun'} ({view.logged} events, {view.dropped} dropped)"
+        )
     print(
         f"{out}: {rep['frames']} frames, {rep['keyframes']} keyframes, "
         f"map {rep['map_size_mb']:.2f} MB, {rep['map_time_per_keyframe_s']:.2f} s/keyframe, "

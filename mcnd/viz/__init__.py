@@ -1,0 +1,1 @@
+"""Live views of a run (Rerun); optional: `pip install mcnd[viewer]`."""
