@@ -1,0 +1,92 @@
+"""The global map: one surface from several agents' fields in the global frame.
+
+Each agent's field speaks where that agent observed; a point's weight for
+an agent falls smoothly from 1 (seen by its keyframes, near their cameras)
+to 0 (outside every frustum of its keyframes), so overlaps blend and no
+field answers for space its agent never saw:
+
+    w_k(x) = views_k(x) / (views_k(x) + 1) * exp(-(dist_k(x) / sigma)^2)
+
+with views_k the number of agent k's keyframes whose frustum holds x within
+the depth range, dist_k the distance to the nearest of those cameras. The
+blended SDF is sum_k w_k s_k / sum_k w_k (free space where no agent saw).
+
+The representation choice ("room for the other's space", issue 9): an
+agent does not grow its own field into the peer's space; the global map
+queries the peer's field there (rebuilt from the weights received). That
+costs no parameters and no training of space the agent never saw, and the
+peer's own field is the best model of what the peer saw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mcnd.collab.region import in_frusta
+from mcnd.field.hybrid import FieldOutput
+
+
+@dataclass
+class AgentView:
+    """One agent's part of the global map: its field in the global frame and its cameras.
+
+    query: global-frame field (e.g. a FrameQuery); c2w (M, 4, 4) its keyframe poses in
+    the global frame; K (3, 3), width, height, near_m, far_m: its camera."""
+
+    agent: int
+    query: object
+    c2w: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+    near_m: float
+    far_m: float
+
+    def weight(self, x: np.ndarray, sigma_m: float = 3.0) -> np.ndarray:
+        """(N,) blending weight of this agent at global points x (N, 3)."""
+        if not len(self.c2w):
+            return np.zeros(len(x))
+        views = in_frusta(x, self.c2w, self.K, self.width, self.height, self.near_m, self.far_m)
+        centres = self.c2w[:, :3, 3]
+        dist = np.full(len(x), np.inf)
+        for i in range(0, len(centres), 64):
+            d = np.linalg.norm(x[:, None, :] - centres[None, i : i + 64, :], axis=-1)
+            dist = np.minimum(dist, d.min(1))
+        return views / (views + 1.0) * np.exp(-((dist / sigma_m) ** 2))
+
+
+def blended_query(parts: list[AgentView], sigma_m: float = 3.0):
+    """A query over the global frame that blends the agents' fields by their weights."""
+
+    @torch.no_grad()
+    def query(x: torch.Tensor, with_color: bool = True, color_mask=None) -> FieldOutput:
+        xn = x.detach().cpu().double().numpy()
+        W = np.stack([p.weight(xn, sigma_m) for p in parts], 1)  # (N, A)
+        total = W.sum(1)
+        sdf = torch.ones(len(x), dtype=x.dtype, device=x.device)
+        rgb = torch.zeros(len(x), 3, dtype=x.dtype, device=x.device) if with_color else None
+        seen = total > 1e-6
+        if not seen.any():
+            return FieldOutput(sdf, rgb)
+        idx = torch.from_numpy(np.nonzero(seen)[0]).to(x.device)
+        xs = x[idx]
+        acc_s = torch.zeros(len(idx), dtype=x.dtype, device=x.device)
+        acc_c = torch.zeros(len(idx), 3, dtype=x.dtype, device=x.device) if with_color else None
+        Wt = torch.from_numpy(W[seen] / total[seen, None]).to(x)
+        for k, p in enumerate(parts):
+            m = Wt[:, k] > 0
+            if not bool(m.any()):
+                continue
+            out = p.query(xs[m], with_color=with_color)
+            acc_s[m] += Wt[m, k] * out.sdf
+            if with_color:
+                acc_c[m] += Wt[m, k, None] * out.rgb
+        sdf[idx] = acc_s
+        if with_color:
+            rgb[idx] = acc_c
+        return FieldOutput(sdf, rgb)
+
+    return query

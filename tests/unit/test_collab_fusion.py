@@ -1,0 +1,168 @@
+"""Overlap region, distillation and the blended global field, on tiny fields with known SDFs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.collab.distill import FrameQuery, disagreement_cm, distill_round
+from mcnd.collab.globalmap import AgentView, blended_query
+from mcnd.collab.region import backproject_depths, in_frusta, overlap_region
+from mcnd.config import FieldConfig
+from mcnd.field.bounds import Box
+from mcnd.field.hybrid import SubmapChain
+
+TRUNC = 0.1
+K = np.array([[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]])
+
+
+def _look_down(x: float, y: float, h: float) -> np.ndarray:
+    """camera-to-world at (x, y, h) looking along -z (at the floor z = 0)."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [x, y, h]
+    return T
+
+
+def _tiny_chain(seed: int) -> SubmapChain:
+    torch.manual_seed(seed)
+    cfg = FieldConfig(
+        hash_levels=4,
+        hash_log2_size=10,
+        hash_color_levels=2,
+        hash_color_log2_size=8,
+        triplane_channels=4,
+        hidden=16,
+        hash_finest_m=0.1,
+    )
+    chain = SubmapChain(cfg)
+    chain.add(Box(np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.0])))
+    return chain
+
+
+def _fit_plane(chain: SubmapChain, z0: float, colour: float, steps: int = 150) -> None:
+    """Fit sdf = tanh((z - z0) / TRUNC) and a uniform grey, by direct regression."""
+    opt = torch.optim.Adam(chain.parameters(), lr=0.02)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        x = torch.rand(2048, 3, generator=g) * torch.tensor([3.0, 3.0, 0.6]) - torch.tensor(
+            [1.5, 1.5, 0.3]
+        )
+        out = chain.query(x)
+        loss = ((out.sdf - torch.clamp((x[:, 2] - z0) / TRUNC, -1, 1)) ** 2).mean()
+        loss = loss + ((out.rgb - colour) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def test_in_frusta_counts_cameras_and_depth_range():
+    cams = np.stack([_look_down(0, 0, 1.0), _look_down(0.5, 0, 1.0)])
+    pts = np.array([[0.0, 0, 0], [0.5, 0, 0], [5.0, 0, 0], [0.0, 0, 1.5]])
+    n = in_frusta(pts, cams, K, 80, 60, 0.1, 3.0)
+    assert n.tolist() == [2, 2, 0, 0]
+    assert in_frusta(pts, cams, K, 80, 60, 0.1, 0.5).tolist() == [0, 0, 0, 0]
+
+
+def test_overlap_region_is_what_both_saw():
+    # own keyframes see the floor around x = 0; the peer's cameras sit over x = +0.6
+    own = np.stack([_look_down(0.0, 0, 1.0), _look_down(0.2, 0, 1.0)])
+    depth = np.ones((2, 60, 80), np.float32)
+    pts, which = backproject_depths(depth, own, K, stride=2)
+    assert np.allclose(pts[:, 2], 0.0, atol=1e-9)
+    peer = np.stack([_look_down(0.6, 0, 1.0)])
+    reg = overlap_region(pts, which, [10, 11], peer, [7], K, 80, 60, 0.1, 3.0, voxel_m=0.05)
+    assert len(reg) > 0 and reg.own_kfs == [10, 11] and reg.peer_kfs == [7]
+    # every region voxel is inside the peer's view: x from 0.6 - 0.66 to 0.6 + 0.66
+    assert reg.centres[:, 0].min() > 0.6 - 0.7 and reg.centres[:, 0].max() < 0.6 + 0.7
+    far = overlap_region(
+        pts, which, [10, 11], np.stack([_look_down(5, 0, 1.0)]), [7], K, 80, 60, 0.1, 3.0
+    )
+    assert len(far) == 0 and far.own_kfs == [] and far.peer_kfs == []
+    s = reg.sample(100, np.random.default_rng(0))
+    assert reg.contains(s).all()
+
+
+def test_distillation_pulls_the_own_field_to_the_peer():
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(own, 0.04, 0.3)
+    _fit_plane(peer, 0.0, 0.6)
+    # the peer lives in a frame shifted by 0.5 m in x: T_local_from_global moves points there
+    T_peer_from_global = np.eye(4)
+    T_peer_from_global[0, 3] = -0.5
+    peer_g = FrameQuery(
+        lambda x, with_color=True, color_mask=None: peer.query(x, None, with_color),
+        T_peer_from_global,
+    )
+    own_q = lambda x, with_color=True, color_mask=None: own.query(x, None, with_color)
+    depth = np.ones((1, 60, 80), np.float32)
+    pts, which = backproject_depths(depth, _look_down(0.0, 0, 1.0)[None], K, 2)
+    reg = overlap_region(
+        pts, which, [0], _look_down(0.0, 0, 1.0)[None], [0], K, 80, 60, 0.1, 3.0, voxel_m=0.1
+    )
+    probe = torch.as_tensor(reg.sample(2000, np.random.default_rng(5)), dtype=torch.float32)
+    before = disagreement_cm(own_q, peer_g, probe, TRUNC)
+    assert before > 2.0  # 4 cm apart
+    opt = torch.optim.Adam(own.parameters(), lr=0.01)
+    res = distill_round(
+        own_q, peer_g, opt, reg, None, TRUNC, iters=60, n_points=2048, rng=np.random.default_rng(0)
+    )
+    assert res.disagreement_before_cm == pytest.approx(before, rel=0.3)
+    assert res.disagreement_after_cm < before / 3
+    assert res.last.total < res.first.total
+    # colour moved towards the peer's too
+    with torch.no_grad():
+        assert abs(float(own.query(probe).rgb.mean()) - 0.6) < 0.1
+    # the peer was only read
+    with torch.no_grad():
+        assert float(
+            peer.query(probe[:10] + torch.tensor([-0.5, 0, 0])).rgb.mean()
+        ) == pytest.approx(0.6, abs=0.05)
+
+
+def test_distill_loss_renders_both_fields_and_trains_only_the_own():
+    from mcnd.collab.distill import distill_loss
+    from mcnd.config import RenderConfig
+    from mcnd.render.rays import pixel_rays
+    from mcnd.render.renderer import make_renderer
+
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(own, 0.05, 0.3, steps=60)
+    _fit_plane(peer, 0.0, 0.6, steps=60)
+    qo = lambda x, with_color=True, color_mask=None: own.query(x, None, with_color, color_mask)
+    qp = lambda x, with_color=True, color_mask=None: peer.query(x, None, with_color, color_mask)
+    ren = make_renderer(RenderConfig(n_stratified=8, n_surface=6), TRUNC)
+    uv = torch.rand(64, 2) * torch.tensor([79.0, 59.0])
+    o, d = pixel_rays(
+        uv,
+        torch.tensor(K, dtype=torch.float32),
+        torch.tensor(_look_down(0, 0, 1.0), dtype=torch.float32),
+    )
+    pts = torch.rand(256, 3) * 0.4 - 0.2
+    for p in [*own.parameters(), *peer.parameters()]:
+        p.grad = None  # left over from the fits
+    loss, terms = distill_loss(qo, qp, pts, (o, d, torch.ones(64)), ren)
+    assert terms.depth > 1e-4 and terms.sdf > 0 and terms.rgb > 0
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in own.parameters())
+    assert all(p.grad is None for p in peer.parameters())
+
+
+def test_blended_query_answers_where_each_agent_saw():
+    a, b = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(a, 0.0, 0.2)
+    _fit_plane(b, 0.1, 0.8)  # a different answer, so the blend is visible
+    qa = lambda x, with_color=True, color_mask=None: a.query(x, None, with_color)
+    qb = lambda x, with_color=True, color_mask=None: b.query(x, None, with_color)
+    va = AgentView(1, qa, _look_down(-0.6, 0, 1.0)[None], K, 80, 60, 0.1, 3.0)
+    vb = AgentView(2, qb, _look_down(0.6, 0, 1.0)[None], K, 80, 60, 0.1, 3.0)
+    q = blended_query([va, vb])
+    x = torch.tensor([[-1.1, 0, 0.0], [1.1, 0, 0.0], [0.0, 0, 0.0], [5.0, 5.0, 0.0]])
+    out = q(x)
+    ra, rb = qa(x).rgb.detach(), qb(x).rgb.detach()
+    assert torch.allclose(out.rgb[0], ra[0], atol=1e-5)  # only agent 1 saw x = -1.1
+    assert torch.allclose(out.rgb[1], rb[1], atol=1e-5)  # only agent 2 saw x = +1.1
+    mid = float(out.rgb[2].mean())
+    assert 0.3 < mid < 0.7  # both saw x = 0: a blend
+    assert float(out.sdf[3]) == 1.0  # nobody saw it: free space
