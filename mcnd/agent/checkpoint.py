@@ -39,7 +39,7 @@ def save_checkpoint(
     ckpt_dir: str | Path,
     field_state: dict[str, np.ndarray],
     keyframes: dict[str, np.ndarray],
-    versions: dict[str, int],
+    versions: dict,
 ) -> None:
     """checkpoint/: field.npz (named float32 arrays), keyframes.npz (ids, submaps, poses,
     pixels), versions.json. Each file is atomic; versions.json is written last."""

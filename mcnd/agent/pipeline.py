@@ -525,6 +525,14 @@ class Pipeline:
                 "field_version": self._version,
                 "keyframes": len(self.store),
                 "frames": len(self.steps),
+                "intrinsics": [
+                    self.intrinsics.width,
+                    self.intrinsics.height,
+                    self.intrinsics.fx,
+                    self.intrinsics.fy,
+                    self.intrinsics.cx,
+                    self.intrinsics.cy,
+                ],
             },
         )
 

@@ -1,0 +1,45 @@
+"""`mcnd merge RUN`: the global mesh of a run's registered agents, offline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def merge(
+    run: Annotated[Path, typer.Argument(metavar="RUN", help="Run folder (RUN/agent<k>/).")],
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", metavar="F.ply", help="Mesh to write (default RUN/global_mesh.ply)."),
+    ] = None,
+    voxel: Annotated[float, typer.Option("--voxel", help="Marching-cubes voxel (m).")] = 0.02,
+    anchor: Annotated[
+        int | None,
+        typer.Option("--anchor", help="Merge this agent's component (default: the lowest id)."),
+    ] = None,
+) -> None:
+    """Blend the fields of the agents that share a global frame into one mesh (frames.json)."""
+    from mcnd.collab.merge import global_mesh, load_agent_maps
+    from mcnd.config import load_config
+    from mcnd.errors import InputError
+
+    if voxel <= 0:
+        raise InputError("--voxel", "must be > 0")
+    maps = load_agent_maps(run, anchor)
+    d = run / f"agent{maps[0].agent}" if (run / f"agent{maps[0].agent}").is_dir() else run
+    trunc = load_config(path=d / "config.toml").mapping.truncation_m
+    mesh = global_mesh(maps, voxel, trunc)
+    path = out or run / "global_mesh.ply"
+    tmp = path.with_name(f".{path.name}.tmp.ply")
+    mesh.write_ply(tmp)
+    tmp.replace(path)
+    agents = ", ".join(str(m.agent) for m in maps)
+    print(
+        f"{path}: agents {agents} in agent {maps[0].agent}'s frame, {len(mesh.vertices)} vertices"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(merge)
