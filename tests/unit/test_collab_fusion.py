@@ -166,3 +166,42 @@ def test_blended_query_answers_where_each_agent_saw():
     mid = float(out.rgb[2].mean())
     assert 0.3 < mid < 0.7  # both saw x = 0: a blend
     assert float(out.sdf[3]) == 1.0  # nobody saw it: free space
+
+
+def test_fusion_round_between_registered_agents():
+    from mcnd.collab.fusion import Fusion
+    from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.types import Frame, Intrinsics
+
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(own, 0.04, 0.3)
+    # the peer's frame is the global frame moved by +0.5 m in x: its field (the floor at
+    # z = 0) is the same in its own coordinates
+    _fit_plane(peer, 0.0, 0.6)
+    T_own, T_peer = np.eye(4), np.eye(4)
+    T_peer[0, 3] = 0.5  # peer frame -> global
+    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+    store = KeyframeStore(intr, 4, 100)
+    for k, x in enumerate((0.0, 0.2)):
+        f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
+        store.add(k, f, _look_down(x, 0, 1.0))
+    fusion = Fusion(
+        lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=60, lr=0.01
+    )
+    assert not fusion.due(2)
+    fusion.set_peer_weights(2, peer.state(), version=3)
+    assert not fusion.due(2)  # no keyframe poses of the peer yet
+    fusion.set_peer_keyframes(2, {5: _look_down(-0.5, 0, 1.0)})  # over global x = 0
+    assert fusion.due(2)
+    rnd = fusion.run_round(2, own, None, store, T_own, T_peer)
+    assert rnd.region_voxels > 0 and rnd.own_kfs == 2 and rnd.peer_kfs == 1
+    r = rnd.result
+    assert r.disagreement_before_cm > 2.0 and r.disagreement_after_cm < r.disagreement_before_cm / 3
+    assert not fusion.due(2)  # nothing new from the peer
+    fusion.set_peer_weights(2, peer.state(), version=4)
+    assert not fusion.due(2)  # same weights: no change worth a round
+    _fit_plane(peer, 0.02, 0.6, steps=20)
+    fusion.set_peer_weights(2, peer.state(), version=5)
+    assert fusion.due(2)
+    rep = fusion.report()
+    assert rep["rounds"][0]["peer_version"] == 3 and rep["peers"]["2"]["version"] == 5

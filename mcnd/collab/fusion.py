@@ -1,0 +1,207 @@
+"""Fusion with registered peers, as the daemon runs it between keyframes (no zenoh here).
+
+`Fusion` keeps, per registered peer, the peer's field rebuilt from the
+weights received (in the peer's frame) and its keyframe poses; when the
+peer's field changed enough since the last round (`due`), `run_round`
+computes the overlap region in the own frame and runs a bounded
+distillation round on the own chain (mcnd.collab.distill), with the own
+data loss riding along so nothing observed is forgotten.
+
+Frames: T_own, T_peer are each agent's T(own frame -> global frame) from
+the registration (mcnd.collab.frames); the round works in the own frame,
+so the peer's points are moved by T_peer_from_own = T_peer^-1 T_own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mcnd.collab.distill import DistillResult, FrameQuery, distill_round
+from mcnd.collab.region import OverlapRegion, backproject_depths, overlap_region
+
+
+@dataclass
+class PeerField:
+    """A peer's field as last received: chain (peer frame), its version, keyframe poses."""
+
+    agent: int
+    chain: object  # SubmapChain
+    version: int
+    kf_poses: dict[int, np.ndarray] = field(default_factory=dict)  # peer frame
+    changed: float = float("inf")  # relative change of its parameters since the last round
+    _ref: np.ndarray | None = None  # parameter vector at the last round
+
+
+@dataclass
+class FusionRound:
+    peer: int
+    peer_version: int
+    region_voxels: int
+    own_kfs: int
+    peer_kfs: int
+    result: DistillResult | None  # None when the region was empty
+
+    def to_json(self) -> dict:
+        r = self.result
+        return {
+            "peer": self.peer,
+            "peer_version": self.peer_version,
+            "region_voxels": self.region_voxels,
+            "own_kfs": self.own_kfs,
+            "peer_kfs": self.peer_kfs,
+            "iters": r.iters if r else 0,
+            "seconds": round(r.seconds, 3) if r else 0.0,
+            "disagreement_before_cm": r.disagreement_before_cm if r else None,
+            "disagreement_after_cm": r.disagreement_after_cm if r else None,
+        }
+
+
+def _param_vector(chain) -> np.ndarray:
+    with torch.no_grad():
+        return torch.cat([p.detach().reshape(-1).float().cpu() for p in chain.parameters()]).numpy()
+
+
+class Fusion:
+    """Peers' fields and distillation rounds for one agent."""
+
+    def __init__(
+        self,
+        make_chain: Callable[[], object],
+        K: np.ndarray,
+        width: int,
+        height: int,
+        truncation_m: float,
+        far_m: float,
+        voxel_m: float = 0.1,
+        iters: int = 20,
+        n_points: int = 2048,
+        lr: float = 0.005,
+        min_change: float = 0.02,
+        seed: int = 0,
+    ):
+        self.make_chain = make_chain
+        self.K, self.width, self.height = np.asarray(K, np.float64), int(width), int(height)
+        self.truncation_m, self.far_m, self.voxel_m = truncation_m, far_m, voxel_m
+        self.iters, self.n_points, self.lr, self.min_change = iters, n_points, lr, min_change
+        self.rng = np.random.default_rng(seed)
+        self.peers: dict[int, PeerField] = {}
+        self.rounds: list[FusionRound] = []
+
+    # ---- what arrives from the peer ----------------------------------------------------
+
+    def set_peer_weights(self, peer: int, state: dict[str, np.ndarray], version: int) -> None:
+        """The peer's field state (SubmapChain.state() arrays) at `version`."""
+        pf = self.peers.get(peer)
+        if pf is None:
+            pf = self.peers[peer] = PeerField(peer, self.make_chain(), version)
+        pf.chain.load_state({k: v for k, v in state.items() if k.startswith("submap")})
+        pf.chain.eval()
+        for p in pf.chain.parameters():
+            p.requires_grad_(False)
+        pf.version = version
+        vec = _param_vector(pf.chain)
+        if pf._ref is None or len(pf._ref) != len(vec):
+            pf.changed = float("inf")
+        else:
+            pf.changed = float(np.linalg.norm(vec - pf._ref) / (np.linalg.norm(pf._ref) + 1e-12))
+
+    def set_peer_keyframes(self, peer: int, poses: dict[int, np.ndarray]) -> None:
+        """The peer's keyframe poses (peer frame), merged into what is known."""
+        pf = self.peers.get(peer)
+        if pf is not None:
+            pf.kf_poses.update({int(k): np.asarray(v, np.float64) for k, v in poses.items()})
+
+    def due(self, peer: int) -> bool:
+        """A round is due when the peer's field is known and changed enough since the last."""
+        pf = self.peers.get(peer)
+        return pf is not None and bool(pf.kf_poses) and pf.changed >= self.min_change
+
+    # ---- a round -------------------------------------------------------------------------
+
+    def region(self, store, T_own: np.ndarray, T_peer: np.ndarray, peer: int) -> OverlapRegion:
+        """The overlap with `peer` in the own frame (store: the own KeyframeStore)."""
+        pf = self.peers[peer]
+        T_own_from_peer = np.linalg.inv(T_own) @ T_peer
+        ids = sorted(pf.kf_poses)
+        peer_c2w = np.stack([T_own_from_peer @ pf.kf_poses[i] for i in ids])
+        depth = store.depth_images().cpu().numpy()
+        c2w = np.stack([store.pose(i) for i in range(len(store))])
+        s, o = store.stride, store.stride // 2
+        Ks = np.array(
+            [
+                [self.K[0, 0] / s, 0, (self.K[0, 2] - o) / s],
+                [0, self.K[1, 1] / s, (self.K[1, 2] - o) / s],
+                [0, 0, 1],
+            ]
+        )
+        pts, which = backproject_depths(depth, c2w, Ks)
+        return overlap_region(
+            pts,
+            which,
+            list(store.ids),
+            peer_c2w,
+            ids,
+            self.K,
+            self.width,
+            self.height,
+            0.1,
+            self.far_m,
+            self.voxel_m,
+        )
+
+    def run_round(
+        self,
+        peer: int,
+        chain,
+        renderer,
+        store,
+        T_own: np.ndarray,
+        T_peer: np.ndarray,
+        own_loss_fn: Callable[[], torch.Tensor] | None = None,
+    ) -> FusionRound:
+        """One bounded distillation round of the own `chain` towards `peer`'s field."""
+        pf = self.peers[peer]
+        reg = self.region(store, T_own, T_peer, peer)
+        res = None
+        if len(reg):
+            T_peer_from_own = np.linalg.inv(T_peer) @ T_own
+            peer_q = FrameQuery(
+                lambda x, with_color=True, color_mask=None: pf.chain.query(
+                    x, None, with_color, color_mask
+                ),
+                T_peer_from_own,
+            )
+            own_q = lambda x, with_color=True, color_mask=None: chain.query(
+                x, None, with_color, color_mask
+            )
+            opt = torch.optim.Adam([p for p in chain.parameters() if p.requires_grad], lr=self.lr)
+            res = distill_round(
+                own_q,
+                peer_q,
+                opt,
+                reg,
+                renderer,
+                self.truncation_m,
+                self.iters,
+                self.n_points,
+                self.rng,
+                own_loss_fn=own_loss_fn,
+                device=chain.device,
+            )
+        pf._ref, pf.changed = _param_vector(pf.chain), 0.0
+        rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
+        self.rounds.append(rnd)
+        return rnd
+
+    def report(self) -> dict:
+        return {
+            "peers": {
+                str(p): {"version": f.version, "keyframes": len(f.kf_poses)}
+                for p, f in self.peers.items()
+            },
+            "rounds": [r.to_json() for r in self.rounds],
+        }
