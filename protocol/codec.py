@@ -3,7 +3,7 @@
 A frame is one zstd frame (level 3, content size and checksum written) of
 one msgpack map::
 
-    {"v": 1, "t": <type>, "src": <agent>, "seq": <n>, "body": {<field>: <value>, ...}}
+    {"v": 2, "t": <type>, "src": <agent>, "seq": <n>, "body": {<field>: <value>, ...}}
 
 Arrays travel as ``{"dtype": "float32", "shape": [..], "bytes": <little
 endian C-order data>}``. Body fields appear in dataclass order and nothing
@@ -58,7 +58,9 @@ CHANNEL_MAX_BYTES: dict[Channel, int] = {
     Channel.STATS: 1 * MiB,
 }
 #: Array dtypes that may appear on the wire at all.
-DTYPES = ("uint8", "int8", "uint32", "int32", "int64", "float16", "float32", "float64")
+DTYPES = (
+    "uint8", "int8", "int16", "uint32", "int32", "int64", "float16", "float32", "float64",
+)  # fmt: skip
 MAX_STR = 1024
 MAX_LIST = 65536
 MAX_DIM = 1 << 31

@@ -26,7 +26,7 @@ import numpy as np
 
 from protocol.errors import ProtocolError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Largest global descriptor, in bytes per keyframe.
 MAX_DESCRIPTOR_BYTES = 1024
@@ -256,8 +256,9 @@ class PoseUpdates(Message):
 class LoopRequest(Message):
     """ "Your keyframe ``target_kf`` looks like my ``query_kf``: send me its check packet."
 
-    request_id: chosen by the requester, echoed in the answers; score: the
-    descriptor similarity that triggered the request.
+    request_id: chosen by the requester (unique per requester), echoed in the
+    answers; a repeated request_id is a retry and gets the same packet again;
+    score: the descriptor similarity that made it a candidate.
     """
 
     TYPE: ClassVar[str] = "loop_req"
@@ -269,16 +270,22 @@ class LoopRequest(Message):
     score: float = 0.0
 
 
+#: Largest coordinate of a check packet's int16-millimetre points (m).
+CHECK_POINT_MAX_M = 32.767
+
+
 @dataclass
 class CheckPacket(Message):
     """What a geometric check of one keyframe needs (no images).
 
-    request_id: of the LoopRequest answered (0 if unsolicited); kf_id: the
-    sender's keyframe; width, height: its image size; intrinsics (4,)
-    float64 [fx, fy, cx, cy]; pose (4, 4) camera-to-world in the sender's
-    submap frame; keypoints (M, 2) float32 pixel (u, v); points (M, 3)
-    float32 camera-frame 3D points in metres (from depth) of the same
-    keypoints; features (M, F) uint8 local descriptors (e.g. ORB, F = 32).
+    request_id: of the LoopRequest answered; kf_id: the sender's keyframe;
+    width, height: its image size; intrinsics (4,) float64 [fx, fy, cx, cy];
+    pose (4, 4) camera-to-world in the sender's agent frame; keypoints (M, 2)
+    float16 or float32 pixel (u, v); points (M, 3) int16 millimetres,
+    camera-frame 3-D points of the keypoints from depth; features (M, F)
+    uint8 local descriptors (SIFT, 64 values); cloud (P, 3) int16
+    millimetres: camera-frame points on a grid of the depth, for ICP;
+    normals (P, 3) int8: their unit normals times 127.
     """
 
     TYPE: ClassVar[str] = "check_pkt"
@@ -286,11 +293,13 @@ class CheckPacket(Message):
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "intrinsics": ArraySpec(("float64",), ((4,),)),
         "pose": _ONE_POSE,
-        "keypoints": ArraySpec(("float32",), (("M", 2),)),
-        "points": ArraySpec(("float32",), (("M", 3),)),
+        "keypoints": ArraySpec(("float16", "float32"), (("M", 2),)),
+        "points": ArraySpec(("int16",), (("M", 3),)),
         "features": ArraySpec(("uint8",), (("M", "F"),)),
+        "cloud": ArraySpec(("int16",), (("P", 3),)),
+        "normals": ArraySpec(("int8",), (("P", 3),)),
     }
-    DIMS: ClassVar[dict[str, int]] = {"M": 8192, "F": 128}
+    DIMS: ClassVar[dict[str, int]] = {"M": 4096, "F": 128, "P": 4096}
 
     request_id: int
     kf_id: int
@@ -301,21 +310,33 @@ class CheckPacket(Message):
     keypoints: np.ndarray
     points: np.ndarray
     features: np.ndarray
+    cloud: np.ndarray
+    normals: np.ndarray
 
     def validate(self) -> None:
         _check_poses(self.pose[None], "check_pkt.pose")
         if not (0 < self.width <= 65535 and 0 < self.height <= 65535):
             raise ProtocolError("check_pkt: bad image size")
+        if not np.all(self.intrinsics[:2] > 0):
+            raise ProtocolError("check_pkt: focal lengths must be positive")
+        if self.points.size and np.any(self.points[:, 2] <= 0):
+            raise ProtocolError("check_pkt: a keypoint is not in front of the camera")
+        if self.normals.size and np.any(np.abs(self.normals.astype(np.int32)).sum(1) == 0):
+            raise ProtocolError("check_pkt: a zero normal")
 
 
 @dataclass
 class AlignmentResult(Message):
     """Outcome of a geometric check between two keyframes of two agents.
 
-    src_kf: the sender's keyframe, dst_kf: the receiver's; transform (4, 4)
-    float64 T_dst_src maps points of the sender's submap frame into the
-    receiver's; inliers, rmse_m: support of the estimate; accepted: whether
-    the sender accepts it as an inter-agent loop.
+    request_id: of the LoopRequest it answers (the sender's); src_kf: the
+    sender's keyframe, dst_kf: the receiver's; transform (4, 4) float64
+    T_dst_src maps points of the sender's agent frame into the receiver's;
+    matches: putative feature matches, inliers and rmse_m: RANSAC support
+    and residual (m) after refinement, icp_rmse_m and icp_fitness: of the
+    point-to-plane refinement; accepted: whether the sender accepts it as an
+    inter-agent loop (then the receiver holds the same edge); reason: why
+    not. Acknowledged with a LoopAck.
     """
 
     TYPE: ClassVar[str] = "align_res"
@@ -326,12 +347,82 @@ class AlignmentResult(Message):
     src_kf: int
     dst_kf: int
     transform: np.ndarray
+    matches: int = 0
     inliers: int = 0
     rmse_m: float = 0.0
+    icp_rmse_m: float = 0.0
+    icp_fitness: float = 0.0
     accepted: bool = False
+    reason: str = ""
 
     def validate(self) -> None:
         _check_poses(self.transform[None], "align_res.transform")
+        if not (0 <= self.inliers <= self.matches or self.matches == 0 == self.inliers):
+            raise ProtocolError("align_res: inliers must be within 0..matches")
+        if self.rmse_m < 0 or self.icp_rmse_m < 0 or not 0 <= self.icp_fitness <= 1:
+            raise ProtocolError("align_res: bad residual or fitness")
+
+
+@dataclass
+class LoopAck(Message):
+    """ "I have your ``kind`` message ``request_id``" (kind: ``align_res``)."""
+
+    TYPE: ClassVar[str] = "loop_ack"
+    CHANNEL: ClassVar[Channel] = Channel.LOOP
+
+    request_id: int
+    kind: str
+
+    def validate(self) -> None:
+        if self.kind not in ("align_res",):
+            raise ProtocolError(f"loop_ack: unknown kind {self.kind!r:.40}")
+
+
+@dataclass
+class FrameAnnouncement(Message):
+    """Where the sender's frame sits, and every inter-agent edge it knows.
+
+    version: monotonic per sender (ignore older); root: the agent whose frame
+    is the global one; component: sorted agent ids sharing it; transform
+    (4, 4) T(sender's frame -> global frame); E edges: edge_agents (E, 2)
+    int64 (a, b), edge_kfs (E, 2) int64 (kf of a, kf of b), edge_T (E, 4, 4)
+    float64 maps b's agent frame into a's, edge_inliers (E,) int64,
+    edge_rmse (E,) float32 m.
+    """
+
+    TYPE: ClassVar[str] = "frame_ann"
+    CHANNEL: ClassVar[Channel] = Channel.LOOP
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "transform": _ONE_POSE,
+        "edge_agents": ArraySpec(("int64",), (("E", 2),)),
+        "edge_kfs": ArraySpec(("int64",), (("E", 2),)),
+        "edge_T": ArraySpec(("float64",), (("E", 4, 4),)),
+        "edge_inliers": ArraySpec(("int64",), (("E",),)),
+        "edge_rmse": ArraySpec(("float32",), (("E",),)),
+    }
+    DIMS: ClassVar[dict[str, int]] = {"E": 4096}
+
+    version: int
+    root: int
+    component: list[int]
+    transform: np.ndarray
+    edge_agents: np.ndarray
+    edge_kfs: np.ndarray
+    edge_T: np.ndarray
+    edge_inliers: np.ndarray
+    edge_rmse: np.ndarray
+
+    def validate(self) -> None:
+        _check_poses(self.transform[None], "frame_ann.transform")
+        _check_poses(self.edge_T, "frame_ann.edge_T")
+        if sorted(set(self.component)) != list(self.component) or self.root not in self.component:
+            raise ProtocolError("frame_ann: component must be sorted, unique, with the root")
+        if self.root != min(self.component):
+            raise ProtocolError("frame_ann: the root must be the lowest agent id")
+        if self.edge_agents.size and np.any(self.edge_agents[:, 0] == self.edge_agents[:, 1]):
+            raise ProtocolError("frame_ann: an edge from an agent to itself")
+        if np.any(self.edge_inliers < 0) or np.any(self.edge_rmse < 0):
+            raise ProtocolError("frame_ann: negative inliers or residual")
 
 
 # ---------------------------------------------------------------- weights
@@ -516,6 +607,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         LoopRequest,
         CheckPacket,
         AlignmentResult,
+        LoopAck,
+        FrameAnnouncement,
         WeightsFull,
         WeightsDelta,
         LinkStats,

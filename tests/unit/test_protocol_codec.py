@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from protocol_samples import _poses, assert_same, sample_messages
 
-from protocol import ProtocolError, decode, encode
+from protocol import SCHEMA_VERSION, ProtocolError, decode, encode
 from protocol.codec import CHANNEL_MAX_BYTES, ZSTD_LEVEL, unpack_frame
 from protocol.messages import MESSAGE_TYPES, Channel, PoseUpdates, pose_to_vec7, vec7_to_pose
 
@@ -53,7 +53,7 @@ def _obj(name="kf_desc"):
 
 def test_wrong_version_rejected():
     o = _obj()
-    o["v"] = 2
+    o["v"] = SCHEMA_VERSION - 1  # the previous schema (v1: loop messages without ICP data)
     with pytest.raises(ProtocolError, match="version"):
         decode(_frame(o))
 
@@ -287,3 +287,54 @@ def test_protocol_depends_on_numpy_msgpack_zstandard_only():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_loop_messages_check_their_geometry():
+    import dataclasses
+
+    from protocol.messages import AlignmentResult, CheckPacket, FrameAnnouncement, LoopAck
+
+    pkt = SAMPLES["check_pkt"]
+    bad_pts = pkt.points.copy()
+    bad_pts[0, 2] = -5  # behind the camera
+    nan_kp = pkt.keypoints.copy()
+    nan_kp[1, 0] = np.nan
+    zero_n = pkt.normals.copy()
+    zero_n[0] = 0
+    huge = dataclasses.replace(
+        pkt,
+        keypoints=np.zeros((5000, 2), np.float16),
+        points=np.ones((5000, 3), np.int16),
+        features=np.zeros((5000, 64), np.uint8),
+    )
+    for forged in (
+        dataclasses.replace(pkt, points=bad_pts),
+        dataclasses.replace(pkt, keypoints=nan_kp),
+        dataclasses.replace(pkt, normals=zero_n),
+        dataclasses.replace(pkt, points=pkt.points[:3]),  # M disagrees across fields
+        dataclasses.replace(pkt, points=pkt.points.astype(np.float32)),  # not millimetres
+        huge,
+    ):
+        frame = encode(forged, 1, 1, validate=False)
+        with pytest.raises(ProtocolError):
+            decode(frame, channel="loop")
+    res = SAMPLES["align_res"]
+    for forged in (
+        dataclasses.replace(res, inliers=200),
+        dataclasses.replace(res, icp_fitness=1.5),
+        dataclasses.replace(res, rmse_m=-1.0),
+    ):
+        with pytest.raises(ProtocolError):
+            decode(encode(forged, 1, 1, validate=False))
+    with pytest.raises(ProtocolError, match="kind"):
+        decode(encode(LoopAck(request_id=1, kind="nope"), 1, 1, validate=False))
+    ann = SAMPLES["frame_ann"]
+    assert isinstance(ann, FrameAnnouncement) and isinstance(res, AlignmentResult)
+    assert isinstance(pkt, CheckPacket)
+    for forged in (
+        dataclasses.replace(ann, root=2),
+        dataclasses.replace(ann, component=[2, 1, 4]),
+        dataclasses.replace(ann, edge_agents=np.array([[1, 1], [2, 4]], np.int64)),
+    ):
+        with pytest.raises(ProtocolError):
+            decode(encode(forged, 1, 1, validate=False))
