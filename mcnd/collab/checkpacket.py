@@ -261,3 +261,47 @@ def verify_pair(
         return out
     T = kabsch(src[r.inliers], dst[r.inliers])
     return CheckOutcome(T, len(m), r.n_inliers, r.rmse_m, 0.0, 0.0, False, "no ICP cloud")
+
+
+def to_packet(
+    f: KeyframeFeatures,
+    *,
+    request_id: int,
+    kf_id: int,
+    intrinsics: Intrinsics,
+    pose: np.ndarray,
+):
+    """KeyframeFeatures -> protocol CheckPacket: points as int16 mm (points beyond
+    +-32.767 m dropped), normals as int8, keypoints as float16."""
+    from protocol.messages import CHECK_POINT_MAX_M, CheckPacket
+
+    ok = np.all(np.abs(f.points) < CHECK_POINT_MAX_M, axis=1) & (f.points[:, 2] > 0.0005)
+    okc = np.all(np.abs(f.cloud) < CHECK_POINT_MAX_M, axis=1)
+    nq = np.clip(np.rint(f.normals[okc] * 127), -127, 127).astype(np.int8)
+    okn = np.abs(nq.astype(np.int32)).sum(1) > 0
+    return CheckPacket(
+        request_id=int(request_id),
+        kf_id=int(kf_id),
+        width=int(intrinsics.width),
+        height=int(intrinsics.height),
+        intrinsics=np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]),
+        pose=np.asarray(pose, np.float64),
+        keypoints=f.keypoints[ok].astype(np.float16),
+        points=np.rint(f.points[ok] * 1000).astype(np.int16),
+        features=np.ascontiguousarray(f.features[ok]),
+        cloud=np.rint(f.cloud[okc][okn] * 1000).astype(np.int16),
+        normals=nq[okn],
+    )
+
+
+def from_packet(pkt) -> KeyframeFeatures:
+    """protocol CheckPacket (already checked by the codec) -> KeyframeFeatures in metres."""
+    n = pkt.normals.astype(np.float32)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-6)
+    return KeyframeFeatures(
+        pkt.keypoints.astype(np.float32),
+        pkt.points.astype(np.float32) / 1000,
+        pkt.features,
+        pkt.cloud.astype(np.float32) / 1000,
+        n,
+    )

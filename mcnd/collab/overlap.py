@@ -39,7 +39,8 @@ class OverlapParams:
     window: int = 2
     min_support: int = 2
     rank: int = 1
-    min_rel: float = 0.0
+    min_rel: float = -1.0  # off: on the synthetic pair R does not separate (true -0.38..-0.24,
+    # false up to -0.31), so it only ranks
 
 
 @dataclass

@@ -1,0 +1,487 @@
+"""Inter-agent loop closure of one agent, as a message-in / messages-out state machine.
+
+No network here: the daemon feeds it its own keyframes, its peers'
+descriptors, the loop-channel messages it receives and the clock; it
+returns the messages to send, as ``(peer, message)`` pairs. The exchange
+(protocol/SPEC.md, "Loop channel"):
+
+    candidate (overlap.py) -> loop_req -> check_pkt -> verify (checkpacket.py)
+      -> align_res -> loop_ack; both ends add the edge; frame_ann to everyone
+
+- one open registration per pair at a time: an agent asks a peer only
+  while it has no request of its own open with that peer, and a request
+  that crosses one of the receiver's own is answered only by the lower
+  agent id (the higher id drops its own and serves);
+- idempotent: a repeated loop_req gets the same (cached) packet, a repeated
+  align_res is acknowledged again and not re-applied;
+- retried: an unanswered loop_req or unacknowledged align_res is resent
+  every ``retry_s``, at most ``max_tries`` times, then abandoned (counted);
+- a peer that leaves abandons what was open with it;
+- a check packet nobody asked for, or one that fails the check, is counted
+  and nothing is applied.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mcnd.collab.checkpacket import (
+    CheckThresholds,
+    KeyframeFeatures,
+    from_packet,
+    to_packet,
+    verify_pair,
+)
+from mcnd.collab.frames import AgentFrameGraph, FrameSolution, InterAgentEdge
+from mcnd.collab.overlap import OverlapParams, find_candidates
+from mcnd.types import Intrinsics
+
+
+@dataclass
+class LoopParams:
+    """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
+    pair may ask for in all (caps the loop traffic); enough_edges: a pair with this
+    many accepted edges asks for no more; announce_eps_m: a change of T own ->
+    global that is announced again."""
+
+    retry_s: float = 2.0
+    max_tries: int = 5
+    max_checks: int = 12
+    enough_edges: int = 4
+    announce_eps_m: float = 0.001
+    overlap: OverlapParams = field(default_factory=OverlapParams)
+    thresholds: CheckThresholds = field(default_factory=CheckThresholds)
+
+
+@dataclass
+class LoopCounts:
+    """What the loop channel did, for status.json and the link reports."""
+
+    requests_sent: int = 0
+    request_retries: int = 0
+    packets_served: int = 0
+    packets_resent: int = 0
+    checks: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    unsolicited: int = 0
+    results_received: int = 0
+    results_applied: int = 0
+    results_forged: int = 0
+    timeouts: int = 0
+    abandoned: int = 0
+    announcements_sent: int = 0
+    announcements_received: int = 0
+    first_accept_s: float | None = None
+    reject_reasons: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class _Open:
+    """A registration this agent started with `peer`."""
+
+    request_id: int
+    my_kf: int
+    peer_kf: int
+    score: float
+    sent_at: float
+    tries: int = 1
+    result: object | None = None  # the AlignmentResult once sent, until acknowledged
+
+
+class LoopManager:
+    """Inter-agent loop closure for agent `agent` (thread-safe; see the module doc).
+
+    pose_of(kf_id) -> (4, 4) current camera-to-world pose of an own keyframe
+    (own frame) or None; intrinsics: of the own keyframes; clock: seconds.
+    """
+
+    def __init__(
+        self,
+        agent: int,
+        intrinsics: Intrinsics,
+        pose_of: Callable[[int], np.ndarray | None],
+        params: LoopParams,
+        clock: Callable[[], float],
+        seed: int = 0,
+    ):
+        self.agent, self.intrinsics, self.pose_of = agent, intrinsics, pose_of
+        self.p, self.clock = params, clock
+        self.t0 = clock()
+        self.rng = np.random.default_rng(seed)
+        self.lock = threading.RLock()
+        self.graph = AgentFrameGraph()
+        self.counts = LoopCounts()
+        self._own_ids: list[int] = []
+        self._own_desc: dict[int, np.ndarray] = {}
+        self._own_feats: dict[int, KeyframeFeatures] = {}
+        self._peer_desc: dict[int, dict[int, np.ndarray]] = {}
+        self._live: set[int] = set()
+        self._open: dict[int, _Open] = {}
+        self._tried: dict[int, set[tuple[int, int]]] = {}
+        self._served: dict[tuple[int, int], object] = {}  # (peer, request_id) -> CheckPacket
+        self._results_seen: set[tuple[int, int]] = set()
+        self._next_id = 0
+        self._ann_version = 0
+        self._ann_seen: dict[int, int] = {}
+        self._announced: FrameSolution | None = None
+        self.solution = self.graph.solve(agent)
+        self.log: list[dict] = []  # one entry per check, for the reports
+
+    # ------------------------------------------------------------------ inputs
+    def add_own_keyframe(self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures) -> None:
+        with self.lock:
+            if kf_id not in self._own_desc:
+                self._own_ids.append(kf_id)
+            self._own_desc[kf_id] = np.asarray(desc)
+            self._own_feats[kf_id] = feats
+
+    def add_peer_keyframes(self, peer: int, descs: dict[int, np.ndarray]) -> None:
+        with self.lock:
+            self._peer_desc.setdefault(peer, {}).update(descs)
+
+    def peer_joined(self, peer: int) -> list[tuple[int, object]]:
+        with self.lock:
+            self._live.add(peer)
+            return [(peer, self._announcement())] if self.graph.edges else []
+
+    def peer_left(self, peer: int) -> None:
+        with self.lock:
+            self._live.discard(peer)
+            if self._open.pop(peer, None) is not None:
+                self.counts.abandoned += 1
+            for k in [k for k in self._served if k[0] == peer]:
+                del self._served[k]
+
+    # ------------------------------------------------------------------ queries
+    def verified(self, peer: int) -> bool:
+        """Does this agent hold an accepted (non-outlier) edge with `peer`?"""
+        with self.lock:
+            bad = set(self.solution.outliers)
+            return any(
+                {e.a, e.b} == {self.agent, peer} and k not in bad
+                for k, e in self.graph.edges.items()
+            )
+
+    def T_to_global(self) -> np.ndarray:
+        with self.lock:
+            return self.solution.T_to_global[self.agent].copy()
+
+    # ------------------------------------------------------------------ clock
+    def tick(self) -> list[tuple[int, object]]:
+        """Retries, time-outs and new requests from the current candidates."""
+        from protocol.messages import LoopRequest
+
+        out: list[tuple[int, object]] = []
+        with self.lock:
+            now = self.clock()
+            for peer, o in list(self._open.items()):
+                if now - o.sent_at < self.p.retry_s:
+                    continue
+                if o.tries >= self.p.max_tries:
+                    del self._open[peer]
+                    self.counts.timeouts += 1
+                    continue
+                o.tries += 1
+                o.sent_at = now
+                self.counts.request_retries += 1
+                if o.result is not None:
+                    out.append((peer, o.result))
+                else:
+                    out.append((peer, LoopRequest(o.request_id, o.my_kf, o.peer_kf, o.score)))
+            for peer in sorted(self._live):
+                if peer in self._open:
+                    continue
+                c = self._next_candidate(peer)
+                if c is None:
+                    continue
+                self._next_id += 1
+                self._tried.setdefault(peer, set()).add((c.my_kf, c.peer_kf))
+                self._open[peer] = _Open(self._next_id, c.my_kf, c.peer_kf, c.score, now)
+                self.counts.requests_sent += 1
+                out.append((peer, LoopRequest(self._next_id, c.my_kf, c.peer_kf, c.score)))
+        return out
+
+    def _next_candidate(self, peer: int):
+        tried = self._tried.get(peer, set())
+        if len(tried) >= self.p.max_checks:
+            return None
+        n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})
+        if n_edges >= self.p.enough_edges:
+            return None
+        pd = self._peer_desc.get(peer, {})
+        own = [k for k in self._own_ids if k in self._own_feats]
+        if not pd or not own:
+            return None
+        pids = sorted(pd)
+        args = (
+            np.array(own),
+            np.stack([self._own_desc[k] for k in own]),
+            np.array(pids),
+            np.stack([pd[k] for k in pids]),
+        )
+        # tiers, most trusted first: mutual NN with temporal support, mutual NN alone,
+        # each side's top 3, then every pair by relative score; the check budget
+        # (max_checks) bounds how far down the list the geometry is asked
+        base = vars(self.p.overlap)
+        tiers = (
+            self.p.overlap,
+            OverlapParams(**{**base, "min_support": 1}),
+            OverlapParams(**{**base, "min_support": 1, "rank": 3}),
+            OverlapParams(**{**base, "min_support": 1, "rank": max(len(own), len(pids))}),
+        )
+        for params in tiers:
+            for c in find_candidates(*args, params):
+                if (c.my_kf, c.peer_kf) not in tried:
+                    return c
+        return None
+
+    # ------------------------------------------------------------------ messages
+    def on_message(self, peer: int, msg: object) -> list[tuple[int, object]]:
+        """A decoded loop-channel message from `peer` -> the messages to send."""
+        from protocol.messages import (
+            AlignmentResult,
+            CheckPacket,
+            FrameAnnouncement,
+            LoopAck,
+            LoopRequest,
+        )
+
+        with self.lock:
+            if isinstance(msg, LoopRequest):
+                return self._on_request(peer, msg)
+            if isinstance(msg, CheckPacket):
+                return self._on_packet(peer, msg)
+            if isinstance(msg, AlignmentResult):
+                return self._on_result(peer, msg)
+            if isinstance(msg, LoopAck):
+                o = self._open.get(peer)
+                if o is not None and o.request_id == msg.request_id and o.result is not None:
+                    del self._open[peer]
+                return []
+            if isinstance(msg, FrameAnnouncement):
+                return self._on_announcement(peer, msg)
+        return []
+
+    def _on_request(self, peer: int, msg) -> list[tuple[int, object]]:
+        key = (peer, msg.request_id)
+        if key in self._served:
+            self.counts.packets_resent += 1
+            return [(peer, self._served[key])]
+        mine = self._open.get(peer)
+        if mine is not None and mine.result is None and self.agent < peer:
+            return []  # crossing requests: the lower id's goes first; the peer retries
+        if mine is not None and mine.result is None:
+            del self._open[peer]  # the higher id gives way; its candidate is tried later
+            self._tried.get(peer, set()).discard((mine.my_kf, mine.peer_kf))
+        feats = self._own_feats.get(msg.target_kf)
+        pose = self.pose_of(msg.target_kf) if feats is not None else None
+        if feats is None or pose is None:
+            return []
+        pkt = to_packet(
+            feats,
+            request_id=msg.request_id,
+            kf_id=msg.target_kf,
+            intrinsics=self.intrinsics,
+            pose=pose,
+        )
+        self._served[key] = pkt
+        self.counts.packets_served += 1
+        return [(peer, pkt)]
+
+    def _reject(self, reason: str) -> None:
+        self.counts.rejected += 1
+        self.counts.reject_reasons[reason] = self.counts.reject_reasons.get(reason, 0) + 1
+
+    def _on_packet(self, peer: int, pkt) -> list[tuple[int, object]]:
+        from protocol.messages import AlignmentResult
+
+        o = self._open.get(peer)
+        if o is None or o.request_id != pkt.request_id or o.peer_kf != pkt.kf_id:
+            self.counts.unsolicited += 1
+            return []
+        if o.result is not None:
+            return []  # a resent packet: the check is done, the result is on its way
+        mine = self._own_feats.get(o.my_kf)
+        my_pose = self.pose_of(o.my_kf)
+        if mine is None or my_pose is None:
+            del self._open[peer]
+            return []
+        self.counts.checks += 1
+        out = verify_pair(mine, from_packet(pkt), self.p.thresholds, self.rng)
+        # agent frames: mine <- my camera <- their camera <- their frame
+        T_mine_theirs = my_pose @ out.T_ab @ np.linalg.inv(np.asarray(pkt.pose, np.float64))
+        self.log.append(
+            {
+                "peer": peer,
+                "request_id": o.request_id,
+                "my_kf": o.my_kf,
+                "peer_kf": o.peer_kf,
+                "score": round(o.score, 4),
+                "matches": out.matches,
+                "inliers": out.inliers,
+                "rmse_m": round(out.rmse_m, 5),
+                "icp_rmse_m": round(out.icp_rmse_m, 5),
+                "icp_fitness": round(out.icp_fitness, 4),
+                "accepted": out.accepted,
+                "reason": out.reason,
+                "t_s": round(self.clock() - self.t0, 3),
+            }
+        )
+        if out.accepted:
+            self.counts.accepted += 1
+            if self.counts.first_accept_s is None:
+                self.counts.first_accept_s = round(self.clock() - self.t0, 3)
+            self.graph.add(
+                InterAgentEdge(
+                    self.agent, o.my_kf, peer, o.peer_kf, T_mine_theirs, out.inliers, out.rmse_m
+                )
+            )
+        else:
+            self._reject(out.reason)
+        res = AlignmentResult(
+            request_id=o.request_id,
+            src_kf=o.my_kf,
+            dst_kf=o.peer_kf,
+            transform=np.linalg.inv(T_mine_theirs) if out.accepted else np.eye(4),
+            matches=out.matches,
+            inliers=out.inliers,
+            rmse_m=out.rmse_m,
+            icp_rmse_m=out.icp_rmse_m,
+            icp_fitness=min(max(out.icp_fitness, 0.0), 1.0),
+            accepted=out.accepted,
+            reason=out.reason,
+        )
+        o.result, o.sent_at, o.tries = res, self.clock(), 1
+        return [(peer, res)] + self._resolve()
+
+    def _on_result(self, peer: int, res) -> list[tuple[int, object]]:
+        from protocol.messages import LoopAck
+
+        self.counts.results_received += 1
+        key = (peer, res.request_id)
+        ack = [(peer, LoopAck(request_id=res.request_id, kind="align_res"))]
+        if key in self._results_seen:
+            return ack
+        served = self._served.get(key)
+        if served is None or served.kf_id != res.dst_kf:
+            self.counts.results_forged += 1  # a result for a packet this agent never sent
+            return []
+        self._results_seen.add(key)
+        if not res.accepted:
+            return ack
+        self.counts.results_applied += 1
+        # transform: their frame -> mine (T_dst_src with me the destination)
+        self.graph.add(
+            InterAgentEdge(
+                self.agent,
+                res.dst_kf,
+                peer,
+                res.src_kf,
+                np.asarray(res.transform, np.float64),
+                res.inliers,
+                res.rmse_m,
+            )
+        )
+        return ack + self._resolve()
+
+    def _on_announcement(self, peer: int, ann) -> list[tuple[int, object]]:
+        if ann.version <= self._ann_seen.get(peer, 0):
+            return []
+        self._ann_seen[peer] = ann.version
+        self.counts.announcements_received += 1
+        for (a, b), (ka, kb), T, n, r in zip(
+            ann.edge_agents.tolist(),
+            ann.edge_kfs.tolist(),
+            ann.edge_T,
+            ann.edge_inliers.tolist(),
+            ann.edge_rmse.tolist(),
+            strict=True,
+        ):
+            if self.agent in (a, b) and peer not in (a, b):
+                continue  # an edge of mine only comes from the peer it links me to
+            self.graph.add(InterAgentEdge(a, ka, b, kb, np.asarray(T), int(n), float(r)))
+        return self._resolve()
+
+    # ------------------------------------------------------------------ frames
+    def _resolve(self) -> list[tuple[int, object]]:
+        """Re-solve the agent-frame graph; announce to every live peer if it changed."""
+        self.solution = self.graph.solve(self.agent)
+        old = self._announced
+        new = self.solution
+        changed = (
+            old is None
+            or old.root != new.root
+            or old.component != new.component
+            or len(self.graph.edges) != getattr(self, "_announced_edges", -1)
+            or np.abs(old.T_to_global[self.agent] - new.T_to_global[self.agent]).max()
+            > self.p.announce_eps_m
+        )
+        if not changed or not self.graph.edges:
+            return []
+        self._announced = new
+        self._announced_edges = len(self.graph.edges)
+        self._ann_version += 1
+        ann = self._announcement()
+        self.counts.announcements_sent += len(self._live)
+        return [(p, ann) for p in sorted(self._live)]
+
+    def _announcement(self):
+        from protocol.messages import FrameAnnouncement
+
+        es = list(self.graph.edges.values())
+        return FrameAnnouncement(
+            version=max(self._ann_version, 1),
+            root=self.solution.root,
+            component=list(self.solution.component),
+            transform=self.solution.T_to_global[self.agent],
+            edge_agents=np.array([[e.a, e.b] for e in es], np.int64).reshape(-1, 2),
+            edge_kfs=np.array([[e.kf_a, e.kf_b] for e in es], np.int64).reshape(-1, 2),
+            edge_T=np.array([e.T_ab for e in es], np.float64).reshape(-1, 4, 4),
+            edge_inliers=np.array([e.inliers for e in es], np.int64),
+            edge_rmse=np.array([e.rmse_m for e in es], np.float32),
+        )
+
+    # ------------------------------------------------------------------ reports
+    def frames_doc(self) -> dict:
+        """frames.json: T own -> global, component, every edge with its support."""
+        with self.lock:
+            sol = self.solution
+            bad = set(sol.outliers)
+            return {
+                "agent": self.agent,
+                "root": sol.root,
+                "component": list(sol.component),
+                "registered": len(sol.component) > 1,
+                "T_to_global": np.round(sol.T_to_global[self.agent], 8).tolist(),
+                "T_to_global_all": {
+                    str(k): np.round(v, 8).tolist() for k, v in sol.T_to_global.items()
+                },
+                "edges": [
+                    {
+                        "a": e.a,
+                        "kf_a": e.kf_a,
+                        "b": e.b,
+                        "kf_b": e.kf_b,
+                        "T_ab": np.round(e.T_ab, 8).tolist(),
+                        "inliers": e.inliers,
+                        "rmse_m": e.rmse_m,
+                        "outlier": k in bad,
+                    }
+                    for k, e in sorted(self.graph.edges.items())
+                ],
+                "checks": list(self.log),
+                "counts": self.counts_doc(),
+            }
+
+    def counts_doc(self) -> dict:
+        with self.lock:
+            d = dict(vars(self.counts))
+            d["reject_reasons"] = dict(self.counts.reject_reasons)
+            ends = {e.b if e.a == self.agent else e.a for e in self.graph.edges.values()}
+            d["verified_peers"] = sorted(p for p in ends - {self.agent} if self.verified(p))
+            return d

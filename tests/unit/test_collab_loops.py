@@ -1,0 +1,164 @@
+"""Two LoopManagers talk through the real codec on keyframes of a synthetic pair, each
+agent in its own frame: they find, verify and share one edge, and the global frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mcnd.collab.align import rigid_error
+from mcnd.collab.checkpacket import extract_features
+from mcnd.collab.descriptors import default_model
+from mcnd.collab.loops import LoopManager, LoopParams
+from mcnd.data import open_sequence
+from protocol import decode, encode
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture(scope="module")
+def agents(tiny_scene):
+    """Per agent: intrinsics, {kf: pose in own frame}, {kf: desc}, {kf: features}, GT origin."""
+    out = {}
+    model = default_model()
+    for k in (1, 2):
+        seq = open_sequence(tiny_scene / f"agent{k}")
+        gt0 = seq.frame(0).pose
+        poses, descs, feats = {}, {}, {}
+        for kf, i in enumerate(range(0, len(seq), 3)):
+            f = seq.frame(i)
+            poses[kf] = np.linalg.inv(gt0) @ f.pose  # own frame: first camera = identity
+            descs[kf] = model.describe(f.rgb)
+            feats[kf] = extract_features(f.rgb, f.depth, seq.intrinsics)
+        out[k] = (seq.intrinsics, poses, descs, feats, gt0)
+    return out
+
+
+def make(agents, k, clock, **kw):
+    intr, poses, descs, feats, _ = agents[k]
+    m = LoopManager(k, intr, poses.get, LoopParams(**kw), clock)
+    for kf in poses:
+        m.add_own_keyframe(kf, descs[kf], feats[kf])
+    return m
+
+
+def wire(msg, src):
+    """Through the codec, as the daemon sends and receives it."""
+    return decode(encode(msg, src, 1), channel="loop").msg
+
+
+def pump(mgrs, outbox, drop=lambda peer, msg: False):
+    """Deliver until quiet; returns every delivered message type."""
+    seen = []
+    while outbox:
+        src, (dst, msg) = outbox.pop(0)
+        if dst not in mgrs or drop(dst, msg):
+            continue
+        seen.append(msg.TYPE)
+        outbox += [(dst, o) for o in mgrs[dst].on_message(src, wire(msg, src))]
+    return seen
+
+
+def run(mgrs, clock, rounds=40, drop=lambda peer, msg: False):
+    for k, m in mgrs.items():
+        for j, other in mgrs.items():
+            if j != k:
+                m.add_peer_keyframes(j, dict(zip(*_descs(other), strict=True)))
+                m.peer_joined(j)
+    seen = []
+    for _ in range(rounds):
+        clock.t += 0.5
+        outbox = [(k, o) for k, m in mgrs.items() for o in m.tick()]
+        seen += pump(mgrs, outbox, drop)
+    return seen
+
+
+def _descs(m):
+    ids = list(m._own_desc)
+    return ids, [m._own_desc[i] for i in ids]
+
+
+def test_two_agents_register_and_agree_on_agent_1s_frame(agents):
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock) for k in (1, 2)}
+    seen = run(mgrs, clock)
+    a, b = mgrs[1], mgrs[2]
+    assert a.verified(2) and b.verified(1)
+    assert {"loop_req", "check_pkt", "align_res", "loop_ack", "frame_ann"} <= set(seen)
+    # both hold the same edges, and agent 2 lives in agent 1's frame
+    assert set(a.graph.edges) == set(b.graph.edges)
+    for k, e in a.graph.edges.items():
+        np.testing.assert_allclose(e.T_ab, b.graph.edges[k].T_ab, atol=1e-9)
+    T_gt = np.linalg.inv(agents[1][4]) @ agents[2][4]  # agent 2's frame -> agent 1's
+    for m in (a, b):
+        assert m.solution.root == 1 and m.solution.component == [1, 2]
+        dt, dr = rigid_error(m.solution.T_to_global[2], T_gt)
+        assert dt <= 0.02 and dr <= 1.0, (dt, dr)
+    np.testing.assert_allclose(a.T_to_global(), np.eye(4))
+    # loop traffic stays within the design's budget per pair
+    n = a.counts.requests_sent + b.counts.requests_sent
+    assert n <= 2 * LoopParams().max_checks
+    assert a.counts.packets_served + b.counts.packets_served >= a.counts.checks + b.counts.checks
+    doc = b.frames_doc()
+    assert doc["registered"] and doc["component"] == [1, 2] and doc["edges"]
+    assert doc["counts"]["verified_peers"] == [1]
+
+
+def test_lost_messages_are_retried_and_repeats_are_idempotent(agents):
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock, retry_s=1.0) for k in (1, 2)}
+    lost = {"check_pkt": 1, "loop_ack": 1}
+
+    def drop(peer, msg):
+        if lost.get(msg.TYPE, 0) > 0:
+            lost[msg.TYPE] -= 1
+            return True
+        return False
+
+    run(mgrs, clock, drop=drop)
+    a, b = mgrs[1], mgrs[2]
+    assert a.verified(2) and b.verified(1)
+    retries = a.counts.request_retries + b.counts.request_retries
+    assert retries >= 2
+    assert a.counts.packets_resent + b.counts.packets_resent >= 1  # same packet, same id
+    # the result whose ack was lost was sent twice but applied once
+    assert a.counts.results_received + b.counts.results_received > (
+        a.counts.results_applied + b.counts.results_applied
+    )
+
+
+def test_a_forged_or_unsolicited_packet_is_counted_and_ignored(agents):
+    clock = Clock()
+    a = make(agents, 1, clock)
+    _, poses2, _, feats2, _ = agents[2]
+    from mcnd.collab.checkpacket import to_packet
+
+    pkt = to_packet(feats2[0], request_id=77, kf_id=0, intrinsics=agents[2][0], pose=poses2[0])
+    assert a.on_message(2, wire(pkt, 2)) == []
+    assert a.counts.unsolicited == 1 and not a.graph.edges
+    # a result for a packet agent 1 never served is forged
+    from protocol.messages import AlignmentResult
+
+    res = AlignmentResult(request_id=3, src_kf=0, dst_kf=1, transform=np.eye(4), accepted=True)
+    assert a.on_message(2, wire(res, 2)) == []
+    assert a.counts.results_forged == 1 and not a.graph.edges and not a.verified(2)
+
+
+def test_a_peer_that_leaves_abandons_the_registration(agents):
+    clock = Clock()
+    a = make(agents, 1, clock)
+    b = make(agents, 2, clock)
+    a.add_peer_keyframes(2, dict(zip(*_descs(b), strict=True)))
+    a.peer_joined(2)
+    out = a.tick()
+    assert [m.TYPE for _, m in out] == ["loop_req"]
+    a.peer_left(2)
+    assert a.counts.abandoned == 1 and a.tick() == []  # nobody to ask
+    clock.t += 100
+    assert a.tick() == []
