@@ -4,7 +4,7 @@
 
 Part 1 encodes the messages one keyframe costs (real descriptors of a
 rendered synthetic frame, or of a procedural texture when mcnd.data.synth
-is missing; ORB keypoints for the check packet) with protocol.codec and
+is missing; SIFT check features of mcnd.collab.checkpacket for the check packet) with protocol.codec and
 reports their sizes on the wire (payload bytes; the transport adds its own
 per-message overhead).
 
@@ -38,7 +38,6 @@ from protocol import decode, encode  # noqa: E402
 from protocol.deltas import DeltaEncoder, apply, full_snapshot, relative_error  # noqa: E402
 from protocol.messages import (  # noqa: E402
     AlignmentResult,
-    CheckPacket,
     Hello,
     KeyframeDescriptors,
     LoopRequest,
@@ -82,7 +81,6 @@ def _poses(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def keyframe_bytes() -> tuple[list[tuple[str, str, int, float]], str]:
     """Rows (channel, message, frame bytes, bytes per keyframe)."""
-    import cv2
 
     rng = np.random.default_rng(0)
     rgb, depth, K, what = _frame()
@@ -116,29 +114,19 @@ def keyframe_bytes() -> tuple[list[tuple[str, str, int, float]], str]:
         b = len(encode(msg, 1, 1))
         pose = "7 x f32" if vec7 else "4x4 f64"
         rows.append(("pose", f"pose_upd, window of {window} KFs, {pose}", b, float(b)))
-    # loop: one check of one keyframe pair (not every keyframe pays this)
-    orb = cv2.ORB_create(nfeatures=500)
-    kps, feats = orb.detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
-    uv = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-    z = depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
-    ok = z > 0
-    uv, z, feats = uv[ok], z[ok], (feats if feats is not None else np.zeros((0, 32), np.uint8))[ok]
-    pts = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+    # loop: one check of one keyframe pair (not every keyframe pays this), with the
+    # check features the daemons send (mcnd.collab.checkpacket)
+    from mcnd.collab.checkpacket import extract_features, to_packet
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(rgb.shape[1], rgb.shape[0], K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    feats = extract_features(rgb, depth, intr)
+    pkt = to_packet(feats, request_id=1, kf_id=12, intrinsics=intr, pose=_poses(1, rng)[0])
     msgs = [
         ("loop_req", LoopRequest(request_id=1, query_kf=40, target_kf=12, score=0.71)),
         (
-            f"check_pkt, {len(uv)} ORB keypoints",
-            CheckPacket(
-                request_id=1,
-                kf_id=12,
-                width=rgb.shape[1],
-                height=rgb.shape[0],
-                intrinsics=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]),
-                pose=_poses(1, rng)[0],
-                keypoints=uv,
-                points=pts.astype(np.float32),
-                features=feats,
-            ),
+            f"check_pkt, {len(pkt.points)} SIFT keypoints + {len(pkt.cloud)} cloud points",
+            pkt,
         ),
         (
             "align_res",
@@ -147,8 +135,11 @@ def keyframe_bytes() -> tuple[list[tuple[str, str, int, float]], str]:
                 src_kf=40,
                 dst_kf=12,
                 transform=_poses(1, rng)[0],
-                inliers=180,
-                rmse_m=0.01,
+                matches=60,
+                inliers=30,
+                rmse_m=0.006,
+                icp_rmse_m=0.001,
+                icp_fitness=0.2,
                 accepted=True,
             ),
         ),  # fmt: skip

@@ -69,9 +69,6 @@ LingerOpt = Annotated[
         "--linger", metavar="SECONDS", help="Keep serving this long after the sequence ends."
     ),
 ]
-GtOpt = Annotated[
-    bool, typer.Option("--gt-poses", help="Use the sequence's GT poses instead of the tracker.")
-]
 ZenohOpt = Annotated[
     Path | None,
     typer.Option(
@@ -126,7 +123,6 @@ def start(
     budget: BudgetOpt = None,
     burst: BurstOpt = None,
     linger: LingerOpt = None,
-    gt_poses: GtOpt = False,
     zenoh_config: ZenohOpt = None,
     layout: LayoutOpt = None,
     stride: StrideOpt = 1,
@@ -134,7 +130,8 @@ def start(
     resize: ResizeOpt = None,
     camera: CameraOpt = None,
 ) -> None:
-    """Run one agent daemon: SLAM on SEQ, talking to its peers over zenoh under a budget."""
+    """Run one agent daemon: SLAM on SEQ in its own frame (GT poses are never read), talking
+    to its peers over zenoh under a budget; verified overlaps put agents in one global frame."""
     from mcnd.agent.daemon import run_agent
     from mcnd.config import load_config
     from mcnd.errors import InputError
@@ -162,7 +159,7 @@ def start(
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     _logging()
     run = out if out is not None else Path("runs") / swarm
-    rc = run_agent(cfg, sequence, run / f"agent{agent}", gt_poses=gt_poses)
+    rc = run_agent(cfg, sequence, run / f"agent{agent}")
     sys.exit(rc)  # typer.Exit would be swallowed with standalone_mode=False (cli/main.py)
 
 
@@ -181,7 +178,6 @@ def launch(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     linger: LingerOpt = None,
-    gt_poses: GtOpt = False,
     swarm: SwarmOpt = "default",
     zenoh_config: ZenohOpt = None,
     layout: LayoutOpt = None,
@@ -211,8 +207,6 @@ def launch(
         args += ["--set", s]
     if linger is not None:
         args += ["--linger", str(linger)]
-    if gt_poses:
-        args += ["--gt-poses"]
     if zenoh_config is not None:
         args += ["--zenoh-config", str(zenoh_config.resolve())]
     if layout is not None:

@@ -187,6 +187,10 @@ class AgentConfig:
     delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
     stop_grace_s: float = 30.0  # after SIGINT/SIGTERM, wait this long for the pipeline step
     fps: float = 0.0  # replay at this frame rate, like a live camera (0 = as fast as SLAM runs)
+    # inter-agent loop closure (mcnd/collab/loops.py)
+    loop_period_s: float = 0.2  # how often candidates, retries and time-outs are looked at
+    loop_retry_s: float = 2.0  # resend an unanswered loop request / unacknowledged result
+    loop_max_checks: int = 12  # geometric checks a pair may ask for (bounds loop traffic)
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:

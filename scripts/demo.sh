@@ -14,7 +14,7 @@ mkdir -p "$OUT"
 echo "== 1/4 synthesising a 2-agent room ($FRAMES frames each, 320x240, kinect-like depth noise) under $OUT/scene"
 $MCND synth "$OUT/scene" --agents 2 --frames "$FRAMES" --size 320x240 --noise kinect --seed 0
 
-echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link (tracker + mapper, descriptors, poses, weight deltas)"
+echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link, each in its own frame (tracker + mapper, descriptors, poses, loop checks, then weight deltas)"
 rm -rf "$OUT/swarm"
 $MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10
 
@@ -22,8 +22,21 @@ echo "== 3/4 per-link bandwidth report (plots under $OUT/swarm/plots/)"
 $MCND report "$OUT/swarm"
 
 echo "== 4/4 scores against the ground truth"
+echo "-- inter-agent registration (each agent started in its own frame; frames.json)"
+.venv/bin/python - "$OUT/swarm" <<'PY'
+import json, sys
+for k in (1, 2):
+    d = json.load(open(f"{sys.argv[1]}/agent{k}/frames.json"))
+    c = d["counts"]
+    print(f"agent {k}: global frame of agent {d['root']}, component {d['component']}, "
+          f"{len(d['edges'])} edges, checks {c['checks']} accepted {c['accepted']} "
+          f"rejected {c['rejected']}, first accepted loop at {c['first_accept_s']} s")
+PY
+echo "-- global ATE: both agents' global_traj.txt, ONE SE(3) alignment for both"
+$MCND eval traj "$OUT/swarm/agent1/global_traj.txt" "$OUT/scene/agent1/traj.txt" \
+  "$OUT/swarm/agent2/global_traj.txt" "$OUT/scene/agent2/traj.txt"
 for k in 1 2; do
-  echo "-- agent $k trajectory (ATE, SE(3)-aligned)"
+  echo "-- agent $k trajectory in its own frame (ATE, SE(3)-aligned on its own)"
   $MCND eval traj "$OUT/swarm/agent$k/traj.txt" "$OUT/scene/agent$k/traj.txt"
   echo "-- agent $k mesh (culled to what its GT cameras saw)"
   $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \

@@ -3,11 +3,11 @@
 # (explicit loopback endpoints on free ports, multicast off), then `mcnd report`.
 #
 #   deployments/local/launch.sh 2                 # 2 agents, 250 kB/s per link
-#   BUDGET=100kB/s FRAMES=40 deployments/local/launch.sh 4 --gt-poses
+#   BUDGET=100kB/s FRAMES=40 deployments/local/launch.sh 4
 #
 # Environment: OUT (default runs/local<N>), BUDGET (250kB/s), FRAMES (60 per agent),
 # SIZE (320x240), SCENE (room; apartment for 4 agents), PRESET (cpu).
-# Extra arguments go to `mcnd launch` (e.g. --gt-poses, --set mapping.iters=5).
+# Extra arguments go to `mcnd launch` (e.g. --set mapping.iters=5).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 N="${1:?usage: launch.sh N [mcnd launch options]}"; shift

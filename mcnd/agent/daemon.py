@@ -13,9 +13,20 @@ Threads:
   version the asking peer holds, one DeltaEncoder per peer).
 - weights-<peer>: one per live peer; every `weights_period_s` asks that
   peer for its weights since the version held, and applies the answer.
-- report: rewrites links.json, peers/agent<K>.json and status.json in the
-  run folder every `report_period_s` and publishes link stats on the stats
-  key every `stats_period_s`.
+- report: rewrites links.json, peers/agent<K>.json, frames.json and
+  status.json in the run folder every `report_period_s` and publishes link
+  stats on the stats key every `stats_period_s`.
+- loop: every `loop_period_s` asks the LoopManager (mcnd/collab/loops.py)
+  for new check requests, retries and time-outs and sends them; the loop
+  messages it receives are handed to the same manager by the net thread.
+
+Own frames: the sequence is read through `WithoutGroundTruth`, so no GT
+pose ever reaches the pipeline: the tracker starts at identity (this
+agent's first camera is its frame's origin). Inter-agent loop closure puts
+agents into one global frame (the lowest agent id of the component of
+verified overlaps); weights flow only between verified pairs. At the end
+`global_traj.txt` (every frame, global frame) and `frames.json` are
+written.
 
 At the end of the sequence the pipeline's outputs are written and the daemon
 keeps serving for `linger_s`, then exits 0. SIGINT/SIGTERM stop the SLAM
@@ -52,6 +63,25 @@ log = logging.getLogger("mcnd.daemon")
 POSE_EPS = 1e-6  # translation (m) / rotation-matrix entry change that counts as "moved"
 
 
+class WithoutGroundTruth:
+    """A sequence whose frames carry no GT pose (pose=None): what a daemon reads."""
+
+    def __init__(self, sequence: Any):
+        self._seq = sequence
+        self.intrinsics = sequence.intrinsics
+        self.path = getattr(sequence, "path", None)
+
+    def __len__(self) -> int:
+        return len(self._seq)
+
+    @property
+    def has_gt_poses(self) -> bool:
+        return False
+
+    def frame(self, i: int) -> Any:
+        return dataclasses.replace(self._seq.frame(i), pose=None)
+
+
 @dataclass
 class PeerRecord:
     """What this agent received from one peer."""
@@ -74,6 +104,7 @@ class PeerRecord:
     weights_failures: int = 0
     weights_bytes: int = 0
     last_weights_s: float | None = None
+    first_weights_s: float | None = None
 
     def bad(self, reason: str) -> None:
         self.bad_msgs += 1
@@ -105,6 +136,7 @@ class PeerRecord:
             "weights_failures": self.weights_failures,
             "weights_bytes": self.weights_bytes,
             "last_weights_s": self.last_weights_s,
+            "first_weights_s": self.first_weights_s,
         }
 
 
@@ -146,6 +178,9 @@ class Daemon:
         wait_peers_s: float = 30.0,
         stop_grace_s: float = 30.0,
         fps: float = 0.0,
+        loops: Any = None,
+        check_features: Callable[[Any], Any] | None = None,
+        loop_period_s: float = 0.2,
     ):
         from protocol import keys
 
@@ -166,6 +201,10 @@ class Daemon:
         self.wait_peers, self.wait_peers_s = wait_peers, wait_peers_s
         self.stop_grace_s = stop_grace_s
         self.fps = fps
+        self.loops = loops  # mcnd.collab.loops.LoopManager (None: no inter-agent loops)
+        self.check_features = check_features  # frame -> KeyframeFeatures
+        self.loop_period_s = loop_period_s
+        self.queries_refused = 0
 
         self.t0 = time.monotonic()
         self.started_unix = time.time()
@@ -218,6 +257,31 @@ class Daemon:
     def elapsed(self) -> float:
         return time.monotonic() - self.t0
 
+    def pair_verified(self, peer: int) -> bool:
+        """Weights flow on a pair once it has a verified overlap (always without loops)."""
+        return self.loops is None or self.loops.verified(peer)
+
+    def _send_all(self, out: list[tuple[int, Any]]) -> None:
+        live = set(self.live_peers())
+        for peer, msg in out:
+            if peer in live:
+                self._send(peer, msg)
+
+    def own_pose(self, kf_id: int) -> np.ndarray | None:
+        """The keyframe's pose as last sent to the peers (own frame)."""
+        with self.lock:
+            T = self.sent_poses.get(kf_id)
+            return None if T is None else T.copy()
+
+    def _loop_loop(self) -> None:
+        if self.loops is None:
+            return
+        while not self.finished.wait(self.loop_period_s):
+            try:
+                self._send_all(self.loops.tick())
+            except Exception:
+                log.exception("agent %d: loop", self.agent)
+
     # ------------------------------------------------------------------ run
     def run(self) -> int:
         """Run to the end (or a stop signal); the process exit code."""
@@ -234,6 +298,7 @@ class Daemon:
         threads = [
             threading.Thread(target=self._net_loop, name="net", daemon=True),
             threading.Thread(target=self._report_loop, name="report", daemon=True),
+            threading.Thread(target=self._loop_loop, name="loop", daemon=True),
         ]
         for t in threads:
             t.start()
@@ -329,6 +394,8 @@ class Daemon:
             self.my_kfs[kf_id] = (int(frame.index), float(frame.timestamp), desc)
             self.sent_poses[kf_id] = pose.copy()
             self.progress.keyframes = len(self.my_kfs)
+        if self.loops is not None and self.check_features is not None:
+            self.loops.add_own_keyframe(kf_id, desc, self.check_features(frame))
         msg = self._kf_batch([kf_id])
         for peer in self.live_peers():
             self._send(peer, msg)
@@ -463,11 +530,15 @@ class Daemon:
             self._send(ev.agent, hello)
             if backlog:
                 self._send(ev.agent, self._kf_batch(backlog))
+            if self.loops is not None:
+                self._send_all(self.loops.peer_joined(ev.agent))
         else:
             log.info("agent %d: peer %d left; its transfers are abandoned", self.agent, ev.agent)
             with self.lock:
                 rec.live, rec.leaves = False, rec.leaves + 1
                 self.encoders.pop(ev.agent, None)  # it will ask from its own version again
+            if self.loops is not None:
+                self.loops.peer_left(ev.agent)
             link.down()
 
     def _on_message(self, src: int, channel: str, payload: bytes) -> None:
@@ -504,6 +575,10 @@ class Daemon:
                     rec.kf_desc[kf] = msg.descriptors[j].copy()
                     rec.kf_poses[kf] = poses[j]
                     rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
+                if self.loops is not None and msg.method == self.descriptor_method:
+                    self.loops.add_peer_keyframes(
+                        src, {int(k): msg.descriptors[j] for j, k in enumerate(msg.kf_ids)}
+                    )
             elif isinstance(msg, PoseUpdates):
                 from protocol.messages import poses_as_matrices
 
@@ -513,8 +588,15 @@ class Daemon:
                         msg.kf_ids.tolist(), poses_as_matrices(msg.poses), strict=True
                     ):
                         rec.kf_poses[kf] = T
-            # loop messages are recorded (counted) only: inter-agent loop closure
-            # consumes them once mcnd/collab has it.
+        if channel == "loop" and self.loops is not None:
+            try:
+                replies = self.loops.on_message(src, msg)
+            except Exception as e:  # a packet that breaks the check is a bad packet
+                log.exception("agent %d: loop message from %d", self.agent, src)
+                with self.lock:
+                    rec.bad(f"loop {msg.TYPE}: {type(e).__name__}: {e}")
+                return
+            self._send_all(replies)
 
     def _on_weights_query(self, req: Request) -> None:
         from protocol import ProtocolError, encode
@@ -533,6 +615,11 @@ class Daemon:
         link.count_received(
             "control", len(req.key) + sum(len(k) + len(v) + 2 for k, v in req.params.items())
         )
+        if not self.pair_verified(peer):
+            with self.lock:
+                self.queries_refused += 1
+            req.finish()  # no verified overlap with this peer: no weights
+            return
         with self.lock:
             snap = self.snapshot
             enc = self.encoders.get(peer)
@@ -566,6 +653,8 @@ class Daemon:
             with self.lock:
                 if not rec.live or self._pullers.get(peer) is not threading.current_thread():
                     return
+            if not self.pair_verified(peer):
+                continue  # weights flow only once this pair has a verified overlap
             try:
                 self._pull_weights(peer)
             except Exception:  # a transport error: try again next period
@@ -601,6 +690,8 @@ class Daemon:
                 rec.weights = new
                 rec.weights_bytes += len(payload)
                 rec.last_weights_s = round(self.elapsed(), 3)
+                if rec.first_weights_s is None:
+                    rec.first_weights_s = rec.last_weights_s
             held = new
 
     # ------------------------------------------------------------------ reports
@@ -634,7 +725,17 @@ class Daemon:
                 "recv_bytes": sum(t.recv_bytes for t in tot),
                 "t_s": round(self.elapsed(), 3),
                 "error": p.error,
+                **self._loop_status(),
             }
+
+    def _loop_status(self) -> dict:
+        if self.loops is None:
+            return {}
+        d = self.loops.frames_doc()
+        return {
+            "loops": d["counts"],
+            "global_frame": {"root": d["root"], "component": d["component"]},
+        }
 
     def write_status(self) -> None:
         write_json_atomic(self.run_dir / "status.json", self.status_doc())
@@ -642,12 +743,16 @@ class Daemon:
     def write_reports(self, final: bool) -> None:
         doc = self.links.report(self.agent)
         doc["final"] = final
+        if self.loops is not None:
+            doc["loops"] = self.loops.counts_doc()
+            write_json_atomic(self.run_dir / "frames.json", self.loops.frames_doc())
         write_json_atomic(self.run_dir / "links.json", doc)
         with self.lock:
             recs = {a: r.to_json() for a, r in self.records.items()}
             extra = {
                 "queries_answered": self.queries_answered,
                 "queries_empty": self.queries_empty,
+                "queries_refused": self.queries_refused,
                 "bad_unknown": self.bad_unknown,
             }
         for a, r in recs.items():
@@ -656,6 +761,18 @@ class Daemon:
         self.write_status()
         if final:
             self._save_peer_arrays()
+            self.write_global_traj()
+
+    def write_global_traj(self) -> None:
+        """global_traj.txt: traj.txt (own frame, every frame) moved into the global frame."""
+        from mcnd.eval.trajectory import read_trajectory, write_tum
+
+        src = self.run_dir / "traj.txt"
+        if self.loops is None or not src.exists():
+            return
+        t = read_trajectory(src)
+        G = self.loops.T_to_global()
+        write_tum(self.run_dir / "global_traj.txt", G[None] @ t.poses, t.timestamps)
 
     def _save_peer_arrays(self) -> None:
         with self.lock:
@@ -710,19 +827,22 @@ def _version() -> str:
     return f"mcnd {mcnd.__version__}"
 
 
-def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = False) -> int:
+def run_agent(cfg: Any, sequence: Any, run_dir: str | Path) -> int:
     """Build a Daemon from a Config (the factory) and run it; the process exit code.
 
     Opens the zenoh session of `cfg.net`, one metered link per peer with the
     budget of `cfg.net` (per-peer overrides from `net.peer_budgets`), the
-    pipeline of the landed single-agent SLAM with the tracker (or the
-    sequence's GT poses with `gt_poses`), and installs SIGINT/SIGTERM
+    pipeline of the landed single-agent SLAM with the tracker on the
+    sequence without its GT poses (own frame: the first camera is the
+    origin), the inter-agent LoopManager, and installs SIGINT/SIGTERM
     handlers that stop it cleanly.
     """
     import signal
 
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
+    from mcnd.collab.checkpacket import extract_features
+    from mcnd.collab.loops import LoopManager, LoopParams
     from mcnd.config import save_config
     from mcnd.errors import InputError
     from mcnd.net.links import parse_peer_budgets
@@ -739,19 +859,23 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
         raise InputError("--swarm/--agent", str(e)) from None
     if not (np.isfinite(ag.fps) and ag.fps >= 0):
         raise InputError("agent.fps", f"must be >= 0 (0 = as fast as SLAM runs), got {ag.fps}")
-    if gt_poses and not sequence.has_gt_poses:
-        raise InputError(
-            getattr(sequence, "path", "--data"), "--gt-poses: the sequence has no GT poses"
-        )
+    for name in ("loop_period_s", "loop_retry_s"):
+        v = getattr(ag, name)
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(f"agent.{name}", f"must be > 0 seconds, got {v}")
+    if ag.loop_max_checks < 0:
+        raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
+    sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
     overrides = parse_peer_budgets(net.peer_budgets)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / "config.toml")
 
     setup_torch(cfg.mapping.threads)
-    pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses)
+    pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses=False)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
     descriptor = descriptors.default_model()
+    intr = sequence.intrinsics
     with session_from_config(net) as transport:
         links = Links(
             transport,
@@ -783,6 +907,16 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, gt_poses: bool = Fal
             wait_peers_s=ag.wait_peers_s,
             stop_grace_s=ag.stop_grace_s,
             fps=ag.fps,
+            check_features=lambda f: extract_features(f.rgb, f.depth, intr),
+            loop_period_s=ag.loop_period_s,
+        )
+        daemon.loops = LoopManager(
+            ag.agent_id,
+            intr,
+            daemon.own_pose,
+            LoopParams(retry_s=ag.loop_retry_s, max_checks=ag.loop_max_checks),
+            daemon.elapsed,
+            seed=ag.agent_id,
         )
 
         def on_signal(signum, _frame):

@@ -131,6 +131,7 @@ class LoopManager:
         self._announced: FrameSolution | None = None
         self.solution = self.graph.solve(agent)
         self.log: list[dict] = []  # one entry per check, for the reports
+        self.verified_s: dict[int, float] = {}  # peer -> when the pair was first verified
 
     # ------------------------------------------------------------------ inputs
     def add_own_keyframe(self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures) -> None:
@@ -411,6 +412,10 @@ class LoopManager:
     def _resolve(self) -> list[tuple[int, object]]:
         """Re-solve the agent-frame graph; announce to every live peer if it changed."""
         self.solution = self.graph.solve(self.agent)
+        for e in self.graph.edges.values():
+            other = e.b if e.a == self.agent else e.a if e.b == self.agent else None
+            if other is not None and other not in self.verified_s and self.verified(other):
+                self.verified_s[other] = round(self.clock() - self.t0, 3)
         old = self._announced
         new = self.solution
         changed = (
@@ -484,4 +489,5 @@ class LoopManager:
             d["reject_reasons"] = dict(self.counts.reject_reasons)
             ends = {e.b if e.a == self.agent else e.a for e in self.graph.edges.values()}
             d["verified_peers"] = sorted(p for p in ends - {self.agent} if self.verified(p))
+            d["verified_s"] = {str(k): v for k, v in sorted(self.verified_s.items())}
             return d

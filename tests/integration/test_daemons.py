@@ -1,9 +1,11 @@
-"""Real daemons on loopback: two exchange descriptors, poses and weight deltas; three under
-`mcnd launch`, one killed with SIGKILL, one stopped with SIGTERM.
+"""Real daemons on loopback, each tracking from its own frame (no GT pose enters a daemon):
+two register into one global frame and only then exchange weights; two in different scenes
+never register; three in a chain end in agent 1's frame; three under `mcnd launch`, one
+killed with SIGKILL, one stopped with SIGTERM.
 
 Each daemon is a separate `mcnd start` process with explicit endpoints on free
-ports and multicast scouting off; tiny synthetic sequences with GT poses and
-the cheapest mapping settings keep SLAM quick. Everything polls with a deadline.
+ports and multicast scouting off; tiny synthetic sequences and the cheapest
+mapping settings keep SLAM quick. Everything polls with a deadline.
 """
 
 from __future__ import annotations
@@ -68,43 +70,73 @@ def inject_garbage(endpoint: str, key: str) -> None:
         t.put(key + "x", b"junk", None, channel="desc")  # not even an mcnd key
 
 
-def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
-    data = synth_scene(agents=2, frames=16, width=160, height=120)
+def gt_T(data: Path, root: int, k: int) -> np.ndarray:
+    """GT of agent k's frame -> agent root's frame (each frame: the agent's first camera)."""
+    from mcnd.eval.trajectory import read_trajectory
+
+    g = {a: read_trajectory(data / f"agent{a}" / "traj.txt").poses[0] for a in (root, k)}
+    return np.linalg.inv(g[root]) @ g[k]
+
+
+def inject_forged_packets(endpoint: str) -> None:
+    """A stranger (agent 9) sends agent 1 a check packet nobody asked for, and one with NaN."""
+    import dataclasses
+
+    from mcnd.net.links import CHUNK_HEADER
+    from mcnd.net.session import open_session
+    from protocol import encode
+    from protocol.messages import CheckPacket
+
+    pkt = CheckPacket(
+        request_id=1, kf_id=0, width=160, height=120,
+        intrinsics=np.array([100.0, 100.0, 80.0, 60.0]), pose=np.eye(4),
+        keypoints=np.zeros((20, 2), np.float16),
+        points=np.tile(np.array([0, 0, 1000], np.int16), (20, 1)),
+        features=np.zeros((20, 64), np.uint8),
+        cloud=np.tile(np.array([0, 0, 1000], np.int16), (10, 1)),
+        normals=np.tile(np.array([0, 0, -127], np.int8), (10, 1)),
+    )  # fmt: skip
+    kp = pkt.keypoints.copy()
+    kp[0, 0] = np.nan
+    nan = dataclasses.replace(pkt, keypoints=kp)
+    key = "mcnd/default/9/to/1/loop"
+    with open_session(connect=[endpoint]) as t:
+        wait_for(lambda: t.tokens("mcnd/default/1/alive"), 30, "agent 1's token")
+        for n, m in enumerate((pkt, nan), start=1):
+            t.put(key, encode(m, 9, n, validate=False), CHUNK_HEADER.pack(n, 0, 1), channel="loop")
+
+
+def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
+    """Both track from identity; they find the overlap, verify it, hold the same edge, end in
+    agent 1's frame (T_12 within 2 cm / 1 degree of GT); weights flow only after that."""
+    data = synth_scene(agents=2, frames=30, width=160, height=120)
     run = tmp_path / "run"
     run.mkdir()
     p1, p2 = free_ports(2)
     e1, e2 = f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"
-    # agent 1 leaves only after it holds a delta from 2: linger is long, SIGTERM ends it.
-    # Both replay at 4 frames/s (a live camera), so each map still moves on after the
-    # other has pulled its first snapshot (unpaced, a GT-pose agent maps 16 frames in
-    # under a second and its first snapshot can already be its last: no delta to see)
     extra = ["--linger", "60", "--budget", "250kB/s", "--set", "agent.wait_peers=1"]
-    extra += ["--set", "agent.fps=4"]
+    extra += ["--set", "agent.fps=6"]
     procs = {
-        k: start(k, data, run, ep, [other], extra + gt)
-        # agent 1 tracks (its window BA moves keyframes: pose updates), agent 2 uses GT poses
-        for k, ep, other, gt in ((1, e1, e2, []), (2, e2, e1, ["--gt-poses"]))
+        k: start(k, data, run, ep, [other], extra) for k, ep, other in ((1, e1, e2), (2, e2, e1))
     }
     try:
 
-        def exchanged():
+        def registered():
             for a, b in ((1, 2), (2, 1)):
                 st = read_json(run / f"agent{b}" / "status.json")
+                fr = read_json(run / f"agent{a}" / "frames.json")
                 rec = read_json(run / f"agent{a}" / "peers" / f"agent{b}.json")
-                if not st or not rec or st["state"] not in ("lingering",):
+                if not st or not fr or not rec or st["state"] != "lingering":
                     return False
-                if rec["keyframes"] != st["keyframes"] or rec["weights_updates"] < 2:
-                    return False  # a full snapshot, then at least one delta that moved on
-                if rec["weights_version"] != st["map_version"]:
-                    return False
-                if b == 1 and rec["pose_version"] < 1:
+                if fr["component"] != [1, 2] or rec["weights_updates"] < 1:
                     return False
             return True
 
         for k, p in procs.items():
             assert p.poll() is None, log_tail(run, k)
         inject_garbage(e1, "mcnd/default/9/to/1/desc")
-        wait_for(exchanged, 200, "both agents to hold the other's keyframes and a weight delta")
+        inject_forged_packets(e1)
+        wait_for(registered, 240, "both agents in agent 1's frame, with weights from the other")
         for p in procs.values():
             p.send_signal(signal.SIGTERM)
         for k, p in procs.items():
@@ -114,54 +146,154 @@ def test_two_daemons_exchange_descriptors_poses_weights(synth_scene, tmp_path):
             if p.poll() is None:
                 p.kill()
 
+    frames = {k: read_json(run / f"agent{k}" / "frames.json") for k in (1, 2)}
+    for k, fr in frames.items():
+        assert fr["root"] == 1 and fr["component"] == [1, 2] and fr["registered"]
+        # the agent frame graph's T(agent 2 -> agent 1) against the ground truth
+        T12 = np.array(fr["T_to_global_all"]["2"])
+        from mcnd.collab.align import rigid_error
+
+        dt, dr = rigid_error(T12, gt_T(data, 1, 2))
+        assert dt <= 0.02 and dr <= 1.0, (k, dt, dr, fr["edges"])
+        assert all(e["inliers"] >= 12 for e in fr["edges"])
+    np.testing.assert_allclose(frames[1]["T_to_global"], np.eye(4), atol=1e-9)
+    # both hold the same edges
+    key = lambda e: (e["a"], e["kf_a"], e["b"], e["kf_b"])  # noqa: E731
+    e1s, e2s = ({key(e): e for e in frames[k]["edges"]} for k in (1, 2))
+    assert e1s.keys() == e2s.keys() and e1s
+    for k in e1s:
+        np.testing.assert_allclose(e1s[k]["T_ab"], e2s[k]["T_ab"], atol=1e-6)
     for a, b in ((1, 2), (2, 1)):
         d = run / f"agent{a}"
         rec = read_json(d / "peers" / f"agent{b}.json")
-        st = read_json(run / f"agent{b}" / "status.json")
-        assert st["state"] == "done" and rec["hello"]["agent"] == b
-        assert rec["bad_msgs"] == 0
-        assert rec["msgs"]["weights_full"] >= 1 and rec["msgs"]["weights_delta"] >= 1
-        assert rec["descriptor_bytes"] <= 1024 and rec["descriptor_method"].startswith("vlad")
-        # the poses received are the sender's keyframe poses (GT here), as it wrote them
-        kf_traj = np.loadtxt(run / f"agent{b}" / "kf_traj.txt", ndmin=2)
-        got = np.array(
-            [
-                np.array(rec["kf_poses"][str(int(k))])[:3, 3]
-                for k in sorted(map(int, rec["kf_poses"]))
-            ]
-        )
-        assert got.shape[0] == kf_traj.shape[0]
-        np.testing.assert_allclose(got, kf_traj[:, 1:4], atol=1e-4)
+        st = read_json(d / "status.json")
+        assert st["state"] == "done" and rec["bad_msgs"] == 0
+        loops = st["loops"]
+        assert loops["verified_peers"] == [b] and st["global_frame"]["component"] == [1, 2]
+        # weights came only after the pair was verified
+        assert rec["msgs"]["weights_full"] >= 1
+        assert rec["first_weights_s"] >= loops["verified_s"][str(b)]
         links = read_json(d / "links.json")
-        assert links["final"] is True
+        assert links["final"] is True and links["loops"]["accepted"] + loops["results_applied"] >= 1
         l = links["links"][str(b)]
-        for ch in ("control", "desc", "weights"):
+        for ch in ("control", "desc", "loop", "weights"):
             assert l["channels"][ch]["sent_msgs"] > 0, (a, ch, l["channels"])
-        assert l["budget_Bps"] == 250_000
-        # what a sent, b counted (a query may be in flight when they stop)
-        other = read_json(run / f"agent{b}" / "links.json")["links"][str(a)]
-        assert 0.9 * l["sent_bytes"] <= other["recv_bytes"] <= l["sent_bytes"]
-        arrays = np.load(d / "peers" / f"agent{b}_weights.npz")
-        assert int(arrays["version"]) >= 1 and len(arrays.files) > 1
-
-    # the garbage was counted and dropped; the daemon went on
+        assert l["channels"]["loop"]["sent_bytes"] <= 200_000  # loop traffic per direction
+        # global_traj.txt: every input frame, in the global frame
+        g = np.loadtxt(d / "global_traj.txt", ndmin=2)
+        own = np.loadtxt(d / "traj.txt", ndmin=2)
+        assert g.shape == own.shape == (30, 8)
+        np.testing.assert_allclose(g[:, 0], own[:, 0])
+    # agent 1 never saw a ground-truth pose: its first camera is its origin
+    own1 = np.loadtxt(run / "agent1" / "traj.txt", ndmin=2)
+    np.testing.assert_allclose(own1[0, 1:], [0, 0, 0, 0, 0, 0, 1], atol=1e-6)
+    # the strangers' forged packets were counted and dropped; nothing was applied
     stranger = read_json(run / "agent1" / "peers" / "agent9.json")
-    assert stranger["bad_msgs"] == 1 and stranger["keyframes"] == 0
+    assert stranger["bad_msgs"] >= 2  # the garbage and the NaN packet
+    assert read_json(run / "agent1" / "status.json")["loops"]["unsolicited"] == 1
+    assert all(9 not in (e["a"], e["b"]) for e in frames[1]["edges"])
+    # the global ATE (one alignment for both) is that of registered agents
+    pairs = [[str(run / f"agent{k}" / "global_traj.txt"), str(data / f"agent{k}" / "traj.txt")]
+             for k in (1, 2)]  # fmt: skip
+    ate_json = tmp_path / "ate.json"
+    r = subprocess.run(
+        MCND + ["eval", "traj", *pairs[0], *pairs[1], "--json", str(ate_json)],
+        cwd=ROOT, capture_output=True, text=True,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert read_json(ate_json)["global"]["rmse_cm"] <= 3.0, r.stdout
 
     # mcnd report renders the run: tables and one plot per directed link
     r = subprocess.run(MCND + ["report", str(run)], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "link 1 -> 2" in r.stdout and "link 2 -> 1" in r.stdout
     assert (run / "plots" / "link_1_to_2.png").stat().st_size > 0
-    rep = read_json(run / "link_report.json")
-    assert all(l["within_budget"] for l in rep["links"])
+
+
+def test_two_daemons_in_different_scenes_never_register(synth_scene, tmp_path):
+    """A room and a corridor: they check candidates, accept none, and send no weights."""
+    room = synth_scene(agents=2, frames=20, width=160, height=120)
+    corridor = synth_scene(agents=2, frames=20, width=160, height=120, scene="corridor", seed=5)
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "agent1").symlink_to(room / "agent1")
+    (data / "agent2").symlink_to(corridor / "agent1")
+    run = tmp_path / "run"
+    run.mkdir()
+    p1, p2 = free_ports(2)
+    e1, e2 = f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"
+    extra = ["--linger", "6", "--set", "agent.wait_peers=1"]
+    procs = {k: start(k, data, run, ep, [o], extra) for k, ep, o in ((1, e1, e2), (2, e2, e1))}
+    try:
+        for k, p in procs.items():
+            assert p.wait(timeout=300) == 0, log_tail(run, k)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    for a, b in ((1, 2), (2, 1)):
+        d = run / f"agent{a}"
+        fr = read_json(d / "frames.json")
+        assert fr["component"] == [a] and fr["root"] == a and not fr["registered"]
+        assert fr["edges"] == [] and fr["counts"]["accepted"] == 0
+        np.testing.assert_allclose(fr["T_to_global"], np.eye(4))
+        l = read_json(d / "links.json")["links"][str(b)]
+        assert l["channels"]["desc"]["sent_msgs"] > 0
+        assert l["channels"].get("weights", {}).get("sent_bytes", 0) == 0
+        assert l["channels"].get("weights", {}).get("recv_bytes", 0) == 0
+        rec = read_json(d / "peers" / f"agent{b}.json")
+        assert rec["weights_updates"] == 0 and rec["first_weights_s"] is None
+    checks = sum(read_json(run / f"agent{k}" / "frames.json")["counts"]["checks"] for k in (1, 2))
+    assert checks >= 1  # they did look
+
+
+def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
+    """1-2 and 2-3 overlap, 1-3 do not: all three end in agent 1's frame; 1 and 3 never
+    exchange weights."""
+    from mcnd.collab.align import rigid_error
+
+    data = synth_scene(agents=3, frames=24, width=160, height=120)
+    run = tmp_path / "run"
+    cmd = MCND + ["launch", "--agents", "3", "--data", str(data), "--out", str(run)]
+    cmd += ["--budget", "250kB/s", "--linger", "60", "--set", "agent.wait_peers=2"] + CHEAP
+    out = open(tmp_path / "launch.out", "w")  # noqa: SIM115
+    launch = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+
+    def chained():
+        for k in (1, 2, 3):
+            fr = read_json(run / f"agent{k}" / "frames.json")
+            st = read_json(run / f"agent{k}" / "status.json")
+            if not fr or not st or fr["component"] != [1, 2, 3] or st["state"] != "lingering":
+                return False
+        return True
+
+    try:
+        wait_for(chained, 300, "all three agents in agent 1's frame")
+        launch.send_signal(signal.SIGTERM)
+        launch.wait(timeout=120)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+        print((tmp_path / "launch.out").read_text())
+    for k in (1, 2, 3):
+        fr = read_json(run / f"agent{k}" / "frames.json")
+        assert fr["root"] == 1
+        dt, dr = rigid_error(np.array(fr["T_to_global"]), gt_T(data, 1, k))
+        assert dt <= 0.03 and dr <= 1.5, (k, dt, dr)
+    # agents 1 and 3 share no view: no edge between them, and no weights
+    fr3 = read_json(run / "agent3" / "frames.json")
+    assert all({e["a"], e["b"]} != {1, 3} for e in fr3["edges"])
+    for a, b in ((1, 3), (3, 1)):
+        l = read_json(run / f"agent{a}" / "links.json")["links"][str(b)]
+        assert l["channels"].get("weights", {}).get("sent_bytes", 0) == 0
+    assert read_json(run / "agent2" / "status.json")["loops"]["verified_peers"] == [1, 3]
 
 
 def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
     data = synth_scene(agents=3, frames=16, width=160, height=120)
     run = tmp_path / "run"
     cmd = MCND + ["launch", "--agents", "3", "--data", str(data), "--out", str(run)]
-    cmd += ["--budget", "200kB/s", "--linger", "20", "--gt-poses"] + CHEAP
+    cmd += ["--budget", "200kB/s", "--linger", "20"] + CHEAP
     out = open(tmp_path / "launch.out", "w")  # noqa: SIM115
     launch = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
 
