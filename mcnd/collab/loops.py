@@ -132,6 +132,7 @@ class LoopManager:
         self.solution = self.graph.solve(agent)
         self.log: list[dict] = []  # one entry per check, for the reports
         self.verified_s: dict[int, float] = {}  # peer -> when the pair was first verified
+        self._accepted_s: dict[tuple[int, int, int, int], float] = {}  # edge key -> when
 
     # ------------------------------------------------------------------ inputs
     def add_own_keyframe(self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures) -> None:
@@ -411,6 +412,8 @@ class LoopManager:
     # ------------------------------------------------------------------ frames
     def _resolve(self) -> list[tuple[int, object]]:
         """Re-solve the agent-frame graph; announce to every live peer if it changed."""
+        for k in self.graph.edges:
+            self._accepted_s.setdefault(k, round(self.clock() - self.t0, 3))
         self.solution = self.graph.solve(self.agent)
         for e in self.graph.edges.values():
             other = e.b if e.a == self.agent else e.a if e.b == self.agent else None
@@ -476,6 +479,7 @@ class LoopManager:
                         "inliers": e.inliers,
                         "rmse_m": e.rmse_m,
                         "outlier": k in bad,
+                        "t_s": self._accepted_s.get(k),
                     }
                     for k, e in sorted(self.graph.edges.items())
                 ],
