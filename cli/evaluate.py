@@ -153,6 +153,15 @@ def mesh(
         ),
     ] = "both",
     seed: Annotated[int, typer.Option("--seed", help="Sampling seed.")] = 0,
+    align: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--align",
+            metavar="EST:GT",
+            help="Move REC by the SE(3) alignment of estimated onto GT trajectories (the ATE's),"
+            " for a map in a SLAM frame; repeat for several agents (one alignment for all).",
+        ),
+    ] = None,
     json_out: JsonOpt = None,
 ) -> None:
     """Accuracy, Completion (cm) and Completion ratio (< 5 cm) of a reconstruction."""
@@ -177,8 +186,26 @@ def mesh(
         cameras = (intr, poses)
     if stride < 1:
         raise InputError("--cull-stride", f"must be positive, got {stride}")
+    transform = None
+    if align:
+        from mcnd.eval.trajectory import global_ate, read_trajectory
+
+        pairs = [a.split(":") for a in align]
+        if any(len(p) != 2 or not all(p) for p in pairs):
+            raise InputError("--align", "expected EST:GT trajectory files")
+        total, _ = global_ate(
+            [read_trajectory(e) for e, _ in pairs], [read_trajectory(g) for _, g in pairs], "se3"
+        )
+        transform = total.transform
     r = evaluate_mesh(
-        rec, gt, points=points, cameras=cameras, cull_stride=stride, cull=cull, seed=seed
+        rec,
+        gt,
+        points=points,
+        cameras=cameras,
+        cull_stride=stride,
+        cull=cull,
+        seed=seed,
+        transform=transform,
     )
     what = {"none": "not culled", "gt": "GT culled", "both": "both culled"}[r.culled]
     if r.culled != "none":

@@ -198,6 +198,29 @@ class AgentConfig:
 
 
 @dataclass
+class FusionConfig:
+    """Online distillation with registered peers and the global map (mcnd/collab/fusion.py)."""
+
+    enabled: bool = True  # distil towards registered peers' fields between keyframes
+    iters: int = 10  # optimiser steps a round
+    points: int = 1024  # overlap-region points a step (SDF and colour agreement)
+    rays: int = 128  # own keyframe rays a step rendered through both fields (depth, colour)
+    own_rays: int = 256  # own keyframe rays a step for the own data loss (no forgetting)
+    lr: float = 0.005  # Adam step size of a round
+    voxel_m: float = 0.1  # overlap-region voxel
+    min_change: float = 0.02  # relative change of a peer's parameters that calls for a new round
+    min_interval_s: float = 5.0  # at most one round per peer in this time
+    global_mesh: bool = True  # write global_mesh.ply (own + registered peers' fields) at the end
+    global_mesh_voxel_m: float = 0.04  # marching-cubes voxel of global_mesh.ply
+
+    @classmethod
+    def for_preset(cls, name: str) -> FusionConfig:
+        if name == "cpu":
+            return cls()
+        return cls(iters=20, points=4096, rays=512, own_rays=1024, global_mesh_voxel_m=0.02)
+
+
+@dataclass
 class Config:
     """The root config: one section per subsystem. Only factories read it."""
 
@@ -208,6 +231,7 @@ class Config:
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     net: NetConfig = dataclasses.field(default_factory=NetConfig)
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    fusion: FusionConfig = dataclasses.field(default_factory=FusionConfig)
 
 
 def make_config(preset: str = "cpu") -> Config:

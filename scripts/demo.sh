@@ -38,8 +38,20 @@ $MCND eval traj "$OUT/swarm/agent1/global_traj.txt" "$OUT/scene/agent1/traj.txt"
 for k in 1 2; do
   echo "-- agent $k trajectory in its own frame (ATE, SE(3)-aligned on its own)"
   $MCND eval traj "$OUT/swarm/agent$k/traj.txt" "$OUT/scene/agent$k/traj.txt"
-  echo "-- agent $k mesh (culled to what its GT cameras saw)"
+  echo "-- agent $k mesh (its own frame, moved by its trajectory's SE(3) alignment; culled to what its GT cameras saw)"
   $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \
-    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt"
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt" \
+    --align "$OUT/swarm/agent$k/traj.txt:$OUT/scene/agent$k/traj.txt"
 done
+if [ -f "$OUT/swarm/agent1/global_mesh.ply" ]; then
+  echo "-- global mesh of agent 1 (its field and agent 2's, blended, in the global frame; ONE alignment from both global trajectories; culled to what both GT camera sets saw)"
+  $MCND eval mesh "$OUT/swarm/agent1/global_mesh.ply" "$OUT/scene/mesh.ply" \
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent1/traj.txt" "$OUT/scene/agent2/traj.txt" \
+    --align "$OUT/swarm/agent1/global_traj.txt:$OUT/scene/agent1/traj.txt" \
+    --align "$OUT/swarm/agent2/global_traj.txt:$OUT/scene/agent2/traj.txt"
+else
+  echo "-- no global mesh (the agents did not register)"
+fi
+echo "-- one-page report: $OUT/swarm/report.html"
+$MCND report "$OUT/swarm" --html --gt "$OUT/scene" --no-plots > /dev/null
 echo "== done: $OUT/swarm/agent1, $OUT/swarm/agent2 (traj.txt, mesh.ply, links.json, report.json), $OUT/swarm/plots/"

@@ -181,6 +181,8 @@ class Daemon:
         loops: Any = None,
         check_features: Callable[[Any], Any] | None = None,
         loop_period_s: float = 0.2,
+        fusion: Any = None,
+        global_mesh_voxel_m: float = 0.0,
     ):
         from protocol import keys
 
@@ -204,6 +206,8 @@ class Daemon:
         self.loops = loops  # mcnd.collab.loops.LoopManager (None: no inter-agent loops)
         self.check_features = check_features  # frame -> KeyframeFeatures
         self.loop_period_s = loop_period_s
+        self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
+        self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.queries_refused = 0
 
         self.t0 = time.monotonic()
@@ -337,6 +341,13 @@ class Daemon:
             h.close()
         for t in threads:
             t.join(timeout=2.0)
+        if not failed:
+            try:  # SLAM is over: a last round with what the peers sent, then the global map
+                if self._fuse(final=True):
+                    self.pipeline.write_checkpoint(self.run_dir / "checkpoint")
+                self.write_global_mesh()
+            except Exception:
+                log.exception("agent %d: final fusion / global_mesh.ply failed", self.agent)
         self._set_state("failed" if failed else "done")
         self.write_reports(final=True)
         self.links.close()
@@ -373,6 +384,8 @@ class Daemon:
                     self.progress.frame = i + 1
                 if res.keyframe_id is not None:
                     self._on_keyframe(frame, res.keyframe_id)
+                if res.map_iters:
+                    self._fuse()
                 self._send_pose_updates(force=False)
             self._send_pose_updates(force=True)
             self._take_snapshot()
@@ -457,6 +470,139 @@ class Daemon:
         with self.lock:
             self.snapshot = (version, state)
             self.progress.map_version = version
+
+    # ------------------------------------------------------------------ fusion
+    def _peer_frames(self) -> dict[int, np.ndarray]:
+        """Agent -> T(own frame -> global) of this agent's component (registration)."""
+        if self.loops is None:
+            return {}
+        with self.loops.lock:
+            return {a: T.copy() for a, T in self.loops.solution.T_to_global.items()}
+
+    def _fuse(self, final: bool = False) -> int:
+        """After a mapped keyframe: a distillation round with each registered peer whose
+        field changed enough since the last (mcnd.collab.fusion), in the SLAM thread; with
+        final (the sequence is done, SLAM has stopped), whatever the interval. Returns the
+        rounds run."""
+        if self.fusion is None:
+            return 0
+        ran = 0
+        frames = self._peer_frames()
+        for peer in sorted(frames):
+            if peer == self.agent or self.agent not in frames or not self.pair_verified(peer):
+                continue
+            rec = self.record(peer)
+            with self.lock:
+                held, poses = rec.weights, dict(rec.kf_poses)
+            if held is None:
+                continue
+            if held.version != self.fusion.version_of(peer):
+                self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
+            self.fusion.set_peer_keyframes(peer, poses)
+            if not self.fusion.due(peer, any_time=final):
+                continue
+            p = self.pipeline
+            rnd = self.fusion.run_round(
+                peer, p.chain, p.renderer, p.store, frames[self.agent], frames[peer]
+            )
+            if rnd.result is not None:
+                ran += 1
+                p.mark_field_changed()
+                log.info(
+                    "agent %d: distilled towards %d over %d voxels: %.2f -> %.2f cm",
+                    self.agent,
+                    peer,
+                    rnd.region_voxels,
+                    rnd.result.disagreement_before_cm,
+                    rnd.result.disagreement_after_cm,
+                )
+        return ran
+
+    def write_global_mesh(self) -> None:
+        """global_mesh.ply: the own field where this agent observed, the registered peers'
+        fields (from the weights received) where they did, blended, in the global frame."""
+        import torch
+
+        from mcnd.collab.distill import FrameQuery
+        from mcnd.collab.globalmap import AgentView, global_mesh, parts_box
+        from mcnd.mesh.extract import ViewSet
+
+        if self.global_mesh_voxel_m <= 0 or self.fusion is None:
+            return
+        frames = self._peer_frames()
+        if self.agent not in frames or len(frames) < 2:
+            return  # not registered with anyone: mesh.ply is the whole map
+        p, fu = self.pipeline, self.fusion
+        for peer in frames:  # the latest weights, even if no round used them
+            rec = self.records.get(peer)
+            if peer != self.agent and rec is not None and rec.weights is not None:
+                if rec.weights.version != fu.version_of(peer):
+                    fu.set_peer_weights(peer, rec.weights.tensors, int(rec.weights.version))
+                fu.set_peer_keyframes(peer, dict(rec.kf_poses))
+        T_own = frames[self.agent]
+        far = fu.sensor_far(p.store)
+        own_c2w = np.stack([T_own @ p.store.pose(i) for i in range(len(p.store))])
+
+        def own_q(x, with_color=True, color_mask=None):
+            return p.chain.query(x, None, with_color, color_mask)
+
+        parts = [
+            AgentView(
+                self.agent,
+                FrameQuery(own_q, np.linalg.inv(T_own)),
+                own_c2w,
+                fu.K,
+                fu.width,
+                fu.height,
+                0.1,
+                far,
+            )
+        ]
+        boxes = [_box_corners(b.lo, b.hi, T_own) for b in p.chain.boxes]
+        for peer, pf in sorted(fu.peers.items()):
+            if peer not in frames or not pf.kf_poses:
+                continue
+            T = frames[peer]
+            c2w = np.stack([T @ pf.kf_poses[k] for k in sorted(pf.kf_poses)])
+
+            def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
+                return c.query(x, None, with_color, color_mask)
+
+            parts.append(
+                AgentView(
+                    peer,
+                    FrameQuery(peer_q, np.linalg.inv(T)),
+                    c2w,
+                    fu.K,
+                    fu.width,
+                    fu.height,
+                    0.1,
+                    far,
+                )
+            )
+            boxes += [_box_corners(b.lo, b.hi, T) for b in pf.chain.boxes]
+        if len(parts) < 2:
+            return
+        box = parts_box(parts, boxes)
+        if box is None:
+            return
+        views = ViewSet(
+            torch.tensor(fu.K, dtype=torch.float32),
+            torch.tensor(np.linalg.inv(own_c2w), dtype=torch.float32),
+            p.store.depth_images().cpu(),
+            p.store.stride,
+            p.store.stride // 2,
+        )
+        mesh = global_mesh(parts, box, self.global_mesh_voxel_m, fu.truncation_m, views)
+        tmp = self.run_dir / ".global_mesh.tmp.ply"
+        mesh.write_ply(tmp)
+        tmp.replace(self.run_dir / "global_mesh.ply")
+        log.info(
+            "agent %d: global_mesh.ply from agents %s, %d vertices",
+            self.agent,
+            [q.agent for q in parts],
+            len(mesh.vertices),
+        )
 
     # ------------------------------------------------------------------ net
     def _on_sample(self, m: WireMessage) -> None:
@@ -746,6 +892,8 @@ class Daemon:
         if self.loops is not None:
             doc["loops"] = self.loops.counts_doc()
             write_json_atomic(self.run_dir / "frames.json", self.loops.frames_doc())
+        if self.fusion is not None:
+            write_json_atomic(self.run_dir / "fusion.json", self.fusion.report())
         write_json_atomic(self.run_dir / "links.json", doc)
         with self.lock:
             recs = {a: r.to_json() for a, r in self.records.items()}
@@ -821,6 +969,14 @@ class Daemon:
         self.transport.put(self.keys.stats_key(self.swarm, self.agent), payload, channel="stats")
 
 
+def _box_corners(lo: np.ndarray, hi: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(8, 3) corners of the box lo..hi moved by T (4, 4)."""
+    c = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    return c @ T[:3, :3].T + T[:3, 3]
+
+
 def _version() -> str:
     import mcnd
 
@@ -876,6 +1032,21 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path) -> int:
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
     descriptor = descriptors.default_model()
     intr = sequence.intrinsics
+    fusion = None
+    if cfg.fusion.enabled:
+        from mcnd.collab.fusion import Fusion
+        from mcnd.mapping.losses import LossWeights
+
+        fusion = Fusion.from_config(
+            cfg.fusion,
+            cfg.field,
+            intr,
+            cfg.mapping.truncation_m,
+            cfg.render.far_m,
+            LossWeights.from_config(cfg.mapping),
+            device=pipeline.chain.device,
+            seed=ag.agent_id,
+        )
     with session_from_config(net) as transport:
         links = Links(
             transport,
@@ -909,6 +1080,8 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path) -> int:
             fps=ag.fps,
             check_features=lambda f: extract_features(f.rgb, f.depth, intr),
             loop_period_s=ag.loop_period_s,
+            fusion=fusion,
+            global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
         )
         daemon.loops = LoopManager(
             ag.agent_id,

@@ -330,6 +330,10 @@ class Pipeline:
     def field_version(self) -> int:
         return self._version
 
+    def mark_field_changed(self) -> None:
+        """The field was trained outside `step` (distillation): a new version for the peers."""
+        self._version += 1
+
     def map_bytes(self) -> int:
         """Bytes of the neural map (all submaps' parameters and beta)."""
         return self.chain.size_bytes() + 4

@@ -82,12 +82,24 @@ class Fusion:
         lr: float = 0.005,
         min_change: float = 0.02,
         seed: int = 0,
+        n_rays: int = 0,
+        n_own_rays: int = 0,
+        loss_weights=None,
+        min_interval_s: float = 0.0,
+        clock: Callable[[], float] | None = None,
     ):
         self.make_chain = make_chain
         self.K, self.width, self.height = np.asarray(K, np.float64), int(width), int(height)
         self.truncation_m, self.far_m, self.voxel_m = truncation_m, far_m, voxel_m
         self.iters, self.n_points, self.lr, self.min_change = iters, n_points, lr, min_change
         self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.n_rays, self.n_own_rays, self.loss_weights = n_rays, n_own_rays, loss_weights
+        self.min_interval_s = min_interval_s
+        import time
+
+        self.clock = clock or time.monotonic
+        self._last_round: dict[int, float] = {}
         self.peers: dict[int, PeerField] = {}
         self.rounds: list[FusionRound] = []
 
@@ -115,12 +127,61 @@ class Fusion:
         if pf is not None:
             pf.kf_poses.update({int(k): np.asarray(v, np.float64) for k, v in poses.items()})
 
-    def due(self, peer: int) -> bool:
-        """A round is due when the peer's field is known and changed enough since the last."""
+    def due(self, peer: int, any_time: bool = False) -> bool:
+        """A round is due when the peer's field is known and changed enough since the last
+        round, at most one round per min_interval_s (any_time: whatever the interval)."""
         pf = self.peers.get(peer)
-        return pf is not None and bool(pf.kf_poses) and pf.changed >= self.min_change
+        if pf is None or not pf.kf_poses or pf.changed < self.min_change:
+            return False
+        last = self._last_round.get(peer)
+        return any_time or last is None or self.clock() - last >= self.min_interval_s
+
+    def version_of(self, peer: int) -> int | None:
+        pf = self.peers.get(peer)
+        return None if pf is None else pf.version
+
+    @classmethod
+    def from_config(
+        cls,
+        fc,
+        field_cfg,
+        intrinsics,
+        truncation_m: float,
+        far_m: float,
+        loss_weights,
+        device="cpu",
+        seed: int = 0,
+    ):
+        """The factory: a FusionConfig section, the field's config and the own camera."""
+        from mcnd.field.hybrid import SubmapChain
+
+        return cls(
+            lambda: SubmapChain(field_cfg, device),
+            intrinsics.K,
+            intrinsics.width,
+            intrinsics.height,
+            truncation_m,
+            far_m,
+            voxel_m=fc.voxel_m,
+            iters=fc.iters,
+            n_points=fc.points,
+            lr=fc.lr,
+            min_change=fc.min_change,
+            seed=seed,
+            n_rays=fc.rays,
+            n_own_rays=fc.own_rays,
+            loss_weights=loss_weights,
+            min_interval_s=fc.min_interval_s,
+        )
 
     # ---- a round -------------------------------------------------------------------------
+
+    def sensor_far(self, store) -> float:
+        """The depth range of the sensor: the own keyframes' farthest valid depth (+ 0.3 m),
+        at most far_m; the peer's camera is taken to be of the same kind."""
+        d = store.depth_images()
+        dmax = float(d.max()) if d.numel() else 0.0
+        return min(self.far_m, dmax + 0.3) if dmax > 0 else self.far_m
 
     def region(self, store, T_own: np.ndarray, T_peer: np.ndarray, peer: int) -> OverlapRegion:
         """The overlap with `peer` in the own frame (store: the own KeyframeStore)."""
@@ -193,9 +254,31 @@ class Fusion:
                 device=chain.device,
             )
         pf._ref, pf.changed = _param_vector(pf.chain), 0.0
+        self._last_round[peer] = self.clock()
         rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
         self.rounds.append(rnd)
         return rnd
+
+    def _rays(self, store, slots: list[int], n: int, device):
+        """n rays of the given keyframe slots: (origins, dirs, sensor depth)."""
+        from mcnd.render.rays import pixel_rays
+
+        smp = store.sample(n, slots, self.gen)
+        T = store.poses_tensor().to(device)[smp.slot]
+        o, d = pixel_rays(smp.uv, torch.as_tensor(self.K, dtype=torch.float32, device=device), T)
+        return o, d, smp.depth
+
+    def _own_loss(self, own_q, renderer, store, device) -> torch.Tensor:
+        """The own data loss (colour, depth, SDF, free space) on rays of all own keyframes."""
+        from mcnd.mapping.losses import mapping_loss
+        from mcnd.render.rays import pixel_rays
+
+        smp = store.sample(self.n_own_rays, list(range(len(store))), self.gen)
+        T = store.poses_tensor().to(device)[smp.slot]
+        o, d = pixel_rays(smp.uv, torch.as_tensor(self.K, dtype=torch.float32, device=device), T)
+        batch = renderer.render(own_q, o, d, smp.depth, perturb=True)
+        loss, _ = mapping_loss(batch, smp.rgb, smp.depth, self.loss_weights)
+        return loss
 
     def report(self) -> dict:
         return {

@@ -184,14 +184,21 @@ def evaluate_mesh(
     cull: str = "both",
     threshold_m: float = THRESHOLD_M,
     seed: int = 0,
+    transform: np.ndarray | None = None,
 ) -> MeshResult:
-    """Accuracy, Completion, Completion ratio of a reconstruction against GT (see module doc)."""
+    """Accuracy, Completion, Completion ratio of a reconstruction against GT (see module doc).
+
+    transform (4, 4): a rigid move of the reconstruction first (a map in a SLAM frame
+    brought onto the GT frame by its trajectory's SE(3) alignment)."""
     if points < 1:
         raise InputError("--points", f"must be positive, got {points}")
     if cull not in ("both", "gt"):
         raise InputError("--cull", f"must be both or gt, got {cull!r}")
     rec_g = rec if isinstance(rec, Geometry) else load_geometry(rec)
     gt_g = gt if isinstance(gt, Geometry) else load_geometry(gt)
+    if transform is not None:
+        T = np.asarray(transform, np.float64)
+        rec_g = Geometry(rec_g.vertices @ T[:3, :3].T + T[:3, 3], rec_g.triangles, rec_g.path)
     rng = np.random.default_rng(seed)
     rec_pts = sample_surface(rec_g, points, rng)
     gt_pts = sample_surface(gt_g, points, rng)

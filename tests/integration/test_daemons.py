@@ -35,6 +35,8 @@ CHEAP = [
     "--set", "field.hash_color_log2_size=10", "--set", "field.triplane_channels=4",
     "--set", "agent.weights_period_s=0.5", "--set", "agent.pose_period_s=0.2",
     "--set", "net.report_period_s=0.5", "--set", "net.stats_period_s=0.5",
+    "--set", "fusion.iters=5", "--set", "fusion.points=256", "--set", "fusion.rays=32",
+    "--set", "fusion.own_rays=64", "--set", "fusion.global_mesh_voxel_m=0.08",
 ]  # fmt: skip
 
 
@@ -202,6 +204,21 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert read_json(ate_json)["global"]["rmse_cm"] <= 3.0, r.stdout
+
+    # fusion: each agent distilled towards the other's field over their overlap (at the
+    # latest once SLAM was over: a final round) and wrote the global mesh of both fields
+    # (these barely trained fields mesh to almost nothing: tests/e2e/test_merge.py and
+    # bench/fusion.py look at its quality)
+    for k in (1, 2):
+        fu = read_json(run / f"agent{k}" / "fusion.json")
+        rounds = [r for r in fu["rounds"] if r["iters"]]
+        assert rounds and all(r["region_voxels"] > 0 for r in rounds), fu
+        first = rounds[0]
+        assert first["disagreement_after_cm"] < first["disagreement_before_cm"], fu
+        assert all(
+            r["disagreement_after_cm"] <= 1.2 * r["disagreement_before_cm"] + 0.05 for r in rounds
+        ), fu
+        assert (run / f"agent{k}" / "global_mesh.ply").stat().st_size > 0
 
     # mcnd report renders the run: tables and one plot per directed link
     r = subprocess.run(MCND + ["report", str(run)], cwd=ROOT, capture_output=True, text=True)
