@@ -262,6 +262,16 @@ def status(
     timeout: Annotated[float, typer.Option("--timeout", help="Seconds to wait for stats.")] = 3.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     zenoh_config: ZenohOpt = None,
+    watch: Annotated[
+        bool,
+        typer.Option("--watch", help="Refresh a table of the live agents until interrupted."),
+    ] = False,
+    interval: Annotated[
+        float, typer.Option("--interval", help="Seconds between refreshes (--watch).")
+    ] = 2.0,
+    count: Annotated[
+        int, typer.Option("--count", help="Stop after N refreshes (--watch; 0: never).")
+    ] = 0,
 ) -> None:
     """Live agents of a swarm (liveliness) and their current link stats."""
     from mcnd.agent.launch import swarm_status
@@ -276,12 +286,19 @@ def status(
             eps += list(json.loads(f.read_text()).values())
         except (OSError, json.JSONDecodeError) as e:
             raise InputError(f, f"cannot read endpoints: {e}") from None
+    if watch and (interval <= 0 or count < 0):
+        raise InputError("--interval/--count", "need --interval > 0 and --count >= 0")
+    if watch and as_json:
+        raise InputError("--watch", "prints a table; drop --json")
     with open_session(
         connect=eps,
         listen=["tcp/127.0.0.1:0"] if eps else None,
         multicast_scouting=(not eps) if scout is None else scout,
         config_file=zenoh_config,
     ) as t:
+        if watch:
+            _watch(t, swarm, timeout, interval, count)
+            return
         live = swarm_status(t, swarm, timeout)
     if as_json:
         out = []
@@ -370,6 +387,28 @@ def report(
         print(f"\nplots: {', '.join(str(p) for p in plots)}")
     if html:
         print(f"page: {page}")
+
+
+def _watch(t, swarm: str, timeout: float, interval: float, count: int) -> None:
+    """Refresh the status table every `interval` s (count times, or until Ctrl-C)."""
+    import time
+
+    from mcnd.agent.launch import swarm_status
+    from mcnd.agent.watch import Watch, render
+
+    w, n = Watch(), 0
+    clear = sys.stdout.isatty()
+    try:
+        while count == 0 or n < count:
+            t0 = time.monotonic()
+            text = render(w.rows(swarm_status(t, swarm, timeout)), swarm, time.strftime("%H:%M:%S"))
+            print(("\x1b[2J\x1b[H" if clear else "") + text, flush=True)
+            n += 1
+            if count and n >= count:
+                break
+            time.sleep(max(0.0, interval - (time.monotonic() - t0)))
+    except KeyboardInterrupt:
+        pass
 
 
 def register(app: typer.Typer) -> None:

@@ -584,9 +584,9 @@ class PeerLink(Record):
 
 @dataclass
 class LinkStats(Message):
-    """An agent's link report, published at low rate on its stats key.
+    """An agent's link report and progress, published at low rate on its stats key.
 
-    t_s: seconds since the agent started; links: one per peer.
+    t_s: seconds since the agent started; links: one per peer; then where its SLAM is.
     """
 
     TYPE: ClassVar[str] = "link_stats"
@@ -595,6 +595,14 @@ class LinkStats(Message):
     agent: int
     t_s: float
     links: list[PeerLink] = field(default_factory=list)
+    # the agent's progress, for `mcnd status --watch`
+    state: str = ""  # starting, waiting, running, lingering, stopping, done, failed
+    frame: int = 0  # frames done
+    n_frames: int = 0  # frames in its sequence
+    keyframes: int = 0
+    fps: float = 0.0  # frames a second since SLAM started
+    tracking: str = ""  # the last frame's tracking state: ok, weak or lost
+    component: list[int] = field(default_factory=list)  # agents sharing its global frame
 
 
 #: Wire type name -> message class.

@@ -207,6 +207,7 @@ class Daemon:
         self.check_features = check_features  # frame -> KeyframeFeatures
         self.loop_period_s = loop_period_s
         self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
+        self._slam_started: float | None = None
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.queries_refused = 0
 
@@ -372,6 +373,8 @@ class Daemon:
                     time.sleep(0.05)
             self._set_state("running")
             t_start = time.monotonic()
+            with self.lock:
+                self._slam_started = t_start
             for i in range(len(self.sequence)):
                 # a live camera delivers frame i at i / fps; SLAM slower than that just lags
                 if self.fps > 0 and self.stop.wait(t_start + i / self.fps - time.monotonic()):
@@ -964,7 +967,29 @@ class Daemon:
                     channels=[ChannelCount(channel=c, **vars(v)) for c, v in t.channels.items()],
                 )
             )
-        msg = LinkStats(agent=self.agent, t_s=round(self.elapsed(), 3), links=links)
+        with self.lock:
+            p = self.progress
+            state, frame, n_frames, kfs = p.state, p.frame, p.n_frames, p.keyframes
+            started = self._slam_started
+        steps = self.pipeline.steps
+        tracking = getattr(steps[-1], "track_state", "ok") if steps else ""
+        fps = frame / max(time.monotonic() - started, 1e-6) if started and frame else 0.0
+        component = []
+        if self.loops is not None:
+            with self.loops.lock:
+                component = [int(a) for a in self.loops.solution.component]
+        msg = LinkStats(
+            agent=self.agent,
+            t_s=round(self.elapsed(), 3),
+            links=links,
+            state=state,
+            frame=int(frame),
+            n_frames=int(n_frames),
+            keyframes=int(kfs),
+            fps=round(float(fps), 3),
+            tracking=str(tracking),
+            component=component or [self.agent],
+        )
         payload = encode(msg, src=self.agent, seq=self._next_seq(-1, "stats"))
         self.transport.put(self.keys.stats_key(self.swarm, self.agent), payload, channel="stats")
 

@@ -341,9 +341,10 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 
 
 def _tracking_states(rep: dict) -> str:
-    st = rep.get("tracking_states") or rep.get("tracking", {}).get("states")
-    if isinstance(st, dict) and st:
-        return " / ".join(f"{k} {int(v)}" for k, v in st.items() if isinstance(v, int | float))
+    """report.json "tracking": {"ok": n, "weak": n, "lost": n, ...} as "ok / weak / lost"."""
+    st = rep.get("tracking")
+    if isinstance(st, dict) and any(k in st for k in ("ok", "weak", "lost")):
+        return " / ".join(str(int(st.get(k, 0))) for k in ("ok", "weak", "lost"))
     return "-"
 
 

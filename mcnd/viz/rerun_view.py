@@ -310,7 +310,7 @@ def open_view(
 
 def log_step(view: LiveView, frame, step, K: np.ndarray) -> None:
     """What one pipeline step shows: the camera, its images at the image rate, a new keyframe."""
-    state = getattr(step, "tracking_state", None) or "ok"
+    state = getattr(step, "track_state", None) or "ok"
     view.camera(step.index, step.pose, K, frame.rgb, frame.depth, state=state)
     if step.keyframe_id is not None:
         view.keyframe(step.index, step.keyframe_id, np.asarray(step.pose)[:3, 3])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -337,6 +338,18 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
         live = {a["agent"]: a for a in json.loads(r.stdout)}
         assert sorted(live) == [1, 2, 3], r.stdout
         assert all(len(a["links"]) == 2 for a in live.values()), r.stdout
+        # and its live table: progress, peers and per-link rates of every agent
+        r = subprocess.run(
+            MCND + ["status", "--run", str(run), "--watch", "--count", "2", "--interval", "1",
+                    "--timeout", "5"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        tables = r.stdout.split("swarm 'default'")[1:]
+        assert len(tables) == 2 and "3 live agent(s)" in tables[-1], r.stdout
+        for a in (1, 2, 3):
+            assert re.search(rf"\n\s+{a}  (running|lingering) +\d+/\d+", tables[-1]), r.stdout
+        assert tables[-1].count("kB/s of 200 kB/s") == 6, r.stdout  # 3 agents x 2 links
         pid3 = status(3)["pid"]
         os.kill(pid3, signal.SIGKILL)
         # the others notice within a lease and go on

@@ -158,6 +158,13 @@ def sample_messages() -> dict[str, object]:
                     ],
                 )
             ],
+            state="running",
+            frame=42,
+            n_frames=300,
+            keyframes=9,
+            fps=3.5,
+            tracking="ok",
+            component=[1, 2],
         ),
     }
 

@@ -115,7 +115,14 @@ def test_page_is_self_contained_with_every_section(tmp_path):
     scene, run = _scene_and_run(tmp_path)
     text = render_page(collect(run, scene))
     assert "<script" not in text and "http" not in text.replace("http-equiv", "")
-    for needle in ("Scores", "global", "Links: bytes by channel", "Inter-agent loops", "1 - 2"):
+    for needle in (
+        "Scores",
+        "global",
+        "Links: bytes by channel",
+        "Inter-agent loops",
+        "1 - 2",
+        "55 / 4 / 1",
+    ):
         assert needle in text
     imgs = _images(text)
     # own trajectories, global trajectories, 2 links, loops timeline
