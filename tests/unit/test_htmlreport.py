@@ -71,6 +71,7 @@ def _scene_and_run(tmp_path, global_offset_m: float = 0.0):
                     "map_size_mb": 1.5,
                     "map_time_per_keyframe_s": 0.8,
                     "psnr_db": 24.0,
+                    "tracking": {"ok": 55, "weak": 4, "lost": 1, "not_ok": []},
                 }
             )
         )
