@@ -18,8 +18,12 @@ from cli.options import (
     MaxFramesOpt,
     PresetOpt,
     ResizeOpt,
+    RrdOpt,
     SetOpt,
     StrideOpt,
+    ViewerAddrOpt,
+    ViewerImagesOpt,
+    ViewerOpt,
 )
 
 _NET = "Network"
@@ -129,6 +133,10 @@ def start(
     max_frames: MaxFramesOpt = None,
     resize: ResizeOpt = None,
     camera: CameraOpt = None,
+    viewer: ViewerOpt = None,
+    viewer_addr: ViewerAddrOpt = None,
+    rrd: RrdOpt = None,
+    viewer_images: ViewerImagesOpt = 10,
 ) -> None:
     """Run one agent daemon: SLAM on SEQ in its own frame (GT poses are never read), talking
     to its peers over zenoh under a budget; verified overlaps put agents in one global frame."""
@@ -136,8 +144,12 @@ def start(
     from mcnd.config import load_config
     from mcnd.errors import InputError
     from mcnd.net.links import parse_rate, parse_size
+    from mcnd.viz.rerun_view import check_view_flags
 
     cfg = load_config(preset, config, set_ or [])
+    view = None
+    if check_view_flags(viewer, rrd, viewer_addr, viewer_images):
+        view = (rrd, viewer_addr, viewer_images)
     if agent < 0:
         raise InputError("--agent", "agent ids are non-negative integers")
     cfg.agent.agent_id = agent
@@ -159,7 +171,7 @@ def start(
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     _logging()
     run = out if out is not None else Path("runs") / swarm
-    rc = run_agent(cfg, sequence, run / f"agent{agent}")
+    rc = run_agent(cfg, sequence, run / f"agent{agent}", view=view)
     sys.exit(rc)  # typer.Exit would be swallowed with standalone_mode=False (cli/main.py)
 
 
@@ -184,15 +196,35 @@ def launch(
     stride: StrideOpt = 1,
     max_frames: MaxFramesOpt = None,
     resize: ResizeOpt = None,
+    viewer: ViewerOpt = None,
+    viewer_addr: ViewerAddrOpt = None,
+    rrd: Annotated[
+        bool,
+        typer.Option(
+            "--rrd",
+            help="Each agent saves its live view as RUN/agent<k>/view.rrd "
+            "(`rerun RUN/agent*/view.rrd` opens them as one recording).",
+            rich_help_panel="Live view",
+        ),
+    ] = False,
+    viewer_images: ViewerImagesOpt = 10,
 ) -> None:
     """Start N daemons on this machine on loopback, follow them, print per-link totals."""
     from mcnd.agent.launch import launch_agents
     from mcnd.config import load_config
     from mcnd.eval.linkreport import build_report, format_totals
     from mcnd.net.links import parse_rate, parse_size
+    from mcnd.viz.rerun_view import check_view_flags
 
     load_config(preset, config, set_ or [])  # bad config fails here, not in N daemons
+    check_view_flags(viewer, Path("x.rrd") if rrd else None, viewer_addr, viewer_images)
     args: list[str] = ["--swarm", swarm]
+    if viewer is not None:
+        args += ["--viewer", viewer, "--viewer-images", str(viewer_images)]
+        if viewer_addr is not None:
+            args += ["--viewer-addr", viewer_addr]
+    elif rrd:
+        args += ["--viewer-images", str(viewer_images)]
     if budget is not None:
         parse_rate(budget, "--budget")
         args += ["--budget", budget]
@@ -218,7 +250,10 @@ def launch(
     if resize is not None:
         args += ["--resize", resize]
     run = out if out is not None else Path("runs") / "launch"
-    res = launch_agents(agents, data, run, args)
+    per_agent = None
+    if rrd and viewer is None:
+        per_agent = lambda k: ["--rrd", str(run / f"agent{k}" / "view.rrd")]  # noqa: E731
+    res = launch_agents(agents, data, run, args, per_agent_args=per_agent)
     print()
     try:
         print(format_totals(build_report(run)))

@@ -183,6 +183,7 @@ class Daemon:
         loop_period_s: float = 0.2,
         fusion: Any = None,
         global_mesh_voxel_m: float = 0.0,
+        view: Any = None,
     ):
         from protocol import keys
 
@@ -208,6 +209,9 @@ class Daemon:
         self.loop_period_s = loop_period_s
         self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
         self._slam_started: float | None = None
+        self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
+        self._viewed_edges: set = set()
+        self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.queries_refused = 0
 
@@ -351,6 +355,8 @@ class Daemon:
                 log.exception("agent %d: final fusion / global_mesh.ply failed", self.agent)
         self._set_state("failed" if failed else "done")
         self.write_reports(final=True)
+        if self.view is not None:
+            self.view.close()
         self.links.close()
         return 1 if failed else 0
 
@@ -389,6 +395,8 @@ class Daemon:
                     self._on_keyframe(frame, res.keyframe_id)
                 if res.map_iters:
                     self._fuse()
+                if self.view is not None:
+                    self._view_step(frame, res)
                 self._send_pose_updates(force=False)
             self._send_pose_updates(force=True)
             self._take_snapshot()
@@ -520,6 +528,51 @@ class Daemon:
                     rnd.result.disagreement_after_cm,
                 )
         return ran
+
+    # ------------------------------------------------------------------ live view
+    def _view_step(self, frame: Any, res: Any) -> None:
+        """The step in the live view: own frame always, the global frame once registered."""
+        from mcnd.viz.rerun_view import log_step
+
+        K = self.sequence.intrinsics.K
+        log_step(self.view, frame, res, K)
+        frames = self._peer_frames()
+        if len(frames) > 1 and self.agent in frames:
+            pose = frames[self.agent] @ np.asarray(res.pose)
+            self.view.camera(res.index, pose, K, state=res.track_state, frame_name="global")
+
+    def _view_network(self) -> None:
+        """Per-channel link rates and new inter-agent loop edges (report thread)."""
+        now = self.elapsed()
+        for l in self.links.all():
+            t = l.totals()
+            sent = {c: v.sent_bytes for c, v in t.channels.items()}
+            prev = self._view_prev.get(t.remote)
+            if prev is not None and now > prev[0]:
+                for c, b in sent.items():
+                    self.view.link_rate(now, t.remote, c, (b - prev[1].get(c, 0)) / (now - prev[0]))
+            self._view_prev[t.remote] = (now, sent)
+        if self.loops is None:
+            return
+        frames = self._peer_frames()
+        for e in self.loops.frames_doc()["edges"]:
+            key = (e["a"], e["kf_a"], e["b"], e["kf_b"])
+            if key in self._viewed_edges or e["a"] not in frames or e["b"] not in frames:
+                continue
+            ends = []
+            for agent, kf in ((e["a"], e["kf_a"]), (e["b"], e["kf_b"])):
+                if agent == self.agent:
+                    pose = self.own_pose(kf)
+                else:
+                    with self.lock:
+                        pose = (
+                            self.records[agent].kf_poses.get(kf) if agent in self.records else None
+                        )
+                ends.append(None if pose is None else (frames[agent] @ pose)[:3, 3])
+            if all(p is not None for p in ends):
+                self._viewed_edges.add(key)
+                other = e["b"] if e["a"] == self.agent else e["a"]
+                self.view.loop_edge(self.progress.frame, other, ends[0], ends[1])
 
     def write_global_mesh(self) -> None:
         """global_mesh.ply: the own field where this agent observed, the registered peers'
@@ -849,6 +902,8 @@ class Daemon:
         while not self.finished.wait(self.report_period_s):
             try:
                 self.write_reports(final=False)
+                if self.view is not None:
+                    self._view_network()
                 if self.elapsed() >= next_stats:
                     self.publish_stats()
                     next_stats = self.elapsed() + self.stats_period_s
@@ -994,6 +1049,17 @@ class Daemon:
         self.transport.put(self.keys.stats_key(self.swarm, self.agent), payload, channel="stats")
 
 
+def _open_view(view: tuple | None, agent: int, swarm: str):
+    """A LiveView from (rrd, addr, image_every), one recording id per swarm (so the agents
+    of a swarm appear together in one viewer, or in one recording across their .rrd files)."""
+    if view is None:
+        return None
+    from mcnd.viz.rerun_view import LiveView
+
+    rrd, addr, every = view
+    return LiveView(agent, rrd=rrd, addr=addr, image_every=every, recording_id=f"mcnd-{swarm}")
+
+
 def _box_corners(lo: np.ndarray, hi: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(8, 3) corners of the box lo..hi moved by T (4, 4)."""
     c = np.array(
@@ -1008,7 +1074,7 @@ def _version() -> str:
     return f"mcnd {mcnd.__version__}"
 
 
-def run_agent(cfg: Any, sequence: Any, run_dir: str | Path) -> int:
+def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None = None) -> int:
     """Build a Daemon from a Config (the factory) and run it; the process exit code.
 
     Opens the zenoh session of `cfg.net`, one metered link per peer with the
@@ -1107,6 +1173,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path) -> int:
             loop_period_s=ag.loop_period_s,
             fusion=fusion,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
+            view=_open_view(view, ag.agent_id, net.swarm),
         )
         daemon.loops = LoopManager(
             ag.agent_id,

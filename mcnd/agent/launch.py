@@ -85,8 +85,11 @@ def launch_agents(
     echo: Callable[[str], None] = print,
     poll_s: float = 0.5,
     quiet_s: float = 5.0,
+    per_agent_args: Callable[[int], list[str]] | None = None,
 ) -> LaunchResult:
-    """Start N daemons, follow them to the end; per-agent exit codes."""
+    """Start N daemons, follow them to the end; per-agent exit codes.
+
+    per_agent_args(k): extra `mcnd start` arguments of agent k only."""
     from mcnd.net.session import free_tcp_ports
 
     if n < 1:
@@ -105,6 +108,8 @@ def launch_agents(
             if j != k:
                 cmd += ["--connect", endpoints[j]]
         cmd += ["--set", f"agent.wait_peers={n - 1}"] + list(daemon_args)
+        if per_agent_args is not None:
+            cmd += per_agent_args(k)
         run_dir = run / f"agent{k}"
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "status.json").unlink(missing_ok=True)

@@ -119,8 +119,10 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
     e1, e2 = f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"
     extra = ["--linger", "60", "--budget", "250kB/s", "--set", "agent.wait_peers=1"]
     extra += ["--set", "agent.fps=6"]
+    view = {1: ["--rrd", str(run / "agent1" / "view.rrd"), "--viewer-images", "5"], 2: []}
     procs = {
-        k: start(k, data, run, ep, [other], extra) for k, ep, other in ((1, e1, e2), (2, e2, e1))
+        k: start(k, data, run, ep, [other], extra + view[k])
+        for k, ep, other in ((1, e1, e2), (2, e2, e1))
     }
     try:
 
@@ -220,6 +222,21 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
             r["disagreement_after_cm"] <= 1.2 * r["disagreement_before_cm"] + 0.05 for r in rounds
         ), fu
         assert (run / f"agent{k}" / "global_mesh.ply").stat().st_size > 0
+
+    # agent 1's live view (a Rerun recording): its camera in its own and the global frame,
+    # its link rates by channel, the inter-agent loop edges
+    from rerun.chunk import RrdReader
+
+    ents = {str(c.entity_path) for c in RrdReader(run / "agent1" / "view.rrd").stream().to_chunks()}
+    for e in (
+        "/agent1/camera",
+        "/agent1/trajectory",
+        "/agent1/camera/rgb",
+        "/agent1/camera_global",
+        "/links/1_to_2/desc",
+        "/loops/1_2",
+    ):
+        assert e in ents, (e, sorted(ents))
 
     # mcnd report renders the run: tables and one plot per directed link
     r = subprocess.run(MCND + ["report", str(run)], cwd=ROOT, capture_output=True, text=True)
