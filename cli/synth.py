@@ -17,7 +17,12 @@ def synth(
     ] = "room",
     size: Annotated[str, typer.Option("--size", metavar="WxH", help="Image size.")] = "320x240",
     noise: Annotated[
-        str, typer.Option("--noise", help="none, or kinect (depth noise, holes; RGB noise).")
+        str,
+        typer.Option(
+            "--noise",
+            help="none, kinect (depth noise, holes; RGB noise) or strong (3x the depth "
+            "noise, blob holes, more RGB noise).",
+        ),
     ] = "none",
     overlap: Annotated[
         float,
@@ -33,6 +38,21 @@ def synth(
             "--overlap does not apply).",
         ),
     ] = "out-and-back",
+    texture: Annotated[
+        float, typer.Option("--texture", help="Texture contrast: 1 rich .. 0.1 weak, 0 blank.")
+    ] = 1.0,
+    blank: Annotated[
+        str | None,
+        typer.Option("--blank", metavar="A:B", help="Frames A..B-1 lose their texture."),
+    ] = None,
+    zero_depth: Annotated[
+        str | None,
+        typer.Option("--zero-depth", metavar="A:B", help="Frames A..B-1 have no depth."),
+    ] = None,
+    cut: Annotated[
+        str | None,
+        typer.Option("--cut", metavar="A:B", help="Frames A..B-1 are removed (a jump)."),
+    ] = None,
 ) -> None:
     """Render a procedural indoor scene for N agents in the Replica layout, with the GT mesh."""
     from mcnd.data.camera import parse_size
@@ -49,6 +69,10 @@ def synth(
         overlap=overlap,
         seed=seed,
         path=path,
+        texture=texture,
+        blank=_range(blank, "--blank"),
+        zero_depth=_range(zero_depth, "--zero-depth"),
+        cut=_range(cut, "--cut"),
     ).validate()
     r = generate(out, spec)
     for d in r.agent_dirs:
@@ -67,6 +91,19 @@ def synth(
         f"max {r.max_step_cm:.2f} cm / {r.max_step_deg:.2f} deg; "
         f"depth 5-95%: {r.depth_range_m[0]:.2f}-{r.depth_range_m[1]:.2f} m; {r.seconds:.1f} s"
     )
+
+
+def _range(text: str | None, name: str) -> tuple[int, int] | None:
+    """'A:B' -> (A, B); a clear error otherwise."""
+    from mcnd.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise InputError(name, f"expected A:B (frame numbers), got {text!r}") from None
+    return a, b
 
 
 def register(app: typer.Typer) -> None:

@@ -32,7 +32,7 @@ from mcnd.errors import InputError
 from mcnd.types import Frame, Intrinsics
 
 SCENES = ("room", "apartment", "corridor")
-NOISES = ("none", "kinect")
+NOISES = ("none", "kinect", "strong")
 PATHS = ("out-and-back", "loop")
 
 EFFORT_M = 0.015  # one effort unit of travel (m)
@@ -61,6 +61,11 @@ class SynthSpec:
     seed: int = 0
     fov_deg: float = 70.0
     path: str = "out-and-back"  # or "loop": once around a closed tour, back to the start
+    texture: float = 1.0  # contrast of every surface texture (1 rich .. 0.1 weak, 0 blank)
+    # test-sequence perturbations, [start, stop) in frames of the planned trajectory:
+    blank: tuple[int, int] | None = None  # texture gone (RGB keeps only smooth shading)
+    zero_depth: tuple[int, int] | None = None  # depth all zeros (sensor dropout)
+    cut: tuple[int, int] | None = None  # frames removed: the camera jumps across them
 
     def validate(self) -> SynthSpec:
         if self.scene not in SCENES:
@@ -83,6 +88,15 @@ class SynthSpec:
             raise InputError("--overlap", f"must be in [0, 1), got {self.overlap}")
         if not 20.0 <= self.fov_deg <= 120.0:
             raise InputError("fov_deg", f"must be in 20..120, got {self.fov_deg}")
+        if not 0.0 <= self.texture <= 4.0:
+            raise InputError("--texture", f"must be in [0, 4], got {self.texture}")
+        for name, r in (("--blank", self.blank), ("--zero-depth", self.zero_depth)):
+            if r is not None and not 0 <= r[0] < r[1] <= self.frames:
+                raise InputError(name, f"range {r[0]}:{r[1]} is not inside 0:{self.frames}")
+        if self.cut is not None and not 0 < self.cut[0] < self.cut[1] < self.frames:
+            raise InputError(
+                "--cut", f"range {self.cut[0]}:{self.cut[1]} must be inside 1:{self.frames - 1}"
+            )
         return self
 
     def intrinsics(self) -> Intrinsics:
@@ -912,12 +926,14 @@ def build_scene(spec: SynthSpec) -> Scene:
             )
             light_rooms.append(r)
     verts, tris = _weld(np.concatenate(b.verts), np.concatenate(b.tris))
+    materials = mats.freeze()
+    materials.amp = materials.amp * spec.texture
     return Scene(
         kind=spec.scene,
         vertices=verts,
         triangles=tris,
         tri_material=np.concatenate(b.mats),
-        materials=mats.freeze(),
+        materials=materials,
         lights=np.array(lights),
         light_rooms=light_rooms,
         rooms=rooms,
@@ -1006,6 +1022,45 @@ def kinect_noise(
     zn = np.where(valid & ~drop & (zn > 0.3), zn, 0.0).astype(np.float32)
     noisy = np.clip(np.round(rgb.astype(np.float64) + rng.normal(0, 2.0, rgb.shape)), 0, 255)
     return noisy.astype(np.uint8), zn
+
+
+def strong_noise(
+    rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kinect noise, then worse: depth sigma tripled (0.0036 + 0.0057 (z - 0.4)^2 m in all),
+    2 % more random dropouts, 6 blob holes of 4-16 px radius at 320 px wide (specular /
+    dark patches),
+    and RGB noise of 5 levels."""
+    import cv2
+
+    rgb, zn = kinect_noise(rgb, depth, rng)
+    z = zn.astype(np.float64)
+    extra = np.sqrt(8.0) * (0.0012 + 0.0019 * (z - 0.4) ** 2)  # kinect's + this = 3x sigma
+    z = np.where(z > 0, z + rng.normal(size=z.shape) * extra, 0.0)
+    holes = np.zeros(z.shape, np.uint8)
+    H, W = z.shape
+    for _ in range(6):
+        c = (int(rng.integers(W)), int(rng.integers(H)))
+        cv2.circle(holes, c, max(1, round(int(rng.integers(4, 17)) * W / 320)), 1, -1)
+    z[(holes > 0) | (rng.uniform(size=z.shape) < 0.02)] = 0.0
+    noisy = np.clip(np.round(rgb.astype(np.float64) + rng.normal(0, 4.6, rgb.shape)), 0, 255)
+    return noisy.astype(np.uint8), np.where(z > 0.3, z, 0.0).astype(np.float32)
+
+
+def blank_texture(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> the same view with its texture gone: a wide blur keeps only
+    the smooth shading (a blank wall), plus 2 levels of sensor noise (fixed seed)."""
+    import cv2
+
+    H, W = rgb.shape[:2]
+    s = 0.15 * max(H, W)
+    flat = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), s, borderType=cv2.BORDER_REFLECT)
+    noise = np.random.default_rng(0).normal(0, 2.0, rgb.shape)
+    return np.clip(np.round(flat + noise), 0, 255).astype(np.uint8)
+
+
+def _in(i: int, r: tuple[int, int] | None) -> bool:
+    return r is not None and r[0] <= i < r[1]
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -1292,13 +1347,23 @@ def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
         d = out / f"agent{k + 1}"
         rng = np.random.default_rng(seeds[k])
         with ReplicaWriter(d, intr, REPLICA_DEPTH_SCALE) as w:
+            n = 0
             for i, T in enumerate(poses):
+                if _in(i, spec.cut):
+                    continue
                 rgb, depth = render(scene, intr, T)
                 if spec.noise == "kinect":
                     rgb, depth = kinect_noise(rgb, depth, rng)
+                elif spec.noise == "strong":
+                    rgb, depth = strong_noise(rgb, depth, rng)
+                if _in(i, spec.blank):
+                    rgb = blank_texture(rgb)
+                if _in(i, spec.zero_depth):
+                    depth = np.zeros_like(depth)
                 if i % 5 == 0:
                     depths.append(depth[depth > 0][::7])
-                w.write(Frame(i, i / FPS, rgb, depth, T))
+                w.write(Frame(n, n / FPS, rgb, depth, T))
+                n += 1
         dirs.append(d)
     write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
@@ -1309,7 +1374,7 @@ def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
     return SynthResult(
         out_dir=out,
         agent_dirs=dirs,
-        frames=spec.frames,
+        frames=spec.frames - (spec.cut[1] - spec.cut[0] if spec.cut else 0),
         intrinsics=intr,
         overlaps=measure_overlap(scene, trajs) if spec.agents > 1 else [],
         mean_step_cm=float(dt.mean() * 100),
