@@ -32,6 +32,15 @@ def run(
     gt_poses: Annotated[
         bool, typer.Option("--gt-poses", help="Map with the sequence's GT poses (no tracking).")
     ] = False,
+    init: Annotated[
+        str | None,
+        typer.Option(
+            "--init",
+            help="First camera pose: identity (the camera is its own origin) or gt (the "
+            "first frame's GT pose, to compare in the GT frame without alignment); "
+            "default: tracking.init (identity).",
+        ),
+    ] = None,
     preset: PresetOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
@@ -60,9 +69,15 @@ def run(
 
     cfg = load_config(preset, config, set_ or [])
     check_view_flags(viewer, rrd, viewer_addr, viewer_images)
+    if init is not None:
+        if init not in ("identity", "gt"):
+            raise InputError("--init", f"must be identity or gt, got {init!r}")
+        cfg.tracking.init = init
     seq = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     if gt_poses and not seq.has_gt_poses:
         raise InputError(data, "--gt-poses given but the sequence has no GT poses")
+    if cfg.tracking.init == "gt" and not gt_poses and not seq.has_gt_poses:
+        raise InputError(data, "--init gt given but the sequence has no GT poses")
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

@@ -141,6 +141,22 @@ class TrackingConfig:
     global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
     photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points
+    init: str = "identity"  # first camera: identity (its own origin) or gt (its GT pose)
+    # failure detection and recovery (mcnd/tracking/recovery.py)
+    max_speed_m_s: float = 2.0  # physical bound on camera speed between frames
+    max_rot_deg_s: float = 180.0  # physical bound on camera rotation rate
+    fps: float = 30.0  # frame rate assumed when timestamps do not advance
+    ok_inliers: float = 0.35  # flow-consistent share of keyframe points for an ok frame
+    ok_agreement: float = 0.6  # warped keyframe depth agreeing with the frame's, to accept
+    min_texture: float = 0.25  # textured share of the image below which flow is not trusted
+    min_depth_valid: float = 0.2  # below this share of pixels with depth, depth is missing
+    fallback: bool = True  # point-to-plane ICP against the keyframe when the flow path is weak
+    icp_min_fitness: float = 0.6  # share of keyframe points the fallback ICP must match
+    icp_min_conditioning: float = 0.01  # below: the geometry (a plane) leaves ICP free
+    reinit_after: int = 15  # lost frames without relocalisation before a restart (0 = never)
+    relocalise: bool = True  # ORB + RANSAC against earlier keyframes when lost
+    reloc_candidates: int = 12  # keyframes tried per relocalisation
+    reloc_min_inliers: int = 25  # RANSAC inliers (3-D/3-D, 5 cm) to accept one
 
     @classmethod
     def for_preset(cls, name: str) -> TrackingConfig:

@@ -56,6 +56,32 @@ class Frame:
 
 
 @dataclass
+class TrackQuality:
+    """How one frame's pose was judged (mcnd.tracking.recovery).
+
+    estimator: flow (DIS + DBA), icp (the point-to-plane ICP fallback), reloc
+    (relocalised against an earlier keyframe), reinit (a restart at the last
+    accepted pose after a long loss) or none (lost); inliers: share
+    of the keyframe's points with confident flow (nan when not measured);
+    depth_valid: share of the frame's pixels with depth; agreement: share of
+    the warped keyframe's depth that agrees with the frame's (nan without
+    depth); step_m / step_deg: the motion since the last accepted pose, and
+    within_bound: whether that is physically possible in the time between.
+    For icp, inliers is the ICP fitness (share of keyframe points matched).
+    """
+
+    estimator: str
+    inliers: float
+    depth_valid: float
+    agreement: float
+    step_m: float
+    step_deg: float
+    within_bound: bool
+    conditioning: float = float("nan")  # icp: smallest / largest information eigenvalue
+    texture: float = float("nan")  # share of the image with intensity gradient
+
+
+@dataclass
 class TrackResult:
     """What a pose source (the tracker, or GT poses) says about one frame.
 
@@ -64,12 +90,25 @@ class TrackResult:
     id -> refined (4, 4) camera-to-world pose, for keyframes whose pose
     changed in this step (window BA, loop closure); loop_closed: a loop
     closure ran in this step.
+
+    state: "ok" (tracked by the main path, trusted: may train the map),
+    "weak" (a pose from the fallback estimator, a relocalisation, or without
+    depth to check it: kept in the trajectory, never used for mapping) or
+    "lost" (no pose could be verified: the last accepted pose is repeated);
+    relocalised: this frame's pose came from relocalisation against an
+    earlier keyframe; interpolated: numbers (0-based, in tracking order) of
+    earlier lost frames whose poses this step re-solved by interpolation;
+    quality: the measurements behind the state (None for GT poses).
     """
 
     pose: np.ndarray
     keyframe_id: int | None = None
     updated_keyframes: dict[int, np.ndarray] | None = None
     loop_closed: bool = False
+    state: str = "ok"
+    relocalised: bool = False
+    interpolated: list[int] | None = None
+    quality: TrackQuality | None = None
 
     @property
     def is_keyframe(self) -> bool:

@@ -98,6 +98,22 @@ def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> Pos
 # --------------------------------------------------------------------------- results
 
 
+def tracking_summary(states: list[str]) -> dict:
+    """Counts of ok / weak / lost frames and the [first, last] step numbers of each
+    stretch that was not ok, for report.json."""
+    out: dict = {k: states.count(k) for k in ("ok", "weak", "lost")}
+    stretches: list[list] = []
+    for n, st in enumerate(states):
+        if st == "ok":
+            continue
+        if stretches and stretches[-1][2] == st and stretches[-1][1] == n - 1:
+            stretches[-1][1] = n
+        else:
+            stretches.append([n, n, st])
+    out["not_ok"] = stretches
+    return out
+
+
 @dataclass
 class StepTimings:
     track_s: float = 0.0
@@ -116,6 +132,7 @@ class StepResult:
     timings: StepTimings
     submap: int = 0
     refined_keyframes: dict[int, np.ndarray] | None = None  # mapping-side BA, when enabled
+    track_state: str = "ok"  # ok / weak / lost (TrackResult.state); only ok frames map
 
 
 @dataclass
@@ -234,16 +251,25 @@ class Pipeline:
         tr = self._track(frame)
         t1 = time.perf_counter()
         self._apply_keyframe_updates(tr.updated_keyframes)
-        submap = self._ensure_submap(frame, tr.pose)
-        if tr.keyframe_id is not None:
+        trusted = tr.state == "ok"  # weak / lost frames never train the field or add submaps
+        submap = self._ensure_submap(frame, tr.pose) if trusted else self.active
+        if tr.keyframe_id is not None and trusted:
             self._add_keyframe(tr.keyframe_id, frame, tr.pose, submap)
         t2 = time.perf_counter()
-        iters, loss, refined = self._map(frame, tr, submap)
+        iters, loss, refined = self._map(frame, tr, submap) if trusted else (0, None, {})
         t3 = time.perf_counter()
         timings = StepTimings(t1 - t0, t2 - t1, t3 - t2, t3 - t0)
         self._stamps.append(frame.timestamp)
         res = StepResult(
-            frame.index, tr.pose, tr.keyframe_id, iters, loss, timings, submap, refined or None
+            frame.index,
+            tr.pose,
+            tr.keyframe_id if trusted else None,
+            iters,
+            loss,
+            timings,
+            submap,
+            refined or None,
+            tr.state,
         )
         self.steps.append(res)
         return res
@@ -472,6 +498,7 @@ class Pipeline:
             "final_loss": last,
             "per_keyframe": self.kf_log,
             "device": str(self.chain.device),
+            "tracking": tracking_summary([s.track_state for s in self.steps]),
         }
         if views is not None:
             rep["psnr_db"] = float(np.mean([v["psnr_db"] for v in views])) if views else None

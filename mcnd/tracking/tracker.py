@@ -21,10 +21,24 @@ loop_spacing keyframes (at both ends), so the bounded loop-edge budget
 first revisit.
 
 Frames are stored relative to their reference keyframe, so `trajectory()`
-follows every later keyframe refinement (re-anchoring). The first frame's
-pose is its GT pose when the frame carries one (so estimates are expressed
-in the GT frame, which the evaluation's alignment makes irrelevant), else
-the identity.
+follows every later keyframe refinement (re-anchoring). The first camera is
+the origin (identity), unless init="gt" asks for the first frame's GT pose
+(for comparisons in the GT frame; the evaluation's alignment makes it
+irrelevant otherwise).
+
+Failure detection and recovery (mcnd.tracking.recovery): every frame's pose
+is judged on the flow's inlier share, the depth agreement of the warped
+keyframe and a physical speed bound (max_speed_m_s, max_rot_deg_s over the
+time since the last accepted pose). A frame that passes is "ok": it feeds
+the constant-velocity prediction and may become a keyframe. One that does
+not is retried with a second estimator on the same frame (Open3D RGB-D
+odometry against the keyframe, at the flow resolution); a pose from it that
+passes the depth check and the bound is "weak" (kept, never a keyframe,
+never extrapolated). When that fails too the frame is relocalised against
+earlier keyframes (ORB + 3-D RANSAC, refined by the odometry, checked by
+depth agreement), else it is "lost" and keeps the last accepted pose. On
+the first accepted frame after a lost stretch the stretch's poses are
+interpolated between its two ends (TrackResult.interpolated says which).
 """
 
 from __future__ import annotations
@@ -36,6 +50,7 @@ import numpy as np
 import torch
 
 from mcnd.config import TrackingConfig
+from mcnd.errors import InputError
 from mcnd.geometry import se3
 from mcnd.tracking import dba
 from mcnd.tracking.covisibility import rigid_flow
@@ -47,7 +62,20 @@ from mcnd.tracking.flow import (
     rigid_dense_flow,
 )
 from mcnd.tracking.loop import global_solve, loop_candidates, loop_correction
-from mcnd.types import Frame, Intrinsics, TrackResult
+from mcnd.tracking.recovery import (
+    Features,
+    MotionModel,
+    cloud,
+    depth_agreement,
+    icp,
+    interpolate_pose,
+    match_rigid,
+    orb_features,
+    rgbd_odometry,
+    step_within_bound,
+    texture_share,
+)
+from mcnd.types import Frame, Intrinsics, TrackQuality, TrackResult
 
 
 @dataclass
@@ -58,6 +86,9 @@ class _Keyframe:
     z_prior: torch.Tensor  # (M,) inverse depth from the sensor
     prior_valid: torch.Tensor  # (M,) bool
     photo: _PhotoFrame | None = None
+    orb: Features | None = None  # relocalisation features, made on first use
+    cloud: object | None = None  # open3d cloud for the ICP fallback, made on first use
+    texture: float = 1.0  # recovery.texture_share of its image
 
 
 @dataclass
@@ -94,6 +125,15 @@ class TrackerStats:
     loop_closures: int = 0
     global_solves: int = 0
     loop_log: list[tuple[int, int, float, float]] = field(default_factory=list)
+    ok: int = 0
+    weak: int = 0
+    lost: int = 0
+    fallbacks: int = 0  # frames whose pose came from the second estimator
+    relocalisations: int = 0
+    recoveries: int = 0  # lost stretches ended by an accepted frame
+    interpolated: int = 0  # lost frames re-solved by interpolation
+    longest_lost: int = 0  # frames in the longest lost stretch
+    reinitialisations: int = 0  # restarts at the last accepted pose after a long loss
 
 
 class Tracker:
@@ -122,8 +162,38 @@ class Tracker:
         loop_min_correction: tuple[float, float] = (0.005, 0.2),
         photo_weight: float = 0.0,
         photo_stride: int = 4,
+        init: str = "identity",
+        max_speed_m_s: float = 2.0,
+        max_rot_deg_s: float = 180.0,
+        fps: float = 30.0,
+        ok_inliers: float = 0.35,
+        ok_agreement: float = 0.6,
+        min_depth_valid: float = 0.2,
+        fallback: bool = True,
+        relocalise: bool = True,
+        reloc_candidates: int = 12,
+        reloc_min_inliers: int = 25,
+        icp_min_fitness: float = 0.6,
+        icp_min_conditioning: float = 0.01,
+        reinit_after: int = 15,
+        min_texture: float = 0.25,
         device: str = "cpu",
     ):
+        self.icp_min_fitness = icp_min_fitness
+        self.anchor_fitness = 0.75
+        self.min_texture = min_texture
+        self.icp_min_conditioning = icp_min_conditioning
+        self.reinit_after = reinit_after
+        self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
+        self._kf_frame: list[int] = []  # keyframe -> number of the frame it was made from
+        if init not in ("identity", "gt"):
+            raise ValueError(f"init must be identity or gt, got {init!r}")
+        self.init = init
+        self.max_speed_m_s, self.max_rot_deg_s, self.fps = max_speed_m_s, max_rot_deg_s, fps
+        self.ok_inliers, self.ok_agreement = ok_inliers, ok_agreement
+        self.min_depth_valid = min_depth_valid
+        self.fallback, self.relocalise = fallback, relocalise
+        self.reloc_candidates, self.reloc_min_inliers = reloc_candidates, reloc_min_inliers
         self.intr = intrinsics
         self.flow = flow
         self.kf_flow_px = kf_flow_px
@@ -164,31 +234,39 @@ class Tracker:
         self.z = torch.zeros(0, len(self.grid_np), dtype=self.dt, device=self.dev)
         self.edges: dict[tuple[int, int], _Edge] = {}
         self.frames: list[tuple[int, np.ndarray]] = []  # (reference kf, G_t G_kf^-1)
-        self._last_G: np.ndarray | None = None
-        self._prev_G: np.ndarray | None = None
+        self.motion: MotionModel | None = None
+        self._base_frame = 0  # number of the frame that gave the motion base
+        self._ref = 0  # the keyframe frames are tracked against
+        self._lost: list[int] = []  # numbers of the frames lost since the last accepted one
+        self.states: list[str] = []  # per frame: ok, weak or lost
+        self._orb = cv2.ORB_create(nfeatures=500, fastThreshold=10)
         self.stats = TrackerStats()
 
     # ------------------------------------------------------------------ per frame
     def track(self, frame: Frame) -> TrackResult:
-        """Estimate the pose of `frame`; add a keyframe when the flow says so."""
+        """Estimate the pose of `frame`, judge it, recover when the flow path fails;
+        add a keyframe when an ok frame's flow says so."""
         image = self.flow.prepare(frame.rgb)
         z_s, z_ok = self._grid_inverse_depth(frame.depth)
+        depth_small = self._small_depth(frame.depth)
         photo = self._photo_frame(frame) if self.photo_weight > 0 else None
         self.stats.frames += 1
         if not self.kfs:
-            c2w = frame.pose if frame.pose is not None else np.eye(4)
-            G0 = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
-            kid = self._add_keyframe(frame, image, z_s, z_ok, G0, photo)
-            return self._finish(G0, kid, {}, False)
-        k = len(self.kfs) - 1
-        G_pred = self._predict()
-        G_cur, f_kc, f_ck = self._motion_only(k, image, frame.depth, z_s, z_ok, G_pred, photo)
+            return self._first_frame(frame, image, z_s, z_ok, photo)
+        k = self._ref
+        G_pred = self.motion.predict()
+        G_cur, f_kc, f_ck = self._motion_only(k, image, depth_small, z_s, z_ok, G_pred, photo)
+        q = self._assess(k, G_cur, depth_small, frame, "flow", self._inlier_share(k, f_kc))
+        q.texture = min(texture_share(image.full), self.kfs[k].texture)
+        if not self._is_ok(q):
+            return self._recover(frame, image, depth_small, G_pred, G_cur, q, (z_s, z_ok, photo))
         if f_kc.mean_flow(self.grid_np) < self.kf_flow_px:
-            return self._finish(G_cur, None, {}, False)
+            return self._finish(G_cur, None, {}, False, frame, q)
         before = self.G.clone()
-        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo)
-        self._put_edge(k, kid, f_kc)
-        self._put_edge(kid, k, f_ck)
+        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo, depth_small)
+        if self._textured(k):  # flow to a blank anchor measures nothing
+            self._put_edge(k, kid, f_kc)
+            self._put_edge(kid, k, f_ck)
         self._connect_window(kid)
         loop_closed = False
         if self.loop_closure:
@@ -196,24 +274,213 @@ class Tracker:
         self._window_ba(kid)
         changed = (self.G[: len(before)] - before).abs().amax((1, 2)) > 1e-12
         updated = {int(i): self._c2w(int(i)) for i in changed.nonzero()[:, 0]}
-        return self._finish(self.G[kid].cpu().numpy(), kid, updated, loop_closed)
+        return self._finish(self.G[kid].cpu().numpy(), kid, updated, loop_closed, frame, q)
 
-    def _finish(self, G_cur: np.ndarray, kid: int | None, updated: dict, loop: bool) -> TrackResult:
-        ref = kid if kid is not None else len(self.kfs) - 1
+    def _first_frame(self, frame, image, z_s, z_ok, photo) -> TrackResult:
+        """The first frame is keyframe 0 at the origin (or its GT pose with init="gt")."""
+        c2w = frame.pose if self.init == "gt" and frame.pose is not None else np.eye(4)
+        G0 = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
+        kid = self._add_keyframe(frame, image, z_s, z_ok, G0, photo)
+        self.motion = MotionModel(G0, frame.timestamp)
+        nan = float("nan")
+        q = TrackQuality("flow", 1.0, float((frame.depth > 0).mean()), nan, 0.0, 0.0, True)
+        return self._finish(G0, kid, {}, False, frame, q)
+
+    def _finish(
+        self,
+        G_cur: np.ndarray,
+        kid: int | None,
+        updated: dict,
+        loop: bool,
+        frame: Frame,
+        q: TrackQuality,
+        state: str = "ok",
+        relocalised: bool = False,
+    ) -> TrackResult:
+        if kid is not None:
+            self._ref = kid
+        ref = self._ref
+        n = len(self.frames)
         self.frames.append((ref, G_cur @ np.linalg.inv(self.G[ref].cpu().numpy())))
-        self._prev_G, self._last_G = self._last_G, G_cur
+        self.states.append(state)
+        setattr(self.stats, state, getattr(self.stats, state) + 1)
+        interpolated = None
+        if state == "lost":
+            self._lost.append(n)
+            self.stats.longest_lost = max(self.stats.longest_lost, len(self._lost))
+        elif self._lost:
+            interpolated = self._interpolate_lost(G_cur, n)
+        self.motion.update(G_cur, frame.timestamp, state)
+        if state != "lost":
+            self._base_frame = n
         return TrackResult(
             pose=np.linalg.inv(G_cur),
             keyframe_id=kid,
             updated_keyframes=updated or None,
             loop_closed=loop,
+            state=state,
+            relocalised=relocalised,
+            interpolated=interpolated,
+            quality=q,
         )
 
-    def _predict(self) -> np.ndarray:
-        """Constant-velocity prediction of the next w2c pose."""
-        if self._prev_G is None:
-            return self._last_G
-        return self._last_G @ np.linalg.inv(self._prev_G) @ self._last_G
+    # ------------------------------------------------------------------ failure and recovery
+    def _inlier_share(self, k: int, f_kc: GridFlow) -> float:
+        """Share of keyframe k's grid points with depth whose flow is confident."""
+        pv = self.kfs[k].prior_valid.cpu().numpy()
+        return float((f_kc.weight[pv] > 0.5).mean()) if pv.any() else 0.0
+
+    def _elapsed_s(self, frame: Frame) -> float:
+        """Seconds since the last accepted pose (timestamps, else frames / fps)."""
+        dt = frame.timestamp - self.motion.stamp
+        frames = len(self.frames) - self._base_frame
+        return dt if dt > 0 and np.isfinite(dt) else frames / self.fps
+
+    def _assess(
+        self, k: int, G: np.ndarray, depth_small: np.ndarray, frame, estimator: str, inliers
+    ) -> TrackQuality:
+        """Measure a candidate w2c pose G of this frame against keyframe k."""
+        dv = float((depth_small > 0).mean())
+        agree = float("nan")
+        if dv >= self.min_depth_valid:
+            G_ck = G @ np.linalg.inv(self.G[k].cpu().numpy())
+            a = depth_agreement(self.kfs[k].depth_small, depth_small, self.K_small, G_ck)
+            agree = a.agree if a.n * a.overlap * a.observed >= 50 else 0.0
+        ok, dm, dd = step_within_bound(
+            self.motion.base, G, self._elapsed_s(frame), self.max_speed_m_s, self.max_rot_deg_s
+        )
+        return TrackQuality(estimator, inliers, dv, agree, dm, dd, ok)
+
+    def _acceptable(self, q: TrackQuality) -> bool:
+        """A pose that may be kept: within the bound, and its depth agrees (or, without
+        depth to check, its flow is confident)."""
+        if not q.within_bound:
+            return False
+        if q.estimator == "flow" and (
+            q.inliers < 0.5 * self.ok_inliers or q.texture < self.min_texture
+        ):
+            return False
+        if np.isnan(q.agreement):
+            return q.estimator == "flow" and q.inliers >= self.ok_inliers
+        return q.agreement >= self.ok_agreement
+
+    def _is_ok(self, q: TrackQuality) -> bool:
+        """Trusted: the main path, confident flow, depth present and agreeing, in bound."""
+        return (
+            q.estimator == "flow"
+            and q.texture >= self.min_texture
+            and q.inliers >= self.ok_inliers
+            and not np.isnan(q.agreement)
+            and self._acceptable(q)
+        )
+
+    def _recover(self, frame, image, depth_small, G_pred, G_flow, q_flow, kf_data) -> TrackResult:
+        """The flow path is not ok: the best acceptable of (flow, fallback) is weak;
+        else relocalise; else lost (the last accepted pose, flagged).
+
+        A weak ICP frame becomes an anchor keyframe (fixed in every BA, never mapped)
+        when its overlap with the reference runs low or the reference is an anchor a few
+        frames old, so the fallback keeps overlap through a long stretch and the flow
+        path can take over again on an image with texture."""
+        k = self._ref
+        cands = [(G_flow, q_flow)] if self._acceptable(q_flow) else []
+        if self.fallback and q_flow.depth_valid >= self.min_depth_valid:
+            Gk = self.G[k].cpu().numpy()
+            kf = self.kfs[k]
+            if kf.cloud is None:
+                kf.cloud = cloud(kf.depth_small, self.K_small)
+            r = icp(kf.cloud, cloud(depth_small, self.K_small), G_pred @ np.linalg.inv(Gk))
+            if r.fitness >= self.icp_min_fitness and r.conditioning >= self.icp_min_conditioning:
+                q = self._assess(k, r.G_ck @ Gk, depth_small, frame, "icp", r.fitness)
+                q.conditioning = r.conditioning
+                if self._acceptable(q):
+                    cands.append((r.G_ck @ Gk, q))
+        if cands:
+            G, q = max(cands, key=lambda c: np.nan_to_num(c[1].agreement, nan=0.0))
+            kid = None
+            if q.estimator == "icp":
+                self.stats.fallbacks += 1
+                stale = k in self._anchors and len(self.frames) - self._kf_frame[k] >= 3
+                if q.inliers < self.anchor_fitness or stale:
+                    z_s, z_ok, photo = kf_data
+                    kid = self._add_keyframe(frame, image, z_s, z_ok, G, photo, depth_small)
+                    self._anchors.add(kid)
+            return self._finish(G, kid, {}, False, frame, q, "weak")
+        if self.relocalise and q_flow.depth_valid >= self.min_depth_valid:
+            found = self._relocalise(frame, image, depth_small)
+            if found is not None:
+                kid, G, q = found
+                self._ref = kid
+                self.stats.relocalisations += 1
+                return self._finish(G, None, {}, False, frame, q, "weak", relocalised=True)
+        nan = float("nan")
+        if self.reinit_after > 0 and len(self._lost) >= self.reinit_after:
+            # lost too long with nothing to relocalise against: a new start here, at the
+            # last accepted pose (its offset is the motion while lost), flagged weak
+            q = TrackQuality("reinit", q_flow.inliers, q_flow.depth_valid, nan, 0.0, 0.0, True)
+            z_s, z_ok, photo = kf_data
+            G = self.motion.base
+            kid = self._add_keyframe(frame, image, z_s, z_ok, G, photo, depth_small)
+            self._anchors.add(kid)
+            self.stats.reinitialisations += 1
+            return self._finish(G, kid, {}, False, frame, q, "weak")
+        q = TrackQuality("none", q_flow.inliers, q_flow.depth_valid, nan, 0.0, 0.0, True)
+        return self._finish(self.motion.base, None, {}, False, frame, q, "lost")
+
+    def _reloc_candidates(self) -> list[int]:
+        """Keyframes to try: the reference and the latest, then older ones spread evenly."""
+        n, m = len(self.kfs), self.reloc_candidates
+        recent = list(range(n - 1, max(-1, n - 1 - m // 2), -1))
+        older = np.linspace(0, max(0, n - 1 - m // 2), m - len(recent) + 1).round().astype(int)
+        out = [self._ref, *recent, *older.tolist()]
+        return list(dict.fromkeys(i for i in out if 0 <= i < n))[:m]
+
+    def _relocalise(self, frame, image, depth_small):
+        """(keyframe, w2c pose, quality) of this frame against an earlier keyframe, or None.
+
+        ORB features with depth, mutual matches, RANSAC rigid fit, refined by the RGB-D
+        odometry, accepted on inliers and depth agreement (no speed bound: the pose is
+        verified against the map, not extrapolated)."""
+        K = self.intr.K
+        cur = orb_features(image.full, depth_small, K, orb=self._orb)
+        best = None
+        for k in self._reloc_candidates():
+            kf = self.kfs[k]
+            if kf.orb is None:
+                kf.orb = orb_features(kf.image.full, kf.depth_small, K, orb=self._orb)
+            m = match_rigid(cur, kf.orb)
+            if m is None or m.inliers < self.reloc_min_inliers:
+                continue
+            if best is None or m.inliers > best[1].inliers:
+                best = (k, m)
+        if best is None:
+            return None
+        k, m = best
+        kf = self.kfs[k]
+        Gk = self.G[k].cpu().numpy()
+        G_ck = np.linalg.inv(m.T)  # m.T maps current camera points into keyframe k's
+        T = rgbd_odometry(
+            kf.image.small, kf.depth_small, image.small, depth_small, self.K_small, G_ck
+        )
+        G = (T if T is not None else G_ck) @ Gk
+        q = self._assess(k, G, depth_small, frame, "reloc", m.inliers / max(1, m.matches))
+        if np.isnan(q.agreement) or q.agreement < self.ok_agreement:
+            return None
+        return k, G, q
+
+    def _interpolate_lost(self, G_end: np.ndarray, n_end: int) -> list[int]:
+        """Re-solve the poses of the lost frames since the last accepted one: geodesic
+        interpolation between that pose and this one, by frame number."""
+        ref = self._ref
+        G_ref_inv = np.linalg.inv(self.G[ref].cpu().numpy())
+        a, span = self._base_frame, n_end - self._base_frame
+        for n in self._lost:
+            G = interpolate_pose(self.motion.base, G_end, (n - a) / span)
+            self.frames[n] = (ref, G @ G_ref_inv)
+        done, self._lost = self._lost, []
+        self.stats.recoveries += 1
+        self.stats.interpolated += len(done)
+        return done
 
     def _grid_inverse_depth(self, depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W) depth -> (M,) inverse depth at the grid (median where invalid), (M,) valid."""
@@ -274,13 +541,11 @@ class Tracker:
             self.photo_weight,
         )
 
-    def _motion_only(self, k, image, depth, z_s, z_ok, G_pred, photo=None):
+    def _motion_only(self, k, image, depth_small, z_s, z_ok, G_pred, photo=None):
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy()
-        f_kc, f_ck = self._flow(
-            kf.image, image, kf.depth_small, self._small_depth(depth), Gk, G_pred
-        )
+        f_kc, f_ck = self._flow(kf.image, image, kf.depth_small, depth_small, Gk, G_pred)
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
             torch.tensor([0, 1], device=self.dev),
@@ -311,10 +576,13 @@ class Tracker:
         return G[1].cpu().numpy(), f_kc, f_ck
 
     # ------------------------------------------------------------------ keyframes
-    def _add_keyframe(self, frame, image, z_s, z_ok, G, photo=None) -> int:
-        self.kfs.append(
-            _Keyframe(frame.index, image, self._small_depth(frame.depth), z_s, z_ok, photo)
-        )
+    def _add_keyframe(self, frame, image, z_s, z_ok, G, photo=None, depth_small=None) -> int:
+        if depth_small is None:
+            depth_small = self._small_depth(frame.depth)
+        kf = _Keyframe(frame.index, image, depth_small, z_s, z_ok, photo)
+        kf.texture = texture_share(image.full)
+        self.kfs.append(kf)
+        self._kf_frame.append(len(self.frames))
         old = len(self.kfs) - self.window - 1  # just left the window: drop its derived image
         if old >= 0 and self.kfs[old].photo is not None:
             self.kfs[old].photo.image = None
@@ -331,12 +599,20 @@ class Tracker:
         self.stats.edges = len(self.edges)
         self.stats.loop_edges += int(loop) - int(prev is not None and prev.loop)
 
+    def _textured(self, i: int) -> bool:
+        """Has keyframe i enough texture for flow edges (anchors on a blank wall do not)?"""
+        return self.kfs[i].texture >= self.min_texture
+
     def _window_ids(self, kid: int) -> list[int]:
         return list(range(max(0, kid - self.window + 1), kid + 1))
 
     def _connect_window(self, kid: int) -> None:
         """Flow edges from the new keyframe to its most covisible window neighbours."""
-        others = [i for i in self._window_ids(kid)[:-1] if (i, kid) not in self.edges]
+        others = [
+            i
+            for i in self._window_ids(kid)[:-1]
+            if (i, kid) not in self.edges and self._textured(i)
+        ]
         if not others or self.neighbours <= 1:
             return
         o = torch.tensor(others, device=self.dev)
@@ -397,7 +673,7 @@ class Tracker:
             return
         edges = self._stack_edges(keys, local)
         idx = torch.tensor(ids, device=self.dev)
-        fixed = torch.zeros(len(ids), dtype=torch.bool, device=self.dev)
+        fixed = torch.tensor([i in self._anchors for i in ids], device=self.dev)
         fixed[: len(hist) + 1] = True
         zp = torch.stack([self.kfs[i].z_prior for i in ids])
         pv = torch.stack([self.kfs[i].prior_valid for i in ids])
@@ -433,7 +709,7 @@ class Tracker:
         if self.stats.loop_edges >= self.max_loop_edges:
             return False
         win = set(self._window_ids(kid))
-        hist = [i for i in range(kid - self.loop_radius) if i not in win]
+        hist = [i for i in range(kid - self.loop_radius) if i not in win and self._textured(i)]
         cands = loop_candidates(
             self.G,
             self.z,
@@ -570,6 +846,8 @@ class Tracker:
 
 def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
     """The tracker a TrackingConfig describes (CUDA when available)."""
+    if cfg.init not in ("identity", "gt"):
+        raise InputError("tracking.init", f"must be identity or gt, got {cfg.init!r}")
     flow = DenseFlow(
         scale=cfg.flow_scale,
         preset=cfg.flow_preset,
@@ -597,5 +875,20 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         global_ba_iters=cfg.global_ba_iters,
         photo_weight=cfg.photo_weight,
         photo_stride=cfg.photo_stride,
+        init=cfg.init,
+        max_speed_m_s=cfg.max_speed_m_s,
+        max_rot_deg_s=cfg.max_rot_deg_s,
+        fps=cfg.fps,
+        ok_inliers=cfg.ok_inliers,
+        ok_agreement=cfg.ok_agreement,
+        min_depth_valid=cfg.min_depth_valid,
+        fallback=cfg.fallback,
+        relocalise=cfg.relocalise,
+        reloc_candidates=cfg.reloc_candidates,
+        reloc_min_inliers=cfg.reloc_min_inliers,
+        icp_min_fitness=cfg.icp_min_fitness,
+        icp_min_conditioning=cfg.icp_min_conditioning,
+        reinit_after=cfg.reinit_after,
+        min_texture=cfg.min_texture,
         device="cuda" if torch.cuda.is_available() else "cpu",
     )

@@ -16,9 +16,11 @@ def test_tracker_follows_short_synthetic_sequence(synth_scene):
     tracker = make_tracker(TrackingConfig(), seq.intrinsics)
     frames = [seq.frame(i) for i in range(len(seq))]
     results = [tracker.track(f) for f in frames]
-    # the first frame is keyframe 0, anchored at its GT pose
+    # the first frame is keyframe 0, the tracker's origin (identity), tracked ok
     assert results[0].keyframe_id == 0
-    np.testing.assert_allclose(results[0].pose, frames[0].pose, atol=1e-9)
+    np.testing.assert_allclose(results[0].pose, np.eye(4), atol=1e-12)
+    assert all(r.state == "ok" for r in results), [r.state for r in results]
+    assert tracker.stats.ok == len(frames) and tracker.stats.lost == 0
     kf_ids = [r.keyframe_id for r in results if r.is_keyframe]
     assert kf_ids == list(range(len(kf_ids))) and len(kf_ids) >= 3
     assert any(r.updated_keyframes for r in results[1:])
@@ -33,6 +35,14 @@ def test_tracker_follows_short_synthetic_sequence(synth_scene):
     res = ate(Trajectory(traj), Trajectory(gt))
     assert res.rmse_cm < 2.0
     assert res.max_cm < 4.0
+    # init="gt" starts at the first GT pose; the SE(3)-aligned ATE is the same
+    gt_start = make_tracker(TrackingConfig(init="gt"), seq.intrinsics)
+    first = gt_start.track(frames[0])
+    np.testing.assert_allclose(first.pose, frames[0].pose, atol=1e-9)
+    for f in frames[1:]:
+        gt_start.track(f)
+    res_gt = ate(Trajectory(gt_start.trajectory()), Trajectory(gt))
+    assert abs(res_gt.rmse_cm - res.rmse_cm) < 0.05, (res_gt.rmse_cm, res.rmse_cm)
 
 
 def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
@@ -62,3 +72,38 @@ def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
     assert closing and all(r.updated_keyframes for r in closing)
     assert drift < 0.7 * drift0, (drift, drift0)
     assert rmse <= 1.05 * rmse0 and rmse < 1.0, (rmse, rmse0)
+
+
+def test_pipeline_maps_only_ok_frames_and_reports_the_states(tiny_scene, one_thread):
+    """A weak or lost frame trains nothing, adds no keyframe and no submap, even when
+    its pose is far out (a new submap would be due); report.json counts the states."""
+    from mcnd.agent.pipeline import GTPoseSource, KeyframeRule, Pipeline
+    from mcnd.config import load_config
+
+    class Flagged(GTPoseSource):
+        """GT poses with frames 6..9 flagged (weak, weak, lost, lost) and moved 5 m away."""
+
+        def track(self, frame):
+            r = super().track(frame)
+            if 6 <= frame.index <= 9:
+                r.state = "weak" if frame.index < 8 else "lost"
+                r.pose = r.pose.copy()
+                r.pose[0, 3] += 5.0
+            return r
+
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config("cpu", overrides=["mapping.first_iters=3", "mapping.iters=1"])
+    cfg.mapping.rays = 64
+    pipe = Pipeline.from_config(
+        cfg, seq.intrinsics, Flagged(KeyframeRule(every=1, translation_m=9, rotation_deg=360))
+    )
+    steps = [pipe.step(seq.frame(i)) for i in range(12)]
+    assert [s.track_state for s in steps[5:11]] == ["ok", "weak", "weak", "lost", "lost", "ok"]
+    for s in steps[6:10]:
+        assert s.keyframe_id is None and s.map_iters == 0 and s.loss is None
+    assert all(s.keyframe_id is not None for s in steps[:6] + steps[10:])
+    assert len(pipe.chain) == 1  # the far-off flagged poses made no submap
+    assert pipe.store.slot_of(6) is None and pipe.store.slot_of(9) is None
+    rep = pipe.report()["tracking"]
+    assert (rep["ok"], rep["weak"], rep["lost"]) == (8, 2, 2)
+    assert rep["not_ok"] == [[6, 7, "weak"], [8, 9, "lost"]]
