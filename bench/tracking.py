@@ -15,6 +15,10 @@ against the previous one, chained.
 
     .venv/bin/python bench/tracking.py [--frames 600] [--threads 2] [--work /tmp/mcnd_bench_tracking]
     .venv/bin/python bench/tracking.py --data SEQ   # any loader layout with GT poses
+    .venv/bin/python bench/tracking.py --sweep --threads 1   # speed x noise x texture x layout
+
+The sweep's rows report, beside ATE and fps, the frames the tracker flagged weak or
+lost, the lost stretches it recovered from, and the largest estimated camera step.
 """
 
 from __future__ import annotations
@@ -42,6 +46,11 @@ class Row:
     keyframes: int = 0
     loop_closures: int = 0
     edges: int = 0
+    weak: int = 0
+    lost: int = 0
+    recovered: int = 0  # lost stretches that ended in an accepted frame
+    longest_lost: int = 0
+    max_step_cm: float = 0.0  # largest estimated camera step between two frames
 
     @property
     def fps(self) -> float:
@@ -58,21 +67,39 @@ def _ate(poses: np.ndarray, frames) -> tuple[float, float, float]:
     return r.rmse_cm, r.max_cm, o.rmse_cm
 
 
-def run_mcnd(name: str, frames, intrinsics, loop_closure: bool, photo: bool = True) -> Row:
+def _max_step_cm(poses: np.ndarray) -> float:
+    c = poses[:, :3, 3]
+    return float(np.linalg.norm(np.diff(c, axis=0), axis=1).max() * 100) if len(c) > 1 else 0.0
+
+
+def run_mcnd(
+    name: str, frames, intrinsics, loop_closure: bool, photo: bool = True, recovery: bool = True
+) -> Row:
     from mcnd.config import TrackingConfig
     from mcnd.tracking.tracker import make_tracker
 
     cfg = TrackingConfig(loop_closure=loop_closure)
     if not photo:
         cfg.photo_weight = 0.0
+    if not recovery:
+        cfg.fallback = cfg.relocalise = False
     tracker = make_tracker(cfg, intrinsics)
     t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:
         tracker.track(f)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rmse, mx, org = _ate(tracker.trajectory(), frames)
+    traj = tracker.trajectory()
+    rmse, mx, org = _ate(traj, frames)
     s = tracker.stats
-    off = [w for w, on in (("photometric term", photo), ("loop closure", loop_closure)) if not on]
+    off = [
+        w
+        for w, on in (
+            ("photometric term", photo),
+            ("loop closure", loop_closure),
+            ("fallback/reloc", recovery),
+        )
+        if not on
+    ]
     method = "mcnd flow+DBA" + (f" (no {', no '.join(off)})" if off else "")
     n = len(frames)
     return Row(
@@ -87,6 +114,11 @@ def run_mcnd(name: str, frames, intrinsics, loop_closure: bool, photo: bool = Tr
         s.keyframes,
         s.loop_closures,
         s.edges,
+        s.weak,
+        s.lost,
+        s.recoveries,
+        s.longest_lost,
+        _max_step_cm(traj),
     )
 
 
@@ -136,6 +168,7 @@ def run_open3d(name: str, frames, intrinsics) -> Row:
         org,
         1000 * wall / n,
         1000 * cpu / n,
+        max_step_cm=_max_step_cm(np.stack(poses)),
     )
 
 
@@ -192,17 +225,65 @@ def bench(
 
 HEADER = (
     "| sequence | method | ATE RMSE cm | ATE max cm | ATE origin cm | ms/frame | fps "
-    "| CPU ms/frame | KFs | loops |"
+    "| CPU ms/frame | KFs | loops | weak | lost | recovered | max step cm |"
 )
 
 
 def fmt_row(r: Row) -> str:
+    mine = r.keyframes > 0
     return (
         f"| {r.sequence} | {r.method} | {r.ate_rmse_cm:.2f} | {r.ate_max_cm:.2f} | "
         f"{r.ate_origin_cm:.2f} | "
         f"{r.ms_per_frame:.1f} | {r.fps:.1f} | {r.cpu_ms_per_frame:.1f} | "
-        f"{r.keyframes or '-'} | {r.loop_closures if r.keyframes else '-'} |"
+        f"{r.keyframes or '-'} | {r.loop_closures if mine else '-'} | "
+        f"{r.weak if mine else '-'} | {r.lost if mine else '-'} | "
+        f"{r.recovered if mine else '-'} | {r.max_step_cm:.1f} |"
     )
+
+
+def sweep_sequence(work: Path, frames: int, noise: str, texture: float, size: str) -> Path:
+    """One synthetic room for the sweep (generated once, cached in work/)."""
+    from mcnd.data.camera import parse_size
+    from mcnd.data.synth import SynthSpec, generate
+
+    w, h = parse_size(size, "--sweep-size")
+    out = work / f"sweep_{frames}_{noise}_t{texture:g}_{w}x{h}"
+    if not (out / "agent1").is_dir():
+        spec = SynthSpec(
+            agents=1, frames=frames, width=w, height=h, noise=noise, texture=texture, seed=5
+        )
+        generate(out, spec)
+    return out / "agent1"
+
+
+def sweep(args) -> list[Row]:
+    """Rows over camera speed (a frame stride on a dense sequence, timestamps kept),
+    depth noise, texture and layout; mcnd and Open3D on every row."""
+    from mcnd.data import open_sequence
+    from mcnd.data.synth import motion_steps
+
+    rows: list[Row] = []
+    for noise in args.noises.split(","):
+        for texture in (float(t) for t in args.textures.split(",")):
+            src = sweep_sequence(args.work, args.sweep_frames, noise, texture, args.sweep_size)
+            layouts = [("replica", src)]
+            if noise in args.tum_noises.split(","):
+                layouts.append(("tum", tum_sequence(args.work, src)))
+            for layout, path in layouts:
+                seq = open_sequence(path)
+                for stride in (int(x) for x in args.strides.split(",")):
+                    idx = list(range(0, len(seq), stride))[: args.row_frames]
+                    fs = [seq.frame(i) for i in idx]
+                    dm, dr = motion_steps(np.stack([f.pose for f in fs]))
+                    label = (
+                        f"{noise}, texture {texture:g}, {layout}, {100 * dm.mean():.1f} cm "
+                        f"{np.rad2deg(dr).mean():.1f} deg/fr ({len(fs)} fr)"
+                    )
+                    for r in (run_mcnd(label, fs, seq.intrinsics, True),
+                              run_open3d(label, fs, seq.intrinsics)):  # fmt: skip
+                        rows.append(r)
+                        print(fmt_row(r), flush=True)
+    return rows
 
 
 def main() -> None:
@@ -218,6 +299,15 @@ def main() -> None:
     ap.add_argument("--no-tum", action="store_true", help="skip the TUM-layout sequence")
     ap.add_argument("--no-loop", action="store_true", help="skip the once-around-the-room sequence")
     ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
+    sw = ap.add_argument_group("sweep (--sweep: speed x noise x texture x layout)")
+    sw.add_argument("--sweep", action="store_true", help="run the sweep instead")
+    sw.add_argument("--strides", default="1,4", help="frame strides (camera speed)")
+    sw.add_argument("--noises", default="kinect,strong", help="none, kinect, strong")
+    sw.add_argument("--textures", default="1,0.3", help="texture contrast, 1 rich .. 0.1 weak")
+    sw.add_argument("--tum-noises", default="kinect", help="noises also run in the TUM layout")
+    sw.add_argument("--sweep-frames", type=int, default=240, help="frames generated per scene")
+    sw.add_argument("--row-frames", type=int, default=80, help="frames tracked per row")
+    sw.add_argument("--sweep-size", default="320x240")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))  # before open3d loads
 
@@ -230,7 +320,9 @@ def main() -> None:
     print(HEADER)
     print("|" + "---|" * 10)
     rows: list[Row] = []
-    if args.data is not None:
+    if args.sweep:
+        rows += sweep(args)
+    elif args.data is not None:
         rows += bench(args.data.name, args.data, args.frames)
     else:
         rows += bench(
