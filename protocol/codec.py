@@ -164,7 +164,7 @@ def encode(msg: Message, src: int, seq: int, *, validate: bool = True) -> bytes:
 
 
 def _reject_ext(code: int, data: bytes) -> Any:
-    raise ProtocolError("msgpack extension types are not allowed")
+    raise ProtocolError("msgpack extension types are not allowed", "msgpack")
 
 
 def _frame_length(data: bytes, has_checksum: bool) -> int:
@@ -172,14 +172,14 @@ def _frame_length(data: bytes, has_checksum: bool) -> int:
     try:
         pos = zstandard.frame_header_size(data)
     except Exception as e:
-        raise ProtocolError(f"bad zstd frame header: {e}") from None
+        raise ProtocolError(f"bad zstd frame header: {e}", "zstd") from None
     while True:
         if pos + 3 > len(data):
-            raise ProtocolError("truncated zstd frame")
+            raise ProtocolError("truncated zstd frame", "zstd")
         header = int.from_bytes(data[pos : pos + 3], "little")
         last, kind, size = header & 1, (header >> 1) & 3, header >> 3
         if kind == 3:
-            raise ProtocolError("reserved zstd block type")
+            raise ProtocolError("reserved zstd block type", "zstd")
         pos += 3 + (1 if kind == 1 else size)
         if last:
             break
@@ -189,29 +189,31 @@ def _frame_length(data: bytes, has_checksum: bool) -> int:
 def unpack_frame(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BYTES) -> dict:
     """Decompress and unpack a frame to its raw msgpack map, with size limits; no schema checks."""
     if not isinstance(data, bytes | bytearray | memoryview):
-        raise ProtocolError(f"frame must be bytes, got {type(data).__name__}")
+        raise ProtocolError(f"frame must be bytes, got {type(data).__name__}", "size")
     if memoryview(data).nbytes > max_bytes:
         raise ProtocolError(
-            f"frame of {memoryview(data).nbytes} bytes exceeds the limit of {max_bytes}"
+            f"frame of {memoryview(data).nbytes} bytes exceeds the limit of {max_bytes}", "size"
         )
     data = bytes(data)
     try:
         params = zstandard.get_frame_parameters(data)
     except Exception as e:  # zstandard.ZstdError, or anything odd about the header
-        raise ProtocolError(f"not a zstd frame: {e}") from None
+        raise ProtocolError(f"not a zstd frame: {e}", "zstd") from None
     size = params.content_size
     if size == zstandard.CONTENTSIZE_UNKNOWN or size == zstandard.CONTENTSIZE_ERROR:
-        raise ProtocolError("zstd frame does not declare its content size")
+        raise ProtocolError("zstd frame does not declare its content size", "zstd")
     if size > max_bytes:
-        raise ProtocolError(f"frame content of {size} bytes exceeds the limit of {max_bytes}")
+        raise ProtocolError(
+            f"frame content of {size} bytes exceeds the limit of {max_bytes}", "size"
+        )
     if _frame_length(data, params.has_checksum) != len(data):
-        raise ProtocolError("zstd frame is truncated or followed by other data")
+        raise ProtocolError("zstd frame is truncated or followed by other data", "zstd")
     try:
         raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=max_bytes)
     except Exception as e:
-        raise ProtocolError(f"zstd decompression failed: {e}") from None
+        raise ProtocolError(f"zstd decompression failed: {e}", "zstd") from None
     if len(raw) != size:
-        raise ProtocolError("zstd frame content size does not match its data")
+        raise ProtocolError("zstd frame content size does not match its data", "zstd")
     try:
         obj = msgpack.unpackb(
             raw, raw=False, strict_map_key=True, use_list=True, ext_hook=_reject_ext
@@ -219,7 +221,7 @@ def unpack_frame(data: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_
     except ProtocolError:
         raise
     except Exception as e:  # ExtraData, FormatError, StackError, UnicodeDecodeError, ...
-        raise ProtocolError(f"bad msgpack: {type(e).__name__}: {e}") from None
+        raise ProtocolError(f"bad msgpack: {type(e).__name__}: {e}", "msgpack") from None
     return obj
 
 
@@ -240,30 +242,33 @@ def decode(
     except ProtocolError:
         raise
     except Exception as e:  # a bug in a validate() must not escape as anything else
-        raise ProtocolError(f"invalid message: {type(e).__name__}: {e}") from None
+        raise ProtocolError(f"invalid message: {type(e).__name__}: {e}", "semantic") from None
     if channel is not None and channel not in set(Channel):
-        raise ProtocolError(f"unknown channel {channel!r}")
+        raise ProtocolError(f"unknown channel {channel!r}", "channel")
     if channel is not None and type(env.msg).CHANNEL != Channel(channel):
         raise ProtocolError(
-            f"{type(env.msg).TYPE} belongs to channel {type(env.msg).CHANNEL}, arrived on {channel}"
+            f"{type(env.msg).TYPE} belongs to channel {type(env.msg).CHANNEL}, arrived on {channel}",
+            "channel",
         )
     return env
 
 
 def _int(v: Any, where: str, lo: int = _INT64[0], hi: int = _INT64[1]) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise ProtocolError(f"{where}: expected an integer in [{lo}, {hi}], got {v!r:.40}")
+        raise ProtocolError(
+            f"{where}: expected an integer in [{lo}, {hi}], got {v!r:.40}", "schema"
+        )
     return v
 
 
 def _parse_envelope(obj: Any) -> Envelope:
     if not isinstance(obj, dict) or tuple(obj) != _ENVELOPE_KEYS:
-        raise ProtocolError(f"frame must be a map with keys {_ENVELOPE_KEYS}")
+        raise ProtocolError(f"frame must be a map with keys {_ENVELOPE_KEYS}", "schema")
     if _int(obj["v"], "v") != SCHEMA_VERSION:
-        raise ProtocolError(f"schema version {obj['v']} is not {SCHEMA_VERSION}")
+        raise ProtocolError(f"schema version {obj['v']} is not {SCHEMA_VERSION}", "version")
     t = obj["t"]
     if not isinstance(t, str) or t not in MESSAGE_TYPES:
-        raise ProtocolError(f"unknown message type {t!r:.40}")
+        raise ProtocolError(f"unknown message type {t!r:.40}", "type")
     src = _int(obj["src"], "src", 0)
     seq = _int(obj["seq"], "seq", 0)
     cls = MESSAGE_TYPES[t]
@@ -276,7 +281,7 @@ def _parse_record(cls: type[Record], body: Any, where: str) -> Record:
     names = [n for n, _ in _fields(cls)]
     if not isinstance(body, dict) or list(body) != names:
         got = list(body) if isinstance(body, dict) else type(body).__name__
-        raise ProtocolError(f"{where}: expected fields {names}, got {got!s:.200}")
+        raise ProtocolError(f"{where}: expected fields {names}, got {got!s:.200}", "schema")
     dims: dict[str, int] = {}
     values = {}
     for name, typ in _fields(cls):
@@ -287,7 +292,12 @@ def _parse_record(cls: type[Record], body: Any, where: str) -> Record:
         else:
             values[name] = _parse_value(v, typ, w)
     rec = cls(**values)
-    rec.validate()
+    try:
+        rec.validate()
+    except ProtocolError as e:
+        if e.reason == "invalid":
+            e.reason = "semantic"
+        raise
     return rec
 
 
@@ -296,32 +306,34 @@ def _parse_value(v: Any, typ: Any, where: str) -> Any:
     if origin is list:
         (inner,) = typing.get_args(typ)
         if not isinstance(v, list) or len(v) > MAX_LIST:
-            raise ProtocolError(f"{where}: expected a list of at most {MAX_LIST}")
+            raise ProtocolError(f"{where}: expected a list of at most {MAX_LIST}", "schema")
         return [_parse_value(x, inner, f"{where}[{i}]") for i, x in enumerate(v)]
     if origin is dict:  # dict[str, np.ndarray]: only WeightsFull.tensors
         if not isinstance(v, dict) or len(v) > MAX_LIST:
-            raise ProtocolError(f"{where}: expected a map of at most {MAX_LIST} tensors")
+            raise ProtocolError(f"{where}: expected a map of at most {MAX_LIST} tensors", "schema")
         out = {}
         for k, a in v.items():
             if not isinstance(k, str) or not 0 < len(k) <= MAX_STR:
-                raise ProtocolError(f"{where}: bad tensor name {k!r:.40}")
+                raise ProtocolError(f"{where}: bad tensor name {k!r:.40}", "schema")
             out[k] = _parse_array(a, WeightsFull.TENSOR, {}, {}, f"{where}[{k!r}]")
         return out
     if isinstance(typ, type) and issubclass(typ, Record):
         return _parse_record(typ, v, where)
     if typ is bool:
         if not isinstance(v, bool):
-            raise ProtocolError(f"{where}: expected a bool")
+            raise ProtocolError(f"{where}: expected a bool", "schema")
         return v
     if typ is int:
         return _int(v, where)
     if typ is float:
         if isinstance(v, bool) or not isinstance(v, float | int) or not math.isfinite(v):
-            raise ProtocolError(f"{where}: expected a finite number, got {v!r:.40}")
+            raise ProtocolError(f"{where}: expected a finite number, got {v!r:.40}", "schema")
         return float(v)
     if typ is str:
         if not isinstance(v, str) or len(v) > MAX_STR:
-            raise ProtocolError(f"{where}: expected a string of at most {MAX_STR} characters")
+            raise ProtocolError(
+                f"{where}: expected a string of at most {MAX_STR} characters", "schema"
+            )
         return v
     raise ProtocolError(f"{where}: unsupported field type")  # pragma: no cover
 
@@ -330,23 +342,25 @@ def _parse_array(
     v: Any, spec: ArraySpec, limits: dict[str, int], dims: dict[str, int], where: str
 ) -> np.ndarray:
     if not isinstance(v, dict) or tuple(v) != _ARRAY_KEYS:
-        raise ProtocolError(f"{where}: an array must be a map with keys {_ARRAY_KEYS}")
+        raise ProtocolError(f"{where}: an array must be a map with keys {_ARRAY_KEYS}", "array")
     dtype, shape, buf = v["dtype"], v["shape"], v["bytes"]
     if not isinstance(dtype, str) or dtype not in DTYPES or dtype not in spec.dtypes:
-        raise ProtocolError(f"{where}: dtype {dtype!r:.40} not in {spec.dtypes}")
+        raise ProtocolError(f"{where}: dtype {dtype!r:.40} not in {spec.dtypes}", "array")
     if not isinstance(shape, list) or not all(
         isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape
     ):
-        raise ProtocolError(f"{where}: bad shape {shape!s:.80}")
+        raise ProtocolError(f"{where}: bad shape {shape!s:.80}", "array")
     if not isinstance(buf, bytes):
-        raise ProtocolError(f"{where}: array data must be bytes")
+        raise ProtocolError(f"{where}: array data must be bytes", "array")
     dt = np.dtype(dtype).newbyteorder("<")
     if math.prod(shape) * dt.itemsize != len(buf):
-        raise ProtocolError(f"{where}: shape {shape} {dtype} does not match {len(buf)} bytes")
+        raise ProtocolError(
+            f"{where}: shape {shape} {dtype} does not match {len(buf)} bytes", "array"
+        )
     _bind_shape(shape, spec, limits, dims, where)
     a = np.frombuffer(buf, dtype=dt).reshape(shape).astype(np.dtype(dtype), copy=True)
     if a.dtype.kind == "f" and not np.isfinite(a).all():
-        raise ProtocolError(f"{where}: non-finite values")
+        raise ProtocolError(f"{where}: non-finite values", "nonfinite")
     return a
 
 
@@ -369,7 +383,7 @@ def _bind_shape(
         if ok:
             dims.update(bound)
             return
-    raise ProtocolError(f"{where}: shape {shape} does not fit {spec.shapes} with {dims}")
+    raise ProtocolError(f"{where}: shape {shape} does not fit {spec.shapes} with {dims}", "array")
 
 
 __all__ = [

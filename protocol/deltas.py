@@ -99,17 +99,21 @@ def apply(
             tensors={k: np.array(v, dtype=np.float32) for k, v in msg.tensors.items()},
         )
     if not isinstance(msg, WeightsDelta):
-        raise ProtocolError(f"cannot apply {type(msg).__name__} to weights")
+        raise ProtocolError(f"cannot apply {type(msg).__name__} to weights", "apply")
     if state is None:
-        raise ProtocolError(f"weights delta from version {msg.base_version} but nothing is held")
+        raise ProtocolError(
+            f"weights delta from version {msg.base_version} but nothing is held", "apply"
+        )
     if state.version != msg.base_version:
-        raise ProtocolError(f"weights delta from version {msg.base_version}, held {state.version}")
+        raise ProtocolError(
+            f"weights delta from version {msg.base_version}, held {state.version}", "apply"
+        )
     for e in msg.entries:
         t = state.tensors.get(e.name)
         if t is None or list(t.shape) != list(e.shape):
             have = None if t is None else list(t.shape)
             raise ProtocolError(
-                f"weights delta for {e.name!r} {e.shape} does not match held {have}"
+                f"weights delta for {e.name!r} {e.shape} does not match held {have}", "apply"
             )
     tensors = state.tensors if inplace else dict(state.tensors)
     for e in msg.entries:

@@ -52,7 +52,8 @@ def validate_swarm(name: str) -> str:
     """Return ``name`` if it is a valid swarm name, else raise ProtocolError."""
     if not isinstance(name, str) or not _SWARM_RE.fullmatch(name):
         raise ProtocolError(
-            f"invalid swarm name {name!r}: use 1-64 of [A-Za-z0-9_-], starting with a letter or digit"
+            f"invalid swarm name {name!r}: use 1-64 of [A-Za-z0-9_-], starting with a letter or digit",
+            "key",
         )
     return name
 
@@ -60,13 +61,15 @@ def validate_swarm(name: str) -> str:
 def validate_agent(agent: int) -> int:
     """Return ``agent`` if it is an agent id in [0, 2**31), else raise ProtocolError."""
     if isinstance(agent, bool) or not isinstance(agent, int) or not 0 <= agent <= MAX_AGENT:
-        raise ProtocolError(f"invalid agent id {agent!r}: expected an integer in [0, {MAX_AGENT}]")
+        raise ProtocolError(
+            f"invalid agent id {agent!r}: expected an integer in [0, {MAX_AGENT}]", "key"
+        )
     return agent
 
 
 def _agent_part(part: str) -> int:
     if not _AGENT_RE.fullmatch(part) or int(part) > MAX_AGENT:
-        raise ProtocolError(f"invalid agent id {part!r} in key")
+        raise ProtocolError(f"invalid agent id {part!r} in key", "key")
     return int(part)
 
 
@@ -82,9 +85,9 @@ def alive_key(swarm: str, agent: int) -> str:
 def link_key(swarm: str, src: int, dst: int, channel: str) -> str:
     """``mcnd/<swarm>/<src>/to/<dst>/<channel>``: pairwise data (put)."""
     if channel not in LINK_CHANNELS:
-        raise ProtocolError(f"invalid link channel {channel!r}: choose from {LINK_CHANNELS}")
+        raise ProtocolError(f"invalid link channel {channel!r}: choose from {LINK_CHANNELS}", "key")
     if validate_agent(src) == validate_agent(dst):
-        raise ProtocolError(f"link key from agent {src} to itself")
+        raise ProtocolError(f"link key from agent {src} to itself", "key")
     return f"{_prefix(swarm)}/{src}/to/{dst}/{channel}"
 
 
@@ -119,10 +122,10 @@ def parse_key(key: str) -> ParsedKey:
     Raises ProtocolError for anything that is not one of the keys above.
     """
     if not isinstance(key, str):
-        raise ProtocolError(f"key must be a string, got {type(key).__name__}")
+        raise ProtocolError(f"key must be a string, got {type(key).__name__}", "key")
     parts = key.split("/")
     if len(parts) < 4 or parts[0] != ROOT:
-        raise ProtocolError(f"not an mcnd key: {key!r}")
+        raise ProtocolError(f"not an mcnd key: {key!r}", "key")
     swarm = validate_swarm(parts[1])
     src = _agent_part(parts[2])
     if len(parts) == 4 and parts[3] in AGENT_CHANNELS:
@@ -130,9 +133,9 @@ def parse_key(key: str) -> ParsedKey:
     if len(parts) == 6 and parts[3] == "to" and parts[5] in LINK_CHANNELS:
         dst = _agent_part(parts[4])
         if dst == src:
-            raise ProtocolError(f"link key from agent {src} to itself: {key!r}")
+            raise ProtocolError(f"link key from agent {src} to itself: {key!r}", "key")
         return ParsedKey(swarm, src, dst, parts[5])
-    raise ProtocolError(f"malformed mcnd key: {key!r}")
+    raise ProtocolError(f"malformed mcnd key: {key!r}", "key")
 
 
 def weights_query(since: int, for_peer: int) -> str:
@@ -142,7 +145,7 @@ def weights_query(since: int, for_peer: int) -> str:
     a full snapshot); ``for_peer`` is the asking agent's id.
     """
     if isinstance(since, bool) or not isinstance(since, int) or since < 0:
-        raise ProtocolError(f"invalid weights version {since!r}")
+        raise ProtocolError(f"invalid weights version {since!r}", "key")
     return f"since={since}&for={validate_agent(for_peer)}"
 
 
@@ -162,17 +165,17 @@ def parse_weights_query(params: str | Mapping[str, str]) -> tuple[int, int]:
                 text, keep_blank_values=True, strict_parsing=bool(text), separator="&"
             )
         except ValueError as e:
-            raise ProtocolError(f"malformed weights query {params!r}: {e}") from None
+            raise ProtocolError(f"malformed weights query {params!r}: {e}", "key") from None
     else:
-        raise ProtocolError("weights query parameters must be a string or a mapping")
+        raise ProtocolError("weights query parameters must be a string or a mapping", "key")
     seen: dict[str, str] = {}
     for k, v in pairs:
         if not isinstance(v, str) or k not in ("since", "for") or k in seen:
-            raise ProtocolError(f"unexpected parameter {k!r} in weights query {params!r}")
+            raise ProtocolError(f"unexpected parameter {k!r} in weights query {params!r}", "key")
         seen[k] = v
     if "for" not in seen:
-        raise ProtocolError(f"weights query {params!r} lacks for=<peer>")
+        raise ProtocolError(f"weights query {params!r} lacks for=<peer>", "key")
     since_s = seen.get("since", "0")
     if not re.fullmatch(r"0|[1-9][0-9]{0,18}", since_s):
-        raise ProtocolError(f"invalid since={since_s!r} in weights query")
+        raise ProtocolError(f"invalid since={since_s!r} in weights query", "key")
     return int(since_s), _agent_part(seen["for"])
