@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -67,6 +68,7 @@ def run(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
+    from mcnd.data.frames import SkipCount, usable_frames
 
     if threads is not None:
         setup_torch(threads, where="--threads")
@@ -82,6 +84,8 @@ def run(
     mapped = 0
     t0 = time.perf_counter()
     loss = None
+    skipped = SkipCount()
+    interrupted = False
     with Progress(
         TextColumn("mapping"),
         BarColumn(),
@@ -91,24 +95,37 @@ def run(
         disable=quiet,
     ) as bar:
         task = bar.add_task("run", total=len(seq), fps=0.0, loss="-")
-        for i in range(len(seq)):
-            frame = seq.frame(i)
-            r = pipe.step(frame)
-            if view is not None:
-                log_step(view, frame, r, seq.intrinsics.K)
-                mapped += r.map_iters > 0
-                if viewer_mesh_every and r.map_iters and mapped % viewer_mesh_every == 0:
-                    view.mesh(r.index, pipe.extract_mesh(voxel=0.05))
-            if r.loss is not None:
-                loss = r.loss
-            el = time.perf_counter() - t0
-            bar.update(
-                task,
-                advance=1,
-                fps=(i + 1) / max(el, 1e-9),
-                loss=f"{loss:.4f}" if loss is not None else "-",
-            )
+        # a bad frame (unreadable file, no valid depth, blank colour) is one warning and
+        # skipped; Ctrl-C stops here and the frames done are still written
+        try:
+            for i, frame in usable_frames(seq, _warn, skipped):
+                r = pipe.step(frame)
+                if view is not None:
+                    log_step(view, frame, r, seq.intrinsics.K)
+                    mapped += r.map_iters > 0
+                    if viewer_mesh_every and r.map_iters and mapped % viewer_mesh_every == 0:
+                        view.mesh(r.index, pipe.extract_mesh(voxel=0.05))
+                if r.loss is not None:
+                    loss = r.loss
+                el = time.perf_counter() - t0
+                bar.update(
+                    task,
+                    completed=i + 1,
+                    fps=(i + 1) / max(el, 1e-9),
+                    loss=f"{loss:.4f}" if loss is not None else "-",
+                )
+        except KeyboardInterrupt:
+            interrupted = True
+            _warn(f"interrupted after {len(pipe.steps)} frames: writing what was done")
+    if not pipe.steps:
+        raise InputError(data, f"no usable frame: all {len(seq)} frames were skipped")
     pipe.write_outputs(out)
+    if skipped.total:
+        from mcnd.agent.checkpoint import save_json_atomic
+
+        rep = json.loads((out / "report.json").read_text())
+        rep["frames_skipped"] = {"unreadable": skipped.unreadable, "unusable": skipped.unusable}
+        save_json_atomic(out / "report.json", rep)
     rep = json.loads((out / "report.json").read_text())
     if view is not None:
         view.mesh_file(len(seq), out / "mesh.ply")
@@ -120,7 +137,14 @@ def run(
         f"{out}: {rep['frames']} frames, {rep['keyframes']} keyframes, "
         f"map {rep['map_size_mb']:.2f} MB, {rep['map_time_per_keyframe_s']:.2f} s/keyframe, "
         f"PSNR {rep.get('psnr_db') or float('nan'):.2f} dB, mesh {rep['mesh_vertices']} vertices"
+        + (f", {skipped.total} frames skipped" if skipped.total else "")
     )
+    if interrupted:
+        raise typer.Exit(130)
+
+
+def _warn(line: str) -> None:
+    print(f"warning: {line}", file=sys.stderr)
 
 
 def register(app: typer.Typer) -> None:

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from mcnd.agent.checkpoint import save_npz_atomic
+from mcnd.data.frames import usable_frames
 from mcnd.net.links import Links, write_json_atomic
 from mcnd.net.peers import PeerEvent, Peers
 from mcnd.net.transport import Message as WireMessage
@@ -361,13 +362,14 @@ class Daemon:
                     time.sleep(0.05)
             self._set_state("running")
             t_start = time.monotonic()
-            for i in range(len(self.sequence)):
+            # a bad frame (unreadable, no valid depth, blank colour) is one warning, skipped
+            warn = lambda line: log.warning("agent %d: %s", self.agent, line)
+            for i, frame in usable_frames(self.sequence, warn):
                 # a live camera delivers frame i at i / fps; SLAM slower than that just lags
                 if self.fps > 0 and self.stop.wait(t_start + i / self.fps - time.monotonic()):
                     break
                 if self.stop.is_set():
                     break
-                frame = self.sequence.frame(i)
                 res = self.pipeline.step(frame)
                 with self.lock:
                     self.progress.frame = i + 1
