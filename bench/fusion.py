@@ -1,0 +1,236 @@
+"""Fusion benchmark: two real daemons from their own frames, registered and distilled, and
+the global map they end with, beside Open3D TSDF fusion of both agents' frames with GT poses.
+
+    .venv/bin/python bench/fusion.py [--frames 150] [--size 320x240] [--noise kinect]
+                                     [--budget 250kB/s] [--work /tmp/mcnd_bench_fusion]
+
+One `mcnd launch --agents 2` (tracker + mapper per agent, descriptors, loop checks,
+registration, weight deltas on the verified pair, distillation rounds), then rows,
+each scored against the GT mesh culled to what BOTH agents' GT cameras saw (30k
+points a mesh; the maps live in the SLAM global frame, brought onto the GT by ONE
+SE(3) alignment of both agents' global trajectories, as the global ATE):
+- `agent k own`: agent k's mesh.ply (its own field, its own frame, its own alignment);
+- `union, no distillation`: both mesh.ply moved into the global frame by frames.json
+  (two surfaces where they overlap);
+- `global_mesh.ply (daemon)`: agent 1's blended map of both fields after distillation;
+- `mcnd merge (offline)`: the same blend from the run folder (both agents' depth culls);
+- `TSDF, GT poses`: Open3D ScalableTSDFVolume (2 cm) of both agents' frames.
+Columns: Accuracy, Completion (cm), Completion ratio (< 5 cm, %), and for the swarm
+the overlap disagreement before/after distillation (fusion.json), MB by channel on
+both links, wall time. Full-fp32-weights-every-period traffic is bench/comms.py's row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MCND = str(ROOT / ".venv" / "bin" / "mcnd")
+
+
+def _score(mesh: Path, gt_mesh: Path, cams, transform=None) -> dict:
+    from mcnd.eval.recon import evaluate_mesh
+
+    if not mesh.exists() or mesh.stat().st_size < 300:
+        return {"acc": None, "comp": None, "cr": None}
+    try:
+        r = evaluate_mesh(
+            mesh, gt_mesh, points=30_000, cameras=cams, cull="both", transform=transform
+        )
+    except Exception as e:  # an empty mesh scores nothing
+        return {"acc": None, "comp": None, "cr": None, "error": str(e)}
+    return {"acc": r.accuracy_cm, "comp": r.completion_cm, "cr": r.completion_ratio_pct}
+
+
+def _tsdf(scene: Path, out: Path, voxel: float = 0.02) -> Path:
+    import open3d as o3d
+
+    from mcnd.data import open_sequence
+
+    vol = o3d.pipelines.integration.ScalableTSDFVolume(
+        voxel_length=voxel,
+        sdf_trunc=4 * voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
+    )
+    for k in (1, 2):
+        seq = open_sequence(scene / f"agent{k}")
+        i = seq.intrinsics
+        cam = o3d.camera.PinholeCameraIntrinsic(i.width, i.height, i.fx, i.fy, i.cx, i.cy)
+        for n in range(len(seq)):
+            f = seq.frame(n)
+            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                o3d.geometry.Image(np.ascontiguousarray(f.rgb)),
+                o3d.geometry.Image(np.ascontiguousarray(f.depth, np.float32)),
+                depth_scale=1.0,
+                depth_trunc=8.0,
+                convert_rgb_to_intensity=False,
+            )
+            vol.integrate(rgbd, cam, np.linalg.inv(f.pose))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_triangle_mesh(str(out), vol.extract_triangle_mesh())
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--noise", default="kinect")
+    ap.add_argument("--budget", default="250kB/s")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_fusion"))
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="daemon config")
+    a = ap.parse_args()
+
+    from mcnd.data import open_sequence
+    from mcnd.eval.linkreport import build_report
+    from mcnd.eval.trajectory import global_ate, read_trajectory
+
+    a.work.mkdir(parents=True, exist_ok=True)
+    scene = a.work / f"scene_{a.frames}_{a.size}_{a.noise}_{a.seed}"
+    if not (scene / "mesh.ply").exists():
+        subprocess.run(
+            [
+                MCND,
+                "synth",
+                str(scene),
+                "--agents",
+                "2",
+                "--frames",
+                str(a.frames),
+                "--size",
+                a.size,
+                "--noise",
+                a.noise,
+                "--seed",
+                str(a.seed),
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+    swarm = a.work / "swarm"
+    subprocess.run(["rm", "-rf", str(swarm)], check=True)
+    cmd = [
+        MCND,
+        "launch",
+        "--agents",
+        "2",
+        "--data",
+        str(scene),
+        "--budget",
+        a.budget,
+        "--out",
+        str(swarm),
+        "--linger",
+        "15",
+    ] + sum((["--set", s] for s in a.sets), [])
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    subprocess.run(
+        [MCND, "merge", str(swarm), "--voxel", "0.02"], check=False, stdout=subprocess.DEVNULL
+    )
+    merge_s = time.perf_counter() - t1
+
+    seqs = {k: open_sequence(scene / f"agent{k}") for k in (1, 2)}
+    gt_mesh = scene / "mesh.ply"
+    cams = (seqs[1].intrinsics, [*seqs[1].gt_poses(), *seqs[2].gt_poses()])
+    gt_traj = {k: read_trajectory(scene / f"agent{k}" / "traj.txt") for k in (1, 2)}
+    frames = {k: json.loads((swarm / f"agent{k}" / "frames.json").read_text()) for k in (1, 2)}
+    registered = frames[1]["component"] == [1, 2]
+    rows = []
+    for k in (1, 2):
+        own = global_ate([read_trajectory(swarm / f"agent{k}" / "traj.txt")], [gt_traj[k]])[0]
+        rows.append(
+            (
+                f"agent {k} own",
+                _score(swarm / f"agent{k}" / "mesh.ply", gt_mesh, cams, own.transform),
+            )
+        )
+    if registered:
+        g_total, _ = global_ate(
+            [read_trajectory(swarm / f"agent{k}" / "global_traj.txt") for k in (1, 2)],
+            [gt_traj[k] for k in (1, 2)],
+        )
+        S = g_total.transform
+        import open3d as o3d
+
+        union = o3d.geometry.TriangleMesh()
+        for k in (1, 2):
+            m = o3d.io.read_triangle_mesh(str(swarm / f"agent{k}" / "mesh.ply"))
+            m.transform(np.asarray(frames[k]["T_to_global"]))
+            union += m
+        o3d.io.write_triangle_mesh(str(a.work / "union.ply"), union)
+        rows.append(("union, no distillation", _score(a.work / "union.ply", gt_mesh, cams, S)))
+        rows.append(
+            (
+                "global_mesh.ply (daemon)",
+                _score(swarm / "agent1" / "global_mesh.ply", gt_mesh, cams, S),
+            )
+        )
+        rows.append(("mcnd merge (offline)", _score(swarm / "global_mesh.ply", gt_mesh, cams, S)))
+    rows.append(
+        ("TSDF, GT poses (Open3D)", _score(_tsdf(scene, a.work / "tsdf.ply"), gt_mesh, cams))
+    )
+
+    rep = build_report(swarm)
+    by_ch: dict[str, int] = {}
+    for l in rep.links:
+        for c in l.channels:
+            by_ch[c.channel] = by_ch.get(c.channel, 0) + c.sent_bytes
+    fusion = {
+        k: json.loads((swarm / f"agent{k}" / "fusion.json").read_text())
+        for k in (1, 2)
+        if (swarm / f"agent{k}" / "fusion.json").exists()
+    }
+
+    print(
+        f"\nscene {scene.name}: 2 agents x {a.frames} frames; launch {wall:.0f} s, merge {merge_s:.0f} s;"
+        f" registered: {registered}"
+        + (f" (T_to_global of agent 2 from {len(frames[1]['edges'])} edges)" if registered else "")
+    )
+    print(f"{'row':<28}{'Acc cm':>9}{'Comp cm':>9}{'CR %':>8}")
+    f = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+    for name, r in rows:
+        print(f"{name:<28}{f(r['acc']):>9}{f(r['comp']):>9}{f(r['cr'], 1):>8}")
+    tsdf = rows[-1][1]
+    if tsdf["acc"] and registered:
+        g = dict(rows)["global_mesh.ply (daemon)"]
+        if g["acc"]:
+            print(
+                f"global / TSDF: Acc {g['acc'] / tsdf['acc']:.2f}x, Comp {g['comp'] / tsdf['comp']:.2f}x"
+            )
+    for k, fu in fusion.items():
+        rs = [r for r in fu["rounds"] if r["iters"]]
+        if rs:
+            print(
+                f"agent {k}: {len(rs)} distillation rounds, overlap disagreement "
+                f"{rs[0]['disagreement_before_cm']:.2f} -> {rs[-1]['disagreement_after_cm']:.2f} cm, "
+                f"{sum(r['seconds'] for r in rs):.1f} s in all"
+            )
+        else:
+            print(f"agent {k}: no distillation round")
+    total = sum(by_ch.values())
+    print(
+        "MB on both links: "
+        + ", ".join(f"{c} {b / 1e6:.3f}" for c, b in by_ch.items())
+        + f"; total {total / 1e6:.3f} MB (paper: 25.28 MB)"
+    )
+    (a.work / "fusion_bench.json").write_text(
+        json.dumps(
+            {"rows": dict(rows), "wall_s": wall, "registered": registered, "mb_by_channel": by_ch},
+            indent=1,
+            default=float,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
