@@ -190,7 +190,7 @@ class AgentConfig:
     # inter-agent loop closure (mcnd/collab/loops.py)
     loop_period_s: float = 0.2  # how often candidates, retries and time-outs are looked at
     loop_retry_s: float = 2.0  # resend an unanswered loop request / unacknowledged result
-    loop_max_checks: int = 12  # geometric checks a pair may ask for (bounds loop traffic)
+    loop_max_checks: int = 12  # geometric checks of a pair, both directions (bounds loop traffic)
 
     @classmethod
     def for_preset(cls, name: str) -> AgentConfig:

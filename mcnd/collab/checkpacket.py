@@ -109,7 +109,7 @@ def extract_features(
     rgb: np.ndarray,
     depth: np.ndarray,
     intrinsics: Intrinsics,
-    max_features: int = 200,
+    max_features: int = 150,
     feature_dims: int = 64,
     cloud_points: int = 300,
 ) -> KeyframeFeatures:
@@ -185,7 +185,7 @@ class CheckThresholds:
     min_inliers: int = 12
     min_inlier_ratio: float = 0.15
     icp_max_dist_m: float = 0.05
-    max_icp_rmse_m: float = 0.015
+    max_icp_rmse_m: float = 0.025
     min_icp_fitness: float = 0.05
     max_icp_shift_m: float = 0.05
     max_icp_shift_deg: float = 3.0

@@ -44,13 +44,20 @@ from mcnd.types import Intrinsics
 @dataclass
 class LoopParams:
     """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
-    pair may ask for in all (caps the loop traffic); enough_edges: a pair with this
-    many accepted edges asks for no more; announce_eps_m: a change of T own ->
-    global that is announced again."""
+    pair may make in all, both directions together (caps the pair's loop traffic:
+    about 13 kB a check at 320x240); kfs_per_check: the checks are
+    earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
+    so a pair whose overlap comes late still has checks left; suppress_kf: after a
+    check of (i, j), pairs within this many keyframes of it on both sides are not
+    asked (they show the same places); enough_edges: a pair with this many accepted
+    edges asks for no more; announce_eps_m: a change of T own -> global that is
+    announced again."""
 
     retry_s: float = 2.0
     max_tries: int = 5
     max_checks: int = 12
+    kfs_per_check: int = 4
+    suppress_kf: int = 2
     enough_edges: int = 4
     announce_eps_m: float = 0.001
     overlap: OverlapParams = field(default_factory=OverlapParams)
@@ -124,6 +131,7 @@ class LoopManager:
         self._open: dict[int, _Open] = {}
         self._tried: dict[int, set[tuple[int, int]]] = {}
         self._served: dict[tuple[int, int], object] = {}  # (peer, request_id) -> CheckPacket
+        self._served_n: dict[int, int] = {}  # checks the peer asked of this agent, in all
         self._results_seen: set[tuple[int, int]] = set()
         self._next_id = 0
         self._ann_version = 0
@@ -210,13 +218,14 @@ class LoopManager:
 
     def _next_candidate(self, peer: int):
         tried = self._tried.get(peer, set())
-        if len(tried) >= self.p.max_checks:
-            return None
+        pd = self._peer_desc.get(peer, {})
+        own = [k for k in self._own_ids if k in self._own_feats]
+        earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
+        if len(tried) + self._served_n.get(peer, 0) >= min(self.p.max_checks, earned):
+            return None  # the pair's checks, both directions, are spent (for now)
         n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})
         if n_edges >= self.p.enough_edges:
             return None
-        pd = self._peer_desc.get(peer, {})
-        own = [k for k in self._own_ids if k in self._own_feats]
         if not pd or not own:
             return None
         pids = sorted(pd)
@@ -236,9 +245,18 @@ class LoopManager:
             OverlapParams(**{**base, "min_support": 1, "rank": 3}),
             OverlapParams(**{**base, "min_support": 1, "rank": max(len(own), len(pids))}),
         )
+        pos_own = {k: i for i, k in enumerate(own)}
+        pos_peer = {k: i for i, k in enumerate(pids)}
+        near = [(pos_own.get(a), pos_peer.get(b)) for a, b in tried]
+        r = self.p.suppress_kf
+
+        def fresh(c) -> bool:
+            i, j = pos_own[c.my_kf], pos_peer[c.peer_kf]
+            return all(a is None or b is None or abs(a - i) > r or abs(b - j) > r for a, b in near)
+
         for params in tiers:
             for c in find_candidates(*args, params):
-                if (c.my_kf, c.peer_kf) not in tried:
+                if (c.my_kf, c.peer_kf) not in tried and fresh(c):
                     return c
         return None
 
@@ -292,6 +310,7 @@ class LoopManager:
             pose=pose,
         )
         self._served[key] = pkt
+        self._served_n[peer] = self._served_n.get(peer, 0) + 1
         self.counts.packets_served += 1
         return [(peer, pkt)]
 

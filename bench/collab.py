@@ -1,0 +1,280 @@
+"""Inter-agent loop closure benchmark: two real daemons, each in its own frame, on a synthetic pair.
+
+    .venv/bin/python bench/collab.py [--frames 300] [--size 320x240] [--noise kinect]
+        [--out runs/bench_collab] [--budget 250kB/s] [--set K=V ...] [--json OUT]
+
+Synthesises a 2-agent room (`mcnd synth`), runs `mcnd launch --agents 2`
+(tracking + mapping + loop channel; no GT pose enters a daemon), then scores
+the run against the ground truth:
+
+- loop precision / recall against GT covisibility (a keyframe pair truly
+  overlaps when >= 5 % of one's depth points land on the other's surface,
+  within 5 cm): for the descriptor's top-1 match of every keyframe
+  ("descriptor match only": precision over all queries, recall over the
+  queries that truly overlap something) and for the geometric check on the
+  pairs the daemons asked for (precision over the accepted, recall over the
+  checked pairs that truly overlap);
+- the classical peer on the very same checked pairs: Open3D FPFH features +
+  RANSAC on the two keyframes' full depth clouds, then point-to-plane ICP
+  (accepted at ICP fitness >= 0.3 and inlier RMSE <= 1.5 cm);
+- registration error of T(agent 2 -> agent 1) (cm, degrees) from the
+  agents' frames.json;
+- global ATE RMSE (cm): both agents' global_traj.txt with ONE SE(3)
+  alignment; the "single agents" row does the same with the own-frame
+  traj.txt (what the agents have without registration);
+- time to the first verified loop (s since the daemon started) and bytes on
+  the wire by channel, and whether the weights channel was silent until the
+  pair was verified.
+
+The consistency-loss refinement and stage two (issue #8 items 5) are not
+implemented; their rows say so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mcnd.collab.align import rigid_error  # noqa: E402
+from mcnd.collab.descriptors import similarity_matrix  # noqa: E402
+from mcnd.data import open_sequence  # noqa: E402
+from mcnd.eval.trajectory import global_ate, read_trajectory  # noqa: E402
+
+MCND = [sys.executable, "-m", "cli.main"]
+COVIS_MIN = 0.05
+
+
+def covisibility(a, b, K: np.ndarray, step: int = 4) -> float:
+    """Share of frame a's depth points (every step px) that land on frame b's surface (5 cm)."""
+    h, w = a.depth.shape
+    v, u = np.mgrid[0:h:step, 0:w:step]
+    d = a.depth[::step, ::step]
+    m = d > 0
+    x = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d, np.ones_like(d)], -1)
+    y = x[m] @ (np.linalg.inv(b.pose) @ a.pose).T
+    z = y[:, 2]
+    ok = z > 0.05
+    uu = K[0, 0] * y[:, 0] / np.maximum(z, 1e-6) + K[0, 2]
+    vv = K[1, 1] * y[:, 1] / np.maximum(z, 1e-6) + K[1, 2]
+    ok &= (uu >= 0) & (uu < w - 1) & (vv >= 0) & (vv < h - 1)
+    db = b.depth[np.clip(vv.astype(int), 0, h - 1), np.clip(uu.astype(int), 0, w - 1)]
+    ok &= np.abs(db - z) < 0.05
+    return float(ok.mean()) if len(ok) else 0.0
+
+
+def kf_frames(run: Path, k: int, other: int) -> dict[int, int]:
+    """Agent k's keyframe id -> frame index, as agent `other` received them."""
+    rec = json.loads((run / f"agent{other}" / "peers" / f"agent{k}.json").read_text())
+    return {int(kf): int(v[0]) for kf, v in rec["kf_frames"].items()}
+
+
+def kf_descriptors(run: Path, k: int, other: int) -> tuple[np.ndarray, np.ndarray]:
+    z = np.load(run / f"agent{other}" / "peers" / f"agent{k}_keyframes.npz")
+    return z["kf_ids"], z["descriptors"]
+
+
+def o3d_register(fa, fb, K: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    """Open3D FPFH + RANSAC + point-to-plane ICP: T (b's camera -> a's), fitness, rmse, s."""
+    import open3d as o3d
+
+    def cloud(f):
+        h, w = f.depth.shape
+        intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        dep = o3d.geometry.Image(np.ascontiguousarray(f.depth.astype(np.float32)))
+        pc = o3d.geometry.PointCloud.create_from_depth_image(dep, intr, depth_scale=1.0)
+        pc = pc.voxel_down_sample(0.03)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
+        fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=0.25, max_nn=100)
+        )
+        return pc, fpfh
+
+    t0 = time.perf_counter()
+    reg = o3d.pipelines.registration
+    pa, ha = cloud(fa)
+    pb, hb = cloud(fb)
+    r = reg.registration_ransac_based_on_feature_matching(
+        pb, pa, hb, ha, True, 0.05,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(0.05)],
+        reg.RANSACConvergenceCriteria(20000, 0.999),
+    )  # fmt: skip
+    icp = reg.registration_icp(
+        pb, pa, 0.03, r.transformation, reg.TransformationEstimationPointToPlane()
+    )
+    return np.asarray(icp.transformation), icp.fitness, icp.inlier_rmse, time.perf_counter() - t0
+
+
+def prec_rec(tp: int, n_pos_pred: int, n_true: int) -> tuple[float | None, float | None]:
+    return (tp / n_pos_pred if n_pos_pred else None, tp / n_true if n_true else None)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--noise", default="kinect")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_collab")
+    ap.add_argument("--budget", default="250kB/s")
+    ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--reuse", action="store_true", help="score an existing run in --out")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    out: Path = a.out
+    scene, run = out / "scene", out / "swarm"
+    if not a.reuse:
+        subprocess.run(["rm", "-rf", str(out)], check=True)
+        out.mkdir(parents=True)
+        subprocess.run(
+            MCND + ["synth", str(scene), "--agents", "2", "--frames", str(a.frames),
+                    "--size", a.size, "--noise", a.noise, "--seed", "0"],
+            cwd=ROOT, check=True, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+        t0 = time.perf_counter()
+        cmd = MCND + ["launch", "--agents", "2", "--data", str(scene), "--out", str(run)]
+        cmd += ["--budget", a.budget, "--linger", "10"] + sum((["--set", s] for s in a.sets), [])
+        with open(out / "launch.log", "w") as log:
+            rc = subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
+        print(
+            f"launch: exit {rc} after {time.perf_counter() - t0:.0f} s (log {out / 'launch.log'})"
+        )
+    seqs = {k: open_sequence(scene / f"agent{k}") for k in (1, 2)}
+    K = seqs[1].intrinsics.K
+    frames = {k: json.loads((run / f"agent{k}" / "frames.json").read_text()) for k in (1, 2)}
+    kfmap = {1: kf_frames(run, 1, 2), 2: kf_frames(run, 2, 1)}
+    cache: dict = {}
+
+    def frame(k, i):
+        if (k, i) not in cache:
+            cache[(k, i)] = seqs[k].frame(i)
+        return cache[(k, i)]
+
+    def true_overlap(ka, kfa, kb, kfb) -> float:
+        fa, fb = frame(ka, kfmap[ka][kfa]), frame(kb, kfmap[kb][kfb])
+        return max(covisibility(fa, fb, K), covisibility(fb, fa, K))
+
+    rows = []
+    # ---- descriptor match only: top-1 of every keyframe of each agent among the other's
+    tp = n_q = n_true_q = 0
+    for ka, kb in ((1, 2), (2, 1)):
+        ida, da = kf_descriptors(run, ka, kb)
+        idb, db = kf_descriptors(run, kb, ka)
+        S = similarity_matrix(da, db)
+        for r, kfa in enumerate(ida.tolist()):
+            best = int(idb[int(np.argmax(S[r]))])
+            fa = frame(ka, kfmap[ka][kfa])
+            any_true = any(
+                covisibility(fa, frame(kb, kfmap[kb][int(j)]), K) >= COVIS_MIN for j in idb.tolist()
+            )
+            n_q += 1
+            n_true_q += any_true
+            tp += any_true and true_overlap(ka, kfa, kb, best) >= COVIS_MIN
+    p, r = tp / n_q if n_q else None, tp / n_true_q if n_true_q else None
+    rows.append(("descriptor match only (top-1)", p, r, None, None, None, f"{n_q} queries"))
+    # ---- geometric check on the checked pairs (both agents' checks)
+    checked = [(k, c) for k in (1, 2) for c in frames[k]["checks"]]
+    g_true = [true_overlap(k, c["my_kf"], c["peer"], c["peer_kf"]) >= COVIS_MIN for k, c in checked]
+    acc = [c["accepted"] for _, c in checked]
+    # an accepted edge is right when its camera-to-camera motion matches the GT
+    false_acc = 0
+    for (k, c), ok in zip(checked, acc, strict=True):
+        if not ok:
+            continue
+        e = next(
+            (e for e in frames[k]["edges"] if {(e["a"], e["kf_a"]), (e["b"], e["kf_b"])}
+             == {(k, c["my_kf"]), (c["peer"], c["peer_kf"])}), None,
+        )  # fmt: skip
+        T = np.array(e["T_ab"])  # b's frame -> a's frame
+        g0a, g0b = frame(e["a"], 0).pose, frame(e["b"], 0).pose
+        dt, dr = rigid_error(T, np.linalg.inv(g0a) @ g0b)
+        false_acc += dt > 0.05 or dr > 3.0
+    tp_g = sum(a_ and t for a_, t in zip(acc, g_true, strict=True))
+    p, r = prec_rec(tp_g, sum(acc), sum(g_true))
+    T21 = np.array(frames[1]["T_to_global_all"].get("2", np.eye(4).tolist()))
+    gt21 = np.linalg.inv(frame(1, 0).pose) @ frame(2, 0).pose
+    dt, dr = rigid_error(T21, gt21)
+    registered = frames[1]["component"] == [1, 2]
+    ests = [read_trajectory(run / f"agent{k}" / "global_traj.txt") for k in (1, 2)]
+    gts = [read_trajectory(scene / f"agent{k}" / "traj.txt") for k in (1, 2)]
+    g_ate = global_ate(ests, gts)[0].rmse_cm
+    own = [read_trajectory(run / f"agent{k}" / "traj.txt") for k in (1, 2)]
+    own_ate = global_ate(own, gts)[0].rmse_cm
+    each = [global_ate([own[i]], [gts[i]])[0].rmse_cm for i in (0, 1)]
+    first = [frames[k]["counts"]["first_accept_s"] for k in (1, 2)]
+    first = min([f for f in first if f is not None], default=None)
+    rows.insert(
+        0,
+        ("single agents, own frames", None, None, None, None, own_ate,
+         f"own ATE {each[0]:.2f} / {each[1]:.2f} cm"),
+    )  # fmt: skip
+    rows.append(
+        ("+ geometric check (SIFT 3-D RANSAC + ICP)", p, r,
+         dt * 100 if registered else None, dr if registered else None,
+         g_ate if registered else None,
+         f"{len(checked)} checks, {sum(acc)} accepted, {false_acc} false, first at {first} s"),
+    )  # fmt: skip
+    # ---- the classical peer on the same pairs
+    o3_ok = o3_tp = 0
+    o3_s = []
+    o3_err = []
+    for (k, c), t in zip(checked, g_true, strict=True):
+        fa, fb = frame(k, kfmap[k][c["my_kf"]]), frame(c["peer"], kfmap[c["peer"]][c["peer_kf"]])
+        T, fit, rmse, sec = o3d_register(fa, fb, K)
+        o3_s.append(sec)
+        ok = fit >= 0.3 and rmse <= 0.015
+        o3_ok += ok
+        e = rigid_error(T, np.linalg.inv(fa.pose) @ fb.pose)
+        if ok:
+            o3_tp += t and e[0] <= 0.05 and e[1] <= 3
+            o3_err.append(e)
+    p, r = prec_rec(o3_tp, o3_ok, sum(g_true))
+    med = np.median(np.array(o3_err), axis=0) if o3_err else (None, None)
+    rows.append(
+        ("peer: Open3D FPFH+RANSAC+ICP, same pairs", p, r,
+         med[0] * 100 if med[0] is not None else None, med[1], None,
+         f"{o3_ok} accepted; {np.mean(o3_s) * 1e3:.0f} ms/pair (per-pair error, median)"),
+    )  # fmt: skip
+    rows.append(("+ consistency-loss refinement", None, None, None, None, None, "not implemented"))
+    rows.append(("+ stage two", None, None, None, None, None, "not implemented"))
+
+    def f(x, fmt="{:.3f}"):
+        return "-" if x is None else fmt.format(x)
+
+    print(f"\n2 agents x {a.frames} frames, {a.size}, noise {a.noise}; budget {a.budget} a link")
+    print(
+        f"{'row':44s} {'prec':>6s} {'recall':>6s} {'reg cm':>7s} {'reg deg':>7s} {'gATE cm':>8s}  notes"
+    )
+    for name, p_, r_, dcm, ddeg, ate_, note in rows:
+        print(f"{name:44s} {f(p_, '{:.2f}'):>6s} {f(r_, '{:.2f}'):>6s} {f(dcm, '{:.2f}'):>7s} "
+              f"{f(ddeg, '{:.2f}'):>7s} {f(ate_, '{:.2f}'):>8s}  {note}")  # fmt: skip
+    print("\nbytes on the wire by channel (sender side), and the weights channel before the loop")
+    chans = ("control", "desc", "pose", "loop", "weights")
+    print(f"{'link':8s} " + " ".join(f"{c:>10s}" for c in chans) + "  weights before verified")
+    traffic = {}
+    for ka, kb in ((1, 2), (2, 1)):
+        l = json.loads((run / f"agent{ka}" / "links.json").read_text())["links"][str(kb)]
+        by = {c: l["channels"].get(c, {}).get("sent_bytes", 0) for c in chans}
+        rec = json.loads((run / f"agent{kb}" / "peers" / f"agent{ka}.json").read_text())
+        ver = frames[kb]["counts"]["verified_s"].get(str(ka))
+        silent = rec["first_weights_s"] is None or (
+            ver is not None and rec["first_weights_s"] >= ver
+        )
+        traffic[f"{ka}->{kb}"] = {**by, "weights_silent_before_loop": bool(silent)}
+        print(f"{ka} -> {kb}   " + " ".join(f"{by[c]:>10d}" for c in chans)
+              + f"  {'silent' if silent else 'NOT silent'}")  # fmt: skip
+    if a.json:
+        a.json.write_text(json.dumps({"rows": rows, "traffic": traffic}, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
