@@ -577,7 +577,9 @@ class Daemon:
                     rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
                 if self.loops is not None and msg.method == self.descriptor_method:
                     self.loops.add_peer_keyframes(
-                        src, {int(k): msg.descriptors[j] for j, k in enumerate(msg.kf_ids)}
+                        src,
+                        {int(k): msg.descriptors[j] for j, k in enumerate(msg.kf_ids)},
+                        {int(k): poses[j] for j, k in enumerate(msg.kf_ids)},
                     )
             elif isinstance(msg, PoseUpdates):
                 from protocol.messages import poses_as_matrices
@@ -588,6 +590,13 @@ class Daemon:
                         msg.kf_ids.tolist(), poses_as_matrices(msg.poses), strict=True
                     ):
                         rec.kf_poses[kf] = T
+                    if self.loops is not None:
+                        self.loops.set_peer_poses(
+                            src,
+                            dict(
+                                zip(msg.kf_ids.tolist(), poses_as_matrices(msg.poses), strict=True)
+                            ),
+                        )
         if channel == "loop" and self.loops is not None:
             try:
                 replies = self.loops.on_message(src, msg)

@@ -51,13 +51,16 @@ class LoopParams:
     check of (i, j), pairs within this many keyframes of it on both sides are not
     asked (they show the same places); enough_edges: a pair with this many accepted
     edges asks for no more; announce_eps_m: a change of T own -> global that is
-    announced again."""
+    announced again; guide_m, guide_deg: once a pair is registered, keyframe pairs
+    whose cameras are this close, with axes this close, are checked first."""
 
     retry_s: float = 2.0
     max_tries: int = 5
     max_checks: int = 12
     kfs_per_check: int = 4
     suppress_kf: int = 2
+    guide_m: float = 0.5
+    guide_deg: float = 60.0
     enough_edges: int = 4
     announce_eps_m: float = 0.001
     overlap: OverlapParams = field(default_factory=OverlapParams)
@@ -127,6 +130,7 @@ class LoopManager:
         self._own_desc: dict[int, np.ndarray] = {}
         self._own_feats: dict[int, KeyframeFeatures] = {}
         self._peer_desc: dict[int, dict[int, np.ndarray]] = {}
+        self._peer_pose: dict[int, dict[int, np.ndarray]] = {}
         self._live: set[int] = set()
         self._open: dict[int, _Open] = {}
         self._tried: dict[int, set[tuple[int, int]]] = {}
@@ -150,9 +154,24 @@ class LoopManager:
             self._own_desc[kf_id] = np.asarray(desc)
             self._own_feats[kf_id] = feats
 
-    def add_peer_keyframes(self, peer: int, descs: dict[int, np.ndarray]) -> None:
+    def add_peer_keyframes(
+        self,
+        peer: int,
+        descs: dict[int, np.ndarray],
+        poses: dict[int, np.ndarray] | None = None,
+    ) -> None:
+        """Peer keyframe descriptors and (optionally) their poses in the peer's frame."""
         with self.lock:
             self._peer_desc.setdefault(peer, {}).update(descs)
+            if poses:
+                self.set_peer_poses(peer, poses)
+
+    def set_peer_poses(self, peer: int, poses: dict[int, np.ndarray]) -> None:
+        """Latest camera-to-world poses of peer keyframes (peer's frame), e.g. pose updates."""
+        with self.lock:
+            self._peer_pose.setdefault(peer, {}).update(
+                {int(k): np.asarray(v, np.float64) for k, v in poses.items()}
+            )
 
     def peer_joined(self, peer: int) -> list[tuple[int, object]]:
         with self.lock:
@@ -254,11 +273,42 @@ class LoopManager:
             i, j = pos_own[c.my_kf], pos_peer[c.peer_kf]
             return all(a is None or b is None or abs(a - i) > r or abs(b - j) > r for a, b in near)
 
+        for c in self._guided(peer, own, pids):
+            if (c.my_kf, c.peer_kf) not in tried and fresh(c):
+                return c
         for params in tiers:
             for c in find_candidates(*args, params):
                 if (c.my_kf, c.peer_kf) not in tried and fresh(c):
                     return c
         return None
+
+    def _guided(self, peer: int, own: list[int], pids: list[int]) -> list:
+        """Once the pair is registered, the keyframe poses predict where the views
+        overlap: pairs whose cameras (moved into one frame) lie within guide_m with
+        axes within guide_deg (less than the field of view, so the frusta share
+        ground), best first by distance / guide_m + angle / guide_deg (in
+        Candidate.rel, negated). Geometry still decides."""
+        from mcnd.collab.overlap import Candidate
+
+        if not self.verified(peer) or peer not in self.solution.T_to_global:
+            return []
+        X = self.solution.T_to_global
+        T_me_peer = np.linalg.inv(X[self.agent]) @ X[peer]  # peer frame -> mine
+        pp = self._peer_pose.get(peer, {})
+        mine = [(k, P) for k in own if (P := self.pose_of(k)) is not None]
+        out = []
+        for j in pids:
+            if j not in pp:
+                continue
+            Q = T_me_peer @ pp[j]
+            for i, P in mine:
+                d = float(np.linalg.norm(P[:3, 3] - Q[:3, 3]))
+                ang = float(np.degrees(np.arccos(np.clip(P[:3, 2] @ Q[:3, 2], -1.0, 1.0))))
+                if d <= self.p.guide_m and ang <= self.p.guide_deg:
+                    score = d / self.p.guide_m + ang / self.p.guide_deg
+                    out.append(Candidate(i, j, float(np.cos(np.radians(ang))), -score, 0))
+        out.sort(key=lambda c: -c.rel)  # best first
+        return out
 
     # ------------------------------------------------------------------ messages
     def on_message(self, peer: int, msg: object) -> list[tuple[int, object]]:

@@ -69,7 +69,9 @@ def run(mgrs, clock, rounds=40, drop=lambda peer, msg: False):
     for k, m in mgrs.items():
         for j, other in mgrs.items():
             if j != k:
-                m.add_peer_keyframes(j, dict(zip(*_descs(other), strict=True)))
+                ids, descs = _descs(other)
+                poses = {i: other.pose_of(i) for i in ids}  # as its kf_desc messages carry
+                m.add_peer_keyframes(j, dict(zip(ids, descs, strict=True)), poses)
                 m.peer_joined(j)
     seen = []
     for _ in range(rounds):
@@ -162,3 +164,27 @@ def test_a_peer_that_leaves_abandons_the_registration(agents):
     assert a.counts.abandoned == 1 and a.tick() == []  # nobody to ask
     clock.t += 100
     assert a.tick() == []
+
+
+def test_once_registered_the_poses_guide_the_next_checks(agents):
+    """After a verified edge, the next candidates are keyframe pairs that look at the same
+    place in the shared frame, nearest first, and most of them truly overlap."""
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock) for k in (1, 2)}
+    run(mgrs, clock)
+    a = mgrs[1]
+    assert a.verified(2)
+    own = list(a._own_desc)
+    cands = a._guided(2, own, sorted(a._peer_desc[2]))
+    assert cands, "the registered pair has keyframes that look at the same place"
+    assert all(-c.rel <= 2.0 for c in cands)
+    assert [c.rel for c in cands] == sorted((c.rel for c in cands), reverse=True)
+    # the geometry agrees on most of them (GT frames: the fixture's poses are GT)
+    from mcnd.collab.checkpacket import CheckThresholds, verify_pair
+
+    rng = np.random.default_rng(0)
+    ok = [
+        verify_pair(agents[1][3][c.my_kf], agents[2][3][c.peer_kf], CheckThresholds(), rng).accepted
+        for c in cands[:6]
+    ]
+    assert sum(ok) >= len(ok) / 2, ok
