@@ -44,13 +44,23 @@ from mcnd.types import Intrinsics
 @dataclass
 class LoopParams:
     """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
-    pair may ask for in all (caps the loop traffic); enough_edges: a pair with this
-    many accepted edges asks for no more; announce_eps_m: a change of T own ->
-    global that is announced again."""
+    pair may make in all, both directions together (caps the pair's loop traffic:
+    about 13 kB a check at 320x240); kfs_per_check: the checks are
+    earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
+    so a pair whose overlap comes late still has checks left; suppress_kf: after a
+    check of (i, j), pairs within this many keyframes of it on both sides are not
+    asked (they show the same places); enough_edges: a pair with this many accepted
+    edges asks for no more; announce_eps_m: a change of T own -> global that is
+    announced again; guide_m, guide_deg: once a pair is registered, keyframe pairs
+    whose cameras are this close, with axes this close, are checked first."""
 
     retry_s: float = 2.0
     max_tries: int = 5
     max_checks: int = 12
+    kfs_per_check: int = 4
+    suppress_kf: int = 2
+    guide_m: float = 0.5
+    guide_deg: float = 60.0
     enough_edges: int = 4
     announce_eps_m: float = 0.001
     overlap: OverlapParams = field(default_factory=OverlapParams)
@@ -120,10 +130,12 @@ class LoopManager:
         self._own_desc: dict[int, np.ndarray] = {}
         self._own_feats: dict[int, KeyframeFeatures] = {}
         self._peer_desc: dict[int, dict[int, np.ndarray]] = {}
+        self._peer_pose: dict[int, dict[int, np.ndarray]] = {}
         self._live: set[int] = set()
         self._open: dict[int, _Open] = {}
         self._tried: dict[int, set[tuple[int, int]]] = {}
         self._served: dict[tuple[int, int], object] = {}  # (peer, request_id) -> CheckPacket
+        self._served_n: dict[int, int] = {}  # checks the peer asked of this agent, in all
         self._results_seen: set[tuple[int, int]] = set()
         self._next_id = 0
         self._ann_version = 0
@@ -142,9 +154,24 @@ class LoopManager:
             self._own_desc[kf_id] = np.asarray(desc)
             self._own_feats[kf_id] = feats
 
-    def add_peer_keyframes(self, peer: int, descs: dict[int, np.ndarray]) -> None:
+    def add_peer_keyframes(
+        self,
+        peer: int,
+        descs: dict[int, np.ndarray],
+        poses: dict[int, np.ndarray] | None = None,
+    ) -> None:
+        """Peer keyframe descriptors and (optionally) their poses in the peer's frame."""
         with self.lock:
             self._peer_desc.setdefault(peer, {}).update(descs)
+            if poses:
+                self.set_peer_poses(peer, poses)
+
+    def set_peer_poses(self, peer: int, poses: dict[int, np.ndarray]) -> None:
+        """Latest camera-to-world poses of peer keyframes (peer's frame), e.g. pose updates."""
+        with self.lock:
+            self._peer_pose.setdefault(peer, {}).update(
+                {int(k): np.asarray(v, np.float64) for k, v in poses.items()}
+            )
 
     def peer_joined(self, peer: int) -> list[tuple[int, object]]:
         with self.lock:
@@ -210,13 +237,14 @@ class LoopManager:
 
     def _next_candidate(self, peer: int):
         tried = self._tried.get(peer, set())
-        if len(tried) >= self.p.max_checks:
-            return None
+        pd = self._peer_desc.get(peer, {})
+        own = [k for k in self._own_ids if k in self._own_feats]
+        earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
+        if len(tried) + self._served_n.get(peer, 0) >= min(self.p.max_checks, earned):
+            return None  # the pair's checks, both directions, are spent (for now)
         n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})
         if n_edges >= self.p.enough_edges:
             return None
-        pd = self._peer_desc.get(peer, {})
-        own = [k for k in self._own_ids if k in self._own_feats]
         if not pd or not own:
             return None
         pids = sorted(pd)
@@ -236,11 +264,51 @@ class LoopManager:
             OverlapParams(**{**base, "min_support": 1, "rank": 3}),
             OverlapParams(**{**base, "min_support": 1, "rank": max(len(own), len(pids))}),
         )
+        pos_own = {k: i for i, k in enumerate(own)}
+        pos_peer = {k: i for i, k in enumerate(pids)}
+        near = [(pos_own.get(a), pos_peer.get(b)) for a, b in tried]
+        r = self.p.suppress_kf
+
+        def fresh(c) -> bool:
+            i, j = pos_own[c.my_kf], pos_peer[c.peer_kf]
+            return all(a is None or b is None or abs(a - i) > r or abs(b - j) > r for a, b in near)
+
+        for c in self._guided(peer, own, pids):
+            if (c.my_kf, c.peer_kf) not in tried and fresh(c):
+                return c
         for params in tiers:
             for c in find_candidates(*args, params):
-                if (c.my_kf, c.peer_kf) not in tried:
+                if (c.my_kf, c.peer_kf) not in tried and fresh(c):
                     return c
         return None
+
+    def _guided(self, peer: int, own: list[int], pids: list[int]) -> list:
+        """Once the pair is registered, the keyframe poses predict where the views
+        overlap: pairs whose cameras (moved into one frame) lie within guide_m with
+        axes within guide_deg (less than the field of view, so the frusta share
+        ground), best first by distance / guide_m + angle / guide_deg (in
+        Candidate.rel, negated). Geometry still decides."""
+        from mcnd.collab.overlap import Candidate
+
+        if not self.verified(peer) or peer not in self.solution.T_to_global:
+            return []
+        X = self.solution.T_to_global
+        T_me_peer = np.linalg.inv(X[self.agent]) @ X[peer]  # peer frame -> mine
+        pp = self._peer_pose.get(peer, {})
+        mine = [(k, P) for k in own if (P := self.pose_of(k)) is not None]
+        out = []
+        for j in pids:
+            if j not in pp:
+                continue
+            Q = T_me_peer @ pp[j]
+            for i, P in mine:
+                d = float(np.linalg.norm(P[:3, 3] - Q[:3, 3]))
+                ang = float(np.degrees(np.arccos(np.clip(P[:3, 2] @ Q[:3, 2], -1.0, 1.0))))
+                if d <= self.p.guide_m and ang <= self.p.guide_deg:
+                    score = d / self.p.guide_m + ang / self.p.guide_deg
+                    out.append(Candidate(i, j, float(np.cos(np.radians(ang))), -score, 0))
+        out.sort(key=lambda c: -c.rel)  # best first
+        return out
 
     # ------------------------------------------------------------------ messages
     def on_message(self, peer: int, msg: object) -> list[tuple[int, object]]:
@@ -292,6 +360,7 @@ class LoopManager:
             pose=pose,
         )
         self._served[key] = pkt
+        self._served_n[peer] = self._served_n.get(peer, 0) + 1
         self.counts.packets_served += 1
         return [(peer, pkt)]
 
