@@ -670,10 +670,11 @@ class Daemon:
         except Exception:
             with self.lock:
                 self.bad_unknown += 1
+            self.links.drops.note(None, "key", f"not an mcnd key: {m.key[:80]}")
             return
         if pk.dst != self.agent or pk.swarm != self.swarm:
             return
-        payload = self.links.get(pk.src).receive(pk.channel, m)
+        payload = self.links.receive(pk.src, pk.channel, m)
         if payload is not None:
             self.inbox.put(("msg", pk.src, pk.channel, payload))
 
@@ -757,13 +758,13 @@ class Daemon:
         try:
             env = decode(payload, max_bytes=CHANNEL_MAX_BYTES[channel], channel=channel)
             if env.src != src:
-                raise ProtocolError(f"frame says src {env.src}, key says {src}")
+                raise ProtocolError(f"frame says src {env.src}, key says {src}", "src_mismatch")
+            if not self.links.get(src).accept_seq(channel, env.seq):
+                raise ProtocolError(f"{channel} seq {env.seq} already seen or too old", "replay")
         except ProtocolError as e:
             with self.lock:
                 rec.bad(str(e))
-            log.warning(
-                "agent %d: dropped a bad %s message from %d: %s", self.agent, channel, src, e
-            )
+            self.links.drops.note(src, e.reason, f"{channel}: {e}")  # logged at a bounded rate
             return
         msg = env.msg
         with self.lock:
@@ -821,7 +822,11 @@ class Daemon:
         except ProtocolError as e:
             with self.lock:
                 self.bad_unknown += 1
-            log.warning("agent %d: bad weights query %s: %s", self.agent, req.params, e)
+            self.links.drops.note(None, e.reason, f"weights query {req.params}: {e}")
+            req.finish()
+            return
+        if not self.peers.is_live(peer):  # no link, encoder or mirror for made-up agents
+            self.links.drops.note(None, "key", f"weights query for agent {peer}, not live")
             req.finish()
             return
         link = self.links.get(peer)
@@ -887,14 +892,14 @@ class Daemon:
             try:
                 env = decode(payload, max_bytes=CHANNEL_MAX_BYTES["weights"], channel="weights")
                 if env.src != peer:
-                    raise ProtocolError(f"weights from {env.src}, asked {peer}")
+                    raise ProtocolError(f"weights from {env.src}, asked {peer}", "src_mismatch")
                 new = apply(held, env.msg)
             except ProtocolError as e:
                 with self.lock:
                     rec.bad(str(e))
                     rec.weights_failures += 1
                     rec.weights = None  # ask for a full snapshot next time
-                log.warning("agent %d: weights from %d rejected: %s", self.agent, peer, e)
+                self.links.drops.note(peer, e.reason, f"weights reply: {e}")
                 return
             with self.lock:
                 rec.msgs[env.msg.TYPE] = rec.msgs.get(env.msg.TYPE, 0) + 1
@@ -964,13 +969,18 @@ class Daemon:
         if self.fusion is not None:
             write_json_atomic(self.run_dir / "fusion.json", self.fusion.report())
         write_json_atomic(self.run_dir / "links.json", doc)
+        for a in self.links.drops.peers():  # a sender whose every message was dropped
+            if a is not None:
+                self.record(a)
         with self.lock:
-            recs = {a: r.to_json() for a, r in self.records.items()}
+            drops = self.links.drops  # counts by reason, at the link and the decoder
+            recs = {a: {**r.to_json(), "dropped": drops.counts(a)} for a, r in self.records.items()}
             extra = {
                 "queries_answered": self.queries_answered,
                 "queries_empty": self.queries_empty,
                 "queries_refused": self.queries_refused,
                 "bad_unknown": self.bad_unknown,
+                "dropped_unknown": self.links.drops.counts(None),
             }
         for a, r in recs.items():
             write_json_atomic(self.run_dir / "peers" / f"agent{a}.json", r)

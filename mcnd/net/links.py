@@ -14,6 +14,7 @@ peer goes through that peer's Link, which
 - holds a token bucket (rate, burst): a chunk is sent only when the bucket
   holds its wire size, so the bytes sent in any window of T seconds are at
   most rate * T + burst;
+- reassembles what it receives within bounds (see "Receiving" below);
 - drains one send queue by priority (control > pose > loop > desc >
   weights, FIFO within a class) from its own sender thread. A send that does
   not fit waits in the queue, never dropped: the bytes that had to wait are
@@ -21,6 +22,16 @@ peer goes through that peer's Link, which
   the link's `rate` and `backlog_s()` (the daemon answers with a float16
   full snapshot when a float32 one could not cross within a weights period). When the peer vanishes, `down()` abandons the
   queued sends (counted) and ends pending replies so nothing stalls.
+
+Receiving never trusts the chunk attachment (protocol/SPEC.md, "Chunk
+framing"): a message's chunks are kept in a dict as they arrive (a header
+claiming 65535 chunks allocates nothing), a declared count above what the
+channel's size limit allows is dropped at once, and `ReassemblyLimits`
+bounds the partial messages per link (count and bytes), the bytes held over
+all links (a `ReassemblyPool` the `Links` share) and how long a partial
+message may go without a new chunk. Every dropped message is counted in the
+link's `drops` by reason (`LINK_REASONS`) and reported to the `DropLog`,
+which logs at a bounded rate. `accept_seq` drops replayed sequence numbers.
 
 Rates are bytes per second: `parse_rate("250kB/s")`, sizes `parse_size("64kB")`.
 """
@@ -41,7 +52,9 @@ from pathlib import Path
 
 from mcnd.errors import InputError
 from mcnd.fileio import write_atomic
+from mcnd.net.droplog import DropLog
 from mcnd.net.transport import CHANNEL_PRIORITY, CHANNELS, Message, Request, Transport
+from protocol.codec import CHANNEL_MAX_BYTES, DEFAULT_MAX_BYTES
 
 # Per-message bytes counted beyond payload and attachment: a zenoh frame
 # header with its sequence number and key id (~8-16 B) plus one TCP/IP
@@ -49,8 +62,89 @@ from mcnd.net.transport import CHANNEL_PRIORITY, CHANNELS, Message, Request, Tra
 WIRE_OVERHEAD_BYTES = 64
 CHUNK_HEADER = struct.Struct("<IHH")  # message id, chunk index, chunk count
 DEFAULT_CHUNK_BYTES = 16_000
-REASSEMBLY_TIMEOUT_S = 120.0
+MIN_CHUNK_BYTES = 256  # a sender's smallest chunk: bounds the chunk count a channel allows
 SERIES_MIN_DT_S = 0.02
+MiB = 1 << 20
+DEFAULT_MAX_LINKS = 256
+SEQ_WINDOW = 1024
+
+#: Why the receiving side of a link dropped a message (counted in Link.drops).
+LINK_REASONS = (
+    "no_chunk_header",  # attachment is not the 8-byte chunk header: not from an mcnd link
+    "bad_chunk_header",  # chunk count 0 or chunk index >= count
+    "too_large",  # declared count or bytes beyond the channel's size limit
+    "chunk_mismatch",  # a chunk of the same message id with a different count
+    "duplicate_chunk",  # a chunk that was already received (the copy is ignored)
+    "expired",  # no new chunk within the idle time
+    "evicted",  # pushed out by newer partial messages over the per-link bounds
+    "memory_full",  # the per-link or total reassembly memory is used up
+    "abandoned",  # the peer left with the message incomplete
+    "too_many_peers",  # a new sender beyond the Links' limit on remote agents
+)
+
+
+@dataclass(frozen=True)
+class ReassemblyLimits:
+    """What a receiver holds for messages whose chunks are still arriving.
+
+    max_partials: partial messages per link; link_bytes: their bytes per link
+    (the largest message, a weights reply, fits); total_bytes: over all
+    links; idle_s: a partial message with no new chunk for this long is
+    dropped (a slow link still delivers a chunk every chunk/rate seconds).
+    """
+
+    max_partials: int = 8
+    link_bytes: int = DEFAULT_MAX_BYTES + 32 * MiB
+    total_bytes: int = 512 * MiB
+    idle_s: float = 30.0
+
+
+class ReassemblyPool:
+    """Bytes held in partial messages over all links, against one limit (thread-safe)."""
+
+    def __init__(self, limit_bytes: int):
+        self.limit = int(limit_bytes)
+        self.used = 0
+        self.peak = 0
+        self._lock = threading.Lock()
+
+    def reserve(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.limit:
+                return False
+            self.used += n
+            self.peak = max(self.peak, self.used)
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.used = max(0, self.used - n)
+
+
+class SeqWindow:
+    """Anti-replay: each sequence number is accepted once, within `size` of the highest seen.
+
+    Out-of-order arrivals inside the window pass (two of the sender's threads
+    may queue messages of one channel in the other order than their numbers).
+    """
+
+    def __init__(self, size: int = SEQ_WINDOW):
+        self.size = int(size)
+        self.top = -1
+        self.seen = 0  # bit i: top - i was received
+
+    def accept(self, seq: int) -> bool:
+        if self.top < 0 or seq > self.top:
+            shift = seq - self.top if self.top >= 0 else self.size
+            self.seen = ((self.seen << min(shift, self.size)) | 1) & ((1 << self.size) - 1)
+            self.top = seq
+            return True
+        off = self.top - seq
+        if off >= self.size or self.seen >> off & 1:
+            return False
+        self.seen |= 1 << off
+        return True
+
 
 _UNITS = {
     "": 1.0,
@@ -194,9 +288,11 @@ class _Outgoing:
 
 @dataclass
 class _Partial:
-    parts: list[bytes | None]
+    count: int
     started: float
-    have: int = 0
+    touched: float
+    parts: dict[int, bytes] = field(default_factory=dict)
+    nbytes: int = 0
 
 
 @dataclass
@@ -218,6 +314,9 @@ class LinkTotals:
     max_delay_s: float
     incomplete_msgs: int
     send_errors: int
+    drops: dict[str, int]
+    partial_msgs: int
+    partial_bytes: int
     channels: dict[str, ChannelCounters]
     series: list[list[float]]
     recv_series: list[list[float]]
@@ -238,6 +337,9 @@ class LinkTotals:
             "max_delay_s": round(self.max_delay_s, 4),
             "incomplete_msgs": self.incomplete_msgs,
             "send_errors": self.send_errors,
+            "dropped": dict(self.drops),
+            "partial_msgs": self.partial_msgs,
+            "partial_bytes": self.partial_bytes,
             "overhead_per_msg_bytes": WIRE_OVERHEAD_BYTES,
             "channels": {c: vars(v).copy() for c, v in self.channels.items()},
             "series": self.series,
@@ -259,6 +361,9 @@ class Link:
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
         t0: float | None = None,
         clock: Callable[[], float] = time.monotonic,
+        limits: ReassemblyLimits | None = None,
+        pool: ReassemblyPool | None = None,
+        drop_log: DropLog | None = None,
     ):
         self.transport = transport
         self.local, self.remote = local, remote
@@ -275,7 +380,14 @@ class Link:
         self._heap: list[tuple[int, int, _Outgoing]] = []
         self._seq = itertools.count()
         self._msg_ids = itertools.count(1)
+        self.limits = limits or ReassemblyLimits()
+        self.pool = pool or ReassemblyPool(self.limits.total_bytes)
+        self.drop_log = drop_log
         self._partials: dict[tuple[str, int], _Partial] = {}
+        self._held = 0
+        self._next_expiry = -math.inf
+        self.drops: dict[str, int] = {}
+        self._seqs: dict[str, SeqWindow] = {}
         self._cond = threading.Condition()
         self._up = True
         self._stop = False
@@ -291,10 +403,7 @@ class Link:
         self.series: list[list[float]] = [[0.0, 0]]
         self.recv_series: list[list[float]] = [[0.0, 0]]
         self.channel_series: dict[str, list[list[float]]] = {c: [[0.0, 0]] for c in CHANNELS}
-        self._thread = threading.Thread(
-            target=self._run, name=f"link-{local}-{remote}", daemon=True
-        )
-        self._thread.start()
+        self._thread: threading.Thread | None = None  # started by the first send
 
     # ---- sending -------------------------------------------------------
     def _split(self, payload: bytes) -> list[tuple[bytes, bytes]]:
@@ -317,6 +426,11 @@ class Link:
                 self.abandoned_bytes += item.remaining_bytes()
                 up = False
             else:
+                if self._thread is None:  # a link that only receives costs no thread
+                    self._thread = threading.Thread(
+                        target=self._run, name=f"link-{self.local}-{self.remote}", daemon=True
+                    )
+                    self._thread.start()
                 heapq.heappush(self._heap, (CHANNEL_PRIORITY[item.channel], next(self._seq), item))
                 self.max_queued_bytes = max(self.max_queued_bytes, self._queued_locked())
                 self._cond.notify_all()
@@ -445,9 +559,15 @@ class Link:
 
     # ---- receiving -----------------------------------------------------
     def receive(self, channel: str, msg: Message) -> bytes | None:
-        """Count one received chunk; the complete payload once its last chunk is in."""
+        """Count one received chunk; the complete payload once its last chunk is in.
+
+        Whatever is wrong with the chunk framing drops the message (counted
+        in `drops` by reason, reported to the drop log); nothing raises.
+        """
         n = len(msg.payload) + len(msg.attachment or b"") + WIRE_OVERHEAD_BYTES
         now = self.clock()
+        dropped: list[tuple[str, str]] = []
+        out = None
         with self._cond:
             c = self.counters[channel]
             c.recv_bytes += n
@@ -455,28 +575,117 @@ class Link:
             _append(self.recv_series, now - self.t0, self._recv_total)
             att = msg.attachment or b""
             if len(att) != CHUNK_HEADER.size:
-                self.incomplete_msgs += 1  # not from an mcnd link
-                return None
-            mid, idx, count = CHUNK_HEADER.unpack(att)
-            if count == 0 or idx >= count:
-                self.incomplete_msgs += 1
-                return None
-            if idx == 0:
-                c.recv_msgs += 1
-            if count == 1:
-                return msg.payload
-            key = (msg.key, mid)
-            part = self._partials.get(key)
-            if part is None or len(part.parts) != count:
-                part = self._partials[key] = _Partial([None] * count, now)
-            if part.parts[idx] is None:
-                part.parts[idx] = msg.payload
-                part.have += 1
-            if part.have < count:
-                self._expire_partials(now)
-                return None
-            del self._partials[key]
-            return b"".join(p for p in part.parts if p is not None)
+                self._drop(dropped, "no_chunk_header", f"{len(att)}-byte attachment on {msg.key}")
+            else:
+                mid, idx, count = CHUNK_HEADER.unpack(att)
+                if count == 0 or idx >= count:
+                    self._drop(dropped, "bad_chunk_header", f"chunk {idx} of {count}")
+                else:
+                    if idx == 0:
+                        c.recv_msgs += 1
+                    if count == 1:
+                        out = msg.payload
+                    else:
+                        out = self._reassemble(channel, msg, mid, idx, count, now, dropped)
+            if now >= self._next_expiry:
+                self._expire_partials(now, dropped)
+        self._report(dropped)
+        return out
+
+    def _reassemble(
+        self,
+        channel: str,
+        msg: Message,
+        mid: int,
+        idx: int,
+        count: int,
+        now: float,
+        dropped: list[tuple[str, str]],
+    ) -> bytes | None:
+        """Add chunk idx of message (key, mid) (lock held); the payload when it is complete."""
+        max_msg = CHANNEL_MAX_BYTES.get(channel, DEFAULT_MAX_BYTES)
+        if count > math.ceil(max_msg / MIN_CHUNK_BYTES):
+            self._drop(dropped, "too_large", f"{channel} message declares {count} chunks")
+            return None
+        key = (msg.key, mid)
+        part = self._partials.get(key)
+        if part is not None and part.count != count:
+            self._forget(key, dropped, "chunk_mismatch", f"message {mid}: {count} vs {part.count}")
+            part = None
+        if part is None:
+            while len(self._partials) >= self.limits.max_partials:
+                self._evict_oldest(dropped, "evicted")
+            part = self._partials[key] = _Partial(count, now, now)
+        if idx in part.parts:
+            self.drops["duplicate_chunk"] = self.drops.get("duplicate_chunk", 0) + 1
+            return None
+        size = len(msg.payload)
+        if part.nbytes + size > max_msg:
+            self._forget(key, dropped, "too_large", f"{channel} message over {max_msg} B")
+            return None
+        while self._held + size > self.limits.link_bytes and len(self._partials) > 1:
+            self._evict_oldest(dropped, "evicted", keep=key)
+        if self._held + size > self.limits.link_bytes or not self.pool.reserve(size):
+            self._forget(key, dropped, "memory_full", f"{self._held} B held on this link")
+            return None
+        part.parts[idx] = msg.payload
+        part.nbytes += size
+        part.touched = now
+        self._held += size
+        if len(part.parts) < count:
+            return None
+        del self._partials[key]
+        self._held -= part.nbytes
+        self.pool.release(part.nbytes)
+        return b"".join(part.parts[i] for i in range(count))
+
+    def _drop(self, dropped: list[tuple[str, str]], reason: str, detail: str) -> None:
+        self.drops[reason] = self.drops.get(reason, 0) + 1
+        self.incomplete_msgs += 1
+        dropped.append((reason, detail))
+
+    def _forget(
+        self, key: tuple[str, int], dropped: list[tuple[str, str]], reason: str, detail: str
+    ) -> None:
+        """Drop a partial message (lock held), releasing its bytes."""
+        part = self._partials.pop(key, None)
+        if part is not None:
+            self._held -= part.nbytes
+            self.pool.release(part.nbytes)
+        self._drop(dropped, reason, detail)
+
+    def _evict_oldest(
+        self, dropped: list[tuple[str, str]], reason: str, keep: tuple[str, int] | None = None
+    ) -> None:
+        key = min((k for k in self._partials if k != keep), key=lambda k: self._partials[k].touched)
+        p = self._partials[key]
+        self._forget(key, dropped, reason, f"message {key[1]} ({len(p.parts)}/{p.count} chunks)")
+
+    def _expire_partials(self, now: float, dropped: list[tuple[str, str]]) -> None:
+        self._next_expiry = now + min(1.0, self.limits.idle_s / 4)
+        for k in [k for k, p in self._partials.items() if now - p.touched > self.limits.idle_s]:
+            p = self._partials[k]
+            self._forget(k, dropped, "expired", f"message {k[1]} ({len(p.parts)}/{p.count} chunks)")
+
+    def _report(self, dropped: list[tuple[str, str]]) -> None:
+        if self.drop_log is not None:
+            for reason, detail in dropped:
+                self.drop_log.note(self.remote, reason, detail)
+
+    def accept_seq(self, channel: str, seq: int) -> bool:
+        """False for a sequence number this link already took on `channel` (or one too old)."""
+        with self._cond:
+            w = self._seqs.get(channel)
+            if w is None:
+                w = self._seqs[channel] = SeqWindow()
+            return w.accept(seq)
+
+    def expire(self) -> None:
+        """Drop partial messages idle past the limit (receive does it too, as traffic comes)."""
+        dropped: list[tuple[str, str]] = []
+        with self._cond:
+            self._expire_partials(self.clock(), dropped)
+        self._report(dropped)
 
     def count_received(self, channel: str, nbytes: int, new_msg: bool = True) -> None:
         """Count bytes received outside `receive` (an incoming query)."""
@@ -487,25 +696,26 @@ class Link:
             self._recv_total += nbytes + WIRE_OVERHEAD_BYTES
             _append(self.recv_series, self.clock() - self.t0, self._recv_total)
 
-    def _expire_partials(self, now: float) -> None:
-        for k in [k for k, p in self._partials.items() if now - p.started > REASSEMBLY_TIMEOUT_S]:
-            del self._partials[k]
-            self.incomplete_msgs += 1
-
     # ---- lifetime ------------------------------------------------------
     @property
     def is_up(self) -> bool:
         return self._up
 
     def down(self) -> None:
-        """The peer is gone: abandon what is queued (counted), end pending replies."""
+        """The peer is gone: abandon what is queued (counted), end pending replies.
+
+        Partial messages it was sending are dropped, and its sequence numbers
+        start afresh (a restarted peer counts from 1 again).
+        """
+        dropped: list[tuple[str, str]] = []
         with self._cond:
             self._up = False
             items = [it for _, _, it in self._heap]
             self._heap.clear()
             self.abandoned_bytes += sum(it.remaining_bytes() for it in items)
-            self.incomplete_msgs += len(self._partials)
-            self._partials.clear()
+            for k in list(self._partials):
+                self._forget(k, dropped, "abandoned", f"message {k[1]}")
+            self._seqs.clear()
             self._cond.notify_all()
         for it in items:
             if it.finish is not None:
@@ -515,15 +725,19 @@ class Link:
                     pass
 
     def up(self) -> None:
+        """The peer (re)joined: sends flow again; its sequence numbers start afresh."""
         with self._cond:
             self._up = True
+            self._seqs.clear()
 
     def shutdown(self) -> None:
         self.down()
         with self._cond:
             self._stop = True
             self._cond.notify_all()
-        self._thread.join(timeout=5.0)
+            thread = self._thread
+        if thread is not None:
+            thread.join(timeout=5.0)
 
     def flush(self, timeout_s: float) -> bool:
         """Wait until the queue is empty (True) or timeout_s passes (False)."""
@@ -537,6 +751,7 @@ class Link:
             return not self._heap
 
     def totals(self) -> LinkTotals:
+        self.expire()
         with self._cond:
             return LinkTotals(
                 local=self.local,
@@ -554,6 +769,9 @@ class Link:
                 max_delay_s=self.max_delay_s,
                 incomplete_msgs=self.incomplete_msgs,
                 send_errors=self.send_errors,
+                drops=dict(sorted(self.drops.items())),
+                partial_msgs=len(self._partials),
+                partial_bytes=self._held,
                 channels={c: ChannelCounters(**vars(v)) for c, v in self.counters.items()},
                 series=[list(p) for p in self.series],
                 recv_series=[list(p) for p in self.recv_series],
@@ -583,11 +801,15 @@ class Links:
     overrides: dict[int, tuple[float, float | None]] = field(default_factory=dict)
     chunk_bytes: int = DEFAULT_CHUNK_BYTES
     clock: Callable[[], float] = time.monotonic
+    limits: ReassemblyLimits = field(default_factory=ReassemblyLimits)
+    max_links: int = DEFAULT_MAX_LINKS
 
     def __post_init__(self):
         self.t0 = self.clock()
         self._links: dict[int, Link] = {}
         self._lock = threading.Lock()
+        self.pool = ReassemblyPool(self.limits.total_bytes)
+        self.drops = DropLog(self.local, clock=self.clock)
 
     def get(self, remote: int) -> Link:
         with self._lock:
@@ -603,16 +825,29 @@ class Links:
                     self.chunk_bytes,
                     t0=self.t0,
                     clock=self.clock,
+                    limits=self.limits,
+                    pool=self.pool,
+                    drop_log=self.drops,
                 )
                 self._links[remote] = link
             return link
+
+    def receive(self, remote: int, channel: str, msg: Message) -> bytes | None:
+        """`Link.receive` on remote's link; a new sender beyond `max_links` is dropped."""
+        with self._lock:
+            known = remote in self._links or len(self._links) < self.max_links
+        if not known:
+            self.drops.note(None, "too_many_peers", f"agent {remote} on {msg.key}")
+            return None
+        return self.get(remote).receive(channel, msg)
 
     def all(self) -> list[Link]:
         with self._lock:
             return [self._links[k] for k in sorted(self._links)]
 
     def report(self, agent: int | None = None) -> dict:
-        """The links.json document."""
+        """The links.json document (and the drop summaries that are due go to the log)."""
+        self.drops.flush()
         return {
             "agent": self.local if agent is None else agent,
             "t_s": round(self.clock() - self.t0, 3),
