@@ -128,6 +128,15 @@ def start(
     burst: BurstOpt = None,
     linger: LingerOpt = None,
     zenoh_config: ZenohOpt = None,
+    tls: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls",
+            metavar="DIR",
+            help="Folder made by `mcnd certs`: mutual TLS and access control (tls/ endpoints).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
     layout: LayoutOpt = None,
     stride: StrideOpt = 1,
     max_frames: MaxFramesOpt = None,
@@ -168,6 +177,10 @@ def start(
         cfg.agent.linger_s = linger
     if zenoh_config is not None:
         cfg.net.zenoh_config = str(zenoh_config)
+    if tls is not None:
+        from mcnd.net.certs import agent_tls_config
+
+        cfg.net.zenoh_config = str(agent_tls_config(tls, agent, cfg.net, zenoh_config))
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     _logging()
     run = out if out is not None else Path("runs") / swarm

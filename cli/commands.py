@@ -7,7 +7,7 @@ import importlib
 import typer
 
 # One module per command family; a module listed here that does not exist yet is skipped.
-MODULES = ["data", "synth", "evaluate", "run", "agent", "config_cmd", "merge"]
+MODULES = ["data", "synth", "evaluate", "run", "agent", "config_cmd", "merge", "certs"]
 
 
 def register_all(app: typer.Typer) -> None:

@@ -1,0 +1,33 @@
+"""`mcnd certs`: a swarm CA, one certificate per agent and each agent's zenoh TLS config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def certs(
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="Folder to write (new or empty).")],
+    swarm: Annotated[str, typer.Option("--swarm", help="Swarm name (key prefix mcnd/<swarm>/).")],
+    agents: Annotated[int, typer.Option("--agents", help="Agents 1..N get a certificate.")],
+    days: Annotated[int, typer.Option("--days", help="Validity of the certificates.")] = 365,
+) -> None:
+    """Make OUT/ca.pem (+ ca.key, keep it safe), OUT/agent<K>.pem/.key and OUT/agent<K>.json5.
+
+    Start agent K with `mcnd start --tls OUT --listen tls/HOST:PORT --connect tls/PEER:PORT`
+    (or `--zenoh-config OUT/agent<K>.json5`): mutual TLS against the swarm CA, and an
+    access control that lets agent K speak only under mcnd/<swarm>/<K>/.
+    """
+    from mcnd.net.certs import make_swarm_certs
+
+    res = make_swarm_certs(out, swarm, agents, days)
+    print(
+        f"{out}: swarm CA {res.ca.name} and agents {res.agents[0]}..{res.agents[-1]}"
+        f" (agent<K>.pem, agent<K>.key, agent<K>.json5); keep ca.key off the agents"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(certs)

@@ -1,0 +1,169 @@
+"""Authenticated swarms over real zenoh on loopback: `mcnd certs`, mutual TLS, access control.
+
+Agents 1 and 2 of a swarm talk over tls/ with the configs `mcnd certs` made:
+tokens, puts, a query and its reply pass. Agent 2 cannot speak as agent 1
+(puts and a liveliness token under another agent's prefix never arrive); an
+agent with a certificate of another CA, and a plain-TCP session, cannot join.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+
+import pytest
+
+from tests.integration.netutil import free_ports, wait_for
+
+pytestmark = [
+    pytest.mark.timeout(180),
+    pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command"),
+]
+
+
+@pytest.fixture(scope="module")
+def swarms(tmp_path_factory):
+    from cli.main import main
+
+    root = tmp_path_factory.mktemp("certs")
+    assert main(["certs", str(root / "lab"), "--swarm", "lab", "--agents", "3"]) == 0
+    assert main(["certs", str(root / "other"), "--swarm", "lab", "--agents", "3"]) == 0
+    return root
+
+
+def test_certs_folder(swarms, capsys):
+    from cli.main import main
+
+    lab = swarms / "lab"
+    names = sorted(p.name for p in lab.iterdir())
+    assert names == sorted(
+        ["ca.pem", "ca.key"] + [f"agent{k}.{e}" for k in (1, 2, 3) for e in ("pem", "key", "json5")]
+    )
+    assert (lab / "agent1.key").stat().st_mode & 0o077 == 0  # private keys are private
+    cfg = json.loads((lab / "agent2.json5").read_text())
+    assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
+    acl = cfg["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    own = {r["id"]: r for r in acl["rules"]}["write-own-2"]
+    assert own["key_exprs"] == ["mcnd/lab/2/**"] and "put" in own["messages"]
+    # bad input is one line and exit 2
+    assert main(["certs", str(lab), "--swarm", "lab", "--agents", "2"]) == 2
+    assert main(["certs", str(swarms / "x"), "--swarm", "a/b", "--agents", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "not an empty folder" in err and "invalid swarm name" in err
+
+
+def test_mutual_tls_and_access_control(swarms):
+    from mcnd.net.session import open_session
+
+    lab, other = swarms / "lab", swarms / "other"
+    (port, plain_port) = free_ports(2)
+    ep = f"tls/127.0.0.1:{port}"
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on(m):
+        with lock:
+            got.append((m.key, m.payload))
+
+    def keys_got():
+        with lock:
+            return [k for k, _ in got]
+
+    with open_session(listen=[ep], config_file=lab / "agent1.json5") as a:
+        hold = [a.subscribe("mcnd/lab/**", on), a.declare_token("mcnd/lab/1/alive")]
+        with open_session(connect=[ep], config_file=lab / "agent2.json5") as b:
+            hold.append(b.declare_token("mcnd/lab/2/alive"))
+            wait_for(lambda: a.tokens("mcnd/lab/*/alive") == ["mcnd/lab/1/alive", "mcnd/lab/2/alive"], 20, "agent 2's token over TLS")  # fmt: skip
+            # agent 2 tries to speak as agent 1 and as agent 3: nothing of it arrives
+            hold.append(b.declare_token("mcnd/lab/3/alive"))
+            b.put("mcnd/lab/1/to/3/desc", b"as agent 1")
+            b.put("mcnd/lab/3/to/1/desc", b"as agent 3")
+            b.put("mcnd/lab/2/to/1/desc", b"as itself")  # after the others, on the same link
+            wait_for(lambda: keys_got(), 10, "agent 2's own put")
+            time.sleep(0.5)  # anything the spoofed puts would bring is on the link before
+            assert keys_got() == ["mcnd/lab/2/to/1/desc"]
+            assert "mcnd/lab/3/alive" not in a.tokens("mcnd/lab/*/alive")
+            # a query to agent 1's weights and its reply pass; a reply as agent 3 does not
+            hold.append(a.serve("mcnd/lab/1/weights", lambda r: (r.reply(r.key, b"W"), r.finish())))
+            ask = {"since": "0", "for": "2"}
+            replies = wait_for(
+                lambda: list(b.request("mcnd/lab/1/weights", ask, timeout_s=2)), 20, "a reply"
+            )  # the queryable's declaration travels to b first
+            assert [m.payload for m in replies] == [b"W"]
+            hold.append(b.serve("mcnd/lab/3/weights", lambda r: (r.reply(r.key, b"X"), r.finish())))
+            hold.append(b.serve("mcnd/lab/2/weights", lambda r: (r.reply(r.key, b"Y"), r.finish())))
+            ask2 = {"for": "1"}
+            wait_for(lambda: list(a.request("mcnd/lab/2/weights", ask2, timeout_s=2)), 20, "reply")
+            assert list(a.request("mcnd/lab/3/weights", ask2, timeout_s=2)) == []
+        # a certificate of another CA (same swarm name, same agent id) cannot connect
+        with open_session(connect=[ep], config_file=other / "agent2.json5") as c:
+            hold.append(c.declare_token("mcnd/lab/2/alive"))
+            c.put("mcnd/lab/2/to/1/desc", b"other CA")
+            time.sleep(2.0)
+            assert a.tokens("mcnd/lab/*/alive") == ["mcnd/lab/1/alive"]
+        # plain TCP cannot join: neither on the TLS port nor by asking agent 1 to connect
+        with open_session(connect=[f"tcp/127.0.0.1:{port}"]) as d:
+            hold.append(d.declare_token("mcnd/lab/2/alive"))
+            d.put("mcnd/lab/2/to/1/desc", b"plain")
+            time.sleep(2.0)
+            assert a.tokens("mcnd/lab/*/alive") == ["mcnd/lab/1/alive"]
+            assert d.tokens("mcnd/lab/*/alive") == ["mcnd/lab/2/alive"]
+        assert keys_got() == ["mcnd/lab/2/to/1/desc"]
+    del plain_port, hold
+
+
+def test_start_tls_flag_checks_endpoints(swarms, tmp_path, capsys):
+    from cli.main import main
+
+    base = ["start", "--agent", "1", "--data", str(tmp_path), "--tls", str(swarms / "lab")]
+    assert main(base + ["--listen", "tcp/127.0.0.1:7447"]) == 2
+    assert main(base[:-1] + [str(tmp_path), "--listen", "tls/127.0.0.1:7447"]) == 2
+    err = capsys.readouterr().err
+    assert "a TLS swarm needs tls/ endpoints" in err and "no TLS config for agent 1" in err
+
+
+def test_daemon_over_tls_hears_its_peer_and_not_an_impostor(swarms, synth_scene, tmp_path):
+    """`mcnd start --tls`: agent 2 (with its certificate) reaches agent 1's inbox; what it
+    puts as agent 3 never arrives, so agent 1 has no record of an agent 3."""
+    import signal
+
+    from mcnd.net.session import open_session
+    from protocol import encode
+    from protocol.messages import Hello
+    from tests.integration.test_daemons import log_tail, read_json, start
+
+    data = synth_scene(agents=2, frames=16, width=160, height=120)
+    run = tmp_path / "run"
+    run.mkdir()
+    (port,) = free_ports(1)
+    ep = f"tls/127.0.0.1:{port}"
+    extra = ["--swarm", "lab", "--tls", str(swarms / "lab"), "--linger", "60"]
+    proc = start(1, data, run, ep, [], extra)
+    d = run / "agent1"
+    try:
+        with open_session(connect=[ep], config_file=swarms / "lab" / "agent2.json5") as t:
+            tok = t.declare_token("mcnd/lab/2/alive")
+            wait_for(lambda: t.tokens("mcnd/lab/1/alive"), 120, "agent 1's token over TLS")
+            from mcnd.net.links import CHUNK_HEADER
+
+            for src, seq in ((3, 1), (2, 1)):  # the impostor first, then agent 2 itself
+                hello = encode(Hello(agent=src, swarm="lab"), src=src, seq=seq)
+                t.put(f"mcnd/lab/{src}/to/1/control", hello, CHUNK_HEADER.pack(seq, 0, 1))
+            rec = wait_for(
+                lambda: (r := read_json(d / "peers" / "agent2.json")) and r["hello"] and r,
+                60,
+                "agent 2's hello",
+            )
+            assert rec["hello"]["agent"] == 2 and rec["live"]
+            assert not (d / "peers" / "agent3.json").exists()
+            del tok
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0, log_tail(run, 1)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (d / "peers" / "agent3.json").exists()
+    assert read_json(d / "peers" / "summary.json")["bad_unknown"] == 0
