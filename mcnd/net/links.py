@@ -98,6 +98,12 @@ class ReassemblyLimits:
     total_bytes: int = 512 * MiB
     idle_s: float = 30.0
 
+    def __post_init__(self):
+        if self.max_partials < 1 or self.link_bytes < 1 or self.total_bytes < 1:
+            raise ValueError("reassembly limits must be positive")
+        if not self.idle_s > 0:
+            raise ValueError("reassembly idle time must be positive")
+
 
 class ReassemblyPool:
     """Bytes held in partial messages over all links, against one limit (thread-safe)."""

@@ -7,6 +7,8 @@ import logging
 import math
 import threading
 
+import pytest
+
 from mcnd.net.droplog import DropLog
 from mcnd.net.links import (
     CHUNK_HEADER,
@@ -189,3 +191,9 @@ def test_drop_log_is_rate_bounded_and_counts_exactly(caplog):
         assert len(caplog.records) == 8
     assert log.counts(9) == {"size": 5000, "zstd": 5000}
     assert log.counts(105) == {"type": 1}
+
+
+def test_limits_must_be_positive():
+    for bad in ({"max_partials": 0}, {"link_bytes": 0}, {"total_bytes": -1}, {"idle_s": 0.0}):
+        with pytest.raises(ValueError):
+            ReassemblyLimits(**bad)
