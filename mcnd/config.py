@@ -147,7 +147,7 @@ class TrackingConfig:
     max_rot_deg_s: float = 180.0  # physical bound on camera rotation rate
     fps: float = 30.0  # frame rate assumed when timestamps do not advance
     ok_inliers: float = 0.35  # flow-consistent share of keyframe points for an ok frame
-    ok_agreement: float = 0.6  # warped keyframe depth agreeing with the frame's, to accept
+    ok_agreement: float = 0.9  # warped keyframe depth agreeing with the frame's, to accept
     min_texture: float = 0.25  # textured share of the image below which flow is not trusted
     min_depth_valid: float = 0.2  # below this share of pixels with depth, depth is missing
     fallback: bool = True  # point-to-plane ICP against the keyframe when the flow path is weak

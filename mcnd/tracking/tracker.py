@@ -167,7 +167,7 @@ class Tracker:
         max_rot_deg_s: float = 180.0,
         fps: float = 30.0,
         ok_inliers: float = 0.35,
-        ok_agreement: float = 0.6,
+        ok_agreement: float = 0.9,
         min_depth_valid: float = 0.2,
         fallback: bool = True,
         relocalise: bool = True,
