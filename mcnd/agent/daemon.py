@@ -578,11 +578,15 @@ class Daemon:
 
     def write_global_mesh(self) -> None:
         """global_mesh.ply: the own field where this agent observed, the registered peers'
-        fields (from the weights received) where they did, blended, in the global frame."""
+        fields (from the weights received) where they did, blended, in the global frame.
+        The peers' depth never crossed the network: what a peer saw is the first surface
+        of its field along the rays of its keyframes (Fusion.rendered_views)."""
         import torch
 
         from mcnd.collab.distill import FrameQuery
-        from mcnd.collab.globalmap import AgentView, global_mesh, parts_box
+        from mcnd.collab.globalmap import AgentView, blended_mesh
+        from mcnd.collab.merge import grid_K
+        from mcnd.collab.region import backproject_depths
         from mcnd.mesh.extract import ViewSet
 
         if self.global_mesh_voxel_m <= 0 or self.fusion is None:
@@ -600,58 +604,49 @@ class Daemon:
         T_own = frames[self.agent]
         far = fu.sensor_far(p.store)
         own_c2w = np.stack([T_own @ p.store.pose(i) for i in range(len(p.store))])
+        own_depth = p.store.depth_images().cpu().numpy()
 
         def own_q(x, with_color=True, color_mask=None):
             return p.chain.query(x, None, with_color, color_mask)
 
         parts = [
             AgentView(
-                self.agent,
-                FrameQuery(own_q, np.linalg.inv(T_own)),
-                own_c2w,
-                fu.K,
-                fu.width,
-                fu.height,
-                0.1,
-                far,
+                self.agent, FrameQuery(own_q, np.linalg.inv(T_own)), own_c2w, fu.K,
+                fu.width, fu.height, 0.1, far,
             )
-        ]
-        boxes = [_box_corners(b.lo, b.hi, T_own) for b in p.chain.boxes]
+        ]  # fmt: skip
+        c2ws, depths = [own_c2w], [own_depth]
         for peer, pf in sorted(fu.peers.items()):
             if peer not in frames or not pf.kf_poses:
                 continue
             T = frames[peer]
-            c2w = np.stack([T @ pf.kf_poses[k] for k in sorted(pf.kf_poses)])
+            c2w_p, depth_p = fu.rendered_views(peer, p.store.uv, p.store.grid_hw, far)
 
             def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
                 return c.query(x, None, with_color, color_mask)
 
+            c2w_g = T[None] @ c2w_p
             parts.append(
                 AgentView(
-                    peer,
-                    FrameQuery(peer_q, np.linalg.inv(T)),
-                    c2w,
-                    fu.K,
-                    fu.width,
-                    fu.height,
-                    0.1,
-                    far,
+                    peer, FrameQuery(peer_q, np.linalg.inv(T)), c2w_g, fu.K,
+                    fu.width, fu.height, 0.1, far,
                 )
-            )
-            boxes += [_box_corners(b.lo, b.hi, T) for b in pf.chain.boxes]
+            )  # fmt: skip
+            c2ws.append(c2w_g)
+            depths.append(depth_p)
         if len(parts) < 2:
             return
-        box = parts_box(parts, boxes)
-        if box is None:
-            return
+        c2w_all, depth_all = np.concatenate(c2ws), np.concatenate(depths)
+        Ks = grid_K(fu.K, p.store.stride)
+        pts = backproject_depths(depth_all, c2w_all, Ks, stride=2)[0]
         views = ViewSet(
             torch.tensor(fu.K, dtype=torch.float32),
-            torch.tensor(np.linalg.inv(own_c2w), dtype=torch.float32),
-            p.store.depth_images().cpu(),
+            torch.tensor(np.linalg.inv(c2w_all), dtype=torch.float32),
+            torch.from_numpy(depth_all),
             p.store.stride,
             p.store.stride // 2,
         )
-        mesh = global_mesh(parts, box, self.global_mesh_voxel_m, fu.truncation_m, views)
+        mesh = blended_mesh(parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m)
         tmp = self.run_dir / ".global_mesh.tmp.ply"
         mesh.write_ply(tmp)
         tmp.replace(self.run_dir / "global_mesh.ply")
@@ -1079,14 +1074,6 @@ def _open_view(view: tuple | None, agent: int, swarm: str):
 
     rrd, addr, every = view
     return LiveView(agent, rrd=rrd, addr=addr, image_every=every, recording_id=f"mcnd-{swarm}")
-
-
-def _box_corners(lo: np.ndarray, hi: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """(8, 3) corners of the box lo..hi moved by T (4, 4)."""
-    c = np.array(
-        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-    )
-    return c @ T[:3, :3].T + T[:3, 3]
 
 
 def _version() -> str:

@@ -189,16 +189,11 @@ class Fusion:
         T_own_from_peer = np.linalg.inv(T_own) @ T_peer
         ids = sorted(pf.kf_poses)
         peer_c2w = np.stack([T_own_from_peer @ pf.kf_poses[i] for i in ids])
+        from mcnd.collab.merge import grid_K
+
         depth = store.depth_images().cpu().numpy()
         c2w = np.stack([store.pose(i) for i in range(len(store))])
-        s, o = store.stride, store.stride // 2
-        Ks = np.array(
-            [
-                [self.K[0, 0] / s, 0, (self.K[0, 2] - o) / s],
-                [0, self.K[1, 1] / s, (self.K[1, 2] - o) / s],
-                [0, 0, 1],
-            ]
-        )
+        Ks = grid_K(self.K, store.stride)
         pts, which = backproject_depths(depth, c2w, Ks)
         return overlap_region(
             pts,
@@ -258,6 +253,56 @@ class Fusion:
         rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
         self.rounds.append(rnd)
         return rnd
+
+    @torch.no_grad()
+    def rendered_views(
+        self,
+        peer: int,
+        uv: torch.Tensor,
+        grid_hw: tuple[int, int],
+        far_m: float,
+        max_views: int = 30,
+        step: int = 2,
+        samples: int = 64,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """What the peer saw, without its images: depth of the first surface of the peer's
+        field along the rays of (up to max_views of) its keyframes, on the own store's pixel
+        grid uv (P, 2) of shape grid_hw (every `step`-th grid pixel cast, the rest copied;
+        `samples` SDF samples a ray from 0.1 m to far_m, the zero crossing interpolated).
+        Returns c2w (M, 4, 4) in the peer's frame and depth (M, h, w), 0 = no surface."""
+        from mcnd.render.rays import pixel_rays
+
+        pf = self.peers[peer]
+        ids = sorted(pf.kf_poses)
+        ids = ids[:: max(1, -(-len(ids) // max_views))]
+        h, w = grid_hw
+        sub = uv.float().cpu().view(h, w, 2)[::step, ::step].reshape(-1, 2)
+        hs, ws = -(-h // step), -(-w // step)
+        K = torch.as_tensor(self.K, dtype=torch.float32)
+        t = torch.linspace(0.1, far_m, samples)
+        c2w, depth = [], []
+        for k in ids:
+            T = pf.kf_poses[k]
+            o, d = pixel_rays(sub, K, torch.as_tensor(T, dtype=torch.float32))
+            pts = o[:, None, :] + t[None, :, None] * d[:, None, :]
+            sdf = torch.cat(
+                [
+                    pf.chain.query(c, None, with_color=False).sdf
+                    for c in pts.reshape(-1, 3).split(65536)
+                ]
+            ).view(len(o), samples)
+            cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
+            has = cross.any(1)
+            i = cross.float().argmax(1)
+            s0, s1 = sdf.gather(1, i[:, None])[:, 0], sdf.gather(1, i[:, None] + 1)[:, 0]
+            z = t[i] + (t[1] - t[0]) * s0 / (s0 - s1).clamp(min=1e-6)
+            z = torch.where(has, z, torch.zeros_like(z)).view(hs, ws)
+            full = z.repeat_interleave(step, 0).repeat_interleave(step, 1)[:h, :w]
+            c2w.append(T)
+            depth.append(full.numpy())
+        if not ids:
+            return np.zeros((0, 4, 4)), np.zeros((0, h, w), np.float32)
+        return np.stack(c2w), np.stack(depth).astype(np.float32)
 
     def _rays(self, store, slots: list[int], n: int, device):
         """n rays of the given keyframe slots: (origins, dirs, sensor depth)."""

@@ -92,59 +92,32 @@ def blended_query(parts: list[AgentView], sigma_m: float = 3.0):
     return query
 
 
-def parts_box(parts: list[AgentView], boxes: list[np.ndarray], pad_m: float = 0.1):
-    """The Box around `boxes` ((8, 3) corner sets, global frame) clipped to the agents'
-    camera ranges (every keyframe position +- far_m)."""
-    from mcnd.field.bounds import Box
-
-    pts = np.concatenate(boxes) if boxes else np.zeros((0, 3))
-    cams = [p.c2w[:, :3, 3] for p in parts if len(p.c2w)]
-    if not len(pts) or not cams:
-        return None
-    lo, hi = pts.min(0), pts.max(0)
-    c = np.concatenate(cams)
-    far = max(p.far_m for p in parts)
-    lo, hi = np.maximum(lo, c.min(0) - far), np.minimum(hi, c.max(0) + far)
-    if np.any(hi <= lo):
-        return None
-    return Box(lo - pad_m, hi + pad_m)
-
-
-def global_mesh(
+def blended_mesh(
     parts: list[AgentView],
-    box,
+    points: np.ndarray,
+    views,
     voxel_m: float,
     truncation_m: float,
-    own_views=None,
     sigma_m: float = 3.0,
-    min_weight: float = 0.05,
     device="cpu",
 ):
-    """The blended surface of `parts` inside `box`: kept where the own keyframes observed
-    (own_views, a mesh.extract.ViewSet in the global frame: frustum + depth) or where
-    another agent's weight is at least min_weight (frusta only: its depth never crossed
-    the network)."""
-    from mcnd.mesh.extract import extract_mesh, observed_mask
+    """Marching cubes of the blended field of `parts` around `points` (N, 3), the observed
+    surface of all agents (global frame), culled to `views` (a mesh.extract.ViewSet of
+    every agent's keyframes in the global frame, with their depth: sensor depth for the
+    own keyframes, or depth rendered from a peer's field at its keyframes)."""
+    from mcnd.field.bounds import Box
+    from mcnd.mesh.extract import Mesh, extract_mesh
 
+    if not len(points) or not parts:
+        return Mesh.concat([])
     query = blended_query(parts, sigma_m)
-    others = parts[1:] if own_views is not None else parts
-
-    def keep(p: torch.Tensor) -> torch.Tensor:
-        m = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
-        if own_views is not None:
-            m |= observed_mask(p, own_views, truncation_m)
-        x = p.detach().cpu().double().numpy()
-        for part in others:
-            m |= torch.from_numpy(part.weight(x, sigma_m) >= min_weight).to(p.device)
-        return m
-
+    box = Box(points.min(0) - 2 * voxel_m, points.max(0) + 2 * voxel_m)
     return extract_mesh(
         lambda x: query(x, with_color=False).sdf,
         lambda x: query(x).rgb,
         box,
         voxel_m,
-        None,
+        views,
         truncation_m,
-        keep=keep,
         device=device,
     )

@@ -20,10 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mcnd.collab.globalmap import AgentView, blended_query
+from mcnd.collab.globalmap import AgentView, blended_mesh
 from mcnd.errors import InputError
-from mcnd.field.bounds import Box
-from mcnd.mesh.extract import Mesh, ViewSet, extract_mesh
+from mcnd.mesh.extract import Mesh, ViewSet
 
 
 @dataclass
@@ -136,6 +135,8 @@ def global_mesh(
     maps: list[AgentMap], voxel_m: float, truncation_m: float, sigma_m: float = 3.0
 ) -> Mesh:
     """Marching cubes of the blended field over what the agents observed, culled to their views."""
+    from mcnd.collab.region import backproject_depths
+
     if not maps:
         return Mesh.concat([])
     ref = maps[0]
@@ -147,22 +148,9 @@ def global_mesh(
     parts = [
         AgentView(m.agent, m.query, m.c2w, m.K, m.width, m.height, 0.05, m.far_m) for m in maps
     ]
-    query = blended_query(parts, sigma_m)
-    pts = []
-    for m in maps:
-        from mcnd.collab.region import backproject_depths
-
-        Ks = m.K.copy()
-        Ks[0, 0] /= m.stride
-        Ks[1, 1] /= m.stride
-        Ks[0, 2] = (m.K[0, 2] - m.offset) / m.stride
-        Ks[1, 2] = (m.K[1, 2] - m.offset) / m.stride
-        p, _ = backproject_depths(m.depth, m.c2w, Ks, stride=2)
-        pts.append(p)
-    pts = np.concatenate(pts)
-    if not len(pts):
-        return Mesh.concat([])
-    box = Box(pts.min(0) - 2 * voxel_m, pts.max(0) + 2 * voxel_m)
+    pts = np.concatenate(
+        [backproject_depths(m.depth, m.c2w, grid_K(m.K, m.stride), stride=2)[0] for m in maps]
+    )
     views = ViewSet(
         torch.tensor(ref.K, dtype=torch.float32),
         torch.tensor(np.linalg.inv(np.concatenate([m.c2w for m in maps])), dtype=torch.float32),
@@ -170,11 +158,16 @@ def global_mesh(
         ref.stride,
         ref.offset,
     )
-    return extract_mesh(
-        lambda x: query(x, with_color=False).sdf,
-        lambda x: query(x).rgb,
-        box,
-        voxel_m,
-        views,
-        truncation_m,
+    return blended_mesh(parts, pts, views, voxel_m, truncation_m, sigma_m)
+
+
+def grid_K(K: np.ndarray, stride: int) -> np.ndarray:
+    """The camera of the keyframe store's pixel grid (pixels at offset + stride * i)."""
+    o = stride // 2
+    return np.array(
+        [
+            [K[0, 0] / stride, 0, (K[0, 2] - o) / stride],
+            [0, K[1, 1] / stride, (K[1, 2] - o) / stride],
+            [0, 0, 1],
+        ]
     )

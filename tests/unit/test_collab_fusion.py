@@ -205,3 +205,22 @@ def test_fusion_round_between_registered_agents():
     assert fusion.due(2)
     rep = fusion.report()
     assert rep["rounds"][0]["peer_version"] == 3 and rep["peers"]["2"]["version"] == 5
+
+
+def test_rendered_views_find_the_peers_surface():
+    from mcnd.collab.fusion import Fusion
+    from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.types import Intrinsics
+
+    peer = _tiny_chain(1)
+    _fit_plane(peer, 0.0, 0.6)
+    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+    fusion = Fusion(lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0)
+    fusion.set_peer_weights(2, peer.state(), version=1)
+    fusion.set_peer_keyframes(2, {0: _look_down(0.0, 0, 1.0), 1: _look_down(0.3, 0, 0.8)})
+    store = KeyframeStore(intr, 4, 10)
+    c2w, depth = fusion.rendered_views(2, store.uv, store.grid_hw, far_m=2.0)
+    assert c2w.shape == (2, 4, 4) and depth.shape == (2, *store.grid_hw)
+    # the floor z = 0 seen from 1.0 m and 0.8 m straight down
+    assert abs(float(np.median(depth[0])) - 1.0) < 0.03
+    assert abs(float(np.median(depth[1])) - 0.8) < 0.03
