@@ -2,12 +2,20 @@
 
     .venv/bin/python bench/mapping.py [--frames 300] [--rows full,no-triplane,no-hashgrid,no-oneblob,tsdf]
                                       [--preset cpu] [--set mapping.iters=10 ...] [--work /tmp/mcnd_bench_mapping]
+                                      [--room 7.2x5.8x2.9] [--speed 3.6]
+    .venv/bin/python bench/mapping.py --sweep --speeds 0.5,2,5 --rooms 4,7,10 [--frames 300] [--tracker]
 
 Generates (once, cached under --work) a 1-agent room at 320x240 with mcnd's
-synth, maps it with each row's settings, and scores every mesh with
+synth (--room, --speed: its size and camera travel a frame), maps it with
+each row's settings, and scores every mesh with
 mcnd.eval.recon (200k points, both meshes culled to what the GT cameras saw):
 Accuracy, Completion (cm), Completion ratio (< 5 cm), PSNR on training views
 (mcnd rows), time per frame, mapping time per keyframe, map size.
+
+--sweep runs mcnd (GT poses; with --tracker also the tracker) beside Open3D
+TSDF on every (room size, camera speed) pair, one at a time: a square-ish
+room of width R m (depth 0.8 R) and mean travel S cm a frame, and prints
+each row with mcnd's Acc/Comp as a ratio of TSDF's.
 """
 
 from __future__ import annotations
@@ -27,18 +35,33 @@ ABLATIONS = {
 }
 
 
-def ensure_scene(work: Path, frames: int, seed: int) -> Path:
+def ensure_scene(
+    work: Path, frames: int, seed: int, room: tuple[float, ...] = (), speed: float = 0.0
+) -> Path:
     from mcnd.data.synth import SynthSpec, generate
 
-    d = work / f"room_{frames}f_seed{seed}"
+    tag = f"room_{frames}f_seed{seed}"
+    if room:
+        tag += "_" + "x".join(f"{v:g}" for v in room)
+    if speed:
+        tag += f"_{speed:g}cm"
+    d = work / tag
     if not (d / "mesh.ply").exists():
-        generate(
-            d, SynthSpec(agents=1, frames=frames, scene="room", width=320, height=240, seed=seed)
+        spec = SynthSpec(
+            agents=1,
+            frames=frames,
+            scene="room",
+            width=320,
+            height=240,
+            seed=seed,
+            room_m=tuple(room),
+            speed_cm=speed,
         )
+        generate(d, spec)
     return d
 
 
-def run_mcnd(seq, preset: str, overrides: list[str], out: Path) -> dict:
+def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool = True) -> dict:
     import torch
 
     from mcnd.agent.pipeline import Pipeline, make_pose_source
@@ -50,7 +73,9 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path) -> dict:
     torch.manual_seed(0)
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.toml")
-    pipe = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, True))
+    pipe = Pipeline.from_config(
+        cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, gt_poses)
+    )
     t0 = time.perf_counter()
     for i in range(len(seq)):
         pipe.step(seq.frame(i))
@@ -62,6 +87,8 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path) -> dict:
         "map_s_per_kf": rep["map_time_per_keyframe_s_excluding_first"],
         "map_cpu_s_per_kf": rep["map_cpu_time_per_keyframe_s_excluding_first"],
         "keyframes": rep["keyframes"],
+        "submaps": rep["submaps"],
+        "iters_per_kf": rep.get("map_iterations_per_keyframe_excluding_first"),
         "map_mb": rep["map_size_mb"],
         "psnr_db": rep.get("psnr_db"),
         "mesh": out / "mesh.ply",
@@ -101,6 +128,8 @@ def run_tsdf(seq, voxel: float, out: Path) -> dict:
         "map_s_per_kf": None,
         "map_cpu_s_per_kf": None,
         "keyframes": None,
+        "submaps": None,
+        "iters_per_kf": None,
         "map_mb": n_vox
         * (4 + 4 + 3)
         / 1e6,  # tsdf + weight + rgb8 per observed voxel (lower bound)
@@ -111,6 +140,71 @@ def run_tsdf(seq, voxel: float, out: Path) -> dict:
 
 def fmt(v, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
+
+
+def parse_room(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.lower().split("x")) if text else ()
+
+
+def score(r: dict, scene: Path, cams, points: int) -> dict:
+    from mcnd.eval.recon import evaluate_mesh
+
+    m = evaluate_mesh(r["mesh"], scene / "mesh.ply", points=points, cameras=cams)
+    r.update(acc=m.accuracy_cm, comp=m.completion_cm, ratio=m.completion_ratio_pct)
+    return r
+
+
+def sweep(args) -> None:
+    """Every (room, speed) pair: mcnd (GT poses, and the tracker with --tracker) beside TSDF."""
+    from mcnd.data import open_sequence
+
+    speeds = [float(v) for v in args.speeds.split(",") if v]
+    rooms = [float(v) for v in args.rooms.split(",") if v]
+    table = []
+    for room in rooms:
+        for speed in speeds:
+            size = (room, round(0.8 * room, 2), 2.8)
+            scene = ensure_scene(args.work, args.frames, args.seed, size, speed)
+            seq = open_sequence(scene / "agent1")
+            cams = (seq.intrinsics, seq.gt_poses())
+            tag = f"{scene.name}_{args.preset}"
+            t = score(
+                run_tsdf(seq, args.voxel, args.work / f"{tag}_tsdf"), scene, cams, args.points
+            )
+            kinds = [("gt", True)] + ([("tracker", False)] if args.tracker else [])
+            for kind, gt in kinds:
+                out = args.work / f"{tag}_{kind}"
+                r = score(
+                    run_mcnd(seq, args.preset, args.overrides, out, gt), scene, cams, args.points
+                )
+                row = {
+                    "room_m": size,
+                    "speed_cm": speed,
+                    "poses": kind,
+                    **{k: v for k, v in r.items() if k != "mesh"},
+                    "tsdf": {k: t[k] for k in ("acc", "comp", "ratio")},
+                }
+                table.append(row)
+                (out / "bench.json").write_text(json.dumps(row, default=str))
+                print(json.dumps(row, default=str), flush=True)
+    print(
+        f"\nsweep: {args.frames} frames 320x240, preset {args.preset}, {args.points} points, culled"
+    )
+    hdr = (
+        "| room m | cm/frame | poses | Acc cm (TSDF) | Comp cm (TSDF) | Comp % (TSDF) "
+        "| Acc/TSDF | Comp/TSDF | map s/KF | iters/KF | KFs | submaps |"
+    )
+    print(hdr)
+    print("|" + "|".join("-" * len(c) for c in hdr.split("|")[1:-1]) + "|")
+    for r in table:
+        t = r["tsdf"]
+        print(
+            f"| {r['room_m'][0]:g}x{r['room_m'][1]:g} | {r['speed_cm']:g} | {r['poses']} | "
+            f"{r['acc']:.2f} ({t['acc']:.2f}) | {r['comp']:.2f} ({t['comp']:.2f}) | "
+            f"{r['ratio']:.1f} ({t['ratio']:.1f}) | {r['acc'] / t['acc']:.2f} | "
+            f"{r['comp'] / t['comp']:.2f} | {fmt(r['map_s_per_kf'], '.2f')} | "
+            f"{fmt(r['iters_per_kf'], '.1f')} | {r['keyframes']} | {r['submaps']} |"
+        )
 
 
 def main() -> None:
@@ -128,17 +222,26 @@ def main() -> None:
         action="store_true",
         help="re-score the meshes of an earlier run of the same rows (e.g. at --points 1000000)",
     )
+    ap.add_argument("--room", default="", help="room size WxD[xH] m (default: the seed's)")
+    ap.add_argument("--speed", type=float, default=0.0, help="mean camera travel cm a frame")
+    ap.add_argument("--sweep", action="store_true", help="room size x camera speed sweep")
+    ap.add_argument("--speeds", default="0.5,2,5", help="sweep: cm a frame")
+    ap.add_argument("--rooms", default="4,7,10", help="sweep: room widths (m)")
+    ap.add_argument("--tracker", action="store_true", help="sweep: also run with the tracker")
     args = ap.parse_args()
+    if args.sweep:
+        sweep(args)
+        return
 
     from mcnd.data import open_sequence
     from mcnd.eval.recon import evaluate_mesh
 
-    scene = ensure_scene(args.work, args.frames, args.seed)
+    scene = ensure_scene(args.work, args.frames, args.seed, parse_room(args.room), args.speed)
     seq = open_sequence(scene / "agent1")
     cams = (seq.intrinsics, seq.gt_poses())
     rows = []
     for name in [r.strip() for r in args.rows.split(",") if r.strip()]:
-        out = args.work / f"run_{args.frames}f_{args.preset}_{name}"
+        out = args.work / f"run_{scene.name}_{args.preset}_{name}"
         if args.eval_only:
             r = json.loads((out / "bench.json").read_text())
             r["mesh"] = out / "mesh.ply"

@@ -53,12 +53,28 @@ def synth(
         str | None,
         typer.Option("--cut", metavar="A:B", help="Frames A..B-1 are removed (a jump)."),
     ] = None,
+    speed: Annotated[
+        float,
+        typer.Option(
+            "--speed",
+            metavar="CM",
+            help="Mean camera travel a frame in cm (out-and-back; 0 = the slowest path within "
+            "2 cm / 2 deg a frame). Faster paths are not bounded per frame.",
+        ),
+    ] = 0.0,
+    room: Annotated[
+        str,
+        typer.Option(
+            "--room", metavar="WxD[xH]", help="Room size in metres for --scene room (3..12 m)."
+        ),
+    ] = "",
 ) -> None:
     """Render a procedural indoor scene for N agents in the Replica layout, with the GT mesh."""
     from mcnd.data.camera import parse_size
     from mcnd.data.synth import SynthSpec, generate
 
     w, h = parse_size(size, "--size")
+    room_m = _parse_room(room)
     spec = SynthSpec(
         agents=agents,
         frames=frames,
@@ -73,6 +89,8 @@ def synth(
         blank=_range(blank, "--blank"),
         zero_depth=_range(zero_depth, "--zero-depth"),
         cut=_range(cut, "--cut"),
+        speed_cm=speed,
+        room_m=room_m,
     ).validate()
     r = generate(out, spec)
     for d in r.agent_dirs:
@@ -104,6 +122,19 @@ def _range(text: str | None, name: str) -> tuple[int, int] | None:
     except ValueError:
         raise InputError(name, f"expected A:B (frame numbers), got {text!r}") from None
     return a, b
+
+
+def _parse_room(text: str) -> tuple[float, ...]:
+    """'7.2x5.8' or '7.2x5.8x2.9' -> metres; '' -> () (random size)."""
+    from mcnd.errors import InputError
+
+    if not text:
+        return ()
+    try:
+        vals = tuple(float(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError("--room", f"expected WxD or WxDxH metres, got {text!r}") from None
+    return vals
 
 
 def register(app: typer.Typer) -> None:

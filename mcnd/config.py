@@ -42,6 +42,13 @@ class FieldConfig:
     bound_margin_m: float = 0.2
     bounds: list[float] = field(default_factory=list)  # xmin,ymin,zmin,xmax,ymax,zmax; [] = auto
     submap_half_extent_m: float = 4.0
+    submap_overlap_m: float = 0.6  # neighbouring boxes overlap this much; blending ramps over half
+    submap_max_extent_m: float = (
+        10.0  # a new box (around uncovered observations) at most this an axis
+    )
+    uncovered_frac: float = 0.02  # a keyframe with more of its depth outside every box starts one
+    max_submaps: int = 16  # cap on submaps (map memory); past it, new space is not mapped (warned)
+    max_map_mb: float = 0.0  # cap on all submaps' parameters in MB; 0 = no cap but max_submaps
 
     @classmethod
     def for_preset(cls, name: str) -> FieldConfig:
@@ -96,6 +103,10 @@ class MappingConfig:
     kf_every: int = 5
     kf_translation_m: float = 0.15
     kf_rotation_deg: float = 10.0
+    kf_new_content: float = 0.1  # also map a keyframe when this fraction of its depth is new
+    coverage_voxel_m: float = 0.1  # voxels of the new-content measure
+    max_iters_factor: float = 3.0  # iterations grow to iters x this where the first loss is high
+    new_ray_gain: float = 3.0  # current-frame pixels showing new content are 1 + this more likely
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     w_rgb: float = 5.0

@@ -7,6 +7,7 @@ GT poses (`GTPoseSource`) or the tracker (mcnd.tracking.tracker).
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,15 +17,25 @@ import torch
 
 from mcnd.config import Config, MappingConfig
 from mcnd.errors import InputError
-from mcnd.field.bounds import Box, box_from_frame, box_from_list
-from mcnd.field.hybrid import SubmapChain
+from mcnd.field.bounds import (
+    Box,
+    backproject,
+    box_for_points,
+    box_from_frame,
+    box_from_list,
+    uncovered,
+)
+from mcnd.field.hybrid import SubmapChain, make_field
 from mcnd.geometry.se3 import rotation_angle_deg
+from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
 from mcnd.mapping.keyframes import KeyframeStore
 from mcnd.mapping.losses import LossWeights
 from mcnd.mapping.mapper import Mapper
 from mcnd.mesh.extract import Mesh, ViewSet, extract_mesh
 from mcnd.render.renderer import Renderer, make_renderer
 from mcnd.types import Frame, Intrinsics, PoseSource, TrackResult
+
+log = logging.getLogger("mcnd.pipeline")
 
 # --------------------------------------------------------------------------- pose sources
 
@@ -171,6 +182,29 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 # --------------------------------------------------------------------------- pipeline
 
+NOVELTY_STRIDE = 4  # pixel stride of the new-content measure on the current frame
+
+
+@dataclass(frozen=True)
+class SubmapLimits:
+    """How submaps follow the observations, and the cap on them (see FieldConfig)."""
+
+    overlap_m: float = 0.6
+    max_extent_m: float = 10.0
+    uncovered_frac: float = 0.02
+    max_submaps: int = 16
+    max_map_mb: float = 0.0
+
+    @classmethod
+    def from_config(cls, f) -> SubmapLimits:
+        return cls(
+            f.submap_overlap_m,
+            f.submap_max_extent_m,
+            f.uncovered_frac,
+            f.max_submaps,
+            f.max_map_mb,
+        )
+
 
 class Pipeline:
     """One agent's SLAM loop over a SubmapChain, a KeyframeStore and a Mapper."""
@@ -188,6 +222,8 @@ class Pipeline:
         bound_margin_m: float,
         submap_half_extent_m: float,
         max_eval_views: int = 5,
+        *,
+        limits: SubmapLimits | None = None,
     ):
         self.chain, self.renderer, self.store, self.mapper = chain, renderer, store, mapper
         self.pose_source, self.intrinsics, self.mcfg = pose_source, intrinsics, mapping
@@ -197,7 +233,11 @@ class Pipeline:
             submap_half_extent_m,
         )
         self.max_eval_views = max_eval_views
+        self.limits = limits or SubmapLimits()
+        self._cap_warned = False
+        self.capped = False  # a submap was refused by the cap (some space left unmapped)
         self.map_rule = KeyframeRule.from_config(mapping)
+        self.coverage = Coverage(mapping.coverage_voxel_m)
         self.active = -1
         self._mapped_submaps: set[int] = set()
         self._version = 0
@@ -241,6 +281,7 @@ class Pipeline:
             fixed,
             cfg.field.bound_margin_m,
             cfg.field.submap_half_extent_m,
+            limits=SubmapLimits.from_config(cfg.field),
         )
 
     # ---- the loop -------------------------------------------------------------------
@@ -252,8 +293,9 @@ class Pipeline:
         t1 = time.perf_counter()
         self._apply_keyframe_updates(tr.updated_keyframes)
         trusted = tr.state == "ok"  # weak / lost frames never train the field or add submaps
-        submap = self._ensure_submap(frame, tr.pose) if trusted else self.active
-        if tr.keyframe_id is not None and trusted:
+        keyframe = tr.keyframe_id is not None
+        submap = self._ensure_submap(frame, tr.pose, keyframe) if trusted else self.active
+        if keyframe and trusted:
             self._add_keyframe(tr.keyframe_id, frame, tr.pose, submap)
         t2 = time.perf_counter()
         iters, loss, refined = self._map(frame, tr, submap) if trusted else (0, None, {})
@@ -281,18 +323,77 @@ class Pipeline:
         for kf_id, pose in (updated or {}).items():
             self.store.set_pose(kf_id, pose)
 
-    def _ensure_submap(self, frame: Frame, pose: np.ndarray) -> int:
-        """Start the first submap, or a new one when the camera left the active box."""
-        if self.active >= 0 and self.chain.boxes[self.active].contains(pose[:3, 3], self.margin):
+    def _ensure_submap(self, frame: Frame, pose: np.ndarray, keyframe: bool = True) -> int:
+        """Keep every surface a keyframe shows inside some submap's box; returns the active
+        submap (the one whose box the camera is deepest inside).
+
+        The first box comes from the first frame. Later, a keyframe whose depth lies
+        outside every box (more than `uncovered_frac` of it) grows the active box
+        while that submap is untrained, else starts a submap around the uncovered
+        observations, overlapping its neighbours; so does a camera that left every box.
+        """
+        if self.fixed_box is not None:  # a configured box is never chained
+            if self.active < 0:
+                self.active = self.chain.add(self.fixed_box)
             return self.active
-        if self.active >= 0 and self.fixed_box is not None:
-            return self.active  # a configured box is never chained
-        if self.fixed_box is not None:
-            box = self.fixed_box
-        else:
+        if self.active < 0:
             box = box_from_frame(frame.depth, self.intrinsics, pose, self.margin, self.half_extent)
-        self.active = self.chain.add(box)
+            self.active = self.chain.add(box)
+            return self.active
+        cam = pose[:3, 3]
+        cam_out = not any(b.contains(cam, self.margin) for b in self.chain.boxes)
+        if keyframe or cam_out:
+            pts = backproject(frame.depth, self.intrinsics, pose, stride=8)
+            out = uncovered(self.chain.boxes, pts, self.margin) if len(pts) else np.zeros(0, bool)
+            if cam_out or (len(pts) and out.mean() > self.limits.uncovered_frac):
+                self._cover(pts[out], cam, cam_out)
+        depth = [b.depth_inside(torch.as_tensor(cam[None])).item() for b in self.chain.boxes]
+        self.active = int(np.argmax(depth)) if max(depth) >= 0 else len(self.chain) - 1
         return self.active
+
+    def _cover(self, pts: np.ndarray, cam: np.ndarray, with_camera: bool) -> None:
+        """Grow the untrained active box, or start a submap, to hold `pts` (and the camera)."""
+        lim = self.limits
+        with_cam = np.concatenate([pts, cam[None]]) if len(pts) else cam[None]
+        reach = with_cam.max(0) - with_cam.min(0) + 2 * (self.margin + lim.overlap_m)
+        if with_camera or not len(pts) or np.all(reach <= lim.max_extent_m):
+            pts = with_cam  # the camera too, where the box can hold it: fewer, fuller boxes
+        k = self.active
+        box = box_for_points(
+            pts,
+            cam,
+            self.margin,
+            lim.overlap_m,
+            lim.max_extent_m,
+            min_extent=2 * self.half_extent,
+            away_from=self.chain.boxes[k].centre,
+        )
+        if k not in self._mapped_submaps:  # untrained: grow, up to the largest box allowed
+            old = self.chain.boxes[k]
+            lo, hi = np.minimum(old.lo, box.lo), np.maximum(old.hi, box.hi)
+            if np.all(hi - lo <= max(lim.max_extent_m, float(old.extent.max()))):
+                self.chain.replace_box(k, Box(lo, hi))
+                self.mapper.reset_optimizers(k)
+                return
+        new_bytes = sum(
+            p.numel() * p.element_size() for p in make_field(self.chain.cfg, box).parameters()
+        )
+        over_mb = lim.max_map_mb > 0 and (self.map_bytes() + new_bytes) / 1e6 > lim.max_map_mb
+        if len(self.chain) >= lim.max_submaps or over_mb:
+            if not self._cap_warned:
+                log.warning(
+                    "map at its cap (%d submaps, %.1f MB; field.max_submaps=%d, "
+                    "field.max_map_mb=%g): observations outside the %d boxes stay unmapped",
+                    len(self.chain),
+                    self.map_bytes() / 1e6,
+                    lim.max_submaps,
+                    lim.max_map_mb,
+                    len(self.chain),
+                )
+                self._cap_warned = True
+            self.capped = True
+            return
+        self.chain.add(box)
 
     def _add_keyframe(self, kf_id: int, frame: Frame, pose: np.ndarray, submap: int) -> None:
         self.store.add(kf_id, frame, pose, submap)
@@ -310,14 +411,23 @@ class Pipeline:
         first = submap not in self._mapped_submaps
         # The tracker makes a keyframe at every 4 px of mean flow (most frames of
         # hand-held motion); all of them enter the keyframe store, but the field is
-        # optimised only at those the mapping rule selects, so mapping cost follows
-        # the scene coverage, not the tracker's graph density.
+        # optimised only at those the mapping rule selects, or that show enough new
+        # content, so mapping cost follows the scene coverage, not the graph density.
         n = len(self.steps)
-        if not first and not self.map_rule.due(n, tr.pose):
+        pix, pts = frame_points(frame.depth, self.intrinsics, tr.pose, NOVELTY_STRIDE)
+        new = self.coverage.is_new(pts)
+        new_frac = float(new.mean()) if len(new) else 0.0
+        if not first and not self.map_rule.due(n, tr.pose) and new_frac < self.mcfg.kf_new_content:
             return 0, None, {}
         self.map_rule.accept(n, tr.pose)
         iters = self.mcfg.first_iters if first else self.mcfg.iters
-        res = self.mapper.map(frame, tr.pose, submap, iters)
+        max_iters = None if first else int(round(iters * self.mcfg.max_iters_factor))
+        weights = None
+        if self.mcfg.new_ray_gain > 0 and new.any():
+            w = pixel_weights(frame.depth.shape, pix, new, NOVELTY_STRIDE, self.mcfg.new_ray_gain)
+            weights = torch.from_numpy(w)
+        res = self.mapper.map(frame, tr.pose, iters, max_iters, weights)
+        self.coverage.add(pts)
         self._mapped_submaps.add(submap)
         self._version += 1
         self.kf_log.append(
@@ -325,14 +435,16 @@ class Pipeline:
                 "kf_id": tr.keyframe_id,
                 "frame": frame.index,
                 "submap": submap,
-                "iters": iters,
+                "iters": res.iters,
+                "first": first,
+                "new_content": new_frac,
                 "map_s": res.seconds,
                 "map_cpu_s": res.cpu_seconds,
                 "loss": res.loss,
                 "loss_first": res.loss_first,
             }
         )
-        return iters, res.loss, res.pose_updates
+        return res.iters, res.loss, res.pose_updates
 
     # ---- state ----------------------------------------------------------------------
 
@@ -380,46 +492,45 @@ class Pipeline:
         return ViewSet(K, w2c, depth, self.store.stride, self.store.stride // 2)
 
     def extract_mesh(self, voxel: float | None = None) -> Mesh:
-        """Culled marching-cubes mesh of every submap, vertex-coloured."""
+        """Culled marching-cubes mesh of the blended field over every submap, vertex-coloured.
+
+        One grid spans the union of the boxes (clipped to the observed points), and
+        the SDF there is the chain's blended query, so overlapping submaps give one
+        surface: no seam, double wall or hole at a boundary.
+        """
         voxel = voxel or self.mcfg.mesh_voxel_m
         views = self._views()
-        if views is None:
+        if views is None or not len(self.chain):
             return Mesh.concat([])
         pts = self._observed_points()
-        meshes = []
-        for k, box in enumerate(self.chain.boxes):
-            lo = np.maximum(box.lo, pts.min(0) - 2 * voxel) if len(pts) else box.lo
-            hi = np.minimum(box.hi, pts.max(0) + 2 * voxel) if len(pts) else box.hi
-            if np.any(hi <= lo):
-                continue
-            sub = Box(lo, hi)
+        lo = np.min([b.lo for b in self.chain.boxes], axis=0)
+        hi = np.max([b.hi for b in self.chain.boxes], axis=0)
+        if len(pts):
+            lo = np.maximum(lo, pts.min(0) - 2 * voxel)
+            hi = np.minimum(hi, pts.max(0) + 2 * voxel)
+        if np.any(hi <= lo):
+            return Mesh.concat([])
+        boxes = self.chain.boxes
 
-            def sdf_fn(p, k=k):
-                return self.chain.query(p, k, with_color=False).sdf
+        def sdf_fn(p):
+            return self.chain.query(p, with_color=False).sdf
 
-            def color_fn(p, k=k):
-                return self.chain.query(p, k).rgb
+        def color_fn(p):
+            return self.chain.query(p).rgb
 
-            keep = None
-            if len(self.chain) > 1:
-                from mcnd.field.bounds import owner
+        def keep(p):  # inside some box (the blended field is free space elsewhere)
+            return torch.stack([b.depth_inside(p) >= 0 for b in boxes]).any(0)
 
-                def keep(p, k=k):
-                    return owner(self.chain.boxes, p) == k
-
-            meshes.append(
-                extract_mesh(
-                    sdf_fn,
-                    color_fn,
-                    sub,
-                    voxel,
-                    views,
-                    self.mcfg.truncation_m,
-                    keep=keep,
-                    device=self.chain.device,
-                )
-            )
-        return Mesh.concat(meshes)
+        return extract_mesh(
+            sdf_fn,
+            color_fn,
+            Box(lo, hi),
+            voxel,
+            views,
+            self.mcfg.truncation_m,
+            keep=keep if len(boxes) > 1 else None,
+            device=self.chain.device,
+        )
 
     def _observed_points(self) -> np.ndarray:
         from mcnd.field.bounds import backproject
@@ -478,8 +589,8 @@ class Pipeline:
 
     def report(self, views: list[dict] | None = None) -> dict:
         map_s = [k["map_s"] for k in self.kf_log]
-        later = [k["map_s"] for k in self.kf_log if k["iters"] == self.mcfg.iters]
-        later_cpu = [k["map_cpu_s"] for k in self.kf_log if k["iters"] == self.mcfg.iters]
+        later = [k["map_s"] for k in self.kf_log if not k["first"]]
+        later_cpu = [k["map_cpu_s"] for k in self.kf_log if not k["first"]]
         totals = [s.timings.total_s for s in self.steps]
         last = self.mapper_last_terms()
         rep = {
@@ -487,6 +598,12 @@ class Pipeline:
             "keyframes": len(self.kf_log),
             "submaps": len(self.chain),
             "boxes": [b.to_list() for b in self.chain.boxes],
+            "submaps_capped": self.capped,
+            "map_iterations_per_keyframe_excluding_first": (
+                float(np.mean([k["iters"] for k in self.kf_log if not k["first"]]))
+                if later
+                else None
+            ),
             "map_iterations": self.mapper.total_iters,
             "field_version": self._version,
             "map_size_mb": self.map_bytes() / 1e6,

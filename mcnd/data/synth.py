@@ -66,6 +66,8 @@ class SynthSpec:
     blank: tuple[int, int] | None = None  # texture gone (RGB keeps only smooth shading)
     zero_depth: tuple[int, int] | None = None  # depth all zeros (sensor dropout)
     cut: tuple[int, int] | None = None  # frames removed: the camera jumps across them
+    speed_cm: float = 0.0  # mean camera travel a frame (out-and-back); 0 = slowest within bounds
+    room_m: tuple[float, ...] = ()  # room scene: (width, depth[, height]) metres; () = random
 
     def validate(self) -> SynthSpec:
         if self.scene not in SCENES:
@@ -97,7 +99,28 @@ class SynthSpec:
             raise InputError(
                 "--cut", f"range {self.cut[0]}:{self.cut[1]} must be inside 1:{self.frames - 1}"
             )
+        self._validate_speed_and_room()
         return self
+
+    def _validate_speed_and_room(self) -> None:
+        if self.speed_cm and not 0.1 <= self.speed_cm <= 20.0:
+            raise InputError(
+                "--speed", f"must be 0 (default) or in 0.1..20 cm a frame, got {self.speed_cm}"
+            )
+        if self.speed_cm and self.path != "out-and-back":
+            raise InputError("--speed", "applies to --path out-and-back only")
+        if self.room_m:
+            if self.scene != "room":
+                raise InputError("--room", f"applies to --scene room only, not {self.scene}")
+            if len(self.room_m) not in (2, 3):
+                raise InputError("--room", f"expected WxD or WxDxH metres, got {self.room_m}")
+            w, d = self.room_m[:2]
+            h = self.room_m[2] if len(self.room_m) == 3 else 2.8
+            if not (3.0 <= w <= 12.0 and 3.0 <= d <= 12.0 and 2.2 <= h <= 4.0):
+                raise InputError(
+                    "--room",
+                    f"width and depth must be in 3..12 m, height in 2.2..4 m, got {self.room_m}",
+                )
 
     def intrinsics(self) -> Intrinsics:
         """Square-pixel pinhole with the given horizontal field of view, centred."""
@@ -816,11 +839,16 @@ def _slow(e, period, wavelength, amp, rng) -> np.ndarray:
     return amp * np.sin(2 * np.pi * e / wavelength + rng.uniform(0, 2 * np.pi))
 
 
-def _layout_room(rng, mats, b):
+def _layout_room(rng, mats, b, size: tuple[float, ...] = ()):
     W, D, H = rng.uniform(5.0, 7.0), rng.uniform(4.0, 5.5), rng.uniform(2.6, 3.0)
+    if size:  # drawn first either way, so the rest of the seed's scene stays the same
+        W, D = size[:2]
+        H = size[2] if len(size) == 3 else H
     room = Room(-W / 2, -D / 2, W / 2, D / 2, H)
     c = room.center + rng.uniform(-0.3, 0.3, size=2)
     a, bb = rng.uniform(0.45, 0.65), rng.uniform(0.35, 0.5)
+    if size:  # a sized room gets a tour that scales with it (about 1.6 deg a 3.6 cm step)
+        a, bb = a / 0.55 * 0.18 * W, bb / 0.43 * 0.18 * D
     bias = np.deg2rad(rng.uniform(15, 30))
     tour = _finish_tour([_segment_ellipse(c, a, bb, 0.0, 2 * np.pi, bias)], True, rng, 1.45)
     _walls(b, mats, [room], [])
@@ -913,7 +941,10 @@ def build_scene(spec: SynthSpec) -> Scene:
     mats = _MaterialBank(rng)
     b = _MeshBuilder()
     layout = {"room": _layout_room, "apartment": _layout_apartment, "corridor": _layout_corridor}
-    rooms, tour = layout[spec.scene](rng, mats, b)
+    if spec.room_m:
+        rooms, tour = _layout_room(rng, mats, b, spec.room_m)
+    else:
+        rooms, tour = layout[spec.scene](rng, mats, b)
     lights, light_rooms = [], []
     for r in rooms:
         for _ in range(2):
@@ -1212,6 +1243,8 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
 
     if spec.path == "loop":
         return _loop_trajectories(spec, tour, poses, u0)
+    if spec.speed_cm:
+        return _speed_trajectories(spec, tour, poses, u0)
 
     # slowest common speed that keeps every agent inside the per-frame bounds
     span = span0 if tour.closed else min(span0, tour.length / max(1.0, (N + 1) / 2))
@@ -1254,6 +1287,24 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
             break
         total = new_total
     return [poses(k, st, span) for k, st in enumerate(starts)]
+
+
+def _speed_trajectories(spec: SynthSpec, tour: Tour, poses, u0: float) -> list[np.ndarray]:
+    """Out-and-back sections whose mean travel a frame is spec.speed_cm (the per-frame bounds
+    do not apply: this is how fast the camera is asked to go); sections end to end."""
+    target = spec.speed_cm / 100.0
+    span = spec.frames / np.pi
+    for _ in range(8):  # travel is close to linear in the span; a few fixed-point steps
+        mean = float(np.mean(motion_steps(poses(0, 0.0, span))[0]))
+        if mean <= 0 or abs(mean / target - 1) < 0.01:
+            break
+        span *= target / mean
+    start = u0 * max(0.0, tour.length - span) if not tour.closed else u0 * tour.length
+    if not tour.closed and spec.agents * span > tour.length:
+        raise InputError(
+            "--speed", f"the {spec.scene} tour is too short for {spec.agents} agents at this speed"
+        )
+    return [poses(k, start + k * span, span) for k in range(spec.agents)]
 
 
 def _loop_trajectories(spec: SynthSpec, tour: Tour, poses, u0: float) -> list[np.ndarray]:

@@ -2,8 +2,10 @@
 
 A box comes from config or from the first frame's back-projected depth plus
 a margin, grown to at least `half_extent` around the camera. For unbounded
-scenes a chain of boxes (submaps) is kept; a point belongs to the box it is
-deepest inside (`owner`).
+scenes a chain of boxes (submaps) is kept: observations outside every box
+start a new box around them (`box_for_points`) that overlaps its neighbours,
+and queries blend the submaps with weights that fall to zero at each box's
+faces (`blend_weights`), so there is no seam at a boundary.
 """
 
 from __future__ import annotations
@@ -93,7 +95,63 @@ def box_from_frame(
     return Box(lo, hi)
 
 
-def owner(boxes: list[Box], x: torch.Tensor) -> torch.Tensor:
-    """(N, 3) world points -> (N,) int64 index of the box each is deepest inside."""
+def blend_weights(boxes: list[Box], x: torch.Tensor, ramp: float) -> torch.Tensor:
+    """(N, 3) world points -> (B, N) non-negative weights, columns summing to 1 where a
+    point lies inside some box (0 where it lies in none).
+
+    Box k's raw weight is clamp(depth inside k / ramp, 0, 1): full in its interior,
+    falling linearly to zero at its faces, so crossing from one box into an
+    overlapping one is continuous however wide the overlap.
+    """
     depths = torch.stack([b.depth_inside(x) for b in boxes], dim=0)  # (B, N)
-    return depths.argmax(0)
+    w = (depths / max(ramp, 1e-6)).clamp(0, 1)
+    inside = depths >= 0
+    # a point exactly on a face of its only box still belongs to that box
+    w = torch.where(inside & (w.sum(0, keepdim=True) == 0), torch.ones_like(w), w)
+    return w / w.sum(0, keepdim=True).clamp(min=1e-12)
+
+
+def uncovered(boxes: list[Box], pts: np.ndarray, shrink: float = 0.0) -> np.ndarray:
+    """(M, 3) world points -> (M,) bool: inside no box (each shrunk by `shrink` metres)."""
+    out = np.ones(len(pts), bool)
+    for b in boxes:
+        out &= ~np.all((pts >= b.lo + shrink) & (pts <= b.hi - shrink), axis=1)
+    return out
+
+
+def box_for_points(
+    pts: np.ndarray,
+    cam: np.ndarray,
+    margin: float,
+    overlap: float,
+    max_extent: float,
+    min_extent: float = 0.0,
+    away_from: np.ndarray | None = None,
+) -> Box:
+    """A new submap's box around observations `pts` (M, 3) that no box covers.
+
+    The points' robust extent (0.5..99.5 percentiles) plus `margin` and `overlap`
+    on every side (so the box reaches `overlap` into the neighbours it continues),
+    grown to `min_extent` an axis on the side away from `away_from` (3,) (the box
+    it continues: the camera is heading that way), at most `max_extent` metres an
+    axis: a longer axis keeps the part nearest the camera `cam` (3,), and what is
+    left starts another box later.
+    """
+    lo = np.percentile(pts, 0.5, axis=0) - margin - overlap
+    hi = np.percentile(pts, 99.5, axis=0) + margin + overlap
+    short = np.maximum(0.0, min(min_extent, max_extent) - (hi - lo))
+    if away_from is not None:
+        ahead = pts.mean(0) >= away_from
+        hi = hi + np.where(ahead, short, 0.0)
+        lo = lo - np.where(ahead, 0.0, short)
+    else:
+        lo, hi = lo - short / 2, hi + short / 2
+    ext = hi - lo
+    long = ext > max_extent
+    if np.any(long):
+        c = np.clip(cam, lo + max_extent / 2, hi - max_extent / 2)
+        lo = np.where(long, c - max_extent / 2, lo)
+        hi = np.where(long, c + max_extent / 2, hi)
+    # a box needs some thickness on every axis (a wall seen head-on is flat)
+    grow = np.maximum(0.0, 4 * margin - (hi - lo)) / 2
+    return Box(lo - grow, hi + grow)

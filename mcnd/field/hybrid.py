@@ -1,5 +1,5 @@
 """The hybrid field of one submap (tri-plane + hash grid + one-blob -> SDF, RGB),
-and the chain of submaps that routes world queries to their owner.
+and the chain of submaps that blends world queries across overlapping boxes.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from torch import nn
 
 from mcnd.config import FieldConfig
 from mcnd.errors import InputError
-from mcnd.field.bounds import Box, owner
+from mcnd.field.bounds import Box, blend_weights
 from mcnd.field.decoders import ColorDecoder, GeometryDecoder
 from mcnd.field.hashgrid import HashGrid
 from mcnd.field.oneblob import oneblob
@@ -158,12 +158,14 @@ def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False) -> HybridFi
 
 
 class SubmapChain(nn.Module):
-    """Submaps (box + field) in world metres; queries go to the owning submap."""
+    """Submaps (box + field) in world metres; a world query blends every submap whose box
+    holds the point, with weights falling to zero over `blend_m` at each box's faces."""
 
     def __init__(self, cfg: FieldConfig, device: torch.device | str = "cpu"):
         super().__init__()
         self.cfg = cfg
         self.device = torch.device(device)
+        self.blend_m = max(cfg.submap_overlap_m / 2, 1e-3)
         self.boxes: list[Box] = []
         self.fields = nn.ModuleList()
 
@@ -173,8 +175,17 @@ class SubmapChain(nn.Module):
         self.fields.append(make_field(self.cfg, box).to(self.device))
         return len(self.boxes) - 1
 
+    def replace_box(self, k: int, box: Box) -> None:
+        """Give submap k a new box and a fresh field (only sensible before it is trained)."""
+        self.boxes[k] = box
+        self.fields[k] = make_field(self.cfg, box).to(self.device)
+
     def __len__(self) -> int:
         return len(self.boxes)
+
+    def touched(self, x: torch.Tensor) -> list[int]:
+        """Indices of the submaps whose boxes hold any of the (N, 3) world points."""
+        return [k for k, b in enumerate(self.boxes) if bool((b.depth_inside(x) >= 0).any())]
 
     def query(
         self,
@@ -183,24 +194,30 @@ class SubmapChain(nn.Module):
         with_color: bool = True,
         color_mask: torch.Tensor | None = None,
     ):
-        """(N, 3) world -> FieldOutput; `submap` forces one submap, else route by owner.
+        """(N, 3) world -> FieldOutput; `submap` forces one submap, else blend.
 
-        Points outside the (owning) box get sdf = +1 (free space).
+        Points outside every box get sdf = +1 (free space), rgb 0.
         """
         if submap is not None:
             return self._query_one(submap, x, with_color, color_mask)
         if len(self.boxes) == 1:
             return self._query_one(0, x, with_color, color_mask)
-        own = owner(self.boxes, x)
-        sdf = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
-        rgb = torch.zeros(x.shape[0], 3, dtype=x.dtype, device=x.device) if with_color else None
+        w = blend_weights(self.boxes, x, self.blend_m)  # (B, N)
+        N = x.shape[0]
+        sdf = torch.zeros(N, dtype=x.dtype, device=x.device)
+        rgb = torch.zeros(N, 3, dtype=x.dtype, device=x.device) if with_color else None
         for k in range(len(self.boxes)):
-            m = own == k
-            if bool(m.any()):
-                out = self._query_one(k, x[m], with_color)
-                sdf = sdf.index_put((m,), out.sdf)
-                if with_color:
-                    rgb = rgb.index_put((m,), out.rgb)
+            m = w[k] > 0
+            idx = m.nonzero()[:, 0]
+            if idx.numel() == 0:
+                continue
+            cm = color_mask[idx] if color_mask is not None else None
+            out = self._query_one(k, x[idx], with_color, cm)
+            wk = w[k, idx]
+            sdf = sdf.index_add(0, idx, wk * out.sdf)
+            if with_color:
+                rgb = rgb.index_add(0, idx, wk[:, None] * out.rgb)
+        sdf = torch.where(w.sum(0) > 0, sdf, torch.ones_like(sdf))
         return FieldOutput(sdf, rgb)
 
     def _query_one(

@@ -1,10 +1,14 @@
-"""Mapper: Adam on the active submap's field (and optionally keyframe poses).
+"""Mapper: Adam on the submaps' fields (and optionally keyframe poses).
 
-One `map()` call runs N iterations; each draws rays from the keyframes of
-the active submap and from the current frame, renders them and minimises
-the mapping loss. With `optimize_poses`, every keyframe but the first gets
-an se(3) twist xi (pose <- exp(xi) pose) optimised jointly: the
-mapping-side bundle adjustment.
+One `map()` call runs N iterations; each draws rays from every keyframe and
+from the current frame (optionally biased to pixels that show new content),
+renders them through the chain's blended query and minimises the mapping
+loss: every submap a ray's samples fall in is trained on them, including an
+inactive submap the camera revisits. The number of iterations grows, up to
+`max_iters`, when the first iteration's loss is high against the running
+level of earlier keyframes' first losses (the map is new there). With `optimize_poses`,
+every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
+optimised jointly: the mapping-side bundle adjustment.
 """
 
 from __future__ import annotations
@@ -35,6 +39,16 @@ class MapResult:
     pose_updates: dict[int, np.ndarray] = field(default_factory=dict)
 
 
+def adaptive_iters(
+    iters: int, max_iters: int | None, first_loss: float, level: float | None
+) -> int:
+    """Iterations for a keyframe: `iters`, scaled up by how far its first loss exceeds
+    the running level of earlier first losses (new content), at most `max_iters`."""
+    if max_iters is None or max_iters <= iters or level is None or level <= 0:
+        return iters
+    return int(min(max_iters, max(iters, round(iters * first_loss / level))))
+
+
 class Mapper:
     """Optimises a SubmapChain's active field from a KeyframeStore."""
 
@@ -62,6 +76,8 @@ class Mapper:
         self.optimize_poses, self.pose_lr = optimize_poses, pose_lr
         self.gen = torch.Generator().manual_seed(seed)
         self._opts: dict[int, torch.optim.Optimizer] = {}
+        self._beta_opt: torch.optim.Optimizer | None = None
+        self.loss_level: float | None = None  # running mean of keyframes' first losses
         self.total_iters = 0
         self.last_terms: LossTerms | None = None
 
@@ -73,27 +89,50 @@ class Mapper:
             groups = [{"params": dec, "lr": self.decoder_lr}]
             if enc:
                 groups.append({"params": enc, "lr": self.lr})
-            groups.append({"params": [self.renderer.log_beta], "lr": self.decoder_lr})
             self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), foreach=True)
         return self._opts[submap]
 
-    def reset_optimizers(self) -> None:
-        """Forget Adam state (after the field's parameters were replaced)."""
-        self._opts.clear()
+    def _beta_optimizer(self) -> torch.optim.Optimizer:
+        if self._beta_opt is None:
+            self._beta_opt = torch.optim.Adam(
+                [self.renderer.log_beta], lr=self.decoder_lr, betas=(0.9, 0.99)
+            )
+        return self._beta_opt
 
-    def _current_rays(self, frame: Frame, n: int):
+    def reset_optimizers(self, submap: int | None = None) -> None:
+        """Forget Adam state (after the fields' parameters, or submap's, were replaced)."""
+        if submap is None:
+            self._opts.clear()
+            self._beta_opt = None
+        else:
+            self._opts.pop(submap, None)
+
+    def _current_rays(self, frame: Frame, n: int, pixel_weights: torch.Tensor | None = None):
         H, W = frame.depth.shape
-        idx = torch.randint(0, H * W, (n,), generator=self.gen)
+        if pixel_weights is not None:
+            idx = torch.multinomial(pixel_weights, n, replacement=True, generator=self.gen)
+        else:
+            idx = torch.randint(0, H * W, (n,), generator=self.gen)
         u, v = (idx % W).float(), (idx // W).float()
         rgb = torch.from_numpy(frame.rgb.reshape(-1, 3))[idx].float() / 255.0
         dep = torch.from_numpy(np.asarray(frame.depth, np.float32).reshape(-1))[idx]
         return torch.stack([u, v], -1), rgb, dep
 
-    def map(self, frame: Frame, pose: np.ndarray, submap: int, iters: int) -> MapResult:
-        """Run `iters` iterations on submap `submap`; frame/pose: the current frame."""
+    def map(
+        self,
+        frame: Frame,
+        pose: np.ndarray,
+        iters: int,
+        max_iters: int | None = None,
+        pixel_weights: torch.Tensor | None = None,
+    ) -> MapResult:
+        """Run `iters` iterations (up to `max_iters` where the first loss says the map is
+        new there) on every submap the rays reach; frame/pose: the current frame;
+        pixel_weights: (H * W,) non-negative sampling weights of its pixels, or None."""
         t0, c0 = time.perf_counter(), time.process_time()
-        slots = self.store.slots_of_submap(submap)
-        opt = self._optimizer(submap)
+        slots = list(range(len(self.store)))
+        opts = [self._optimizer(k) for k in range(len(self.chain))]
+        opts.append(self._beta_optimizer())
         n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
         n_kf = self.rays - n_cur if slots else 0
         pose_cur = torch.tensor(pose, dtype=torch.float32, device=self.device)
@@ -107,12 +146,14 @@ class Mapper:
         if len(self.store):
             fixed[0] = 0  # the first keyframe anchors the gauge
         query = lambda x, with_color=True, color_mask=None: self.chain.query(
-            x, submap, with_color, color_mask
+            x, None, with_color, color_mask
         )
         last: LossTerms | None = None
         first_loss: float | None = None
-        for _ in range(iters):
-            uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur)
+        total = iters
+        it = 0
+        while it < total:
+            uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur, pixel_weights)
             o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
             o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
             if n_kf:
@@ -127,13 +168,21 @@ class Mapper:
             loss, last = mapping_loss(batch, rgb, dep, self.weights)
             if first_loss is None:
                 first_loss = last.total
-            opt.zero_grad(set_to_none=True)
+                total = adaptive_iters(iters, max_iters, first_loss, self.loss_level)
+            for opt in opts:
+                opt.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)
             loss.backward()
-            opt.step()
+            for opt in opts:  # a submap no ray reached has no gradients: Adam skips it
+                opt.step()
             if pose_opt is not None:
                 pose_opt.step()
+            it += 1
+        iters = total
+        if first_loss is not None and max_iters is not None:
+            lv = self.loss_level
+            self.loss_level = first_loss if lv is None else 0.8 * lv + 0.2 * first_loss
         updates: dict[int, np.ndarray] = {}
         if xi is not None:
             with torch.no_grad():

@@ -203,7 +203,7 @@ def test_tracker_keyframe_updates_and_mapping_ba(tiny_scene, one_thread):
 
 
 def test_camera_leaving_the_box_starts_a_new_submap(one_thread):
-    """A camera sliding 3 m along a wall outgrows its first box; queries go to the owner."""
+    """A camera sliding 3 m along a wall outgrows its first box: new boxes hold what it sees."""
     from mcnd.types import Frame, Intrinsics
 
     intr = Intrinsics(32, 24, 24.0, 24.0, 15.5, 11.5)
@@ -228,7 +228,7 @@ def test_camera_leaving_the_box_starts_a_new_submap(one_thread):
         rgb = np.stack([((u + 4 * i) % 8 * 30).astype(np.uint8)] * 3, -1)
         r = pipe.step(Frame(i, i / 30, rgb, np.full((24, 32), 1.0, np.float32), T))
         subs.append(r.submap)
-    assert len(pipe.chain) >= 2 and subs == sorted(subs) and subs[-1] == len(pipe.chain) - 1
+    assert 2 <= len(pipe.chain) <= 8 and subs == sorted(subs) and len(set(subs)) >= 2
     for k, box in enumerate(pipe.chain.boxes):  # each submap's camera positions lie in its box
         for i, s in enumerate(subs):
             if s == k:

@@ -8,7 +8,14 @@ import torch
 
 from mcnd.config import FieldConfig
 from mcnd.errors import InputError
-from mcnd.field.bounds import Box, box_from_frame, box_from_list, owner
+from mcnd.field.bounds import (
+    Box,
+    blend_weights,
+    box_for_points,
+    box_from_frame,
+    box_from_list,
+    uncovered,
+)
 from mcnd.field.hashgrid import HashGrid, hash_encode, hash_encode_naive, level_resolutions
 from mcnd.field.hybrid import SubmapChain, make_field
 from mcnd.field.oneblob import oneblob
@@ -132,13 +139,23 @@ def test_hybrid_needs_an_encoding():
         make_field(cfg, Box(np.zeros(3), np.ones(3)))
 
 
-def test_bounds_normalise_and_owner():
+def test_bounds_normalise_and_blend():
     b = box_from_list([0, 0, 0, 2, 4, 6])
     x = torch.tensor([[0.0, 0.0, 0.0], [2.0, 4.0, 6.0], [1.0, 2.0, 3.0]])
     torch.testing.assert_close(b.normalize(x), torch.tensor([[-1.0] * 3, [1.0] * 3, [0.0] * 3]))
     torch.testing.assert_close(b.denormalize(b.normalize(x)), x)
     b2 = box_from_list([1.5, 0, 0, 5, 4, 6])
-    assert owner([b, b2], torch.tensor([[0.5, 2, 3], [4.0, 2, 3]])).tolist() == [0, 1]
+    x = torch.tensor([[0.5, 2, 3], [4.0, 2, 3], [1.75, 2, 3], [1.9, 2, 3], [9.0, 2, 3]])
+    w = blend_weights([b, b2], x, ramp=0.25)
+    torch.testing.assert_close(w[:, 0], torch.tensor([1.0, 0.0]))  # deep inside one box only
+    torch.testing.assert_close(w[:, 1], torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(w[:, 2], torch.tensor([0.5, 0.5]))  # middle of the overlap
+    assert 0 < w[0, 3] < w[1, 3]  # nearer b's face: b2 takes over
+    torch.testing.assert_close(w[:, 4], torch.tensor([0.0, 0.0]))  # in no box
+    # weights are continuous across b's face at x = 2
+    xs = torch.tensor([[2.0 - 1e-4, 2, 3], [2.0 + 1e-4, 2, 3]])
+    wf = blend_weights([b, b2], xs, ramp=0.25)
+    assert float((wf[:, 0] - wf[:, 1]).abs().max()) < 1e-2
     with pytest.raises(InputError):
         box_from_list([0, 0, 0, 1, 1])
     with pytest.raises(InputError):
@@ -154,17 +171,33 @@ def test_box_from_frame_covers_depth_and_camera():
     assert b.contains(pose[:3, 3]) and b.hi[2] >= 3.1 - 1e-6 and b.lo[0] <= 0.0
 
 
-def test_submap_chain_routes_and_round_trips():
+def test_new_box_covers_uncovered_points_with_overlap():
+    b = box_from_list([-1, -1, -1, 1, 1, 1])
+    pts = np.array([[0.5, 0, 0], [0.95, 0.2, 0.1], [2.5, -0.3, 0.4]])  # a floor leaving b
+    out = uncovered([b], pts, shrink=0.1)
+    assert out.tolist() == [False, True, True]
+    nb = box_for_points(pts[out], np.zeros(3), margin=0.1, overlap=0.5, max_extent=10)
+    assert uncovered([b, nb], pts, shrink=0.1).sum() == 0
+    assert nb.lo[0] <= 1.0 - 0.5  # reaches into the first box: the two overlap
+    small = box_for_points(pts[out], np.array([3.0, 0, 0]), margin=0.1, overlap=0.5, max_extent=1)
+    assert np.all(small.extent <= 1 + 1e-9) and small.contains(pts[2])  # keeps the camera side
+
+
+def test_submap_chain_blends_and_round_trips():
     torch.manual_seed(0)
     cfg = FieldConfig.for_preset("cpu")
     chain = SubmapChain(cfg)
     chain.add(box_from_list([0, 0, 0, 2, 2, 2]))
     chain.add(box_from_list([1.8, 0, 0, 4, 2, 2]))
-    x = torch.tensor([[0.5, 1, 1], [3.5, 1, 1], [9.0, 1, 1]])
+    x = torch.tensor([[0.5, 1, 1], [3.5, 1, 1], [9.0, 1, 1], [1.9, 1, 1]])
     out = chain.query(x)
     torch.testing.assert_close(out.sdf[0], chain.query(x[:1], 0).sdf[0])
     torch.testing.assert_close(out.sdf[1], chain.query(x[1:2], 1).sdf[0])
     assert float(out.sdf[2].detach()) == 1.0  # outside every box: free space
+    mid = (chain.query(x[3:], 0).sdf + chain.query(x[3:], 1).sdf) / 2  # middle of the overlap
+    torch.testing.assert_close(out.sdf[3:], mid)
+    out.sdf[3].backward()  # a blended point trains both submaps
+    assert all(any(p.grad is not None for p in f.parameters()) for f in chain.fields)
     state = chain.state()
     assert all(v.dtype == np.float32 for v in state.values())
     other = SubmapChain(cfg)

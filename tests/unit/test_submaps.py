@@ -1,0 +1,148 @@
+"""Submaps: new content, blending across a boundary in mesh extraction, the cap."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mcnd.agent.pipeline import Pipeline, make_pose_source
+from mcnd.config import load_config
+from mcnd.field.bounds import box_from_list
+from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
+from mcnd.mapping.mapper import adaptive_iters
+from mcnd.types import Frame, Intrinsics
+
+INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+
+
+def _down_pose(x: float, y: float, h: float) -> np.ndarray:
+    """A camera at (x, y, h) looking straight down (-z)."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [x, y, h]
+    return T
+
+
+def test_coverage_marks_new_content_and_weights_its_pixels():
+    cov = Coverage(0.1)
+    depth = np.full((30, 40), 1.0, np.float32)
+    pix, pts = frame_points(depth, INTR, _down_pose(0, 0, 1), 4)
+    assert cov.is_new(pts).all()
+    cov.add(pts)
+    assert not cov.is_new(pts).any()
+    pix2, pts2 = frame_points(depth, INTR, _down_pose(0.6, 0, 1), 4)  # half the view is new
+    new = cov.is_new(pts2)
+    assert 0.2 < new.mean() < 0.8
+    w = pixel_weights(depth.shape, pix2, new, 4, gain=3.0)
+    assert w.shape == (30 * 40,) and set(np.unique(w)) == {1.0, 4.0}
+    u = np.arange(40)[None].repeat(30, 0).reshape(-1)
+    assert w[u >= 36].mean() > w[u < 4].mean()  # the side that moved into view
+
+
+def test_adaptive_iters_grow_with_the_first_loss():
+    assert adaptive_iters(10, 30, 1.0, None) == 10  # no level yet
+    assert adaptive_iters(10, 30, 1.0, 1.0) == 10
+    assert adaptive_iters(10, 30, 2.0, 1.0) == 20
+    assert adaptive_iters(10, 30, 9.0, 1.0) == 30  # capped
+    assert adaptive_iters(10, None, 9.0, 1.0) == 10  # off
+
+
+def _fit(field, box, z0: float, steps: int = 150) -> None:
+    """Fit a submap's SDF to the floor z = z0 (truncation 0.1 m) inside its box."""
+    opt = torch.optim.Adam(field.parameters(), lr=0.01)
+    lo, ext = (
+        torch.tensor(box.lo, dtype=torch.float32),
+        torch.tensor(box.extent, dtype=torch.float32),
+    )
+    g = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        x = lo + torch.rand(3072, 3, generator=g) * ext
+        x[:2048, 2] = z0 + 0.12 * torch.randn(2048, generator=g)
+        target = ((x[:, 2] - z0) / 0.1).clamp(-1, 1)
+        loss = ((field.sdf(box.normalize(x)) - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def test_mesh_across_a_submap_boundary_has_one_surface(one_thread):
+    """Two overlapping submaps that disagree by 2 cm about a floor: the blended mesh has one
+    sheet through the overlap (no double floor) and no hole; the two meshes side by side
+    (what a per-submap extraction without blending would give) have two."""
+    torch.manual_seed(0)
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "field.hash_finest_m=0.02",
+            "field.submap_overlap_m=0.6",
+            "mapping.mesh_voxel_m=0.02",
+        ],
+    )
+    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
+    a = pipe.chain.add(box_from_list([0.0, -0.5, -0.3, 1.6, 0.5, 0.5]))
+    b = pipe.chain.add(box_from_list([1.0, -0.5, -0.3, 2.6, 0.5, 0.5]))
+    _fit(pipe.chain.fields[a], pipe.chain.boxes[a], 0.0)
+    _fit(pipe.chain.fields[b], pipe.chain.boxes[b], 0.02)
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 128, np.uint8)
+    for i, x in enumerate(np.arange(0.2, 2.5, 0.3)):
+        pipe.store.add(i, Frame(i, i / 30, rgb, depth, _down_pose(x, 0, 1)), _down_pose(x, 0, 1))
+    mesh = pipe.extract_mesh()
+    v = mesh.vertices
+    band = (v[:, 0] > 0.9) & (v[:, 0] < 1.7) & (np.abs(v[:, 1]) < 0.4)  # the overlap and beyond
+    assert band.sum() > 500
+    cells = np.floor(v[band, :2] / 0.04).astype(int)
+    z = v[band, 2]
+    spread = [np.ptp(z[(cells == c).all(1)]) for c in np.unique(cells, axis=0)]
+    assert np.percentile(spread, 95) < 0.01  # one sheet: every 4 cm cell within 1 cm
+    # no hole: every 4 cm cell of the band holds mesh vertices
+    xs, ys = np.arange(0.9, 1.7, 0.04), np.arange(-0.4, 0.4, 0.04)
+    occupied = {tuple(c) for c in np.floor(v[band, :2] / 0.04).astype(int)}
+    want = {
+        (int(np.floor(x / 0.04 + 1e-9)), int(np.floor(y / 0.04 + 1e-9))) for x in xs for y in ys
+    }
+    assert len(want - occupied) <= 0.02 * len(want)
+    # without blending, the submaps' own surfaces overlap as two floors 2 cm apart
+    from mcnd.mesh.extract import extract_mesh
+
+    views = pipe._views()
+    two = [
+        extract_mesh(
+            lambda p, k=k: pipe.chain.query(p, k, with_color=False).sdf,
+            None,
+            pipe.chain.boxes[k],
+            0.02,
+            views,
+        ).vertices
+        for k in (a, b)
+    ]
+    both = np.concatenate(two)
+    inside = (both[:, 0] > 1.1) & (both[:, 0] < 1.5) & (np.abs(both[:, 1]) < 0.4)
+    zz, cc = both[inside, 2], np.floor(both[inside, :2] / 0.04).astype(int)
+    spread2 = [np.ptp(zz[(cc == c).all(1)]) for c in np.unique(cc, axis=0)]
+    assert np.median(spread2) > 0.015
+
+
+def test_submap_cap_warns_once_and_stops_adding(caplog, one_thread):
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "field.submap_half_extent_m=0.3",
+            "field.submap_max_extent_m=1.0",
+            "field.max_submaps=2",
+            "mapping.first_iters=1",
+            "mapping.iters=1",
+            "mapping.rays=32",
+        ],
+    )
+    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 128, np.uint8)
+    with caplog.at_level("WARNING", logger="mcnd.pipeline"):
+        for i in range(8):
+            T = _down_pose(0.8 * i, 0, 1)
+            pipe.step(Frame(i, i / 30, rgb, depth, T))
+    assert len(pipe.chain) == 2 and pipe.capped
+    warns = [r for r in caplog.records if "cap" in r.getMessage()]
+    assert len(warns) == 1 and "field.max_submaps=2" in warns[0].getMessage()
+    assert pipe.report()["submaps_capped"] is True
