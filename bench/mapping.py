@@ -25,8 +25,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 ABLATIONS = {
     "full": [],
     "no-triplane": ["field.use_triplane=false"],
@@ -98,31 +96,18 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
 def run_tsdf(seq, voxel: float, out: Path) -> dict:
     import open3d as o3d
 
-    intr = seq.intrinsics
-    cam = o3d.camera.PinholeCameraIntrinsic(
-        intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
-    )
-    vol = o3d.pipelines.integration.ScalableTSDFVolume(
-        voxel_length=voxel,
-        sdf_trunc=4 * voxel,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
-    )
+    from mcnd.mesh.tsdf import tsdf_fusion
+
+    def frames():
+        for i in range(len(seq)):
+            f = seq.frame(i)
+            yield f.rgb, f.depth, f.pose
+
     t0 = time.perf_counter()
-    for i in range(len(seq)):
-        f = seq.frame(i)
-        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(f.rgb)),
-            o3d.geometry.Image(np.ascontiguousarray(f.depth, np.float32)),
-            depth_scale=1.0,
-            depth_trunc=8.0,
-            convert_rgb_to_intensity=False,
-        )
-        vol.integrate(rgbd, cam, np.linalg.inv(f.pose))
+    mesh, n_vox = tsdf_fusion(frames(), seq.intrinsics, voxel)
     wall = time.perf_counter() - t0
-    mesh = vol.extract_triangle_mesh()
     out.mkdir(parents=True, exist_ok=True)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
-    n_vox = len(vol.extract_voxel_point_cloud().points)
     return {
         "time_per_frame_s": wall / len(seq),
         "map_s_per_kf": None,

@@ -344,7 +344,7 @@ class Pipeline:
         cam_out = not any(b.contains(cam, self.margin) for b in self.chain.boxes)
         if keyframe or cam_out:
             pts = backproject(frame.depth, self.intrinsics, pose, stride=8)
-            out = uncovered(self.chain.boxes, pts, self.margin) if len(pts) else np.zeros(0, bool)
+            out = uncovered(self.chain.boxes, pts) if len(pts) else np.zeros(0, bool)
             if cam_out or (len(pts) and out.mean() > self.limits.uncovered_frac):
                 self._cover(pts[out], cam, cam_out)
         depth = [b.depth_inside(torch.as_tensor(cam[None])).item() for b in self.chain.boxes]
@@ -365,7 +365,7 @@ class Pipeline:
             self.margin,
             lim.overlap_m,
             lim.max_extent_m,
-            min_extent=2 * self.half_extent,
+            min_extent=self.half_extent,
             away_from=self.chain.boxes[k].centre,
         )
         if k not in self._mapped_submaps:  # untrained: grow, up to the largest box allowed

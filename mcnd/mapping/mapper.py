@@ -132,7 +132,7 @@ class Mapper:
         t0, c0 = time.perf_counter(), time.process_time()
         slots = list(range(len(self.store)))
         opts = [self._optimizer(k) for k in range(len(self.chain))]
-        opts.append(self._beta_optimizer())
+        beta_opt = self._beta_optimizer()
         n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
         n_kf = self.rays - n_cur if slots else 0
         pose_cur = torch.tensor(pose, dtype=torch.float32, device=self.device)
@@ -171,11 +171,14 @@ class Mapper:
                 total = adaptive_iters(iters, max_iters, first_loss, self.loss_level)
             for opt in opts:
                 opt.zero_grad(set_to_none=True)
+            beta_opt.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)
             loss.backward()
-            for opt in opts:  # a submap no ray reached has no gradients: Adam skips it
-                opt.step()
+            for k, opt in enumerate(opts):  # only the submaps the rays reached
+                if any(p.grad is not None for p in self.chain.fields[k].geo.parameters()):
+                    opt.step()
+            beta_opt.step()
             if pose_opt is not None:
                 pose_opt.step()
             it += 1

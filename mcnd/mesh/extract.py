@@ -120,7 +120,7 @@ def extract_mesh(
 
     sdf_fn: (M, 3) world -> (M,) sdf (any positive scale, 0 at surfaces);
     color_fn: (M, 3) world -> (M, 3) rgb or None; views: cull unobserved
-    voxels; keep: (M, 3) -> (M,) bool extra ownership mask (submaps).
+    voxels; keep: (M, 3) -> (M,) bool extra mask (inside some submap box).
     """
     from skimage.measure import marching_cubes
 
