@@ -46,7 +46,7 @@ class LoopParams:
     """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
     pair may make in all, both directions together (caps the pair's loop traffic:
     about 13 kB a check at 320x240); kfs_per_check: the checks are
-    earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
+    earned as keyframes arrive, 2 + min(own, peer keyframes) // kfs_per_check so far,
     so a pair whose overlap comes late still has checks left; suppress_kf: after a
     check of (i, j), pairs within this many keyframes of it on both sides are not
     asked (they show the same places); enough_edges: a pair with this many accepted
@@ -57,7 +57,7 @@ class LoopParams:
     retry_s: float = 2.0
     max_tries: int = 5
     max_checks: int = 12
-    kfs_per_check: int = 4
+    kfs_per_check: int = 3
     suppress_kf: int = 2
     guide_m: float = 0.5
     guide_deg: float = 60.0
@@ -239,7 +239,7 @@ class LoopManager:
         tried = self._tried.get(peer, set())
         pd = self._peer_desc.get(peer, {})
         own = [k for k in self._own_ids if k in self._own_feats]
-        earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
+        earned = 2 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
         if len(tried) + self._served_n.get(peer, 0) >= min(self.p.max_checks, earned):
             return None  # the pair's checks, both directions, are spent (for now)
         n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})

@@ -131,7 +131,9 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
                 st = read_json(run / f"agent{b}" / "status.json")
                 fr = read_json(run / f"agent{a}" / "frames.json")
                 rec = read_json(run / f"agent{a}" / "peers" / f"agent{b}.json")
-                if not st or not fr or not rec or st["state"] != "lingering":
+                # lingering, or already done: on a loaded machine one agent can finish
+                # its linger before the other finishes its sequence
+                if not st or not fr or not rec or st["state"] not in ("lingering", "done"):
                     return False
                 if fr["component"] != [1, 2] or rec["weights_updates"] < 1:
                     return False
@@ -299,7 +301,9 @@ def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
         for k in (1, 2, 3):
             fr = read_json(run / f"agent{k}" / "frames.json")
             st = read_json(run / f"agent{k}" / "status.json")
-            if not fr or not st or fr["component"] != [1, 2, 3] or st["state"] != "lingering":
+            if not fr or not st or fr["component"] != [1, 2, 3]:
+                return False
+            if st["state"] not in ("lingering", "done"):  # done: its linger ran out first
                 return False
         return True
 
