@@ -357,6 +357,15 @@ class Daemon:
         self._set_state("failed" if failed else "done")
         self.write_reports(final=True)
         if self.view is not None:
+            frames = self._peer_frames()
+            traj = self.pipeline.pose_source.trajectory()
+            if len(frames) > 1 and self.agent in frames and len(traj):
+                # the whole path in the global frame (registration may come after SLAM)
+                self.view.path(len(traj), frames[self.agent][None] @ traj, "global")
+            try:
+                self._view_network()
+            except Exception:
+                log.exception("agent %d: live view", self.agent)
             self.view.close()
         self.links.close()
         return 1 if failed else 0

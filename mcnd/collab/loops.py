@@ -47,7 +47,8 @@ class LoopParams:
     pair may make in all, both directions together (caps the pair's loop traffic:
     about 13 kB a check at 320x240); kfs_per_check: the checks are
     earned as keyframes arrive, 2 + min(own, peer keyframes) // kfs_per_check so far,
-    so a pair whose overlap comes late still has checks left; suppress_kf: after a
+    so a pair whose overlap comes late still has checks left, plus one more every
+    check_every_s (0: never) so a pair is not stuck once keyframes stop; suppress_kf: after a
     check of (i, j), pairs within this many keyframes of it on both sides are not
     asked (they show the same places); enough_edges: a pair with this many accepted
     edges asks for no more; announce_eps_m: a change of T own -> global that is
@@ -58,6 +59,7 @@ class LoopParams:
     max_tries: int = 5
     max_checks: int = 12
     kfs_per_check: int = 3
+    check_every_s: float = 10.0
     suppress_kf: int = 2
     guide_m: float = 0.5
     guide_deg: float = 60.0
@@ -72,6 +74,7 @@ class LoopCounts:
     """What the loop channel did, for status.json and the link reports."""
 
     requests_sent: int = 0
+    idle: dict = field(default_factory=dict)  # ticks that asked for no check, by reason
     request_retries: int = 0
     packets_served: int = 0
     packets_resent: int = 0
@@ -240,12 +243,18 @@ class LoopManager:
         pd = self._peer_desc.get(peer, {})
         own = [k for k in self._own_ids if k in self._own_feats]
         earned = 2 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
+        if self.p.check_every_s > 0:  # and with time: a pair whose keyframes stopped coming
+            # (a short sequence, an agent at rest) is not stuck with checks spent too early
+            earned += int((self.clock() - self.t0) / self.p.check_every_s)
         if len(tried) + self._served_n.get(peer, 0) >= min(self.p.max_checks, earned):
+            self._idle("budget")
             return None  # the pair's checks, both directions, are spent (for now)
         n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})
         if n_edges >= self.p.enough_edges:
+            self._idle("enough_edges")
             return None
         if not pd or not own:
+            self._idle("no_keyframes")
             return None
         pids = sorted(pd)
         args = (
@@ -280,7 +289,12 @@ class LoopManager:
             for c in find_candidates(*args, params):
                 if (c.my_kf, c.peer_kf) not in tried and fresh(c):
                     return c
+        self._idle("no_fresh_candidate")
         return None
+
+    def _idle(self, reason: str) -> None:
+        """Count why a tick asked for no check (frames.json counts: idle)."""
+        self.counts.idle[reason] = self.counts.idle.get(reason, 0) + 1
 
     def _guided(self, peer: int, own: list[int], pids: list[int]) -> list:
         """Once the pair is registered, the keyframe poses predict where the views
@@ -560,6 +574,7 @@ class LoopManager:
         with self.lock:
             d = dict(vars(self.counts))
             d["reject_reasons"] = dict(self.counts.reject_reasons)
+            d["idle"] = dict(self.counts.idle)
             ends = {e.b if e.a == self.agent else e.a for e in self.graph.edges.values()}
             d["verified_peers"] = sorted(p for p in ends - {self.agent} if self.verified(p))
             d["verified_s"] = {str(k): v for k, v in sorted(self.verified_s.items())}

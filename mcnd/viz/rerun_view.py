@@ -68,6 +68,14 @@ class ImageEvent:
 
 
 @dataclass
+class PathEvent:
+    frame: int
+    positions: np.ndarray  # (N, 3) the whole path at once (e.g. re-expressed in a new frame)
+    last_pose: np.ndarray  # (4, 4) its last camera
+    frame_name: str
+
+
+@dataclass
 class LinkRateEvent:
     t_s: float
     dst: int
@@ -83,7 +91,9 @@ class LoopEdgeEvent:
     b: np.ndarray  # (3,) the other agent's keyframe position (global frame)
 
 
-Event = CameraEvent | KeyframeEvent | MeshEvent | ImageEvent | LinkRateEvent | LoopEdgeEvent
+Event = (
+    CameraEvent | KeyframeEvent | MeshEvent | ImageEvent | LinkRateEvent | LoopEdgeEvent | PathEvent
+)
 
 
 def _import_rerun():
@@ -183,6 +193,12 @@ class LiveView:
     def link_rate(self, t_s: float, dst: int, channel: str, Bps: float) -> None:
         self.put(LinkRateEvent(float(t_s), int(dst), channel, float(Bps)))
 
+    def path(self, frame: int, poses, frame_name: str = "global") -> None:
+        """A whole trajectory (N, 4, 4) at once, replacing the path logged so far."""
+        P = np.asarray(poses, np.float64)
+        if len(P):
+            self.put(PathEvent(frame, P[:, :3, 3].copy(), P[-1].copy(), frame_name))
+
     def loop_edge(self, frame: int, other: int, a, b) -> None:
         self.put(LoopEdgeEvent(frame, int(other), np.array(a, float), np.array(b, float)))
 
@@ -262,6 +278,14 @@ class LiveView:
             )
         elif isinstance(ev, ImageEvent):
             rec.log(f"{root}/camera/{ev.name}", rr.DepthImage(ev.depth, meter=1.0))
+        elif isinstance(ev, PathEvent):
+            cam = f"{root}/camera" if ev.frame_name == "own" else f"{root}/camera_{ev.frame_name}"
+            name = "trajectory" if ev.frame_name == "own" else f"trajectory_{ev.frame_name}"
+            rec.log(
+                cam, rr.Transform3D(translation=ev.last_pose[:3, 3], mat3x3=ev.last_pose[:3, :3])
+            )
+            self._paths[ev.frame_name] = [p for p in ev.positions]
+            rec.log(f"{root}/{name}", rr.LineStrips3D([ev.positions]))
         elif isinstance(ev, LoopEdgeEvent):
             segs = self._loops.setdefault(ev.other, [])
             segs.append(np.stack([ev.a, ev.b]))

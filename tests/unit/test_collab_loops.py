@@ -188,3 +188,22 @@ def test_once_registered_the_poses_guide_the_next_checks(agents):
         for c in cands[:6]
     ]
     assert sum(ok) >= len(ok) / 2, ok
+
+
+def test_spent_checks_come_back_with_time(agents):
+    """Once keyframes stop, the earned budget still grows with time (check_every_s), so a
+    pair whose early checks were all rejected is not stuck for good."""
+    clock = Clock()
+    a = make(agents, 1, clock, kfs_per_check=1000, check_every_s=10.0)
+    _, poses2, descs2, _, _ = agents[2]
+    ids = sorted(poses2)
+    a.add_peer_keyframes(2, {i: descs2[i] for i in ids}, {i: poses2[i] for i in ids})
+    a.peer_joined(2)
+    first = a.tick()
+    assert [type(m).__name__ for _, m in first] == ["LoopRequest"]
+    a._open.clear()  # that check is over (rejected); 2 checks earned at the start
+    a._tried[2].add((-1, -1))  # ... and a second one spent
+    clock.t += 1.0
+    assert a.tick() == [] and a.counts.idle["budget"] >= 1
+    clock.t += 10.0  # no new keyframe, but time passed
+    assert [type(m).__name__ for _, m in a.tick()] == ["LoopRequest"]
