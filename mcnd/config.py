@@ -24,24 +24,24 @@ PRESETS = ("cpu", "paper", "gpu")
 class FieldConfig:
     """Hybrid scene representation (mcnd/field/)."""
 
-    use_triplane: bool = True
-    use_hashgrid: bool = True
-    use_oneblob: bool = True
-    triplane_cell_m: float = 0.24
-    triplane_channels: int = 32
-    hash_levels: int = 16
-    hash_log2_size: int = 16
-    hash_features: int = 2
-    hash_base_res: int = 16
-    hash_finest_m: float = 0.02
-    hash_color_levels: int = 16
-    hash_color_log2_size: int = 16
-    oneblob_bins: int = 16
-    hidden: int = 32
-    feature_dim: int = 15
-    bound_margin_m: float = 0.2
+    use_triplane: bool = True  # coarse tri-planes (geometry and colour)
+    use_hashgrid: bool = True  # multi-resolution hash grids (geometry and colour)
+    use_oneblob: bool = True  # one-blob encoding of the coordinates
+    triplane_cell_m: float = 0.24  # tri-plane cell size (m)
+    triplane_channels: int = 32  # features per tri-plane cell
+    hash_levels: int = 16  # geometry hash-grid levels
+    hash_log2_size: int = 16  # log2 of the entries per geometry level
+    hash_features: int = 2  # features per hash entry
+    hash_base_res: int = 16  # coarsest grid resolution (cells along the box)
+    hash_finest_m: float = 0.02  # finest grid cell (m)
+    hash_color_levels: int = 16  # colour hash-grid levels (0 = none)
+    hash_color_log2_size: int = 16  # log2 of the entries per colour level
+    oneblob_bins: int = 16  # one-blob bins per axis
+    hidden: int = 32  # hidden width of the geometry and colour MLPs
+    feature_dim: int = 15  # geometry feature z passed to the colour decoder
+    bound_margin_m: float = 0.2  # margin around observed depth when a box is made (m)
     bounds: list[float] = field(default_factory=list)  # xmin,ymin,zmin,xmax,ymax,zmax; [] = auto
-    submap_half_extent_m: float = 4.0
+    submap_half_extent_m: float = 4.0  # largest half-extent of one submap's box (m)
     submap_overlap_m: float = 0.6  # neighbouring boxes overlap this much; blending ramps over half
     submap_max_extent_m: float = (
         10.0  # a new box (around uncovered observations) at most this an axis
@@ -71,13 +71,13 @@ class FieldConfig:
 class RenderConfig:
     """Ray sampling and SDF volume rendering (mcnd/render/)."""
 
-    n_stratified: int = 32
-    n_surface: int = 11
-    surface_delta_m: float = 0.05
-    near_m: float = 0.1
-    far_m: float = 8.0
+    n_stratified: int = 32  # uniform samples per ray
+    n_surface: int = 11  # samples per ray around the sensor depth
+    surface_delta_m: float = 0.05  # half-width of the surface-sample band (m)
+    near_m: float = 0.1  # ray start (m)
+    far_m: float = 8.0  # ray end for rays without depth (m); the sensor's range
     beta_init: float = 0.02  # metres
-    beta_min: float = 0.001
+    beta_min: float = 0.001  # lower bound of the learnable SDF-to-density scale (m)
 
     @classmethod
     def for_preset(cls, name: str) -> RenderConfig:
@@ -90,32 +90,32 @@ class RenderConfig:
 class MappingConfig:
     """Mapper: keyframe database, losses, optimiser (mcnd/mapping/)."""
 
-    iters: int = 10
-    first_iters: int = 200
-    rays: int = 4000
-    current_frame_frac: float = 0.25
-    lr: float = 0.01
-    decoder_lr: float = 0.005
-    optimize_poses: bool = False
-    pose_lr: float = 0.001
-    kf_pixel_stride: int = 4
-    max_keyframes: int = 2000
-    kf_every: int = 5
-    kf_translation_m: float = 0.15
-    kf_rotation_deg: float = 10.0
+    iters: int = 10  # optimiser iterations per mapped keyframe
+    first_iters: int = 200  # iterations on a submap's first keyframe
+    rays: int = 4000  # rays per iteration
+    current_frame_frac: float = 0.25  # share of the rays from the current frame
+    lr: float = 0.01  # Adam step of the encodings (tri-planes, hash grids)
+    decoder_lr: float = 0.005  # Adam step of the MLP decoders
+    optimize_poses: bool = False  # refine keyframe poses in the mapper too
+    pose_lr: float = 0.001  # Adam step of the keyframe pose corrections
+    kf_pixel_stride: int = 4  # pixel stride of the keyframe store's grid
+    max_keyframes: int = 2000  # keyframes kept (random eviction past it)
+    kf_every: int = 5  # map at least every N keyframes (0 = by motion only)
+    kf_translation_m: float = 0.15  # map when the camera moved this far since (m)
+    kf_rotation_deg: float = 10.0  # map when the camera turned this much since (deg)
     kf_new_content: float = 0.1  # also map a keyframe when this fraction of its depth is new
     coverage_voxel_m: float = 0.1  # voxels of the new-content measure
     max_iters_factor: float = 3.0  # iterations grow to iters x this where the first loss is high
     new_ray_gain: float = 3.0  # current-frame pixels showing new content are 1 + this more likely
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
-    w_rgb: float = 5.0
-    w_depth: float = 0.1
-    w_sdf_middle: float = 200.0
-    w_sdf_tail: float = 30.0
-    w_free: float = 5.0
-    truncation_m: float = 0.1
-    mesh_voxel_m: float = 0.02
+    w_rgb: float = 5.0  # weight of the colour loss
+    w_depth: float = 0.1  # weight of the depth loss
+    w_sdf_middle: float = 200.0  # weight of the SDF loss in the middle of the band
+    w_sdf_tail: float = 30.0  # weight of the SDF loss at the band's tails
+    w_free: float = 5.0  # weight of the free-space loss
+    truncation_m: float = 0.1  # SDF truncation band (m)
+    mesh_voxel_m: float = 0.02  # marching-cubes voxel of mesh.ply (m)
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
@@ -130,7 +130,7 @@ class MappingConfig:
 class TrackingConfig:
     """Dense flow + DBA tracker, keyframe graph, loop closure (mcnd/tracking/)."""
 
-    kf_flow_px: float = 4.0
+    kf_flow_px: float = 4.0  # a new keyframe once the mean flow reaches this (px)
     downsample: int = 8  # DBA grid stride (1/8 resolution)
     window: int = 5  # keyframes in the sliding BA window
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
@@ -139,11 +139,11 @@ class TrackingConfig:
     flow_scale: float = 0.5  # DIS flow resolution relative to the input
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
     fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence
-    huber_px: float = 1.0
+    huber_px: float = 1.0  # Huber threshold of the flow residuals (px)
     lk_win: int = 11  # Lucas-Kanade refinement window of the grid flow (0 = off)
     lk_max_px: float = 1.0  # reject grid points LK moves farther than this from DIS
     neighbours: int = 2  # flow edges from a new keyframe to window keyframes
-    loop_closure: bool = True
+    loop_closure: bool = True  # intra-agent loop closure
     loop_radius: int = 10  # keyframes closer than this in id are not loop candidates
     loop_max_flow_px: float = 40.0  # mean rigid flow below which a historical KF is covisible
     loop_min_inliers: float = 0.5  # fraction of flow-consistent points to accept a loop edge
@@ -178,22 +178,23 @@ class TrackingConfig:
 class NetConfig:
     """Zenoh session and metered links (mcnd/net/)."""
 
-    swarm: str = "default"
-    mode: str = "peer"
+    swarm: str = "default"  # swarm name: the key prefix mcnd/<swarm>/
+    mode: str = "peer"  # zenoh session mode: peer, client or router
+    # zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447
     listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    multicast_scouting: bool = False
-    shared_memory: bool = False
-    lease_s: float = 10.0
-    budget_Bps: float = 250_000.0
-    burst_bytes: float = 64_000.0
+    connect: list[str] = field(default_factory=list)  # zenoh endpoints of peers or a router
+    multicast_scouting: bool = False  # find peers by multicast (off: explicit endpoints)
+    shared_memory: bool = False  # zenoh shared memory (off: it bypasses the metered TCP)
+    lease_s: float = 10.0  # seconds before a silent peer counts as gone
+    budget_Bps: float = 250_000.0  # bytes a second allowed on each link
+    burst_bytes: float = 64_000.0  # token-bucket burst of each link
     peer_budgets: list[str] = field(
         default_factory=list
     )  # "AGENT=RATE[@BURST]", e.g. "2=100kB/s@32kB"
-    chunk_bytes: int = 16_000
-    zenoh_config: str = ""
-    report_period_s: float = 2.0
-    stats_period_s: float = 2.0
+    chunk_bytes: int = 16_000  # largest message chunk on the wire
+    zenoh_config: str = ""  # a zenoh JSON5 config file to start from
+    report_period_s: float = 2.0  # links.json / status.json rewrite period (s)
+    stats_period_s: float = 2.0  # stats message period (s), read by mcnd status
 
     @classmethod
     def for_preset(cls, name: str) -> NetConfig:
@@ -204,13 +205,13 @@ class NetConfig:
 class AgentConfig:
     """Daemon behaviour (mcnd/agent/)."""
 
-    agent_id: int = 1
-    linger_s: float = 5.0
-    weights_period_s: float = 3.0
-    pose_period_s: float = 1.0
-    query_timeout_s: float = 60.0
+    agent_id: int = 1  # this agent's id (mcnd start --agent)
+    linger_s: float = 5.0  # after the sequence, keep serving peers this long (s)
+    weights_period_s: float = 3.0  # pull a verified peer's weights this often (s)
+    pose_period_s: float = 1.0  # send moved keyframe poses at most this often (s)
+    query_timeout_s: float = 60.0  # give up on a weights query after this (s)
     wait_peers: int = 0  # start SLAM once this many peers are live (or wait_peers_s passed)
-    wait_peers_s: float = 30.0
+    wait_peers_s: float = 30.0  # but start after this long anyway (s)
     delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
     stop_grace_s: float = 30.0  # after SIGINT/SIGTERM, wait this long for the pipeline step
     fps: float = 0.0  # replay at this frame rate, like a live camera (0 = as fast as SLAM runs)
@@ -251,7 +252,7 @@ class FusionConfig:
 class Config:
     """The root config: one section per subsystem. Only factories read it."""
 
-    preset: str = "cpu"
+    preset: str = "cpu"  # cpu, paper or gpu: each section's defaults (for_preset)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
@@ -338,7 +339,10 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, Any]]:
 
 
 def load_config(
-    preset: str | None = None, path: str | Path | None = None, overrides: list[str] | None = None
+    # cpu, paper or gpu: each section's defaults (for_preset)
+    preset: str | None = None,
+    path: str | Path | None = None,
+    overrides: list[str] | None = None,
 ) -> Config:
     """Preset defaults, then a TOML file, then `key=value` overrides.
 

@@ -29,6 +29,17 @@ def test_commented_toml_loads_back_to_the_same_config(tmp_path, preset):
     assert load_config(path=p) == cfg
 
 
+def test_every_key_has_a_description():
+    missing = [f"{d.section}.{d.name}" for d in configdoc.field_docs() if not d.doc]
+    assert not missing, f"config keys without a comment in mcnd/config.py: {missing}"
+
+
+def test_docs_config_md_is_current():
+    assert DOCS.read_text() == configdoc.markdown(), (
+        "docs/config.md is stale: mcnd config show --markdown --out docs/config.md"
+    )
+
+
 def test_cli_show(tmp_path, capsys):
     assert main(["config", "show", "--preset", "gpu", "--set", "mapping.iters=7"]) == 0
     out = capsys.readouterr().out
