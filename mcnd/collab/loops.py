@@ -475,9 +475,11 @@ class LoopManager:
         return ack + self._resolve()
 
     def _on_announcement(self, peer: int, ann) -> list[tuple[int, object]]:
-        if ann.version <= self._ann_seen.get(peer, 0):
-            return []
-        self._ann_seen[peer] = ann.version
+        # edges are merged whatever the version says (adding a known edge changes nothing,
+        # and _resolve re-announces only on a change): an announcement that arrives out of
+        # order or repeats a version must not hide an edge (it left a chain's far agent
+        # outside the component)
+        self._ann_seen[peer] = max(ann.version, self._ann_seen.get(peer, 0))
         self.counts.announcements_received += 1
         for (a, b), (ka, kb), T, n, r in zip(
             ann.edge_agents.tolist(),
