@@ -46,7 +46,7 @@ class LoopParams:
     """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
     pair may make in all, both directions together (caps the pair's loop traffic:
     about 13 kB a check at 320x240); kfs_per_check: the checks are
-    earned as keyframes arrive, 2 + min(own, peer keyframes) // kfs_per_check so far,
+    earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
     so a pair whose overlap comes late still has checks left, plus one more every
     check_every_s (0: never) so a pair is not stuck once keyframes stop; suppress_kf: after a
     check of (i, j), pairs within this many keyframes of it on both sides are not
@@ -58,7 +58,7 @@ class LoopParams:
     retry_s: float = 2.0
     max_tries: int = 5
     max_checks: int = 12
-    kfs_per_check: int = 3
+    kfs_per_check: int = 4
     check_every_s: float = 10.0
     suppress_kf: int = 2
     guide_m: float = 0.5
@@ -242,7 +242,7 @@ class LoopManager:
         tried = self._tried.get(peer, set())
         pd = self._peer_desc.get(peer, {})
         own = [k for k in self._own_ids if k in self._own_feats]
-        earned = 2 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
+        earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
         if self.p.check_every_s > 0:  # and with time: a pair whose keyframes stopped coming
             # (a short sequence, an agent at rest) is not stuck with checks spent too early
             earned += int((self.clock() - self.t0) / self.p.check_every_s)

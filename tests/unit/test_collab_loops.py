@@ -201,8 +201,7 @@ def test_spent_checks_come_back_with_time(agents):
     a.peer_joined(2)
     first = a.tick()
     assert [type(m).__name__ for _, m in first] == ["LoopRequest"]
-    a._open.clear()  # that check is over (rejected); 2 checks earned at the start
-    a._tried[2].add((-1, -1))  # ... and a second one spent
+    a._open.clear()  # that check is over (rejected): the one check earned at the start
     clock.t += 1.0
     assert a.tick() == [] and a.counts.idle["budget"] >= 1
     clock.t += 10.0  # no new keyframe, but time passed
