@@ -149,6 +149,16 @@ def _top_axes(points: np.ndarray) -> tuple[int, int]:
     return top_view_axes(points) if len(points) > 1 else (0, 1)
 
 
+def _style_top_view(ax, ab: tuple[int, int], title: str) -> None:
+    """Title, metre axes named by the plane's world axes, equal aspect, grid, legend."""
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("xyz"[ab[0]] + " (m)")
+    ax.set_ylabel("xyz"[ab[1]] + " (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=7)
+
+
 def figure_own_trajectories(page: RunPage) -> str | None:
     """Each agent's trajectory in its own frame (on its GT by its own SE(3) alignment)."""
     agents = [a for a in page.agents if a.traj is not None and len(a.traj.poses)]
@@ -169,12 +179,7 @@ def figure_own_trajectories(page: RunPage) -> str | None:
             title = f"agent {a.agent} (own frame, no GT)"
         ax.plot(est[:, ab[0]], est[:, ab[1]], "-", color="C0", lw=1.5, label="estimate")
         ax.plot(est[0, ab[0]], est[0, ab[1]], "o", color="C0", ms=5)
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("xyz"[ab[0]] + " (m)")
-        ax.set_ylabel("xyz"[ab[1]] + " (m)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(True, lw=0.3)
-        ax.legend(fontsize=7)
+        _style_top_view(ax, ab, title)
     fig.tight_layout()
     return _png(fig)
 
@@ -210,17 +215,7 @@ def figure_global_trajectories(page: RunPage) -> str | None:
                 label=f"agent {agent} GT",
             )
         ax.plot(est[:, ab[0]], est[:, ab[1]], "-", color=c, lw=1.6, label=f"agent {agent}")
-    for a in page.agents:  # inter-agent loop edges, where frames.json gives both positions
-        for e in _edges(a):
-            if e.get("p_a") is not None and e.get("p_b") is not None and page.global_ate is None:
-                pa, pb = np.asarray(e["p_a"]), np.asarray(e["p_b"])
-                ax.plot([pa[ab[0]], pb[ab[0]]], [pa[ab[1]], pb[ab[1]]], "-", color="k", lw=0.6)
-    ax.set_title(title, fontsize=9)
-    ax.set_xlabel("xyz"[ab[0]] + " (m)")
-    ax.set_ylabel("xyz"[ab[1]] + " (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, lw=0.3)
-    ax.legend(fontsize=7)
+    _style_top_view(ax, ab, title)
     fig.tight_layout()
     return _png(fig)
 
