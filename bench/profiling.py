@@ -8,9 +8,9 @@ pass before the forward, ...); a sample in no part is "other Python". With
 callbacks waiting) are kept and counted as "waiting", which shows threads
 waiting on each other; without it py-spy drops idle samples.
 
-    .venv/bin/python bench/profile.py run    [--frames 100] [--size 320x240] [--rate 50]
-    .venv/bin/python bench/profile.py launch [--frames 100] [--idle]
-    .venv/bin/python bench/profile.py --folded FILE   # fold an existing py-spy raw file
+    .venv/bin/python bench/profiling.py run    [--frames 100] [--size 320x240] [--rate 50]
+    .venv/bin/python bench/profiling.py launch [--frames 100] [--idle]
+    .venv/bin/python bench/profiling.py --folded FILE   # fold an existing py-spy raw file
 
 py-spy (pip install py-spy) must be on PATH or in .venv/bin; it needs
 ptrace rights (root, or kernel.yama.ptrace_scope=0). The folded stacks are
