@@ -107,6 +107,7 @@ class MappingConfig:
     coverage_voxel_m: float = 0.1  # voxels of the new-content measure
     max_iters_factor: float = 3.0  # iterations grow to iters x this where the first loss is high
     new_ray_gain: float = 3.0  # current-frame pixels showing new content are 1 + this more likely
+    train_local: bool = True  # several submaps: train only those the frame sees, from the keyframes seeing them
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     w_rgb: float = 5.0  # weight of the colour loss

@@ -268,6 +268,7 @@ class Pipeline:
             decoder_lr=m.decoder_lr,
             optimize_poses=m.optimize_poses,
             pose_lr=m.pose_lr,
+            local=m.train_local,
         )
         fixed = box_from_list(cfg.field.bounds) if cfg.field.bounds else None
         return cls(
@@ -354,10 +355,8 @@ class Pipeline:
     def _cover(self, pts: np.ndarray, cam: np.ndarray, with_camera: bool) -> None:
         """Grow the untrained active box, or start a submap, to hold `pts` (and the camera)."""
         lim = self.limits
-        with_cam = np.concatenate([pts, cam[None]]) if len(pts) else cam[None]
-        reach = with_cam.max(0) - with_cam.min(0) + 2 * (self.margin + lim.overlap_m)
-        if with_camera or not len(pts) or np.all(reach <= lim.max_extent_m):
-            pts = with_cam  # the camera too, where the box can hold it: fewer, fuller boxes
+        if with_camera or not len(pts):  # a camera inside no box needs one too
+            pts = np.concatenate([pts, cam[None]]) if len(pts) else cam[None]
         k = self.active
         box = box_for_points(
             pts,
@@ -366,7 +365,7 @@ class Pipeline:
             lim.overlap_m,
             lim.max_extent_m,
             min_extent=self.half_extent,
-            away_from=self.chain.boxes[k].centre,
+            continues=self.chain.boxes[k],
         )
         if k not in self._mapped_submaps:  # untrained: grow, up to the largest box allowed
             old = self.chain.boxes[k]

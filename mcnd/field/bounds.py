@@ -126,24 +126,36 @@ def box_for_points(
     overlap: float,
     max_extent: float,
     min_extent: float = 0.0,
-    away_from: np.ndarray | None = None,
+    continues: Box | None = None,
 ) -> Box:
     """A new submap's box around observations `pts` (M, 3) that no box covers.
 
     The points' robust extent (0.5..99.5 percentiles) plus `margin` and `overlap`
-    on every side (so the box reaches `overlap` into the neighbours it continues),
-    grown to `min_extent` an axis on the side away from `away_from` (3,) (the box
-    it continues: the camera is heading that way), at most `max_extent` metres an
-    axis: a longer axis keeps the part nearest the camera `cam` (3,), and what is
-    left starts another box later.
+    on every side (so the box reaches `overlap` into the neighbours it continues).
+    Beside `continues` (the box the camera is in), the points lie beyond one of its
+    faces (the axis they stick out of most): the new box reaches at least `overlap`
+    back into it, grows to `min_extent` away from that face, and along the face it spans at least what `continues`
+    spans, so one box holds the whole strip beyond the face (a wall just outside
+    the first box is one more box, not one per view of it). At most `max_extent`
+    metres an axis: a longer axis keeps the part nearest the camera `cam` (3,),
+    and what is left starts another box later.
     """
     lo = np.percentile(pts, 0.5, axis=0) - margin - overlap
     hi = np.percentile(pts, 99.5, axis=0) + margin + overlap
     short = np.maximum(0.0, min(min_extent, max_extent) - (hi - lo))
-    if away_from is not None:
-        ahead = pts.mean(0) >= away_from
-        hi = hi + np.where(ahead, short, 0.0)
-        lo = lo - np.where(ahead, 0.0, short)
+    if continues is not None:
+        beyond_hi = np.maximum(0.0, pts - continues.hi).mean(0)
+        beyond_lo = np.maximum(0.0, continues.lo - pts).mean(0)
+        axis = int(np.argmax(np.maximum(beyond_hi, beyond_lo)))
+        along = np.arange(3) != axis
+        if beyond_hi[axis] >= beyond_lo[axis]:  # outward, and at least `overlap` back in
+            hi[axis] += short[axis]
+            lo[axis] = min(lo[axis], continues.hi[axis] - overlap)
+        else:
+            lo[axis] -= short[axis]
+            hi[axis] = max(hi[axis], continues.lo[axis] + overlap)
+        lo = np.where(along, np.minimum(lo, continues.lo), lo)
+        hi = np.where(along, np.maximum(hi, continues.hi), hi)
     else:
         lo, hi = lo - short / 2, hi + short / 2
     ext = hi - lo

@@ -4,7 +4,9 @@ and the chain of submaps that blends world queries across overlapping boxes.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,6 +159,11 @@ def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False) -> HybridFi
     )
 
 
+def _grad_if(enabled: bool):
+    """Autograd as it is where `enabled`, else off (a frozen submap's query)."""
+    return contextlib.nullcontext() if enabled else torch.no_grad()
+
+
 class SubmapChain(nn.Module):
     """Submaps (box + field) in world metres; a world query blends every submap whose box
     holds the point, with weights falling to zero over `blend_m` at each box's faces."""
@@ -193,15 +200,18 @@ class SubmapChain(nn.Module):
         submap: int | None = None,
         with_color: bool = True,
         color_mask: torch.Tensor | None = None,
+        train: Collection[int] | None = None,
     ):
         """(N, 3) world -> FieldOutput; `submap` forces one submap, else blend.
 
-        Points outside every box get sdf = +1 (free space), rgb 0.
+        Points outside every box get sdf = +1 (free space), rgb 0. With `train`, only
+        those submaps take part in autograd; the others are evaluated as constants.
         """
         if submap is not None:
             return self._query_one(submap, x, with_color, color_mask)
         if len(self.boxes) == 1:
-            return self._query_one(0, x, with_color, color_mask)
+            with _grad_if(train is None or 0 in train):
+                return self._query_one(0, x, with_color, color_mask)
         w = blend_weights(self.boxes, x, self.blend_m)  # (B, N)
         N = x.shape[0]
         sdf = torch.zeros(N, dtype=x.dtype, device=x.device)
@@ -212,7 +222,8 @@ class SubmapChain(nn.Module):
             if idx.numel() == 0:
                 continue
             cm = color_mask[idx] if color_mask is not None else None
-            out = self._query_one(k, x[idx], with_color, cm)
+            with _grad_if(train is None or k in train):
+                out = self._query_one(k, x[idx], with_color, cm)
             wk = w[k, idx]
             sdf = sdf.index_add(0, idx, wk * out.sdf)
             if with_color:

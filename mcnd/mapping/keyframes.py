@@ -113,6 +113,30 @@ class KeyframeStore:
     def slots_of_submap(self, submap: int) -> list[int]:
         return [i for i, s in enumerate(self.submaps) if s == submap]
 
+    def slots_seeing(self, boxes: list[tuple[np.ndarray, np.ndarray]], stride: int = 4) -> list[int]:
+        """Slots of the keyframes whose camera or depth (every `stride`-th stored pixel)
+        lies inside any of the boxes, each given as (lo (3,), hi (3,)) world metres."""
+        K = len(self.ids)
+        if K == 0 or not boxes:
+            return []
+        i = self.intr
+        uv = self.uv[::stride].double()
+        d = self._depth[:K, ::stride].double()  # (K, P')
+        ray = torch.stack(
+            [(uv[:, 0] - i.cx) / i.fx, (uv[:, 1] - i.cy) / i.fy, torch.ones_like(uv[:, 0])], -1
+        )
+        T = torch.as_tensor(np.stack(self._poses), dtype=torch.float64, device=self.device)
+        pts = torch.einsum("kij,kpj->kpi", T[:, :3, :3], d[..., None] * ray[None])
+        pts = torch.cat([pts + T[:, None, :3, 3], T[:, None, :3, 3]], 1)  # + the camera
+        valid = torch.cat([d > 0, torch.ones(K, 1, dtype=torch.bool, device=self.device)], 1)
+        seen = torch.zeros(K, dtype=torch.bool, device=self.device)
+        for lo, hi in boxes:
+            lo_t = torch.as_tensor(lo, dtype=torch.float64, device=self.device)
+            hi_t = torch.as_tensor(hi, dtype=torch.float64, device=self.device)
+            inside = ((pts >= lo_t) & (pts <= hi_t)).all(-1) & valid
+            seen |= inside.any(1)
+        return seen.nonzero()[:, 0].tolist()
+
     def sample(self, n: int, slots: list[int], gen: torch.Generator) -> RaySample:
         """n pixels uniformly over the given keyframe slots."""
         P = self.uv.shape[0]

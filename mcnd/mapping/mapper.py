@@ -6,7 +6,11 @@ renders them through the chain's blended query and minimises the mapping
 loss: every submap a ray's samples fall in is trained on them, including an
 inactive submap the camera revisits. The number of iterations grows, up to
 `max_iters`, when the first iteration's loss is high against the running
-level of earlier keyframes' first losses (the map is new there). With `optimize_poses`,
+level of earlier keyframes' first losses (the map is new there). With `local` and
+several submaps, only the submaps the current frame observes (its depth and camera)
+are trained, from the keyframes that observe them: the other submaps are constants,
+and keep what they learnt (no gradient, no Adam step), so the cost of an iteration
+follows what the camera sees, not the size of the map. With `optimize_poses`,
 every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
 optimised jointly: the mapping-side bundle adjustment.
 """
@@ -19,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from mcnd.field.bounds import backproject
 from mcnd.field.hybrid import SubmapChain
 from mcnd.geometry import se3
 from mcnd.mapping.keyframes import KeyframeStore
@@ -66,6 +71,7 @@ class Mapper:
         decoder_lr: float,
         optimize_poses: bool,
         pose_lr: float,
+        local: bool = True,
         seed: int = 0,
     ):
         self.chain, self.renderer, self.store, self.weights = chain, renderer, store, weights
@@ -74,6 +80,7 @@ class Mapper:
         self.rays, self.current_frac = int(rays), float(current_frame_frac)
         self.lr, self.decoder_lr = lr, decoder_lr
         self.optimize_poses, self.pose_lr = optimize_poses, pose_lr
+        self.local = bool(local)
         self.gen = torch.Generator().manual_seed(seed)
         self._opts: dict[int, torch.optim.Optimizer] = {}
         self._beta_opt: torch.optim.Optimizer | None = None
@@ -89,7 +96,9 @@ class Mapper:
             groups = [{"params": dec, "lr": self.decoder_lr}]
             if enc:
                 groups.append({"params": enc, "lr": self.lr})
-            self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), foreach=True)
+            # fused: one kernel over all tensors (CPU too), 5x faster than foreach for
+            # the hash tables, whose every entry Adam moves each step
+            self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
         return self._opts[submap]
 
     def _beta_optimizer(self) -> torch.optim.Optimizer:
@@ -118,6 +127,12 @@ class Mapper:
         dep = torch.from_numpy(np.asarray(frame.depth, np.float32).reshape(-1))[idx]
         return torch.stack([u, v], -1), rgb, dep
 
+    def observed_submaps(self, frame: Frame, pose: np.ndarray) -> list[int]:
+        """Submaps whose boxes hold the camera or any of frame's depth points (stride 8)."""
+        pts = backproject(frame.depth, self.store.intr, pose, stride=8)
+        x = torch.as_tensor(np.concatenate([pts, pose[None, :3, 3]]), dtype=torch.float64)
+        return self.chain.touched(x)
+
     def map(
         self,
         frame: Frame,
@@ -131,7 +146,13 @@ class Mapper:
         pixel_weights: (H * W,) non-negative sampling weights of its pixels, or None."""
         t0, c0 = time.perf_counter(), time.process_time()
         slots = list(range(len(self.store)))
-        opts = [self._optimizer(k) for k in range(len(self.chain))]
+        train: list[int] | None = None
+        if self.local and len(self.chain) > 1:
+            train = self.observed_submaps(frame, pose)
+            boxes = [(self.chain.boxes[k].lo, self.chain.boxes[k].hi) for k in train]
+            slots = self.store.slots_seeing(boxes)
+        stepped = list(range(len(self.chain))) if train is None else train
+        opts = {k: self._optimizer(k) for k in stepped}
         beta_opt = self._beta_optimizer()
         n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
         n_kf = self.rays - n_cur if slots else 0
@@ -146,7 +167,7 @@ class Mapper:
         if len(self.store):
             fixed[0] = 0  # the first keyframe anchors the gauge
         query = lambda x, with_color=True, color_mask=None: self.chain.query(
-            x, None, with_color, color_mask
+            x, None, with_color, color_mask, train
         )
         last: LossTerms | None = None
         first_loss: float | None = None
@@ -169,13 +190,13 @@ class Mapper:
             if first_loss is None:
                 first_loss = last.total
                 total = adaptive_iters(iters, max_iters, first_loss, self.loss_level)
-            for opt in opts:
+            for opt in opts.values():
                 opt.zero_grad(set_to_none=True)
             beta_opt.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)
             loss.backward()
-            for k, opt in enumerate(opts):  # only the submaps the rays reached
+            for k, opt in opts.items():  # only the submaps the rays reached
                 if any(p.grad is not None for p in self.chain.fields[k].geo.parameters()):
                     opt.step()
             beta_opt.step()

@@ -183,6 +183,24 @@ def test_new_box_covers_uncovered_points_with_overlap():
     assert np.all(small.extent <= 1 + 1e-9) and small.contains(pts[2])  # keeps the camera side
 
 
+def test_new_box_beyond_a_face_spans_the_whole_strip():
+    """A wall 30 cm beyond the +y face of the box, seen over a third of it: the new box
+    holds the whole strip beyond that face (x and z as wide as the box it continues),
+    reaches into the old box by `overlap`, and grows outward to min_extent."""
+    b = box_from_list([-4, -4, -1, 4, 4, 3])
+    x = np.linspace(1.0, 3.5, 20)
+    z = np.linspace(0.0, 2.5, 10)
+    pts = np.stack(np.meshgrid(x, [4.3], z), -1).reshape(-1, 3)
+    nb = box_for_points(pts, np.array([2.0, 1.0, 1.4]), 0.1, 0.5, 10.0, 3.0, continues=b)
+    assert nb.lo[0] <= -4 and nb.hi[0] >= 4 and nb.lo[2] <= -1 and nb.hi[2] >= 3
+    assert nb.lo[1] == 4.0 - 0.5  # reaches `overlap` into the old box, not more
+    assert nb.hi[1] - nb.lo[1] >= 3.0 - 1e-6
+    # points beyond the -x face: the strip is along y and z
+    pts2 = pts[:, [1, 0, 2]] * np.array([-1, 1, 1])
+    nb2 = box_for_points(pts2, np.array([-2.0, 2.0, 1.4]), 0.1, 0.5, 10.0, 3.0, continues=b)
+    assert nb2.lo[1] <= -4 and nb2.hi[1] >= 4 and nb2.hi[0] == -4.0 + 0.5
+
+
 def test_submap_chain_blends_and_round_trips():
     torch.manual_seed(0)
     cfg = FieldConfig.for_preset("cpu")

@@ -146,3 +146,50 @@ def test_submap_cap_warns_once_and_stops_adding(caplog, one_thread):
     warns = [r for r in caplog.records if "cap" in r.getMessage()]
     assert len(warns) == 1 and "field.max_submaps=2" in warns[0].getMessage()
     assert pipe.report()["submaps_capped"] is True
+
+
+def _local_pipe(local: bool) -> Pipeline:
+    cfg = load_config(
+        "cpu",
+        overrides=[
+            "mapping.rays=64",
+            f"mapping.train_local={'true' if local else 'false'}",
+            "mapping.max_iters_factor=1",
+        ],
+    )
+    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
+    pipe.chain.add(box_from_list([-1.0, -1.0, -0.3, 1.0, 1.0, 1.5]))
+    pipe.chain.add(box_from_list([3.0, -1.0, -0.3, 5.0, 1.0, 1.5]))
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 128, np.uint8)
+    for i, x in enumerate([0.0, 0.3, 4.0, 4.3]):  # two keyframes over each box
+        T = _down_pose(x, 0, 1)
+        pipe.store.add(i, Frame(i, i / 30, rgb, depth, T), T)
+    return pipe
+
+
+def test_local_mapping_trains_only_the_submaps_the_frame_sees(one_thread):
+    """A frame over box 0: with train_local, box 1's parameters stay exactly as they were and
+    only the keyframes over box 0 are sampled; without it, box 1 is trained too (so the
+    test can fail)."""
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 200, np.uint8)
+    T = _down_pose(0.1, 0, 1)
+    for local, box1_moves in ((True, False), (False, True)):
+        torch.manual_seed(0)
+        pipe = _local_pipe(local)
+        assert pipe.store.slots_seeing([(pipe.chain.boxes[0].lo, pipe.chain.boxes[0].hi)]) == [0, 1]
+        assert pipe.mapper.observed_submaps(Frame(9, 0.3, rgb, depth, T), T) == [0]
+        before = [p.detach().clone() for p in pipe.chain.fields[1].parameters()]
+        before0 = [p.detach().clone() for p in pipe.chain.fields[0].parameters()]
+        pipe.mapper.map(Frame(9, 0.3, rgb, depth, T), T, iters=3)
+        moved1 = not all(
+            torch.equal(a, b)
+            for a, b in zip(before, pipe.chain.fields[1].parameters(), strict=True)
+        )
+        moved0 = not all(
+            torch.equal(a, b)
+            for a, b in zip(before0, pipe.chain.fields[0].parameters(), strict=True)
+        )
+        assert moved0
+        assert moved1 == box1_moves, f"train_local={local}"
