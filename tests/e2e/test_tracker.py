@@ -45,6 +45,20 @@ def test_tracker_follows_short_synthetic_sequence(synth_scene):
     assert abs(res_gt.rmse_cm - res.rmse_cm) < 0.05, (res_gt.rmse_cm, res.rmse_cm)
 
 
+def test_tracker_holds_a_fast_camera(synth_scene):
+    """Every 6th frame of the room tour: 5.7 cm and 5.8 degrees a frame on average, up to
+    9 cm / 9 degrees. The motion-only solve must converge from the constant-velocity
+    prediction (with 4 Gauss-Newton steps it did not: 14 weak frames, ATE 1.3 cm, max 6 cm)."""
+    root = synth_scene(agents=1, frames=180, width=160, height=120, noise="kinect", seed=5)
+    seq = open_sequence(root / "agent1")
+    frames = [seq.frame(i) for i in range(0, len(seq), 6)]
+    tracker = make_tracker(TrackingConfig(), seq.intrinsics)
+    states = [tracker.track(f).state for f in frames]
+    assert states.count("ok") == len(frames), states
+    res = ate(Trajectory(tracker.trajectory()), Trajectory(np.stack([f.pose for f in frames])))
+    assert res.rmse_cm < 0.5 and res.max_cm < 1.0, (res.rmse_cm, res.max_cm)
+
+
 def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
     """Once around the room (--path loop): the start is seen again only at the end; the
     loop edge to keyframe 0 triggers the global solve, which closes the loop."""
