@@ -3,7 +3,7 @@
     .venv/bin/python bench/mapping.py [--frames 300] [--rows full,no-triplane,no-hashgrid,no-oneblob,tsdf]
                                       [--preset cpu] [--set mapping.iters=10 ...] [--work /tmp/mcnd_bench_mapping]
                                       [--room 7.2x5.8x2.9] [--speed 3.6]
-    .venv/bin/python bench/mapping.py --sweep --speeds 0.5,2,5 --rooms 4,7,10 [--frames 300] [--tracker]
+    .venv/bin/python bench/mapping.py --sweep --speeds 0.5,2,5 --rooms 4,7,10 [--frames 300] [--tracker | --tracker-only]
 
 Generates (once, cached under --work) a 1-agent room at 320x240 with mcnd's
 synth (--room, --speed: its size and camera travel a frame), maps it with
@@ -65,7 +65,9 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
     from mcnd.agent.pipeline import Pipeline, make_pose_source
     from mcnd.config import load_config, save_config
 
-    cfg = load_config(preset, None, overrides)
+    # the tracker starts at the first GT pose here (tracking.init=gt) so that its mesh is
+    # scored in the GT frame like the others; nothing else of the GT enters
+    cfg = load_config(preset, None, overrides + ([] if gt_poses else ["tracking.init=gt"]))
     if cfg.mapping.threads:
         torch.set_num_threads(cfg.mapping.threads)
     torch.manual_seed(0)
@@ -80,7 +82,16 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
     wall = time.perf_counter() - t0
     pipe.write_outputs(out)
     rep = json.loads((out / "report.json").read_text())
+    ate_cm = None
+    if not gt_poses:
+        import numpy as np
+
+        from mcnd.eval.trajectory import Trajectory, ate
+
+        gt = np.stack([seq.frame(i).pose for i in range(len(seq))])
+        ate_cm = ate(Trajectory(pipe.pose_source.trajectory()), Trajectory(gt)).rmse_cm
     return {
+        "ate_cm": ate_cm,
         "time_per_frame_s": wall / len(seq),
         "map_s_per_kf": rep["map_time_per_keyframe_s_excluding_first"],
         "map_cpu_s_per_kf": rep["map_cpu_time_per_keyframe_s_excluding_first"],
@@ -109,6 +120,7 @@ def run_tsdf(seq, voxel: float, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     return {
+        "ate_cm": None,
         "time_per_frame_s": wall / len(seq),
         "map_s_per_kf": None,
         "map_cpu_s_per_kf": None,
@@ -156,7 +168,8 @@ def sweep(args) -> None:
             t = score(
                 run_tsdf(seq, args.voxel, args.work / f"{tag}_tsdf"), scene, cams, args.points
             )
-            kinds = [("gt", True)] + ([("tracker", False)] if args.tracker else [])
+            kinds = [("gt", True)] if not args.tracker_only else []
+            kinds += [("tracker", False)] if args.tracker or args.tracker_only else []
             for kind, gt in kinds:
                 out = args.work / f"{tag}_{kind}"
                 r = score(
@@ -177,7 +190,7 @@ def sweep(args) -> None:
     )
     hdr = (
         "| room m | cm/frame | poses | Acc cm (TSDF) | Comp cm (TSDF) | Comp % (TSDF) "
-        "| Acc/TSDF | Comp/TSDF | map s/KF | iters/KF | KFs | submaps |"
+        "| Acc/TSDF | Comp/TSDF | map s/KF | map CPU s/KF | iters/KF | KFs | submaps | ATE cm |"
     )
     print(hdr)
     print("|" + "|".join("-" * len(c) for c in hdr.split("|")[1:-1]) + "|")
@@ -188,7 +201,9 @@ def sweep(args) -> None:
             f"{r['acc']:.2f} ({t['acc']:.2f}) | {r['comp']:.2f} ({t['comp']:.2f}) | "
             f"{r['ratio']:.1f} ({t['ratio']:.1f}) | {r['acc'] / t['acc']:.2f} | "
             f"{r['comp'] / t['comp']:.2f} | {fmt(r['map_s_per_kf'], '.2f')} | "
-            f"{fmt(r['iters_per_kf'], '.1f')} | {r['keyframes']} | {r['submaps']} |"
+            f"{fmt(r['map_cpu_s_per_kf'], '.2f')} | "
+            f"{fmt(r['iters_per_kf'], '.1f')} | {r['keyframes']} | {r['submaps']} | "
+            f"{fmt(r.get('ate_cm'), '.2f')} |"
         )
 
 
@@ -213,6 +228,9 @@ def main() -> None:
     ap.add_argument("--speeds", default="0.5,2,5", help="sweep: cm a frame")
     ap.add_argument("--rooms", default="4,7,10", help="sweep: room widths (m)")
     ap.add_argument("--tracker", action="store_true", help="sweep: also run with the tracker")
+    ap.add_argument(
+        "--tracker-only", action="store_true", help="sweep: only the tracker rows (beside TSDF)"
+    )
     args = ap.parse_args()
     if args.sweep:
         sweep(args)
