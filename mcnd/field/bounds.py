@@ -137,11 +137,12 @@ def box_for_points(
     back into it, grows to `min_extent` away from that face, and along the face it spans at least what `continues`
     spans, so one box holds the whole strip beyond the face (a wall just outside
     the first box is one more box, not one per view of it). At most `max_extent`
-    metres an axis: a longer axis keeps the part nearest the camera `cam` (3,),
-    and what is left starts another box later.
+    metres an axis: a longer axis keeps the part nearest the camera `cam` (3,) that
+    still holds the points (where they fit), and what is left starts another box later.
     """
     lo = np.percentile(pts, 0.5, axis=0) - margin - overlap
     hi = np.percentile(pts, 99.5, axis=0) + margin + overlap
+    plo, phi = lo.copy(), hi.copy()  # what the new box must hold where it can
     short = np.maximum(0.0, min(min_extent, max_extent) - (hi - lo))
     if continues is not None:
         beyond_hi = np.maximum(0.0, pts - continues.hi).mean(0)
@@ -161,9 +162,14 @@ def box_for_points(
     ext = hi - lo
     long = ext > max_extent
     if np.any(long):
-        c = np.clip(cam, lo + max_extent / 2, hi - max_extent / 2)
-        lo = np.where(long, c - max_extent / 2, lo)
-        hi = np.where(long, c + max_extent / 2, hi)
+        # the window nearest the camera that still holds the points (where they fit)
+        half = max_extent / 2
+        fits = phi - plo <= max_extent
+        c_lo = np.maximum(lo + half, np.where(fits, phi - half, -np.inf))
+        c_hi = np.minimum(hi - half, np.where(fits, plo + half, np.inf))
+        c = np.clip(cam, c_lo, np.maximum(c_lo, c_hi))
+        lo = np.where(long, c - half, lo)
+        hi = np.where(long, c + half, hi)
     # a box needs some thickness on every axis (a wall seen head-on is flat)
     grow = np.maximum(0.0, 4 * margin - (hi - lo)) / 2
     return Box(lo - grow, hi + grow)

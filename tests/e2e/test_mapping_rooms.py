@@ -37,8 +37,10 @@ def _tsdf(seq, path, voxel=0.02):
 
 
 def test_room_larger_than_one_box_completes_like_tsdf(synth_scene, tmp_path, one_thread):
-    """Once around a 4 x 3.2 m room (every wall seen) with boxes of at most 2 m: several
-    submaps, and the completion ratio within a few points of TSDF's on the same frames."""
+    """Once around a 4 x 3.2 x 2.8 m room (every wall seen) with boxes of at most 2.5 m:
+    several submaps, and the completion ratio within a few points of TSDF's on the same
+    frames. (With 2 m boxes the 2.8 m height alone needs two layers, and 16 submaps do
+    not hold the room however they are laid out.)"""
     scene = synth_scene(
         agents=1, frames=240, width=64, height=48, room_m=(4.0, 3.2), path="loop", seed=3
     )
@@ -46,8 +48,8 @@ def test_room_larger_than_one_box_completes_like_tsdf(synth_scene, tmp_path, one
     pipe = _map(
         seq,
         [
-            "field.submap_half_extent_m=0.8",
-            "field.submap_max_extent_m=2.0",
+            "field.submap_half_extent_m=1.0",
+            "field.submap_max_extent_m=2.5",
             "field.hash_levels=6",
             "field.hash_log2_size=13",
             "field.hash_color_levels=4",
