@@ -146,6 +146,14 @@ def start(
     viewer_addr: ViewerAddrOpt = None,
     rrd: RrdOpt = None,
     viewer_images: ViewerImagesOpt = 10,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue from RUN/agent<K>/resume/state.pt (after a crash or a stop): same"
+            " command line plus --resume.",
+        ),
+    ] = False,
 ) -> None:
     """Run one agent daemon: SLAM on SEQ in its own frame (GT poses are never read), talking
     to its peers over zenoh under a budget; verified overlaps put agents in one global frame."""
@@ -184,7 +192,7 @@ def start(
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     _logging()
     run = out if out is not None else Path("runs") / swarm
-    rc = run_agent(cfg, sequence, run / f"agent{agent}", view=view)
+    rc = run_agent(cfg, sequence, run / f"agent{agent}", view=view, resume=resume)
     sys.exit(rc)  # typer.Exit would be swallowed with standalone_mode=False (cli/main.py)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -126,4 +126,12 @@ class PoseSource(Protocol):
 
     def keyframe_poses(self) -> dict[int, np.ndarray]:
         """Keyframe id -> current (4, 4) camera-to-world pose."""
+        ...
+
+    def snapshot(self) -> Any:
+        """Its state between two frames, for a resume (picklable; see restore)."""
+        ...
+
+    def restore(self, state: Any) -> None:
+        """Continue from snapshot() (a source built with the same settings)."""
         ...

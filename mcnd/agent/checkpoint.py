@@ -54,3 +54,32 @@ def load_checkpoint(ckpt_dir: str | Path):
     d = Path(ckpt_dir)
     versions = json.loads((d / "versions.json").read_text())
     return load_npz(d / "field.npz"), load_npz(d / "keyframes.npz"), versions
+
+
+def save_state_atomic(path: str | Path, state: dict) -> None:
+    """torch.save of a resume state (nested dicts/dataclasses of tensors and arrays),
+    written atomically: a crash leaves the previous state or this one, never half."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_atomic(path, buf.getvalue())
+
+
+def load_state(path: str | Path) -> dict:
+    """A state written by save_state_atomic; InputError naming the file when it is
+    missing or cannot be read (truncated, not a state, from another layout)."""
+    import torch
+
+    from mcnd.errors import InputError
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "no resume state (nothing was checkpointed; run without --resume)")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises many kinds on a truncated or foreign file
+        raise InputError(p, f"unreadable resume state ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or "format" not in state:
+        raise InputError(p, "not an mcnd resume state")
+    return state

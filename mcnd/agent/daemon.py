@@ -39,6 +39,7 @@ poses, keyframes and weights are the pipeline's.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 import queue
@@ -62,6 +63,7 @@ from mcnd.net.transport import Request, Transport
 log = logging.getLogger("mcnd.daemon")
 
 POSE_EPS = 1e-6  # translation (m) / rotation-matrix entry change that counts as "moved"
+RESUME_FORMAT = 1  # layout of resume/state.pt (Daemon._save_resume_state)
 
 
 class WithoutGroundTruth:
@@ -185,6 +187,7 @@ class Daemon:
         fusion: Any = None,
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
+        resume_every_s: float = 0.0,
     ):
         from protocol import keys
 
@@ -215,6 +218,12 @@ class Daemon:
         self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.queries_refused = 0
+        self.resume_every_s = resume_every_s  # 0: no resume state is written
+        self.resume_dir = self.run_dir / "resume"
+        self._start_frame = 0  # frames before it were done before a restart (--resume)
+        self._last_resume_save = time.monotonic()
+        self._resume_saved_at = -1  # next_frame of the last resume state written
+        self._issued_weights = 0  # highest weights version offered to peers
 
         self.t0 = time.monotonic()
         self.started_unix = time.time()
@@ -393,9 +402,11 @@ class Daemon:
                 self._slam_started = t_start
             # a bad frame (unreadable, no valid depth, blank colour) is one warning, skipped
             warn = lambda line: log.warning("agent %d: %s", self.agent, line)
-            for i, frame in usable_frames(self.sequence, warn):
+            start = done = self._start_frame
+            for i, frame in usable_frames(self.sequence, warn, start=start):
                 # a live camera delivers frame i at i / fps; SLAM slower than that just lags
-                if self.fps > 0 and self.stop.wait(t_start + i / self.fps - time.monotonic()):
+                due = t_start + (i - start) / self.fps if self.fps > 0 else 0.0
+                if self.fps > 0 and self.stop.wait(due - time.monotonic()):
                     break
                 if self.stop.is_set():
                     break
@@ -409,6 +420,9 @@ class Daemon:
                 if self.view is not None:
                     self._view_step(frame, res)
                 self._send_pose_updates(force=False)
+                done = i + 1
+                self._save_resume_state(done, force=False)
+            self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
             self._send_pose_updates(force=True)
             self._take_snapshot()
             self.pipeline.write_outputs(self.run_dir)
@@ -478,6 +492,7 @@ class Daemon:
                 poses=np.stack([self.sent_poses[k] for k in moved]),
             )
         self._last_pose_send = now
+        self._note_issued()
         for peer in self.live_peers():
             self._send(peer, msg)
 
@@ -489,9 +504,104 @@ class Daemon:
         if version < 1:
             return
         state = {k: np.array(v, copy=True) for k, v in self.pipeline.field_state().items()}
+        self._note_issued(version)  # on disk before any peer can be served it
         with self.lock:
             self.snapshot = (version, state)
             self.progress.map_version = version
+
+    # ------------------------------------------------------------------ resume
+    def _save_resume_state(self, next_frame: int, force: bool) -> None:
+        """resume/state.pt (atomic) every resume_every_s of SLAM: written between two
+        steps, so the pipeline, tracker and keyframe lists agree on next_frame."""
+        from mcnd.agent.checkpoint import save_state_atomic
+
+        now = time.monotonic()
+        if self.resume_every_s <= 0 or next_frame == self._resume_saved_at:
+            return
+        if not force and now - self._last_resume_save < self.resume_every_s:
+            return
+        with self.lock:
+            own = {
+                "my_kfs": dict(self.my_kfs),
+                "sent_poses": dict(self.sent_poses),
+                "pose_version": self.pose_version,
+                "pose_update_batches": self.progress.pose_update_batches,
+            }
+        state = {
+            "format": RESUME_FORMAT,
+            "agent": self.agent,
+            "n_frames": len(self.sequence),
+            "next_frame": int(next_frame),
+            "pipeline": self.pipeline.snapshot(),
+            "loops": self.loops.state_dict() if self.loops is not None else None,
+            "daemon": own,
+        }
+        save_state_atomic(self.resume_dir / "state.pt", state)
+        self._last_resume_save = time.monotonic()
+        self._resume_saved_at = next_frame
+        log.info(
+            "agent %d: resume state at frame %d (%.2f s)",
+            self.agent,
+            next_frame,
+            self._last_resume_save - now,
+        )
+
+    def _note_issued(self, weights_version: int | None = None) -> None:
+        """resume/issued.json: the highest weights and pose versions ever offered to a
+        peer, so a resumed agent numbers past them (a peer holding one of them then gets
+        a full snapshot, never a delta against a base that no longer exists)."""
+        if self.resume_every_s <= 0:
+            return
+        from mcnd.agent.checkpoint import save_json_atomic
+
+        with self.lock:  # called from the SLAM thread only: one writer
+            if weights_version is not None:
+                self._issued_weights = max(self._issued_weights, weights_version)
+            doc = {"weights": self._issued_weights, "poses": self.pose_version}
+        save_json_atomic(self.resume_dir / "issued.json", doc)
+
+    def restore(self, state: dict) -> None:
+        """Continue from a resume/state.pt (--resume): the pipeline and tracker, the loop
+        manager, own keyframes as sent, and the frame to go on from; versions continue
+        above those issued before the crash (resume/issued.json)."""
+        from mcnd.errors import InputError
+
+        where = self.resume_dir / "state.pt"
+        if state.get("format") != RESUME_FORMAT or state.get("agent") != self.agent:
+            got = f"agent {state.get('agent')} format {state.get('format')}"
+            raise InputError(
+                where, f"is a state of {got}, not agent {self.agent} format {RESUME_FORMAT}"
+            )
+        if state["n_frames"] != len(self.sequence):
+            raise InputError(
+                where, f"made for {state['n_frames']} frames, the sequence has {len(self.sequence)}"
+            )
+        try:
+            self.pipeline.restore(state["pipeline"])
+            if self.loops is not None and state["loops"] is not None:
+                self.loops.load_state_dict(state["loops"])
+        except (KeyError, ValueError, RuntimeError) as e:
+            raise InputError(
+                where, f"does not fit this configuration ({type(e).__name__}: {e})"
+            ) from None
+        own = state["daemon"]
+        issued = {"weights": 0, "poses": 0}
+        try:
+            issued.update(json.loads((self.resume_dir / "issued.json").read_text()))
+        except (OSError, ValueError):
+            pass  # nothing issued after the state: its own versions are the highest
+        self.pipeline.skip_versions_to(int(issued["weights"]))
+        with self.lock:
+            self.my_kfs, self.sent_poses = dict(own["my_kfs"]), dict(own["sent_poses"])
+            self.pose_version = max(int(own["pose_version"]), int(issued["poses"]))
+            self.progress.pose_update_batches = int(own["pose_update_batches"])
+            self.progress.keyframes = len(self.my_kfs)
+            self.progress.frame = self._start_frame = int(state["next_frame"])
+            self._resume_saved_at = self._start_frame
+        self._take_snapshot()  # peers asking now get the restored field (a new version)
+        log.info(
+            "agent %d: resumed at frame %d of %d", self.agent, self._start_frame, len(self.sequence)
+        )
 
     # ------------------------------------------------------------------ fusion
     def _peer_frames(self) -> dict[int, np.ndarray]:
@@ -1091,7 +1201,13 @@ def _version() -> str:
     return f"mcnd {mcnd.__version__}"
 
 
-def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None = None) -> int:
+def run_agent(
+    cfg: Any,
+    sequence: Any,
+    run_dir: str | Path,
+    view: tuple | None = None,
+    resume: bool = False,
+) -> int:
     """Build a Daemon from a Config (the factory) and run it; the process exit code.
 
     Opens the zenoh session of `cfg.net`, one metered link per peer with the
@@ -1099,7 +1215,8 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
     pipeline of the landed single-agent SLAM with the tracker on the
     sequence without its GT poses (own frame: the first camera is the
     origin), the inter-agent LoopManager, and installs SIGINT/SIGTERM
-    handlers that stop it cleanly.
+    handlers that stop it cleanly. resume: continue from run_dir/resume/state.pt
+    (InputError naming it when it is missing or does not fit).
     """
     import signal
 
@@ -1127,6 +1244,10 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
         v = getattr(ag, name)
         if not (np.isfinite(v) and v > 0):
             raise InputError(f"agent.{name}", f"must be > 0 seconds, got {v}")
+    if not (np.isfinite(ag.resume_every_s) and ag.resume_every_s >= 0):
+        raise InputError(
+            "agent.resume_every_s", f"must be >= 0 (0 = never), got {ag.resume_every_s}"
+        )
     if ag.loop_max_checks < 0:
         raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
     sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
@@ -1191,6 +1312,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             fusion=fusion,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
+            resume_every_s=ag.resume_every_s,
         )
         daemon.loops = LoopManager(
             ag.agent_id,
@@ -1200,6 +1322,13 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             daemon.elapsed,
             seed=ag.agent_id,
         )
+        if resume:
+            from mcnd.agent.checkpoint import load_state
+
+            daemon.restore(load_state(daemon.resume_dir / "state.pt"))
+        else:  # a fresh run: never resume into an earlier run's state later
+            for name in ("state.pt", "issued.json"):
+                (daemon.resume_dir / name).unlink(missing_ok=True)
 
         def on_signal(signum, _frame):
             log.info("agent %d: signal %d, stopping", ag.agent_id, signum)

@@ -96,6 +96,12 @@ class GTPoseSource:
     def keyframe_poses(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._kf.items()}
 
+    def snapshot(self) -> dict:
+        return {"poses": list(self._poses), "kf": dict(self._kf), "rule": self.rule._last}
+
+    def restore(self, s: dict) -> None:
+        self._poses, self._kf, self.rule._last = list(s["poses"]), dict(s["kf"]), s["rule"]
+
 
 def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> PoseSource:
     """GT poses (gt_poses=True) or the tracker of mcnd.tracking."""
@@ -463,6 +469,57 @@ class Pipeline:
         self.mapper.reset_optimizers()
         self.active = len(self.chain) - 1
         self._version += 1
+
+    def snapshot(self) -> dict:
+        """Everything `step` reads and writes between frames, and the pose source's
+        (tracker's) state, for a resume: serialise it (checkpoint.save_state_atomic)
+        before the next step, it holds references. Boxes are kept in float64, so the
+        restored fields normalise exactly as before; torch's global RNG (ray jitter)
+        is in it too, so a resumed run draws what the uninterrupted one would."""
+        field = self.chain.state()
+        for k, b in enumerate(self.chain.boxes):
+            field[f"submap{k}.box"] = np.asarray(b.to_list(), np.float64)
+        return {
+            "field": field,
+            "renderer": self.renderer.state_dict(),
+            "store": self.store.state_dict(),
+            "mapper": self.mapper.state_dict(),
+            "coverage": self.coverage.state_dict(),
+            "map_rule": self.map_rule._last,
+            "pose_source": self.pose_source.snapshot(),
+            "active": self.active,
+            "mapped_submaps": set(self._mapped_submaps),
+            "version": self._version,
+            "stamps": list(self._stamps),
+            "kf_stamps": dict(self._kf_stamps),
+            "eval_views": list(self.eval_views),
+            "kf_log": list(self.kf_log),
+            "steps": list(self.steps),
+            "capped": (self.capped, self._cap_warned),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def restore(self, s: dict) -> None:
+        """Continue from snapshot() (a pipeline built from the same configuration)."""
+        self.chain.load_state(s["field"])
+        self.renderer.load_state_dict(s["renderer"])
+        self.store.load_state_dict(s["store"])
+        self.mapper.load_state_dict(s["mapper"])
+        self.coverage.load_state_dict(s["coverage"])
+        self.map_rule._last = s["map_rule"]
+        self.pose_source.restore(s["pose_source"])
+        self.active, self._mapped_submaps = int(s["active"]), set(s["mapped_submaps"])
+        self._version = int(s["version"])
+        self._stamps, self._kf_stamps = list(s["stamps"]), dict(s["kf_stamps"])
+        self.eval_views, self.kf_log = list(s["eval_views"]), list(s["kf_log"])
+        self.steps = list(s["steps"])
+        self.capped, self._cap_warned = s["capped"]
+        torch.set_rng_state(s["torch_rng"])
+
+    def skip_versions_to(self, version: int) -> None:
+        """Number the next field versions above `version` (a resumed agent may have served
+        versions past its checkpoint: a peer holding one must never see it reused)."""
+        self._version = max(self._version, int(version)) + 1
 
     def field_version(self) -> int:
         return self._version

@@ -539,6 +539,42 @@ class LoopManager:
             edge_rmse=np.array([e.rmse_m for e in es], np.float32),
         )
 
+    # ------------------------------------------------------------------ resume
+    REQUEST_ID_SKIP = 1 << 16  # a resumed agent's request ids jump past any it may have sent
+
+    def state_dict(self) -> dict:
+        """What a restarted agent keeps: its keyframes (descriptors, check features), the
+        agent-frame graph and its history. Peer keyframes and open checks are not kept:
+        the peers re-send their keyframes and announcements when they see it join."""
+        with self.lock:
+            return {
+                "own_ids": list(self._own_ids),
+                "own_desc": dict(self._own_desc),
+                "own_feats": dict(self._own_feats),
+                "edges": list(self.graph.edges.values()),
+                "counts": self.counts,
+                "log": list(self.log),
+                "verified_s": dict(self.verified_s),
+                "accepted_s": dict(self._accepted_s),
+                "ann_version": self._ann_version,
+                "next_id": self._next_id,
+            }
+
+    def load_state_dict(self, s: dict) -> None:
+        """Continue from state_dict(); request ids skip ahead, so none issued after the
+        state was taken is reused (a peer takes a repeated id for a retry)."""
+        with self.lock:
+            self._own_ids = list(s["own_ids"])
+            self._own_desc, self._own_feats = dict(s["own_desc"]), dict(s["own_feats"])
+            self.graph.edges = {}
+            for e in s["edges"]:
+                self.graph.add(e)
+            self.counts, self.log = s["counts"], list(s["log"])
+            self.verified_s, self._accepted_s = dict(s["verified_s"]), dict(s["accepted_s"])
+            self._ann_version = int(s["ann_version"])
+            self._next_id = int(s["next_id"]) + self.REQUEST_ID_SKIP
+            self.solution = self.graph.solve(self.agent)
+
     # ------------------------------------------------------------------ reports
     def frames_doc(self) -> dict:
         """frames.json: T own -> global, component, every edge with its support."""

@@ -72,9 +72,11 @@ def usable_frames(
     warn: Callable[[str], None],
     skipped: SkipCount | None = None,
     min_valid_depth: float = MIN_VALID_DEPTH,
+    start: int = 0,
 ) -> Iterator[tuple[int, Frame]]:
-    """(i, frame) for every frame of seq that SLAM can use; one `warn` line per skipped one."""
-    for i in range(len(seq)):
+    """(i, frame) for every frame i >= start of seq that SLAM can use (frames before
+    `start` are not read); one `warn` line per skipped one."""
+    for i in range(start, len(seq)):
         try:
             frame = seq.frame(i)
         except InputError as e:

@@ -51,6 +51,12 @@ class Coverage:
         if len(pts):
             self._keys = np.union1d(self._keys, voxel_keys(pts, self.voxel))
 
+    def state_dict(self) -> dict:
+        return {"voxel": self.voxel, "keys": self._keys.copy()}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.voxel, self._keys = float(s["voxel"]), np.asarray(s["keys"], np.int64).copy()
+
     def nbytes(self) -> int:
         return int(self._keys.nbytes)
 

@@ -147,6 +147,30 @@ class KeyframeStore:
         depth = self._depth[slot, pix]
         return RaySample(slot, self.uv[pix], rgb, depth)
 
+    def state_dict(self) -> dict:
+        """Everything `add` and `sample` depend on, for a resume (load_state_dict)."""
+        K = len(self.ids)
+        return {
+            "ids": list(self.ids),
+            "submaps": list(self.submaps),
+            "poses": [p.copy() for p in self._poses],
+            "rgb": self._rgb[:K].cpu().clone(),
+            "depth": self._depth[:K].cpu().clone(),
+            "evicted": self.evicted,
+            "rng": self._rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        """Continue from state_dict() of a store with the same intrinsics and stride."""
+        if s["rgb"].shape[1:] != (self.uv.shape[0], 3):
+            raise ValueError(f"keyframe pixels {tuple(s['rgb'].shape)} do not match this store")
+        self.ids, self.submaps = list(s["ids"]), list(s["submaps"])
+        self._poses = [np.asarray(p, np.float64).copy() for p in s["poses"]]
+        self._rgb = s["rgb"].to(self.device).clone()
+        self._depth = s["depth"].to(self.device).clone()
+        self.evicted = int(s["evicted"])
+        self._rng.bit_generator.state = s["rng"]
+
     def nbytes(self) -> int:
         """Bytes held by keyframe pixels and poses."""
         return (

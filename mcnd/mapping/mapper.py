@@ -116,6 +116,29 @@ class Mapper:
         else:
             self._opts.pop(submap, None)
 
+    def state_dict(self) -> dict:
+        """Adam states (per submap, and beta's), the ray generator and the running levels."""
+        return {
+            "opts": {k: o.state_dict() for k, o in self._opts.items()},
+            "beta_opt": None if self._beta_opt is None else self._beta_opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "loss_level": self.loss_level,
+            "total_iters": self.total_iters,
+            "last_terms": self.last_terms,
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        """Continue from state_dict(); the chain's fields must already hold their restored
+        parameters (the optimisers are rebuilt on them, then given their moments)."""
+        self.reset_optimizers()
+        for k, sd in s["opts"].items():
+            self._optimizer(int(k)).load_state_dict(sd)
+        if s["beta_opt"] is not None:
+            self._beta_optimizer().load_state_dict(s["beta_opt"])
+        self.gen.set_state(s["gen"])
+        self.loss_level, self.total_iters = s["loss_level"], int(s["total_iters"])
+        self.last_terms = s["last_terms"]
+
     def _current_rays(self, frame: Frame, n: int, pixel_weights: torch.Tensor | None = None):
         H, W = frame.depth.shape
         if pixel_weights is not None:

@@ -43,7 +43,7 @@ interpolated between its two ends (TrackResult.interpolated says which).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -134,6 +134,25 @@ class TrackerStats:
     interpolated: int = 0  # lost frames re-solved by interpolation
     longest_lost: int = 0  # frames in the longest lost stretch
     reinitialisations: int = 0  # restarts at the last accepted pose after a long loss
+
+
+@dataclass
+class TrackerSnapshot:
+    """The tracker's state between two frames (Tracker.snapshot / restore)."""
+
+    kfs: list[_Keyframe]
+    G: torch.Tensor  # (K, 4, 4) keyframe w2c
+    z: torch.Tensor  # (K, M) keyframe inverse depths
+    edges: dict[tuple[int, int], _Edge]
+    frames: list[tuple[int, np.ndarray]]  # (reference kf, G_t G_kf^-1) per frame
+    motion: MotionModel | None
+    base_frame: int
+    ref: int
+    lost: list[int]
+    states: list[str]
+    stats: TrackerStats
+    anchors: set[int]
+    kf_frame: list[int]
 
 
 class Tracker:
@@ -823,6 +842,38 @@ class Tracker:
             photo=photo,
         )
         self.stats.global_solves += 1
+
+    # ------------------------------------------------------------------ resume
+    def snapshot(self) -> TrackerSnapshot:
+        """Everything `track` reads and writes between frames (references, not copies:
+        serialise it before the next `track`). The OpenCV/Open3D helpers are not in it:
+        the flow and ORB are rebuilt with the tracker, keyframe clouds on first use."""
+        return TrackerSnapshot(
+            kfs=[replace(kf, cloud=None) for kf in self.kfs],
+            G=self.G,
+            z=self.z,
+            edges=dict(self.edges),
+            frames=list(self.frames),
+            motion=self.motion,
+            base_frame=self._base_frame,
+            ref=self._ref,
+            lost=list(self._lost),
+            states=list(self.states),
+            stats=self.stats,
+            anchors=set(self._anchors),
+            kf_frame=list(self._kf_frame),
+        )
+
+    def restore(self, s: TrackerSnapshot) -> None:
+        """Continue from `s` (a tracker built with the same settings and intrinsics)."""
+        if s.G.shape[0] != len(s.kfs) or (len(s.kfs) and s.z.shape[1] != len(self.grid_np)):
+            raise InputError("tracker state", "keyframe grid does not match these settings")
+        self.kfs = list(s.kfs)
+        self.G, self.z = s.G.to(self.dev, self.dt), s.z.to(self.dev, self.dt)
+        self.edges, self.frames = dict(s.edges), list(s.frames)
+        self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
+        self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
+        self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
 
     # ------------------------------------------------------------------ outputs
     def _c2w(self, i: int) -> np.ndarray:

@@ -1,0 +1,78 @@
+"""A daemon killed with SIGKILL mid-sequence and started again with the same command line
+plus --resume goes on from its last resume state: it does not redo the frames before it,
+finishes with a trajectory of every frame and exits 0; its field versions continue above
+every version it offered before the crash."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+
+import pytest
+
+from tests.integration.netutil import free_ports, wait_for
+from tests.integration.test_daemons import CHEAP, MCND, ROOT, read_json
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_kill9_then_resume_finishes_the_sequence(tiny_scene, tmp_path):
+    from mcnd.agent.checkpoint import load_state
+    from mcnd.data import open_sequence
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (port,) = free_ports(1)
+    cmd = MCND + ["start", "--agent", "1", "--data", str(tiny_scene / "agent1"), "--out", str(run)]
+    cmd += ["--listen", f"tcp/127.0.0.1:{port}", "--linger", "0"] + CHEAP
+    cmd += ["--set", "agent.resume_every_s=0.01", "--set", "agent.fps=8"]
+    state_pt = run / "agent1" / "resume" / "state.pt"
+    n_frames = len(open_sequence(tiny_scene / "agent1"))
+
+    def saved_frame() -> int:
+        try:
+            return load_state(state_pt)["next_frame"]
+        except Exception:  # not written yet
+            return 0
+
+    with open(run / "first.log", "w") as log:
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            wait_for(lambda: saved_frame() >= 6, 200, "a resume state past frame 6")
+            os.kill(p.pid, signal.SIGKILL)
+            assert p.wait(timeout=30) == -signal.SIGKILL
+        finally:
+            if p.poll() is None:
+                p.kill()
+    done_before = saved_frame()
+    assert 6 <= done_before < n_frames  # killed mid-sequence
+    issued = json.loads((run / "agent1" / "resume" / "issued.json").read_text())
+    assert not (run / "agent1" / "traj.txt").exists()
+    with open(run / "second.log", "w") as log:
+        r = subprocess.run(
+            cmd + ["--resume"], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, timeout=250
+        )
+    text = (run / "second.log").read_text()
+    assert r.returncode == 0, text[-3000:]
+    assert "resumed at frame" in text
+    resumed_at = int(text.split("resumed at frame ")[1].split()[0])
+    assert resumed_at >= done_before
+    traj = (run / "agent1" / "traj.txt").read_text().splitlines()
+    assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
+    rep = read_json(run / "agent1" / "report.json")
+    assert rep["frames"] == n_frames and rep["keyframes"] >= 2
+    assert rep["field_version"] > issued["weights"]  # no version offered before is reused
+    assert read_json(run / "agent1" / "status.json")["state"] == "done"
+
+
+def test_resume_without_a_state_is_one_line_naming_the_file(tiny_scene, tmp_path):
+    run = tmp_path / "run"
+    (port,) = free_ports(1)
+    cmd = MCND + ["start", "--agent", "2", "--data", str(tiny_scene / "agent2"), "--out", str(run)]
+    cmd += ["--listen", f"tcp/127.0.0.1:{port}", "--resume"] + CHEAP
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    line = [ln for ln in r.stderr.splitlines() if "state.pt" in ln]
+    assert line and str(run / "agent2" / "resume" / "state.pt") in line[0], r.stderr
