@@ -53,7 +53,7 @@ def test_tracker_restored_mid_sequence_gives_the_uninterrupted_poses(tiny_scene,
         resumed.track(seq.frame(i))
     a, b = whole.trajectory(), resumed.trajectory()
     assert a.shape == b.shape == (N_FRAMES, 4, 4)
-    assert np.abs(a - b).max() < 1e-9
+    assert np.abs(a - b).max() < 1e-7  # dropping the velocity alone gives 6e-6
     assert resumed.states == whole.states
     assert sorted(resumed.edges) == sorted(whole.edges) and len(resumed.kfs) == len(whole.kfs)
     assert len(whole.kfs) > len(state.kfs)  # keyframes were added after the restore
@@ -108,3 +108,77 @@ def test_missing_or_corrupt_resume_state_names_the_file(tmp_path):
     ck.save_state_atomic(p, {"not": "ours"})
     with pytest.raises(InputError, match="not an mcnd resume state"):
         ck.load_state(p)
+
+
+def test_a_resumed_weights_server_sends_a_peer_with_an_old_version_a_full_snapshot():
+    """The peer holds version 9 from before the crash; the resumed agent numbers past what
+    it offered (resume/issued.json) and its encoders start empty, so the peer's base is
+    unknown: a full snapshot, then deltas from that; the new deltas do not apply to the
+    pre-crash state. Reusing a number instead would leave the peer on stale weights."""
+    from protocol.deltas import DeltaEncoder, apply
+    from protocol.errors import ProtocolError
+    from protocol.messages import WeightsDelta, WeightsFull
+
+    rng = np.random.default_rng(0)
+    w = {"submap0.a": rng.normal(size=(64, 4)).astype(np.float32)}
+    before = DeltaEncoder()
+    held = None
+    for v in range(1, 10):
+        w = {k: x + 0.01 * rng.normal(size=x.shape).astype(np.float32) for k, x in w.items()}
+        held = apply(held, before.encode(w, version=v, since=held.version if held else 0))
+    assert held.version == 9
+    # the resumed agent restored an older field (checkpointed at version 6) that then
+    # trained differently; its versions continue above the 9 it had issued
+    restored = {k: x + 0.5 for k, x in w.items()}
+    pipe_version = 6
+    next_version = max(pipe_version, 9) + 1  # Pipeline.skip_versions_to(issued=9)
+    after = DeltaEncoder()
+    msg = after.encode(restored, version=next_version, since=held.version)
+    assert isinstance(msg, WeightsFull)
+    new = apply(held, msg)
+    assert new.version == 10 and np.array_equal(new.tensors["submap0.a"], restored["submap0.a"])
+    later = {k: x + 0.01 for k, x in restored.items()}
+    delta = after.encode(later, version=11, since=new.version)
+    assert isinstance(delta, WeightsDelta) and delta.base_version == 10
+    with pytest.raises(ProtocolError):
+        apply(held, delta)  # never against the pre-crash base
+    assert np.abs(apply(new, delta).tensors["submap0.a"] - later["submap0.a"]).max() < 1e-3
+    # why the numbering skips: a resumed server that reused 9 answers a peer still at
+    # its pre-crash 9 with "nothing new" once its own mirror is at 9
+    reuse = DeltaEncoder()
+    reuse.encode(restored, version=9, since=0)  # a full snapshot the peer never got
+    stale = reuse.encode(restored, version=9, since=9)
+    assert isinstance(stale, WeightsDelta) and not stale.entries
+
+
+def test_pipeline_versions_skip_past_the_issued_ones():
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+    cfg = load_config("cpu", overrides=CHEAP)
+    pipe = _pipeline(cfg, intr)
+    pipe.skip_versions_to(9)
+    assert pipe.field_version() == 10
+    pipe.skip_versions_to(3)  # never backwards
+    assert pipe.field_version() == 11
+
+
+def test_loop_manager_state_keeps_own_keyframes_and_the_agent_frame_graph(tmp_path):
+    from mcnd.collab.frames import InterAgentEdge
+    from mcnd.collab.loops import LoopManager, LoopParams
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+    m = LoopManager(1, intr, lambda k: np.eye(4), LoopParams(), lambda: 0.0)
+    m.add_own_keyframe(0, np.ones(8, np.float32), None)
+    T = np.eye(4)
+    T[0, 3] = 0.5
+    m.graph.add(InterAgentEdge(1, 0, 2, 3, T, 40, 0.01))
+    m._resolve()
+    m._next_id = 5
+    assert m.verified(2)
+    fresh = LoopManager(1, intr, lambda k: np.eye(4), LoopParams(), lambda: 0.0)
+    fresh.load_state_dict(_roundtrip(tmp_path, m.state_dict()))
+    assert fresh.verified(2) and fresh._own_ids == [0]
+    assert np.allclose(fresh.T_to_global(), m.T_to_global())
+    assert fresh._next_id > 5 + 1000  # request ids issued after the state are never reused
