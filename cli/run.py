@@ -60,6 +60,14 @@ def run(
     rrd: RrdOpt = None,
     viewer_images: ViewerImagesOpt = 10,
     viewer_mesh_every: ViewerMeshOpt = 0,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue from OUT/resume/state.pt (written every agent.resume_every_s):"
+            " the same command line plus --resume.",
+        ),
+    ] = False,
 ) -> None:
     """Track (or take GT poses), map into the hybrid neural field, write mesh and report."""
     import json
@@ -82,6 +90,7 @@ def run(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from mcnd.agent.checkpoint import ResumeWriter, load_resume, restoring
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.data.frames import SkipCount, usable_frames
 
@@ -93,6 +102,15 @@ def run(
     save_config(cfg, out / "config.toml")
     source = make_pose_source(cfg, seq.intrinsics, gt_poses)
     pipe = Pipeline.from_config(cfg, seq.intrinsics, source)
+    writer = ResumeWriter(out / "resume" / "state.pt", cfg.agent.resume_every_s, 0, len(seq))
+    start = 0
+    if resume:
+        state = load_resume(writer.path, 0, len(seq))
+        with restoring(writer.path):
+            pipe.restore(state["pipeline"])
+        start = writer.saved_at = state["next_frame"]
+    else:  # a fresh run: never resume into an earlier run's state later
+        writer.path.unlink(missing_ok=True)
     view = open_view(viewer, 0, rrd, viewer_addr, viewer_images)
     if view is not None:
         from mcnd.viz.rerun_view import log_step
@@ -109,12 +127,14 @@ def run(
         TimeElapsedColumn(),
         disable=quiet,
     ) as bar:
-        task = bar.add_task("run", total=len(seq), fps=0.0, loss="-")
+        task = bar.add_task("run", total=len(seq), fps=0.0, loss="-", completed=start)
         # a bad frame (unreadable file, no valid depth, blank colour) is one warning and
         # skipped; Ctrl-C stops here and the frames done are still written
         try:
-            for i, frame in usable_frames(seq, _warn, skipped):
+            for i, frame in usable_frames(seq, _warn, skipped, start=start):
                 r = pipe.step(frame)
+                if writer.due(i + 1):
+                    writer.save(i + 1, pipeline=pipe.snapshot())
                 if view is not None:
                     log_step(view, frame, r, seq.intrinsics.K)
                     mapped += r.map_iters > 0
@@ -126,7 +146,7 @@ def run(
                 bar.update(
                     task,
                     completed=i + 1,
-                    fps=(i + 1) / max(el, 1e-9),
+                    fps=(i + 1 - start) / max(el, 1e-9),
                     loss=f"{loss:.4f}" if loss is not None else "-",
                 )
         except KeyboardInterrupt:

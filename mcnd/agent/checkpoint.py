@@ -7,8 +7,10 @@ os.replace, so a crash leaves either the old or the new file, never half.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +85,69 @@ def load_state(path: str | Path) -> dict:
     if not isinstance(state, dict) or "format" not in state:
         raise InputError(p, "not an mcnd resume state")
     return state
+
+
+RESUME_FORMAT = 1  # layout of resume/state.pt: format, agent, n_frames, next_frame, parts
+
+
+def load_resume(path: str | Path, agent: int, n_frames: int) -> dict:
+    """The resume state at path for this agent (0: `mcnd run`) and a sequence of
+    n_frames; InputError naming the file when it is missing, unreadable or another's."""
+    from mcnd.errors import InputError
+
+    state = load_state(path)
+    got = (state.get("format"), state.get("agent"), state.get("n_frames"))
+    if got != (RESUME_FORMAT, agent, n_frames):
+        raise InputError(
+            path,
+            f"is a state of format {got[0]}, agent {got[1]}, {got[2]} frames; this run is"
+            f" format {RESUME_FORMAT}, agent {agent}, {n_frames} frames",
+        )
+    return state
+
+
+@contextlib.contextmanager
+def restoring(path: str | Path):
+    """Around restore calls: a state that does not fit the components built from this
+    configuration (other shapes, fields, settings) is an InputError naming the file."""
+    from mcnd.errors import InputError
+
+    try:
+        yield
+    except InputError as e:
+        raise InputError(path, f"does not fit this configuration ({e})") from None
+    except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as e:
+        raise InputError(
+            path, f"does not fit this configuration ({type(e).__name__}: {e})"
+        ) from None
+
+
+class ResumeWriter:
+    """Writes resume states (save_state_atomic) to `path` at most every `every_s`
+    seconds (0: never), each between two steps: `next_frame` is the first frame not
+    done. A crash loses the frames since the last one written."""
+
+    def __init__(self, path: str | Path, every_s: float, agent: int, n_frames: int):
+        self.path, self.every_s = Path(path), float(every_s)
+        self.agent, self.n_frames = agent, n_frames
+        self._last_t = time.monotonic()
+        self.saved_at = -1  # next_frame of the last state written
+
+    def due(self, next_frame: int, force: bool = False) -> bool:
+        if self.every_s <= 0 or next_frame == self.saved_at:
+            return False
+        return force or time.monotonic() - self._last_t >= self.every_s
+
+    def save(self, next_frame: int, **parts) -> float:
+        """Write the state now; the seconds it took."""
+        t0 = time.monotonic()
+        state = {
+            "format": RESUME_FORMAT,
+            "agent": self.agent,
+            "n_frames": self.n_frames,
+            "next_frame": int(next_frame),
+            **parts,
+        }
+        save_state_atomic(self.path, state)
+        self._last_t, self.saved_at = time.monotonic(), int(next_frame)
+        return self._last_t - t0

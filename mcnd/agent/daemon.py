@@ -53,7 +53,13 @@ from typing import Any
 
 import numpy as np
 
-from mcnd.agent.checkpoint import save_npz_atomic
+from mcnd.agent.checkpoint import (
+    ResumeWriter,
+    load_resume,
+    restoring,
+    save_json_atomic,
+    save_npz_atomic,
+)
 from mcnd.data.frames import usable_frames
 from mcnd.net.links import Links, write_json_atomic
 from mcnd.net.peers import PeerEvent, Peers
@@ -63,7 +69,6 @@ from mcnd.net.transport import Request, Transport
 log = logging.getLogger("mcnd.daemon")
 
 POSE_EPS = 1e-6  # translation (m) / rotation-matrix entry change that counts as "moved"
-RESUME_FORMAT = 1  # layout of resume/state.pt (Daemon._save_resume_state)
 
 
 class WithoutGroundTruth:
@@ -218,11 +223,11 @@ class Daemon:
         self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.queries_refused = 0
-        self.resume_every_s = resume_every_s  # 0: no resume state is written
         self.resume_dir = self.run_dir / "resume"
+        self.resume = ResumeWriter(
+            self.resume_dir / "state.pt", resume_every_s, agent, len(sequence)
+        )
         self._start_frame = 0  # frames before it were done before a restart (--resume)
-        self._last_resume_save = time.monotonic()
-        self._resume_saved_at = -1  # next_frame of the last resume state written
         self._issued_weights = 0  # highest weights version offered to peers
 
         self.t0 = time.monotonic()
@@ -511,14 +516,9 @@ class Daemon:
 
     # ------------------------------------------------------------------ resume
     def _save_resume_state(self, next_frame: int, force: bool) -> None:
-        """resume/state.pt (atomic) every resume_every_s of SLAM: written between two
-        steps, so the pipeline, tracker and keyframe lists agree on next_frame."""
-        from mcnd.agent.checkpoint import save_state_atomic
-
-        now = time.monotonic()
-        if self.resume_every_s <= 0 or next_frame == self._resume_saved_at:
-            return
-        if not force and now - self._last_resume_save < self.resume_every_s:
+        """resume/state.pt every agent.resume_every_s of SLAM, between two steps, so the
+        pipeline, tracker and keyframe lists agree on next_frame."""
+        if not self.resume.due(next_frame, force):
             return
         with self.lock:
             own = {
@@ -527,32 +527,20 @@ class Daemon:
                 "pose_version": self.pose_version,
                 "pose_update_batches": self.progress.pose_update_batches,
             }
-        state = {
-            "format": RESUME_FORMAT,
-            "agent": self.agent,
-            "n_frames": len(self.sequence),
-            "next_frame": int(next_frame),
-            "pipeline": self.pipeline.snapshot(),
-            "loops": self.loops.state_dict() if self.loops is not None else None,
-            "daemon": own,
-        }
-        save_state_atomic(self.resume_dir / "state.pt", state)
-        self._last_resume_save = time.monotonic()
-        self._resume_saved_at = next_frame
-        log.info(
-            "agent %d: resume state at frame %d (%.2f s)",
-            self.agent,
+        dt = self.resume.save(
             next_frame,
-            self._last_resume_save - now,
+            pipeline=self.pipeline.snapshot(),
+            loops=self.loops.state_dict() if self.loops is not None else None,
+            daemon=own,
         )
+        log.info("agent %d: resume state at frame %d (%.2f s)", self.agent, next_frame, dt)
 
     def _note_issued(self, weights_version: int | None = None) -> None:
         """resume/issued.json: the highest weights and pose versions ever offered to a
         peer, so a resumed agent numbers past them (a peer holding one of them then gets
         a full snapshot, never a delta against a base that no longer exists)."""
-        if self.resume_every_s <= 0:
+        if self.resume.every_s <= 0:
             return
-        from mcnd.agent.checkpoint import save_json_atomic
 
         with self.lock:  # called from the SLAM thread only: one writer
             if weights_version is not None:
@@ -564,27 +552,11 @@ class Daemon:
         """Continue from a resume/state.pt (--resume): the pipeline and tracker, the loop
         manager, own keyframes as sent, and the frame to go on from; versions continue
         above those issued before the crash (resume/issued.json)."""
-        from mcnd.errors import InputError
-
-        where = self.resume_dir / "state.pt"
-        if state.get("format") != RESUME_FORMAT or state.get("agent") != self.agent:
-            got = f"agent {state.get('agent')} format {state.get('format')}"
-            raise InputError(
-                where, f"is a state of {got}, not agent {self.agent} format {RESUME_FORMAT}"
-            )
-        if state["n_frames"] != len(self.sequence):
-            raise InputError(
-                where, f"made for {state['n_frames']} frames, the sequence has {len(self.sequence)}"
-            )
-        try:
+        with restoring(self.resume.path):
             self.pipeline.restore(state["pipeline"])
             if self.loops is not None and state["loops"] is not None:
                 self.loops.load_state_dict(state["loops"])
-        except (KeyError, ValueError, RuntimeError) as e:
-            raise InputError(
-                where, f"does not fit this configuration ({type(e).__name__}: {e})"
-            ) from None
-        own = state["daemon"]
+            own = state["daemon"]
         issued = {"weights": 0, "poses": 0}
         try:
             issued.update(json.loads((self.resume_dir / "issued.json").read_text()))
@@ -597,7 +569,7 @@ class Daemon:
             self.progress.pose_update_batches = int(own["pose_update_batches"])
             self.progress.keyframes = len(self.my_kfs)
             self.progress.frame = self._start_frame = int(state["next_frame"])
-            self._resume_saved_at = self._start_frame
+            self.resume.saved_at = self._start_frame
         self._take_snapshot()  # peers asking now get the restored field (a new version)
         log.info(
             "agent %d: resumed at frame %d of %d", self.agent, self._start_frame, len(self.sequence)
@@ -1323,9 +1295,7 @@ def run_agent(
             seed=ag.agent_id,
         )
         if resume:
-            from mcnd.agent.checkpoint import load_state
-
-            daemon.restore(load_state(daemon.resume_dir / "state.pt"))
+            daemon.restore(load_resume(daemon.resume.path, ag.agent_id, len(sequence)))
         else:  # a fresh run: never resume into an earlier run's state later
             for name in ("state.pt", "issued.json"):
                 (daemon.resume_dir / name).unlink(missing_ok=True)

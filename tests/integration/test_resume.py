@@ -76,3 +76,38 @@ def test_resume_without_a_state_is_one_line_naming_the_file(tiny_scene, tmp_path
     assert r.returncode == 2, r.stderr
     line = [ln for ln in r.stderr.splitlines() if "state.pt" in ln]
     assert line and str(run / "agent2" / "resume" / "state.pt") in line[0], r.stderr
+
+
+def test_mcnd_run_kill9_then_resume(tiny_scene, tmp_path):
+    """The same for `mcnd run` (one process, no network): kill -9 after a resume state,
+    then --resume writes a trajectory of every frame."""
+    from mcnd.agent.checkpoint import load_state
+    from mcnd.data import open_sequence
+
+    out = tmp_path / "run"
+    cmd = MCND + ["run", "--data", str(tiny_scene / "agent1"), "--out", str(out), "--quiet"]
+    cmd += CHEAP + ["--set", "agent.resume_every_s=0.01", "--set", "mapping.iters=20"]
+    state_pt = out / "resume" / "state.pt"
+    n_frames = len(open_sequence(tiny_scene / "agent1"))
+
+    def saved_frame() -> int:
+        try:
+            return load_state(state_pt)["next_frame"]
+        except Exception:  # not written yet
+            return 0
+
+    with open(tmp_path / "first.log", "w") as log:
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            wait_for(lambda: saved_frame() >= 4, 200, "a resume state past frame 4")
+            os.kill(p.pid, signal.SIGKILL)
+            assert p.wait(timeout=30) == -signal.SIGKILL
+        finally:
+            if p.poll() is None:
+                p.kill()
+    assert 4 <= saved_frame() < n_frames and not (out / "traj.txt").exists()
+    r = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=250)
+    assert r.returncode == 0, r.stderr[-3000:]
+    traj = (out / "traj.txt").read_text().splitlines()
+    assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
+    assert read_json(out / "report.json")["frames"] == n_frames
