@@ -136,6 +136,12 @@ class TrackerStats:
     reinitialisations: int = 0  # restarts at the last accepted pose after a long loss
 
 
+def _without_image(photo: _PhotoFrame | None) -> _PhotoFrame | None:
+    """The photometric frame without its derived image (4x the bytes of rgb; rebuilt,
+    identical, from rgb)."""
+    return None if photo is None else replace(photo, image=None)
+
+
 @dataclass
 class TrackerSnapshot:
     """The tracker's state between two frames (Tracker.snapshot / restore)."""
@@ -849,7 +855,7 @@ class Tracker:
         serialise it before the next `track`). The OpenCV/Open3D helpers are not in it:
         the flow and ORB are rebuilt with the tracker, keyframe clouds on first use."""
         return TrackerSnapshot(
-            kfs=[replace(kf, cloud=None) for kf in self.kfs],
+            kfs=[replace(kf, cloud=None, photo=_without_image(kf.photo)) for kf in self.kfs],
             G=self.G,
             z=self.z,
             edges=dict(self.edges),
@@ -874,6 +880,9 @@ class Tracker:
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
+        for kf in self.kfs[-self.window :]:  # the window's derived images, rebuilt
+            if kf.photo is not None and kf.photo.image is None:
+                kf.photo.image = self._photo_image(photometric_image(kf.photo.rgb))
 
     # ------------------------------------------------------------------ outputs
     def _c2w(self, i: int) -> np.ndarray:
