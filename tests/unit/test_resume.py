@@ -1,0 +1,184 @@
+"""Resume after a crash: a tracker / pipeline snapshot written to disk mid-sequence and
+restored into freshly built components continues exactly as the uninterrupted run; a
+missing or corrupt state is one InputError naming the file; a resumed weights server
+never reuses a version a peer may hold (the peer gets a full snapshot, no delta is applied
+against the wrong base)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.agent import checkpoint as ck
+from mcnd.agent.pipeline import Pipeline, make_pose_source
+from mcnd.config import load_config
+from mcnd.data import open_sequence
+from mcnd.errors import InputError
+from mcnd.tracking.tracker import make_tracker
+
+CHEAP = [
+    "mapping.iters=3",
+    "mapping.first_iters=6",
+    "mapping.rays=256",
+    "field.hash_levels=4",
+    "field.hash_log2_size=12",
+    "field.hash_color_levels=2",
+    "field.hash_color_log2_size=10",
+    "field.triplane_channels=4",
+]
+N_FRAMES, CUT = 16, 9
+
+
+def _roundtrip(tmp_path, state):
+    ck.save_state_atomic(tmp_path / "state.pt", {"format": 1, "s": state})
+    return ck.load_state(tmp_path / "state.pt")["s"]
+
+
+def test_tracker_restored_mid_sequence_gives_the_uninterrupted_poses(tiny_scene, tmp_path):
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config("cpu")
+    whole = make_tracker(cfg.tracking, seq.intrinsics)
+    for i in range(N_FRAMES):
+        whole.track(seq.frame(i))
+    first = make_tracker(cfg.tracking, seq.intrinsics)
+    for i in range(CUT):
+        first.track(seq.frame(i))
+    assert len(first.kfs) >= 2  # the cut falls inside a keyframe graph, not before it
+    state = _roundtrip(tmp_path, first.snapshot())
+    del first
+    resumed = make_tracker(cfg.tracking, seq.intrinsics)
+    resumed.restore(state)
+    for i in range(CUT, N_FRAMES):
+        resumed.track(seq.frame(i))
+    a, b = whole.trajectory(), resumed.trajectory()
+    assert a.shape == b.shape == (N_FRAMES, 4, 4)
+    assert np.abs(a - b).max() < 1e-7  # dropping the velocity alone gives 6e-6
+    assert resumed.states == whole.states
+    assert sorted(resumed.edges) == sorted(whole.edges) and len(resumed.kfs) == len(whole.kfs)
+    assert len(whole.kfs) > len(state.kfs)  # keyframes were added after the restore
+
+
+def _pipeline(cfg, intr):
+    torch.manual_seed(0)
+    return Pipeline.from_config(cfg, intr, make_pose_source(cfg, intr, True))
+
+
+def test_pipeline_restored_mid_sequence_gives_the_uninterrupted_field(
+    tiny_scene, tmp_path, one_thread
+):
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config("cpu", overrides=CHEAP + ["mapping.kf_every=3"])
+    whole = _pipeline(cfg, seq.intrinsics)
+    for i in range(N_FRAMES):
+        whole.step(seq.frame(i))
+    first = _pipeline(cfg, seq.intrinsics)
+    for i in range(CUT):
+        first.step(seq.frame(i))
+    assert first.mapper._opts and len(first.store) >= 2
+    state = _roundtrip(tmp_path, first.snapshot())
+    del first
+    resumed = _pipeline(cfg, seq.intrinsics)
+    torch.manual_seed(123)  # the restore, not the seed, must decide what follows
+    resumed.restore(state)
+    for i in range(CUT, N_FRAMES):
+        resumed.step(seq.frame(i))
+    assert len(whole.kf_log) > len(state["kf_log"])  # mapping went on after the cut
+    assert resumed.mapper.total_iters == whole.mapper.total_iters
+    assert [k["iters"] for k in resumed.kf_log] == [k["iters"] for k in whole.kf_log]
+    lo = np.min([b.lo for b in whole.chain.boxes], 0)
+    hi = np.max([b.hi for b in whole.chain.boxes], 0)
+    x = torch.as_tensor(np.random.default_rng(0).uniform(lo, hi, (2000, 3)), dtype=torch.float32)
+    with torch.no_grad():
+        qa, qb = whole.chain.query(x), resumed.chain.query(x)
+    assert torch.allclose(qa.sdf, qb.sdf, atol=1e-5) and torch.allclose(qa.rgb, qb.rgb, atol=1e-5)
+    assert float(whole.renderer.log_beta.detach()) == float(resumed.renderer.log_beta.detach())
+    assert np.allclose(whole.pose_source.trajectory(), resumed.pose_source.trajectory())
+    assert resumed.report()["frames"] == N_FRAMES
+
+
+def test_missing_or_corrupt_resume_state_names_the_file(tmp_path):
+    p = tmp_path / "resume" / "state.pt"
+    with pytest.raises(InputError, match="state.pt: no resume state"):
+        ck.load_state(p)
+    p.parent.mkdir()
+    p.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(InputError, match="state.pt: unreadable resume state"):
+        ck.load_state(p)
+    ck.save_state_atomic(p, {"not": "ours"})
+    with pytest.raises(InputError, match="not an mcnd resume state"):
+        ck.load_state(p)
+
+
+def test_a_resumed_weights_server_sends_a_peer_with_an_old_version_a_full_snapshot():
+    """The peer holds version 9 from before the crash; the resumed agent numbers past what
+    it offered (resume/issued.json) and its encoders start empty, so the peer's base is
+    unknown: a full snapshot, then deltas from that; the new deltas do not apply to the
+    pre-crash state. Reusing a number instead would leave the peer on stale weights."""
+    from protocol.deltas import DeltaEncoder, apply
+    from protocol.errors import ProtocolError
+    from protocol.messages import WeightsDelta, WeightsFull
+
+    rng = np.random.default_rng(0)
+    w = {"submap0.a": rng.normal(size=(64, 4)).astype(np.float32)}
+    before = DeltaEncoder()
+    held = None
+    for v in range(1, 10):
+        w = {k: x + 0.01 * rng.normal(size=x.shape).astype(np.float32) for k, x in w.items()}
+        held = apply(held, before.encode(w, version=v, since=held.version if held else 0))
+    assert held.version == 9
+    # the resumed agent restored an older field (checkpointed at version 6) that then
+    # trained differently; its versions continue above the 9 it had issued
+    restored = {k: x + 0.5 for k, x in w.items()}
+    pipe_version = 6
+    next_version = max(pipe_version, 9) + 1  # Pipeline.skip_versions_to(issued=9)
+    after = DeltaEncoder()
+    msg = after.encode(restored, version=next_version, since=held.version)
+    assert isinstance(msg, WeightsFull)
+    new = apply(held, msg)
+    assert new.version == 10 and np.array_equal(new.tensors["submap0.a"], restored["submap0.a"])
+    later = {k: x + 0.01 for k, x in restored.items()}
+    delta = after.encode(later, version=11, since=new.version)
+    assert isinstance(delta, WeightsDelta) and delta.base_version == 10
+    with pytest.raises(ProtocolError):
+        apply(held, delta)  # never against the pre-crash base
+    assert np.abs(apply(new, delta).tensors["submap0.a"] - later["submap0.a"]).max() < 1e-3
+    # why the numbering skips: a resumed server that reused 9 answers a peer still at
+    # its pre-crash 9 with "nothing new" once its own mirror is at 9
+    reuse = DeltaEncoder()
+    reuse.encode(restored, version=9, since=0)  # a full snapshot the peer never got
+    stale = reuse.encode(restored, version=9, since=9)
+    assert isinstance(stale, WeightsDelta) and not stale.entries
+
+
+def test_pipeline_versions_skip_past_the_issued_ones():
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+    cfg = load_config("cpu", overrides=CHEAP)
+    pipe = _pipeline(cfg, intr)
+    pipe.skip_versions_to(9)
+    assert pipe.field_version() == 10
+    pipe.skip_versions_to(3)  # never backwards
+    assert pipe.field_version() == 11
+
+
+def test_loop_manager_state_keeps_own_keyframes_and_the_agent_frame_graph(tmp_path):
+    from mcnd.collab.frames import InterAgentEdge
+    from mcnd.collab.loops import LoopManager, LoopParams
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+    m = LoopManager(1, intr, lambda k: np.eye(4), LoopParams(), lambda: 0.0)
+    m.add_own_keyframe(0, np.ones(8, np.float32), None)
+    T = np.eye(4)
+    T[0, 3] = 0.5
+    m.graph.add(InterAgentEdge(1, 0, 2, 3, T, 40, 0.01))
+    m._resolve()
+    m._next_id = 5
+    assert m.verified(2)
+    fresh = LoopManager(1, intr, lambda k: np.eye(4), LoopParams(), lambda: 0.0)
+    fresh.load_state_dict(_roundtrip(tmp_path, m.state_dict()))
+    assert fresh.verified(2) and fresh._own_ids == [0]
+    assert np.allclose(fresh.T_to_global(), m.T_to_global())
+    assert fresh._next_id > 5 + 1000  # request ids issued after the state are never reused
