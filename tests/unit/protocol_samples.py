@@ -25,12 +25,21 @@ from protocol.messages import (
 
 
 def _poses(n: int, seed: int) -> np.ndarray:
+    """n rigid poses from integer quaternions and translations: only +, *, / and sqrt
+    (correctly rounded everywhere), so every machine builds the same bits (a LAPACK QR
+    differed by an ulp between CPUs and broke the golden frames)."""
     rng = np.random.default_rng(seed)
     out = np.tile(np.eye(4), (n, 1, 1))
     for i in range(n):
-        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-        out[i, :3, :3] = q * np.sign(np.linalg.det(q))
-        out[i, :3, 3] = rng.normal(size=3)
+        w, x, y, z = rng.integers(-1000, 1001, 4).astype(np.float64)
+        s = np.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / s, x / s, y / s, z / s
+        out[i, :3, :3] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+        out[i, :3, 3] = rng.integers(-4096, 4097, 3) / 1024.0
     return out
 
 
