@@ -14,7 +14,10 @@ lets a mapper-like optimiser (Adam, lr from the preset) fit an analytic
 room region by region, one region per round, and after every round syncs
 a peer three ways: a full fp32 snapshot each round, and DeltaEncoder
 deltas: int8, fp16, int8 skipping rows that moved at most 1e-4 in the
-round, and int8 after a float16 (not float32) first snapshot.
+round, int8 after a float16 (not float32) first snapshot, and the daemon's
+scheme (int8 rows that moved more than fusion.send_min_change after a
+coarse first snapshot, fusion.send_full_step; the overlap focus needs a
+peer and is not modelled here).
 Reported after rounds 1, 5 and 20: cumulative MB on the wire (including
 the initial snapshot the peer needs in every scheme) and the peer's
 relative error ||held - sender|| / ||sender||.
@@ -251,11 +254,16 @@ def weights_exchange(preset: str, rounds: int, iters: int, points: int) -> dict:
         mapper: _Mapper | _SizesOnly = _Mapper(preset, iters, points)
     except ImportError:
         mapper = _SizesOnly(preset, iters, points)
+    fc = make_config(preset).fusion
     schemes = {
         "int8": DeltaEncoder(mode="int8"),
         "fp16": DeltaEncoder(mode="fp16"),
         "int8 skip<1e-4": DeltaEncoder(mode="int8", skip_below=1e-4),
         "int8, fp16 first": DeltaEncoder(mode="int8", full_dtype="float16"),
+        # the daemon's: rows that moved > send_min_change, a coarse first snapshot
+        "daemon (fusion.send_*)": DeltaEncoder(
+            mode="int8", skip_below=fc.send_min_change, full_step=fc.send_full_step
+        ),
     }
     state = mapper.state()
     n_params = sum(v.size for v in state.values())

@@ -12,8 +12,17 @@ changing it falls to zero within a few rounds.
 Rows whose change is at most ``skip_below`` (exactly zero by default:
 hash-grid rows the mapper did not touch) are not sent; the selected rows
 travel as a sorted uint32 index or a packed bit mask, whichever is smaller.
-A peer that holds nothing (``since=0``) or a version the sender no longer
-keeps gets a full snapshot.
+An encode may name *focus* rows per tensor (e.g. the hash entries and
+tri-plane rows that carry a region the peer cares about): those use
+``skip_below``, the other rows of that tensor the coarser ``outside_below``
+(their change waits in the residual until it is larger, or until an encode
+without focus). A peer that holds nothing (``since=0``) or a version the
+sender no longer keeps gets a full snapshot; with ``full_step`` > 0 it is a
+*coarse* one: the large tensors in float16, rows whose largest magnitude is
+at most ``skip_below`` zeroed and values rounded to multiples of
+``full_step`` (a power of two keeps them exact in float16), which the
+frame's zstd stage compresses to about 1 B a kept value; the mirror is
+what the peer decodes, so later deltas carry what the rounding dropped.
 
 Usage, sender side (one encoder per peer)::
 
@@ -59,19 +68,42 @@ def row_len_of(shape: tuple[int, ...]) -> int:
     return int(shape[-1]) if len(shape) >= 2 and shape[-1] > 0 else 1
 
 
+COARSE_MIN_VALUES = 16384  # tensors this large (hash tables, tri-planes) are coarsened
+
+
+def _coarse(v: np.ndarray, zero_below: float, step: float) -> np.ndarray:
+    """float32 v rounded to multiples of step, rows (last axis) with max |v| <= zero_below zeroed."""
+    rows = v.reshape(-1, row_len_of(v.shape))
+    keep = np.abs(rows).max(axis=1) > zero_below
+    q = np.rint(rows / np.float32(step)) * np.float32(step)
+    return np.where(keep[:, None], q, np.float32(0.0)).reshape(v.shape)
+
+
 def full_snapshot(
-    weights: dict[str, np.ndarray], version: int, dtype: str = "float32"
+    weights: dict[str, np.ndarray],
+    version: int,
+    dtype: str = "float32",
+    *,
+    zero_below: float = 0.0,
+    step: float = 0.0,
 ) -> WeightsFull:
-    """A WeightsFull of copies of ``weights`` as float32 (or float16)."""
+    """A WeightsFull of copies of ``weights`` as float32 (or float16).
+
+    step > 0: coarse, for tensors of at least COARSE_MIN_VALUES values: float16, rows whose
+    largest magnitude is at most zero_below set to 0, values rounded to multiples of step
+    (smaller tensors, e.g. decoder MLPs, stay in ``dtype``)."""
     if dtype not in ("float32", "float16"):
         raise ValueError(f"full snapshot dtype must be float32 or float16, got {dtype!r}")
-    return WeightsFull(
-        version=version,
-        tensors={
-            str(k): np.array(v, dtype=np.float32).astype(dtype, copy=False)
-            for k, v in weights.items()
-        },
-    )
+    if step < 0 or zero_below < 0:
+        raise ValueError("step and zero_below must be >= 0")
+    out = {}
+    for k, v in weights.items():
+        a = np.array(v, dtype=np.float32)
+        if step > 0 and a.size >= COARSE_MIN_VALUES:
+            out[str(k)] = _coarse(a, zero_below, step).astype(np.float16)
+        else:
+            out[str(k)] = a.astype(dtype, copy=False)
+    return WeightsFull(version=version, tensors=out)
 
 
 def _dequantise(entry: DeltaEntry, block: int) -> np.ndarray:
@@ -132,9 +164,17 @@ def apply(
 
 
 def quantise_delta(
-    name: str, delta: np.ndarray, *, mode: str, block: int, skip_below: float
+    name: str,
+    delta: np.ndarray,
+    *,
+    mode: str,
+    block: int,
+    skip_below: float | np.ndarray,
 ) -> DeltaEntry | None:
-    """One tensor's change (float32, any shape) -> a DeltaEntry, or None if no row is selected."""
+    """One tensor's change (float32, any shape) -> a DeltaEntry, or None if no row is selected.
+
+    A row travels when its largest |change| exceeds skip_below: one threshold, or (n_rows,)
+    one per row."""
     shape = delta.shape
     row_len = row_len_of(shape)
     rows = delta.reshape(-1, row_len)
@@ -180,8 +220,11 @@ class DeltaEncoder:
     mode: ``int8`` (1 byte a value) or ``fp16`` (2 bytes, finer steps);
     block: values per float32 scale; skip_below: rows whose largest change
     is at most this are not sent this round (their change waits in the
-    residual); full_dtype: ``float32`` (exact) or ``float16`` for full
-    snapshots. The encoder keeps the mirrors of at most two versions: the
+    residual); outside_below: the same for rows outside an encode's focus
+    (default skip_below); full_dtype: ``float32`` (exact) or ``float16`` for full
+    snapshots; full_step > 0: full snapshots coarse (see the module doc);
+    always_full: every new version a full snapshot in full_dtype, never
+    coarse (the no-delta baseline of the benchmarks). The encoder keeps the mirrors of at most two versions: the
     base of the last delta and its result, so a lost reply can be re-sent
     from the base the peer still holds. Calls are serialised by a lock, so
     queries of one peer answered on several threads cannot interleave.
@@ -193,17 +236,25 @@ class DeltaEncoder:
         block: int = 256,
         skip_below: float = 0.0,
         full_dtype: str = "float32",
+        outside_below: float | None = None,
+        full_step: float = 0.0,
+        always_full: bool = False,
     ):
         if mode not in MODES:
             raise ValueError(f"delta mode must be one of {MODES}, got {mode!r}")
         if not 1 <= block <= 1 << 20:
             raise ValueError(f"block must be in [1, 2**20], got {block}")
-        if skip_below < 0:
-            raise ValueError("skip_below must be >= 0")
+        if skip_below < 0 or (outside_below is not None and outside_below < 0):
+            raise ValueError("skip_below and outside_below must be >= 0")
+        if full_step < 0:
+            raise ValueError("full_step must be >= 0")
         self.mode = mode
         self.block = int(block)
         self.skip_below = float(skip_below)
+        self.outside_below = self.skip_below if outside_below is None else float(outside_below)
         self.full_dtype = full_dtype
+        self.full_step = float(full_step)
+        self.always_full = bool(always_full)
         self._mirrors: dict[int, WeightsState] = {}
         self._lock = threading.Lock()
 
@@ -224,9 +275,17 @@ class DeltaEncoder:
             self._mirrors.clear()
 
     def encode(
-        self, current: dict[str, np.ndarray], version: int, since: int | None = None
+        self,
+        current: dict[str, np.ndarray],
+        version: int,
+        since: int | None = None,
+        focus: dict[str, np.ndarray] | None = None,
     ) -> WeightsDelta | WeightsFull:
         """The message that brings the peer from ``since`` to ``current`` at ``version``.
+
+        focus: tensor name -> (n_rows,) bool, the rows that go at ``skip_below``; the other
+        rows of those tensors wait until their change exceeds ``outside_below``; tensors
+        not named all go at ``skip_below`` (None: no focus, every row at ``skip_below``).
 
         since: the version the peer says it holds (``since=`` of its query);
         0 means nothing; None means "the newest version I sent" (for pushes
@@ -239,27 +298,47 @@ class DeltaEncoder:
         if isinstance(version, bool) or not isinstance(version, int) or version < 1:
             raise ValueError(f"version must be an int >= 1, got {version!r}")
         with self._lock:
-            return self._encode(current, version, since)
+            return self._encode(current, version, since, focus or {})
+
+    def _full(self, current: dict[str, np.ndarray], version: int) -> WeightsFull:
+        if self.always_full or self.full_step <= 0:
+            return full_snapshot(current, version, self.full_dtype)
+        return full_snapshot(
+            current, version, self.full_dtype, zero_below=self.skip_below, step=self.full_step
+        )
+
+    def _threshold(self, name: str, n_rows: int, focus: dict[str, np.ndarray]):
+        """skip_below, or (n_rows,) per-row thresholds where a focus names the tensor."""
+        f = focus.get(name)
+        if f is None or self.outside_below == self.skip_below:
+            return self.skip_below
+        f = np.asarray(f, dtype=bool).reshape(-1)
+        if f.size != n_rows:  # a focus of an older layout: no focus for this tensor
+            return self.skip_below
+        return np.where(f, self.skip_below, self.outside_below)
 
     def _encode(
-        self, current: dict[str, np.ndarray], version: int, since: int | None
+        self,
+        current: dict[str, np.ndarray],
+        version: int,
+        since: int | None,
+        focus: dict[str, np.ndarray],
     ) -> WeightsDelta | WeightsFull:
         base_v = max(self._mirrors) if since is None and self._mirrors else since
         base = self._mirrors.get(base_v) if base_v else None
         if base is not None and version < base.version:
             raise ValueError(f"version {version} is older than the peer's {base.version}")
-        if base is None or not _same_layout(base.tensors, current):
-            msg: WeightsDelta | WeightsFull = full_snapshot(current, version, self.full_dtype)
+        if version == getattr(base, "version", None) and _same_layout(base.tensors, current):
+            return WeightsDelta(base_version=version, version=version, block=self.block)
+        if base is None or self.always_full or not _same_layout(base.tensors, current):
+            msg: WeightsDelta | WeightsFull = self._full(current, version)
             self._mirrors = {version: apply(None, msg)}
             return msg
-        if version == base.version:
-            return WeightsDelta(base_version=version, version=version, block=self.block)
         entries = []
         for name, held in base.tensors.items():
             delta = np.asarray(current[name], dtype=np.float32) - held
-            e = quantise_delta(
-                name, delta, mode=self.mode, block=self.block, skip_below=self.skip_below
-            )
+            thr = self._threshold(name, held.size // row_len_of(held.shape), focus)
+            e = quantise_delta(name, delta, mode=self.mode, block=self.block, skip_below=thr)
             if e is not None:
                 entries.append(e)
         msg = WeightsDelta(

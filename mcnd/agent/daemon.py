@@ -11,8 +11,12 @@ Threads:
   enqueue): peer joins and leaves, received messages (decoded here, bad
   ones counted and dropped), weight queries (answered with a delta since the
   version the asking peer holds, one DeltaEncoder per peer).
-- weights-<peer>: one per live peer; every `weights_period_s` asks that
-  peer for its weights since the version held, and applies the answer.
+- weights-<peer>: one per live peer; asks that peer for its weights since
+  the version held and applies the answer, every `weights_period_s` while
+  the two fields disagree, less often once they agree (PullSchedule of
+  mcnd.collab.fusion). The answer to a query is sent at a finer change
+  threshold for the rows that carry the overlap with that peer
+  (Fusion.focus) until SLAM is over.
 - report: rewrites links.json, peers/agent<K>.json, frames.json and
   status.json in the run folder every `report_period_s` and publishes link
   stats on the stats key every `stats_period_s`.
@@ -40,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import queue
 import socket
@@ -185,6 +190,7 @@ class Daemon:
         fusion: Any = None,
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
+        pull_schedule: Callable[[], Any] | None = None,
     ):
         from protocol import keys
 
@@ -209,6 +215,9 @@ class Daemon:
         self.check_features = check_features  # frame -> KeyframeFeatures
         self.loop_period_s = loop_period_s
         self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
+        self.pull_schedule = pull_schedule  # () -> PullSchedule (None: every weights_period_s)
+        self._focus: dict[int, dict[str, np.ndarray]] = {}  # peer -> own rows of the overlap
+        self._slam_over = False  # the final map: no focus any more, every row at one threshold
         self._slam_started: float | None = None
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
         self._viewed_edges: set = set()
@@ -410,6 +419,10 @@ class Daemon:
                     self._view_step(frame, res)
                 self._send_pose_updates(force=False)
             self._send_pose_updates(force=True)
+            with self.lock:
+                focused, self._slam_over = bool(self._focus), True
+            if focused:  # what waited off the overlap goes now: a version to carry it
+                self.pipeline.mark_field_changed()
             self._take_snapshot()
             self.pipeline.write_outputs(self.run_dir)
         except Exception as e:
@@ -530,6 +543,10 @@ class Daemon:
             if rnd.result is not None:
                 ran += 1
                 p.mark_field_changed()
+                if not final:
+                    focus = self.fusion.focus(peer, p.chain)
+                    with self.lock:
+                        self._focus[peer] = focus
                 log.info(
                     "agent %d: distilled towards %d over %d voxels: %.2f -> %.2f cm",
                     self.agent,
@@ -856,9 +873,12 @@ class Daemon:
         # the coarser form where one exists: a float16 full snapshot when a float32
         # one could not cross the link within a weights period
         fp32_bytes = sum(4 * np.size(v) for v in state.values())
-        enc.full_dtype = "float16" if fp32_bytes / link.rate > self.weights_period_s else "float32"
+        slow = fp32_bytes / link.rate > self.weights_period_s and not enc.always_full
+        enc.full_dtype = "float16" if slow else "float32"
+        with self.lock:
+            focus = None if self._slam_over else self._focus.get(peer)
         try:
-            msg = enc.encode(state, version=version, since=since)
+            msg = enc.encode(state, version=version, since=since, focus=focus)
             payload = encode(msg, src=self.agent, seq=self._next_seq(peer, "weights"))
         except Exception:
             req.finish()  # end the query now rather than leave the peer waiting its timeout
@@ -869,20 +889,36 @@ class Daemon:
 
     # ------------------------------------------------------------------ weights
     def _weights_loop(self, peer: int) -> None:
-        """One puller per live peer, so a peer that vanishes mid-transfer stalls only itself."""
+        """One puller per live peer, so a peer that vanishes mid-transfer stalls only itself.
+
+        It wakes every weights_period_s; it pulls when the schedule's period has passed
+        since the last pull, or at once when this agent's SLAM has just ended."""
         rec = self.record(peer)
+        sched = self.pull_schedule() if self.pull_schedule is not None else None
+        period, last, over = self.weights_period_s, -math.inf, False
         while not self.finished.wait(self.weights_period_s):
             with self.lock:
                 if not rec.live or self._pullers.get(peer) is not threading.current_thread():
                     return
+                ended = self.progress.state in ("lingering", "stopping", "done")
             if not self.pair_verified(peer):
                 continue  # weights flow only once this pair has a verified overlap
+            now = time.monotonic()
+            if now - last < period - 1e-3 and not (ended and not over):
+                continue
+            over = over or ended
             try:
-                self._pull_weights(peer)
+                got = self._pull_weights(peer)
             except Exception:  # a transport error: try again next period
                 log.exception("agent %d: pulling weights from %d", self.agent, peer)
+                got = 0
+            last = time.monotonic()
+            if sched is not None:
+                d = self.fusion.last_disagreement_cm(peer) if self.fusion is not None else None
+                period = sched.next(got, d, final=ended)
 
-    def _pull_weights(self, peer: int) -> None:
+    def _pull_weights(self, peer: int) -> int:
+        """One query for the peer's weights since the version held; the reply bytes."""
         from protocol import CHANNEL_MAX_BYTES, ProtocolError, decode
         from protocol.deltas import apply
 
@@ -892,7 +928,9 @@ class Daemon:
         link = self.links.get(peer)
         key = self.keys.weights_key(self.swarm, peer)
         params = {"since": str(since), "for": str(self.agent)}
+        got = 0
         for payload in link.request(key, params, "weights", timeout_s=self.query_timeout_s):
+            got += len(payload)
             try:
                 env = decode(payload, max_bytes=CHANNEL_MAX_BYTES["weights"], channel="weights")
                 if env.src != peer:
@@ -904,7 +942,7 @@ class Daemon:
                     rec.weights_failures += 1
                     rec.weights = None  # ask for a full snapshot next time
                 self.links.drops.note(peer, e.reason, f"weights reply: {e}")
-                return
+                return got
             with self.lock:
                 rec.msgs[env.msg.TYPE] = rec.msgs.get(env.msg.TYPE, 0) + 1
                 if new.version != since:
@@ -915,6 +953,7 @@ class Daemon:
                 if rec.first_weights_s is None:
                     rec.first_weights_s = rec.last_weights_s
             held = new
+        return got
 
     # ------------------------------------------------------------------ reports
     def _report_loop(self) -> None:
@@ -1106,6 +1145,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.collab.checkpacket import extract_features
+    from mcnd.collab.fusion import PullSchedule
     from mcnd.collab.loops import LoopManager, LoopParams
     from mcnd.config import save_config
     from mcnd.errors import InputError
@@ -1115,7 +1155,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
     from protocol.deltas import DeltaEncoder
     from protocol.errors import ProtocolError
 
-    net, ag = cfg.net, cfg.agent
+    net, ag, fc = cfg.net, cfg.agent, cfg.fusion
     try:
         keys.validate_swarm(net.swarm)
         keys.validate_agent(ag.agent_id)
@@ -1173,7 +1213,13 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             sequence=sequence,
             describe=descriptor.describe,
             descriptor_method=descriptor.name,
-            delta_encoder=lambda: DeltaEncoder(mode=ag.delta_mode),
+            delta_encoder=lambda: DeltaEncoder(
+                mode=ag.delta_mode,
+                skip_below=fc.send_min_change,
+                outside_below=fc.send_min_change_outside,
+                full_step=0.0 if fc.send_full_fp32 else fc.send_full_step,
+                always_full=fc.send_full_fp32,
+            ),
             run_dir=run_dir,
             preset=cfg.preset,
             linger_s=ag.linger_s,
@@ -1191,6 +1237,11 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             fusion=fusion,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
+            pull_schedule=None
+            if fc.send_full_fp32
+            else lambda: PullSchedule(
+                ag.weights_period_s, fc.pull_max_period_s, fc.agree_cm, fc.pull_small_bytes
+            ),
         )
         daemon.loops = LoopManager(
             ag.agent_id,

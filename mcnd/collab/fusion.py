@@ -10,6 +10,11 @@ data loss riding along so nothing observed is forgotten.
 Frames: T_own, T_peer are each agent's T(own frame -> global frame) from
 the registration (mcnd.collab.frames); the round works in the own frame,
 so the peer's points are moved by T_peer_from_own = T_peer^-1 T_own.
+
+Bandwidth: `focus` names the own parameter rows that carry the last round's
+overlap with a peer (mcnd.collab.region.field_rows), which the weight
+encoder for that peer sends at the finer change threshold; `PullSchedule`
+spaces the pulls of a peer's weights out once the two fields agree.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import numpy as np
 import torch
 
 from mcnd.collab.distill import DistillResult, FrameQuery, distill_round
-from mcnd.collab.region import OverlapRegion, backproject_depths, overlap_region
+from mcnd.collab.region import OverlapRegion, backproject_depths, field_rows, overlap_region
 
 
 @dataclass
@@ -100,6 +105,7 @@ class Fusion:
 
         self.clock = clock or time.monotonic
         self._last_round: dict[int, float] = {}
+        self._regions: dict[int, OverlapRegion] = {}  # the last round's region per peer
         self.peers: dict[int, PeerField] = {}
         self.rounds: list[FusionRound] = []
 
@@ -250,9 +256,25 @@ class Fusion:
             )
         pf._ref, pf.changed = _param_vector(pf.chain), 0.0
         self._last_round[peer] = self.clock()
+        self._regions[peer] = reg
         rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
         self.rounds.append(rnd)
         return rnd
+
+    def focus(self, peer: int, chain) -> dict[str, np.ndarray] | None:
+        """The own chain's parameter rows (state() names -> (n_rows,) bool) that carry the
+        last round's overlap with `peer` (None before a round found one)."""
+        reg = self._regions.get(peer)
+        if reg is None or not len(reg):
+            return None
+        return field_rows(chain, reg.centres, reg.voxel_m)
+
+    def last_disagreement_cm(self, peer: int) -> float | None:
+        """The overlap disagreement with `peer` after its last round (None: no round yet)."""
+        for r in reversed(self.rounds):
+            if r.peer == peer and r.result is not None:
+                return r.result.disagreement_after_cm
+        return None
 
     @torch.no_grad()
     def rendered_views(
@@ -333,3 +355,25 @@ class Fusion:
             },
             "rounds": [r.to_json() for r in self.rounds],
         }
+
+
+class PullSchedule:
+    """When to pull a peer's weights next: every base_s while the fields disagree (no round
+    yet, or the last round left more than agree_cm of overlap disagreement) and the peer's
+    field moves (its last reply had more than small_bytes); doubling up to max_s once they
+    agree or the replies are small; base_s again when `final` (this agent's SLAM is over:
+    the peer's last map is fetched for the global map)."""
+
+    def __init__(self, base_s: float, max_s: float, agree_cm: float, small_bytes: int):
+        self.base_s, self.max_s = float(base_s), max(float(max_s), float(base_s))
+        self.agree_cm, self.small_bytes = float(agree_cm), int(small_bytes)
+        self.period_s = self.base_s
+
+    def next(self, reply_bytes: int, disagreement_cm: float | None, final: bool = False) -> float:
+        """The wait before the next pull, after a pull whose reply had reply_bytes."""
+        agree = disagreement_cm is not None and disagreement_cm <= self.agree_cm
+        if final or (not agree and reply_bytes > self.small_bytes):
+            self.period_s = self.base_s
+        else:
+            self.period_s = min(2 * self.period_s, self.max_s)
+        return self.period_s

@@ -147,3 +147,69 @@ def overlap_region(
         if in_frusta(centres[seen], peer_c2w[m : m + 1], K, width, height, near_m, far_m).any()
     ]
     return OverlapRegion(centres[seen], voxel_m, own_kfs, peer_kfs)
+
+
+def _fine_cells(
+    centres: np.ndarray, half_m: float, lo: np.ndarray, ext: np.ndarray, res: int
+) -> np.ndarray:
+    """(C, 3) int64 unique cells of a res^3 grid over the box [lo, lo + ext] that meet the
+    cubes of half-side half_m around centres (V, 3)."""
+    i0 = np.floor((centres - half_m - lo) / ext * res).astype(np.int64)
+    i1 = np.floor((centres + half_m - lo) / ext * res).astype(np.int64)
+    i0, i1 = np.clip(i0, 0, res - 1), np.clip(i1, 0, res - 1)
+    inside = np.all(centres + half_m >= lo, 1) & np.all(centres - half_m <= lo + ext, 1)
+    i0, i1 = i0[inside], i1[inside]
+    if not len(i0):
+        return np.zeros((0, 3), np.int64)
+    n = (i1 - i0 + 1).max(0)
+    off = np.stack(np.meshgrid(*(np.arange(k) for k in n), indexing="ij"), -1).reshape(-1, 3)
+    cells = []
+    for s in range(0, len(i0), 256):  # bounded memory: 256 voxels at a time
+        c = i0[s : s + 256, None, :] + off[None]
+        ok = np.all(c <= i1[s : s + 256, None, :], -1)
+        cells.append(np.unique(c[ok], axis=0))
+    return np.unique(np.concatenate(cells), axis=0)
+
+
+def field_rows(chain, centres: np.ndarray, voxel_m: float, band_m: float = 0.05) -> dict:
+    """The parameter rows of a SubmapChain that carry a region, as `chain.state()` names.
+
+    centres (V, 3): the region's voxel centres in the chain's frame, voxel_m their size,
+    band_m the margin the distillation samples around them. Returns name -> (n_rows,)
+    bool over the tensor viewed as rows of its last axis (protocol/deltas.py): for each
+    hash table (L, T, F) the entries (l, t) that any point of the region interpolates
+    (the 8 corners, at every level, of every finest-level cell meeting the region: the
+    same index the encoding computes); for each tri-plane (1, C, H, W) the rows (c, h)
+    whose H coordinate the region spans. Other tensors (decoders, boxes) are not spatial
+    and not named."""
+    import torch
+
+    from mcnd.field.hashgrid import _fused_index_weights
+
+    half = voxel_m / 2 + band_m
+    out: dict[str, np.ndarray] = {}
+    for k, (box, f) in enumerate(zip(chain.boxes, chain.fields, strict=True)):
+        lo, ext = np.asarray(box.lo, np.float64), np.asarray(box.extent, np.float64)
+        grids = {n: g for n, g in (("grid_geo", f.grid_geo), ("grid_col", f.grid_col)) if g}
+        res = max([int(g.res[-1]) for g in grids.values()] + [64])
+        cells = _fine_cells(np.asarray(centres, np.float64), half, lo, ext, res)
+        xn = torch.as_tensor((cells + 0.5) / res * 2 - 1, dtype=torch.float32)
+        for name, g in grids.items():
+            L, T, _ = g.table.shape
+            mask = np.zeros(L * T, bool)
+            for x in xn.split(32768):
+                idx = _fused_index_weights(x, g.res.cpu(), T, g.dense.cpu())[0]
+                mask[idx.reshape(-1).numpy()] = True
+            out[f"submap{k}.{name}.table"] = mask
+        for name, tp in (("tri_geo", f.tri_geo), ("tri_col", f.tri_col)):
+            if tp is None:
+                continue
+            for plane, b in (("xy", 1), ("xz", 2), ("yz", 2)):
+                _, C, H, _ = getattr(tp, plane).shape
+                h = (xn[:, b].numpy().astype(np.float64) + 1) / 2 * (H - 1)
+                hs = np.unique(np.concatenate([np.floor(h), np.ceil(h)]).astype(np.int64))
+                hs = hs[(hs >= 0) & (hs < H)]
+                mask = np.zeros((C, H), bool)
+                mask[:, hs] = True
+                out[f"submap{k}.{name}.{plane}"] = mask.reshape(-1)
+    return out

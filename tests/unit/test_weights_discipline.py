@@ -1,0 +1,212 @@
+"""Bandwidth discipline of the weight exchange: rows that carry the overlap go at the finer
+change threshold, the rest waits; coarse first snapshots; pulls back off once fields agree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mcnd.collab.fusion import PullSchedule
+from mcnd.collab.region import field_rows
+from mcnd.config import FieldConfig
+from mcnd.field.bounds import Box
+from mcnd.field.hybrid import SubmapChain
+from protocol import decode, encode
+from protocol.deltas import DeltaEncoder, apply, full_snapshot
+from protocol.messages import WeightsDelta, WeightsFull
+
+
+def _chain() -> SubmapChain:
+    torch.manual_seed(0)
+    cfg = FieldConfig(
+        hash_levels=4,
+        hash_log2_size=14,
+        hash_color_levels=2,
+        hash_color_log2_size=12,
+        triplane_channels=4,
+        hidden=16,
+        hash_finest_m=0.1,
+    )
+    chain = SubmapChain(cfg)
+    chain.add(Box(np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.0])))
+    return chain
+
+
+def _rows_with_grad(chain: SubmapChain, x: torch.Tensor) -> dict[str, np.ndarray]:
+    """state() name -> (n_rows,) bool: rows whose gradient at points x is non-zero."""
+    chain.zero_grad(set_to_none=True)
+    out = chain.query(x)
+    (out.sdf.sum() + out.rgb.sum()).backward()
+    rows = {}
+    for name, p in chain.fields[0].named_parameters():
+        g = p.grad.detach().numpy()
+        rows[f"submap0.{name}"] = (
+            np.abs(g.reshape(-1, g.shape[-1] if g.ndim >= 2 else 1)).max(1) > 0
+        )
+    return rows
+
+
+def test_field_rows_hold_every_row_the_region_interpolates_and_few_others():
+    chain = _chain()
+    centres = np.array([[0.55, -0.25, 0.05], [0.65, -0.25, 0.05], [0.65, -0.15, 0.05]])
+    voxel, band = 0.1, 0.05
+    rows = field_rows(chain, centres, voxel, band)
+    tables = [n for n in rows if n.endswith(".table")]
+    planes = [n for n in rows if ".tri_" in n]
+    assert len(tables) == 2 and len(planes) == 6
+    # points anywhere in the region (voxels grown by the band) touch only selected rows
+    rng = np.random.default_rng(0)
+    half = voxel / 2 + band
+    pts = centres[rng.integers(0, 3, 4000)] + rng.uniform(-half, half, (4000, 3))
+    used = _rows_with_grad(chain, torch.as_tensor(pts, dtype=torch.float32))
+    for n in tables + planes:
+        assert used[n].any()
+        assert not (used[n] & ~rows[n]).any(), n  # nothing the region uses is left out
+    # far from the region: most rows those points use are not selected
+    far = rng.uniform([-1.4, 0.5, 0.2], [-0.5, 1.4, 0.9], (4000, 3))
+    used_far = _rows_with_grad(chain, torch.as_tensor(far, dtype=torch.float32))
+    n = "submap0.grid_geo.table"
+    assert (used_far[n] & rows[n]).sum() < 0.2 * used_far[n].sum()
+    assert rows[n].mean() < 0.2
+    # names and sizes match the state the encoder sees
+    st = chain.state()
+    for n, m in rows.items():
+        assert m.size == st[n].size // st[n].shape[-1]
+
+
+def _weights(rng):
+    return {
+        "table": rng.normal(0, 0.2, (2048, 2)).astype(np.float32),
+        "mlp": rng.normal(0, 0.3, (16, 16)).astype(np.float32),
+    }
+
+
+def test_focus_rows_go_at_the_fine_threshold_the_others_wait():
+    rng = np.random.default_rng(1)
+    w = _weights(rng)
+    enc = DeltaEncoder(skip_below=0.01, outside_below=0.05)
+    held = apply(None, decode(encode(enc.encode(w, 1, since=0), 1, 1)).msg)
+    focus = {"table": np.zeros(2048, bool)}
+    focus["table"][:100] = True
+    w["table"][:50] += 0.02  # focus, changed enough
+    w["table"][50:100] += 0.005  # focus, too little
+    w["table"][100:150] += 0.02  # outside: waits
+    w["table"][150:160] += 0.1  # outside, changed a lot: goes
+    w["mlp"] += 0.02  # not spatial: the fine threshold
+    msg = enc.encode(w, 2, since=1, focus=focus)
+    by = {e.name: e for e in msg.entries}
+    np.testing.assert_array_equal(
+        by["table"].selected_rows(), np.r_[np.arange(50), np.arange(150, 160)]
+    )
+    assert by["mlp"].rows_kind == "all"
+    held = apply(held, decode(encode(msg, 1, 2)).msg)
+    err = np.abs(held.tensors["table"] - w["table"]).max(1)
+    sent = np.r_[np.arange(50), np.arange(150, 160)]
+    scale = np.abs(by["table"].scales).max()
+    assert err[sent].max() <= scale / 254 + 1e-7  # sent rows: within int8 quantisation
+    assert err[100:150].max() == pytest.approx(0.02, abs=1e-6)  # waiting, not lost
+    assert np.abs(held.tensors["mlp"] - w["mlp"]).max() <= by["mlp"].scales.max() / 254 + 1e-7
+    for k in w:  # the sender's mirror is what the peer holds
+        np.testing.assert_array_equal(held.tensors[k], enc.mirror().tensors[k])
+    # without focus (SLAM over) the waiting rows go too
+    msg = enc.encode(w, 3, since=2)
+    rows = {e.name: e for e in msg.entries}["table"].selected_rows()
+    assert set(range(100, 150)) <= set(rows.tolist())
+    assert not set(range(50, 100)) & set(rows.tolist())
+
+
+def test_coarse_first_snapshot_is_small_and_is_what_the_mirror_holds():
+    rng = np.random.default_rng(2)
+    table = rng.uniform(-1e-4, 1e-4, (8, 4096, 2)).astype(np.float32)  # untouched init
+    trained = rng.random((8, 4096)) < 0.5
+    table[trained] = rng.normal(0, 0.25, (int(trained.sum()), 2)).astype(np.float32)
+    w = {"table": table, "mlp": rng.normal(0, 0.3, (16, 16)).astype(np.float32)}
+    step = 2.0**-7
+    enc = DeltaEncoder(skip_below=0.01, full_step=step)
+    msg = enc.encode(w, 4, since=0)
+    assert isinstance(msg, WeightsFull) and msg.tensors["table"].dtype == np.float16
+    assert msg.tensors["mlp"].dtype == np.float32  # small tensors stay exact
+    wire = len(encode(msg, 1, 1))
+    exact = len(encode(full_snapshot(w, 4), 1, 1))
+    assert wire < 0.25 * exact
+    got = apply(None, decode(encode(msg, 1, 1)).msg)
+    np.testing.assert_array_equal(got.tensors["table"], enc.mirror().tensors["table"])
+    err = np.abs(got.tensors["table"] - table).max(-1)
+    small = np.abs(table).max(-1) <= 0.01
+    assert (got.tensors["table"][small] == 0).all() and err[small].max() <= 0.01
+    assert err[~small].max() <= step / 2 + 1e-6
+    np.testing.assert_array_equal(got.tensors["mlp"], w["mlp"])
+
+
+def test_always_full_sends_exact_float32_snapshots():
+    rng = np.random.default_rng(3)
+    w = _weights(rng)
+    enc = DeltaEncoder(always_full=True, full_step=2.0**-7)
+    assert isinstance(enc.encode(w, 1, since=0), WeightsFull)
+    w["table"][0] += 1.0
+    msg = enc.encode(w, 2, since=1)
+    assert isinstance(msg, WeightsFull) and msg.tensors["table"].dtype == np.float32
+    np.testing.assert_array_equal(msg.tensors["table"], w["table"])
+    m = enc.encode(w, 2, since=2)
+    assert isinstance(m, WeightsDelta) and m.entries == []  # nothing new
+
+
+def test_pull_schedule_backs_off_once_the_fields_agree():
+    s = PullSchedule(3.0, 12.0, agree_cm=0.6, small_bytes=4096)
+    assert s.next(600_000, None) == 3.0  # first snapshot, no round yet
+    assert s.next(50_000, 1.2) == 3.0  # disagree and the peer moves
+    assert s.next(50_000, 0.4) == 6.0  # agree
+    assert s.next(50_000, 0.5) == 12.0
+    assert s.next(50_000, 0.5) == 12.0  # capped
+    assert s.next(200, 0.9) == 12.0  # disagree but nothing arrives: no hurry
+    assert s.next(80_000, 0.9) == 3.0  # disagree, the peer's field moves again
+    assert s.next(100, 0.3) == 6.0
+    assert s.next(100, 0.3, final=True) == 3.0  # own SLAM over: fetch the last map
+
+
+def _own_accuracy_cm(chain, trunc: float) -> float:
+    """Mean |sdf| (cm) of a field on the floor z = 0 it observed (x, y in [-1.2, 1.2])."""
+    g = np.random.default_rng(9)
+    p = np.c_[g.uniform(-1.2, 1.2, (4000, 2)), np.zeros(4000)]
+    with torch.no_grad():
+        out = chain.query(torch.as_tensor(p, dtype=torch.float32), with_color=False)
+    return float(out.sdf.abs().mean()) * trunc * 100
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="a round of the FusionConfig defaults (10 steps of a fresh Adam at lr 0.005, no own "
+    "data loss in Fusion.run_round) moves the whole own field: own accuracy 0.67 -> 2.5 cm here; "
+    "60 steps at 0.01, or 10 at 0.001, keep it (0.68, 0.38 cm)",
+)
+def test_a_round_with_the_defaults_keeps_the_own_accuracy():
+    """The issue's 'each agent's own map accuracy does not get worse by more than 5 %', on
+    the tiny 2-agent floor of test_collab_fusion, registration known, the peer the better."""
+    from test_collab_fusion import TRUNC, _fit_plane, _look_down, _tiny_chain
+
+    from mcnd.collab.fusion import Fusion
+    from mcnd.config import FusionConfig
+    from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.types import Frame, Intrinsics
+
+    fc = FusionConfig.for_preset("cpu")
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(own, 0.0, 0.3, steps=60)
+    _fit_plane(peer, 0.0, 0.3, steps=150)
+    T_own, T_peer = np.eye(4), np.eye(4)
+    T_peer[0, 3] = 0.5
+    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+    store = KeyframeStore(intr, 4, 100)
+    for k, x in enumerate((0.0, 0.2)):
+        f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
+        store.add(k, f, _look_down(x, 0, 1.0))
+    fusion = Fusion(
+        lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=fc.iters, lr=fc.lr
+    )
+    fusion.set_peer_weights(2, peer.state(), version=3)
+    fusion.set_peer_keyframes(2, {5: _look_down(-0.5, 0, 1.0)})
+    before = _own_accuracy_cm(own, TRUNC)
+    assert _own_accuracy_cm(peer, TRUNC) < before  # the peer's field is the better one
+    fusion.run_round(2, own, None, store, T_own, T_peer)
+    assert _own_accuracy_cm(own, TRUNC) <= 1.05 * before
