@@ -17,7 +17,16 @@ SE(3) alignment of both agents' global trajectories, as the global ATE):
 - `TSDF, GT poses`: Open3D ScalableTSDFVolume (2 cm) of both agents' frames.
 Columns: Accuracy, Completion (cm), Completion ratio (< 5 cm, %), and for the swarm
 the overlap disagreement before/after distillation (fusion.json), MB by channel on
-both links, wall time. Full-fp32-weights-every-period traffic is bench/comms.py's row.
+both links, the weight messages each agent received, wall time.
+
+The weight exchange is the daemon's (fusion.send_*, agree_cm, pull_*: thresholded int8
+deltas, overlap rows first, a coarse first snapshot, pulls that back off once the fields
+agree). The issue's "full fp32 weights every period" row is the same bench with
+`--set fusion.send_full_fp32=true` (every new version a full float32 snapshot, pulled
+every agent.weights_period_s); the pre-discipline exchange (int8 deltas of every row
+that moved at all, fp32 first snapshot, fixed period) is
+`--set fusion.send_min_change=0 --set fusion.send_min_change_outside=0
+--set fusion.send_full_step=0 --set fusion.pull_max_period_s=3`.
 """
 
 from __future__ import annotations
@@ -217,6 +226,16 @@ def main() -> None:
             )
         else:
             print(f"agent {k}: no distillation round")
+    for k in (1, 2):
+        pr = swarm / f"agent{k}" / "peers" / f"agent{3 - k}.json"
+        if pr.exists():
+            r = json.loads(pr.read_text())
+            m = r.get("msgs", {})
+            print(
+                f"agent {k} got from {3 - k}: {m.get('weights_full', 0)} full, "
+                f"{m.get('weights_delta', 0)} delta replies ({r['weights_updates']} new versions),"
+                f" {r['weights_bytes'] / 1e6:.3f} MB, first at {r['first_weights_s']} s"
+            )
     total = sum(by_ch.values())
     print(
         "MB on both links: "
