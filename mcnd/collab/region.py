@@ -163,12 +163,18 @@ def _fine_cells(
         return np.zeros((0, 3), np.int64)
     n = (i1 - i0 + 1).max(0)
     off = np.stack(np.meshgrid(*(np.arange(k) for k in n), indexing="ij"), -1).reshape(-1, 3)
-    cells = []
+    bitmap = np.zeros(res**3, bool) if res**3 <= 1 << 26 else None  # else: sort
+    keys = []
     for s in range(0, len(i0), 256):  # bounded memory: 256 voxels at a time
         c = i0[s : s + 256, None, :] + off[None]
-        ok = np.all(c <= i1[s : s + 256, None, :], -1)
-        cells.append(np.unique(c[ok], axis=0))
-    return np.unique(np.concatenate(cells), axis=0)
+        c = c[np.all(c <= i1[s : s + 256, None, :], -1)]
+        key = c[:, 0] + res * (c[:, 1] + res * c[:, 2])
+        if bitmap is not None:
+            bitmap[key] = True
+        else:
+            keys.append(np.unique(key))
+    k = np.flatnonzero(bitmap) if bitmap is not None else np.unique(np.concatenate(keys))
+    return np.stack([k % res, (k // res) % res, k // (res * res)], -1)
 
 
 def field_rows(chain, centres: np.ndarray, voxel_m: float, band_m: float = 0.05) -> dict:
@@ -207,9 +213,9 @@ def field_rows(chain, centres: np.ndarray, voxel_m: float, band_m: float = 0.05)
             for plane, b in (("xy", 1), ("xz", 2), ("yz", 2)):
                 _, C, H, _ = getattr(tp, plane).shape
                 h = (xn[:, b].numpy().astype(np.float64) + 1) / 2 * (H - 1)
-                hs = np.unique(np.concatenate([np.floor(h), np.ceil(h)]).astype(np.int64))
-                hs = hs[(hs >= 0) & (hs < H)]
-                mask = np.zeros((C, H), bool)
-                mask[:, hs] = True
+                spanned = np.zeros(H, bool)
+                for r in (np.floor(h), np.ceil(h)):
+                    spanned[np.clip(r.astype(np.int64), 0, H - 1)] = True
+                mask = np.broadcast_to(spanned, (C, H)).copy()
                 out[f"submap{k}.{name}.{plane}"] = mask.reshape(-1)
     return out
