@@ -111,6 +111,7 @@ class PeerRecord:
     weights_bytes: int = 0
     last_weights_s: float | None = None
     first_weights_s: float | None = None
+    weights_replies: list[list] = field(default_factory=list)  # [t_s, type, bytes, version]
 
     def bad(self, reason: str) -> None:
         self.bad_msgs += 1
@@ -143,6 +144,7 @@ class PeerRecord:
             "weights_bytes": self.weights_bytes,
             "last_weights_s": self.last_weights_s,
             "first_weights_s": self.first_weights_s,
+            "weights_replies": [list(r) for r in self.weights_replies],
         }
 
 
@@ -950,6 +952,10 @@ class Daemon:
                 rec.weights = new
                 rec.weights_bytes += len(payload)
                 rec.last_weights_s = round(self.elapsed(), 3)
+                if len(rec.weights_replies) < 500:
+                    rec.weights_replies.append(
+                        [rec.last_weights_s, env.msg.TYPE, len(payload), int(new.version)]
+                    )
                 if rec.first_weights_s is None:
                     rec.first_weights_s = rec.last_weights_s
             held = new
