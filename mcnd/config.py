@@ -240,12 +240,12 @@ class FusionConfig:
     min_interval_s: float = 5.0  # at most one round per peer in this time
     global_mesh: bool = True  # write global_mesh.ply (own + registered peers' fields) at the end
     global_mesh_voxel_m: float = 0.04  # marching-cubes voxel of global_mesh.ply
-    send_min_change: float = 0.01  # a weight row goes to a peer once it moved more than this
+    send_min_change: float = 0.02  # a weight row goes to a peer once it moved more than this
     send_min_change_outside: float = 0.5  # the same off the overlap (new surfaces), until SLAM ends
-    send_full_step: float = 0.0078125  # 1st snapshot: tables fp16 on this step (0: exact)
+    send_full_step: float = 0.015625  # 1st snapshot: tables fp16 on this step (0: exact)
     send_full_fp32: bool = False  # every new version a full fp32 snapshot, no deltas (a baseline)
     agree_cm: float = 0.8  # overlap disagreement (cm) at which fields agree: weight pulls back off
-    pull_max_period_s: float = 20.0  # longest wait between weight pulls once fields agree (s)
+    pull_max_period_s: float = 60.0  # longest wait between weight pulls once fields agree (s)
     pull_small_bytes: int = 4096  # a weights reply this small: the peer rests, pulls back off
 
     @classmethod

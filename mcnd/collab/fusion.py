@@ -360,13 +360,16 @@ class Fusion:
 class PullSchedule:
     """When to pull a peer's weights next: every base_s while the fields disagree (no round
     yet, or the last round left more than agree_cm of overlap disagreement) and the peer's
-    field moves (its last reply had more than small_bytes); doubling up to max_s once they
-    agree or the replies are small; base_s again when `final` (this agent's SLAM is over:
-    the peer's last map is fetched for the global map)."""
+    field moves (its last reply had more than small_bytes); `factor` times longer each
+    pull, up to max_s, once they agree or the replies are small; base_s again when `final`
+    (this agent's SLAM is over: the peer's last map is fetched for the global map)."""
 
-    def __init__(self, base_s: float, max_s: float, agree_cm: float, small_bytes: int):
+    def __init__(
+        self, base_s: float, max_s: float, agree_cm: float, small_bytes: int, factor: float = 4.0
+    ):
         self.base_s, self.max_s = float(base_s), max(float(max_s), float(base_s))
         self.agree_cm, self.small_bytes = float(agree_cm), int(small_bytes)
+        self.factor = max(float(factor), 1.0)
         self.period_s = self.base_s
 
     def next(self, reply_bytes: int, disagreement_cm: float | None, final: bool = False) -> float:
@@ -375,5 +378,5 @@ class PullSchedule:
         if final or (not agree and reply_bytes > self.small_bytes):
             self.period_s = self.base_s
         else:
-            self.period_s = min(2 * self.period_s, self.max_s)
+            self.period_s = min(self.factor * self.period_s, self.max_s)
         return self.period_s

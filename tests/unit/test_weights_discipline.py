@@ -153,7 +153,7 @@ def test_always_full_sends_exact_float32_snapshots():
 
 
 def test_pull_schedule_backs_off_once_the_fields_agree():
-    s = PullSchedule(3.0, 12.0, agree_cm=0.6, small_bytes=4096)
+    s = PullSchedule(3.0, 12.0, agree_cm=0.6, small_bytes=4096, factor=2.0)
     assert s.next(600_000, None) == 3.0  # first snapshot, no round yet
     assert s.next(50_000, 1.2) == 3.0  # disagree and the peer moves
     assert s.next(50_000, 0.4) == 6.0  # agree
