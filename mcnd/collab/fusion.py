@@ -240,7 +240,15 @@ class Fusion:
             own_q = lambda x, with_color=True, color_mask=None: chain.query(
                 x, None, with_color, color_mask
             )
-            opt = torch.optim.Adam([p for p in chain.parameters() if p.requires_grad], lr=self.lr)
+            # only the encodings (tri-plane cells, hash entries): they are spatial, so the
+            # overlap's points move the overlap; the decoders are shared by the whole field
+            # and stepping them moved every surface (own accuracy 0.67 -> 2.5 cm in a round)
+            enc = [
+                p
+                for n, p in chain.named_parameters()
+                if p.requires_grad and n.split(".")[-2].startswith(("tri_", "grid_"))
+            ]
+            opt = torch.optim.Adam(enc, lr=self.lr)
             res = distill_round(
                 own_q,
                 peer_q,

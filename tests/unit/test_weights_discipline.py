@@ -174,15 +174,10 @@ def _own_accuracy_cm(chain, trunc: float) -> float:
     return float(out.sdf.abs().mean()) * trunc * 100
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a round of the FusionConfig defaults (10 steps of a fresh Adam at lr 0.005, no own "
-    "data loss in Fusion.run_round) moves the whole own field: own accuracy 0.67 -> 2.5 cm here; "
-    "60 steps at 0.01, or 10 at 0.001, keep it (0.68, 0.38 cm)",
-)
 def test_a_round_with_the_defaults_keeps_the_own_accuracy():
     """The issue's 'each agent's own map accuracy does not get worse by more than 5 %', on
-    the tiny 2-agent floor of test_collab_fusion, registration known, the peer the better."""
+    the tiny 2-agent floor of test_collab_fusion, registration known, the peer the better.
+    (With the decoders stepped too, a round moved every surface: 0.67 -> 2.5 cm.)"""
     from test_collab_fusion import TRUNC, _fit_plane, _look_down, _tiny_chain
 
     from mcnd.collab.fusion import Fusion
