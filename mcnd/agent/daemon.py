@@ -183,6 +183,7 @@ class Daemon:
         check_features: Callable[[Any], Any] | None = None,
         loop_period_s: float = 0.2,
         fusion: Any = None,
+        refine_rays: int = 0,
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
     ):
@@ -209,6 +210,7 @@ class Daemon:
         self.check_features = check_features  # frame -> KeyframeFeatures
         self.loop_period_s = loop_period_s
         self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
+        self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
         self._slam_started: float | None = None
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
         self._viewed_edges: set = set()
@@ -521,6 +523,9 @@ class Daemon:
             if held.version != self.fusion.version_of(peer):
                 self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
             self.fusion.set_peer_keyframes(peer, poses)
+            if self.refine_rays > 0 and not final:
+                self._refine_edges(peer)  # before distillation makes the two fields agree
+                frames = self._peer_frames()
             if not self.fusion.due(peer, any_time=final):
                 continue
             p = self.pipeline
@@ -539,6 +544,43 @@ class Daemon:
                     rnd.result.disagreement_after_cm,
                 )
         return ran
+
+    def _refine_edges(self, peer: int) -> None:
+        """Refine this agent's not yet refined edges with `peer` by the consistency loss
+        (mcnd.collab.consistency): own field vs the peer's (its weights as held by fusion)
+        on rays of the edge's own keyframe; the loop manager keeps the outcome."""
+        import torch
+
+        from mcnd.collab.consistency import keyframe_rays, refine_registration
+
+        pf = self.fusion.peers.get(peer)
+        if pf is None:
+            return
+        p = self.pipeline
+        gen = torch.Generator().manual_seed(self.agent * 1000 + peer)
+        for key, kf, T in self.loops.refine_todo(peer):
+            slot = p.store.slot_of(kf)
+            if slot is None:
+                continue
+            o, d, dep = keyframe_rays(p.store, [slot], self.refine_rays, gen, self.fusion.K)
+
+            def own_q(x, with_color=True, color_mask=None):
+                return p.chain.query(x, None, with_color, color_mask)
+
+            def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
+                return c.query(x, None, with_color, color_mask)
+
+            res = refine_registration(
+                own_q, peer_q, T, o, d, dep, p.renderer, self.fusion.truncation_m
+            )
+            self._send_all(self.loops.set_refinement(key, res))
+            log.info(
+                "agent %d: edge %s refined by the consistency loss: %s (%.2f cm, %.2f deg,"
+                " loss %.4f -> %.4f, %d iters, %.1f s)%s",
+                self.agent, key, "accepted" if res.accepted else "kept the check's T",
+                res.delta_m * 100, res.delta_deg, res.loss_before, res.loss_after,
+                res.iters, res.seconds, f" [{res.reason}]" if res.reason else "",
+            )  # fmt: skip
 
     # ------------------------------------------------------------------ live view
     def _view_step(self, frame: Any, res: Any) -> None:
@@ -1189,6 +1231,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             check_features=lambda f: extract_features(f.rgb, f.depth, intr),
             loop_period_s=ag.loop_period_s,
             fusion=fusion,
+            refine_rays=ag.loop_refine_rays,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
         )

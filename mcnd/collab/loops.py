@@ -148,6 +148,12 @@ class LoopManager:
         self.log: list[dict] = []  # one entry per check, for the reports
         self.verified_s: dict[int, float] = {}  # peer -> when the pair was first verified
         self._accepted_s: dict[tuple[int, int, int, int], float] = {}  # edge key -> when
+        # own edges (this agent at one end), by key, oriented a < b: the camera-level
+        # measurement (b's camera -> a's camera) as checked and as refined; T_ab is
+        # re-derived from it and the latest keyframe poses of both ends (_rederive)
+        self._cam_check: dict[tuple[int, int, int, int], np.ndarray] = {}
+        self._cam: dict[tuple[int, int, int, int], np.ndarray] = {}
+        self.refined: dict[tuple[int, int, int, int], dict] = {}  # key -> RefineResult json
 
     # ------------------------------------------------------------------ inputs
     def add_own_keyframe(self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures) -> None:
@@ -210,6 +216,8 @@ class LoopManager:
 
         out: list[tuple[int, object]] = []
         with self.lock:
+            if self._rederive():
+                out += self._resolve()
             now = self.clock()
             for peer, o in list(self._open.items()):
                 if now - o.sent_at < self.p.retry_s:
@@ -421,11 +429,11 @@ class LoopManager:
             self.counts.accepted += 1
             if self.counts.first_accept_s is None:
                 self.counts.first_accept_s = round(self.clock() - self.t0, 3)
-            self.graph.add(
-                InterAgentEdge(
-                    self.agent, o.my_kf, peer, o.peer_kf, T_mine_theirs, out.inliers, out.rmse_m
-                )
+            e = InterAgentEdge(
+                self.agent, o.my_kf, peer, o.peer_kf, T_mine_theirs, out.inliers, out.rmse_m
             )
+            self.graph.add(e)
+            self._set_cam(e, np.asarray(out.T_ab, np.float64))
         else:
             self._reject(out.reason)
         res = AlignmentResult(
@@ -461,17 +469,12 @@ class LoopManager:
             return ack
         self.counts.results_applied += 1
         # transform: their frame -> mine (T_dst_src with me the destination)
-        self.graph.add(
-            InterAgentEdge(
-                self.agent,
-                res.dst_kf,
-                peer,
-                res.src_kf,
-                np.asarray(res.transform, np.float64),
-                res.inliers,
-                res.rmse_m,
-            )
-        )
+        T = np.asarray(res.transform, np.float64)
+        e = InterAgentEdge(self.agent, res.dst_kf, peer, res.src_kf, T, res.inliers, res.rmse_m)
+        self.graph.add(e)
+        P_theirs = self._peer_pose.get(peer, {}).get(int(res.src_kf))
+        if P_theirs is not None:  # my camera <- their camera, with the poses of the check
+            self._set_cam(e, np.linalg.inv(np.asarray(served.pose, np.float64)) @ T @ P_theirs)
         return ack + self._resolve()
 
     def _on_announcement(self, peer: int, ann) -> list[tuple[int, object]]:
@@ -491,6 +494,8 @@ class LoopManager:
         ):
             if self.agent in (a, b) and peer not in (a, b):
                 continue  # an edge of mine only comes from the peer it links me to
+            if InterAgentEdge(a, ka, b, kb, np.eye(4), 0, 0.0).key() in self._cam:
+                continue  # mine, measured here: derived from the latest poses (_rederive)
             self.graph.add(InterAgentEdge(a, ka, b, kb, np.asarray(T), int(n), float(r)))
         return self._resolve()
 
@@ -539,6 +544,82 @@ class LoopManager:
             edge_rmse=np.array([e.rmse_m for e in es], np.float32),
         )
 
+    # ------------------------------------------------------------------ camera-level edges
+    def _pose(self, agent: int, kf: int) -> np.ndarray | None:
+        """Latest known pose of a keyframe of this agent or of a peer (its own frame)."""
+        if agent == self.agent:
+            P = self.pose_of(kf)
+        else:
+            P = self._peer_pose.get(agent, {}).get(kf)
+        return None if P is None else np.asarray(P, np.float64)
+
+    def _set_cam(self, e: InterAgentEdge, T_cam: np.ndarray) -> None:
+        """Remember an own edge's camera-level measurement: T_cam (4, 4) maps e.b's camera
+        (keyframe e.kf_b) into e.a's camera (keyframe e.kf_a)."""
+        k = e.key()
+        T = T_cam if e.a < e.b else np.linalg.inv(T_cam)  # stored oriented, a < b
+        self._cam[k] = np.asarray(T, np.float64).copy()
+        self._cam_check.setdefault(k, self._cam[k].copy())
+
+    def _derive(self, k: tuple[int, int, int, int], T_cam: np.ndarray) -> np.ndarray | None:
+        """T_ab (a < b) of edge k from a camera-level T_cam and the latest poses of both
+        keyframes: P_a T_cam P_b^-1; None while a pose is unknown."""
+        e = self.graph.edges[k]
+        Pa, Pb = self._pose(e.a, e.kf_a), self._pose(e.b, e.kf_b)
+        if Pa is None or Pb is None:
+            return None
+        return Pa @ T_cam @ np.linalg.inv(Pb)
+
+    def _rederive(self, eps: float = 1e-6) -> bool:
+        """Keyframe poses move after optimisation (own BA, the peer's pose updates): move
+        every own edge's T_ab with them. True if an edge changed by more than eps."""
+        import dataclasses
+
+        changed = False
+        for k, T_cam in self._cam.items():
+            e = self.graph.edges.get(k)
+            T = self._derive(k, T_cam) if e is not None else None
+            if T is None or np.abs(T - e.T_ab).max() <= eps:
+                continue
+            self.graph.edges[k] = dataclasses.replace(e, T_ab=T)
+            changed = True
+        return changed
+
+    # ------------------------------------------------------------------ refinement
+    def refine_todo(self, peer: int) -> list[tuple[tuple[int, int, int, int], int, np.ndarray]]:
+        """Own edges with `peer` not yet refined: (key, own keyframe id, T (4, 4) peer's
+        frame -> own frame), for the consistency-loss refinement (consistency.py)."""
+        with self.lock:
+            bad = set(self.solution.outliers)
+            out = []
+            for k, e in sorted(self.graph.edges.items()):
+                if k in self.refined or k in bad or {e.a, e.b} != {self.agent, peer}:
+                    continue
+                if e.a == self.agent:
+                    out.append((k, e.kf_a, e.T_ab.copy()))
+                else:
+                    out.append((k, e.kf_b, np.linalg.inv(e.T_ab)))
+            return out
+
+    def set_refinement(self, k, res) -> list[tuple[int, object]]:
+        """The outcome of refining edge k (a RefineResult, its T peer -> own): recorded for
+        frames.json; if accepted, the edge takes the refined T (and its camera-level
+        measurement follows), the frames are re-solved and announced."""
+        with self.lock:
+            e = self.graph.edges.get(k)
+            self.refined[k] = res.to_json()
+            if e is None or not res.accepted:
+                return []
+            T = np.asarray(res.T_ab, np.float64)
+            T_ab = T if e.a == self.agent else np.linalg.inv(T)
+            import dataclasses
+
+            self.graph.edges[k] = dataclasses.replace(e, T_ab=T_ab)
+            Pa, Pb = self._pose(e.a, e.kf_a), self._pose(e.b, e.kf_b)
+            if k in self._cam and Pa is not None and Pb is not None:
+                self._cam[k] = np.linalg.inv(Pa) @ T_ab @ Pb
+            return self._resolve()
+
     # ------------------------------------------------------------------ reports
     def frames_doc(self) -> dict:
         """frames.json: T own -> global, component, every edge with its support."""
@@ -565,12 +646,27 @@ class LoopManager:
                         "rmse_m": e.rmse_m,
                         "outlier": k in bad,
                         "t_s": self._accepted_s.get(k),
+                        **self._edge_extra(k),
                     }
                     for k, e in sorted(self.graph.edges.items())
                 ],
                 "checks": list(self.log),
                 "counts": self.counts_doc(),
             }
+
+    def _edge_extra(self, k) -> dict:
+        """frames.json extras of an edge: the camera-level measurement, T_ab_check (the
+        checked measurement moved by the latest poses, i.e. T_ab without the
+        refinement) and the refinement's outcome."""
+        out: dict = {"refined": bool(self.refined.get(k, {}).get("refined", False))}
+        if k in self._cam:
+            out["T_cam"] = np.round(self._cam[k], 8).tolist()
+            T = self._derive(k, self._cam_check[k])
+            if T is not None:
+                out["T_ab_check"] = np.round(T, 8).tolist()
+        if k in self.refined:
+            out["refinement"] = dict(self.refined[k])
+        return out
 
     def counts_doc(self) -> dict:
         with self.lock:

@@ -206,3 +206,92 @@ def test_spent_checks_come_back_with_time(agents):
     assert a.tick() == [] and a.counts.idle["budget"] >= 1
     clock.t += 10.0  # no new keyframe, but time passed
     assert [type(m).__name__ for _, m in a.tick()] == ["LoopRequest"]
+
+
+def _own_copy(agents, k, clock):
+    """A manager over a copy of agent k's poses (the test may move them)."""
+    intr, poses, descs, feats, _ = agents[k]
+    poses = {i: P.copy() for i, P in poses.items()}
+    m = LoopManager(k, intr, poses.get, LoopParams(), clock)
+    for kf in poses:
+        m.add_own_keyframe(kf, descs[kf], feats[kf])
+    return m, poses
+
+
+def test_edges_follow_the_keyframe_poses_after_optimisation(agents):
+    """An edge is a camera-to-camera measurement: when agent 2's keyframe poses move (its
+    optimisation re-expresses its map by G), T(2 -> global) moves with them on both
+    agents, and the camera-level transform of every edge stays what was measured."""
+    clock = Clock()
+    (a, _), (b, poses2) = _own_copy(agents, 1, clock), _own_copy(agents, 2, clock)
+    run({1: a, 2: b}, clock)
+    assert a.verified(2) and b.verified(1)
+    T_gt = np.linalg.inv(agents[1][4]) @ agents[2][4]
+    cams = {k: a._cam[k].copy() for k in a._cam}
+    assert cams and set(cams) == set(b._cam)
+    from mcnd.geometry.se3 import exp_np
+
+    G = exp_np(np.array([0.05, -0.03, 0.02, 0.0, 0.0, 0.03]))  # 6 cm, 1.7 degrees
+    for i in poses2:
+        poses2[i] = G @ poses2[i]
+    a.set_peer_poses(2, dict(poses2))  # the pose updates agent 2 sends
+    outs = a.tick() + b.tick()
+    assert any(m.TYPE == "frame_ann" for _, m in outs)  # the change is announced
+    for m in (a, b):
+        dt, dr = rigid_error(m.solution.T_to_global[2], T_gt @ np.linalg.inv(G))
+        assert dt <= 0.02 and dr <= 1.0, (m.agent, dt, dr)
+        for k, e in m.graph.edges.items():
+            Pa, Pb = m._pose(e.a, e.kf_a), m._pose(e.b, e.kf_b)
+            np.testing.assert_allclose(np.linalg.inv(Pa) @ e.T_ab @ Pb, cams[k], atol=1e-6)
+    # the stale frame (before this change) would be G's 6 cm off
+    assert rigid_error(T_gt, T_gt @ np.linalg.inv(G))[0] > 0.05
+    # quiet once it has followed
+    assert not any(m.TYPE == "frame_ann" for _, m in a.tick() + b.tick())
+
+
+def test_a_refinement_replaces_the_edge_and_is_recorded(agents):
+    from mcnd.collab.consistency import RefineResult
+    from mcnd.geometry.se3 import exp_np
+
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock) for k in (1, 2)}
+    run(mgrs, clock)
+    # agent 2 refines (its T to the global frame moves, so it announces)
+    a, b = mgrs[2], mgrs[1]
+    todo = a.refine_todo(1)
+    assert todo and {k for k, _, _ in todo} == set(a.graph.edges)
+    k, kf, T = todo[0]
+    e = a.graph.edges[k]
+    assert kf == (e.kf_a if e.a == 2 else e.kf_b)
+    np.testing.assert_allclose(T, e.T_ab if e.a == 2 else np.linalg.inv(e.T_ab))
+    D = exp_np(np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    res = RefineResult(T @ D, T @ D, 2.0, 1.0, 5, True, 0.03, 0.0, 500, 2000, 1.0)
+    out = a.set_refinement(k, res)
+    assert any(m.TYPE == "frame_ann" for _, m in out)
+    np.testing.assert_allclose(a.graph.edges[k].T_ab, T @ D if e.a == 2 else np.linalg.inv(T @ D))
+    a.tick()  # re-derivation keeps the refined measurement
+    np.testing.assert_allclose(a.graph.edges[k].T_ab, T @ D if e.a == 2 else np.linalg.inv(T @ D))
+    # the peer's announcement does not undo it (an own edge follows its own measurement)
+    for _, msg in out:
+        b.on_message(2, wire(msg, 2))
+    a.on_message(1, wire(b._announcement(), 1))
+    np.testing.assert_allclose(a.graph.edges[k].T_ab, T @ D if e.a == 2 else np.linalg.inv(T @ D))
+    edge = next(x for x in a.frames_doc()["edges"] if (x["a"], x["kf_a"], x["b"], x["kf_b"]) == k)
+    assert edge["refined"] and edge["refinement"]["delta_cm"] == 3.0
+    assert edge["refinement"]["loss_before"] == 2.0 and edge["refinement"]["loss_after"] == 1.0
+    # T_ab_check: the measurement as checked, without the refinement
+    assert rigid_error(np.array(edge["T_ab_check"]), np.array(edge["T_ab"]))[0] == pytest.approx(
+        0.03, abs=1e-6
+    )
+    assert k not in {x for x, _, _ in a.refine_todo(1)}
+    # a refinement that was not accepted changes nothing but is recorded
+    k2 = next((x for x, _, _ in a.refine_todo(1)), None)
+    if k2 is not None:
+        before = a.graph.edges[k2].T_ab.copy()
+        rej = RefineResult(T, T @ D, 1.0, 1.5, 3, False, 0.01, 0.0, 500, 2000, 1.0, "no_gain")
+        assert a.set_refinement(k2, rej) == []
+        np.testing.assert_allclose(a.graph.edges[k2].T_ab, before)
+        doc = next(
+            x for x in a.frames_doc()["edges"] if (x["a"], x["kf_a"], x["b"], x["kf_b"]) == k2
+        )
+        assert doc["refined"] is False and doc["refinement"]["reason"] == "no_gain"
