@@ -19,6 +19,13 @@ the run against the ground truth:
   (accepted at ICP fitness >= 0.3 and inlier RMSE <= 1.5 cm);
 - registration error of T(agent 2 -> agent 1) (cm, degrees) from the
   agents' frames.json;
+- "+ geometric check" scores the edges as checked (frames.json T_ab_check:
+  the RANSAC + ICP measurement moved by the latest keyframe poses, the
+  agent-frame graph re-solved from them here); "+ consistency-loss
+  refinement" scores the frames the agents ended with (T_ab: refined where
+  the refinement was accepted, mcnd/collab/consistency.py). One run gives
+  both: the rest of that run (distillation, later checks) saw the refined
+  frames;
 - global ATE RMSE (cm): both agents' global_traj.txt with ONE SE(3)
   alignment; the "single agents" row does the same with the own-frame
   traj.txt (what the agents have without registration);
@@ -26,8 +33,7 @@ the run against the ground truth:
   the wire by channel, and whether the weights channel was silent until the
   pair was verified.
 
-The consistency-loss refinement and stage two (issue #8 items 5) are not
-implemented; their rows say so.
+Stage two (issue #8 item 5, second part) is not implemented; its row says so.
 """
 
 from __future__ import annotations
@@ -46,8 +52,9 @@ sys.path.insert(0, str(ROOT))
 
 from mcnd.collab.align import rigid_error  # noqa: E402
 from mcnd.collab.descriptors import similarity_matrix  # noqa: E402
+from mcnd.collab.frames import AgentFrameGraph, InterAgentEdge  # noqa: E402
 from mcnd.data import open_sequence  # noqa: E402
-from mcnd.eval.trajectory import global_ate, read_trajectory  # noqa: E402
+from mcnd.eval.trajectory import Trajectory, global_ate, read_trajectory  # noqa: E402
 
 MCND = [sys.executable, "-m", "cli.main"]
 COVIS_MIN = 0.05
@@ -113,6 +120,16 @@ def o3d_register(fa, fb, K: np.ndarray) -> tuple[np.ndarray, float, float, float
         pb, pa, 0.03, r.transformation, reg.TransformationEstimationPointToPlane()
     )
     return np.asarray(icp.transformation), icp.fitness, icp.inlier_rmse, time.perf_counter() - t0
+
+
+def checked_frames(doc: dict, me: int) -> dict[int, np.ndarray]:
+    """T own -> global of every agent as `me` would solve it from the edges as checked
+    (T_ab_check where frames.json has it), without the consistency-loss refinement."""
+    g = AgentFrameGraph()
+    for e in doc["edges"]:
+        T = np.array(e.get("T_ab_check", e["T_ab"]))
+        g.add(InterAgentEdge(e["a"], e["kf_a"], e["b"], e["kf_b"], T, e["inliers"], e["rmse_m"]))
+    return g.solve(me).T_to_global
 
 
 def prec_rec(tp: int, n_pos_pred: int, n_true: int) -> tuple[float | None, float | None]:
@@ -194,7 +211,7 @@ def main() -> None:
             (e for e in frames[k]["edges"] if {(e["a"], e["kf_a"]), (e["b"], e["kf_b"])}
              == {(k, c["my_kf"]), (c["peer"], c["peer_kf"])}), None,
         )  # fmt: skip
-        T = np.array(e["T_ab"])  # b's frame -> a's frame
+        T = np.array(e.get("T_ab_check", e["T_ab"]))  # b's frame -> a's frame, as checked
         g0a, g0b = frame(e["a"], 0).pose, frame(e["b"], 0).pose
         dt, dr = rigid_error(T, np.linalg.inv(g0a) @ g0b)
         false_acc += dt > 0.05 or dr > 3.0
@@ -202,12 +219,19 @@ def main() -> None:
     p, r = prec_rec(tp_g, sum(acc), sum(g_true))
     T21 = np.array(frames[1]["T_to_global_all"].get("2", np.eye(4).tolist()))
     gt21 = np.linalg.inv(frame(1, 0).pose) @ frame(2, 0).pose
-    dt, dr = rigid_error(T21, gt21)
+    dt_ref, dr_ref = rigid_error(T21, gt21)
     registered = frames[1]["component"] == [1, 2]
     ests = [read_trajectory(run / f"agent{k}" / "global_traj.txt") for k in (1, 2)]
     gts = [read_trajectory(scene / f"agent{k}" / "traj.txt") for k in (1, 2)]
-    g_ate = global_ate(ests, gts)[0].rmse_cm
+    g_ate_ref = global_ate(ests, gts)[0].rmse_cm
     own = [read_trajectory(run / f"agent{k}" / "traj.txt") for k in (1, 2)]
+    chk = {k: checked_frames(frames[k], k) for k in (1, 2)}
+    dt, dr = rigid_error(chk[1].get(2, np.eye(4)), gt21)
+    g_ate = global_ate(
+        [Trajectory(chk[k].get(k, np.eye(4))[None] @ own[k - 1].poses, own[k - 1].timestamps)
+         for k in (1, 2)], gts,
+    )[0].rmse_cm  # fmt: skip
+    refs = [(k, e["refinement"]) for k in (1, 2) for e in frames[k]["edges"] if "refinement" in e]
     own_ate = global_ate(own, gts)[0].rmse_cm
     each = [global_ate([own[i]], [gts[i]])[0].rmse_cm for i in (0, 1)]
     first = [frames[k]["counts"]["first_accept_s"] for k in (1, 2)]
@@ -244,7 +268,21 @@ def main() -> None:
          med[0] * 100 if med[0] is not None else None, med[1], None,
          f"{o3_ok} accepted; {np.mean(o3_s) * 1e3:.0f} ms/pair (per-pair error, median)"),
     )  # fmt: skip
-    rows.append(("+ consistency-loss refinement", None, None, None, None, None, "not implemented"))
+    n_acc = sum(r["refined"] for _, r in refs)
+    why: dict[str, int] = {}
+    for _, r in refs:
+        if not r["refined"]:
+            why[r["reason"]] = why.get(r["reason"], 0) + 1
+    moved = [r["delta_cm"] for _, r in refs if r["refined"]]
+    rows.append(
+        ("+ consistency-loss refinement", None, None,
+         dt_ref * 100 if registered else None, dr_ref if registered else None,
+         g_ate_ref if registered else None,
+         f"{len(refs)} edge refinements (both agents), {n_acc} accepted"
+         + (f" (moved {min(moved):.2f}-{max(moved):.2f} cm)" if moved else "")
+         + (f", kept: {why}" if why else "")
+         + (f", {np.mean([r['seconds'] for _, r in refs]):.1f} s each" if refs else "")),
+    )  # fmt: skip
     rows.append(("+ stage two", None, None, None, None, None, "not implemented"))
 
     def f(x, fmt="{:.3f}"):
@@ -273,7 +311,11 @@ def main() -> None:
         print(f"{ka} -> {kb}   " + " ".join(f"{by[c]:>10d}" for c in chans)
               + f"  {'silent' if silent else 'NOT silent'}")  # fmt: skip
     if a.json:
-        a.json.write_text(json.dumps({"rows": rows, "traffic": traffic}, indent=1, default=str))
+        a.json.write_text(
+            json.dumps(
+                {"rows": rows, "traffic": traffic, "refinements": refs}, indent=1, default=str
+            )
+        )
 
 
 if __name__ == "__main__":

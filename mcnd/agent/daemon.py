@@ -523,8 +523,8 @@ class Daemon:
             if held.version != self.fusion.version_of(peer):
                 self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
             self.fusion.set_peer_keyframes(peer, poses)
-            if self.refine_rays > 0 and not final:
-                self._refine_edges(peer)  # before distillation makes the two fields agree
+            if self.refine_rays > 0:  # before distillation makes the two fields agree
+                self._refine_edges(peer, send=not final)  # final: the links are closed
                 frames = self._peer_frames()
             if not self.fusion.due(peer, any_time=final):
                 continue
@@ -545,7 +545,7 @@ class Daemon:
                 )
         return ran
 
-    def _refine_edges(self, peer: int) -> None:
+    def _refine_edges(self, peer: int, send: bool = True) -> None:
         """Refine this agent's not yet refined edges with `peer` by the consistency loss
         (mcnd.collab.consistency): own field vs the peer's (its weights as held by fusion)
         on rays of the edge's own keyframe; the loop manager keeps the outcome."""
@@ -573,7 +573,9 @@ class Daemon:
             res = refine_registration(
                 own_q, peer_q, T, o, d, dep, p.renderer, self.fusion.truncation_m
             )
-            self._send_all(self.loops.set_refinement(key, res))
+            out = self.loops.set_refinement(key, res)
+            if send:
+                self._send_all(out)
             log.info(
                 "agent %d: edge %s refined by the consistency loss: %s (%.2f cm, %.2f deg,"
                 " loss %.4f -> %.4f, %d iters, %.1f s)%s",

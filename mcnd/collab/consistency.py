@@ -8,6 +8,13 @@ Levenberg-Marquardt damping on a twist, each residual Huber-weighted (IRLS):
 
     r_depth = (d_b - d_a) / depth_scale_m        one per ray (volume-rendered depth)
     r_rgb   = (c_b - c_a) / rgb_scale            three per ray (rendered colour)
+
+Both fields are rendered by the same renderer (its beta), with samples only
+within +-render_band_m of the sensor depth and the result normalised by the
+accumulated weight: over a whole ray, the free-space density of an SDF
+renderer whose beta is not yet small (sigmoid(-trunc / beta) / beta, about
+0.3 / m at beta 2 cm) ends most rays long before the surface, and the
+rendered depth says little about where the surface is.
     r_sdf   = (s_b - s_a) * trunc / sdf_scale_m  one per point (SDF, metres)
 
     L = sum_k w_k mean_i huber(r_ki)             (k: depth, rgb, sdf)
@@ -44,15 +51,20 @@ Query = Callable[..., object]  # (x (N, 3), with_color=True, color_mask=None) ->
 
 @dataclass
 class RefineParams:
-    """iters: LM iterations (each one forward + a few backward passes); sdf_per_ray:
+    """iters: LM iterations (each one forward + a few backward passes); render_samples:
+    samples a ray within +-render_band_m of the sensor depth; sdf_per_ray:
     points per ray within +-band_m of the sensor depth; scales turn residuals into
     units of about one expected error; huber: kernel threshold in those units;
     w_*: weights of the three terms; min_acc: rendered opacity for a ray to count;
+    prior_*: a Gaussian prior at the start (0.5 |delta / prior|^2 added to L while
+    solving; loss_before / loss_after are L without it);
     gate_m: own render within this of the sensor depth; max_step_*: trust region of
     one step; max_delta_*: the largest accepted correction; min_gain: the relative
     loss drop needed; min_rays: fewer usable rays and nothing is tried."""
 
     iters: int = 12
+    render_samples: int = 16
+    render_band_m: float = 0.06
     sdf_per_ray: int = 4
     band_m: float = 0.03
     depth_scale_m: float = 0.01
@@ -66,9 +78,11 @@ class RefineParams:
     gate_m: float = 0.05
     max_step_m: float = 0.02
     max_step_deg: float = 1.0
+    prior_m: float = 0.25
+    prior_deg: float = 10.0
     max_delta_m: float = 0.05
     max_delta_deg: float = 2.0
-    min_gain: float = 0.02
+    min_gain: float = 0.05
     min_rays: int = 32
 
 
@@ -156,11 +170,23 @@ def refine_registration(
 
     if len(o) < p.min_rays:
         return fail("too_few_rays", len(o))
+    from mcnd.render.renderer import Renderer
+
+    band = Renderer(
+        0, p.render_samples, p.render_band_m, renderer.near, renderer.far,
+        renderer.truncation, float(renderer.beta.detach()), renderer.beta_min,
+    ).requires_grad_(False)  # fmt: skip
+
+    def render(q):
+        """Depth (R,), colour (R, 3) normalised by the accumulated weight, and it (R,)."""
+        rb = band.render(q, o, d, dep, perturb=False)
+        acc = rb.out.acc.clamp(min=1e-6)
+        return rb.out.depth / acc, rb.out.rgb / acc[:, None], rb.out.acc
+
     with torch.no_grad():
-        ra = renderer.render(own, o, d, dep, perturb=False)
-        d_a, c_a = ra.out.depth, ra.out.rgb
+        d_a, c_a, acc_a = render(own)
         s_a = own(xs.reshape(-1, 3), with_color=False).sdf.view(len(o), n_s)
-    ray_ok = (ra.out.acc >= p.min_acc) & ((d_a - dep).abs() <= p.gate_m)
+    ray_ok = (acc_a >= p.min_acc) & ((d_a - dep).abs() <= p.gate_m)
 
     def evaluate(M: np.ndarray, mask: torch.Tensor | None, jac: bool):
         """M (4, 4): own frame -> peer frame. Returns (L, H (6, 6), b (6,), rb, sb)."""
@@ -174,7 +200,7 @@ def refine_registration(
             return peer(y, with_color=with_color, color_mask=color_mask)
 
         with torch.set_grad_enabled(jac):
-            rb = renderer.render(q, o, d, dep, perturb=False)
+            rb = render(q)
             p_r = rec["p"]
             p_s = (xs.reshape(-1, 3) @ R.T + t).detach().requires_grad_(jac)
             sb = peer(p_s, with_color=False).sdf.view(len(o), n_s)
@@ -183,9 +209,9 @@ def refine_registration(
         m_r, m_s = mask
         terms = []
         if m_r.any():
-            terms.append((p.w_depth, (rb.out.depth - d_a)[m_r] / p.depth_scale_m, p_r, "ray"))
+            terms.append((p.w_depth, (rb[0] - d_a)[m_r] / p.depth_scale_m, p_r, "ray"))
             for ch in range(3):
-                r = (rb.out.rgb[:, ch] - c_a[:, ch])[m_r] / p.rgb_scale
+                r = (rb[1][:, ch] - c_a[:, ch])[m_r] / p.rgb_scale
                 terms.append((p.w_rgb / 3, r, p_r, "ray"))
         if m_s.any():
             terms.append((p.w_sdf, (sb - s_a)[m_s] * truncation_m / p.sdf_scale_m, p_s, "pt"))
@@ -211,13 +237,24 @@ def refine_registration(
 
     M0 = np.linalg.inv(T0)
     _, _, _, rb0, sb0 = evaluate(M0, None, jac=False)
-    m_r = ray_ok & (rb0.out.acc >= p.min_acc)
+    m_r = ray_ok & (rb0[2] >= p.min_acc)
     m_s = m_r[:, None] & (s_a.abs() < 0.999) & (sb0.abs() < 0.999)
     if int(m_r.sum()) < p.min_rays:
         return fail("too_few_rays", int(m_r.sum()))
     mask = (m_r, m_s)
+    # a weak prior at the start (prior_m, prior_deg): directions the fields do not
+    # constrain (a floor alone leaves three) stay where the check put them
+    Wp = torch.tensor([1 / p.prior_m] * 3 + [1 / np.radians(p.prior_deg)] * 3, dtype=torch.float64)
+    M0t = torch.as_tensor(M0, dtype=torch.float64)
+
+    def with_prior(M, L, H, b):
+        delta = se3.log(torch.as_tensor(M, dtype=torch.float64) @ se3.inv(M0t))
+        r = Wp * delta
+        return L + 0.5 * float(r @ r), H + torch.diag(Wp * Wp), b + Wp * r
+
     L0, H, b, _, _ = evaluate(M0, mask, jac=True)
     M, L, lam, iters = M0, L0, 1e-3, 0
+    F, H, b = with_prior(M0, L0, H, b)
     max_rho, max_phi = p.max_step_m, np.radians(p.max_step_deg)
     for _ in range(p.iters):
         iters += 1
@@ -228,8 +265,9 @@ def refine_registration(
         xi = xi * s
         M_new = se3.exp(xi).numpy() @ M
         L_new, H_new, b_new, _, _ = evaluate(M_new, mask, jac=True)
-        if np.isfinite(L_new) and L_new < L:
-            M, L, H, b = M_new, L_new, H_new, b_new
+        F_new, H_new, b_new = with_prior(M_new, L_new, H_new, b_new)
+        if np.isfinite(F_new) and F_new < F:
+            M, L, F, H, b = M_new, L_new, F_new, H_new, b_new
             lam = max(lam / 3, 1e-6)
             if float(xi.norm()) < 1e-6:
                 break
