@@ -494,9 +494,14 @@ class LoopManager:
         ):
             if self.agent in (a, b) and peer not in (a, b):
                 continue  # an edge of mine only comes from the peer it links me to
-            if InterAgentEdge(a, ka, b, kb, np.eye(4), 0, 0.0).key() in self._cam:
+            e = InterAgentEdge(a, ka, b, kb, np.asarray(T, np.float64), int(n), float(r))
+            if e.key() in self._cam:
                 continue  # mine, measured here: derived from the latest poses (_rederive)
-            self.graph.add(InterAgentEdge(a, ka, b, kb, np.asarray(T), int(n), float(r)))
+            self.graph.add(e)
+            if self.agent in (a, b):  # mine, its result lost: follow the poses from now on
+                Pa, Pb = self._pose(a, ka), self._pose(b, kb)
+                if Pa is not None and Pb is not None:
+                    self._set_cam(e, np.linalg.inv(Pa) @ e.T_ab @ Pb)
         return self._resolve()
 
     # ------------------------------------------------------------------ frames

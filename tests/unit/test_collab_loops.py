@@ -295,3 +295,17 @@ def test_a_refinement_replaces_the_edge_and_is_recorded(agents):
             x for x in a.frames_doc()["edges"] if (x["a"], x["kf_a"], x["b"], x["kf_b"]) == k2
         )
         assert doc["refined"] is False and doc["refinement"]["reason"] == "no_gain"
+
+
+def test_an_edge_known_only_from_the_announcement_follows_the_poses_too(agents):
+    """Every align_res is lost: the server learns its edges from the checker's frame
+    announcement, and from then on derives them from the poses like its own."""
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock, max_tries=1) for k in (1, 2)}
+    run(mgrs, clock, drop=lambda peer, msg: msg.TYPE == "align_res")
+    a, b = mgrs[1], mgrs[2]
+    assert a.graph.edges and b.graph.edges.keys() == a.graph.edges.keys()
+    assert b.counts.results_applied == a.counts.results_applied == 0
+    for k, e in b.graph.edges.items():
+        assert k in b._cam  # camera-level from the announced T and the poses b knows
+        np.testing.assert_allclose(e.T_ab, a.graph.edges[k].T_ab, atol=1e-6)
