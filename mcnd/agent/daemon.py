@@ -231,6 +231,10 @@ class Daemon:
         # our keyframes: id -> (frame index, timestamp, descriptor); poses as last sent
         self.my_kfs: dict[int, tuple[int, float, np.ndarray]] = {}
         self.sent_poses: dict[int, np.ndarray] = {}
+        # a leaf lock for sent_poses (written under self.lock too): own_pose is called by
+        # the LoopManager under its own lock, and this daemon calls the LoopManager while
+        # holding self.lock (status_doc, _on_message), so own_pose must not take self.lock
+        self._pose_lock = threading.Lock()
         self.pose_version = 0
         self._last_pose_send = 0.0
         self.snapshot: tuple[int, dict[str, np.ndarray]] | None = None
@@ -280,8 +284,9 @@ class Daemon:
                 self._send(peer, msg)
 
     def own_pose(self, kf_id: int) -> np.ndarray | None:
-        """The keyframe's pose as last sent to the peers (own frame)."""
-        with self.lock:
+        """The keyframe's pose as last sent to the peers (own frame); takes only the leaf
+        lock (the LoopManager calls it holding its own lock)."""
+        with self._pose_lock:
             T = self.sent_poses.get(kf_id)
             return None if T is None else T.copy()
 
@@ -429,7 +434,8 @@ class Daemon:
         pose = np.asarray(self.pipeline.keyframe_poses()[kf_id], dtype=np.float64)
         with self.lock:
             self.my_kfs[kf_id] = (int(frame.index), float(frame.timestamp), desc)
-            self.sent_poses[kf_id] = pose.copy()
+            with self._pose_lock:
+                self.sent_poses[kf_id] = pose.copy()
             self.progress.keyframes = len(self.my_kfs)
         if self.loops is not None and self.check_features is not None:
             self.loops.add_own_keyframe(kf_id, desc, self.check_features(frame))
@@ -470,8 +476,9 @@ class Daemon:
             ]
             if not moved:
                 return
-            for k in moved:
-                self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
+            with self._pose_lock:
+                for k in moved:
+                    self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
             self.pose_version += 1
             self.progress.pose_update_batches += 1
             msg = PoseUpdates(
@@ -524,7 +531,7 @@ class Daemon:
                 self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
             self.fusion.set_peer_keyframes(peer, poses)
             if self.refine_rays > 0:  # before distillation makes the two fields agree
-                self._refine_edges(peer, send=not final)  # final: the links are closed
+                self._refine_edges(peer, final)
                 frames = self._peer_frames()
             if not self.fusion.due(peer, any_time=final):
                 continue
@@ -545,10 +552,13 @@ class Daemon:
                 )
         return ran
 
-    def _refine_edges(self, peer: int, send: bool = True) -> None:
-        """Refine this agent's not yet refined edges with `peer` by the consistency loss
+    def _refine_edges(self, peer: int, final: bool = False) -> None:
+        """Refine this agent's edges with `peer` by the consistency loss
         (mcnd.collab.consistency): own field vs the peer's (its weights as held by fusion)
-        on rays of the edge's own keyframe; the loop manager keeps the outcome."""
+        on rays of the edge's own keyframe; the loop manager keeps the outcome. Once when
+        the peer's weights are first held, and once more at the final round (the fields
+        are then mature; the links are closed, so nothing is sent) for an edge whose
+        first refinement was not accepted."""
         import torch
 
         from mcnd.collab.consistency import keyframe_rays, refine_registration
@@ -558,7 +568,7 @@ class Daemon:
             return
         p = self.pipeline
         gen = torch.Generator().manual_seed(self.agent * 1000 + peer)
-        for key, kf, T in self.loops.refine_todo(peer):
+        for key, kf, T in self.loops.refine_todo(peer, max_tries=2 if final else 1):
             slot = p.store.slot_of(kf)
             if slot is None:
                 continue
@@ -574,7 +584,7 @@ class Daemon:
                 own_q, peer_q, T, o, d, dep, p.renderer, self.fusion.truncation_m
             )
             out = self.loops.set_refinement(key, res)
-            if send:
+            if not final:
                 self._send_all(out)
             log.info(
                 "agent %d: edge %s refined by the consistency loss: %s (%.2f cm, %.2f deg,"

@@ -110,7 +110,8 @@ class LoopManager:
     """Inter-agent loop closure for agent `agent` (thread-safe; see the module doc).
 
     pose_of(kf_id) -> (4, 4) current camera-to-world pose of an own keyframe
-    (own frame) or None; intrinsics: of the own keyframes; clock: seconds.
+    (own frame) or None; it is called under this manager's lock, so it must not wait
+    on a lock its caller may hold while calling the manager; intrinsics: of the own keyframes; clock: seconds.
     """
 
     def __init__(
@@ -591,14 +592,20 @@ class LoopManager:
         return changed
 
     # ------------------------------------------------------------------ refinement
-    def refine_todo(self, peer: int) -> list[tuple[tuple[int, int, int, int], int, np.ndarray]]:
-        """Own edges with `peer` not yet refined: (key, own keyframe id, T (4, 4) peer's
-        frame -> own frame), for the consistency-loss refinement (consistency.py)."""
+    def refine_todo(
+        self, peer: int, max_tries: int = 1
+    ) -> list[tuple[tuple[int, int, int, int], int, np.ndarray]]:
+        """Own edges with `peer` whose refinement was not accepted in fewer than max_tries
+        tries: (key, own keyframe id, T (4, 4) peer's frame -> own frame), for the
+        consistency-loss refinement (consistency.py)."""
         with self.lock:
             bad = set(self.solution.outliers)
             out = []
             for k, e in sorted(self.graph.edges.items()):
-                if k in self.refined or k in bad or {e.a, e.b} != {self.agent, peer}:
+                if k in bad or {e.a, e.b} != {self.agent, peer}:
+                    continue
+                r = self.refined.get(k)
+                if r is not None and (r["refined"] or r["attempts"] >= max_tries):
                     continue
                 if e.a == self.agent:
                     out.append((k, e.kf_a, e.T_ab.copy()))
@@ -612,7 +619,8 @@ class LoopManager:
         measurement follows), the frames are re-solved and announced."""
         with self.lock:
             e = self.graph.edges.get(k)
-            self.refined[k] = res.to_json()
+            tries = self.refined.get(k, {}).get("attempts", 0) + 1
+            self.refined[k] = {**res.to_json(), "attempts": tries}
             if e is None or not res.accepted:
                 return []
             T = np.asarray(res.T_ab, np.float64)

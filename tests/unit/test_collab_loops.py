@@ -295,6 +295,11 @@ def test_a_refinement_replaces_the_edge_and_is_recorded(agents):
             x for x in a.frames_doc()["edges"] if (x["a"], x["kf_a"], x["b"], x["kf_b"]) == k2
         )
         assert doc["refined"] is False and doc["refinement"]["reason"] == "no_gain"
+        assert doc["refinement"]["attempts"] == 1
+        # tried once: not again, unless a second try is allowed (the daemon's final round)
+        assert k2 not in {x for x, _, _ in a.refine_todo(1)}
+        assert k2 in {x for x, _, _ in a.refine_todo(1, max_tries=2)}
+        assert k not in {x for x, _, _ in a.refine_todo(1, max_tries=2)}  # accepted: done
 
 
 def test_an_edge_known_only_from_the_announcement_follows_the_poses_too(agents):
