@@ -164,21 +164,25 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
         assert dt <= 0.02 and dr <= 1.0, (k, dt, dr, fr["edges"])
         assert all(e["inliers"] >= 12 for e in fr["edges"])
     np.testing.assert_allclose(frames[1]["T_to_global"], np.eye(4), atol=1e-9)
-    # both hold the same edges: the same checked measurements; each end then refines its
-    # copy with its own field against the other's (consistency.py) and moves it with its
-    # own view of both agents' keyframe poses, so the copies agree within that
+    # both hold the same edges: the same checked measurements (T_ab_check, moved by each
+    # end's view of both agents' keyframe poses, which agree once the final poses are
+    # sent); each end then refines its own copy with its own field against the other's
+    # (consistency.py), a bounded correction kept only when the loss dropped
     key = lambda e: (e["a"], e["kf_a"], e["b"], e["kf_b"])  # noqa: E731
     e1s, e2s = ({key(e): e for e in frames[k]["edges"]} for k in (1, 2))
     assert e1s.keys() == e2s.keys() and e1s
     for k in e1s:
-        dt, dr = rigid_error(np.array(e1s[k]["T_ab"]), np.array(e2s[k]["T_ab"]))
-        assert dt <= 0.01 and dr <= 0.5, (k, dt, dr)
         assert "T_cam" in e1s[k] or "T_cam" in e2s[k]  # the checker's end has it
-        for e in (e1s[k], e2s[k]):
-            if e["refined"]:  # an accepted refinement is a bounded correction
+        chk = [np.array(e.get("T_ab_check", e["T_ab"])) for e in (e1s[k], e2s[k])]
+        dt, dr = rigid_error(chk[0], chk[1])
+        assert dt <= 0.005 and dr <= 0.3, (k, dt, dr)
+        for e, T in zip((e1s[k], e2s[k]), chk, strict=True):
+            if e["refined"]:
                 r = e["refinement"]
                 assert r["delta_cm"] <= 5.0 and r["delta_deg"] <= 2.0
                 assert r["loss_after"] < r["loss_before"]
+            else:
+                np.testing.assert_allclose(e["T_ab"], T, atol=1e-6)
     for a, b in ((1, 2), (2, 1)):
         d = run / f"agent{a}"
         rec = read_json(d / "peers" / f"agent{b}.json")
