@@ -132,6 +132,74 @@ def checked_frames(doc: dict, me: int) -> dict[int, np.ndarray]:
     return g.solve(me).T_to_global
 
 
+def offline_refine(run: Path, frames: dict, gt0: dict) -> tuple[dict, list]:
+    """Refine each agent's own edges from T_ab_check on its final field and the peer's
+    weights it holds (mcnd.collab.consistency, the daemon's defaults, 384 rays of the
+    edge's own keyframe); returns {agent: T own -> global from the refined edges} and a
+    row per edge (agent, key, error before cm / deg, after cm / deg, accepted)."""
+    import torch
+
+    from mcnd.agent.checkpoint import load_checkpoint
+    from mcnd.collab.consistency import refine_registration
+    from mcnd.config import load_config
+    from mcnd.field.hybrid import SubmapChain
+    from mcnd.render.rays import pixel_rays
+    from mcnd.render.renderer import make_renderer
+
+    sols, out = {}, []
+    for k, doc in frames.items():
+        d = run / f"agent{k}"
+        state, kf, versions = load_checkpoint(d / "checkpoint")
+        cfg = load_config(path=d / "config.toml")
+        chains = {}
+        ends = {x for e in doc["edges"] if k in (e["a"], e["b"]) for x in (e["a"], e["b"])}
+        for who, st in ((k, state),) + tuple(
+            (p, {n[2:]: v for n, v in np.load(d / "peers" / f"agent{p}_weights.npz").items()})
+            for p in sorted(ends - {k})
+        ):
+            c = SubmapChain(cfg.field)
+            c.load_state({n: v for n, v in st.items() if n.startswith("submap")})
+            c.eval().requires_grad_(False)
+            chains[who] = c
+        ren = make_renderer(cfg.render, cfg.mapping.truncation_m)
+        with torch.no_grad():
+            ren.log_beta.fill_(float(np.asarray(state["renderer.log_beta"]).ravel()[0]))
+        w, h, fx, fy, cx, cy = versions["intrinsics"]
+        Kt = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]], dtype=torch.float32)
+        ids = [int(i) for i in kf["ids"]]
+        g = AgentFrameGraph()
+        for e in doc["edges"]:
+            T_ab = np.array(e.get("T_ab_check", e["T_ab"]))
+            if k in (e["a"], e["b"]) and (e["kf_a"] if k == e["a"] else e["kf_b"]) in ids:
+                mine, peer = (e["kf_a"], e["b"]) if k == e["a"] else (e["kf_b"], e["a"])
+                T = T_ab if k == e["a"] else np.linalg.inv(T_ab)
+                s = ids.index(mine)
+                o, dirs = pixel_rays(
+                    torch.tensor(kf["uv"], dtype=torch.float32), Kt,
+                    torch.tensor(kf["poses"][s], dtype=torch.float32),
+                )  # fmt: skip
+                dep = torch.tensor(kf["depth"][s], dtype=torch.float32)
+                pick = torch.randint(0, len(o), (384,), generator=torch.Generator().manual_seed(0))
+
+                def q(c):
+                    return lambda pts, with_color=True, color_mask=None: c.query(
+                        pts, None, with_color, color_mask
+                    )
+
+                res = refine_registration(
+                    q(chains[k]), q(chains[peer]), T, o[pick], dirs[pick], dep[pick], ren,
+                    cfg.mapping.truncation_m,
+                )  # fmt: skip
+                T_gt = np.linalg.inv(gt0[k]) @ gt0[peer]
+                e0, e1 = rigid_error(T, T_gt), rigid_error(res.T_ab, T_gt)
+                out.append((k, (e["a"], e["kf_a"], e["b"], e["kf_b"]), e0, e1, res.accepted))
+                T_ab = res.T_ab if k == e["a"] else np.linalg.inv(res.T_ab)
+            g.add(InterAgentEdge(e["a"], e["kf_a"], e["b"], e["kf_b"], T_ab, e["inliers"],
+                                 e["rmse_m"]))  # fmt: skip
+        sols[k] = g.solve(k).T_to_global
+    return sols, out
+
+
 def prec_rec(tp: int, n_pos_pred: int, n_true: int) -> tuple[float | None, float | None]:
     return (tp / n_pos_pred if n_pos_pred else None, tp / n_true if n_true else None)
 
@@ -146,6 +214,12 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --out")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--offline-refine",
+        action="store_true",
+        help="also refine every edge on the agents' final fields (checkpoints and the peers'"
+        " weights they hold), from the checked T, and score that",
+    )
     a = ap.parse_args()
     out: Path = a.out
     scene, run = out / "scene", out / "swarm"
@@ -283,6 +357,21 @@ def main() -> None:
          + (f", kept: {why}" if why else "")
          + (f", {np.mean([r['seconds'] for _, r in refs]):.1f} s each" if refs else "")),
     )  # fmt: skip
+    if a.offline_refine:
+        sols, per_edge = offline_refine(run, frames, {k: frame(k, 0).pose for k in (1, 2)})
+        dt_o, dr_o = rigid_error(sols[1].get(2, np.eye(4)), gt21)
+        g_ate_o = global_ate(
+            [Trajectory(sols[k].get(k, np.eye(4))[None] @ own[k - 1].poses,
+                        own[k - 1].timestamps) for k in (1, 2)], gts,
+        )[0].rmse_cm  # fmt: skip
+        acc_o = [x for x in per_edge if x[4]]
+        rows.append(
+            ("  refinement on the final fields (offline)", None, None,
+             dt_o * 100 if registered else None, dr_o if registered else None,
+             g_ate_o if registered else None,
+             f"{len(per_edge)} edge copies, {len(acc_o)} accepted; per copy cm before -> after: "
+             + ", ".join(f"{x[2][0] * 100:.2f}->{x[3][0] * 100:.2f}" for x in per_edge)),
+        )  # fmt: skip
     rows.append(("+ stage two", None, None, None, None, None, "not implemented"))
 
     def f(x, fmt="{:.3f}"):
