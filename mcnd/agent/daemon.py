@@ -184,6 +184,7 @@ class Daemon:
         loop_period_s: float = 0.2,
         fusion: Any = None,
         refine_rays: int = 0,
+        refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
     ):
@@ -211,6 +212,7 @@ class Daemon:
         self.loop_period_s = loop_period_s
         self.fusion = fusion  # mcnd.collab.fusion.Fusion (None: no distillation)
         self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
+        self.refine_at = refine_at  # "end": at the final round; "weights": once they arrive
         self._slam_started: float | None = None
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
         self._viewed_edges: set = set()
@@ -530,8 +532,8 @@ class Daemon:
             if held.version != self.fusion.version_of(peer):
                 self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
             self.fusion.set_peer_keyframes(peer, poses)
-            if self.refine_rays > 0:  # before distillation makes the two fields agree
-                self._refine_edges(peer, final)
+            if self.refine_rays > 0 and (final or self.refine_at == "weights"):
+                self._refine_edges(peer, final)  # before this round's distillation
                 frames = self._peer_frames()
             if not self.fusion.due(peer, any_time=final):
                 continue
@@ -555,10 +557,12 @@ class Daemon:
     def _refine_edges(self, peer: int, final: bool = False) -> None:
         """Refine this agent's edges with `peer` by the consistency loss
         (mcnd.collab.consistency): own field vs the peer's (its weights as held by fusion)
-        on rays of the edge's own keyframe; the loop manager keeps the outcome. Once when
-        the peer's weights are first held, and once more at the final round (the fields
-        are then mature; the links are closed, so nothing is sent) for an edge whose
-        first refinement was not accepted."""
+        on rays of the edge's own keyframe; the loop manager keeps the outcome. Each edge
+        once: at the final round by default (refine_at "end": the fields are mature, the
+        links closed, so nothing is sent; this agent's global_traj.txt and frames.json use
+        it), or once the peer's weights are first held (refine_at "weights"). Measured
+        (bench/collab.py): young fields pull T wrong, and distillation at a wrongly refined
+        T makes the fields agree there, so later refinements follow the error."""
         import torch
 
         from mcnd.collab.consistency import keyframe_rays, refine_registration
@@ -568,7 +572,7 @@ class Daemon:
             return
         p = self.pipeline
         gen = torch.Generator().manual_seed(self.agent * 1000 + peer)
-        for key, kf, T in self.loops.refine_todo(peer, max_tries=2 if final else 1):
+        for key, kf, T in self.loops.refine_todo(peer):
             slot = p.store.slot_of(kf)
             if slot is None:
                 continue
@@ -1181,6 +1185,8 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
         v = getattr(ag, name)
         if not (np.isfinite(v) and v > 0):
             raise InputError(f"agent.{name}", f"must be > 0 seconds, got {v}")
+    if ag.loop_refine_at not in ("end", "weights"):
+        raise InputError("agent.loop_refine_at", f"end or weights, got {ag.loop_refine_at!r}")
     if ag.loop_max_checks < 0:
         raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
     sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
@@ -1244,6 +1250,7 @@ def run_agent(cfg: Any, sequence: Any, run_dir: str | Path, view: tuple | None =
             loop_period_s=ag.loop_period_s,
             fusion=fusion,
             refine_rays=ag.loop_refine_rays,
+            refine_at=ag.loop_refine_at,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
         )
