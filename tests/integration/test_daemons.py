@@ -300,8 +300,10 @@ def test_two_daemons_in_different_scenes_never_register(synth_scene, tmp_path):
 
 @pytest.mark.skipif(
     os.environ.get("MCND_RUN_FLAKY") != "1",
-    reason="known flaky (1 run in 5 here since announcements merge whatever their version): "
-    "agent 1 and 3 sometimes do not all end in one frame in time; MCND_RUN_FLAKY=1 runs it",
+    reason="known flaky (1 run in 5): the 1-2 overlap of this 24-frame scene is weak (at most "
+    "25 % GT covisibility of a keyframe pair) and sometimes no check of the pair reaches the "
+    "12 inliers within its budget (a daemon lock-order deadlock that froze agents is fixed); "
+    "MCND_RUN_FLAKY=1 runs it",
 )
 def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
     """1-2 and 2-3 overlap, 1-3 do not: all three end in agent 1's frame; 1 and 3 never
