@@ -300,17 +300,18 @@ def test_two_daemons_in_different_scenes_never_register(synth_scene, tmp_path):
 
 @pytest.mark.skipif(
     os.environ.get("MCND_RUN_FLAKY") != "1",
-    reason="known flaky (1 run in 5): the 1-2 overlap of this 24-frame scene is weak (at most "
-    "25 % GT covisibility of a keyframe pair) and sometimes no check of the pair reaches the "
-    "12 inliers within its budget (a daemon lock-order deadlock that froze agents is fixed); "
-    "MCND_RUN_FLAKY=1 runs it",
+    reason="was flaky (1 run in 5): at overlap 0.3 the 1-2 overlap of this 24-frame scene was "
+    "weak (at most 25 % GT covisibility of a keyframe pair; a failing run's checks of the pair "
+    "reached 10 inliers, 12 needed), and a daemon lock-order deadlock froze agents (fixed); "
+    "at overlap 0.45 it passed (71 s, pair 1-2 at 19-25 inliers): unskip after a few more "
+    "runs; MCND_RUN_FLAKY=1 runs it",
 )
 def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
     """1-2 and 2-3 overlap, 1-3 do not: all three end in agent 1's frame; 1 and 3 never
     exchange weights."""
     from mcnd.collab.align import rigid_error
 
-    data = synth_scene(agents=3, frames=24, width=160, height=120)
+    data = synth_scene(agents=3, frames=24, width=160, height=120, overlap=0.45)
     run = tmp_path / "run"
     cmd = MCND + ["launch", "--agents", "3", "--data", str(data), "--out", str(run)]
     cmd += ["--budget", "250kB/s", "--linger", "60", "--set", "agent.wait_peers=2"] + CHEAP
