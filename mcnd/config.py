@@ -219,7 +219,7 @@ class AgentConfig:
     loop_period_s: float = 0.2  # how often candidates, retries and time-outs are looked at
     loop_retry_s: float = 2.0  # resend an unanswered loop request / unacknowledged result
     loop_max_checks: int = 12  # geometric checks of a pair, both directions (bounds loop traffic)
-    loop_refine_rays: int = 384  # rays to refine an edge by consistency loss (fusion; 0: off)
+    loop_refine_rays: int = 0  # rays to refine an edge by consistency loss (fusion); 0: off
     loop_refine_at: str = "end"  # refine at the final round (end) or at first weights (weights)
 
     @classmethod

@@ -562,7 +562,8 @@ class Daemon:
         links closed, so nothing is sent; this agent's global_traj.txt and frames.json use
         it), or once the peer's weights are first held (refine_at "weights"). Measured
         (bench/collab.py): young fields pull T wrong, and distillation at a wrongly refined
-        T makes the fields agree there, so later refinements follow the error."""
+        T makes the fields agree there, so later refinements follow the error; off by
+        default (agent.loop_refine_rays = 0) until a refinement is shown to help."""
         import torch
 
         from mcnd.collab.consistency import keyframe_rays, refine_registration
