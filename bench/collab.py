@@ -23,7 +23,8 @@ the run against the ground truth:
   the RANSAC + ICP measurement moved by the latest keyframe poses, the
   agent-frame graph re-solved from them here); "+ consistency-loss
   refinement" scores the frames the agents ended with (T_ab: refined where
-  the refinement was accepted, mcnd/collab/consistency.py). One run gives
+  the refinement was accepted, mcnd/collab/consistency.py; off by default:
+  --set agent.loop_refine_rays=384 [--set agent.loop_refine_at=weights]). One run gives
   both: the rest of that run (distillation, later checks) saw the refined
   frames;
 - global ATE RMSE (cm): both agents' global_traj.txt with ONE SE(3)
