@@ -19,6 +19,14 @@ the run against the ground truth:
   (accepted at ICP fitness >= 0.3 and inlier RMSE <= 1.5 cm);
 - registration error of T(agent 2 -> agent 1) (cm, degrees) from the
   agents' frames.json;
+- "+ geometric check" scores the edges as checked (frames.json T_ab_check:
+  the RANSAC + ICP measurement moved by the latest keyframe poses, the
+  agent-frame graph re-solved from them here); "+ consistency-loss
+  refinement" scores the frames the agents ended with (T_ab: refined where
+  the refinement was accepted, mcnd/collab/consistency.py; off by default:
+  --set agent.loop_refine_rays=384 [--set agent.loop_refine_at=weights]). One run gives
+  both: the rest of that run (distillation, later checks) saw the refined
+  frames;
 - global ATE RMSE (cm): both agents' global_traj.txt with ONE SE(3)
   alignment; the "single agents" row does the same with the own-frame
   traj.txt (what the agents have without registration);
@@ -26,8 +34,7 @@ the run against the ground truth:
   the wire by channel, and whether the weights channel was silent until the
   pair was verified.
 
-The consistency-loss refinement and stage two (issue #8 items 5) are not
-implemented; their rows say so.
+Stage two (issue #8 item 5, second part) is not implemented; its row says so.
 """
 
 from __future__ import annotations
@@ -46,8 +53,9 @@ sys.path.insert(0, str(ROOT))
 
 from mcnd.collab.align import rigid_error  # noqa: E402
 from mcnd.collab.descriptors import similarity_matrix  # noqa: E402
+from mcnd.collab.frames import AgentFrameGraph, InterAgentEdge  # noqa: E402
 from mcnd.data import open_sequence  # noqa: E402
-from mcnd.eval.trajectory import global_ate, read_trajectory  # noqa: E402
+from mcnd.eval.trajectory import Trajectory, global_ate, read_trajectory  # noqa: E402
 
 MCND = [sys.executable, "-m", "cli.main"]
 COVIS_MIN = 0.05
@@ -115,6 +123,84 @@ def o3d_register(fa, fb, K: np.ndarray) -> tuple[np.ndarray, float, float, float
     return np.asarray(icp.transformation), icp.fitness, icp.inlier_rmse, time.perf_counter() - t0
 
 
+def checked_frames(doc: dict, me: int) -> dict[int, np.ndarray]:
+    """T own -> global of every agent as `me` would solve it from the edges as checked
+    (T_ab_check where frames.json has it), without the consistency-loss refinement."""
+    g = AgentFrameGraph()
+    for e in doc["edges"]:
+        T = np.array(e.get("T_ab_check", e["T_ab"]))
+        g.add(InterAgentEdge(e["a"], e["kf_a"], e["b"], e["kf_b"], T, e["inliers"], e["rmse_m"]))
+    return g.solve(me).T_to_global
+
+
+def offline_refine(run: Path, frames: dict, gt0: dict) -> tuple[dict, list]:
+    """Refine each agent's own edges from T_ab_check on its final field and the peer's
+    weights it holds (mcnd.collab.consistency, the daemon's defaults, 384 rays of the
+    edge's own keyframe); returns {agent: T own -> global from the refined edges} and a
+    row per edge (agent, key, error before cm / deg, after cm / deg, accepted)."""
+    import torch
+
+    from mcnd.agent.checkpoint import load_checkpoint
+    from mcnd.collab.consistency import refine_registration
+    from mcnd.config import load_config
+    from mcnd.field.hybrid import SubmapChain
+    from mcnd.render.rays import pixel_rays
+    from mcnd.render.renderer import make_renderer
+
+    sols, out = {}, []
+    for k, doc in frames.items():
+        d = run / f"agent{k}"
+        state, kf, versions = load_checkpoint(d / "checkpoint")
+        cfg = load_config(path=d / "config.toml")
+        chains = {}
+        ends = {x for e in doc["edges"] if k in (e["a"], e["b"]) for x in (e["a"], e["b"])}
+        for who, st in ((k, state),) + tuple(
+            (p, {n[2:]: v for n, v in np.load(d / "peers" / f"agent{p}_weights.npz").items()})
+            for p in sorted(ends - {k})
+        ):
+            c = SubmapChain(cfg.field)
+            c.load_state({n: v for n, v in st.items() if n.startswith("submap")})
+            c.eval().requires_grad_(False)
+            chains[who] = c
+        ren = make_renderer(cfg.render, cfg.mapping.truncation_m)
+        with torch.no_grad():
+            ren.log_beta.fill_(float(np.asarray(state["renderer.log_beta"]).ravel()[0]))
+        w, h, fx, fy, cx, cy = versions["intrinsics"]
+        Kt = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]], dtype=torch.float32)
+        ids = [int(i) for i in kf["ids"]]
+        g = AgentFrameGraph()
+        for e in doc["edges"]:
+            T_ab = np.array(e.get("T_ab_check", e["T_ab"]))
+            if k in (e["a"], e["b"]) and (e["kf_a"] if k == e["a"] else e["kf_b"]) in ids:
+                mine, peer = (e["kf_a"], e["b"]) if k == e["a"] else (e["kf_b"], e["a"])
+                T = T_ab if k == e["a"] else np.linalg.inv(T_ab)
+                s = ids.index(mine)
+                o, dirs = pixel_rays(
+                    torch.tensor(kf["uv"], dtype=torch.float32), Kt,
+                    torch.tensor(kf["poses"][s], dtype=torch.float32),
+                )  # fmt: skip
+                dep = torch.tensor(kf["depth"][s], dtype=torch.float32)
+                pick = torch.randint(0, len(o), (384,), generator=torch.Generator().manual_seed(0))
+
+                def q(c):
+                    return lambda pts, with_color=True, color_mask=None: c.query(
+                        pts, None, with_color, color_mask
+                    )
+
+                res = refine_registration(
+                    q(chains[k]), q(chains[peer]), T, o[pick], dirs[pick], dep[pick], ren,
+                    cfg.mapping.truncation_m,
+                )  # fmt: skip
+                T_gt = np.linalg.inv(gt0[k]) @ gt0[peer]
+                e0, e1 = rigid_error(T, T_gt), rigid_error(res.T_ab, T_gt)
+                out.append((k, (e["a"], e["kf_a"], e["b"], e["kf_b"]), e0, e1, res.accepted))
+                T_ab = res.T_ab if k == e["a"] else np.linalg.inv(res.T_ab)
+            g.add(InterAgentEdge(e["a"], e["kf_a"], e["b"], e["kf_b"], T_ab, e["inliers"],
+                                 e["rmse_m"]))  # fmt: skip
+        sols[k] = g.solve(k).T_to_global
+    return sols, out
+
+
 def prec_rec(tp: int, n_pos_pred: int, n_true: int) -> tuple[float | None, float | None]:
     return (tp / n_pos_pred if n_pos_pred else None, tp / n_true if n_true else None)
 
@@ -129,6 +215,12 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--reuse", action="store_true", help="score an existing run in --out")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--offline-refine",
+        action="store_true",
+        help="also refine every edge on the agents' final fields (checkpoints and the peers'"
+        " weights they hold), from the checked T, and score that",
+    )
     a = ap.parse_args()
     out: Path = a.out
     scene, run = out / "scene", out / "swarm"
@@ -194,7 +286,7 @@ def main() -> None:
             (e for e in frames[k]["edges"] if {(e["a"], e["kf_a"]), (e["b"], e["kf_b"])}
              == {(k, c["my_kf"]), (c["peer"], c["peer_kf"])}), None,
         )  # fmt: skip
-        T = np.array(e["T_ab"])  # b's frame -> a's frame
+        T = np.array(e.get("T_ab_check", e["T_ab"]))  # b's frame -> a's frame, as checked
         g0a, g0b = frame(e["a"], 0).pose, frame(e["b"], 0).pose
         dt, dr = rigid_error(T, np.linalg.inv(g0a) @ g0b)
         false_acc += dt > 0.05 or dr > 3.0
@@ -202,12 +294,19 @@ def main() -> None:
     p, r = prec_rec(tp_g, sum(acc), sum(g_true))
     T21 = np.array(frames[1]["T_to_global_all"].get("2", np.eye(4).tolist()))
     gt21 = np.linalg.inv(frame(1, 0).pose) @ frame(2, 0).pose
-    dt, dr = rigid_error(T21, gt21)
+    dt_ref, dr_ref = rigid_error(T21, gt21)
     registered = frames[1]["component"] == [1, 2]
     ests = [read_trajectory(run / f"agent{k}" / "global_traj.txt") for k in (1, 2)]
     gts = [read_trajectory(scene / f"agent{k}" / "traj.txt") for k in (1, 2)]
-    g_ate = global_ate(ests, gts)[0].rmse_cm
+    g_ate_ref = global_ate(ests, gts)[0].rmse_cm
     own = [read_trajectory(run / f"agent{k}" / "traj.txt") for k in (1, 2)]
+    chk = {k: checked_frames(frames[k], k) for k in (1, 2)}
+    dt, dr = rigid_error(chk[1].get(2, np.eye(4)), gt21)
+    g_ate = global_ate(
+        [Trajectory(chk[k].get(k, np.eye(4))[None] @ own[k - 1].poses, own[k - 1].timestamps)
+         for k in (1, 2)], gts,
+    )[0].rmse_cm  # fmt: skip
+    refs = [(k, e["refinement"]) for k in (1, 2) for e in frames[k]["edges"] if "refinement" in e]
     own_ate = global_ate(own, gts)[0].rmse_cm
     each = [global_ate([own[i]], [gts[i]])[0].rmse_cm for i in (0, 1)]
     first = [frames[k]["counts"]["first_accept_s"] for k in (1, 2)]
@@ -244,7 +343,36 @@ def main() -> None:
          med[0] * 100 if med[0] is not None else None, med[1], None,
          f"{o3_ok} accepted; {np.mean(o3_s) * 1e3:.0f} ms/pair (per-pair error, median)"),
     )  # fmt: skip
-    rows.append(("+ consistency-loss refinement", None, None, None, None, None, "not implemented"))
+    n_acc = sum(r["refined"] for _, r in refs)
+    why: dict[str, int] = {}
+    for _, r in refs:
+        if not r["refined"]:
+            why[r["reason"]] = why.get(r["reason"], 0) + 1
+    moved = [r["delta_cm"] for _, r in refs if r["refined"]]
+    rows.append(
+        ("+ consistency-loss refinement", None, None,
+         dt_ref * 100 if registered else None, dr_ref if registered else None,
+         g_ate_ref if registered else None,
+         f"{len(refs)} edge refinements (both agents), {n_acc} accepted"
+         + (f" (moved {min(moved):.2f}-{max(moved):.2f} cm)" if moved else "")
+         + (f", kept: {why}" if why else "")
+         + (f", {np.mean([r['seconds'] for _, r in refs]):.1f} s each" if refs else "")),
+    )  # fmt: skip
+    if a.offline_refine:
+        sols, per_edge = offline_refine(run, frames, {k: frame(k, 0).pose for k in (1, 2)})
+        dt_o, dr_o = rigid_error(sols[1].get(2, np.eye(4)), gt21)
+        g_ate_o = global_ate(
+            [Trajectory(sols[k].get(k, np.eye(4))[None] @ own[k - 1].poses,
+                        own[k - 1].timestamps) for k in (1, 2)], gts,
+        )[0].rmse_cm  # fmt: skip
+        acc_o = [x for x in per_edge if x[4]]
+        rows.append(
+            ("  refinement on the final fields (offline)", None, None,
+             dt_o * 100 if registered else None, dr_o if registered else None,
+             g_ate_o if registered else None,
+             f"{len(per_edge)} edge copies, {len(acc_o)} accepted; per copy cm before -> after: "
+             + ", ".join(f"{x[2][0] * 100:.2f}->{x[3][0] * 100:.2f}" for x in per_edge)),
+        )  # fmt: skip
     rows.append(("+ stage two", None, None, None, None, None, "not implemented"))
 
     def f(x, fmt="{:.3f}"):
@@ -273,7 +401,11 @@ def main() -> None:
         print(f"{ka} -> {kb}   " + " ".join(f"{by[c]:>10d}" for c in chans)
               + f"  {'silent' if silent else 'NOT silent'}")  # fmt: skip
     if a.json:
-        a.json.write_text(json.dumps({"rows": rows, "traffic": traffic}, indent=1, default=str))
+        a.json.write_text(
+            json.dumps(
+                {"rows": rows, "traffic": traffic, "refinements": refs}, indent=1, default=str
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -197,6 +197,8 @@ class Daemon:
         check_features: Callable[[Any], Any] | None = None,
         loop_period_s: float = 0.2,
         fusion: Any = None,
+        refine_rays: int = 0,
+        refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
         resume_every_s: float = 0.0,
@@ -228,6 +230,8 @@ class Daemon:
         self.pull_schedule = pull_schedule  # () -> PullSchedule (None: every weights_period_s)
         self._focus: dict[int, dict[str, np.ndarray]] = {}  # peer -> own rows of the overlap
         self._slam_over = False  # the final map: no focus any more, every row at one threshold
+        self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
+        self.refine_at = refine_at  # "end": at the final round; "weights": once they arrive
         self._slam_started: float | None = None
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
         self._viewed_edges: set = set()
@@ -254,6 +258,10 @@ class Daemon:
         # our keyframes: id -> (frame index, timestamp, descriptor); poses as last sent
         self.my_kfs: dict[int, tuple[int, float, np.ndarray]] = {}
         self.sent_poses: dict[int, np.ndarray] = {}
+        # a leaf lock for sent_poses (written under self.lock too): own_pose is called by
+        # the LoopManager under its own lock, and this daemon calls the LoopManager while
+        # holding self.lock (status_doc, _on_message), so own_pose must not take self.lock
+        self._pose_lock = threading.Lock()
         self.pose_version = 0
         self._last_pose_send = 0.0
         self.snapshot: tuple[int, dict[str, np.ndarray]] | None = None
@@ -303,8 +311,9 @@ class Daemon:
                 self._send(peer, msg)
 
     def own_pose(self, kf_id: int) -> np.ndarray | None:
-        """The keyframe's pose as last sent to the peers (own frame)."""
-        with self.lock:
+        """The keyframe's pose as last sent to the peers (own frame); takes only the leaf
+        lock (the LoopManager calls it holding its own lock)."""
+        with self._pose_lock:
             T = self.sent_poses.get(kf_id)
             return None if T is None else T.copy()
 
@@ -461,7 +470,8 @@ class Daemon:
         pose = np.asarray(self.pipeline.keyframe_poses()[kf_id], dtype=np.float64)
         with self.lock:
             self.my_kfs[kf_id] = (int(frame.index), float(frame.timestamp), desc)
-            self.sent_poses[kf_id] = pose.copy()
+            with self._pose_lock:
+                self.sent_poses[kf_id] = pose.copy()
             self.progress.keyframes = len(self.my_kfs)
         if self.loops is not None and self.check_features is not None:
             self.loops.add_own_keyframe(kf_id, desc, self.check_features(frame))
@@ -502,8 +512,9 @@ class Daemon:
             ]
             if not moved:
                 return
-            for k in moved:
-                self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
+            with self._pose_lock:
+                for k in moved:
+                    self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
             self.pose_version += 1
             self.progress.pose_update_batches += 1
             msg = PoseUpdates(
@@ -618,6 +629,9 @@ class Daemon:
             if held.version != self.fusion.version_of(peer):
                 self.fusion.set_peer_weights(peer, held.tensors, int(held.version))
             self.fusion.set_peer_keyframes(peer, poses)
+            if self.refine_rays > 0 and (final or self.refine_at == "weights"):
+                self._refine_edges(peer, final)  # before this round's distillation
+                frames = self._peer_frames()
             if not self.fusion.due(peer, any_time=final):
                 continue
             p = self.pipeline
@@ -640,6 +654,51 @@ class Daemon:
                     rnd.result.disagreement_after_cm,
                 )
         return ran
+
+    def _refine_edges(self, peer: int, final: bool = False) -> None:
+        """Refine this agent's edges with `peer` by the consistency loss
+        (mcnd.collab.consistency): own field vs the peer's (its weights as held by fusion)
+        on rays of the edge's own keyframe; the loop manager keeps the outcome. Each edge
+        once: at the final round by default (refine_at "end": the fields are mature, the
+        links closed, so nothing is sent; this agent's global_traj.txt and frames.json use
+        it), or once the peer's weights are first held (refine_at "weights"). Measured
+        (bench/collab.py): young fields pull T wrong, and distillation at a wrongly refined
+        T makes the fields agree there, so later refinements follow the error; off by
+        default (agent.loop_refine_rays = 0) until a refinement is shown to help."""
+        import torch
+
+        from mcnd.collab.consistency import keyframe_rays, refine_registration
+
+        pf = self.fusion.peers.get(peer)
+        if pf is None:
+            return
+        p = self.pipeline
+        gen = torch.Generator().manual_seed(self.agent * 1000 + peer)
+        for key, kf, T in self.loops.refine_todo(peer):
+            slot = p.store.slot_of(kf)
+            if slot is None:
+                continue
+            o, d, dep = keyframe_rays(p.store, [slot], self.refine_rays, gen, self.fusion.K)
+
+            def own_q(x, with_color=True, color_mask=None):
+                return p.chain.query(x, None, with_color, color_mask)
+
+            def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
+                return c.query(x, None, with_color, color_mask)
+
+            res = refine_registration(
+                own_q, peer_q, T, o, d, dep, p.renderer, self.fusion.truncation_m
+            )
+            out = self.loops.set_refinement(key, res)
+            if not final:
+                self._send_all(out)
+            log.info(
+                "agent %d: edge %s refined by the consistency loss: %s (%.2f cm, %.2f deg,"
+                " loss %.4f -> %.4f, %d iters, %.1f s)%s",
+                self.agent, key, "accepted" if res.accepted else "kept the check's T",
+                res.delta_m * 100, res.delta_deg, res.loss_before, res.loss_after,
+                res.iters, res.seconds, f" [{res.reason}]" if res.reason else "",
+            )  # fmt: skip
 
     # ------------------------------------------------------------------ live view
     def _view_step(self, frame: Any, res: Any) -> None:
@@ -1266,6 +1325,8 @@ def run_agent(
         raise InputError(
             "agent.resume_every_s", f"must be >= 0 (0 = never), got {ag.resume_every_s}"
         )
+    if ag.loop_refine_at not in ("end", "weights"):
+        raise InputError("agent.loop_refine_at", f"end or weights, got {ag.loop_refine_at!r}")
     if ag.loop_max_checks < 0:
         raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
     sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
@@ -1334,6 +1395,8 @@ def run_agent(
             check_features=lambda f: extract_features(f.rgb, f.depth, intr),
             loop_period_s=ag.loop_period_s,
             fusion=fusion,
+            refine_rays=ag.loop_refine_rays,
+            refine_at=ag.loop_refine_at,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,

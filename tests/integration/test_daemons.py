@@ -164,12 +164,25 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
         assert dt <= 0.02 and dr <= 1.0, (k, dt, dr, fr["edges"])
         assert all(e["inliers"] >= 12 for e in fr["edges"])
     np.testing.assert_allclose(frames[1]["T_to_global"], np.eye(4), atol=1e-9)
-    # both hold the same edges
+    # both hold the same edges: the same checked measurements (T_ab_check, moved by each
+    # end's view of both agents' keyframe poses, which agree once the final poses are
+    # sent); each end then refines its own copy with its own field against the other's
+    # (consistency.py), a bounded correction kept only when the loss dropped
     key = lambda e: (e["a"], e["kf_a"], e["b"], e["kf_b"])  # noqa: E731
     e1s, e2s = ({key(e): e for e in frames[k]["edges"]} for k in (1, 2))
     assert e1s.keys() == e2s.keys() and e1s
     for k in e1s:
-        np.testing.assert_allclose(e1s[k]["T_ab"], e2s[k]["T_ab"], atol=1e-6)
+        assert "T_cam" in e1s[k] or "T_cam" in e2s[k]  # the checker's end has it
+        chk = [np.array(e.get("T_ab_check", e["T_ab"])) for e in (e1s[k], e2s[k])]
+        dt, dr = rigid_error(chk[0], chk[1])
+        assert dt <= 0.005 and dr <= 0.3, (k, dt, dr)
+        for e, T in zip((e1s[k], e2s[k]), chk, strict=True):
+            if e["refined"]:
+                r = e["refinement"]
+                assert r["delta_cm"] <= 5.0 and r["delta_deg"] <= 2.0
+                assert r["loss_after"] < r["loss_before"]
+            else:
+                np.testing.assert_allclose(e["T_ab"], T, atol=1e-6)
     for a, b in ((1, 2), (2, 1)):
         d = run / f"agent{a}"
         rec = read_json(d / "peers" / f"agent{b}.json")
@@ -287,15 +300,18 @@ def test_two_daemons_in_different_scenes_never_register(synth_scene, tmp_path):
 
 @pytest.mark.skipif(
     os.environ.get("MCND_RUN_FLAKY") != "1",
-    reason="known flaky (1 run in 5 here since announcements merge whatever their version): "
-    "agent 1 and 3 sometimes do not all end in one frame in time; MCND_RUN_FLAKY=1 runs it",
+    reason="was flaky (1 run in 5): at overlap 0.3 the 1-2 overlap of this 24-frame scene was "
+    "weak (at most 25 % GT covisibility of a keyframe pair; a failing run's checks of the pair "
+    "reached 10 inliers, 12 needed), and a daemon lock-order deadlock froze agents (fixed); "
+    "at overlap 0.45 it passed (71 s, pair 1-2 at 19-25 inliers): unskip after a few more "
+    "runs; MCND_RUN_FLAKY=1 runs it",
 )
 def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
     """1-2 and 2-3 overlap, 1-3 do not: all three end in agent 1's frame; 1 and 3 never
     exchange weights."""
     from mcnd.collab.align import rigid_error
 
-    data = synth_scene(agents=3, frames=24, width=160, height=120)
+    data = synth_scene(agents=3, frames=24, width=160, height=120, overlap=0.45)
     run = tmp_path / "run"
     cmd = MCND + ["launch", "--agents", "3", "--data", str(data), "--out", str(run)]
     cmd += ["--budget", "250kB/s", "--linger", "60", "--set", "agent.wait_peers=2"] + CHEAP
