@@ -1413,6 +1413,7 @@ def run_agent(
             LoopParams(retry_s=ag.loop_retry_s, max_checks=ag.loop_max_checks),
             daemon.elapsed,
             seed=ag.agent_id,
+            progress=lambda: daemon.progress.frame / max(daemon.progress.n_frames, 1),
         )
         if resume:
             daemon.restore(load_resume(daemon.resume.path, ag.agent_id, len(sequence)))

@@ -208,6 +208,38 @@ def test_spent_checks_come_back_with_time(agents):
     assert [type(m).__name__ for _, m in a.tick()] == ["LoopRequest"]
 
 
+def test_checks_spread_over_a_sequence_of_known_length(agents):
+    """With the sequence's progress known, a pair's checks are earned evenly over it,
+    whatever the wall clock and keyframe count say: one at the start, half of them at
+    half-way, all at the end (an overlap late in the sequence keeps its share)."""
+    clock = Clock()
+    done = [0.0]
+    intr, poses, descs, feats, _ = agents[1]
+    a = LoopManager(1, intr, poses.get, LoopParams(max_checks=9), clock, progress=lambda: done[0])
+    for kf in poses:
+        a.add_own_keyframe(kf, descs[kf], feats[kf])
+    _, poses2, descs2, _, _ = agents[2]
+    ids = sorted(poses2)
+    a.add_peer_keyframes(2, {i: descs2[i] for i in ids}, {i: poses2[i] for i in ids})
+    a.peer_joined(2)
+
+    def checks_until_idle() -> int:
+        n = 0
+        while True:
+            out = [m for _, m in a.tick() if type(m).__name__ == "LoopRequest"]
+            if not out:
+                return n
+            n += len(out)
+            a._open.clear()  # that check is over (rejected)
+
+    clock.t += 1000.0  # time alone earns nothing when the progress is known
+    assert checks_until_idle() == 1 and a.counts.idle["budget"] >= 1
+    done[0] = 0.5
+    assert checks_until_idle() == 4  # 1 + (9 - 1) * 0.5 = 5 in all
+    done[0] = 1.0
+    assert checks_until_idle() == 4  # all 9
+
+
 def _own_copy(agents, k, clock):
     """A manager over a copy of agent k's poses (the test may move them)."""
     intr, poses, descs, feats, _ = agents[k]
