@@ -48,9 +48,9 @@ class LoopParams:
     about 13 kB a check at 320x240); kfs_per_check: the checks are
     earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
     so a pair whose overlap comes late still has checks left, plus one more every
-    check_every_s (0: never) so a pair is not stuck once keyframes stop (a live camera;
-    for a sequence of known length the manager's `progress` spreads them evenly over
-    it instead); suppress_kf: after a
+    check_every_s (0: never) so a pair is not stuck once keyframes stop; for a sequence
+    of known length (the manager's `progress`) no more than an even share of its
+    progress while it runs, and time counts only once it is over; suppress_kf: after a
     check of (i, j), pairs within this many keyframes of it on both sides are not
     asked (they show the same places); enough_edges: a pair with this many accepted
     edges asks for no more; announce_eps_m: a change of T own -> global that is
@@ -255,16 +255,15 @@ class LoopManager:
         tried = self._tried.get(peer, set())
         pd = self._peer_desc.get(peer, {})
         own = [k for k in self._own_ids if k in self._own_feats]
+        earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
         done = self.progress() if self.progress is not None else None
-        if done is not None:  # a sequence of known length: the checks spread evenly over it,
-            # so an overlap late in the sequence still has its share (however slow the
-            # machine: earning by time had spent them all on the first keyframes)
-            earned = 1 + int((self.p.max_checks - 1) * min(max(done, 0.0), 1.0))
-        else:  # a live camera: as keyframes arrive, and with time
-            earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
-            if self.p.check_every_s > 0:  # a pair whose keyframes stopped coming (an agent
-                # at rest) is not stuck with checks spent too early
-                earned += int((self.clock() - self.t0) / self.p.check_every_s)
+        if done is not None and done < 1.0:  # a sequence of known length, still running:
+            # also spread evenly over it, so an overlap late in the sequence keeps its share
+            # (earning by wall time had spent them all on the first keyframes of a slow run)
+            earned = min(earned, 1 + int((self.p.max_checks - 1) * max(done, 0.0)))
+        elif self.p.check_every_s > 0:  # and with time: a pair whose keyframes stopped
+            # coming (the sequence is over, an agent at rest) is not stuck with spent checks
+            earned += int((self.clock() - self.t0) / self.p.check_every_s)
         if len(tried) + self._served_n.get(peer, 0) >= min(self.p.max_checks, earned):
             self._idle("budget")
             return None  # the pair's checks, both directions, are spent (for now)

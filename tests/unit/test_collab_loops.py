@@ -209,19 +209,22 @@ def test_spent_checks_come_back_with_time(agents):
 
 
 def test_checks_spread_over_a_sequence_of_known_length(agents):
-    """With the sequence's progress known, a pair's checks are earned evenly over it,
-    whatever the wall clock and keyframe count say: one at the start, half of them at
-    half-way, all at the end (an overlap late in the sequence keeps its share)."""
+    """With the sequence's progress known, a pair's checks while it runs are at most an
+    even share of it, whatever the wall clock says (an overlap late in the sequence keeps
+    its share): one at the start, five of nine at half-way; once it is over, time adds
+    checks again (check_every_s)."""
     clock = Clock()
     done = [0.0]
     intr, poses, descs, feats, _ = agents[1]
-    a = LoopManager(1, intr, poses.get, LoopParams(max_checks=9), clock, progress=lambda: done[0])
+    params = LoopParams(max_checks=9, kfs_per_check=1, check_every_s=10.0)
+    a = LoopManager(1, intr, poses.get, params, clock, progress=lambda: done[0])
     for kf in poses:
         a.add_own_keyframe(kf, descs[kf], feats[kf])
     _, poses2, descs2, _, _ = agents[2]
     ids = sorted(poses2)
     a.add_peer_keyframes(2, {i: descs2[i] for i in ids}, {i: poses2[i] for i in ids})
     a.peer_joined(2)
+    assert min(len(poses), len(ids)) >= 9  # keyframes alone would allow all nine
 
     def checks_until_idle() -> int:
         n = 0
@@ -232,12 +235,12 @@ def test_checks_spread_over_a_sequence_of_known_length(agents):
             n += len(out)
             a._open.clear()  # that check is over (rejected)
 
-    clock.t += 1000.0  # time alone earns nothing when the progress is known
+    clock.t += 1000.0  # wall time earns nothing while the sequence runs
     assert checks_until_idle() == 1 and a.counts.idle["budget"] >= 1
     done[0] = 0.5
     assert checks_until_idle() == 4  # 1 + (9 - 1) * 0.5 = 5 in all
     done[0] = 1.0
-    assert checks_until_idle() == 4  # all 9
+    assert checks_until_idle() == 4  # over: keyframes and time allow all nine
 
 
 def _own_copy(agents, k, clock):
