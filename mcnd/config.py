@@ -107,7 +107,7 @@ class MappingConfig:
     coverage_voxel_m: float = 0.1  # voxels of the new-content measure
     max_iters_factor: float = 3.0  # iterations grow to iters x this where the first loss is high
     new_ray_gain: float = 3.0  # current-frame pixels showing new content are 1 + this more likely
-    train_local: bool = True  # several submaps: train only those the frame sees, from the keyframes seeing them
+    train_local: bool = True  # several submaps: train those the frame sees, from their keyframes
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     w_rgb: float = 5.0  # weight of the colour loss
@@ -136,7 +136,7 @@ class TrackingConfig:
     window: int = 5  # keyframes in the sliding BA window
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
     iters: int = 2  # window BA Gauss-Newton iterations per new keyframe
-    motion_iters: int = 8  # motion-only Gauss-Newton iterations per frame (at most; stops on convergence)
+    motion_iters: int = 8  # motion-only Gauss-Newton steps a frame, at most (stops on convergence)
     flow_scale: float = 0.5  # DIS flow resolution relative to the input
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
     fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence
@@ -155,7 +155,7 @@ class TrackingConfig:
     photo_stride: int = 8  # pixel stride of the photometric points
     init: str = "identity"  # first camera: identity (its own origin) or gt (its GT pose)
     # failure detection and recovery (mcnd/tracking/recovery.py)
-    max_speed_m_s: float = 2.0  # physical bound on camera speed between frames
+    max_speed_m_s: float = 4.0  # physical bound on camera speed between frames (m/s)
     max_rot_deg_s: float = 180.0  # physical bound on camera rotation rate
     fps: float = 30.0  # frame rate assumed when timestamps do not advance
     ok_inliers: float = 0.35  # flow-consistent share of keyframe points for an ok frame

@@ -113,7 +113,9 @@ class KeyframeStore:
     def slots_of_submap(self, submap: int) -> list[int]:
         return [i for i, s in enumerate(self.submaps) if s == submap]
 
-    def slots_seeing(self, boxes: list[tuple[np.ndarray, np.ndarray]], stride: int = 4) -> list[int]:
+    def slots_seeing(
+        self, boxes: list[tuple[np.ndarray, np.ndarray]], stride: int = 4
+    ) -> list[int]:
         """Slots of the keyframes whose camera or depth (every `stride`-th stored pixel)
         lies inside any of the boxes, each given as (lo (3,), hi (3,)) world metres."""
         K = len(self.ids)

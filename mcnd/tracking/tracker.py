@@ -437,7 +437,13 @@ class Tracker:
                 kid, G, q = found
                 self._ref = kid
                 self.stats.relocalisations += 1
-                return self._finish(G, None, {}, False, frame, q, "weak", relocalised=True)
+                # the frame becomes an anchor keyframe (fixed, never mapped): the next frame
+                # tracks against it by flow again, not against an ever older keyframe that
+                # relocalisation keeps matching until the overlap is gone
+                z_s, z_ok, photo = kf_data
+                akid = self._add_keyframe(frame, image, z_s, z_ok, G, photo, depth_small)
+                self._anchors.add(akid)
+                return self._finish(G, akid, {}, False, frame, q, "weak", relocalised=True)
         nan = float("nan")
         if self.reinit_after > 0 and len(self._lost) >= self.reinit_after:
             # lost too long with nothing to relocalise against: a new start here, at the
