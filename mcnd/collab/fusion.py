@@ -243,11 +243,7 @@ class Fusion:
             # only the encodings (tri-plane cells, hash entries): they are spatial, so the
             # overlap's points move the overlap; the decoders are shared by the whole field
             # and stepping them moved every surface (own accuracy 0.67 -> 2.5 cm in a round)
-            enc = [
-                p
-                for n, p in chain.named_parameters()
-                if p.requires_grad and n.split(".")[-2].startswith(("tri_", "grid_"))
-            ]
+            enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
             opt = torch.optim.Adam(enc, lr=self.lr)
             res = distill_round(
                 own_q,

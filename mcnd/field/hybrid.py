@@ -107,6 +107,15 @@ class HybridField(nn.Module):
         """(N, 3) normalised -> (N,) sdf in truncation units."""
         return self._geometry(xn)[0]
 
+    def encoding_parameters(self) -> list[nn.Parameter]:
+        """The spatial parameters (tri-plane cells, hash-grid entries): a point moves only
+        those near it, unlike the decoders, which every point of the field shares."""
+        return [p for n, p in self.named_parameters() if n.startswith(("tri_", "grid_"))]
+
+    def decoder_parameters(self) -> list[nn.Parameter]:
+        """The geometry and colour MLPs."""
+        return [p for n, p in self.named_parameters() if n.startswith(("geo.", "col."))]
+
     def forward(
         self, xn: torch.Tensor, with_color: bool = True, color_mask: torch.Tensor | None = None
     ) -> FieldOutput:

@@ -91,8 +91,7 @@ class Mapper:
     def _optimizer(self, submap: int) -> torch.optim.Optimizer:
         if submap not in self._opts:
             f = self.chain.fields[submap]
-            enc = [p for n, p in f.named_parameters() if n.startswith(("tri_", "grid_"))]
-            dec = [p for n, p in f.named_parameters() if n.startswith(("geo.", "col."))]
+            enc, dec = f.encoding_parameters(), f.decoder_parameters()
             groups = [{"params": dec, "lr": self.decoder_lr}]
             if enc:
                 groups.append({"params": enc, "lr": self.lr})

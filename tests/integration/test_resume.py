@@ -18,8 +18,35 @@ from tests.integration.test_daemons import CHEAP, MCND, ROOT, read_json
 pytestmark = pytest.mark.timeout(300)
 
 
-def test_kill9_then_resume_finishes_the_sequence(tiny_scene, tmp_path):
+def _saved_frame(state_pt) -> int:
+    """The next frame of the resume state at state_pt (0 while none is written)."""
     from mcnd.agent.checkpoint import load_state
+
+    try:
+        return load_state(state_pt)["next_frame"]
+    except Exception:  # not written yet
+        return 0
+
+
+def _kill9_after(cmd: list[str], state_pt, min_frame: int, log_path) -> int:
+    """Run cmd, SIGKILL it once its resume state is past min_frame; returns that frame."""
+    with open(log_path, "w") as log:
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            wait_for(
+                lambda: _saved_frame(state_pt) >= min_frame,
+                200,
+                f"a resume state past frame {min_frame}",
+            )
+            os.kill(p.pid, signal.SIGKILL)
+            assert p.wait(timeout=30) == -signal.SIGKILL
+        finally:
+            if p.poll() is None:
+                p.kill()
+    return _saved_frame(state_pt)
+
+
+def test_kill9_then_resume_finishes_the_sequence(tiny_scene, tmp_path):
     from mcnd.data import open_sequence
 
     run = tmp_path / "run"
@@ -31,22 +58,7 @@ def test_kill9_then_resume_finishes_the_sequence(tiny_scene, tmp_path):
     state_pt = run / "agent1" / "resume" / "state.pt"
     n_frames = len(open_sequence(tiny_scene / "agent1"))
 
-    def saved_frame() -> int:
-        try:
-            return load_state(state_pt)["next_frame"]
-        except Exception:  # not written yet
-            return 0
-
-    with open(run / "first.log", "w") as log:
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            wait_for(lambda: saved_frame() >= 6, 200, "a resume state past frame 6")
-            os.kill(p.pid, signal.SIGKILL)
-            assert p.wait(timeout=30) == -signal.SIGKILL
-        finally:
-            if p.poll() is None:
-                p.kill()
-    done_before = saved_frame()
+    done_before = _kill9_after(cmd, state_pt, 6, run / "first.log")
     assert 6 <= done_before < n_frames  # killed mid-sequence
     issued = json.loads((run / "agent1" / "resume" / "issued.json").read_text())
     assert not (run / "agent1" / "traj.txt").exists()
@@ -81,7 +93,6 @@ def test_resume_without_a_state_is_one_line_naming_the_file(tiny_scene, tmp_path
 def test_mcnd_run_kill9_then_resume(tiny_scene, tmp_path):
     """The same for `mcnd run` (one process, no network): kill -9 after a resume state,
     then --resume writes a trajectory of every frame."""
-    from mcnd.agent.checkpoint import load_state
     from mcnd.data import open_sequence
 
     out = tmp_path / "run"
@@ -90,22 +101,8 @@ def test_mcnd_run_kill9_then_resume(tiny_scene, tmp_path):
     state_pt = out / "resume" / "state.pt"
     n_frames = len(open_sequence(tiny_scene / "agent1"))
 
-    def saved_frame() -> int:
-        try:
-            return load_state(state_pt)["next_frame"]
-        except Exception:  # not written yet
-            return 0
-
-    with open(tmp_path / "first.log", "w") as log:
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            wait_for(lambda: saved_frame() >= 4, 200, "a resume state past frame 4")
-            os.kill(p.pid, signal.SIGKILL)
-            assert p.wait(timeout=30) == -signal.SIGKILL
-        finally:
-            if p.poll() is None:
-                p.kill()
-    assert 4 <= saved_frame() < n_frames and not (out / "traj.txt").exists()
+    done_before = _kill9_after(cmd, state_pt, 4, tmp_path / "first.log")
+    assert 4 <= done_before < n_frames and not (out / "traj.txt").exists()
     r = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=250)
     assert r.returncode == 0, r.stderr[-3000:]
     traj = (out / "traj.txt").read_text().splitlines()

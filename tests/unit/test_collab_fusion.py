@@ -25,13 +25,13 @@ def _look_down(x: float, y: float, h: float) -> np.ndarray:
     return T
 
 
-def _tiny_chain(seed: int) -> SubmapChain:
+def _tiny_chain(seed: int, log2_size: int = 10, color_log2_size: int = 8) -> SubmapChain:
     torch.manual_seed(seed)
     cfg = FieldConfig(
         hash_levels=4,
-        hash_log2_size=10,
+        hash_log2_size=log2_size,
         hash_color_levels=2,
-        hash_color_log2_size=8,
+        hash_color_log2_size=color_log2_size,
         triplane_channels=4,
         hidden=16,
         hash_finest_m=0.1,

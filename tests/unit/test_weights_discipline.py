@@ -9,8 +9,6 @@ import torch
 
 from mcnd.collab.fusion import PullSchedule
 from mcnd.collab.region import field_rows
-from mcnd.config import FieldConfig
-from mcnd.field.bounds import Box
 from mcnd.field.hybrid import SubmapChain
 from protocol import decode, encode
 from protocol.deltas import DeltaEncoder, apply, full_snapshot
@@ -18,19 +16,9 @@ from protocol.messages import WeightsDelta, WeightsFull
 
 
 def _chain() -> SubmapChain:
-    torch.manual_seed(0)
-    cfg = FieldConfig(
-        hash_levels=4,
-        hash_log2_size=14,
-        hash_color_levels=2,
-        hash_color_log2_size=12,
-        triplane_channels=4,
-        hidden=16,
-        hash_finest_m=0.1,
-    )
-    chain = SubmapChain(cfg)
-    chain.add(Box(np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.0])))
-    return chain
+    from test_collab_fusion import _tiny_chain
+
+    return _tiny_chain(0, log2_size=14, color_log2_size=12)
 
 
 def _rows_with_grad(chain: SubmapChain, x: torch.Tensor) -> dict[str, np.ndarray]:
