@@ -34,7 +34,10 @@ the run against the ground truth:
   the wire by channel, and whether the weights channel was silent until the
   pair was verified.
 
-Stage two (issue #8 item 5, second part) is not implemented; its row says so.
+- "+ stage two" scores global_traj.txt as the daemons wrote it: each agent's own
+  keyframes bent to its edges with lower-id peers (mcnd/collab/stagetwo.py; on by
+  default, off: --set agent.stage_two=false); the rows above it move each own
+  trajectory rigidly by T own -> global.
 """
 
 from __future__ import annotations
@@ -296,10 +299,16 @@ def main() -> None:
     gt21 = np.linalg.inv(frame(1, 0).pose) @ frame(2, 0).pose
     dt_ref, dr_ref = rigid_error(T21, gt21)
     registered = frames[1]["component"] == [1, 2]
-    ests = [read_trajectory(run / f"agent{k}" / "global_traj.txt") for k in (1, 2)]
+    bent = [read_trajectory(run / f"agent{k}" / "global_traj.txt") for k in (1, 2)]
     gts = [read_trajectory(scene / f"agent{k}" / "traj.txt") for k in (1, 2)]
-    g_ate_ref = global_ate(ests, gts)[0].rmse_cm
     own = [read_trajectory(run / f"agent{k}" / "traj.txt") for k in (1, 2)]
+    rigid = [
+        Trajectory(
+            np.array(frames[k]["T_to_global"])[None] @ own[k - 1].poses, own[k - 1].timestamps
+        )
+        for k in (1, 2)
+    ]  # stage one: the frames the agents ended with, each trajectory moved rigidly
+    g_ate_ref = global_ate(rigid, gts)[0].rmse_cm
     chk = {k: checked_frames(frames[k], k) for k in (1, 2)}
     dt, dr = rigid_error(chk[1].get(2, np.eye(4)), gt21)
     g_ate = global_ate(
@@ -373,7 +382,17 @@ def main() -> None:
              f"{len(per_edge)} edge copies, {len(acc_o)} accepted; per copy cm before -> after: "
              + ", ".join(f"{x[2][0] * 100:.2f}->{x[3][0] * 100:.2f}" for x in per_edge)),
         )  # fmt: skip
-    rows.append(("+ stage two", None, None, None, None, None, "not implemented"))
+    s2 = {k: frames[k].get("stage_two") for k in (1, 2)}
+    rows.append(
+        ("+ stage two (global_traj.txt)", None, None, None, None,
+         global_ate(bent, gts)[0].rmse_cm if registered else None,
+         "; ".join(
+             f"agent {k}: " + (f"{d['anchors']} anchors, {d['anchor_before_m'] * 100:.2f} -> "
+                               f"{d['anchor_after_m'] * 100:.2f} cm, moved <= "
+                               f"{d['moved_max_m'] * 100:.2f} cm" if d else "off")
+             for k, d in s2.items()
+         )),
+    )  # fmt: skip
 
     def f(x, fmt="{:.3f}"):
         return "-" if x is None else fmt.format(x)

@@ -198,6 +198,7 @@ class Daemon:
         loop_period_s: float = 0.2,
         fusion: Any = None,
         refine_rays: int = 0,
+        stage_two: Any = None,
         refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
@@ -231,6 +232,8 @@ class Daemon:
         self._focus: dict[int, dict[str, np.ndarray]] = {}  # peer -> own rows of the overlap
         self._slam_over = False  # the final map: no focus any more, every row at one threshold
         self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
+        self.stage_two = stage_two  # StageTwoParams: bend global_traj.txt (None: rigid move)
+        self.stage_two_result: Any = None  # its StageTwoResult, for frames.json
         self.refine_at = refine_at  # "end": at the final round; "weights": once they arrive
         self._slam_started: float | None = None
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
@@ -1155,7 +1158,10 @@ class Daemon:
         doc["final"] = final
         if self.loops is not None:
             doc["loops"] = self.loops.counts_doc()
-            write_json_atomic(self.run_dir / "frames.json", self.loops.frames_doc())
+            fd = self.loops.frames_doc()
+            if self.stage_two_result is not None:  # global_traj.txt's stage two, last written
+                fd["stage_two"] = self.stage_two_result.to_json()
+            write_json_atomic(self.run_dir / "frames.json", fd)
         if self.fusion is not None:
             write_json_atomic(self.run_dir / "fusion.json", self.fusion.report())
         write_json_atomic(self.run_dir / "links.json", doc)
@@ -1181,7 +1187,10 @@ class Daemon:
             self.write_global_traj()
 
     def write_global_traj(self) -> None:
-        """global_traj.txt: traj.txt (own frame, every frame) moved into the global frame."""
+        """global_traj.txt: traj.txt (own frame, every frame) moved into the global frame,
+        then (stage two) bent to the inter-agent edges with lower-id peers; its outcome
+        goes into frames.json."""
+        from mcnd.collab.stagetwo import anchors_from_edges, bend_to_anchors
         from mcnd.eval.trajectory import read_trajectory, write_tum
 
         src = self.run_dir / "traj.txt"
@@ -1189,7 +1198,20 @@ class Daemon:
             return
         t = read_trajectory(src)
         G = self.loops.T_to_global()
-        write_tum(self.run_dir / "global_traj.txt", G[None] @ t.poses, t.timestamps)
+        poses = G[None] @ t.poses
+        if self.stage_two is not None:
+            doc = self.loops.frames_doc()
+            with self.lock:
+                kf_frame = {k: v[0] for k, v in self.my_kfs.items()}
+                peer = {a: dict(r.kf_poses) for a, r in self.records.items()}
+            T_all = {int(a): np.asarray(T) for a, T in doc["T_to_global_all"].items()}
+            anchors = anchors_from_edges(self.agent, doc["edges"], kf_frame, peer, T_all)
+            kfs = np.array(sorted(kf_frame.values()), dtype=np.int64)
+            res = bend_to_anchors(t.poses, G, kfs, anchors, self.stage_two)
+            poses, self.stage_two_result = res.poses, res
+            doc["stage_two"] = res.to_json()
+            write_json_atomic(self.run_dir / "frames.json", doc)
+        write_tum(self.run_dir / "global_traj.txt", poses, t.timestamps)
 
     def _save_peer_arrays(self) -> None:
         with self.lock:
@@ -1301,6 +1323,7 @@ def run_agent(
     from mcnd.collab.checkpacket import extract_features
     from mcnd.collab.fusion import PullSchedule
     from mcnd.collab.loops import LoopManager, LoopParams
+    from mcnd.collab.stagetwo import StageTwoParams
     from mcnd.config import save_config
     from mcnd.errors import InputError
     from mcnd.net.links import parse_peer_budgets
@@ -1397,6 +1420,11 @@ def run_agent(
             fusion=fusion,
             refine_rays=ag.loop_refine_rays,
             refine_at=ag.loop_refine_at,
+            stage_two=StageTwoParams(
+                sigma_odom_m=ag.stage_two_odom_m, sigma_anchor_m=ag.stage_two_anchor_m
+            )
+            if ag.stage_two
+            else None,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
