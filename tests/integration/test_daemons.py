@@ -204,6 +204,12 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
         own = np.loadtxt(d / "traj.txt", ndmin=2)
         assert g.shape == own.shape == (30, 8)
         np.testing.assert_allclose(g[:, 0], own[:, 0])
+    # stage two: agent 2 (the pair's higher id) bent its keyframes to its edges with agent 1,
+    # agent 1 (the fixed side) had nothing to bend to; global_traj.txt is the bent one
+    s2 = {k: frames[k]["stage_two"] for k in (1, 2)}
+    assert s2[1]["anchors"] == 0 and s2[1]["moved_max_m"] == 0.0
+    assert s2[2]["anchors"] >= 1 and s2[2]["anchor_after_m"] <= s2[2]["anchor_before_m"] + 1e-9
+    assert s2[2]["moved_max_m"] <= 0.05  # a bend, not a jump
     # agent 1 never saw a ground-truth pose: its first camera is its origin
     own1 = np.loadtxt(run / "agent1" / "traj.txt", ndmin=2)
     np.testing.assert_allclose(own1[0, 1:], [0, 0, 0, 0, 0, 0, 1], atol=1e-6)
@@ -298,14 +304,6 @@ def test_two_daemons_in_different_scenes_never_register(synth_scene, tmp_path):
     assert checks >= 1  # they did look
 
 
-@pytest.mark.skipif(
-    os.environ.get("MCND_RUN_FLAKY") != "1",
-    reason="was flaky (1 run in 5): at overlap 0.3 the 1-2 overlap of this 24-frame scene was "
-    "weak (at most 25 % GT covisibility of a keyframe pair; a failing run's checks of the pair "
-    "reached 10 inliers, 12 needed), and a daemon lock-order deadlock froze agents (fixed); "
-    "at overlap 0.45 it passed (71 s, pair 1-2 at 19-25 inliers): unskip after a few more "
-    "runs; MCND_RUN_FLAKY=1 runs it",
-)
 def test_launch_three_in_a_chain_end_in_agent_1s_frame(synth_scene, tmp_path):
     """1-2 and 2-3 overlap, 1-3 do not: all three end in agent 1's frame; 1 and 3 never
     exchange weights."""
