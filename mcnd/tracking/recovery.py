@@ -103,6 +103,33 @@ def texture_share(grey: np.ndarray, stride: int = 8, min_grad: float = 1.0) -> f
     return float((np.hypot(gx[s::stride, s::stride], gy[s::stride, s::stride]) > min_grad).mean())
 
 
+def sample_depth(
+    depth: np.ndarray, px: np.ndarray, radius: int = 0, band_m: float = 0.05
+) -> np.ndarray:
+    """Sensor depth at pixels: depth (H, W) m (0 / non-finite invalid), px (M, 2) integer
+    (u, v) -> (M,) float64: the median of the valid depths in the (2 radius + 1)^2 window
+    around each pixel that lie within band_m of the pixel's own depth (radius 0: the
+    pixel itself; a pixel without depth keeps 0). The band keeps a depth edge where it
+    is (only the pixel's own side of it is averaged) while a sensor's pixel noise drops
+    by about 2 / sqrt(pi n / 2) x for n depths in the band."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    u, v = np.asarray(px[:, 0], np.int64), np.asarray(px[:, 1], np.int64)
+    c = d[v, u]
+    if radius <= 0:
+        return c
+    H, W = d.shape
+    o = np.arange(-radius, radius + 1)
+    vv = np.clip(v[:, None, None] + o[None, :, None], 0, H - 1)
+    uu = np.clip(u[:, None, None] + o[None, None, :], 0, W - 1)
+    win = d[vv, uu].reshape(len(u), -1)
+    keep = (win > 0) & (np.abs(win - c[:, None]) <= band_m)
+    srt = np.sort(np.where(keep, win, np.inf), axis=1)  # kept depths first, in order
+    n = keep.sum(1)
+    lo = srt[np.arange(len(u)), np.maximum((n - 1) // 2, 0)]
+    hi = srt[np.arange(len(u)), np.maximum(n // 2, 0)]
+    return np.where((c > 0) & (n > 0), 0.5 * (lo + hi), 0.0)
+
+
 @dataclass
 class Agreement:
     """Depth agreement of a warped keyframe: share of the keyframe's valid points that

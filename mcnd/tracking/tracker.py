@@ -72,6 +72,7 @@ from mcnd.tracking.recovery import (
     match_rigid,
     orb_features,
     rgbd_odometry,
+    sample_depth,
     step_within_bound,
     texture_share,
 )
@@ -200,6 +201,7 @@ class Tracker:
         reloc_min_inliers: int = 25,
         icp_min_fitness: float = 0.6,
         icp_min_conditioning: float = 0.01,
+        photo_depth_px: int = 1,
         reinit_after: int = 15,
         min_texture: float = 0.25,
         device: str = "cpu",
@@ -208,6 +210,7 @@ class Tracker:
         self.anchor_fitness = 0.75
         self.min_texture = min_texture
         self.icp_min_conditioning = icp_min_conditioning
+        self.photo_depth_px = photo_depth_px  # photometric points' depth: a window's median
         self.reinit_after = reinit_after
         self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
         self._kf_frame: list[int] = []  # keyframe -> number of the frame it was made from
@@ -515,8 +518,7 @@ class Tracker:
 
     def _grid_inverse_depth(self, depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W) depth -> (M,) inverse depth at the grid (median where invalid), (M,) valid."""
-        g = self.grid_np.astype(np.int64)
-        d = depth[g[:, 1], g[:, 0]].astype(np.float64)
+        d = sample_depth(depth, self.grid_np)
         ok = np.isfinite(d) & (d > 0.05)
         fill = 1.0 / np.median(d[ok]) if ok.any() else 1.0
         z = np.where(ok, 1.0 / np.where(ok, d, 1.0), fill)
@@ -536,7 +538,7 @@ class Tracker:
     def _photo_frame(self, frame: Frame) -> _PhotoFrame:
         img = photometric_image(frame.rgb)
         px = self.photo_px
-        d = frame.depth[px[:, 1], px[:, 0]].astype(np.float64)
+        d = sample_depth(frame.depth, px, self.photo_depth_px)
         grad = np.hypot(img[1][px[:, 1], px[:, 0]], img[2][px[:, 1], px[:, 0]])
         ok = np.isfinite(d) & (d > 0.05) & (grad > 1.0)
         t = lambda a, dt=self.dt: torch.as_tensor(a, dtype=dt, device=self.dev)
@@ -954,6 +956,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         reloc_min_inliers=cfg.reloc_min_inliers,
         icp_min_fitness=cfg.icp_min_fitness,
         icp_min_conditioning=cfg.icp_min_conditioning,
+        photo_depth_px=cfg.photo_depth_px,
         reinit_after=cfg.reinit_after,
         min_texture=cfg.min_texture,
         device="cuda" if torch.cuda.is_available() else "cpu",
