@@ -28,6 +28,16 @@ from cli.options import (
 
 _NET = "Network"
 
+TlsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--tls",
+        metavar="DIR",
+        help="Folder made by `mcnd certs`: mutual TLS and access control (tls/ endpoints).",
+        rich_help_panel=_NET,
+    ),
+]
+
 
 def _check_swarm(name: str) -> str:
     """A swarm name that is not a valid key chunk is a usage error (exit 2), not a traceback."""
@@ -128,15 +138,7 @@ def start(
     burst: BurstOpt = None,
     linger: LingerOpt = None,
     zenoh_config: ZenohOpt = None,
-    tls: Annotated[
-        Path | None,
-        typer.Option(
-            "--tls",
-            metavar="DIR",
-            help="Folder made by `mcnd certs`: mutual TLS and access control (tls/ endpoints).",
-            rich_help_panel=_NET,
-        ),
-    ] = None,
+    tls: TlsOpt = None,
     layout: LayoutOpt = None,
     stride: StrideOpt = 1,
     max_frames: MaxFramesOpt = None,
@@ -213,6 +215,7 @@ def launch(
     linger: LingerOpt = None,
     swarm: SwarmOpt = "default",
     zenoh_config: ZenohOpt = None,
+    tls: TlsOpt = None,
     layout: LayoutOpt = None,
     stride: StrideOpt = 1,
     max_frames: MaxFramesOpt = None,
@@ -262,6 +265,17 @@ def launch(
         args += ["--linger", str(linger)]
     if zenoh_config is not None:
         args += ["--zenoh-config", str(zenoh_config.resolve())]
+    if tls is not None:  # every daemon on tls/ endpoints with its own certificate
+        from mcnd.errors import InputError
+        from mcnd.net.certs import check_tls_swarm
+
+        if zenoh_config is not None:
+            raise InputError("--tls", "give --tls or --zenoh-config, not both")
+        for k in range(1, agents + 1):
+            if not (tls / f"agent{k}.json5").is_file():
+                raise InputError(tls / f"agent{k}.json5", f"no TLS config for agent {k}")
+        check_tls_swarm(tls, swarm)
+        args += ["--tls", str(tls.resolve())]
     if layout is not None:
         args += ["--layout", layout]
     if stride != 1:
@@ -274,7 +288,8 @@ def launch(
     per_agent = None
     if rrd and viewer is None:
         per_agent = lambda k: ["--rrd", str(run / f"agent{k}" / "view.rrd")]  # noqa: E731
-    res = launch_agents(agents, data, run, args, per_agent_args=per_agent)
+    scheme = "tls" if tls is not None else "tcp"
+    res = launch_agents(agents, data, run, args, per_agent_args=per_agent, scheme=scheme)
     print()
     try:
         print(format_totals(build_report(run)))
@@ -318,6 +333,15 @@ def status(
     timeout: Annotated[float, typer.Option("--timeout", help="Seconds to wait for stats.")] = 3.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     zenoh_config: ZenohOpt = None,
+    tls: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls",
+            metavar="DIR",
+            help="Folder made by `mcnd certs`: join a TLS swarm as its observer (listens only).",
+            rich_help_panel=_NET,
+        ),
+    ] = None,
     watch: Annotated[
         bool,
         typer.Option("--watch", help="Refresh a table of the live agents until interrupted."),
@@ -346,9 +370,17 @@ def status(
         raise InputError("--interval/--count", "need --interval > 0 and --count >= 0")
     if watch and as_json:
         raise InputError("--watch", "prints a table; drop --json")
+    listen = ["tcp/127.0.0.1:0"] if eps else None
+    if tls is not None:
+        from mcnd.net.certs import observer_tls_config
+
+        if zenoh_config is not None:
+            raise InputError("--tls", "give --tls or --zenoh-config, not both")
+        zenoh_config = observer_tls_config(tls, swarm, eps)
+        listen = None  # it dials the agents; nothing to open
     with open_session(
         connect=eps,
-        listen=["tcp/127.0.0.1:0"] if eps else None,
+        listen=listen,
         multicast_scouting=(not eps) if scout is None else scout,
         config_file=zenoh_config,
     ) as t:

@@ -14,7 +14,8 @@ def certs(
     agents: Annotated[int, typer.Option("--agents", help="Agents 1..N get a certificate.")],
     days: Annotated[int, typer.Option("--days", help="Validity of the certificates.")] = 365,
 ) -> None:
-    """Make OUT/ca.pem (+ ca.key, keep it safe), OUT/agent<K>.pem/.key and OUT/agent<K>.json5.
+    """Make OUT/ca.pem (+ ca.key, keep it safe), OUT/agent<K>.pem/.key and OUT/agent<K>.json5,
+    OUT/observer.json5 (for `mcnd status --tls OUT`: listens, never speaks), OUT/swarm.json.
 
     Start agent K with `mcnd start --tls OUT --listen tls/HOST:PORT --connect tls/PEER:PORT`
     (or `--zenoh-config OUT/agent<K>.json5`): mutual TLS against the swarm CA, and an
@@ -25,7 +26,8 @@ def certs(
     res = make_swarm_certs(out, swarm, agents, days)
     print(
         f"{out}: swarm CA {res.ca.name} and agents {res.agents[0]}..{res.agents[-1]}"
-        f" (agent<K>.pem, agent<K>.key, agent<K>.json5); keep ca.key off the agents"
+        f" (agent<K>.pem, agent<K>.key, agent<K>.json5), observer.json5; keep ca.key off"
+        " the agents"
     )
 
 

@@ -86,10 +86,12 @@ def launch_agents(
     poll_s: float = 0.5,
     quiet_s: float = 5.0,
     per_agent_args: Callable[[int], list[str]] | None = None,
+    scheme: str = "tcp",
 ) -> LaunchResult:
     """Start N daemons, follow them to the end; per-agent exit codes.
 
-    per_agent_args(k): extra `mcnd start` arguments of agent k only."""
+    per_agent_args(k): extra `mcnd start` arguments of agent k only; scheme: of the
+    endpoints (tcp, or tls for a swarm started with `--tls`)."""
     from mcnd.net.session import free_tcp_ports
 
     if n < 1:
@@ -98,7 +100,7 @@ def launch_agents(
     run = Path(run)
     run.mkdir(parents=True, exist_ok=True)
     ports = free_tcp_ports(n, host)
-    endpoints = {k: f"tcp/{host}:{ports[k - 1]}" for k in range(1, n + 1)}
+    endpoints = {k: f"{scheme}/{host}:{ports[k - 1]}" for k in range(1, n + 1)}
     write_json_atomic(run / "endpoints.json", {str(k): ep for k, ep in endpoints.items()})
     procs: list[AgentProc] = []
     for k in range(1, n + 1):

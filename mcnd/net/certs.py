@@ -6,6 +6,11 @@
   keep `ca.key` off the robots: it only signs new agents);
 - `agent<K>.pem`, `agent<K>.key`: agent K's certificate (CN
   `mcnd-<swarm>-agent<K>`, for TLS server and client use) signed by the CA;
+- `observer.pem`, `observer.key`, `observer.json5`: the same for an observer
+  (`mcnd status --tls OUT`): it may listen and ask on the whole swarm and
+  speak nowhere (CN `mcnd-<swarm>-observer`);
+- `swarm.json`: the swarm name and the agent ids, so a daemon started with
+  another `--swarm` fails with one line instead of being denied everything;
 - `agent<K>.json5`: a zenoh config for agent K, self-contained (certificates
   and key inline, base64) so it can be copied to the robot alone: TLS with
   mutual authentication against the swarm CA, and an access-control policy
@@ -63,8 +68,9 @@ READ_MESSAGES = (
 WRITE_MESSAGES = ("put", "delete", "reply", "declare_queryable", "liveliness_token")
 
 
-def common_name(swarm: str, agent: int) -> str:
-    return f"mcnd-{swarm}-agent{agent}"
+def common_name(swarm: str, agent: int | None) -> str:
+    """The certificate's CN: agent K's, or the observer's (agent None)."""
+    return f"mcnd-{swarm}-observer" if agent is None else f"mcnd-{swarm}-agent{agent}"
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,10 @@ class SwarmCerts:
 
     def config(self, agent: int) -> Path:
         return self.out / f"agent{agent}.json5"
+
+    @property
+    def observer_config(self) -> Path:
+        return self.out / "observer.json5"
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -138,31 +148,31 @@ def make_swarm_certs(
             "-out", str(res.ca),
             cwd=t,
         )  # fmt: skip
-        for a in ids:
-            cn = common_name(swarm, a)
-            _new_key(res.key(a), t)
-            ext = t / f"agent{a}.ext"
+        names = [(f"agent{a}", common_name(swarm, a)) for a in ids]
+        for name, cn in names + [("observer", common_name(swarm, None))]:
+            key = out / f"{name}.key"
+            _new_key(key, t)
+            ext = t / f"{name}.ext"
             ext.write_text(
                 "basicConstraints=critical,CA:FALSE\n"
                 "keyUsage=critical,digitalSignature\n"
                 "extendedKeyUsage=serverAuth,clientAuth\n"
                 f"subjectAltName=DNS:{cn},DNS:localhost,IP:127.0.0.1\n"
             )
-            csr = t / f"agent{a}.csr"
-            _openssl(
-                "req", "-new", "-key", str(res.key(a)), "-subj", f"/CN={cn}", "-out", str(csr),
-                cwd=t,
-            )  # fmt: skip
+            csr = t / f"{name}.csr"
+            _openssl("req", "-new", "-key", str(key), "-subj", f"/CN={cn}", "-out", str(csr), cwd=t)
             _openssl(
                 "x509", "-req", "-in", str(csr), "-CA", str(res.ca), "-CAkey", str(out / "ca.key"),
                 "-CAcreateserial", "-CAserial", str(t / "ca.srl"), "-days", str(days), "-sha256",
-                "-extfile", str(ext), "-out", str(res.cert(a)),
+                "-extfile", str(ext), "-out", str(out / f"{name}.pem"),
                 cwd=t,
             )  # fmt: skip
-    for a in ids:
-        doc = tls_config(res.ca, res.cert(a), res.key(a), swarm, ids)
-        res.config(a).write_text(json.dumps(doc, indent=1) + "\n")
-        os.chmod(res.config(a), 0o600)  # it holds the private key
+    for name in [f"agent{a}" for a in ids] + ["observer"]:
+        doc = tls_config(res.ca, out / f"{name}.pem", out / f"{name}.key", swarm, ids)
+        cfg = out / f"{name}.json5"
+        cfg.write_text(json.dumps(doc, indent=1) + "\n")
+        os.chmod(cfg, 0o600)  # it holds the private key
+    (out / "swarm.json").write_text(json.dumps({"swarm": swarm, "agents": ids}) + "\n")
     return res
 
 
@@ -214,6 +224,10 @@ def tls_config(
         policies.append(
             {"rules": ["read-swarm", "send", f"write-own-{a}"], "subjects": [f"agent{a}"]}
         )
+    # the observer (mcnd status): listens and asks; no ingress rule lets it speak (what
+    # an agent sends it passes by "send", the agent's egress)
+    subjects.append({"id": "observer", "cert_common_names": [common_name(swarm, None)]})
+    policies.append({"rules": ["read-swarm", "send"], "subjects": ["observer"]})
     return {
         "transport": {
             "link": {
@@ -253,9 +267,42 @@ def agent_tls_config(
         raise InputError(cfg, f"no TLS config for agent {agent} (made by `mcnd certs`?)")
     if other_config is not None:
         raise InputError("--tls", "give --tls or --zenoh-config, not both")
-    plain = [ep for ep in list(net.listen) + list(net.connect) if not ep.startswith("tls/")]
-    if plain or not net.listen + net.connect:
+    check_tls_endpoints(list(net.listen) + list(net.connect))
+    check_tls_swarm(folder, net.swarm)
+    return cfg
+
+
+def observer_tls_config(folder: str | Path, swarm: str, endpoints: list[str]) -> Path:
+    """The observer's zenoh config in a `mcnd certs` folder (`mcnd status --tls`)."""
+    cfg = Path(folder) / "observer.json5"
+    if not cfg.is_file():
+        raise InputError(cfg, "no observer TLS config (made by `mcnd certs`?)")
+    check_tls_endpoints(endpoints)
+    check_tls_swarm(folder, swarm)
+    return cfg
+
+
+def check_tls_endpoints(endpoints: list[str]) -> None:
+    """A TLS swarm speaks only `tls/` endpoints (a tcp/ one would be an open door, and
+    could not reach the others anyway)."""
+    plain = [ep for ep in endpoints if not ep.startswith("tls/")]
+    if plain or not endpoints:
         raise InputError(
             "--listen/--connect", f"a TLS swarm needs tls/ endpoints, got {plain or 'none'}"
         )
-    return cfg
+
+
+def check_tls_swarm(folder: str | Path, swarm: str) -> None:
+    """The certificates' swarm (swarm.json) is the one asked for: under another name
+    the access control would deny every message without a word."""
+    f = Path(folder) / "swarm.json"
+    if not f.is_file():
+        return  # a folder from before swarm.json: the access control still holds
+    try:
+        made = json.loads(f.read_text())["swarm"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(f, f"cannot read the swarm name: {e}") from None
+    if made != swarm:
+        raise InputError(
+            "--swarm", f"the certificates in {folder} are for swarm {made!r}, not {swarm!r}"
+        )

@@ -38,16 +38,23 @@ def test_certs_folder(swarms, capsys):
 
     lab = swarms / "lab"
     names = sorted(p.name for p in lab.iterdir())
+    who = ["agent1", "agent2", "agent3", "observer"]
     assert names == sorted(
-        ["ca.pem", "ca.key"] + [f"agent{k}.{e}" for k in (1, 2, 3) for e in ("pem", "key", "json5")]
+        ["ca.pem", "ca.key", "swarm.json"]
+        + [f"{w}.{e}" for w in who for e in ("pem", "key", "json5")]
     )
+    assert json.loads((lab / "swarm.json").read_text()) == {"swarm": "lab", "agents": [1, 2, 3]}
     assert (lab / "agent1.key").stat().st_mode & 0o077 == 0  # private keys are private
+    assert (lab / "observer.json5").stat().st_mode & 0o077 == 0
     cfg = json.loads((lab / "agent2.json5").read_text())
     assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
     acl = cfg["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
     own = {r["id"]: r for r in acl["rules"]}["write-own-2"]
     assert own["key_exprs"] == ["mcnd/lab/2/**"] and "put" in own["messages"]
+    # the observer (mcnd status --tls) has no rule that lets what it sends in
+    obs = [p for p in acl["policies"] if p["subjects"] == ["observer"]]
+    assert obs == [{"rules": ["read-swarm", "send"], "subjects": ["observer"]}]
     # bad input is one line and exit 2
     assert main(["certs", str(lab), "--swarm", "lab", "--agents", "2"]) == 2
     assert main(["certs", str(swarms / "x"), "--swarm", "a/b", "--agents", "2"]) == 2
@@ -98,6 +105,20 @@ def test_mutual_tls_and_access_control(swarms):
             ask2 = {"for": "1"}
             wait_for(lambda: list(a.request("mcnd/lab/2/weights", ask2, timeout_s=2)), 20, "reply")
             assert list(a.request("mcnd/lab/3/weights", ask2, timeout_s=2)) == []
+        # the observer hears the swarm and asks it, but what it puts never arrives
+        with open_session(connect=[ep], config_file=lab / "observer.json5") as o:
+            wait_for(lambda: o.tokens("mcnd/lab/*/alive") == ["mcnd/lab/1/alive"], 20, "tokens")
+            assert (
+                wait_for(
+                    lambda: list(o.request("mcnd/lab/1/weights", ask, timeout_s=2)), 20, "a reply"
+                )[0].payload
+                == b"W"
+            )
+            o.put("mcnd/lab/1/to/2/desc", b"observer as agent 1")
+            hold.append(o.declare_token("mcnd/lab/4/alive"))
+            time.sleep(1.0)
+            assert keys_got() == ["mcnd/lab/2/to/1/desc"]
+            assert a.tokens("mcnd/lab/*/alive") == ["mcnd/lab/1/alive"]
         # a certificate of another CA (same swarm name, same agent id) cannot connect
         with open_session(connect=[ep], config_file=other / "agent2.json5") as c:
             hold.append(c.declare_token("mcnd/lab/2/alive"))
@@ -167,3 +188,64 @@ def test_daemon_over_tls_hears_its_peer_and_not_an_impostor(swarms, synth_scene,
             proc.kill()
     assert not (d / "peers" / "agent3.json").exists()
     assert read_json(d / "peers" / "summary.json")["bad_unknown"] == 0
+
+
+def test_launch_and_status_over_tls(swarms, synth_scene, tmp_path, capsys):
+    """`mcnd launch --tls`: the daemons speak tls/ with their own certificates; `mcnd status
+    --tls` joins as the observer and sees both; a swarm name the certificates are not for
+    is one line and exit 2."""
+    import subprocess
+    import sys
+
+    from cli.main import main
+    from tests.integration.test_daemons import CHEAP, ROOT, read_json
+
+    lab = swarms / "lab"
+    data = synth_scene(agents=2, frames=12, width=160, height=120)
+    assert main(["launch", "--agents", "2", "--data", str(data), "--tls", str(lab)]) == 2
+    assert "are for swarm 'lab', not 'default'" in capsys.readouterr().err
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cli.main", "launch", "--agents", "2", "--data", str(data)]
+    cmd += ["--out", str(run), "--swarm", "lab", "--tls", str(lab), "--linger", "60"] + CHEAP
+    out = open(tmp_path / "launch.out", "w")  # noqa: SIM115
+    launch = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    status = [sys.executable, "-m", "cli.main", "status", "--run", str(run), "--swarm", "lab"]
+    status += ["--tls", str(lab), "--json", "--timeout", "3"]
+
+    def both_seen():
+        if not (run / "endpoints.json").exists():
+            return None
+        r = subprocess.run(status, cwd=ROOT, capture_output=True, text=True)
+        try:
+            live = json.loads(r.stdout) if r.returncode == 0 else []
+        except json.JSONDecodeError:
+            return None
+        return live if sorted(a["agent"] for a in live) == [1, 2] else None
+
+    try:
+        wait_for(both_seen, 150, "both agents seen by the TLS observer")
+        eps = read_json(run / "endpoints.json")
+        assert all(ep.startswith("tls/127.0.0.1:") for ep in eps.values())
+        # they hear each other over TLS
+        wait_for(
+            lambda: all(
+                (r := read_json(run / f"agent{k}" / "peers" / f"agent{3 - k}.json")) and r["hello"]
+                for k in (1, 2)
+            ),
+            90,
+            "each agent's hello at the other",
+        )
+        # plain TCP is refused as an observer of a TLS swarm
+        r = subprocess.run(
+            status[:-5] + ["--connect", "tcp/127.0.0.1:1", "--tls", str(lab)],
+            cwd=ROOT, capture_output=True, text=True,
+        )  # fmt: skip
+        assert r.returncode == 2 and "needs tls/ endpoints" in r.stderr
+    finally:
+        launch.terminate()
+        try:
+            launch.wait(timeout=60)
+        finally:
+            if launch.poll() is None:
+                launch.kill()
+            print((tmp_path / "launch.out").read_text())
