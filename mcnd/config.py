@@ -157,7 +157,7 @@ class TrackingConfig:
     init: str = "identity"  # first camera: identity (its own origin) or gt (its GT pose)
     # failure detection and recovery (mcnd/tracking/recovery.py)
     max_speed_m_s: float = 4.0  # physical bound on camera speed between frames (m/s)
-    max_rot_deg_s: float = 180.0  # physical bound on camera rotation rate
+    max_rot_deg_s: float = 360.0  # physical bound on camera rotation rate (deg/s)
     fps: float = 30.0  # frame rate assumed when timestamps do not advance
     ok_inliers: float = 0.35  # flow-consistent share of keyframe points for an ok frame
     ok_agreement: float = 0.9  # warped keyframe depth agreeing with the frame's, to accept

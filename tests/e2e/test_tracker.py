@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import pytest
 
 from mcnd.config import TrackingConfig
 from mcnd.data import open_sequence
@@ -45,13 +48,18 @@ def test_tracker_follows_short_synthetic_sequence(synth_scene):
     assert abs(res_gt.rmse_cm - res.rmse_cm) < 0.05, (res_gt.rmse_cm, res.rmse_cm)
 
 
-def test_tracker_holds_a_fast_camera(synth_scene):
+@pytest.mark.parametrize("fps", [None, 30.0])
+def test_tracker_holds_a_fast_camera(synth_scene, fps):
     """Every 6th frame of the room tour: 5.7 cm and 5.8 degrees a frame on average, up to
     9 cm / 9 degrees. The motion-only solve must converge from the constant-velocity
-    prediction (with 4 Gauss-Newton steps it did not: 14 weak frames, ATE 1.3 cm, max 6 cm)."""
+    prediction (with 4 Gauss-Newton steps it did not: 14 weak frames, ATE 1.3 cm, max 6 cm).
+    fps 30: the same frames stamped 1/30 s apart, a pan of up to 270 degrees a second, which
+    a hand-held camera does (the bound was 180 deg/s: the right flow poses were refused)."""
     root = synth_scene(agents=1, frames=180, width=160, height=120, noise="kinect", seed=5)
     seq = open_sequence(root / "agent1")
     frames = [seq.frame(i) for i in range(0, len(seq), 6)]
+    if fps is not None:
+        frames = [dataclasses.replace(f, timestamp=i / fps) for i, f in enumerate(frames)]
     tracker = make_tracker(TrackingConfig(), seq.intrinsics)
     states = [tracker.track(f).state for f in frames]
     assert states.count("ok") == len(frames), states

@@ -14,6 +14,7 @@ from mcnd.tracking.recovery import (
     match_rigid,
     point_to_plane_information,
     pose_step,
+    sample_depth,
     step_within_bound,
     translation_conditioning,
 )
@@ -112,3 +113,19 @@ def test_interpolate_pose_ends_and_middle():
     np.testing.assert_allclose(interpolate_pose(a, b, 1.0), b, atol=1e-9)
     mid = interpolate_pose(a, b, 0.5)
     assert pose_step(a, mid)[1] == pytest.approx(15.0, abs=1e-6)
+
+
+def test_sample_depth_denoises_and_keeps_an_edge():
+    rng = np.random.default_rng(0)
+    clean = np.where(np.arange(40)[None, :] < 20, 1.0, 2.0) * np.ones((30, 40))
+    noisy = clean + rng.normal(0, 0.005, clean.shape)
+    noisy[10, 5] = 0.0  # a hole
+    px = np.array([(u, v) for v in range(3, 27, 3) for u in range(3, 37, 2)])
+    at = sample_depth(noisy, px, 0)
+    np.testing.assert_array_equal(at, noisy[px[:, 1], px[:, 0]])  # radius 0: the pixel
+    med = sample_depth(noisy, px, 2)
+    truth = clean[px[:, 1], px[:, 0]]
+    assert np.abs(med - truth).std() < 0.5 * np.abs(at - truth).std()  # noise down by 2x+
+    assert np.abs(med - truth).max() < 0.01  # no pixel next to the edge takes the far side
+    holes = sample_depth(noisy, np.array([[5, 10]]), 2)
+    assert holes[0] == 0.0  # a pixel without depth stays without
