@@ -194,6 +194,8 @@ class NetConfig:
         default_factory=list
     )  # "AGENT=RATE[@BURST]", e.g. "2=100kB/s@32kB"
     chunk_bytes: int = 16_000  # largest message chunk on the wire
+    inbox_peer_mb: float = 64.0  # complete messages of one peer waiting for the net thread (MB)
+    inbox_total_mb: float = 256.0  # ... of all peers together (MB); beyond: dropped, counted
     zenoh_config: str = ""  # a zenoh JSON5 config file to start from
     report_period_s: float = 2.0  # links.json / status.json rewrite period (s)
     stats_period_s: float = 2.0  # stats message period (s), read by mcnd status

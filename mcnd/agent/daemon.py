@@ -47,7 +47,6 @@ import json
 import logging
 import math
 import os
-import queue
 import socket
 import threading
 import time
@@ -66,6 +65,7 @@ from mcnd.agent.checkpoint import (
     save_npz_atomic,
 )
 from mcnd.data.frames import usable_frames
+from mcnd.net.inbox import Inbox, MiB
 from mcnd.net.links import Links, write_json_atomic
 from mcnd.net.peers import PeerEvent, Peers
 from mcnd.net.transport import Message as WireMessage
@@ -199,6 +199,8 @@ class Daemon:
         fusion: Any = None,
         refine_rays: int = 0,
         stage_two: Any = None,
+        inbox_peer_mb: float = 64.0,
+        inbox_total_mb: float = 256.0,
         refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
@@ -250,7 +252,7 @@ class Daemon:
 
         self.t0 = time.monotonic()
         self.started_unix = time.time()
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox = Inbox(int(inbox_peer_mb * MiB), int(inbox_total_mb * MiB))
         self.stop = threading.Event()  # SIGINT/SIGTERM: stop SLAM, flush, exit
         self.finished = threading.Event()  # everything winds down
         self.lock = threading.RLock()
@@ -842,8 +844,8 @@ class Daemon:
         if pk.dst != self.agent or pk.swarm != self.swarm:
             return
         payload = self.links.receive(pk.src, pk.channel, m)
-        if payload is not None:
-            self.inbox.put(("msg", pk.src, pk.channel, payload))
+        if payload is not None and not self.inbox.put_msg(pk.src, pk.channel, payload):
+            self.links.drops.note(pk.src, "inbox_full", f"{pk.channel}, {len(payload)} B")
 
     def _on_query(self, req: Request) -> None:
         """zenoh callback: enqueue."""
@@ -1420,6 +1422,8 @@ def run_agent(
             fusion=fusion,
             refine_rays=ag.loop_refine_rays,
             refine_at=ag.loop_refine_at,
+            inbox_peer_mb=net.inbox_peer_mb,
+            inbox_total_mb=net.inbox_total_mb,
             stage_two=StageTwoParams(
                 sigma_odom_m=ag.stage_two_odom_m, sigma_anchor_m=ag.stage_two_anchor_m
             )
