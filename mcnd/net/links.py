@@ -327,6 +327,10 @@ class LinkTotals:
     series: list[list[float]]
     recv_series: list[list[float]]
     channel_series: dict[str, list[list[float]]] = field(default_factory=dict)  # sent, by channel
+    # by channel: the longest a message waited from its send to its last chunk, and the
+    # bytes that had to wait for the budget (on a slow link urgent channels must not)
+    channel_max_delay_s: dict[str, float] = field(default_factory=dict)
+    channel_deferred_bytes: dict[str, int] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {
@@ -351,6 +355,8 @@ class LinkTotals:
             "series": self.series,
             "recv_series": self.recv_series,
             "channel_series": self.channel_series,
+            "channel_max_delay_s": {c: round(v, 4) for c, v in self.channel_max_delay_s.items()},
+            "channel_deferred_bytes": dict(self.channel_deferred_bytes),
         }
 
 
@@ -402,6 +408,8 @@ class Link:
         self.expired_bytes = 0
         self.max_queued_bytes = 0
         self.max_delay_s = 0.0
+        self.channel_max_delay_s: dict[str, float] = {}
+        self.channel_deferred_bytes: dict[str, int] = {}
         self.incomplete_msgs = 0
         self.send_errors = 0
         self._sent_total = 0
@@ -528,6 +536,8 @@ class Link:
                         if item.deferred_chunk != item.next:
                             item.deferred_chunk = item.next
                             self.deferred_bytes += n
+                            d = self.channel_deferred_bytes
+                            d[item.channel] = d.get(item.channel, 0) + n
                         self._cond.wait(wait)  # a more urgent send may arrive meanwhile
                         continue
                     self.bucket.take(n, now)
@@ -539,6 +549,8 @@ class Link:
                         heapq.heappop(self._heap)
                         finish = item.finish
                         self.max_delay_s = max(self.max_delay_s, now - item.enqueued)
+                        d = self.channel_max_delay_s
+                        d[item.channel] = max(d.get(item.channel, 0.0), now - item.enqueued)
             if chunk is not None:
                 try:
                     item.deliver(*chunk)
@@ -784,6 +796,8 @@ class Link:
                 channel_series={
                     c: [list(p) for p in s] for c, s in self.channel_series.items() if len(s) > 1
                 },
+                channel_max_delay_s=dict(self.channel_max_delay_s),
+                channel_deferred_bytes=dict(self.channel_deferred_bytes),
             )
 
 

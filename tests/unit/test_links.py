@@ -177,7 +177,13 @@ def test_priority_order_under_budget():
     # the first weights chunk went at once (full bucket); the rest waited for tokens
     assert order[0] == "weights"
     assert order[1:3] == ["control", "desc"]
-    assert link.totals().deferred_bytes > 0
+    t = link.totals()
+    assert t.deferred_bytes > 0
+    # by channel: the two later weights chunks waited, and the urgent messages less long
+    assert t.channel_deferred_bytes["weights"] >= 2 * 1000
+    assert sum(t.channel_deferred_bytes.values()) == t.deferred_bytes
+    assert t.channel_max_delay_s["weights"] > t.channel_max_delay_s["control"]
+    assert t.to_json()["channel_deferred_bytes"] == t.channel_deferred_bytes
     link.shutdown()
 
 
