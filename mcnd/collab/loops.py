@@ -736,6 +736,10 @@ class LoopManager:
             d = dict(vars(self.counts))
             d["reject_reasons"] = dict(self.counts.reject_reasons)
             d["idle"] = dict(self.counts.idle)
+            # registrations this agent has open now, and of those the ones whose result
+            # waits for its acknowledgement (both 0: every exchange started has ended)
+            d["open"] = len(self._open)
+            d["unacked"] = sum(o.result is not None for o in self._open.values())
             ends = {e.b if e.a == self.agent else e.a for e in self.graph.edges.values()}
             d["verified_peers"] = sorted(p for p in ends - {self.agent} if self.verified(p))
             d["verified_s"] = {str(k): v for k, v in sorted(self.verified_s.items())}

@@ -133,6 +133,9 @@ def test_lost_messages_are_retried_and_repeats_are_idempotent(agents):
     assert a.counts.results_received + b.counts.results_received > (
         a.counts.results_applied + b.counts.results_applied
     )
+    for m in (a, b):  # and nothing is left open: every exchange ended
+        d = m.counts_doc()
+        assert d["open"] == d["unacked"] == 0 and d["timeouts"] == 0, d
 
 
 def test_a_forged_or_unsolicited_packet_is_counted_and_ignored(agents):
