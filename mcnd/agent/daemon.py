@@ -1124,6 +1124,7 @@ class Daemon:
                 "agent": self.agent,
                 "swarm": self.swarm,
                 "pid": os.getpid(),
+                "zid": str(getattr(self.transport, "zid", "")),  # a restart gets a new one
                 "state": p.state,
                 "frame": p.frame,
                 "n_frames": p.n_frames,
