@@ -8,6 +8,7 @@
 #   netns.sh loss PCT           nftables: drop PCT % of packets a->b and b->a (random)
 #   netns.sh partition          nftables: drop everything between a and b
 #   netns.sh heal               remove the nftables rules (loss/partition)
+#   netns.sh drops              packets the nftables rules dropped so far: "a N" and "b N"
 #   netns.sh stats              tc -s qdisc of both ends (bytes the kernel sent)
 #   netns.sh exec a|b CMD...    run CMD inside namespace a or b
 #   netns.sh down               delete the namespaces (and the veth pair with them)
@@ -71,9 +72,13 @@ case "$cmd" in
     need nft "apt-get install nftables"
     if [ "$cmd" = loss ]; then
       pct="${1:?loss PCT}"
-      rule="numgen random mod 100 < $pct drop"
+      rule="numgen random mod 100 < $pct counter drop"
+      # one TCP segment a packet: the output hook sees veth's GSO packets (up to 64 kB,
+      # ~45 segments) as one, and dropping those is not PCT % of the packets on a wire
+      in_ns "$NA" ip link set dev "$VA" gso_max_size 1500 gso_max_segs 1
+      in_ns "$NB" ip link set dev "$VB" gso_max_size 1500 gso_max_segs 1
     else
-      rule="drop"
+      rule="counter drop"
     fi
     for pair in "$NA:$IPB" "$NB:$IPA"; do
       ns="${pair%%:*}" peer="${pair#*:}"
@@ -85,6 +90,14 @@ case "$cmd" in
     ;;
   heal)
     for ns in "$NA" "$NB"; do in_ns "$ns" nft delete table inet mcnd_faults 2>/dev/null || true; done
+    ;;
+  drops)
+    need nft "apt-get install nftables"
+    for side in a b; do
+      n=$(in_ns "$(ns_of $side)" nft list table inet mcnd_faults 2>/dev/null \
+          | sed -n 's/.*counter packets \([0-9]*\).*/\1/p' | head -1)
+      echo "$side ${n:-0}"
+    done
     ;;
   stats)
     echo "== $NA ($VA)"; in_ns "$NA" tc -s qdisc show dev "$VA"
@@ -99,7 +112,7 @@ case "$cmd" in
     ip netns del "$NB" 2>/dev/null || true
     ;;
   *)
-    sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'
     [ -z "$cmd" ] || exit 2
     ;;
 esac
