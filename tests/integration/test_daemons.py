@@ -48,11 +48,38 @@ def read_json(p: Path) -> dict | None:
         return None
 
 
-def start(k: int, data: Path, run: Path, listen: str, connect: list[str], extra: list[str]):
+def start(
+    k: int,
+    data: Path,
+    run: Path,
+    listen: str,
+    connect: list[str],
+    extra: list[str],
+    prefix: list[str] = (),
+    env: dict | None = None,
+    log_name: str = "",
+):
+    """`mcnd start` of agent k as a child process (prefix: e.g. netns.sh exec a), its
+    output in run/<log_name or agent<k>.log>."""
     cmd = MCND + ["start", "--agent", str(k), "--data", str(data / f"agent{k}"), "--out", str(run)]
     cmd += ["--listen", listen] + sum((["--connect", c] for c in connect), []) + CHEAP + extra
-    log = open(run / f"agent{k}.log", "w")  # noqa: SIM115
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    log = open(run / (log_name or f"agent{k}.log"), "w")  # noqa: SIM115
+    return subprocess.Popen(
+        [*prefix, *cmd], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT
+    )
+
+
+def pair_registered(run: Path, min_weights: int = 1) -> bool:
+    """Agents 1 and 2 each in agent 1's frame ([1, 2]) with at least min_weights weight
+    updates from the other."""
+    for a, b in ((1, 2), (2, 1)):
+        fr = read_json(run / f"agent{a}" / "frames.json")
+        rec = read_json(run / f"agent{a}" / "peers" / f"agent{b}.json")
+        if not fr or not rec or fr["component"] != [1, 2]:
+            return False
+        if rec["weights_updates"] < min_weights:
+            return False
+    return True
 
 
 def log_tail(run: Path, k: int) -> str:
@@ -127,17 +154,13 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
     try:
 
         def registered():
-            for a, b in ((1, 2), (2, 1)):
+            for b in (1, 2):
                 st = read_json(run / f"agent{b}" / "status.json")
-                fr = read_json(run / f"agent{a}" / "frames.json")
-                rec = read_json(run / f"agent{a}" / "peers" / f"agent{b}.json")
                 # lingering, or already done: on a loaded machine one agent can finish
                 # its linger before the other finishes its sequence
-                if not st or not fr or not rec or st["state"] not in ("lingering", "done"):
+                if not st or st["state"] not in ("lingering", "done"):
                     return False
-                if fr["component"] != [1, 2] or rec["weights_updates"] < 1:
-                    return False
-            return True
+            return pair_registered(run)
 
         for k, p in procs.items():
             assert p.poll() is None, log_tail(run, k)

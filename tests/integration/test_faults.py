@@ -1,0 +1,362 @@
+"""Network faults between two real daemons, each `mcnd start` in its own network
+namespace (deployments/faults/netns.sh; the `netns` fixture tears them down, nftables
+tables and qdiscs with them, even when a test fails):
+
+- a partition (nftables drop, both ways) longer than the zenoh lease, cut while the
+  pair registers: both see the other leave and come back after the heal, and end
+  registered with weights from each other (MCND_FAULT_PARTITION_S sets its length;
+  make test uses a short one with a short lease);
+- a 50 kB/s link (tbf) with a 40 kB/s budget: the kernel's own byte count (tc -s
+  qdisc, sampled) stays within the budget in every 5 s window; keyframe descriptors
+  and poses all cross while weights wait (deferred) or go coarser (float16);
+- 10 % random packet loss (nftables numgen) each way: every loop exchange that was
+  started completes (answered, acknowledged), none times out or is abandoned;
+- a daemon killed with SIGKILL and started again with --resume (a new zenoh session,
+  a new zenoh id): the other keeps one record of it (a leave, a second join, the new
+  pid in its hello) and both end registered.
+
+Tiny synthetic sequences and test_daemons' cheapest SLAM settings; everything polls
+with a deadline.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from tests.integration.netutil import netns_skip_reason, tbf_sent_bytes, wait_for
+from tests.integration.test_daemons import log_tail, pair_registered, read_json, start
+
+pytestmark = [pytest.mark.netns, pytest.mark.timeout(300)]
+
+PORT = 7447
+SIDES = {1: "a", 2: "b"}
+
+
+def _need_nft():
+    reason = netns_skip_reason(("ip", "tc", "nft"))
+    if reason:
+        pytest.skip(reason)
+
+
+def _start(netns, k, data, run, extra, log_name=""):
+    ep = {a: f"tcp/{netns.ip(s)}:{PORT}" for a, s in SIDES.items()}
+    other = 2 if k == 1 else 1
+    return start(
+        k, data, run, ep[k], [ep[other]], extra,
+        prefix=netns.exec(SIDES[k]), env=netns.env, log_name=log_name,
+    )  # fmt: skip
+
+
+def _start_pair(netns, data, run, extra):
+    return {k: _start(netns, k, data, run, extra) for k in (1, 2)}
+
+
+def _stop(procs, run, timeout=90):
+    """SIGTERM both, each must exit 0."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for k, p in procs.items():
+        assert p.wait(timeout=timeout) == 0, log_tail(run, k)
+
+
+def _kill(procs):
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=30)
+
+
+def _rec(run, a, b):
+    return read_json(run / f"agent{a}" / "peers" / f"agent{b}.json")
+
+
+def _loops(run, k):
+    st = read_json(run / f"agent{k}" / "status.json")
+    return st["loops"] if st and "loops" in st else None
+
+
+def _alive(procs, run):
+    for k, p in procs.items():
+        assert p.poll() is None, f"agent {k} exited {p.returncode}: {log_tail(run, k)}"
+    return True
+
+
+def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
+    _need_nft()
+    part_s = float(os.environ.get("MCND_FAULT_PARTITION_S", "6"))
+    lease = min(10.0, part_s / 3)  # the partition outlasts the lease: transports close
+    data = synth_scene()
+    run = tmp_path / "run"
+    run.mkdir()
+    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
+    extra += ["--set", f"net.lease_s={lease:g}"]
+    procs = _start_pair(netns, data, run, extra)
+    try:
+        # cut once a registration exchange has begun (agent 1 asked, or was asked)
+        def asking():
+            _alive(procs, run)
+            lp = [_loops(run, k) for k in (1, 2)]
+            return all(lp) and sum(l["requests_sent"] for l in lp) >= 1
+
+        wait_for(asking, 120, "a loop request")
+        at_cut = {k: _loops(run, k) for k in (1, 2)}
+        netns("partition")
+        t_cut = time.monotonic()
+        wait_for(
+            lambda: all(_rec(run, a, b)["leaves"] >= 1 for a, b in ((1, 2), (2, 1))),
+            part_s + 3 * lease,
+            "both to see the other leave",
+        )
+        left_after = time.monotonic() - t_cut
+        wait_for(lambda: time.monotonic() - t_cut >= part_s, part_s + 1, "the partition's end")
+        netns("heal")
+        t_heal = time.monotonic()
+        wait_for(
+            lambda: all(_rec(run, a, b)["joins"] >= 2 for a, b in ((1, 2), (2, 1))),
+            60,
+            "both to see the other again",
+        )
+        rejoined_after = time.monotonic() - t_heal
+        weights_at_heal = {a: _rec(run, a, b)["weights_updates"] for a, b in ((1, 2), (2, 1))}
+        wait_for(
+            lambda: (
+                _alive(procs, run)
+                and pair_registered(run)
+                and all(
+                    _rec(run, a, b)["weights_updates"] > weights_at_heal[a]
+                    for a, b in ((1, 2), (2, 1))
+                )
+            ),  # fmt: skip
+            180,
+            "both registered, with weights sent after the heal",
+        )
+        registered_after = time.monotonic() - t_heal
+        _stop(procs, run)
+    finally:
+        _kill(procs)
+    end = {k: _loops(run, k) for k in (1, 2)}
+    print(
+        f"partition {part_s:g} s (lease {lease:g} s): peers left {left_after:.1f} s after the"
+        f" cut; after the heal rejoined in {rejoined_after:.1f} s, registered with fresh"
+        f" weights in {registered_after:.1f} s; loop counts at the cut {at_cut}, at the end"
+        f" {end}"
+    )
+    for a, b in ((1, 2), (2, 1)):
+        fr = read_json(run / f"agent{a}" / "frames.json")
+        assert fr["registered"] and fr["component"] == [1, 2] and fr["root"] == 1
+        rec = _rec(run, a, b)
+        # one partition, one return (and a second leave if the other stopped first)
+        assert rec["joins"] == 2 and rec["leaves"] in (1, 2), rec
+        assert rec["bad_msgs"] == 0
+        assert read_json(run / f"agent{a}" / "status.json")["state"] == "done"
+
+
+class _KernelCounter:
+    """Samples the tbf qdiscs' 'Sent N bytes' of both ends (the kernel's count of what
+    each namespace sent) every `every_s` from a thread: samples[side] = [(t, bytes)]."""
+
+    def __init__(self, netns, every_s: float = 0.5):
+        import threading
+
+        self.netns, self.every_s = netns, every_s
+        self.samples = {"a": [], "b": []}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            out = self.netns("stats", check=False).stdout
+            t = time.monotonic()
+            for side in ("a", "b"):
+                try:
+                    self.samples[side].append((t, tbf_sent_bytes(out, side)))
+                except (IndexError, AttributeError):
+                    pass
+            self._stop.wait(self.every_s)
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def max_window(self, side: str, window_s: float) -> int:
+        """Most bytes between two samples at most window_s apart."""
+        s, best, i = self.samples[side], 0, 0
+        for j in range(len(s)):
+            while s[j][0] - s[i][0] > window_s:
+                i += 1
+            best = max(best, s[j][1] - s[i][1])
+        return best
+
+
+def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
+    from mcnd.eval.linkreport import max_window_bytes
+
+    link_Bps, budget, burst = 50_000, 25_000, 20_000
+    data = synth_scene()
+    run = tmp_path / "run"
+    run.mkdir()
+    netns("shape", f"{link_Bps * 8 // 1000}kbit", "32kbit", "400ms")
+    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
+    extra += ["--budget", f"{budget}B/s", "--burst", f"{burst}B"]
+    counter = _KernelCounter(netns)
+    procs = _start_pair(netns, data, run, extra)
+    try:
+        wait_for(
+            lambda: _alive(procs, run) and pair_registered(run),
+            240,
+            "both registered, with weights from each other",
+        )
+        _stop(procs, run)
+    finally:
+        _kill(procs)
+        counter.stop()
+    import numpy as np
+
+    bound = budget * 5.0 + burst
+    for a, b in ((1, 2), (2, 1)):
+        side = SIDES[a]
+        kernel = counter.max_window(side, 5.0)
+        l = read_json(run / f"agent{a}" / "links.json")["links"][str(b)]
+        counted = max_window_bytes(l["series"], 5.0)
+        delay, deferred = l["channel_max_delay_s"], l["channel_deferred_bytes"]
+        rec = _rec(run, b, a)  # what b got from a
+        sent = read_json(run / f"agent{a}" / "status.json")
+        held = np.load(run / f"agent{b}" / "peers" / f"agent{a}_weights.npz")
+        fp32 = sum(4 * held[k].size for k in held.files if k.startswith("t_"))
+        full = [r[2] for r in rec["weights_replies"] if r[1] == "weights_full"]
+        print(
+            f"{a} -> {b}: max bytes in a 5 s window: kernel {kernel} B (tbf, sampled every"
+            f" {counter.every_s} s), counted {counted:.0f} B, budget bound {bound:.0f} B;"
+            f" deferred by channel {deferred} B, max delay by channel {delay} s; full weights"
+            f" {full} B of {fp32} B in float32; keyframes {sent['keyframes']} sent,"
+            f" {rec['keyframes']} held, pose version {rec['pose_version']}"
+        )
+        assert len(counter.samples[side]) >= 20
+        # the kernel's count (TCP/IP headers, acks and zenoh's own keep-alives included)
+        assert counted <= bound * 1.02 and kernel <= bound * 1.1
+        assert kernel >= 0.2 * budget * 5  # it did carry the exchange
+        # descriptors and poses all arrived and never waited long; weights waited
+        assert rec["keyframes"] == sent["keyframes"] and rec["msgs"]["pose_upd"] >= 1
+        assert deferred.get("weights", 0) > 0 and l["expired_bytes"] == 0
+        assert max(delay.get("desc", 0), delay.get("pose", 0)) < delay["weights"]
+        # and went coarser: the full snapshot in float16, not the float32 of the field
+        assert full and max(full) < 0.6 * fp32
+        assert l["abandoned_bytes"] == 0 and l["incomplete_msgs"] == 0
+
+
+def _quiescent(run):
+    """Both agents with no registration open (every exchange started has ended)."""
+    lp = [_loops(run, k) for k in (1, 2)]
+    return all(lp) and all(l["open"] == 0 for l in lp)
+
+
+def test_10pct_packet_loss_every_exchange_completes(synth_scene, netns, tmp_path):
+    _need_nft()
+    data = synth_scene()
+    run = tmp_path / "run"
+    run.mkdir()
+    netns("loss", "10")  # nftables numgen random mod 100 < 10: drop, both ways
+    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
+    procs = _start_pair(netns, data, run, extra)
+    try:
+        wait_for(
+            lambda: _alive(procs, run) and pair_registered(run) and _quiescent(run),
+            240,
+            "both registered, weights from each other, no registration open",
+        )
+        for k in (1, 2):  # every keyframe descriptor crossed
+            n = read_json(run / f"agent{k}" / "status.json")["keyframes"]
+            wait_for(lambda k=k, n=n: _rec(run, 3 - k, k)["keyframes"] >= n, 60, "descriptors")
+        _stop(procs, run)
+        drops = dict(line.split() for line in netns("drops").stdout.split("\n") if line)
+        retrans = {
+            side: netns("exec", side, "nstat", "-saz", "TcpRetransSegs").stdout.split()[-2]
+            for side in ("a", "b")
+        }
+    finally:
+        _kill(procs)
+    lp = {k: read_json(run / f"agent{k}" / "frames.json")["counts"] for k in (1, 2)}
+    print(f"nftables dropped {drops} packets, TCP retransmitted {retrans}; loop counts {lp}")
+    assert int(drops["a"]) > 0 and int(drops["b"]) > 0  # the loss was real,
+    assert int(retrans["a"]) > 0 and int(retrans["b"]) > 0  # and TCP made up for it
+    for a, b in ((1, 2), (2, 1)):
+        c, o = lp[a], lp[b]
+        # nothing given up; every result a check produced was applied by its peer once
+        assert c["timeouts"] == 0 and c["abandoned"] == 0, c
+        assert c["open"] == 0 and c["unacked"] == 0
+        assert o["results_applied"] == c["accepted"] and c["checks"] >= c["accepted"]
+        assert c["unsolicited"] == 0 and c["results_forged"] == 0
+        rec = _rec(run, a, b)
+        assert rec["bad_msgs"] == 0 and rec["weights_failures"] == 0 and rec["joins"] == 1
+        l = read_json(run / f"agent{a}" / "links.json")["links"][str(b)]
+        assert l["incomplete_msgs"] == 0 and l["abandoned_bytes"] == 0
+        assert l["expired_bytes"] == 0 and l["send_errors"] == 0
+    assert lp[1]["checks"] + lp[2]["checks"] >= 1
+
+
+def test_peer_restarts_with_a_new_zenoh_session(synth_scene, netns, tmp_path):
+    """Agent 2 is killed with SIGKILL mid-sequence and started again, same command plus
+    --resume: a new process, zenoh session and zenoh id. Agent 1 keeps one record of
+    agent 2 (a leave and a second join, the new pid in its hello), takes its messages
+    (sequence numbers start afresh: none counted as a replay) and both end registered."""
+    from mcnd.data import open_sequence
+    from tests.integration.test_resume import _saved_frame
+
+    data = synth_scene()
+    run = tmp_path / "run"
+    run.mkdir()
+    n_frames = len(open_sequence(data / "agent2"))
+    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.resume_every_s=0.01"]
+    procs = {1: _start(netns, 1, data, run, extra + ["--set", "agent.fps=6"])}
+    b_extra = extra + ["--set", "agent.fps=3"]  # agent 2 is still mapping when killed
+    procs[2] = _start(netns, 2, data, run, b_extra)
+    state_pt = run / "agent2" / "resume" / "state.pt"
+    try:
+        wait_for(
+            lambda: _alive(procs, run) and _rec(run, 1, 2) and _rec(run, 1, 2)["keyframes"] >= 2
+            and _saved_frame(state_pt) >= 8,
+            120,
+            "agent 1 to hold agent 2's keyframes, agent 2 a resume state past frame 8",
+        )  # fmt: skip
+        before = read_json(run / "agent2" / "status.json")
+        procs[2].kill()
+        assert procs[2].wait(timeout=30) == -signal.SIGKILL
+        killed_at = _saved_frame(state_pt)
+        assert killed_at < n_frames
+        wait_for(lambda: _rec(run, 1, 2)["leaves"] == 1, 30, "agent 1 to see agent 2 leave")
+        procs[2] = _start(netns, 2, data, run, b_extra + ["--resume"], log_name="agent2b.log")
+        wait_for(lambda: _rec(run, 1, 2)["joins"] == 2, 60, "agent 1 to see agent 2 again")
+        wait_for(
+            lambda: _alive(procs, run) and pair_registered(run)
+            and read_json(run / "agent2" / "status.json")["state"] == "lingering",
+            240,
+            "both registered, with weights from each other, agent 2 at its sequence's end",
+        )  # fmt: skip
+        after = read_json(run / "agent2" / "status.json")
+        _stop(procs, run)
+    finally:
+        _kill(procs)
+    text = (run / "agent2b.log").read_text()
+    resumed_at = int(text.split("resumed at frame ")[1].split()[0])
+    rec = _rec(run, 1, 2)
+    print(
+        f"agent 2 killed at frame {killed_at}, resumed at {resumed_at}; zenoh id"
+        f" {before['zid']} -> {after['zid']}, pid {before['pid']} -> {after['pid']};"
+        f" agent 1's record: joins {rec['joins']}, leaves {rec['leaves']}, hello pid"
+        f" {rec['hello']['pid']}"
+    )
+    assert resumed_at >= killed_at and after["zid"] != before["zid"]
+    assert [p.name for p in (run / "agent1" / "peers").glob("agent*.json")] == ["agent2.json"]
+    assert rec["joins"] == 2 and rec["leaves"] == 1
+    assert rec["hello"]["pid"] == after["pid"] != before["pid"]
+    assert rec["bad_msgs"] == 0  # the new session's sequence numbers were not replays
+    st1 = read_json(run / "agent1" / "status.json")
+    assert st1["loops"]["verified_peers"] == [2]
+    traj = (run / "agent2" / "traj.txt").read_text().splitlines()
+    assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
