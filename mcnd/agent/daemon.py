@@ -104,6 +104,8 @@ class PeerRecord:
     joins: int = 0
     leaves: int = 0
     hello: dict | None = None
+    hello_since_join: bool = False  # a hello came after the latest join
+    restarts: int = 0  # new processes recognised by their hello alone (no leave seen)
     msgs: dict[str, int] = field(default_factory=dict)
     bad_msgs: int = 0
     bad_reasons: list[str] = field(default_factory=list)
@@ -133,6 +135,7 @@ class PeerRecord:
             "joins": self.joins,
             "leaves": self.leaves,
             "hello": self.hello,
+            "restarts": self.restarts,
             "msgs": dict(self.msgs),
             "bad_msgs": self.bad_msgs,
             "bad_reasons": list(self.bad_reasons),
@@ -870,6 +873,7 @@ class Daemon:
             log.info("agent %d: peer %d joined", self.agent, ev.agent)
             with self.lock:
                 rec.live, rec.joins = True, rec.joins + 1
+                rec.hello_since_join = False
             link.up()
             with self.lock:
                 t = self._pullers.get(ev.agent)
@@ -905,6 +909,7 @@ class Daemon:
             log.info("agent %d: peer %d left; its transfers are abandoned", self.agent, ev.agent)
             with self.lock:
                 rec.live, rec.leaves = False, rec.leaves + 1
+                rec.pose_version = 0  # a new process numbers its pose updates afresh
                 self.encoders.pop(ev.agent, None)  # it will ask from its own version again
             if self.loops is not None:
                 self.loops.peer_left(ev.agent)
@@ -923,6 +928,8 @@ class Daemon:
             env = decode(payload, max_bytes=CHANNEL_MAX_BYTES[channel], channel=channel)
             if env.src != src:
                 raise ProtocolError(f"frame says src {env.src}, key says {src}", "src_mismatch")
+            if isinstance(env.msg, Hello):  # a new process numbers its messages afresh
+                self._restarted(src, env.msg)
             if not self.links.get(src).accept_seq(channel, env.seq):
                 raise ProtocolError(f"{channel} seq {env.seq} already seen or too old", "replay")
         except ProtocolError as e:
@@ -935,6 +942,7 @@ class Daemon:
             rec.msgs[msg.TYPE] = rec.msgs.get(msg.TYPE, 0) + 1
             if isinstance(msg, Hello):
                 rec.hello = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+                rec.hello_since_join = True
             elif isinstance(msg, KeyframeDescriptors):
                 from protocol.messages import poses_as_matrices
 
@@ -975,6 +983,24 @@ class Daemon:
                     rec.bad(f"loop {msg.TYPE}: {type(e).__name__}: {e}")
                 return
             self._send_all(replies)
+
+    def _restarted(self, src: int, hello: Any) -> bool:
+        """A hello from a new process of a live peer whose leave zenoh never showed
+        (mcnd.net.peers.restarted): handled as its old session leaving and the new one
+        joining (transfers abandoned, sequence numbers and versions afresh, this agent's
+        hello and keyframes sent to the new process)."""
+        from mcnd.net.peers import restarted
+
+        rec = self.record(src)
+        with self.lock:
+            if not rec.live or not restarted(rec.hello, hello, rec.hello_since_join):
+                return False
+            rec.restarts += 1
+        log.info("agent %d: peer %d restarted (pid %d), its old session unseen gone",
+                 self.agent, src, hello.pid)  # fmt: skip
+        self._on_peer(PeerEvent(src, False))
+        self._on_peer(PeerEvent(src, True))
+        return True
 
     def _on_weights_query(self, req: Request) -> None:
         from protocol import ProtocolError, encode

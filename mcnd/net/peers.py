@@ -12,6 +12,7 @@ from __future__ import annotations
 import queue
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 from mcnd.net.transport import Transport
 
@@ -31,6 +32,27 @@ def agent_of_alive_key(key: str) -> int | None:
 class PeerEvent:
     agent: int
     joined: bool  # False: left
+
+
+def process_of(hello: Any) -> tuple[str, int, float]:
+    """(host, pid, started_unix) of a Hello message or of its dict: which process spoke."""
+    get = hello.get if isinstance(hello, dict) else lambda k: getattr(hello, k)
+    return (str(get("host")), int(get("pid")), float(get("started_unix")))
+
+
+def restarted(held: dict | None, hello: Any, since_join: bool) -> bool:
+    """Is `hello` from a new process of a peer whose liveliness never showed it leave?
+
+    held: the hello kept from that peer (None: none yet); since_join: a hello already
+    came after its latest join (the first hello after a join is the joiner's own, new
+    or not). Zenoh shows no leave and no join when a peer's new session declares its
+    token while the old session's is still held (killed during a partition, back
+    before the lease ran out): then only the hello tells, by another process that
+    started no earlier (an older hello replayed is not a restart)."""
+    if held is None or not since_join:
+        return False
+    old, new = process_of(held), process_of(hello)
+    return new != old and new[2] >= old[2]
 
 
 class Peers:

@@ -21,7 +21,7 @@ from mcnd.net.links import (
     parse_size,
 )
 from mcnd.net.memory import MemoryBus, MemoryTransport, key_matches
-from mcnd.net.peers import Peers
+from mcnd.net.peers import Peers, restarted
 
 
 def wait_for(pred, timeout=5.0):
@@ -262,6 +262,17 @@ def test_peers_join_and_leave():
     assert (ev.agent, ev.joined) == (2, False)
     assert pa.live() == []
     pa.close()
+
+
+def test_a_restart_is_told_by_the_hello_only_without_a_join_in_between():
+    old = {"host": "h", "pid": 10, "started_unix": 100.0}
+    new = {"host": "h", "pid": 11, "started_unix": 150.0}
+    assert restarted(old, new, since_join=True)  # zenoh showed no leave: the hello tells
+    assert not restarted(old, new, since_join=False)  # the joiner's first hello
+    assert not restarted(None, new, since_join=True)  # first contact
+    assert not restarted(old, dict(old), since_join=True)  # the same process again
+    assert not restarted(new, old, since_join=True)  # an older hello replayed
+    assert restarted(old, {**old, "host": "h2"}, since_join=True)
 
 
 def test_per_peer_budget_overrides():
