@@ -360,3 +360,70 @@ def test_peer_restarts_with_a_new_zenoh_session(synth_scene, netns, tmp_path):
     assert st1["loops"]["verified_peers"] == [2]
     traj = (run / "agent2" / "traj.txt").read_text().splitlines()
     assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
+
+
+def test_peer_restarts_before_its_old_session_times_out(synth_scene, netns, tmp_path):
+    """Agent 2 is killed while the link is cut and started again (--resume) at once; the
+    link heals before agent 1's lease on the old session runs out, so zenoh shows agent
+    1 no leave and no join (the new session's token arrives while the old one's is still
+    held). Agent 1 must still recognise the new process by its hello."""
+    _need_nft()
+    from tests.integration.test_resume import _saved_frame
+
+    data = synth_scene()
+    run = tmp_path / "run"
+    run.mkdir()
+    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.resume_every_s=0.01"]
+    extra += ["--set", "net.lease_s=20"]
+    procs = {1: _start(netns, 1, data, run, extra + ["--set", "agent.fps=6"])}
+    b_extra = extra + ["--set", "agent.fps=3"]
+    procs[2] = _start(netns, 2, data, run, b_extra)
+    state_pt = run / "agent2" / "resume" / "state.pt"
+    try:
+        wait_for(
+            lambda: _alive(procs, run) and _rec(run, 1, 2) and _rec(run, 1, 2)["keyframes"] >= 2
+            and _saved_frame(state_pt) >= 8,
+            120,
+            "agent 1 to hold agent 2's keyframes, agent 2 a resume state past frame 8",
+        )  # fmt: skip
+        before = read_json(run / "agent2" / "status.json")
+        netns("partition")
+        t_cut = time.monotonic()
+        procs[2].kill()
+        procs[2].wait(timeout=30)
+        procs[2] = _start(netns, 2, data, run, b_extra + ["--resume"], log_name="agent2b.log")
+        wait_for(
+            lambda: _alive(procs, run)
+            and (st := read_json(run / "agent2" / "status.json"))
+            and st["zid"] != before["zid"] and st["state"] == "waiting",
+            60,
+            "the new agent 2 to wait for its peer",
+        )  # fmt: skip
+        netns("heal")
+        healed_after = time.monotonic() - t_cut
+        wait_for(
+            lambda: _alive(procs, run) and _rec(run, 1, 2)["hello"]["pid"] != before["pid"],
+            60,
+            "agent 1 to take the new agent 2's hello",
+        )
+        wait_for(
+            lambda: _alive(procs, run) and pair_registered(run)
+            and _rec(run, 2, 1) and _rec(run, 2, 1)["keyframes"] >= 2,
+            120,
+            "both registered, the new agent 2 holding agent 1's keyframes",
+        )  # fmt: skip
+        _stop(procs, run)
+    finally:
+        _kill(procs)
+    rec = _rec(run, 1, 2)
+    print(
+        f"healed {healed_after:.1f} s after the cut (lease 20 s); agent 1's record of 2:"
+        f" {rec['joins']} joins, {rec['leaves']} leaves, {rec['restarts']} restart(s) told by"
+        f" the hello, {rec['bad_msgs']} bad"
+    )
+    # one record; the new process recognised by its hello (zenoh showed no leave), its
+    # messages taken (no replays: sequence numbers afresh), this agent's keyframes resent
+    assert [p.name for p in (run / "agent1" / "peers").glob("agent*.json")] == ["agent2.json"]
+    assert rec["restarts"] == 1 and rec["bad_msgs"] == 0, rec["bad_reasons"]
+    assert rec["joins"] == 2 and rec["leaves"] in (1, 2)  # (2: agent 2 stopped first)
+    assert read_json(run / "agent1" / "status.json")["loops"]["verified_peers"] == [2]
