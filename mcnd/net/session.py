@@ -270,7 +270,10 @@ class ZenohTransport:
             except Exception as e:
                 log.debug("undeclare publisher: %s", e)
         if not self.session.is_closed():
-            self.session.close()
+            try:
+                self.session.close()
+            except Exception as e:  # a peer that vanished silently: zenoh's close times out
+                log.warning("zenoh session close: %s (exiting anyway)", e)
 
 
 @contextmanager

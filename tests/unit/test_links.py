@@ -290,3 +290,23 @@ def test_per_peer_budget_overrides():
     assert (l4.rate, l4.burst) == (250_000, 64_000)
     assert links.report()["links"]["2"]["budget_Bps"] == 100_000
     links.close()
+
+
+def test_a_session_close_that_times_out_is_logged_not_raised(caplog):
+    """zenoh's close times out while a peer that vanished without a FIN or RST is still
+    held (its lease not run out): the daemon must still exit cleanly."""
+    from mcnd.net.session import ZenohTransport
+
+    class Session:
+        closed = False
+
+        def is_closed(self):
+            return self.closed
+
+        def close(self):
+            raise RuntimeError("close operation timed out!")
+
+    t = ZenohTransport.__new__(ZenohTransport)
+    t.session, t._pubs, t._lock = Session(), {}, threading.Lock()
+    t.close()
+    assert "close operation timed out" in caplog.text
