@@ -12,8 +12,9 @@ tables and qdiscs with them, even when a test fails):
 - 10 % random packet loss (nftables numgen) each way: every loop exchange that was
   started completes (answered, acknowledged), none times out or is abandoned;
 - a daemon killed with SIGKILL and started again with --resume (a new zenoh session,
-  a new zenoh id): the other keeps one record of it (a leave, a second join, the new
-  pid in its hello) and both end registered.
+  a new zenoh id), once on a healthy link and once while the link is cut (back before
+  the old session's lease ran out): the other keeps one record of it (the new pid in
+  its hello, no replays) and both end registered.
 
 Tiny synthetic sequences and test_daemons' cheapest SLAM settings; everything polls
 with a deadline.
@@ -33,6 +34,9 @@ from tests.integration.test_daemons import log_tail, pair_registered, read_json,
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(300)]
 
 PORT = 7447
+# more overlap than tiny_scene's 0.3: registration is not what these tests look at (at
+# 0.3 one loaded run in 8 spent its 12 checks at 8-11 of the 12 inliers needed)
+OVERLAP = 0.5
 SIDES = {1: "a", 2: "b"}
 
 
@@ -90,7 +94,7 @@ def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
     _need_nft()
     part_s = float(os.environ.get("MCND_FAULT_PARTITION_S", "6"))
     lease = min(10.0, part_s / 3)  # the partition outlasts the lease: transports close
-    data = synth_scene()
+    data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
     run.mkdir()
     extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
@@ -198,7 +202,7 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
     from mcnd.eval.linkreport import max_window_bytes
 
     link_Bps, budget, burst = 50_000, 25_000, 20_000
-    data = synth_scene()
+    data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
     run.mkdir()
     netns("shape", f"{link_Bps * 8 // 1000}kbit", "32kbit", "400ms")
@@ -258,7 +262,7 @@ def _quiescent(run):
 
 def test_10pct_packet_loss_every_exchange_completes(synth_scene, netns, tmp_path):
     _need_nft()
-    data = synth_scene()
+    data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
     run.mkdir()
     netns("loss", "10")  # nftables numgen random mod 100 < 10: drop, both ways
@@ -300,85 +304,84 @@ def test_10pct_packet_loss_every_exchange_completes(synth_scene, netns, tmp_path
     assert lp[1]["checks"] + lp[2]["checks"] >= 1
 
 
+def _silence(netns, side: str, pid: int) -> int:
+    """Drop whatever `side`'s kernel would still send on pid's TCP connections (the FIN
+    or RST of a killed process): the peer keeps them open until its lease runs out, as
+    for a host that lost power. Returns the connections silenced."""
+    n = 0
+    netns("exec", side, "nft", "add", "table", "inet", "mcnd_silent")
+    netns("exec", side, "nft", "add", "chain", "inet", "mcnd_silent", "out",
+          "{ type filter hook output priority 0; }")  # fmt: skip
+    for line in netns("exec", side, "ss", "-tnpH").stdout.splitlines():
+        f = line.split()
+        if len(f) < 6 or f"pid={pid}," not in line:
+            continue
+        (_, sport), (dst, dport) = f[3].rsplit(":", 1), f[4].rsplit(":", 1)
+        netns("exec", side, "nft", "add", "rule", "inet", "mcnd_silent", "out",
+              "ip", "daddr", dst, "tcp", "sport", sport, "tcp", "dport", dport, "drop")  # fmt: skip
+        n += 1
+    return n
+
+
 def test_peer_restarts_with_a_new_zenoh_session(synth_scene, netns, tmp_path):
-    """Agent 2 is killed with SIGKILL mid-sequence and started again, same command plus
-    --resume: a new process, zenoh session and zenoh id. Agent 1 keeps one record of
-    agent 2 (a leave and a second join, the new pid in its hello), takes its messages
-    (sequence numbers start afresh: none counted as a replay) and both end registered."""
+    """Agent 2 is killed with SIGKILL and started again, same command plus --resume (a new
+    process, zenoh session and zenoh id), twice:
+
+    1. on a healthy link: zenoh shows agent 1 the leave and the new join at once;
+    2. silently: its connections dropped by nftables before the kill, so no FIN or RST
+       reaches agent 1, whose lease on the old session has not run out when the new
+       one comes: zenoh shows no leave and no join (the new session's token arrives
+       while the old one's is still held), only the hello from a new process tells.
+
+    Either way agent 1 keeps one record of agent 2, takes the new process's messages
+    (sequence numbers afresh: none counted as a replay), sends it its keyframes again,
+    and both end registered; agent 2's trajectory has every frame."""
+    _need_nft()
     from mcnd.data import open_sequence
     from tests.integration.test_resume import _saved_frame
 
-    data = synth_scene()
+    data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
     run.mkdir()
     n_frames = len(open_sequence(data / "agent2"))
+    lease = 60.0  # > a daemon's start on a loaded machine: the silent session outlives it
     extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.resume_every_s=0.01"]
+    extra += ["--set", f"net.lease_s={lease:g}"]
     procs = {1: _start(netns, 1, data, run, extra + ["--set", "agent.fps=6"])}
     b_extra = extra + ["--set", "agent.fps=3"]  # agent 2 is still mapping when killed
     procs[2] = _start(netns, 2, data, run, b_extra)
     state_pt = run / "agent2" / "resume" / "state.pt"
-    try:
-        wait_for(
-            lambda: _alive(procs, run) and _rec(run, 1, 2) and _rec(run, 1, 2)["keyframes"] >= 2
-            and _saved_frame(state_pt) >= 8,
-            120,
-            "agent 1 to hold agent 2's keyframes, agent 2 a resume state past frame 8",
-        )  # fmt: skip
-        before = read_json(run / "agent2" / "status.json")
+    st2 = lambda: read_json(run / "agent2" / "status.json")  # noqa: E731
+    hello_pid = lambda: (_rec(run, 1, 2)["hello"] or {}).get("pid")  # noqa: E731
+    seen = []  # (how, killed at frame, status before, status after)
+
+    def restart(how: str, log_name: str) -> None:
+        before = st2()
+        if how == "silent":
+            assert _silence(netns, "b", procs[2].pid) >= 1
+            t_cut = time.monotonic()
         procs[2].kill()
         assert procs[2].wait(timeout=30) == -signal.SIGKILL
         killed_at = _saved_frame(state_pt)
-        assert killed_at < n_frames
-        wait_for(lambda: _rec(run, 1, 2)["leaves"] == 1, 30, "agent 1 to see agent 2 leave")
-        procs[2] = _start(netns, 2, data, run, b_extra + ["--resume"], log_name="agent2b.log")
-        wait_for(lambda: _rec(run, 1, 2)["joins"] == 2, 60, "agent 1 to see agent 2 again")
+        if how == "healthy":
+            wait_for(lambda: _rec(run, 1, 2)["leaves"] >= 1, 30, "agent 1 to see agent 2 leave")
+        procs[2] = _start(netns, 2, data, run, b_extra + ["--resume"], log_name=log_name)
         wait_for(
-            lambda: _alive(procs, run) and pair_registered(run)
-            and read_json(run / "agent2" / "status.json")["state"] == "lingering",
-            240,
-            "both registered, with weights from each other, agent 2 at its sequence's end",
+            lambda: _alive(procs, run) and (st := st2()) and st["zid"] != before["zid"],
+            120,
+            "the new agent 2's session",
         )  # fmt: skip
-        after = read_json(run / "agent2" / "status.json")
-        _stop(procs, run)
-    finally:
-        _kill(procs)
-    text = (run / "agent2b.log").read_text()
-    resumed_at = int(text.split("resumed at frame ")[1].split()[0])
-    rec = _rec(run, 1, 2)
-    print(
-        f"agent 2 killed at frame {killed_at}, resumed at {resumed_at}; zenoh id"
-        f" {before['zid']} -> {after['zid']}, pid {before['pid']} -> {after['pid']};"
-        f" agent 1's record: joins {rec['joins']}, leaves {rec['leaves']}, hello pid"
-        f" {rec['hello']['pid']}"
-    )
-    assert resumed_at >= killed_at and after["zid"] != before["zid"]
-    assert [p.name for p in (run / "agent1" / "peers").glob("agent*.json")] == ["agent2.json"]
-    assert rec["joins"] == 2 and rec["leaves"] == 1
-    assert rec["hello"]["pid"] == after["pid"] != before["pid"]
-    assert rec["bad_msgs"] == 0  # the new session's sequence numbers were not replays
-    st1 = read_json(run / "agent1" / "status.json")
-    assert st1["loops"]["verified_peers"] == [2]
-    traj = (run / "agent2" / "traj.txt").read_text().splitlines()
-    assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
+        wait_for(
+            lambda: _alive(procs, run) and hello_pid() == st2()["pid"],
+            60,
+            "agent 1 to take the new agent 2's hello",
+        )
+        if how == "silent":  # taken while agent 1 still held the old session
+            assert time.monotonic() - t_cut < lease
+        text = (run / log_name).read_text()
+        assert int(text.split("resumed at frame ")[1].split()[0]) >= killed_at
+        seen.append((how, killed_at, before, st2()))
 
-
-def test_peer_restarts_before_its_old_session_times_out(synth_scene, netns, tmp_path):
-    """Agent 2 is killed while the link is cut and started again (--resume) at once; the
-    link heals before agent 1's lease on the old session runs out, so zenoh shows agent
-    1 no leave and no join (the new session's token arrives while the old one's is still
-    held). Agent 1 must still recognise the new process by its hello."""
-    _need_nft()
-    from tests.integration.test_resume import _saved_frame
-
-    data = synth_scene()
-    run = tmp_path / "run"
-    run.mkdir()
-    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.resume_every_s=0.01"]
-    extra += ["--set", "net.lease_s=20"]
-    procs = {1: _start(netns, 1, data, run, extra + ["--set", "agent.fps=6"])}
-    b_extra = extra + ["--set", "agent.fps=3"]
-    procs[2] = _start(netns, 2, data, run, b_extra)
-    state_pt = run / "agent2" / "resume" / "state.pt"
     try:
         wait_for(
             lambda: _alive(procs, run) and _rec(run, 1, 2) and _rec(run, 1, 2)["keyframes"] >= 2
@@ -386,44 +389,34 @@ def test_peer_restarts_before_its_old_session_times_out(synth_scene, netns, tmp_
             120,
             "agent 1 to hold agent 2's keyframes, agent 2 a resume state past frame 8",
         )  # fmt: skip
-        before = read_json(run / "agent2" / "status.json")
-        netns("partition")
-        t_cut = time.monotonic()
-        procs[2].kill()
-        procs[2].wait(timeout=30)
-        procs[2] = _start(netns, 2, data, run, b_extra + ["--resume"], log_name="agent2b.log")
-        wait_for(
-            lambda: _alive(procs, run)
-            and (st := read_json(run / "agent2" / "status.json"))
-            and st["zid"] != before["zid"] and st["state"] == "waiting",
-            60,
-            "the new agent 2 to wait for its peer",
-        )  # fmt: skip
-        netns("heal")
-        healed_after = time.monotonic() - t_cut
-        wait_for(
-            lambda: _alive(procs, run) and _rec(run, 1, 2)["hello"]["pid"] != before["pid"],
-            60,
-            "agent 1 to take the new agent 2's hello",
-        )
+        restart("healthy", "agent2b.log")
+        rec = _rec(run, 1, 2)
+        assert rec["joins"] == 2 and rec["leaves"] == 1 and rec["restarts"] == 0, rec
+        restart("silent", "agent2c.log")
         wait_for(
             lambda: _alive(procs, run) and pair_registered(run)
-            and _rec(run, 2, 1) and _rec(run, 2, 1)["keyframes"] >= 2,
-            120,
-            "both registered, the new agent 2 holding agent 1's keyframes",
+            and _rec(run, 2, 1)["keyframes"] >= 2 and st2()["state"] == "lingering",
+            240,
+            "both registered, the new agent 2 at its sequence's end with agent 1's keyframes",
         )  # fmt: skip
         _stop(procs, run)
     finally:
         _kill(procs)
     rec = _rec(run, 1, 2)
+    for how, killed_at, before, after in seen:
+        print(
+            f"{how}: agent 2 killed at frame {killed_at}; zenoh id {before['zid'][:8]} ->"
+            f" {after['zid'][:8]}, pid {before['pid']} -> {after['pid']}"
+        )
     print(
-        f"healed {healed_after:.1f} s after the cut (lease 20 s); agent 1's record of 2:"
-        f" {rec['joins']} joins, {rec['leaves']} leaves, {rec['restarts']} restart(s) told by"
-        f" the hello, {rec['bad_msgs']} bad"
+        f"agent 1's record of agent 2: {rec['joins']} joins, {rec['leaves']} leaves,"
+        f" {rec['restarts']} restart told by the hello alone, {rec['bad_msgs']} bad"
     )
-    # one record; the new process recognised by its hello (zenoh showed no leave), its
-    # messages taken (no replays: sequence numbers afresh), this agent's keyframes resent
     assert [p.name for p in (run / "agent1" / "peers").glob("agent*.json")] == ["agent2.json"]
-    assert rec["restarts"] == 1 and rec["bad_msgs"] == 0, rec["bad_reasons"]
-    assert rec["joins"] == 2 and rec["leaves"] in (1, 2)  # (2: agent 2 stopped first)
+    # 1: zenoh's leave and join; 2: the hello (a synthesised leave and join)
+    assert rec["restarts"] == 1 and rec["joins"] == 3 and rec["leaves"] in (2, 3), rec
+    assert rec["bad_msgs"] == 0, rec["bad_reasons"]  # no replays
+    assert rec["hello"]["pid"] == seen[-1][3]["pid"]
     assert read_json(run / "agent1" / "status.json")["loops"]["verified_peers"] == [2]
+    traj = (run / "agent2" / "traj.txt").read_text().splitlines()
+    assert len([ln for ln in traj if ln and not ln.startswith("#")]) == n_frames
