@@ -21,7 +21,7 @@ from mcnd.net.links import (
     parse_size,
 )
 from mcnd.net.memory import MemoryBus, MemoryTransport, key_matches
-from mcnd.net.peers import Peers
+from mcnd.net.peers import Peers, restarted
 
 
 def wait_for(pred, timeout=5.0):
@@ -177,7 +177,13 @@ def test_priority_order_under_budget():
     # the first weights chunk went at once (full bucket); the rest waited for tokens
     assert order[0] == "weights"
     assert order[1:3] == ["control", "desc"]
-    assert link.totals().deferred_bytes > 0
+    t = link.totals()
+    assert t.deferred_bytes > 0
+    # by channel: the two later weights chunks waited, and the urgent messages less long
+    assert t.channel_deferred_bytes["weights"] >= 2 * 1000
+    assert sum(t.channel_deferred_bytes.values()) == t.deferred_bytes
+    assert t.channel_max_delay_s["weights"] > t.channel_max_delay_s["control"]
+    assert t.to_json()["channel_deferred_bytes"] == t.channel_deferred_bytes
     link.shutdown()
 
 
@@ -258,6 +264,17 @@ def test_peers_join_and_leave():
     pa.close()
 
 
+def test_a_restart_is_told_by_the_hello_only_without_a_join_in_between():
+    old = {"host": "h", "pid": 10, "started_unix": 100.0}
+    new = {"host": "h", "pid": 11, "started_unix": 150.0}
+    assert restarted(old, new, since_join=True)  # zenoh showed no leave: the hello tells
+    assert not restarted(old, new, since_join=False)  # the joiner's first hello
+    assert not restarted(None, new, since_join=True)  # first contact
+    assert not restarted(old, dict(old), since_join=True)  # the same process again
+    assert not restarted(new, old, since_join=True)  # an older hello replayed
+    assert restarted(old, {**old, "host": "h2"}, since_join=True)
+
+
 def test_per_peer_budget_overrides():
     bus = MemoryBus()
     links = Links(
@@ -273,3 +290,23 @@ def test_per_peer_budget_overrides():
     assert (l4.rate, l4.burst) == (250_000, 64_000)
     assert links.report()["links"]["2"]["budget_Bps"] == 100_000
     links.close()
+
+
+def test_a_session_close_that_times_out_is_logged_not_raised(caplog):
+    """zenoh's close times out while a peer that vanished without a FIN or RST is still
+    held (its lease not run out): the daemon must still exit cleanly."""
+    from mcnd.net.session import ZenohTransport
+
+    class Session:
+        closed = False
+
+        def is_closed(self):
+            return self.closed
+
+        def close(self):
+            raise RuntimeError("close operation timed out!")
+
+    t = ZenohTransport.__new__(ZenohTransport)
+    t.session, t._pubs, t._lock = Session(), {}, threading.Lock()
+    t.close()
+    assert "close operation timed out" in caplog.text
