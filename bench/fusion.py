@@ -3,12 +3,14 @@ the global map they end with, beside Open3D TSDF fusion of both agents' frames w
 
     .venv/bin/python bench/fusion.py [--frames 150] [--size 320x240] [--noise kinect]
                                      [--budget 250kB/s] [--work /tmp/mcnd_bench_fusion]
+                                     [--points 200000] [--score-only]
 
 One `mcnd launch --agents 2` (tracker + mapper per agent, descriptors, loop checks,
 registration, weight deltas on the verified pair, distillation rounds), then rows,
-each scored against the GT mesh culled to what BOTH agents' GT cameras saw (30k
-points a mesh; the maps live in the SLAM global frame, brought onto the GT by ONE
-SE(3) alignment of both agents' global trajectories, as the global ATE):
+each scored by `mcnd eval mesh`'s scorer (mcnd.eval.recon.evaluate_mesh: 200k points a
+mesh, drawn on the part of each mesh that BOTH agents' GT cameras saw; the maps live in
+the SLAM global frame, brought onto the GT by ONE SE(3) alignment of both agents' global
+trajectories, as the global ATE):
 - `agent k own`: agent k's mesh.ply (its own field, its own frame, its own alignment);
 - `union, no distillation`: both mesh.ply moved into the global frame by frames.json
   (two surfaces where they overlap);
@@ -43,46 +45,30 @@ ROOT = Path(__file__).resolve().parents[1]
 MCND = str(ROOT / ".venv" / "bin" / "mcnd")
 
 
-def _score(mesh: Path, gt_mesh: Path, cams, transform=None) -> dict:
+def _score(mesh: Path, gt_mesh: Path, cams, points: int, transform=None) -> dict:
     from mcnd.eval.recon import evaluate_mesh
 
     if not mesh.exists() or mesh.stat().st_size < 300:
         return {"acc": None, "comp": None, "cr": None}
     try:
-        r = evaluate_mesh(
-            mesh, gt_mesh, points=30_000, cameras=cams, cull="both", transform=transform
-        )
+        r = evaluate_mesh(mesh, gt_mesh, points=points, cameras=cams, transform=transform)
     except Exception as e:  # an empty mesh scores nothing
         return {"acc": None, "comp": None, "cr": None, "error": str(e)}
     return {"acc": r.accuracy_cm, "comp": r.completion_cm, "cr": r.completion_ratio_pct}
 
 
 def _tsdf(scene: Path, out: Path, voxel: float = 0.02) -> Path:
+    """Open3D TSDF fusion of both agents' frames with their GT poses, written to out."""
     import open3d as o3d
 
     from mcnd.data import open_sequence
+    from mcnd.mesh.tsdf import tsdf_fusion
 
-    vol = o3d.pipelines.integration.ScalableTSDFVolume(
-        voxel_length=voxel,
-        sdf_trunc=4 * voxel,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
-    )
-    for k in (1, 2):
-        seq = open_sequence(scene / f"agent{k}")
-        i = seq.intrinsics
-        cam = o3d.camera.PinholeCameraIntrinsic(i.width, i.height, i.fx, i.fy, i.cx, i.cy)
-        for n in range(len(seq)):
-            f = seq.frame(n)
-            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(f.rgb)),
-                o3d.geometry.Image(np.ascontiguousarray(f.depth, np.float32)),
-                depth_scale=1.0,
-                depth_trunc=8.0,
-                convert_rgb_to_intensity=False,
-            )
-            vol.integrate(rgbd, cam, np.linalg.inv(f.pose))
+    seqs = [open_sequence(scene / f"agent{k}") for k in (1, 2)]
+    frames = ((f.rgb, f.depth, f.pose) for q in seqs for f in (q.frame(n) for n in range(len(q))))
+    mesh, _ = tsdf_fusion(frames, seqs[0].intrinsics, voxel)
     out.parent.mkdir(parents=True, exist_ok=True)
-    o3d.io.write_triangle_mesh(str(out), vol.extract_triangle_mesh())
+    o3d.io.write_triangle_mesh(str(out), mesh)
     return out
 
 
@@ -95,11 +81,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_fusion"))
     ap.add_argument("--set", dest="sets", action="append", default=[], help="daemon config")
+    ap.add_argument("--points", type=int, default=200_000, help="points a mesh (mcnd eval mesh's)")
+    ap.add_argument(
+        "--score-only", action="store_true", help="score the run already in --work, launch nothing"
+    )
     a = ap.parse_args()
-
-    from mcnd.data import open_sequence
-    from mcnd.eval.linkreport import build_report
-    from mcnd.eval.trajectory import global_ate, read_trajectory
 
     a.work.mkdir(parents=True, exist_ok=True)
     scene = a.work / f"scene_{a.frames}_{a.size}_{a.noise}_{a.seed}"
@@ -124,6 +110,14 @@ def main() -> None:
             stdout=subprocess.DEVNULL,
         )
     swarm = a.work / "swarm"
+    wall = merge_s = float("nan")
+    if not a.score_only:
+        wall, merge_s = _launch(scene, swarm, a)
+    _report(a, scene, swarm, wall, merge_s)
+
+
+def _launch(scene: Path, swarm: Path, a) -> tuple[float, float]:
+    """Both daemons on the scene, then `mcnd merge`: (launch s, merge s)."""
     subprocess.run(["rm", "-rf", str(swarm)], check=True)
     cmd = [
         MCND,
@@ -146,7 +140,13 @@ def main() -> None:
     subprocess.run(
         [MCND, "merge", str(swarm), "--voxel", "0.02"], check=False, stdout=subprocess.DEVNULL
     )
-    merge_s = time.perf_counter() - t1
+    return wall, time.perf_counter() - t1
+
+
+def _report(a, scene: Path, swarm: Path, wall: float, merge_s: float) -> None:
+    from mcnd.data import open_sequence
+    from mcnd.eval.linkreport import build_report
+    from mcnd.eval.trajectory import global_ate, read_trajectory
 
     seqs = {k: open_sequence(scene / f"agent{k}") for k in (1, 2)}
     gt_mesh = scene / "mesh.ply"
@@ -160,7 +160,7 @@ def main() -> None:
         rows.append(
             (
                 f"agent {k} own",
-                _score(swarm / f"agent{k}" / "mesh.ply", gt_mesh, cams, own.transform),
+                _score(swarm / f"agent{k}" / "mesh.ply", gt_mesh, cams, a.points, own.transform),
             )
         )
     if registered:
@@ -177,16 +177,23 @@ def main() -> None:
             m.transform(np.asarray(frames[k]["T_to_global"]))
             union += m
         o3d.io.write_triangle_mesh(str(a.work / "union.ply"), union)
-        rows.append(("union, no distillation", _score(a.work / "union.ply", gt_mesh, cams, S)))
+        rows.append(
+            ("union, no distillation", _score(a.work / "union.ply", gt_mesh, cams, a.points, S))
+        )
         rows.append(
             (
                 "global_mesh.ply (daemon)",
-                _score(swarm / "agent1" / "global_mesh.ply", gt_mesh, cams, S),
+                _score(swarm / "agent1" / "global_mesh.ply", gt_mesh, cams, a.points, S),
             )
         )
-        rows.append(("mcnd merge (offline)", _score(swarm / "global_mesh.ply", gt_mesh, cams, S)))
+        rows.append(
+            ("mcnd merge (offline)", _score(swarm / "global_mesh.ply", gt_mesh, cams, a.points, S))
+        )
     rows.append(
-        ("TSDF, GT poses (Open3D)", _score(_tsdf(scene, a.work / "tsdf.ply"), gt_mesh, cams))
+        (
+            "TSDF, GT poses (Open3D)",
+            _score(_tsdf(scene, a.work / "tsdf.ply"), gt_mesh, cams, a.points),
+        )
     )
 
     rep = build_report(swarm)

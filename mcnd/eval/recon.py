@@ -13,8 +13,11 @@ the rendered depth + 3 cm + 1.5 pixel footprints). By default
 (cull="both") the reconstruction is culled the same way, occluded by its
 own surface (a point cloud: frustum only), as Co-SLAM does, so parts of the
 scene no camera saw do not count against Accuracy; cull="gt" culls GT only.
-Sampling alone puts a floor under both distances (about 1.6 cm for a room at
-200k points): compare a mesh against itself to see it.
+The N points of each mesh are drawn on its seen part only (rejection
+sampling, `sample_visible`), so a small seen part of a large GT mesh is not
+scored against a sparse cloud. Sampling alone puts a floor under both
+distances (about 0.5 cm for the seen part of a synthetic room at 200k points,
+3x that at 30k): compare a mesh against itself to see it.
 """
 
 from __future__ import annotations
@@ -78,6 +81,31 @@ def sample_surface(geom: Geometry, n: int, rng: np.random.Generator) -> np.ndarr
     a, b, c = 1 - s, s * (1 - r2), s * r2
     t = tri[pick]
     return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
+
+
+def sample_visible(
+    geom: Geometry, n: int, rng: np.random.Generator, seen, max_factor: int = 40
+) -> tuple[np.ndarray, float]:
+    """(<= n, 3) points uniform by area on the SEEN part of the surface, and that part's share.
+
+    seen: (M, 3) -> (M,) bool (e.g. `visible_mask`). Points are drawn on the whole surface
+    and the unseen ones rejected until n are kept (batches sized by the share seen so far,
+    at most max_factor x n drawn), so the seen part gets n points however small it is:
+    culling one batch of n would leave a sparse cloud there, whose spacing floors
+    Accuracy. A point cloud is culled once, as it is."""
+    if geom.triangles is None:
+        pts = sample_surface(geom, n, rng)
+        keep = seen(pts)
+        return pts[keep], float(keep.mean()) if len(keep) else 0.0
+    kept, drawn, hits, batch = [], 0, 0, n
+    while hits < n and drawn < max_factor * n:
+        pts = sample_surface(geom, batch, rng)
+        keep = seen(pts)
+        drawn, hits = drawn + batch, hits + int(keep.sum())
+        kept.append(pts[keep])
+        share = max(hits / drawn, 1.0 / max_factor)
+        batch = min(int(np.ceil(1.2 * (n - hits) / share)) + 1, max_factor * n - drawn)
+    return np.concatenate(kept)[:n], hits / drawn
 
 
 def visible_mask(
@@ -149,6 +177,7 @@ class MeshResult:
     gt_points: int  # used (after culling)
     culled: str  # none, gt, or both
     cameras: int  # cameras used for culling (0 without)
+    gt_seen_pct: float = 100.0  # share of the GT surface (by area) the cameras saw
 
     def to_dict(self) -> dict:
         return dict(vars(self))
@@ -200,17 +229,24 @@ def evaluate_mesh(
         T = np.asarray(transform, np.float64)
         rec_g = Geometry(rec_g.vertices @ T[:3, :3].T + T[:3, 3], rec_g.triangles, rec_g.path)
     rng = np.random.default_rng(seed)
-    rec_pts = sample_surface(rec_g, points, rng)
-    gt_pts = sample_surface(gt_g, points, rng)
-    n_cams = 0
-    if cameras is not None:
+    n_cams, gt_seen = 0, 1.0
+    if cameras is None:
+        rec_pts = sample_surface(rec_g, points, rng)
+        gt_pts = sample_surface(gt_g, points, rng)
+    else:
         intr, poses = cameras
         n_cams = len(poses[::cull_stride])
         if gt_g.triangles is None:
             raise InputError(gt_g.path, "culling by cameras needs a GT mesh, got a point cloud")
-        gt_pts = gt_pts[visible_mask(gt_pts, gt_g, intr, poses, stride=cull_stride)]
+
+        def seen_by(g: Geometry):
+            return lambda p: visible_mask(p, g, intr, poses, stride=cull_stride)
+
         if cull == "both":
-            rec_pts = rec_pts[visible_mask(rec_pts, rec_g, intr, poses, stride=cull_stride)]
+            rec_pts, _ = sample_visible(rec_g, points, rng, seen_by(rec_g))
+        else:
+            rec_pts = sample_surface(rec_g, points, rng)
+        gt_pts, gt_seen = sample_visible(gt_g, points, rng, seen_by(gt_g))
     return mesh_metrics(
         rec_pts,
         gt_pts,
@@ -218,4 +254,5 @@ def evaluate_mesh(
         points=points,
         culled="none" if cameras is None else cull,
         cameras=n_cams,
+        gt_seen_pct=100.0 * gt_seen,
     )

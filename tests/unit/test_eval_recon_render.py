@@ -87,9 +87,11 @@ def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
     ]
     m = tiny_scene / "mesh.ply"
     r = evaluate_mesh(m, m, points=200_000, cameras=(intr, poses))
-    # the sampling floor of a room at 200k points is about 1.3-1.6 cm
-    assert r.accuracy_cm < 1.6 and r.completion_cm < 1.6 and r.completion_ratio_pct > 99.5
-    assert 0.02 * 200_000 < r.gt_points < 0.9 * 200_000  # a part of the room, not all of it
+    # all 200k points lie on the seen part (a part of the room, not all of it), so the
+    # sampling floor is that of 200k points there: about 0.5-0.7 cm, not the 1.3-1.6 cm of
+    # 200k points on the whole room culled afterwards
+    assert 2 < r.gt_seen_pct < 90 and r.gt_points == r.rec_points == 200_000
+    assert r.accuracy_cm < 0.9 and r.completion_cm < 0.9 and r.completion_ratio_pct > 99.5
 
 
 def test_cli_mesh(tmp_path, tiny_scene, capsys):
