@@ -236,8 +236,9 @@ class FusionConfig:
     enabled: bool = True  # distil towards registered peers' fields between keyframes
     iters: int = 10  # optimiser steps a round
     points: int = 1024  # overlap-region points a step (SDF and colour agreement)
-    rays: int = 128  # own keyframe rays a step rendered through both fields (depth, colour)
+    rays: int = 0  # own overlap rays a step rendered through both fields (0: off, hurt own acc)
     own_rays: int = 256  # own keyframe rays a step for the own data loss (no forgetting)
+    own_weight: float = 0.01  # weight of that own data loss (the mapping loss) in a round
     lr: float = 0.005  # Adam step size of a round
     voxel_m: float = 0.1  # overlap-region voxel
     min_change: float = 0.02  # relative change of a peer's parameters that calls for a new round
@@ -256,7 +257,7 @@ class FusionConfig:
     def for_preset(cls, name: str) -> FusionConfig:
         if name == "cpu":
             return cls()
-        return cls(iters=20, points=4096, rays=512, own_rays=1024, global_mesh_voxel_m=0.02)
+        return cls(iters=20, points=4096, own_rays=1024, global_mesh_voxel_m=0.02)
 
 
 @dataclass

@@ -4,8 +4,13 @@
 weights received (in the peer's frame) and its keyframe poses; when the
 peer's field changed enough since the last round (`due`), `run_round`
 computes the overlap region in the own frame and runs a bounded
-distillation round on the own chain (mcnd.collab.distill), with the own
-data loss riding along so nothing observed is forgotten.
+distillation round on the own chain (mcnd.collab.distill): the SDF and
+colour agreement on region points, the own data loss on rays of all own
+keyframes (`own_rays` a step, weighted `own_weight`) riding along so nothing
+observed is forgotten, and optionally depth and colour agreement on rays of
+the own keyframes that end in the region (`rays` a step; off by default:
+measured, it cost own accuracy and did not speed agreement); one Adam on
+the own encodings, kept across rounds.
 
 Frames: T_own, T_peer are each agent's T(own frame -> global frame) from
 the registration (mcnd.collab.frames); the round works in the own frame,
@@ -62,6 +67,7 @@ class FusionRound:
             "seconds": round(r.seconds, 3) if r else 0.0,
             "disagreement_before_cm": r.disagreement_before_cm if r else None,
             "disagreement_after_cm": r.disagreement_after_cm if r else None,
+            "last_terms": dict(vars(r.last)) if r and r.last else None,  # own: no forgetting
         }
 
 
@@ -90,6 +96,7 @@ class Fusion:
         n_rays: int = 0,
         n_own_rays: int = 0,
         loss_weights=None,
+        own_weight: float = 1.0,
         min_interval_s: float = 0.0,
         clock: Callable[[], float] | None = None,
     ):
@@ -100,6 +107,7 @@ class Fusion:
         self.rng = np.random.default_rng(seed)
         self.gen = torch.Generator().manual_seed(seed)
         self.n_rays, self.n_own_rays, self.loss_weights = n_rays, n_own_rays, loss_weights
+        self.own_weight = float(own_weight)
         self.min_interval_s = min_interval_s
         import time
 
@@ -108,6 +116,7 @@ class Fusion:
         self._regions: dict[int, OverlapRegion] = {}  # the last round's region per peer
         self.peers: dict[int, PeerField] = {}
         self.rounds: list[FusionRound] = []
+        self._opt: tuple[tuple[int, ...], torch.optim.Optimizer] | None = None
 
     # ---- what arrives from the peer ----------------------------------------------------
 
@@ -177,6 +186,7 @@ class Fusion:
             n_rays=fc.rays,
             n_own_rays=fc.own_rays,
             loss_weights=loss_weights,
+            own_weight=fc.own_weight,
             min_interval_s=fc.min_interval_s,
         )
 
@@ -225,7 +235,11 @@ class Fusion:
         T_peer: np.ndarray,
         own_loss_fn: Callable[[], torch.Tensor] | None = None,
     ) -> FusionRound:
-        """One bounded distillation round of the own `chain` towards `peer`'s field."""
+        """One bounded distillation round of the own `chain` towards `peer`'s field.
+
+        With a renderer, the ray terms (n_rays) and the own data loss (n_own_rays, or
+        own_loss_fn when given) join the region's SDF / colour agreement; renderer None:
+        the region's points only."""
         pf = self.peers[peer]
         reg = self.region(store, T_own, T_peer, peer)
         res = None
@@ -240,23 +254,29 @@ class Fusion:
             own_q = lambda x, with_color=True, color_mask=None: chain.query(
                 x, None, with_color, color_mask
             )
-            # only the encodings (tri-plane cells, hash entries): they are spatial, so the
-            # overlap's points move the overlap; the decoders are shared by the whole field
-            # and stepping them moved every surface (own accuracy 0.67 -> 2.5 cm in a round)
-            enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
-            opt = torch.optim.Adam(enc, lr=self.lr)
+            dev = chain.device
+            rays_fn = None
+            if renderer is not None and self.n_rays > 0:
+                slots = [s for s in map(store.slot_of, reg.own_kfs) if s is not None]
+                if slots:  # own keyframes that see the overlap, through both fields
+                    rays_fn = lambda: self._rays(store, slots, self.n_rays, dev, reg)  # noqa: E731
+            if own_loss_fn is None and renderer is not None and self.n_own_rays > 0:
+                # no forgetting: the own data loss on rays of all own keyframes
+                w = self.own_weight
+                own_loss_fn = lambda: w * self._own_loss(own_q, renderer, store, dev)  # noqa: E731
             res = distill_round(
                 own_q,
                 peer_q,
-                opt,
+                self._optimizer(chain),
                 reg,
                 renderer,
                 self.truncation_m,
                 self.iters,
                 self.n_points,
                 self.rng,
+                rays_fn=rays_fn,
                 own_loss_fn=own_loss_fn,
-                device=chain.device,
+                device=dev,
             )
         pf._ref, pf.changed = _param_vector(pf.chain), 0.0
         self._last_round[peer] = self.clock()
@@ -264,6 +284,20 @@ class Fusion:
         rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
         self.rounds.append(rnd)
         return rnd
+
+    def _optimizer(self, chain) -> torch.optim.Optimizer:
+        """Adam on the own chain's encodings, kept from round to round (its moments are
+        what scale a step: a fresh Adam moves every entry with any gradient by about lr
+        at its first steps); a new one when the parameters changed (a submap was added,
+        a field reloaded). Only the encodings (tri-plane cells, hash entries): they are
+        spatial, so the overlap's points move the overlap; the decoders are shared by
+        the whole field and stepping them moved every surface (own accuracy 0.67 -> 2.5
+        cm in a round)."""
+        enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
+        key = tuple(id(p) for p in enc)
+        if self._opt is None or self._opt[0] != key:
+            self._opt = (key, torch.optim.Adam(enc, lr=self.lr))
+        return self._opt[1]
 
     def focus(self, peer: int, chain) -> dict[str, np.ndarray] | None:
         """The own chain's parameter rows (state() names -> (n_rows,) bool) that carry the
@@ -330,14 +364,21 @@ class Fusion:
             return np.zeros((0, 4, 4)), np.zeros((0, h, w), np.float32)
         return np.stack(c2w), np.stack(depth).astype(np.float32)
 
-    def _rays(self, store, slots: list[int], n: int, device):
-        """n rays of the given keyframe slots: (origins, dirs, sensor depth)."""
+    def _rays(self, store, slots: list[int], n: int, device, region: OverlapRegion | None = None):
+        """Up to n rays of the given keyframe slots: (origins, dirs, sensor depth); with a
+        region, only rays whose depth point lies in it (4n drawn)."""
         from mcnd.render.rays import pixel_rays
 
-        smp = store.sample(n, slots, self.gen)
+        smp = store.sample(n if region is None else 4 * n, slots, self.gen)
         T = store.poses_tensor().to(device)[smp.slot]
         o, d = pixel_rays(smp.uv, torch.as_tensor(self.K, dtype=torch.float32, device=device), T)
-        return o, d, smp.depth
+        dep = smp.depth
+        if region is not None:
+            end = (o + d * dep[:, None]).detach().cpu().double().numpy()
+            keep = torch.as_tensor(region.contains(end) & (dep.cpu().numpy() > 0))
+            keep = torch.nonzero(keep).squeeze(1)[:n].to(o.device)
+            o, d, dep = o[keep], d[keep], dep[keep]
+        return o, d, dep
 
     def _own_loss(self, own_q, renderer, store, device) -> torch.Tensor:
         """The own data loss (colour, depth, SDF, free space) on rays of all own keyframes."""

@@ -224,3 +224,62 @@ def test_rendered_views_find_the_peers_surface():
     # the floor z = 0 seen from 1.0 m and 0.8 m straight down
     assert abs(float(np.median(depth[0])) - 1.0) < 0.03
     assert abs(float(np.median(depth[1])) - 0.8) < 0.03
+
+
+def _floor_error_cm(chain, x_lo: float, x_hi: float) -> float:
+    """Mean |sdf| (cm) of a field on the floor z = 0 over x in [x_lo, x_hi], |y| < 0.5."""
+    g = np.random.default_rng(9)
+    p = np.c_[g.uniform(x_lo, x_hi, 4000), g.uniform(-0.5, 0.5, 4000), np.zeros(4000)]
+    with torch.no_grad():
+        out = chain.query(torch.as_tensor(p, dtype=torch.float32), with_color=False)
+    return float(out.sdf.abs().mean()) * TRUNC * 100
+
+
+def test_own_data_term_keeps_what_only_the_own_keyframes_saw():
+    """The own keyframes see the floor over x in [-0.66, 1.26], the peer's camera over
+    [-0.66, 0.06], where the peer's floor is 4 cm off. Distillation alone moves the own
+    floor OUTSIDE the overlap too (a tri-plane row is shared along an axis): no
+    forgetting is the own data loss on the own keyframes (fusion.own_rays,
+    fusion.own_weight) riding along: there the own floor stays where it was, in the
+    overlap it goes part of the way, and the disagreement still falls."""
+    from mcnd.collab.fusion import Fusion
+    from mcnd.config import FusionConfig, MappingConfig, RenderConfig
+    from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.mapping.losses import LossWeights
+    from mcnd.render.renderer import make_renderer
+    from mcnd.types import Frame, Intrinsics
+
+    fc = FusionConfig.for_preset("cpu")
+    peer = _tiny_chain(1)
+    _fit_plane(peer, 0.04, 0.3)
+    T_own, T_peer = np.eye(4), np.eye(4)
+    T_peer[0, 3] = 0.5
+    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+    store = KeyframeStore(intr, 4, 100)
+    for k, x in enumerate((0.0, 0.6)):
+        rgb = np.full((60, 80, 3), 77, np.uint8)  # grey 0.3
+        store.add(k, Frame(k, k / 30, rgb, np.ones((60, 80), np.float32)), _look_down(x, 0, 1.0))
+    weights = LossWeights.from_config(MappingConfig(truncation_m=TRUNC))
+    out, dis = {}, {}
+    for own_rays in (0, fc.own_rays):
+        own = _tiny_chain(0)
+        _fit_plane(own, 0.0, 0.3)
+        torch.manual_seed(0)
+        ren = make_renderer(RenderConfig(n_stratified=8, n_surface=6), TRUNC)
+        fusion = Fusion(
+            lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=20, lr=0.01,
+            n_own_rays=own_rays, loss_weights=weights, own_weight=fc.own_weight,
+        )  # fmt: skip
+        fusion.set_peer_weights(2, peer.state(), version=1)
+        fusion.set_peer_keyframes(2, {5: _look_down(-1.1, 0, 1.0)})  # global x = -0.6
+        assert _floor_error_cm(own, 0.4, 1.2) < 0.4
+        rs = []
+        for _ in range(3):
+            fusion.peers[2].changed = 1.0  # the peer moved: a new round
+            rs.append(fusion.run_round(2, own, ren, store, T_own, T_peer).result)
+            assert (rs[-1].last.own > 0) == (own_rays > 0)
+        out[own_rays] = _floor_error_cm(own, 0.4, 1.2)
+        dis[own_rays] = (rs[0].disagreement_before_cm, rs[-1].disagreement_after_cm)
+    assert out[0] > 1.0  # measured 1.9 cm: forgotten where only the own keyframes saw
+    assert out[fc.own_rays] < 0.4 and out[fc.own_rays] < 0.3 * out[0]  # measured 0.14
+    assert dis[fc.own_rays][1] < 0.5 * dis[fc.own_rays][0]  # measured 3.98 -> 1.39 cm

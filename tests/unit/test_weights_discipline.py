@@ -169,8 +169,10 @@ def test_a_round_with_the_defaults_keeps_the_own_accuracy():
     from test_collab_fusion import TRUNC, _fit_plane, _look_down, _tiny_chain
 
     from mcnd.collab.fusion import Fusion
-    from mcnd.config import FusionConfig
+    from mcnd.config import FusionConfig, MappingConfig, RenderConfig
     from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.mapping.losses import LossWeights
+    from mcnd.render.renderer import make_renderer
     from mcnd.types import Frame, Intrinsics
 
     fc = FusionConfig.for_preset("cpu")
@@ -185,11 +187,15 @@ def test_a_round_with_the_defaults_keeps_the_own_accuracy():
         f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
         store.add(k, f, _look_down(x, 0, 1.0))
     fusion = Fusion(
-        lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=fc.iters, lr=fc.lr
-    )
+        lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=fc.iters, lr=fc.lr,
+        n_rays=fc.rays, n_own_rays=fc.own_rays, own_weight=fc.own_weight,
+        loss_weights=LossWeights.from_config(MappingConfig(truncation_m=TRUNC)),
+    )  # fmt: skip
     fusion.set_peer_weights(2, peer.state(), version=3)
     fusion.set_peer_keyframes(2, {5: _look_down(-0.5, 0, 1.0)})
     before = _own_accuracy_cm(own, TRUNC)
     assert _own_accuracy_cm(peer, TRUNC) < before  # the peer's field is the better one
-    fusion.run_round(2, own, None, store, T_own, T_peer)
+    ren = make_renderer(RenderConfig(n_stratified=8, n_surface=6), TRUNC)
+    r = fusion.run_round(2, own, ren, store, T_own, T_peer).result
+    assert r.last.own > 0  # the own data loss (no forgetting) rode along
     assert _own_accuracy_cm(own, TRUNC) <= 1.05 * before
