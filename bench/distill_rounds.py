@@ -8,7 +8,8 @@ WORK is a bench/fusion.py --work folder (scene_*/ and swarm/). Agent A's field a
 (rgb, depth, poses) come from its resume state (swarm/agentA/resume/state.pt), the peer B's
 field and keyframe poses from its checkpoint, both frames from frames.json; then `--rounds`
 rounds of mcnd.collab.fusion.Fusion.run_round (the daemon's round, with A's config.toml and
-the --set overrides), the peer taken to have moved before each. Printed:
+the --set overrides: config.toml holds the run's resolved config, so a key it has keeps the
+run's value unless set), the peer taken to have moved before each. Printed:
 - own |sdf| at GT: mean |SDF| (cm) of A's field at 20k GT surface points A's GT cameras saw,
   moved into A's frame by the SE(3) alignment of A's trajectory (0 = the surface exactly);
 - the overlap disagreement before the first round and after the last (cm);
@@ -114,7 +115,11 @@ def main() -> None:
     for _ in range(a.rounds):
         fusion.peers[B].changed = 1.0  # the peer moved: a round is due
         res.append(fusion.run_round(B, pipe.chain, pipe.renderer, pipe.store, T[A], T[B]).result)
-    label = " ".join(a.sets) + (" fresh-adam" if a.fresh_adam else "") or "defaults"
+    fc = cfg.fusion
+    label = (
+        f"rays {fc.rays}, own_rays {fc.own_rays}, own_weight {fc.own_weight},"
+        f" {'fresh' if a.fresh_adam else 'kept'} Adam"
+    )
     print(
         f"{label}: agent {A}, {a.rounds} rounds, {time.perf_counter() - t0:.0f} s: own |sdf| at GT"
         f" {e0:.3f} -> {sdf_err():.3f} cm; overlap disagreement"
