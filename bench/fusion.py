@@ -82,6 +82,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_fusion"))
     ap.add_argument("--set", dest="sets", action="append", default=[], help="daemon config")
     ap.add_argument("--points", type=int, default=200_000, help="points a mesh (mcnd eval mesh's)")
+    ap.add_argument("--no-merge", action="store_true", help="skip the mcnd merge row (minutes)")
     ap.add_argument(
         "--score-only", action="store_true", help="score the run already in --work, launch nothing"
     )
@@ -137,9 +138,11 @@ def _launch(scene: Path, swarm: Path, a) -> tuple[float, float]:
     subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     t1 = time.perf_counter()
-    subprocess.run(
-        [MCND, "merge", str(swarm), "--voxel", "0.02"], check=False, stdout=subprocess.DEVNULL
-    )
+    (swarm / "global_mesh.ply").unlink(missing_ok=True)
+    if not a.no_merge:
+        subprocess.run(
+            [MCND, "merge", str(swarm), "--voxel", "0.02"], check=False, stdout=subprocess.DEVNULL
+        )
     return wall, time.perf_counter() - t1
 
 
