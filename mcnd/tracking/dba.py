@@ -292,19 +292,26 @@ def bundle_adjust(
     huber_px: float = 2.0,
     tol: float = 1e-6,
     photo: PhotoTerm | None = None,
+    geo: GeoTerm | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Up to `iters` Gauss-Newton steps, stopping early once no pose moves more
     than `tol` (twist norm); returns (G, z, cost before the last step).
-    photo: an optional photometric term added to the pose block. Shapes as
-    in `linearise`."""
+    photo, geo: optional photometric and depth terms added to the pose block. Shapes
+    as in `linearise`."""
     cost = float("nan")
     for _ in range(iters):
         eq = linearise(
             G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px, not fixed_depths
         )
+        P = None
         if photo is not None:
-            Bp, vp, cp = photometric_normal_equations(G, cam, photo)
+            P = project(G, photo.z.to(G.dtype), photo.rays.to(G.dtype), cam, photo.ii, photo.jj)
+            Bp, vp, cp = photometric_normal_equations(G, cam, photo, P)
             eq.B, eq.v, eq.cost = eq.B + Bp, eq.v + vp, eq.cost + cp
+        if geo is not None:
+            same = photo is not None and _same_points(photo, geo)  # one projection for both
+            Bg, vg, cg = geometric_normal_equations(G, cam, geo, P if same else None)
+            eq.B, eq.v, eq.cost = eq.B + Bg, eq.v + vg, eq.cost + cg
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost
@@ -359,13 +366,14 @@ class PhotoTerm:
 
 
 def photometric_normal_equations(
-    G: torch.Tensor, cam: Camera, term: PhotoTerm
+    G: torch.Tensor, cam: Camera, term: PhotoTerm, P: Projection | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Pose block (6N, 6N), gradient (6N,) and cost of the photometric term at G (N, 4, 4)."""
+    """Pose block (6N, 6N), gradient (6N,) and cost of the photometric term at G (N, 4, 4);
+    P: the term's points already projected at G (`project`), if at hand."""
     N = G.shape[0]
     ii, jj = term.ii, term.jj
-    z = term.z.to(G.dtype)
-    P = project(G, z, term.rays.to(G.dtype), cam, ii, jj)
+    if P is None:
+        P = project(G, term.z.to(G.dtype), term.rays.to(G.dtype), cam, ii, jj)
     H, W = term.height, term.width
     uv = P.uv
     # bilinear sampling by flat gathers (no per-edge image copies)
@@ -405,4 +413,112 @@ def photometric_normal_equations(
     v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
     v.index_add_(0, ii, vi)
     v.index_add_(0, jj, vj)
+    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1), cost
+
+
+@dataclass
+class GeoTerm:
+    """Dense depth residuals that refine poses: frame i's points moved into frame j
+    against frame j's sensor depth there (the geometric half of Open3D's hybrid odometry).
+
+    For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame i's
+    sample pixels p. depth: (N * H * W, 3) float32 [depth m, d/du, d/dv] of each frame
+    (`depth_gradient_image`), stacked; rays: (P, 3); z: (N, P) inverse depth (fixed);
+    valid: (N, P); ii, jj: (E,); weight: of a squared metre relative to a squared flow
+    pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion) and pixels whose
+    depth changes by more than max_grad m a pixel (edges) are left out."""
+
+    depth: torch.Tensor
+    height: int
+    width: int
+    rays: torch.Tensor
+    z: torch.Tensor
+    valid: torch.Tensor
+    ii: torch.Tensor
+    jj: torch.Tensor
+    weight: float
+    huber_m: float = 0.02
+    max_m: float = 0.1
+    max_grad: float = 0.05
+
+
+def depth_gradient_image(depth) -> torch.Tensor:
+    """(H, W) depth (m, 0 invalid) -> (H * W, 3) float32 [depth, d/du, d/dv] (central
+    differences); pixels without a full valid 3x3 neighbourhood read as 0 (invalid)."""
+    d = torch.as_tensor(depth, dtype=torch.float32)
+    d = torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0.0)
+    H, W = d.shape
+    p = torch.nn.functional.pad(d[None, None], (1, 1, 1, 1))[0, 0]
+    du = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
+    dv = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    ok = torch.ones_like(d, dtype=torch.bool)
+    for dy in range(3):
+        for dx in range(3):
+            ok &= p[dy : dy + H, dx : dx + W] > 0
+    out = torch.stack([torch.where(ok, d, 0.0), du * ok, dv * ok], -1)
+    return out.reshape(H * W, 3).contiguous()
+
+
+def _same_points(photo: PhotoTerm, geo: GeoTerm) -> bool:
+    """Whether the two terms project the same points along the same edges."""
+    return (
+        photo.rays is geo.rays
+        and torch.equal(photo.ii, geo.ii)
+        and torch.equal(photo.jj, geo.jj)
+        and torch.equal(photo.z, geo.z)
+    )
+
+
+def geometric_normal_equations(
+    G: torch.Tensor, cam: Camera, term: GeoTerm, P: Projection | None = None
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Pose block (6N, 6N), gradient (6N,) and cost of the depth term at G (N, 4, 4);
+    P: the term's points already projected at G (`project`), if at hand."""
+    N = G.shape[0]
+    ii, jj = term.ii, term.jj
+    z = term.z.to(G.dtype)
+    rays = term.rays.to(G.dtype)
+    if P is None:
+        P = project(G, z, rays, cam, ii, jj)
+    Gji = G[jj] @ se3.inv(G[ii])
+    Xj = (rays[None] @ Gji[:, :3, :3].transpose(-1, -2)) / z[ii][..., None] + Gji[:, None, :3, 3]
+    X, Y, Zc = Xj.unbind(-1)
+    H, W = term.height, term.width
+    uv = P.uv
+    x = uv[..., 0].clamp(0, W - 1.001)
+    y = uv[..., 1].clamp(0, H - 1.001)
+    x0, y0 = x.floor(), y.floor()
+    ax, ay = (x - x0).to(term.depth.dtype), (y - y0).to(term.depth.dtype)
+    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()
+    flat = term.depth
+    a00, a01 = flat[base], flat[base + 1]
+    a10, a11 = flat[base + W], flat[base + W + 1]
+    corners = (a00[..., 0] > 0) & (a01[..., 0] > 0) & (a10[..., 0] > 0) & (a11[..., 0] > 0)
+    ax, ay = ax[..., None], ay[..., None]
+    s = ((a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay).to(G.dtype)
+    inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
+    gu, gv = s[..., 1], s[..., 2]
+    r = Zc - s[..., 0]  # target 0 - prediction (D(uv) - Z), as in the other terms
+    ok = P.valid & inside & corners & term.valid[ii] & (r.abs() < term.max_m)
+    ok &= (gu.abs() < term.max_grad) & (gv.abs() < term.max_grad)
+    a = r.abs()
+    hub = torch.where(a <= term.huber_m, torch.ones_like(a), term.huber_m / a.clamp(min=1e-12))
+    w = term.weight * hub * ok
+    cost = float((w * r * r).sum())
+    # d prediction / d xi_j = grad D . d uv / d xi_j - d Z / d xi_j, d Z / d xi_j = [0 0 1 Y -X 0]
+    o = torch.zeros_like(Zc)
+    dZj = torch.stack([o, o, torch.ones_like(Zc), Y, -X, o], -1)
+    Jj = gu[..., None] * P.Jj[:, :, 0] + gv[..., None] * P.Jj[:, :, 1] - dZj
+    dZi = -(dZj @ se3.adjoint(Gji))
+    Ji = gu[..., None] * P.Ji[:, :, 0] + gv[..., None] * P.Ji[:, :, 1] - dZi
+    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
+    Hij = WJi.transpose(1, 2) @ Jj
+    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
+    B.index_put_((ii, ii), WJi.transpose(1, 2) @ Ji, accumulate=True)
+    B.index_put_((ii, jj), Hij, accumulate=True)
+    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    B.index_put_((jj, jj), WJj.transpose(1, 2) @ Jj, accumulate=True)
+    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
+    v.index_add_(0, ii, (WJi * r[..., None]).sum(1))
+    v.index_add_(0, jj, (WJj * r[..., None]).sum(1))
     return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1), cost

@@ -68,6 +68,7 @@ def global_solve(
     sigma_r: float = 0.01,
     huber_px: float = 1.0,
     photo: dba.PhotoTerm | None = None,
+    geo: dba.GeoTerm | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose graph over all keyframes, then `ba_iters` global DBA iterations.
 
@@ -75,7 +76,8 @@ def global_solve(
     (odom_ii, odom_jj); loop edges (loop_ii, loop_jj) carry measured relative
     poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge. photo: the
     photometric pose term of the BA (give it whenever tracking uses one: flow alone
-    under-estimates motion, and a global BA without it pulls the poses back to that bias).
+    under-estimates motion, and a global BA without it pulls the poses back to that bias);
+    geo: the depth term, likewise.
     """
     N = G.shape[0]
     Z_odom = G[odom_jj] @ se3.inv(G[odom_ii])
@@ -102,5 +104,6 @@ def global_solve(
             ba_iters,
             huber_px=huber_px,
             photo=photo,
+            geo=geo,
         )
     return G, z

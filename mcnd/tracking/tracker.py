@@ -105,6 +105,18 @@ class _PhotoFrame:
     ref: torch.Tensor
     z: torch.Tensor
     valid: torch.Tensor
+    depth_mm: np.ndarray | None = None  # (H, W) uint16 sensor depth (mm), for the depth term
+    geo: torch.Tensor | None = None  # its depth_gradient_image, kept like `image`
+
+    def geo_image(self, keep: bool = True) -> torch.Tensor | None:
+        """The depth term's image of this frame (None without depth); keep: hold it for the
+        next use (a window keyframe) or not (the global BA over all keyframes)."""
+        if self.geo is not None or self.depth_mm is None:
+            return self.geo
+        g = dba.depth_gradient_image(self.depth_mm.astype(np.float32) * 1e-3)
+        if keep:
+            self.geo = g
+        return g
 
 
 @dataclass
@@ -137,10 +149,16 @@ class TrackerStats:
     reinitialisations: int = 0  # restarts at the last accepted pose after a long loss
 
 
+def _depth_mm(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float depth (m; 0, nan or inf invalid) -> uint16 millimetres (0 invalid)."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.round(d * 1000.0), 0, 65535).astype(np.uint16)
+
+
 def _without_image(photo: _PhotoFrame | None) -> _PhotoFrame | None:
     """The photometric frame without its derived image (4x the bytes of rgb; rebuilt,
     identical, from rgb)."""
-    return None if photo is None else replace(photo, image=None)
+    return None if photo is None else replace(photo, image=None, geo=None)
 
 
 @dataclass
@@ -202,6 +220,7 @@ class Tracker:
         icp_min_fitness: float = 0.6,
         icp_min_conditioning: float = 0.01,
         photo_depth_px: int = 1,
+        geo_weight: float = 0.0,
         reinit_after: int = 15,
         min_texture: float = 0.25,
         device: str = "cpu",
@@ -211,6 +230,7 @@ class Tracker:
         self.min_texture = min_texture
         self.icp_min_conditioning = icp_min_conditioning
         self.photo_depth_px = photo_depth_px  # photometric points' depth: a window's median
+        self.geo_weight = geo_weight  # depth term of the window BA (0: off)
         self.reinit_after = reinit_after
         self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
         self._kf_frame: list[int] = []  # keyframe -> number of the frame it was made from
@@ -548,6 +568,7 @@ class Tracker:
             t(img[0][px[:, 1], px[:, 0]]),
             t(1.0 / np.where(ok, d, 1.0)),
             torch.as_tensor(ok, device=self.dev),
+            _depth_mm(frame.depth) if self.geo_weight > 0 else None,
         )
 
     def _photo_image(self, img: np.ndarray) -> torch.Tensor:
@@ -608,6 +629,27 @@ class Tracker:
         )
         return G[1].cpu().numpy(), f_kc, f_ck
 
+    def _geo_term(
+        self, frames: list[_PhotoFrame | None], ii, jj, keep: bool = True
+    ) -> dba.GeoTerm | None:
+        """The depth term over `frames` (their photometric points against each other's
+        sensor depth), or None when it is off or a frame has no depth kept. Used by the
+        window BA: there it fixes what noisy flow on weak texture cannot (bench/tracking.py
+        --sweep); in the per-frame motion-only solve it gained nothing for 40 % more time."""
+        if self.geo_weight <= 0 or any(f is None or f.depth_mm is None for f in frames):
+            return None
+        return dba.GeoTerm(
+            torch.cat([f.geo_image(keep).to(self.dev) for f in frames]),
+            self.intr.height,
+            self.intr.width,
+            self.photo_rays,
+            torch.stack([f.z for f in frames]),
+            torch.stack([f.valid for f in frames]),
+            ii,
+            jj,
+            self.geo_weight,
+        )
+
     # ------------------------------------------------------------------ keyframes
     def _add_keyframe(self, frame, image, z_s, z_ok, G, photo=None, depth_small=None) -> int:
         if depth_small is None:
@@ -618,7 +660,7 @@ class Tracker:
         self._kf_frame.append(len(self.frames))
         old = len(self.kfs) - self.window - 1  # just left the window: drop its derived image
         if old >= 0 and self.kfs[old].photo is not None:
-            self.kfs[old].photo.image = None
+            self.kfs[old].photo.image = self.kfs[old].photo.geo = None
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])
@@ -723,6 +765,11 @@ class Tracker:
             self.iters,
             huber_px=self.huber_px,
             photo=self._window_photo(ids, keys, local),
+            geo=self._geo_term(
+                [self.kfs[i].photo for i in ids],
+                torch.tensor([local[i] for i, _ in keys], device=self.dev),
+                torch.tensor([local[j] for _, j in keys], device=self.dev),
+            ),
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]
         self.z[idx] = z
@@ -834,9 +881,11 @@ class Tracker:
         edges = self._stack_edges(allkeys, {i: i for i in range(N)})
         zp = torch.stack([kf.z_prior for kf in self.kfs])
         pv = torch.stack([kf.prior_valid for kf in self.kfs])
-        photo = None
+        photo = geo = None
         if self.photo_weight > 0 and self.global_ba_iters > 0:
             photo = self._photo_term([kf.photo for kf in self.kfs], edges.ii, edges.jj)
+        if self.global_ba_iters > 0:  # without it the global BA pulls back to flow's bias
+            geo = self._geo_term([kf.photo for kf in self.kfs], edges.ii, edges.jj, keep=False)
         self.G, self.z = global_solve(
             self.G,
             self.z,
@@ -854,6 +903,7 @@ class Tracker:
             self.global_ba_iters,
             huber_px=self.huber_px,
             photo=photo,
+            geo=geo,
         )
         self.stats.global_solves += 1
 
@@ -957,6 +1007,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         icp_min_fitness=cfg.icp_min_fitness,
         icp_min_conditioning=cfg.icp_min_conditioning,
         photo_depth_px=cfg.photo_depth_px,
+        geo_weight=cfg.geo_weight,
         reinit_after=cfg.reinit_after,
         min_texture=cfg.min_texture,
         device="cuda" if torch.cuda.is_available() else "cpu",

@@ -183,3 +183,49 @@ def test_photometric_term_alone_recovers_small_perturbation(rendered):
     D = (se3.inv(G[1]) @ G_true[1]).numpy()
     assert np.linalg.norm(D[:3, 3]) < 5e-4
     assert se3.rotation_angle_deg(D) < 0.02
+
+
+def test_depth_term_gradient_matches_finite_differences(rendered):
+    """The geometric term (points of each frame against the other's depth): its gradient
+    is the derivative of its cost, and a Gauss-Newton step lowers the cost."""
+    intr, frames = rendered
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    v, u = np.meshgrid(np.arange(2, intr.height, 4), np.arange(2, intr.width, 4), indexing="ij")
+    px = np.stack([u.ravel(), v.ravel()], 1)
+    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
+    d = np.stack([f.depth[px[:, 1], px[:, 0]] for f in frames[:2]]).astype(np.float64)
+    term = dba.GeoTerm(
+        depth=torch.cat([dba.depth_gradient_image(f.depth) for f in frames[:2]]),
+        height=intr.height,
+        width=intr.width,
+        rays=rays,
+        z=torch.tensor(1.0 / np.where(d > 0, d, 1.0)),
+        valid=torch.tensor(d > 0),
+        ii=torch.tensor([0, 1]),
+        jj=torch.tensor([1, 0]),
+        weight=1.0,
+        huber_m=10.0,  # quadratic: the cost is smooth for the finite differences
+    )
+    G_true = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames[:2]]))
+    G0 = G_true.clone()
+    xi0 = torch.tensor([0.01, -0.008, 0.006, 0.004, -0.003, 0.004], dtype=torch.float64)
+    G0[1] = se3.exp(xi0) @ G0[1]
+    B, v, c0 = dba.geometric_normal_equations(G0, cam, term)
+    eps = 1e-6
+    num = []
+    for k in range(6):
+        e = torch.zeros(6, dtype=torch.float64)
+        e[k] = eps
+        cs = []
+        for sgn in (1, -1):
+            G = G0.clone()
+            G[1] = se3.exp(sgn * e) @ G0[1]
+            cs.append(dba.geometric_normal_equations(G, cam, term)[2])
+        num.append((cs[0] - cs[1]) / (2 * eps))
+    grad = -2 * v[6:].numpy()  # cost = sum w r^2, r = target - prediction, v = J^T W r
+    np.testing.assert_allclose(grad, np.array(num), rtol=0.05, atol=1e-3 * np.abs(num).max())
+    # one Gauss-Newton step on frame 1 lowers the cost
+    dx = torch.linalg.solve(B[6:, 6:] + 1e-9 * torch.eye(6, dtype=torch.float64), v[6:])
+    G1 = G0.clone()
+    G1[1] = se3.exp(dx) @ G0[1]
+    assert dba.geometric_normal_equations(G1, cam, term)[2] < 0.5 * c0
