@@ -99,6 +99,26 @@ def observed_mask(points: torch.Tensor, views: ViewSet, truncation: float) -> to
     return seen
 
 
+def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
+    """(X, Y, Z) volume -> (X, Y, Z) bool: True at the last corner (highest index) of every
+    cube whose 8 corners are not all on one side of `level` (the cubes marching cubes
+    makes faces in; skimage reads its mask there); False on the first slice of each axis."""
+    above = vol > level
+    any_a = np.zeros(tuple(n - 1 for n in vol.shape), bool)
+    all_a = np.ones_like(any_a)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                c = above[
+                    dx : dx + any_a.shape[0], dy : dy + any_a.shape[1], dz : dz + any_a.shape[2]
+                ]
+                any_a |= c
+                all_a &= c
+    out = np.zeros(vol.shape, bool)
+    out[1:, 1:, 1:] = any_a & ~all_a
+    return out
+
+
 def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
     return [np.arange(lo, hi + 1e-9, voxel) for lo, hi in zip(box.lo, box.hi, strict=True)]
 
@@ -175,6 +195,11 @@ def extract_mesh(
         return Mesh.concat([])
     pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
     vol[mask] = evaluate(pts)
+    # marching cubes makes faces only in cubes whose corners change sign, and reads the mask
+    # at a cube's last corner: only those voxels need the (costly) view culling
+    cand = mask & sign_change_corners(vol)
+    sel = np.argwhere(cand)
+    pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
     ok = np.ones(len(pts), bool)
     if views is not None or keep is not None:
         for i in range(0, len(pts), chunk * 4):

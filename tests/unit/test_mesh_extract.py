@@ -1,0 +1,66 @@
+"""extract_mesh culls views only where marching cubes reads its mask: same mesh."""
+
+import numpy as np
+import pytest
+import torch
+from skimage.measure import marching_cubes
+
+from mcnd.field.bounds import Box
+from mcnd.mesh.extract import ViewSet, extract_mesh, observed_mask, sign_change_corners
+
+
+def _sphere_vol(n: int = 24) -> np.ndarray:
+    x, y, z = np.mgrid[0:n, 0:n, 0:n].astype(np.float32)
+    c = (n - 1) / 2
+    return np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2) - n / 3 + 0.3 * np.sin(x)
+
+
+def test_sign_change_corners_keep_marching_cubes_output():
+    vol = _sphere_vol()
+    rng = np.random.default_rng(0)
+    mask = rng.uniform(size=vol.shape) < 0.7  # a culling mask with holes
+    v0, f0, _, _ = marching_cubes(vol, 0.0, mask=mask)
+    cand = sign_change_corners(vol)
+    assert cand.sum() < 0.3 * vol.size  # far fewer voxels to cull
+    v1, f1, _, _ = marching_cubes(vol, 0.0, mask=mask & cand)
+    np.testing.assert_array_equal(v0, v1)
+    np.testing.assert_array_equal(f0, f1)
+    # the first corner instead of the last would change the mesh
+    first = np.zeros_like(cand)
+    first[:-1, :-1, :-1] = cand[1:, 1:, 1:]
+    v2, _, _, _ = marching_cubes(vol, 0.0, mask=mask & first)
+    assert len(v2) != len(v0) or not np.array_equal(v0, v2)
+
+
+def _full_mask_mesh(sdf_fn, box, voxel, views, trunc):
+    """The reference: every voxel culled by the views (what extract_mesh did before)."""
+    axes = [np.arange(lo, hi + 1e-9, voxel) for lo, hi in zip(box.lo, box.hi, strict=True)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    p = torch.as_tensor(g.reshape(-1, 3), dtype=torch.float32)
+    vol = sdf_fn(p).numpy().reshape(g.shape[:3])
+    m = observed_mask(p, views, trunc).numpy().reshape(g.shape[:3])
+    v, f, _, _ = marching_cubes(vol, 0.0, spacing=(voxel,) * 3, mask=m)
+    return v + box.lo, f
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_extract_mesh_equals_fully_culled_mesh(seed):
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform(-0.05, 0.05, 3)
+
+    def sdf_fn(p):  # a sphere of 0.3 m in truncation units (0.1 m)
+        return ((p - torch.as_tensor(centre, dtype=torch.float32)).norm(dim=-1) - 0.3) / 0.1
+
+    # one camera 1 m in front of the sphere looking at it: the back half is unseen
+    K = torch.tensor([[40.0, 0, 20], [0, 40.0, 15], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[2, 3] = -1.0
+    w2c = torch.tensor(np.linalg.inv(c2w)[None], dtype=torch.float32)
+    depth = torch.full((1, 30, 40), 0.75)  # roughly the sphere's front, valid everywhere
+    views = ViewSet(K, w2c, depth, 1, 0)
+    box = Box(np.array([-0.5, -0.5, -0.5]), np.array([0.5, 0.5, 0.5]))
+    mesh = extract_mesh(sdf_fn, None, box, 0.025, views, 0.1)
+    v_ref, f_ref = _full_mask_mesh(sdf_fn, box, 0.025, views, 0.1)
+    assert len(mesh.faces) > 100
+    np.testing.assert_allclose(mesh.vertices, v_ref, atol=1e-9)
+    np.testing.assert_array_equal(mesh.faces, f_ref)
