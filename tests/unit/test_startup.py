@@ -1,0 +1,20 @@
+"""Start-up costs of the mcnd commands stay out of the way."""
+
+import subprocess
+import sys
+
+
+def test_mcnd_commands_load_open3d_without_its_ml_package():
+    code = (
+        "import sys\n"
+        "from cli.main import skip_open3d_ml\n"
+        "skip_open3d_ml()\n"
+        "import open3d as o3d\n"
+        "m = o3d.geometry.TriangleMesh.create_box()\n"
+        "s = o3d.t.geometry.RaycastingScene()\n"
+        "s.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))\n"
+        "assert len(m.triangles) == 12\n"
+        "assert 'sklearn' not in sys.modules and 'pandas' not in sys.modules\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
