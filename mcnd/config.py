@@ -117,6 +117,7 @@ class MappingConfig:
     w_free: float = 5.0  # weight of the free-space loss
     truncation_m: float = 0.1  # SDF truncation band (m)
     mesh_voxel_m: float = 0.02  # marching-cubes voxel of mesh.ply (m)
+    eval_views: int = 5  # keyframes rendered at the end (renders/, the report's PSNR); 0 = none
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:

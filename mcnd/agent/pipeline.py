@@ -288,6 +288,7 @@ class Pipeline:
             fixed,
             cfg.field.bound_margin_m,
             cfg.field.submap_half_extent_m,
+            max_eval_views=m.eval_views,
             limits=SubmapLimits.from_config(cfg.field),
         )
 
