@@ -370,7 +370,7 @@ class Daemon:
         if not failed and not self.stop.is_set():
             self._set_state("lingering")
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
-            self.stop.wait(self.linger_s)
+            self._linger()
         self._set_state("stopping")
         self.finished.set()
         self.inbox.put(None)
@@ -403,6 +403,19 @@ class Daemon:
             self.view.close()
         self.links.close()
         return 1 if failed else 0
+
+    def _linger(self) -> None:
+        """Serve peers for linger_s after the sequence, or until every peer that joined has
+        left (nobody is left to serve: the last agent of a swarm does not wait for nothing)."""
+        deadline = time.monotonic() + self.linger_s
+        while not self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic()))):
+            if time.monotonic() >= deadline:
+                return
+            with self.lock:
+                joined = any(r.joins > 0 for r in self.records.values())
+            if joined and not self.live_peers():
+                log.info("agent %d: every peer has left; the linger ends", self.agent)
+                return
 
     def _set_state(self, state: str) -> None:
         with self.lock:
