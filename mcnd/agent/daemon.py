@@ -233,6 +233,7 @@ class Daemon:
         self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
         self.refine_at = refine_at  # "end": at the final round; "weights": once they arrive
         self._slam_started: float | None = None
+        self._slam_ended: float | None = None  # the last frame's step done (monotonic)
         self.view = view  # mcnd.viz.rerun_view.LiveView (None: no live view)
         self._viewed_edges: set = set()
         self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
@@ -460,6 +461,8 @@ class Daemon:
                 self._send_pose_updates(force=False)
                 done = i + 1
                 self._save_resume_state(done, force=False)
+            with self.lock:
+                self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
             self._send_pose_updates(force=True)
             with self.lock:
@@ -1147,9 +1150,24 @@ class Daemon:
                 "sent_bytes": sum(t.sent_bytes for t in tot),
                 "recv_bytes": sum(t.recv_bytes for t in tot),
                 "t_s": round(self.elapsed(), 3),
+                **self._usage(),
                 "error": p.error,
                 **self._loop_status(),
             }
+
+    def _usage(self) -> dict:
+        """This process's CPU seconds and peak RSS so far, and the SLAM loop's wall seconds
+        (waiting for peers excluded; to the last frame once the sequence is done)."""
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        t0, t1 = self._slam_started, self._slam_ended
+        slam_s = None if t0 is None else (t1 if t1 is not None else time.monotonic()) - t0
+        return {
+            "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+            "max_rss_mb": round(ru.ru_maxrss / 1024, 1),  # kB on Linux
+            "slam_s": None if slam_s is None else round(slam_s, 2),
+        }
 
     def _loop_status(self) -> dict:
         if self.loops is None:

@@ -1,0 +1,24 @@
+"""status.json reports the daemon's CPU seconds, peak RSS and SLAM wall time (bench/scaling)."""
+
+from __future__ import annotations
+
+import time
+
+from mcnd.agent.daemon import Daemon
+
+
+def test_usage_counts_cpu_rss_and_the_slam_time(tmp_path):
+    d = Daemon(
+        agent=1, swarm="default", transport=None, links=None, pipeline=None, sequence=[],
+        describe=None, descriptor_method="", delta_encoder=None, run_dir=tmp_path,
+    )  # fmt: skip
+    u = d._usage()
+    assert u["cpu_s"] > 0 and u["max_rss_mb"] > 10 and u["slam_s"] is None
+    c0 = u["cpu_s"]
+    sum(i * i for i in range(2_000_000))  # some CPU
+    assert d._usage()["cpu_s"] > c0
+    now = time.monotonic()
+    d._slam_started = now - 5.0
+    assert d._usage()["slam_s"] >= 5.0  # running: up to now
+    d._slam_ended = now - 2.0
+    assert d._usage()["slam_s"] == 3.0  # done: to the last frame
