@@ -10,16 +10,36 @@ BUDGET=${DEMO_BUDGET:-250kB/s}
 MCND=.venv/bin/mcnd
 export OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1}
 mkdir -p "$OUT"
+# wall and CPU (user+sys of the finished child processes, from `times`) seconds of each stage
+cpu_s() {  # `times` in this shell (not a subshell: a fork has no children yet)
+  times > "$OUT/.times"
+  awk 'NR==2{n=split($0,f," "); t=0; for(i=1;i<=n;i++){split(f[i],m,/[ms]/); t+=m[1]*60+m[2]} print t}' "$OUT/.times"
+}
+T0=$(date +%s.%N); TS=$T0; cpu_s > "$OUT/.cpu"; CS=$(cat "$OUT/.cpu")
+stage_done() {
+  local now cpu; now=$(date +%s.%N); cpu_s > "$OUT/.cpu"; cpu=$(cat "$OUT/.cpu")
+  awk -v a="$TS" -v b="$now" -v c="$T0" -v u="$CS" -v v="$cpu" -v s="$1" \
+    'BEGIN{printf "   (%s: %.1f s wall, %.1f s CPU; %.1f s wall so far)\n", s, b-a, v-u, b-c}'
+  TS=$now; CS=$cpu
+}
 
 echo "== 1/4 synthesising a 2-agent room ($FRAMES frames each, 320x240, kinect-like depth noise) under $OUT/scene"
 $MCND synth "$OUT/scene" --agents 2 --frames "$FRAMES" --size 320x240 --noise kinect --seed 0
+stage_done synth
 
 echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link, each in its own frame (tracker + mapper, descriptors, poses, loop checks, then weight deltas)"
 rm -rf "$OUT/swarm"
-$MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10
+# speed (issue 12): one keyframe rendered at the end (renders/, PSNR) instead of 5, the
+# first keyframe's optimisation at 50 iterations instead of 100 (same mesh scores), the
+# resume state every 30 s instead of 10 (the demo does not resume)
+SPEED=(--set mapping.eval_views=1 --set mapping.first_iters=50 --set agent.resume_every_s=30)
+$MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10 \
+  "${SPEED[@]}"
+stage_done launch
 
 echo "== 3/4 per-link bandwidth report (plots under $OUT/swarm/plots/)"
 $MCND report "$OUT/swarm"
+stage_done report
 
 echo "== 4/4 scores against the ground truth"
 echo "-- inter-agent registration (each agent started in its own frame; frames.json)"
@@ -32,6 +52,31 @@ for k in (1, 2):
           f"{len(d['edges'])} edges, checks {c['checks']} accepted {c['accepted']} "
           f"rejected {c['rejected']}, first accepted loop at {c['first_accept_s']} s")
 PY
+# the mesh scores and the one-page report run in the background, side by side (each is
+# one process on one core); their output is printed in order below
+S="$OUT/.scores"
+rm -rf "$S" && mkdir -p "$S"
+for k in 1 2; do
+  $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt" \
+    --align "$OUT/swarm/agent$k/traj.txt:$OUT/scene/agent$k/traj.txt" > "$S/mesh$k.txt" 2>&1 &
+  echo $! > "$S/mesh$k.pid"
+done
+if [ -f "$OUT/swarm/agent1/global_mesh.ply" ]; then
+  $MCND eval mesh "$OUT/swarm/agent1/global_mesh.ply" "$OUT/scene/mesh.ply" \
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent1/traj.txt" "$OUT/scene/agent2/traj.txt" \
+    --align "$OUT/swarm/agent1/global_traj.txt:$OUT/scene/agent1/traj.txt" \
+    --align "$OUT/swarm/agent2/global_traj.txt:$OUT/scene/agent2/traj.txt" > "$S/global.txt" 2>&1 &
+  echo $! > "$S/global.pid"
+fi
+$MCND report "$OUT/swarm" --html --gt "$OUT/scene" --no-plots > /dev/null 2> "$S/html.txt" &
+echo $! > "$S/html.pid"
+show() {  # show NAME: wait for that background job, print its output, pass on its exit code
+  local rc=0
+  wait "$(cat "$S/$1.pid")" || rc=$?
+  cat "$S/$1.txt"
+  return $rc
+}
 echo "-- global ATE: both agents' global_traj.txt, ONE SE(3) alignment for both"
 $MCND eval traj "$OUT/swarm/agent1/global_traj.txt" "$OUT/scene/agent1/traj.txt" \
   "$OUT/swarm/agent2/global_traj.txt" "$OUT/scene/agent2/traj.txt"
@@ -39,19 +84,15 @@ for k in 1 2; do
   echo "-- agent $k trajectory in its own frame (ATE, SE(3)-aligned on its own)"
   $MCND eval traj "$OUT/swarm/agent$k/traj.txt" "$OUT/scene/agent$k/traj.txt"
   echo "-- agent $k mesh (its own frame, moved by its trajectory's SE(3) alignment; culled to what its GT cameras saw)"
-  $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \
-    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt" \
-    --align "$OUT/swarm/agent$k/traj.txt:$OUT/scene/agent$k/traj.txt"
+  show "mesh$k"
 done
-if [ -f "$OUT/swarm/agent1/global_mesh.ply" ]; then
+if [ -f "$S/global.pid" ]; then
   echo "-- global mesh of agent 1 (its field and agent 2's, blended, in the global frame; ONE alignment from both global trajectories; culled to what both GT camera sets saw)"
-  $MCND eval mesh "$OUT/swarm/agent1/global_mesh.ply" "$OUT/scene/mesh.ply" \
-    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent1/traj.txt" "$OUT/scene/agent2/traj.txt" \
-    --align "$OUT/swarm/agent1/global_traj.txt:$OUT/scene/agent1/traj.txt" \
-    --align "$OUT/swarm/agent2/global_traj.txt:$OUT/scene/agent2/traj.txt"
+  show global
 else
   echo "-- no global mesh (the agents did not register)"
 fi
 echo "-- one-page report: $OUT/swarm/report.html"
-$MCND report "$OUT/swarm" --html --gt "$OUT/scene" --no-plots > /dev/null
+show html
+stage_done scoring
 echo "== done: $OUT/swarm/agent1, $OUT/swarm/agent2 (traj.txt, mesh.ply, links.json, report.json), $OUT/swarm/plots/"
