@@ -30,9 +30,12 @@ stage_done synth
 echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link, each in its own frame (tracker + mapper, descriptors, poses, loop checks, then weight deltas)"
 rm -rf "$OUT/swarm"
 # speed (issue 12): one keyframe rendered at the end (renders/, PSNR) instead of 5, the
-# first keyframe's optimisation at 50 iterations instead of 100 (same mesh scores), the
-# resume state every 30 s instead of 10 (the demo does not resume)
-SPEED=(--set mapping.eval_views=1 --set mapping.first_iters=50 --set agent.resume_every_s=30)
+# first keyframe's optimisation at 50 iterations instead of 100 and 768 rays an iteration
+# instead of 1024 (the same mesh scores on this scene), the resume state every 30 s
+# instead of 10 (the demo does not resume). DEMO_SET="k=v k=v" adds (or overrides) keys.
+SPEED=(--set mapping.eval_views=1 --set mapping.first_iters=50 --set mapping.rays=768)
+SPEED+=(--set agent.resume_every_s=30)
+for kv in ${DEMO_SET:-}; do SPEED+=(--set "$kv"); done
 $MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10 \
   "${SPEED[@]}"
 stage_done launch
