@@ -9,12 +9,16 @@ callbacks waiting) are kept and counted as "waiting", which shows threads
 waiting on each other; without it py-spy drops idle samples.
 
     .venv/bin/python bench/profiling.py run    [--frames 100] [--size 320x240] [--rate 50]
-    .venv/bin/python bench/profiling.py launch [--frames 100] [--idle]
+    .venv/bin/python bench/profiling.py launch [--frames 100] [--idle] [--linger 5] [--set K=V ...]
     .venv/bin/python bench/profiling.py --folded FILE   # fold an existing py-spy raw file
 
 py-spy (pip install py-spy) must be on PATH or in .venv/bin; it needs
 ptrace rights (root, or kernel.yama.ptrace_scope=0). The folded stacks are
-kept under --work (open them with any flame-graph tool).
+kept under --work (open them with any flame-graph tool). Each profile is also folded
+by phase (PHASES: what a daemon is doing: SLAM mapping / tracking, the end-of-run
+meshes and renders, fusion, threads) and by process (launch: each daemon's share).
+Without --idle a sample is a thread on or waiting for a CPU, so on a loaded machine
+the shares follow the CPU time and the sample count exceeds it.
 """
 
 from __future__ import annotations
@@ -58,6 +62,64 @@ PARTS: list[tuple[str, str]] = [
     ("start-up imports", r"<module>|_find_and_load"),
     ("waiting (locks, queues, sleeps)", r"\b(wait|sleep|get|acquire|select|poll|join) \("),
 ]
+
+
+# (phase, substrings of a frame "function (file:line)"); first match over the phases wins.
+# Where a daemon's time goes by what it is doing (the parts above say in which code).
+PHASES: list[tuple[str, tuple[str, ...]]] = [
+    ("end: own mesh.ply", ("Pipeline.extract_mesh",)),
+    ("end: rendered keyframes (PSNR)", ("Pipeline.evaluate_views", "write_renders")),
+    ("end: other outputs", ("Pipeline.write_outputs",)),
+    ("end: global_mesh.ply", ("write_global_mesh",)),
+    ("fusion rounds", ("Daemon._fuse",)),
+    ("resume state", ("_save_resume_state",)),
+    ("keyframe: descriptor", ("describe (",)),
+    ("keyframe: loop-check features", ("extract_features",)),
+    ("keyframe: other", ("Daemon._on_keyframe",)),
+    ("SLAM: mapping", ("Pipeline._map",)),
+    ("SLAM: tracking", ("Pipeline._track",)),
+    ("SLAM: other", ("Pipeline.step",)),
+    ("loop thread (registration)", ("_loop_loop",)),
+    ("net thread + zenoh callbacks", ("_net_loop", "_on_message", "_on_sample")),
+    ("weights: serve + pull", ("_on_weights_query", "_weights_loop", "_pull_weights")),
+    ("report thread (json files)", ("_report_loop",)),
+    ("imports", ("_find_and_load",)),
+    ("main thread waiting", ("Thread.join",)),
+]
+
+
+def fold_phases(raw: Path) -> tuple[Counter, Counter, int]:
+    """py-spy raw stacks -> (samples per phase, samples per process, total); a process is
+    named by its `--agent K` (a daemon) or 'launcher'."""
+    phases: Counter = Counter()
+    procs: Counter = Counter()
+    total = 0
+    for line in raw.read_text().splitlines():
+        stack, _, n = line.rpartition(" ")
+        if not n.isdigit():
+            continue
+        n = int(n)
+        frames = stack.split(";")
+        total += n
+        agent = re.search(r"--agent (\d+)", frames[1] if len(frames) > 1 else "")
+        procs[f"agent {agent.group(1)}" if agent else "launcher / other"] += n
+        for name, keys in PHASES:
+            if any(k in f for f in frames for k in keys):
+                phases[name] += n
+                break
+        else:
+            phases["other"] += n
+    return phases, procs, total
+
+
+def print_phases(phases: Counter, procs: Counter, total: int) -> None:
+    print(f"\n  by phase{'':<28}{'samples':>9}{'share':>8}")
+    for name, n in phases.most_common():
+        print(f"  {name:<36}{n:>9}{100 * n / max(total, 1):>7.1f}%")
+    print(
+        "  by process: "
+        + ", ".join(f"{k} {100 * v / max(total, 1):.1f}%" for k, v in sorted(procs.items()))
+    )
 
 
 def fold(raw: Path) -> tuple[Counter, Counter, int]:
@@ -121,9 +183,13 @@ def main() -> None:
     ap.add_argument("--idle", action="store_true", help="keep idle samples (waiting threads)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_profile"))
     ap.add_argument("--folded", type=Path, help="only fold this py-spy raw file")
+    ap.add_argument("--linger", type=float, default=5.0, help="launch: --linger")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="K=V",
+                    help="launch: config keys for the daemons (e.g. scripts/demo.sh's)")  # fmt: skip
     a = ap.parse_args()
     if a.folded:
         print_profile(str(a.folded), *fold(a.folded))
+        print_phases(*fold_phases(a.folded))
         return
     a.work.mkdir(parents=True, exist_ok=True)
     scene = a.work / f"scene_{a.frames}_{a.size}"
@@ -170,11 +236,14 @@ def main() -> None:
             "--out",
             str(a.work / "swarm"),
             "--linger",
-            "5",
+            str(a.linger),
         ]
+        for kv in a.sets:
+            cmd += ["--set", kv]
     wall = record(cmd, raw, a.rate, a.idle)
     print(f"{' '.join(cmd)}\n  wall {wall:.1f} s, {a.frames} frames; folded stacks: {raw}")
     print_profile(f"mcnd {a.target}", *fold(raw))
+    print_phases(*fold_phases(raw))
 
 
 if __name__ == "__main__":
