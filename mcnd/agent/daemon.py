@@ -406,15 +406,16 @@ class Daemon:
         return 1 if failed else 0
 
     def _linger(self) -> None:
-        """Serve peers for linger_s after the sequence, or until every peer that joined has
-        left (nobody is left to serve: the last agent of a swarm does not wait for nothing)."""
+        """Serve peers for linger_s after the sequence, or until the peers live when it
+        began have all left (nobody is left to serve: the last agent of a swarm does not
+        wait for nothing). With no peer live at its start it waits the whole linger_s
+        (a peer may still come, or come back)."""
         deadline = time.monotonic() + self.linger_s
+        served = bool(self.live_peers())
         while not self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic()))):
             if time.monotonic() >= deadline:
                 return
-            with self.lock:
-                joined = any(r.joins > 0 for r in self.records.values())
-            if joined and not self.live_peers():
+            if served and not self.live_peers():
                 log.info("agent %d: every peer has left; the linger ends", self.agent)
                 return
 

@@ -1,4 +1,4 @@
-"""The linger after the sequence serves peers; it ends once every peer that joined has left."""
+"""The linger after the sequence serves peers; it ends once the peers live at its start left."""
 
 from __future__ import annotations
 
@@ -9,22 +9,23 @@ from mcnd.agent.daemon import Daemon
 
 
 class _Peers:
-    def __init__(self, live: list[int]):
-        self.live_ids = live
+    """live() answers `first` on its first call (the linger's start), then `then`."""
+
+    def __init__(self, first: list[int], then: list[int]):
+        self.first, self.then, self.calls = first, then, 0
 
     def live(self) -> list[int]:
-        return list(self.live_ids)
+        self.calls += 1
+        return list(self.first if self.calls == 1 else self.then)
 
 
-def _daemon(tmp_path, linger_s: float, live: list[int], joined: bool) -> Daemon:
+def _daemon(tmp_path, linger_s: float, first: list[int], then: list[int]) -> Daemon:
     d = Daemon(
         agent=1, swarm="default", transport=None, links=None, pipeline=None, sequence=[],
         describe=None, descriptor_method="", delta_encoder=None, run_dir=tmp_path,
         linger_s=linger_s,
     )  # fmt: skip
-    d.peers = _Peers(live)
-    if joined:
-        d.record(2).joins = 1
+    d.peers = _Peers(first, then)
     return d
 
 
@@ -37,19 +38,19 @@ def _linger_s(d: Daemon, timeout: float = 20.0) -> float:
     return time.monotonic() - t0
 
 
-def test_linger_ends_once_every_joined_peer_has_left(tmp_path):
-    assert _linger_s(_daemon(tmp_path, 600.0, live=[], joined=True)) < 10.0
+def test_linger_ends_once_the_peers_it_served_have_left(tmp_path):
+    assert _linger_s(_daemon(tmp_path, 600.0, first=[2], then=[])) < 10.0
 
 
 def test_linger_serves_a_live_peer_to_the_end(tmp_path):
-    assert _linger_s(_daemon(tmp_path, 1.0, live=[2], joined=True)) >= 1.0
+    assert _linger_s(_daemon(tmp_path, 1.0, first=[2], then=[2])) >= 1.0
 
 
-def test_linger_waits_for_peers_that_never_joined(tmp_path):
-    assert _linger_s(_daemon(tmp_path, 1.0, live=[], joined=False)) >= 1.0
+def test_linger_with_no_peer_at_its_start_waits_for_one(tmp_path):
+    assert _linger_s(_daemon(tmp_path, 1.0, first=[], then=[])) >= 1.0
 
 
 def test_a_stop_signal_ends_the_linger(tmp_path):
-    d = _daemon(tmp_path, 600.0, live=[2], joined=True)
+    d = _daemon(tmp_path, 600.0, first=[2], then=[2])
     d.stop.set()
     assert _linger_s(d) < 10.0
