@@ -36,18 +36,9 @@ def version() -> None:
     print(mcnd.__version__)
 
 
-def skip_open3d_ml() -> None:
-    """Keep `import open3d` from importing open3d.ml, whose datasets pull in scikit-learn,
-    pandas and scipy.stats (1.3 s CPU, 3 s wall on a loaded machine, in every command that
-    reads a mesh or ray-casts); mcnd uses none of open3d.ml. A no-op once open3d is loaded."""
-    import types
-
-    if "open3d" not in sys.modules:
-        sys.modules.setdefault("open3d.ml", types.ModuleType("open3d.ml"))
-
-
 def main(argv: list[str] | None = None) -> int:
     from mcnd.errors import InputError
+    from mcnd.o3d import skip_open3d_ml
 
     skip_open3d_ml()
     try:

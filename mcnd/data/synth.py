@@ -22,6 +22,7 @@ World frame: z up, floor at z = 0. Poses are camera-to-world, OpenCV axes
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ MAX_STEP_M = 0.02  # hard per-frame bounds the trajectories are checked against
 MAX_STEP_RAD = np.deg2rad(2.0)
 MAX_DEPTH_M = 10.0  # beyond this a ray counts as no return
 FPS = 30.0
+PARALLEL_MIN_PIXELS = 3_000_000  # frames x pixels an agent from which generate() uses workers
 CELL_M = 0.1  # mesh tessellation of planar surfaces
 N_WAVES = 16  # sinusoid components per material
 OVERLAP_VOXEL_M = 0.02  # surface sampling for the overlap measure
@@ -1375,14 +1377,57 @@ def _clear_previous_output(out: Path) -> None:
             e.unlink()
 
 
-def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
+def _render_agent(
+    spec: SynthSpec,
+    out: Path,
+    poses: np.ndarray,
+    seed: np.random.SeedSequence,
+    scene: Scene | None = None,
+) -> list[np.ndarray]:
+    """Render one agent's frames (poses (F, 4, 4)) with its noise seed into `out` (Replica
+    layout); returns depth samples of every 5th frame. scene None: build it from spec
+    (a worker process)."""
+    from mcnd.data.replica import REPLICA_DEPTH_SCALE, ReplicaWriter
+    from mcnd.o3d import skip_open3d_ml
+
+    skip_open3d_ml()
+    if scene is None:
+        scene = build_scene(spec)
+    intr = spec.intrinsics()
+    rng = np.random.default_rng(seed)
+    depths = []
+    with ReplicaWriter(out, intr, REPLICA_DEPTH_SCALE) as w:
+        n = 0
+        for i, T in enumerate(poses):
+            if _in(i, spec.cut):
+                continue
+            rgb, depth = render(scene, intr, T)
+            if spec.noise == "kinect":
+                rgb, depth = kinect_noise(rgb, depth, rng)
+            elif spec.noise == "strong":
+                rgb, depth = strong_noise(rgb, depth, rng)
+            if _in(i, spec.blank):
+                rgb = blank_texture(rgb)
+            if _in(i, spec.zero_depth):
+                depth = np.zeros_like(depth)
+            if i % 5 == 0:
+                depths.append(depth[depth > 0][::7])
+            w.write(Frame(n, n / FPS, rgb, depth, T))
+            n += 1
+    return depths
+
+
+def generate(out_dir: str | Path, spec: SynthSpec, workers: int | None = None) -> SynthResult:
     """Build the scene, plan the agents, render and write every agent in the Replica layout,
     the GT mesh (mesh.ply, vertex colours) and cam.json into out_dir.
 
-    out_dir must be new, empty, or an earlier synth output (which is replaced)."""
+    out_dir must be new, empty, or an earlier synth output (which is replaced). workers:
+    processes rendering the agents side by side (None: one an agent, at most the CPUs
+    and 4, when an agent has PARALLEL_MIN_PIXELS to render; 1: all in this process);
+    the files are the same either way."""
     import open3d as o3d
 
-    from mcnd.data.replica import REPLICA_DEPTH_SCALE, ReplicaWriter, write_cam_json
+    from mcnd.data.replica import REPLICA_DEPTH_SCALE, write_cam_json
 
     t0 = time.perf_counter()
     spec.validate()
@@ -1393,29 +1438,23 @@ def generate(out_dir: str | Path, spec: SynthSpec) -> SynthResult:
     trajs = agent_trajectories(scene, spec)
     intr = spec.intrinsics()
     seeds = np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 3]).spawn(spec.agents)
-    dirs, depths = [], []
-    for k, poses in enumerate(trajs):
-        d = out / f"agent{k + 1}"
-        rng = np.random.default_rng(seeds[k])
-        with ReplicaWriter(d, intr, REPLICA_DEPTH_SCALE) as w:
-            n = 0
-            for i, T in enumerate(poses):
-                if _in(i, spec.cut):
-                    continue
-                rgb, depth = render(scene, intr, T)
-                if spec.noise == "kinect":
-                    rgb, depth = kinect_noise(rgb, depth, rng)
-                elif spec.noise == "strong":
-                    rgb, depth = strong_noise(rgb, depth, rng)
-                if _in(i, spec.blank):
-                    rgb = blank_texture(rgb)
-                if _in(i, spec.zero_depth):
-                    depth = np.zeros_like(depth)
-                if i % 5 == 0:
-                    depths.append(depth[depth > 0][::7])
-                w.write(Frame(n, n / FPS, rgb, depth, T))
-                n += 1
-        dirs.append(d)
+    dirs = [out / f"agent{k + 1}" for k in range(spec.agents)]
+    jobs = [(spec, dirs[k], trajs[k], seeds[k]) for k in range(spec.agents)]
+    if workers is None:  # a worker costs about 1.5 s CPU to start: only for long renders
+        big = spec.frames * spec.width * spec.height >= PARALLEL_MIN_PIXELS
+        workers = min(spec.agents, os.cpu_count() or 1, 4) if big else 1
+    if workers > 1 and spec.agents > 1:
+        # each agent's frames depend only on its poses and its own seed: one process an
+        # agent (spawned: a fresh open3d; a worker builds the same scene again) gives the
+        # same files as one after the other, in about 1/workers of the wall time
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            parts = list(pool.map(_render_agent, *zip(*jobs, strict=True)))
+    else:
+        parts = [_render_agent(*job, scene=scene) for job in jobs]
+    depths = [d for part in parts for d in part]
     write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
     steps = [motion_steps(P) for P in trajs]

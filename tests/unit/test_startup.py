@@ -4,10 +4,11 @@ import subprocess
 import sys
 
 
-def test_mcnd_commands_load_open3d_without_its_ml_package():
+def test_mcnd_loads_open3d_without_its_ml_package():
+    """cli.main.main and the synth render workers call skip_open3d_ml first."""
     code = (
         "import sys\n"
-        "from cli.main import skip_open3d_ml\n"
+        "from mcnd.o3d import skip_open3d_ml\n"
         "skip_open3d_ml()\n"
         "import open3d as o3d\n"
         "m = o3d.geometry.TriangleMesh.create_box()\n"

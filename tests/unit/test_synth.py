@@ -53,6 +53,16 @@ def _mesh_distance(mesh_path: Path, pts: np.ndarray) -> np.ndarray:
     return rc.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
 
 
+def test_worker_processes_write_the_same_files(tmp_path):
+    """generate() renders agents in worker processes for long sequences: same bytes."""
+    spec = SynthSpec(agents=2, frames=8, width=64, height=48, noise="kinect", seed=3, cut=(3, 5))
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate(a, spec, workers=1)
+    generate(b, spec, workers=2)
+    ha = _hashes(a)
+    assert len(ha) == 2 * (2 * 6 + 2) + 2 and ha == _hashes(b)
+
+
 def test_same_seed_same_files(tmp_path):
     spec = SynthSpec(agents=2, frames=10, width=64, height=48, noise="kinect", seed=3)
     a, b = tmp_path / "a", tmp_path / "b"
