@@ -24,7 +24,18 @@ stage_done() {
 }
 
 echo "== 1/4 synthesising a 2-agent room ($FRAMES frames each, 320x240, kinect-like depth noise) under $OUT/scene"
-$MCND synth "$OUT/scene" --agents 2 --frames "$FRAMES" --size 320x240 --noise kinect --seed 0
+# the scene is deterministic: a later demo into the same OUT reuses it when the synth
+# arguments and mcnd/data/ are unchanged (rm -rf OUT/scene makes it again)
+SYNTH=(--agents 2 --frames "$FRAMES" --size 320x240 --noise kinect --seed 0)
+KEY="${SYNTH[*]} $(cat mcnd/data/*.py | md5sum | cut -c1-16)"
+if [ -f "$OUT/.scene_key" ] && [ "$(cat "$OUT/.scene_key")" = "$KEY" ] \
+  && [ -f "$OUT/scene/agent2/traj.txt" ] && [ -f "$OUT/scene/mesh.ply" ]; then
+  echo "   (reusing $OUT/scene: the same synth arguments and code made it)"
+else
+  rm -f "$OUT/.scene_key"
+  $MCND synth "$OUT/scene" "${SYNTH[@]}"
+  echo "$KEY" > "$OUT/.scene_key"
+fi
 stage_done synth
 
 echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link, each in its own frame (tracker + mapper, descriptors, poses, loop checks, then weight deltas)"
