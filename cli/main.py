@@ -38,7 +38,9 @@ def version() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from mcnd.errors import InputError
+    from mcnd.o3d import skip_open3d_ml
 
+    skip_open3d_ml()
     try:
         rc = app(args=argv, standalone_mode=False)
     except InputError as e:
