@@ -137,6 +137,7 @@ class TrackingConfig:
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth
     iters: int = 2  # window BA Gauss-Newton iterations per new keyframe
     motion_iters: int = 8  # motion-only Gauss-Newton steps a frame, at most (stops on convergence)
+    motion_tol: float = 3e-4  # converged: a step below this twist norm (m and rad; 0.3 mm)
     flow_scale: float = 0.5  # DIS flow resolution relative to the input
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast, medium
     fb_sigma_px: float = 1.0  # forward-backward error scale of the flow confidence

@@ -221,6 +221,7 @@ class Tracker:
         icp_min_conditioning: float = 0.01,
         photo_depth_px: int = 1,
         geo_weight: float = 0.0,
+        motion_tol: float = 1e-6,
         reinit_after: int = 15,
         min_texture: float = 0.25,
         device: str = "cpu",
@@ -231,6 +232,7 @@ class Tracker:
         self.icp_min_conditioning = icp_min_conditioning
         self.photo_depth_px = photo_depth_px  # photometric points' depth: a window's median
         self.geo_weight = geo_weight  # depth term of the window BA (0: off)
+        self.motion_tol = motion_tol  # motion-only solve: stop once a step is this small
         self.reinit_after = reinit_after
         self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
         self._kf_frame: list[int] = []  # keyframe -> number of the frame it was made from
@@ -622,6 +624,7 @@ class Tracker:
             0.0,
             self.motion_iters,
             fixed_depths=True,
+            tol=self.motion_tol,
             huber_px=self.huber_px,
             photo=None
             if photo is None
@@ -1008,6 +1011,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         icp_min_conditioning=cfg.icp_min_conditioning,
         photo_depth_px=cfg.photo_depth_px,
         geo_weight=cfg.geo_weight,
+        motion_tol=cfg.motion_tol,
         reinit_after=cfg.reinit_after,
         min_texture=cfg.min_texture,
         device="cuda" if torch.cuda.is_available() else "cpu",
