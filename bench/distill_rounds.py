@@ -47,7 +47,6 @@ def main() -> None:
     from mcnd.data import open_sequence
     from mcnd.eval.recon import evaluate_mesh, load_geometry, sample_visible, visible_mask
     from mcnd.eval.trajectory import global_ate, read_trajectory
-    from mcnd.mapping.losses import LossWeights
 
     A, B = a.agent, 3 - a.agent
     swarm, scene = a.work / "swarm", next(a.work.glob("scene_*"))
@@ -73,15 +72,7 @@ def main() -> None:
                 return torch.optim.Adam(enc, lr=self.lr)
 
         cls = FreshAdam
-    fusion = cls.from_config(
-        cfg.fusion,
-        cfg.field,
-        intr,
-        cfg.mapping.truncation_m,
-        cfg.render.far_m,
-        LossWeights.from_config(cfg.mapping),
-        seed=A,
-    )
+    fusion = cls.from_config(cfg, intr, seed=A)
     fusion.set_peer_weights(B, peer_state, 1)
     fusion.set_peer_keyframes(
         B, {int(i): P for i, P in zip(peer_kf["ids"], peer_kf["poses"], strict=True)}

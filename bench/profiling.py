@@ -88,18 +88,21 @@ PHASES: list[tuple[str, tuple[str, ...]]] = [
 ]
 
 
+def _stacks(raw: Path):
+    """py-spy raw (collapsed) lines -> (frames of the stack, samples) pairs."""
+    for line in raw.read_text().splitlines():
+        stack, _, n = line.rpartition(" ")
+        if n.isdigit():
+            yield stack.split(";"), int(n)
+
+
 def fold_phases(raw: Path) -> tuple[Counter, Counter, int]:
     """py-spy raw stacks -> (samples per phase, samples per process, total); a process is
     named by its `--agent K` (a daemon) or 'launcher'."""
     phases: Counter = Counter()
     procs: Counter = Counter()
     total = 0
-    for line in raw.read_text().splitlines():
-        stack, _, n = line.rpartition(" ")
-        if not n.isdigit():
-            continue
-        n = int(n)
-        frames = stack.split(";")
+    for frames, n in _stacks(raw):
         total += n
         agent = re.search(r"--agent (\d+)", frames[1] if len(frames) > 1 else "")
         procs[f"agent {agent.group(1)}" if agent else "launcher / other"] += n
@@ -128,12 +131,7 @@ def fold(raw: Path) -> tuple[Counter, Counter, int]:
     parts: Counter = Counter()
     leaves: Counter = Counter()
     total = 0
-    for line in raw.read_text().splitlines():
-        stack, _, n = line.rpartition(" ")
-        if not n.isdigit():
-            continue
-        n = int(n)
-        frames = stack.split(";")
+    for frames, n in _stacks(raw):
         total += n
         leaves[frames[-1]] += n
         for name, rx in rules:

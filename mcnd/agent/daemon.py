@@ -1427,15 +1427,10 @@ def run_agent(
     fusion = None
     if cfg.fusion.enabled:
         from mcnd.collab.fusion import Fusion
-        from mcnd.mapping.losses import LossWeights
 
         fusion = Fusion.from_config(
-            cfg.fusion,
-            cfg.field,
+            cfg,
             intr,
-            cfg.mapping.truncation_m,
-            cfg.render.far_m,
-            LossWeights.from_config(cfg.mapping),
             device=pipeline.chain.device,
             seed=ag.agent_id,
         )

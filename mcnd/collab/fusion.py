@@ -156,19 +156,15 @@ class Fusion:
         return None if pf is None else pf.version
 
     @classmethod
-    def from_config(
-        cls,
-        fc,
-        field_cfg,
-        intrinsics,
-        truncation_m: float,
-        far_m: float,
-        loss_weights,
-        device="cpu",
-        seed: int = 0,
-    ):
-        """The factory: a FusionConfig section, the field's config and the own camera."""
+    def from_config(cls, cfg, intrinsics, device="cpu", seed: int = 0):
+        """The factory: the run's config (its fusion, field, mapping and render sections)
+        and the own camera."""
         from mcnd.field.hybrid import SubmapChain
+        from mcnd.mapping.losses import LossWeights
+
+        fc, field_cfg = cfg.fusion, cfg.field
+        truncation_m, far_m = cfg.mapping.truncation_m, cfg.render.far_m
+        loss_weights = LossWeights.from_config(cfg.mapping)
 
         return cls(
             lambda: SubmapChain(field_cfg, device),

@@ -365,6 +365,56 @@ class PhotoTerm:
     huber: float = 10.0
 
 
+def sample_bilinear(
+    flat: torch.Tensor, uv: torch.Tensor, jj: torch.Tensor, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear samples of stacked per-pixel images by flat gathers (no per-edge copies).
+
+    flat: (N * H * W, C) images of N frames; uv: (E, P, 2) pixel positions in frame jj[e]
+    (E,). Returns the samples (E, P, C) in flat's dtype, inside (E, P): at least a pixel from
+    the border, and the smallest channel-0 value of the four neighbours (E, P)."""
+    H, W = height, width
+    x = uv[..., 0].clamp(0, W - 1.001)
+    y = uv[..., 1].clamp(0, H - 1.001)
+    x0, y0 = x.floor(), y.floor()
+    ax, ay = (x - x0).to(flat.dtype)[..., None], (y - y0).to(flat.dtype)[..., None]
+    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()  # (E, P)
+    a00, a01 = flat[base], flat[base + 1]
+    a10, a11 = flat[base + W], flat[base + W + 1]
+    s = (a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay
+    inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
+    lowest = torch.minimum(
+        torch.minimum(a00[..., 0], a01[..., 0]), torch.minimum(a10[..., 0], a11[..., 0])
+    )
+    return s, inside, lowest
+
+
+def pose_normal_equations(
+    N: int,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+    Ji: torch.Tensor,
+    Jj: torch.Tensor,
+    w: torch.Tensor,
+    r: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gauss-Newton pose block (6N, 6N) and gradient (6N,) of per-point residuals.
+
+    ii, jj: (E,) edges between N poses; Ji, Jj: (E, P, 6) d prediction / d xi of the two
+    poses; w: (E, P) weights; r: (E, P) residuals target - prediction."""
+    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
+    Hij = WJi.transpose(1, 2) @ Jj
+    B = torch.zeros(N, N, 6, 6, dtype=Ji.dtype, device=Ji.device)
+    B.index_put_((ii, ii), WJi.transpose(1, 2) @ Ji, accumulate=True)
+    B.index_put_((ii, jj), Hij, accumulate=True)
+    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    B.index_put_((jj, jj), WJj.transpose(1, 2) @ Jj, accumulate=True)
+    v = torch.zeros(N, 6, dtype=Ji.dtype, device=Ji.device)
+    v.index_add_(0, ii, (WJi * r[..., None]).sum(1))
+    v.index_add_(0, jj, (WJj * r[..., None]).sum(1))
+    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1)
+
+
 def photometric_normal_equations(
     G: torch.Tensor, cam: Camera, term: PhotoTerm, P: Projection | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
@@ -376,19 +426,8 @@ def photometric_normal_equations(
         P = project(G, term.z.to(G.dtype), term.rays.to(G.dtype), cam, ii, jj)
     H, W = term.height, term.width
     uv = P.uv
-    # bilinear sampling by flat gathers (no per-edge image copies)
-    x = uv[..., 0].clamp(0, W - 1.001)
-    y = uv[..., 1].clamp(0, H - 1.001)
-    x0, y0 = x.floor(), y.floor()
-    ax, ay = (x - x0).to(term.images.dtype), (y - y0).to(term.images.dtype)
-    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()  # (E, P)
-    flat = term.images
-    a00, a01 = flat[base], flat[base + 1]
-    a10, a11 = flat[base + W], flat[base + W + 1]
-    ax, ay = ax[..., None], ay[..., None]
-    s = ((a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay).to(G.dtype)
-    s = s.permute(0, 2, 1)  # (E, 3, P)
-    inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
+    s, inside, _ = sample_bilinear(term.images, uv, jj, H, W)
+    s = s.to(G.dtype).permute(0, 2, 1)  # (E, 3, P)
     r = term.ref[ii].to(G.dtype) - s[:, 0]  # target - prediction (E, P)
     ok = P.valid & inside & term.valid[ii]
     a = r.abs()
@@ -399,21 +438,8 @@ def photometric_normal_equations(
     gu, gv = s[:, 1, :, None], s[:, 2, :, None]  # (E, P, 1)
     Ji = gu * P.Ji[:, :, 0] + gv * P.Ji[:, :, 1]  # (E, P, 6)
     Jj = gu * P.Jj[:, :, 0] + gv * P.Jj[:, :, 1]
-    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
-    Hii = WJi.transpose(1, 2) @ Ji
-    Hij = WJi.transpose(1, 2) @ Jj
-    Hjj = WJj.transpose(1, 2) @ Jj
-    vi = (WJi * r[..., None]).sum(1)
-    vj = (WJj * r[..., None]).sum(1)
-    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
-    B.index_put_((ii, ii), Hii, accumulate=True)
-    B.index_put_((ii, jj), Hij, accumulate=True)
-    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    B.index_put_((jj, jj), Hjj, accumulate=True)
-    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
-    v.index_add_(0, ii, vi)
-    v.index_add_(0, jj, vj)
-    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1), cost
+    B, v = pose_normal_equations(N, ii, jj, Ji, Jj, w, r)
+    return B, v, cost
 
 
 @dataclass
@@ -484,19 +510,9 @@ def geometric_normal_equations(
     Xj = (rays[None] @ Gji[:, :3, :3].transpose(-1, -2)) / z[ii][..., None] + Gji[:, None, :3, 3]
     X, Y, Zc = Xj.unbind(-1)
     H, W = term.height, term.width
-    uv = P.uv
-    x = uv[..., 0].clamp(0, W - 1.001)
-    y = uv[..., 1].clamp(0, H - 1.001)
-    x0, y0 = x.floor(), y.floor()
-    ax, ay = (x - x0).to(term.depth.dtype), (y - y0).to(term.depth.dtype)
-    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()
-    flat = term.depth
-    a00, a01 = flat[base], flat[base + 1]
-    a10, a11 = flat[base + W], flat[base + W + 1]
-    corners = (a00[..., 0] > 0) & (a01[..., 0] > 0) & (a10[..., 0] > 0) & (a11[..., 0] > 0)
-    ax, ay = ax[..., None], ay[..., None]
-    s = ((a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay).to(G.dtype)
-    inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
+    s, inside, lowest = sample_bilinear(term.depth, uv=P.uv, jj=jj, height=H, width=W)
+    s = s.to(G.dtype)
+    corners = lowest > 0  # all four neighbours have depth
     gu, gv = s[..., 1], s[..., 2]
     r = Zc - s[..., 0]  # target 0 - prediction (D(uv) - Z), as in the other terms
     ok = P.valid & inside & corners & term.valid[ii] & (r.abs() < term.max_m)
@@ -511,14 +527,5 @@ def geometric_normal_equations(
     Jj = gu[..., None] * P.Jj[:, :, 0] + gv[..., None] * P.Jj[:, :, 1] - dZj
     dZi = -(dZj @ se3.adjoint(Gji))
     Ji = gu[..., None] * P.Ji[:, :, 0] + gv[..., None] * P.Ji[:, :, 1] - dZi
-    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
-    Hij = WJi.transpose(1, 2) @ Jj
-    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
-    B.index_put_((ii, ii), WJi.transpose(1, 2) @ Ji, accumulate=True)
-    B.index_put_((ii, jj), Hij, accumulate=True)
-    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    B.index_put_((jj, jj), WJj.transpose(1, 2) @ Jj, accumulate=True)
-    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
-    v.index_add_(0, ii, (WJi * r[..., None]).sum(1))
-    v.index_add_(0, jj, (WJj * r[..., None]).sum(1))
-    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1), cost
+    B, v = pose_normal_equations(N, ii, jj, Ji, Jj, w, r)
+    return B, v, cost
