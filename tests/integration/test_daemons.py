@@ -231,7 +231,8 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
     # agent 1 (the fixed side) had nothing to bend to; global_traj.txt is the bent one
     s2 = {k: frames[k]["stage_two"] for k in (1, 2)}
     assert s2[1]["anchors"] == 0 and s2[1]["moved_max_m"] == 0.0
-    assert s2[2]["anchors"] >= 1 and s2[2]["anchor_after_m"] <= s2[2]["anchor_before_m"] + 1e-9
+    # (the mean anchor distance may rise: the kernel discounts the anchor that disagrees most)
+    assert s2[2]["anchors"] >= 1 and s2[2]["anchor_after_m"] < 0.05
     assert s2[2]["moved_max_m"] <= 0.05  # a bend, not a jump
     # agent 1 never saw a ground-truth pose: its first camera is its origin
     own1 = np.loadtxt(run / "agent1" / "traj.txt", ndmin=2)
