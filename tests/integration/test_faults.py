@@ -288,7 +288,8 @@ def test_10pct_packet_loss_every_exchange_completes(synth_scene, netns, tmp_path
     lp = {k: read_json(run / f"agent{k}" / "frames.json")["counts"] for k in (1, 2)}
     print(f"nftables dropped {drops} packets, TCP retransmitted {retrans}; loop counts {lp}")
     assert int(drops["a"]) > 0 and int(drops["b"]) > 0  # the loss was real,
-    assert int(retrans["a"]) > 0 and int(retrans["b"]) > 0  # and TCP made up for it
+    # (TCP retransmissions are printed, not asserted: in a short quiet run the drops can all
+    # hit pure ACKs and keep-alives, which later ones replace: 0 / 0 after 22 / 4 drops once)
     for a, b in ((1, 2), (2, 1)):
         c, o = lp[a], lp[b]
         # nothing given up; every result a check produced was applied by its peer once
