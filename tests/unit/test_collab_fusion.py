@@ -25,6 +25,19 @@ def _look_down(x: float, y: float, h: float) -> np.ndarray:
     return T
 
 
+def _two_keyframe_store():
+    """An 80 x 60 camera and a store of two keyframes looking down from 1 m at x 0 and 0.2."""
+    from mcnd.mapping.keyframes import KeyframeStore
+    from mcnd.types import Frame, Intrinsics
+
+    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+    store = KeyframeStore(intr, 4, 100)
+    for k, x in enumerate((0.0, 0.2)):
+        f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
+        store.add(k, f, _look_down(x, 0, 1.0))
+    return intr, store
+
+
 def _tiny_chain(seed: int, log2_size: int = 10, color_log2_size: int = 8) -> SubmapChain:
     torch.manual_seed(seed)
     cfg = FieldConfig(
@@ -170,8 +183,6 @@ def test_blended_query_answers_where_each_agent_saw():
 
 def test_fusion_round_between_registered_agents():
     from mcnd.collab.fusion import Fusion
-    from mcnd.mapping.keyframes import KeyframeStore
-    from mcnd.types import Frame, Intrinsics
 
     own, peer = _tiny_chain(0), _tiny_chain(1)
     _fit_plane(own, 0.04, 0.3)
@@ -180,11 +191,7 @@ def test_fusion_round_between_registered_agents():
     _fit_plane(peer, 0.0, 0.6)
     T_own, T_peer = np.eye(4), np.eye(4)
     T_peer[0, 3] = 0.5  # peer frame -> global
-    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
-    store = KeyframeStore(intr, 4, 100)
-    for k, x in enumerate((0.0, 0.2)):
-        f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
-        store.add(k, f, _look_down(x, 0, 1.0))
+    intr, store = _two_keyframe_store()
     fusion = Fusion(
         lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=60, lr=0.01
     )

@@ -166,14 +166,12 @@ def test_a_round_with_the_defaults_keeps_the_own_accuracy():
     """The issue's 'each agent's own map accuracy does not get worse by more than 5 %', on
     the tiny 2-agent floor of test_collab_fusion, registration known, the peer the better.
     (With the decoders stepped too, a round moved every surface: 0.67 -> 2.5 cm.)"""
-    from test_collab_fusion import TRUNC, _fit_plane, _look_down, _tiny_chain
+    from test_collab_fusion import TRUNC, _fit_plane, _look_down, _tiny_chain, _two_keyframe_store
 
     from mcnd.collab.fusion import Fusion
     from mcnd.config import FusionConfig, MappingConfig, RenderConfig
-    from mcnd.mapping.keyframes import KeyframeStore
     from mcnd.mapping.losses import LossWeights
     from mcnd.render.renderer import make_renderer
-    from mcnd.types import Frame, Intrinsics
 
     fc = FusionConfig.for_preset("cpu")
     own, peer = _tiny_chain(0), _tiny_chain(1)
@@ -181,11 +179,7 @@ def test_a_round_with_the_defaults_keeps_the_own_accuracy():
     _fit_plane(peer, 0.0, 0.3, steps=150)
     T_own, T_peer = np.eye(4), np.eye(4)
     T_peer[0, 3] = 0.5
-    intr = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
-    store = KeyframeStore(intr, 4, 100)
-    for k, x in enumerate((0.0, 0.2)):
-        f = Frame(k, k / 30, np.zeros((60, 80, 3), np.uint8), np.ones((60, 80), np.float32))
-        store.add(k, f, _look_down(x, 0, 1.0))
+    intr, store = _two_keyframe_store()
     fusion = Fusion(
         lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=fc.iters, lr=fc.lr,
         n_rays=fc.rays, n_own_rays=fc.own_rays, own_weight=fc.own_weight,
