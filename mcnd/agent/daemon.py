@@ -1215,6 +1215,8 @@ class Daemon:
         write_json_atomic(self.run_dir / "status.json", self.status_doc())
 
     def write_reports(self, final: bool) -> None:
+        if final:  # before frames.json, which carries its stage two
+            self.write_global_traj()
         doc = self.links.report(self.agent)
         doc["final"] = final
         if self.loops is not None:
@@ -1245,12 +1247,11 @@ class Daemon:
         self.write_status()
         if final:
             self._save_peer_arrays()
-            self.write_global_traj()
 
     def write_global_traj(self) -> None:
         """global_traj.txt: traj.txt (own frame, every frame) moved into the global frame,
         then (stage two) bent to the inter-agent edges with lower-id peers; its outcome
-        goes into frames.json."""
+        (stage_two_result) goes into the frames.json written next."""
         from mcnd.collab.stagetwo import anchors_from_edges, bend_to_anchors
         from mcnd.eval.trajectory import read_trajectory, write_tum
 
@@ -1270,8 +1271,6 @@ class Daemon:
             kfs = np.array(sorted(kf_frame.values()), dtype=np.int64)
             res = bend_to_anchors(t.poses, G, kfs, anchors, self.stage_two)
             poses, self.stage_two_result = res.poses, res
-            doc["stage_two"] = res.to_json()
-            write_json_atomic(self.run_dir / "frames.json", doc)
         write_tum(self.run_dir / "global_traj.txt", poses, t.timestamps)
 
     def _save_peer_arrays(self) -> None:
