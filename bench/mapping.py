@@ -1,6 +1,7 @@
 """Mapping benchmark: mcnd's mapper vs Open3D TSDF fusion on a synthetic room, GT poses.
 
     .venv/bin/python bench/mapping.py [--frames 300] [--rows full,no-triplane,no-hashgrid,no-oneblob,tsdf]
+    .venv/bin/python bench/mapping.py --rows slam,o3d-slam --set mapping.threads=1   # full SLAM vs classical
                                       [--preset cpu] [--set mapping.iters=10 ...] [--work /tmp/mcnd_bench_mapping]
                                       [--room 7.2x5.8x2.9] [--speed 3.6]
     .venv/bin/python bench/mapping.py --sweep --speeds 0.5,2,5 --rooms 4,7,10 [--frames 300] [--tracker | --tracker-only]
@@ -10,7 +11,10 @@ synth (--room, --speed: its size and camera travel a frame), maps it with
 each row's settings, and scores every mesh with
 mcnd.eval.recon (200k points, both meshes culled to what the GT cameras saw):
 Accuracy, Completion (cm), Completion ratio (< 5 cm), PSNR on training views
-(mcnd rows), time per frame, mapping time per keyframe, map size.
+(mcnd rows), time per frame, mapping time per keyframe, map size. Rows `slam`
+(mcnd with its tracker) and `o3d-slam` (Open3D frame-to-frame RGB-D odometry +
+TSDF fusion of its poses) are the two full RGB-D SLAM pipelines side by side,
+with ATE and the time ratio.
 
 --sweep runs mcnd (GT poses; with --tracker also the tracker) beside Open3D
 TSDF on every (room size, camera speed) pair, one at a time: a square-ish
@@ -76,10 +80,11 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
     pipe = Pipeline.from_config(
         cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, gt_poses)
     )
-    t0 = time.perf_counter()
-    for i in range(len(seq)):
-        pipe.step(seq.frame(i))
-    wall = time.perf_counter() - t0
+    frames = [seq.frame(i) for i in range(len(seq))]  # preloaded: file reading is not timed
+    t0, c0 = time.perf_counter(), time.process_time()
+    for f in frames:
+        pipe.step(f)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     pipe.write_outputs(out)
     rep = json.loads((out / "report.json").read_text())
     ate_cm = None
@@ -88,11 +93,12 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
 
         from mcnd.eval.trajectory import Trajectory, ate
 
-        gt = np.stack([seq.frame(i).pose for i in range(len(seq))])
+        gt = np.stack([f.pose for f in frames])
         ate_cm = ate(Trajectory(pipe.pose_source.trajectory()), Trajectory(gt)).rmse_cm
     return {
         "ate_cm": ate_cm,
         "time_per_frame_s": wall / len(seq),
+        "cpu_per_frame_s": cpu / len(seq),
         "map_s_per_kf": rep["map_time_per_keyframe_s_excluding_first"],
         "map_cpu_s_per_kf": rep["map_cpu_time_per_keyframe_s_excluding_first"],
         "keyframes": rep["keyframes"],
@@ -104,24 +110,34 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
     }
 
 
-def run_tsdf(seq, voxel: float, out: Path) -> dict:
+def run_tsdf(seq, voxel: float, out: Path, odometry: bool = False) -> dict:
+    """Open3D TSDF fusion of the frames at GT poses, or (odometry) at the poses of
+    Open3D's frame-to-frame RGB-D odometry (the classical SLAM peer, timed together)."""
+    import numpy as np
     import open3d as o3d
 
+    from mcnd.eval.peers import open3d_odometry
+    from mcnd.eval.trajectory import Trajectory, ate
     from mcnd.mesh.tsdf import tsdf_fusion
 
-    def frames():
-        for i in range(len(seq)):
-            f = seq.frame(i)
-            yield f.rgb, f.depth, f.pose
-
-    t0 = time.perf_counter()
-    mesh, n_vox = tsdf_fusion(frames(), seq.intrinsics, voxel)
-    wall = time.perf_counter() - t0
+    frames = [seq.frame(i) for i in range(len(seq))]  # preloaded: file reading is not timed
+    gt = np.stack([f.pose for f in frames])
+    t0, c0 = time.perf_counter(), time.process_time()
+    poses = (
+        open3d_odometry(((f.rgb, f.depth) for f in frames), seq.intrinsics, gt[0])
+        if odometry
+        else gt
+    )
+    mesh, n_vox = tsdf_fusion(
+        ((f.rgb, f.depth, T) for f, T in zip(frames, poses, strict=True)), seq.intrinsics, voxel
+    )
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     out.mkdir(parents=True, exist_ok=True)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     return {
-        "ate_cm": None,
+        "ate_cm": ate(Trajectory(poses), Trajectory(gt)).rmse_cm if odometry else None,
         "time_per_frame_s": wall / len(seq),
+        "cpu_per_frame_s": cpu / len(seq),
         "map_s_per_kf": None,
         "map_cpu_s_per_kf": None,
         "keyframes": None,
@@ -252,13 +268,27 @@ def main() -> None:
         elif name == "tsdf":
             r = run_tsdf(seq, args.voxel, out)
             label = f"Open3D TSDF {args.voxel * 100:.0f} cm"
+        elif name == "o3d-slam":
+            r = run_tsdf(seq, args.voxel, out, odometry=True)
+            label = f"Open3D odometry+TSDF {args.voxel * 100:.0f} cm"
+        elif name == "slam":
+            r = run_mcnd(seq, args.preset, args.overrides, out, gt_poses=False)
+            label = f"mcnd {args.preset} tracker"
         elif name in ABLATIONS:
             r = run_mcnd(seq, args.preset, ABLATIONS[name] + args.overrides, out)
             label = f"mcnd {args.preset}" + ("" if name == "full" else f" {name}")
         else:
-            raise SystemExit(f"unknown row {name!r}; known: {', '.join([*ABLATIONS, 'tsdf'])}")
+            raise SystemExit(
+                f"unknown row {name!r}; known: {', '.join([*ABLATIONS, 'tsdf', 'slam', 'o3d-slam'])}"
+            )
         m = evaluate_mesh(r["mesh"], scene / "mesh.ply", points=args.points, cameras=cams)
-        r.update(label=label, acc=m.accuracy_cm, comp=m.completion_cm, ratio=m.completion_ratio_pct)
+        r.update(
+            name=name,
+            label=label,
+            acc=m.accuracy_cm,
+            comp=m.completion_cm,
+            ratio=m.completion_ratio_pct,
+        )
         rows.append(r)
         if not args.eval_only:
             (out / "bench.json").write_text(json.dumps({k: v for k, v in r.items() if k != "mesh"}))
@@ -268,18 +298,31 @@ def main() -> None:
         )
 
     print(
-        f"\nsynthetic room, {args.frames} frames 320x240, GT poses; mesh metrics at {args.points} points, culled"
+        f"\nsynthetic room, {args.frames} frames 320x240, GT poses unless a row tracks; mesh "
+        f"metrics at {args.points} points, culled; frames preloaded (reading not timed)"
     )
-    hdr = f"| {'method':<26} | Acc cm | Comp cm | Comp % | PSNR dB | s/frame | map s/KF (cpu s) | KFs | map MB |"
+    hdr = (
+        f"| {'method':<28} | Acc cm | Comp cm | Comp % | PSNR dB | ATE cm | s/frame | "
+        "CPU s/frame | map s/KF (cpu s) | KFs | map MB |"
+    )
     print(hdr)
     print("|" + "|".join("-" * (len(c)) for c in hdr.split("|")[1:-1]) + "|")
     for r in rows:
         print(
-            f"| {r['label']:<26} | {r['acc']:6.2f} | {r['comp']:7.2f} | {r['ratio']:6.2f} | "
-            f"{fmt(r['psnr_db'], '7.2f'):>7} | {r['time_per_frame_s']:7.3f} | "
+            f"| {r['label']:<28} | {r['acc']:6.2f} | {r['comp']:7.2f} | {r['ratio']:6.2f} | "
+            f"{fmt(r['psnr_db'], '7.2f'):>7} | {fmt(r.get('ate_cm'), '6.2f'):>6} | "
+            f"{r['time_per_frame_s']:7.3f} | {fmt(r.get('cpu_per_frame_s'), '11.3f'):>11} | "
             f"{fmt(r['map_s_per_kf'], '6.2f'):>6} ({fmt(r['map_cpu_s_per_kf'], '5.2f'):>5})   | "
             f"{fmt(r['keyframes'], 'd'):>3} | {r['map_mb']:6.2f} |"
         )
+    by = {r["name"]: r for r in rows}
+    for a, b in (("slam", "o3d-slam"), ("full", "tsdf")):
+        if a in by and b in by:
+            ra, rb = by[a], by[b]
+            print(
+                f"{ra['label']} / {rb['label']}: time a frame {ra['time_per_frame_s'] / rb['time_per_frame_s']:.1f}x, "
+                f"Acc {ra['acc'] / rb['acc']:.2f}x, Comp {ra['comp'] / rb['comp']:.2f}x"
+            )
 
 
 if __name__ == "__main__":

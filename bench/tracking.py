@@ -123,41 +123,12 @@ def run_mcnd(
 
 
 def run_open3d(name: str, frames, intrinsics) -> Row:
-    import open3d as o3d
-
-    K = o3d.camera.PinholeCameraIntrinsic(
-        intrinsics.width,
-        intrinsics.height,
-        intrinsics.fx,
-        intrinsics.fy,
-        intrinsics.cx,
-        intrinsics.cy,
-    )
-    option = o3d.pipelines.odometry.OdometryOption()
-    jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
-
-    def rgbd(f):
-        return o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(f.rgb)),
-            o3d.geometry.Image(np.ascontiguousarray(f.depth, dtype=np.float32)),
-            depth_scale=1.0,
-            depth_trunc=10.0,
-            convert_rgb_to_intensity=True,
-        )
+    from mcnd.eval.peers import open3d_odometry
 
     t0, c0 = time.perf_counter(), time.process_time()
-    poses = [frames[0].pose.copy()]
-    prev = rgbd(frames[0])
-    step = np.eye(4)
-    for f in frames[1:]:
-        cur = rgbd(f)
-        # T maps points of the current camera into the previous camera
-        ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(cur, prev, K, step, jac, option)
-        step = T if ok else step
-        poses.append(poses[-1] @ step)
-        prev = cur
+    poses = open3d_odometry(((f.rgb, f.depth) for f in frames), intrinsics, frames[0].pose)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rmse, mx, org = _ate(np.stack(poses), frames)
+    rmse, mx, org = _ate(poses, frames)
     n = len(frames)
     return Row(
         name,
@@ -168,7 +139,7 @@ def run_open3d(name: str, frames, intrinsics) -> Row:
         org,
         1000 * wall / n,
         1000 * cpu / n,
-        max_step_cm=_max_step_cm(np.stack(poses)),
+        max_step_cm=_max_step_cm(poses),
     )
 
 
