@@ -102,7 +102,10 @@ def run(
     save_config(cfg, out / "config.toml")
     source = make_pose_source(cfg, seq.intrinsics, gt_poses)
     pipe = Pipeline.from_config(cfg, seq.intrinsics, source)
-    writer = ResumeWriter(out / "resume" / "state.pt", cfg.agent.resume_every_s, 0, len(seq))
+    ag = cfg.agent
+    writer = ResumeWriter(
+        out / "resume" / "state.pt", ag.resume_every_s, 0, len(seq), ag.resume_max_share
+    )
     start = 0
     if resume:
         state = load_resume(writer.path, 0, len(seq))

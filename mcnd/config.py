@@ -222,6 +222,9 @@ class AgentConfig:
     delta_mode: str = "int8"  # weight deltas: int8 or fp16 (protocol/deltas.py)
     stop_grace_s: float = 30.0  # after SIGINT/SIGTERM, wait this long for the pipeline step
     resume_every_s: float = 10.0  # save resume/state.pt this often in SLAM (s; 0 = never; --resume)
+    resume_max_share: float = (
+        0.05  # saves take at most this share of SLAM: after a t s save the next waits >= t / share
+    )
     fps: float = 0.0  # replay at this frame rate, like a live camera (0 = as fast as SLAM runs)
     # inter-agent loop closure (mcnd/collab/loops.py)
     loop_period_s: float = 0.2  # how often candidates, retries and time-outs are looked at

@@ -125,18 +125,32 @@ def restoring(path: str | Path):
 class ResumeWriter:
     """Writes resume states (save_state_atomic) to `path` at most every `every_s`
     seconds (0: never), each between two steps: `next_frame` is the first frame not
-    done. A crash loses the frames since the last one written."""
+    done. The state grows with the run (the tracker's keyframes: ~0.7 MB each at
+    320x240), so after a save that took t seconds the next waits at least
+    t / `max_share` (0: no such bound): saving costs at most that share of the run.
+    A crash loses the frames since the last state written, i.e. at most
+    `interval_s()` of SLAM."""
 
-    def __init__(self, path: str | Path, every_s: float, agent: int, n_frames: int):
+    def __init__(
+        self, path: str | Path, every_s: float, agent: int, n_frames: int, max_share: float = 0.0
+    ):
         self.path, self.every_s = Path(path), float(every_s)
+        self.max_share = float(max_share)
         self.agent, self.n_frames = agent, n_frames
         self._last_t = time.monotonic()
+        self.last_cost_s = 0.0  # how long the last save took
         self.saved_at = -1  # next_frame of the last state written
+
+    def interval_s(self) -> float:
+        """The wait after the last save before the next is due (s)."""
+        if self.max_share <= 0:
+            return self.every_s
+        return max(self.every_s, self.last_cost_s / self.max_share)
 
     def due(self, next_frame: int, force: bool = False) -> bool:
         if self.every_s <= 0 or next_frame == self.saved_at:
             return False
-        return force or time.monotonic() - self._last_t >= self.every_s
+        return force or time.monotonic() - self._last_t >= self.interval_s()
 
     def save(self, next_frame: int, **parts) -> float:
         """Write the state now; the seconds it took."""
@@ -150,4 +164,5 @@ class ResumeWriter:
         }
         save_state_atomic(self.path, state)
         self._last_t, self.saved_at = time.monotonic(), int(next_frame)
-        return self._last_t - t0
+        self.last_cost_s = self._last_t - t0
+        return self.last_cost_s

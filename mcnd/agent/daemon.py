@@ -208,6 +208,7 @@ class Daemon:
         global_mesh_voxel_m: float = 0.0,
         view: Any = None,
         resume_every_s: float = 0.0,
+        resume_max_share: float = 0.0,
         pull_schedule: Callable[[], Any] | None = None,
     ):
         from protocol import keys
@@ -249,7 +250,7 @@ class Daemon:
         self.queries_refused = 0
         self.resume_dir = self.run_dir / "resume"
         self.resume = ResumeWriter(
-            self.resume_dir / "state.pt", resume_every_s, agent, len(sequence)
+            self.resume_dir / "state.pt", resume_every_s, agent, len(sequence), resume_max_share
         )
         self._start_frame = 0  # frames before it were done before a restart (--resume)
         self._issued_weights = 0  # highest weights version offered to peers
@@ -1408,6 +1409,10 @@ def run_agent(
         raise InputError(
             "agent.resume_every_s", f"must be >= 0 (0 = never), got {ag.resume_every_s}"
         )
+    if not (np.isfinite(ag.resume_max_share) and 0 <= ag.resume_max_share <= 1):
+        raise InputError(
+            "agent.resume_max_share", f"must be in [0, 1] (0 = no bound), got {ag.resume_max_share}"
+        )
     if ag.loop_refine_at not in ("end", "weights"):
         raise InputError("agent.loop_refine_at", f"end or weights, got {ag.loop_refine_at!r}")
     if ag.loop_max_checks < 0:
@@ -1485,6 +1490,7 @@ def run_agent(
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
+            resume_max_share=ag.resume_max_share,
             pull_schedule=None
             if fc.send_full_fp32
             else lambda: PullSchedule(

@@ -182,3 +182,33 @@ def test_loop_manager_state_keeps_own_keyframes_and_the_agent_frame_graph(tmp_pa
     assert fresh.verified(2) and fresh._own_ids == [0]
     assert np.allclose(fresh.T_to_global(), m.T_to_global())
     assert fresh._next_id > 5 + 1000  # request ids issued after the state are never reused
+
+
+def test_resume_writer_bounds_the_share_of_time_spent_saving(tmp_path, monkeypatch):
+    from mcnd.agent import checkpoint
+
+    clock = [100.0]
+    monkeypatch.setattr(checkpoint.time, "monotonic", lambda: clock[0])
+    real_save = checkpoint.save_state_atomic
+
+    def slow_save(path, state):  # a save that takes 2 s of the clock
+        real_save(path, state)
+        clock[0] += 2.0
+
+    monkeypatch.setattr(checkpoint, "save_state_atomic", slow_save)
+    w = checkpoint.ResumeWriter(tmp_path / "state.pt", 10.0, 1, 50, max_share=0.05)
+    assert w.interval_s() == 10.0  # nothing saved yet: the period
+    clock[0] += 10.0
+    assert w.due(5)
+    assert w.save(5) == 2.0
+    assert w.interval_s() == 40.0  # 2 s / 0.05
+    clock[0] += 39.0
+    assert not w.due(9)
+    clock[0] += 1.0
+    assert w.due(9) and w.due(9, force=True)
+    assert not w.due(5)  # that frame's state is written
+    unbounded = checkpoint.ResumeWriter(tmp_path / "u.pt", 10.0, 1, 50)
+    unbounded.save(3)
+    assert unbounded.interval_s() == 10.0
+    clock[0] += 10.0
+    assert unbounded.due(4)
