@@ -33,7 +33,9 @@ TlsOpt = Annotated[
     typer.Option(
         "--tls",
         metavar="DIR",
-        help="Folder made by `mcnd certs`: mutual TLS and access control (tls/ endpoints).",
+        help="Folder made by `mcnd certs`: mutual TLS and access control (tls/ endpoints);"
+        " also zenoh user/password if it holds agent<K>.usrpwd and passwords.txt"
+        " (`mcnd certs --passwords`).",
         rich_help_panel=_NET,
     ),
 ]
@@ -188,9 +190,12 @@ def start(
     if zenoh_config is not None:
         cfg.net.zenoh_config = str(zenoh_config)
     if tls is not None:
-        from mcnd.net.certs import agent_tls_config
+        from mcnd.net.certs import agent_tls_config, swarm_usrpwd
 
         cfg.net.zenoh_config = str(agent_tls_config(tls, agent, cfg.net, zenoh_config))
+        auth = swarm_usrpwd(tls, agent)
+        if auth is not None:
+            cfg.net.usrpwd_file, cfg.net.usrpwd_dictionary = map(str, auth)
     sequence = LoaderOptions(layout, stride, max_frames, resize, camera).open(data)
     _logging()
     run = out if out is not None else Path("runs") / swarm
@@ -338,7 +343,8 @@ def status(
         typer.Option(
             "--tls",
             metavar="DIR",
-            help="Folder made by `mcnd certs`: join a TLS swarm as its observer (listens only).",
+            help="Folder made by `mcnd certs`: join a TLS swarm as its observer (listens only;"
+            " with observer.usrpwd if the folder has passwords).",
             rich_help_panel=_NET,
         ),
     ] = None,
@@ -372,17 +378,21 @@ def status(
         raise InputError("--watch", "prints a table; drop --json")
     listen = ["tcp/127.0.0.1:0"] if eps else None
     if tls is not None:
-        from mcnd.net.certs import observer_tls_config
+        from mcnd.net.certs import observer_tls_config, swarm_usrpwd
 
         if zenoh_config is not None:
             raise InputError("--tls", "give --tls or --zenoh-config, not both")
         zenoh_config = observer_tls_config(tls, swarm, eps)
         listen = None  # it dials the agents; nothing to open
+        usrpwd = (swarm_usrpwd(tls, None) or (None,))[0]
+    else:
+        usrpwd = None
     with open_session(
         connect=eps,
         listen=listen,
         multicast_scouting=(not eps) if scout is None else scout,
         config_file=zenoh_config,
+        usrpwd_file=usrpwd,
     ) as t:
         if watch:
             _watch(t, swarm, timeout, interval, count)

@@ -200,6 +200,9 @@ class NetConfig:
     inbox_peer_mb: float = 64.0  # complete messages of one peer waiting for the net thread (MB)
     inbox_total_mb: float = 256.0  # ... of all peers together (MB); beyond: dropped, counted
     zenoh_config: str = ""  # a zenoh JSON5 config file to start from
+    # zenoh user/password: this agent's `user:password` file (mode 600; mcnd certs --passwords)
+    usrpwd_file: str = ""
+    usrpwd_dictionary: str = ""  # `user:password` lines of the peers it accepts (mode 600)
     report_period_s: float = 2.0  # links.json / status.json rewrite period (s)
     stats_period_s: float = 2.0  # stats message period (s), read by mcnd status
 

@@ -11,6 +11,14 @@
   speak nowhere (CN `mcnd-<swarm>-observer`);
 - `swarm.json`: the swarm name and the agent ids, so a daemon started with
   another `--swarm` fails with one line instead of being denied everything;
+- with `passwords`: `passwords.txt`, zenoh's user/password dictionary (one
+  `user:password` a line: `agent<K>` and `observer`, random passwords) and
+  `agent<K>.usrpwd`, `observer.usrpwd`: each one's own `user:password`
+  (all mode 600). `mcnd start --tls OUT` then also authenticates with zenoh's
+  user/password scheme (`transport.auth.usrpwd`): agent K presents its
+  credentials and accepts only sessions whose credentials are in the
+  dictionary (so a robot holds the dictionary: every agent's password); the
+  observer presents its own and holds no dictionary (it accepts nothing);
 - `agent<K>.json5`: a zenoh config for agent K, self-contained (certificates
   and key inline, base64) so it can be copied to the robot alone: TLS with
   mutual authentication against the swarm CA, and an access-control policy
@@ -31,6 +39,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -66,11 +75,18 @@ READ_MESSAGES = (
 )
 #: What agent K may do only under its own prefix: speak (checked where it arrives).
 WRITE_MESSAGES = ("put", "delete", "reply", "declare_queryable", "liveliness_token")
+#: zenoh's user/password dictionary in a `mcnd certs --passwords` folder.
+PASSWORDS = "passwords.txt"
 
 
 def common_name(swarm: str, agent: int | None) -> str:
     """The certificate's CN: agent K's, or the observer's (agent None)."""
     return f"mcnd-{swarm}-observer" if agent is None else f"mcnd-{swarm}-agent{agent}"
+
+
+def _name(agent: int | None) -> str:
+    """File stem of agent K's files (agent<K>), or the observer's (agent None)."""
+    return "observer" if agent is None else f"agent{agent}"
 
 
 @dataclass(frozen=True)
@@ -80,6 +96,15 @@ class SwarmCerts:
     out: Path
     swarm: str
     agents: tuple[int, ...]
+    passwords: bool = False
+
+    def credentials(self, agent: int | None) -> Path:
+        """agent K's (or the observer's) user:password file (with passwords)."""
+        return self.out / f"{_name(agent)}.usrpwd"
+
+    @property
+    def dictionary(self) -> Path:
+        return self.out / PASSWORDS
 
     @property
     def ca(self) -> Path:
@@ -117,10 +142,22 @@ def _new_key(path: Path, cwd: Path) -> None:
     os.chmod(path, 0o600)
 
 
+def _write_private(path: Path, text: str) -> None:
+    """A new file only its owner may read (mode 600 from the start)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
 def make_swarm_certs(
-    out: str | Path, swarm: str, agents: int | list[int], days: int = 365
+    out: str | Path,
+    swarm: str,
+    agents: int | list[int],
+    days: int = 365,
+    passwords: bool = False,
 ) -> SwarmCerts:
-    """The swarm CA, agent certificates 1..N (or the given ids) and per-agent zenoh configs."""
+    """The swarm CA, agent certificates 1..N (or the given ids) and per-agent zenoh configs;
+    with `passwords`, zenoh user/password credentials too (see the module doc)."""
     try:
         keys.validate_swarm(swarm)
         ids = list(range(1, agents + 1)) if isinstance(agents, int) else list(agents)
@@ -136,7 +173,7 @@ def make_swarm_certs(
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "output exists and is not an empty folder")
     out.mkdir(parents=True, exist_ok=True)
-    res = SwarmCerts(out, swarm, tuple(ids))
+    res = SwarmCerts(out, swarm, tuple(ids), passwords)
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         _new_key(out / "ca.key", t)
@@ -173,7 +210,33 @@ def make_swarm_certs(
         cfg.write_text(json.dumps(doc, indent=1) + "\n")
         os.chmod(cfg, 0o600)  # it holds the private key
     (out / "swarm.json").write_text(json.dumps({"swarm": swarm, "agents": ids}) + "\n")
+    if passwords:
+        lines = []
+        for a in [*ids, None]:
+            line = f"{_name(a)}:{secrets.token_urlsafe(24)}\n"  # [A-Za-z0-9_-]: no ':'
+            _write_private(res.credentials(a), line)
+            lines.append(line)
+        _write_private(res.dictionary, "".join(lines))
     return res
+
+
+def swarm_usrpwd(folder: str | Path, agent: int | None) -> tuple[Path, Path | None] | None:
+    """(credentials file, dictionary file) of agent K (observer: agent None, no dictionary)
+    in a `mcnd certs --passwords` folder; None where the folder has no passwords.
+
+    An agent's credentials without the dictionary (it could accept no peer), or the
+    dictionary without the agent's credentials (it could reach no peer), is an error."""
+    folder = Path(folder)
+    cred, dic = folder / f"{_name(agent)}.usrpwd", folder / PASSWORDS
+    if not cred.is_file():
+        if agent is not None and dic.is_file():
+            raise InputError(cred, f"{PASSWORDS} is here but not agent {agent}'s credentials")
+        return None
+    if agent is None:
+        return cred, None
+    if not dic.is_file():
+        raise InputError(dic, f"agent {agent} has credentials but the folder no {PASSWORDS}")
+    return cred, dic
 
 
 def _b64(path: Path) -> str:

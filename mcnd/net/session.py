@@ -13,7 +13,11 @@ metered links (zenoh 1.10.2 as measured here):
 A JSON5 file (`--zenoh-config`, `net.zenoh_config`) is loaded first; mode and
 multicast scouting from mcnd apply only where the file leaves them unset,
 explicit listen/connect endpoints replace the file's, and shared memory and
-the lease always follow mcnd's settings.
+the lease always follow mcnd's settings. User/password authentication
+(`usrpwd_file`, `usrpwd_dictionary`: files of `user:password` lines, only
+their owner may read them) sets `transport.auth.usrpwd`: the session
+presents the file's credentials and accepts only sessions whose credentials
+the dictionary holds (zenoh checks an HMAC of the password on a nonce).
 """
 
 from __future__ import annotations
@@ -71,6 +75,32 @@ def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     return ports
 
 
+def read_usrpwd(path: str | Path, dictionary: bool = False) -> list[tuple[str, str]]:
+    """The `user:password` lines of a credentials file (one line) or a dictionary.
+
+    Refused (InputError): a file others may read (chmod 600), a line without
+    `user:password`, an empty user or password, or a credentials file of more
+    than one line."""
+    p = Path(path)
+    try:
+        mode, text = p.stat().st_mode, p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(p, f"cannot read user/password file: {e}") from None
+    if mode & 0o077:
+        raise InputError(p, f"others may read it (mode {mode & 0o777:o}): chmod 600")
+    out = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        user, sep, pwd = line.strip().partition(":")
+        if not sep or not user.strip() or not pwd.strip():
+            raise InputError(p, f"line {i}: expected user:password")
+        out.append((user.strip(), pwd.strip()))
+    if not out or (not dictionary and len(out) != 1):
+        raise InputError(p, "expected one user:password line" if not dictionary else "empty")
+    return out
+
+
 def make_zenoh_config(
     mode: str = "peer",
     listen: list[str] | None = None,
@@ -79,6 +109,8 @@ def make_zenoh_config(
     shared_memory: bool = False,
     lease_s: float | None = None,
     config_file: str | Path | None = None,
+    usrpwd_file: str | Path | None = None,
+    usrpwd_dictionary: str | Path | None = None,
 ):
     """A zenoh.Config: the JSON5 file (if any), then these settings (see module doc)."""
     z = _zenoh()
@@ -98,6 +130,12 @@ def make_zenoh_config(
     def unset(key: str) -> bool:
         return json.loads(cfg.get_json(key)) is None
 
+    auth = {}
+    if usrpwd_file:
+        ((auth["user"], auth["password"]),) = read_usrpwd(usrpwd_file)
+    if usrpwd_dictionary:
+        read_usrpwd(usrpwd_dictionary, dictionary=True)  # zenoh reads it when the session opens
+        auth["dictionary_file"] = str(Path(usrpwd_dictionary).resolve())
     for ep in list(listen or []) + list(connect or []):
         if "/" not in ep:
             raise InputError(
@@ -115,6 +153,8 @@ def make_zenoh_config(
         cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
         if lease_s is not None:
             cfg.insert_json5("transport/link/tx/lease", json.dumps(int(lease_s * 1000)))
+        for k, v in auth.items():
+            cfg.insert_json5(f"transport/auth/usrpwd/{k}", json.dumps(v))
     except Exception as e:
         raise InputError("zenoh config", str(e)) from None
     return cfg
@@ -285,11 +325,14 @@ def open_session(
     shared_memory: bool = False,
     lease_s: float | None = None,
     config_file: str | Path | None = None,
+    usrpwd_file: str | Path | None = None,
+    usrpwd_dictionary: str | Path | None = None,
 ) -> Iterator[ZenohTransport]:
     """Open a zenoh session as a ZenohTransport; closed on exit."""
     cfg = make_zenoh_config(
-        mode, listen, connect, multicast_scouting, shared_memory, lease_s, config_file
-    )
+        mode, listen, connect, multicast_scouting, shared_memory, lease_s, config_file,
+        usrpwd_file, usrpwd_dictionary,
+    )  # fmt: skip
     try:
         session = _zenoh().open(cfg)
     except Exception as e:  # a port in use, a bad endpoint
@@ -311,4 +354,6 @@ def session_from_config(net: NetConfig):
         shared_memory=net.shared_memory,
         lease_s=net.lease_s,
         config_file=net.zenoh_config or None,
+        usrpwd_file=net.usrpwd_file or None,
+        usrpwd_dictionary=net.usrpwd_dictionary or None,
     )

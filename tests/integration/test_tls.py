@@ -4,6 +4,8 @@ Agents 1 and 2 of a swarm talk over tls/ with the configs `mcnd certs` made:
 tokens, puts, a query and its reply pass. Agent 2 cannot speak as agent 1
 (puts and a liveliness token under another agent's prefix never arrive); an
 agent with a certificate of another CA, and a plain-TCP session, cannot join.
+With `mcnd certs --passwords` an agent also needs its user/password: with the
+right one it joins, with a wrong one or none it never does.
 """
 
 from __future__ import annotations
@@ -30,7 +32,19 @@ def swarms(tmp_path_factory):
     root = tmp_path_factory.mktemp("certs")
     assert main(["certs", str(root / "lab"), "--swarm", "lab", "--agents", "3"]) == 0
     assert main(["certs", str(root / "other"), "--swarm", "lab", "--agents", "3"]) == 0
+    pw = ["certs", str(root / "pw"), "--swarm", "lab", "--agents", "3", "--passwords"]
+    assert main(pw) == 0
     return root
+
+
+def stays_false(pred, seconds: float, interval: float = 0.05) -> bool:
+    """pred() stays falsy until a deadline `seconds` from now (polled)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if pred():
+            return False
+        time.sleep(interval)
+    return not pred()
 
 
 def test_certs_folder(swarms, capsys):
@@ -60,6 +74,113 @@ def test_certs_folder(swarms, capsys):
     assert main(["certs", str(swarms / "x"), "--swarm", "a/b", "--agents", "2"]) == 2
     err = capsys.readouterr().err
     assert "not an empty folder" in err and "invalid swarm name" in err
+
+
+def test_certs_passwords_folder(swarms, tmp_path):
+    """--passwords: a dictionary and each one's credentials, private; the zenoh configs
+    hold no password (it goes in at start); unreadable or malformed files are refused."""
+    from mcnd.errors import InputError
+    from mcnd.net.certs import swarm_usrpwd
+    from mcnd.net.session import make_zenoh_config, read_usrpwd
+
+    pw, lab = swarms / "pw", swarms / "lab"
+    who = ["agent1", "agent2", "agent3", "observer"]
+    names = {p.name for p in pw.iterdir()}
+    assert {f"{w}.usrpwd" for w in who} | {"passwords.txt"} <= names
+    assert not any(p.suffix == ".usrpwd" for p in lab.iterdir())
+    for f in [pw / "passwords.txt"] + [pw / f"{w}.usrpwd" for w in who]:
+        assert f.stat().st_mode & 0o077 == 0, f
+    table = dict(read_usrpwd(pw / "passwords.txt", dictionary=True))
+    assert sorted(table) == who and len(set(table.values())) == 4
+    assert all(len(v) >= 32 for v in table.values())
+    for w in who:
+        assert read_usrpwd(pw / f"{w}.usrpwd") == [(w, table[w])]
+    assert table["agent2"] not in (pw / "agent2.json5").read_text()
+    assert swarm_usrpwd(pw, 2) == (pw / "agent2.usrpwd", pw / "passwords.txt")
+    assert swarm_usrpwd(pw, None) == (pw / "observer.usrpwd", None)
+    assert swarm_usrpwd(lab, 2) is None and swarm_usrpwd(lab, None) is None
+    cfg = make_zenoh_config(
+        config_file=pw / "agent2.json5",
+        usrpwd_file=pw / "agent2.usrpwd",
+        usrpwd_dictionary=pw / "passwords.txt",
+    )
+    auth = json.loads(cfg.get_json("transport/auth/usrpwd"))
+    assert auth == {
+        "user": "agent2",
+        "password": table["agent2"],
+        "dictionary_file": str((pw / "passwords.txt").resolve()),
+    }
+    open_ = tmp_path / "open.usrpwd"
+    open_.write_text("agent2:x\n")
+    open_.chmod(0o644)
+    bad = {"two.usrpwd": "a:b\nc:d\n", "nocolon.usrpwd": "agent2\n", "empty.usrpwd": "agent2:\n"}
+    for name, text in bad.items():
+        (tmp_path / name).write_text(text)
+        (tmp_path / name).chmod(0o600)
+    for f, err in [(open_, "chmod 600")] + [(tmp_path / n, "user:password") for n in bad]:
+        with pytest.raises(InputError, match=err):
+            make_zenoh_config(usrpwd_file=f)
+    # half a password folder is an error, not a swarm that silently refuses the agent
+    half = tmp_path / "half"
+    half.mkdir()
+    shutil.copy(pw / "passwords.txt", half / "passwords.txt")
+    with pytest.raises(InputError, match="not agent 2's credentials"):
+        swarm_usrpwd(half, 2)
+
+
+def test_user_password_over_tls(swarms, tmp_path):
+    """Agent 1 of a --passwords swarm: agent 2 with its user/password joins and its put
+    arrives; agent 2's certificate with a wrong password, or with none, never joins (tokens
+    and puts never arrive either way); the observer joins with its own."""
+    from mcnd.net.session import open_session
+
+    pw = swarms / "pw"
+    (port,) = free_ports(1)
+    ep = f"tls/127.0.0.1:{port}"
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on(m):
+        with lock:
+            got.append(m.key)
+
+    def keys_got():
+        with lock:
+            return list(got)
+
+    wrong = tmp_path / "wrong.usrpwd"
+    wrong.write_text("agent2:" + "x" * 32 + "\n")
+    wrong.chmod(0o600)
+    tokens = "mcnd/lab/*/alive"
+    auth1 = {"usrpwd_file": pw / "agent1.usrpwd", "usrpwd_dictionary": pw / "passwords.txt"}
+    with open_session(listen=[ep], config_file=pw / "agent1.json5", **auth1) as a:
+        hold = [a.subscribe("mcnd/lab/**", on), a.declare_token("mcnd/lab/1/alive")]
+        for usrpwd in (wrong, None):  # a wrong password; no credentials at all
+            with open_session(
+                connect=[ep], config_file=pw / "agent2.json5", usrpwd_file=usrpwd,
+                usrpwd_dictionary=pw / "passwords.txt",
+            ) as c:  # fmt: skip
+                hold.append(c.declare_token("mcnd/lab/2/alive"))
+
+                def joined(c=c):
+                    c.put("mcnd/lab/2/to/1/desc", b"impostor")
+                    return c.tokens(tokens) != ["mcnd/lab/2/alive"] or a.tokens(tokens) != [
+                        "mcnd/lab/1/alive"
+                    ]
+
+                assert stays_false(lambda: joined() or keys_got(), 4.0), (usrpwd, keys_got())
+        auth2 = {"usrpwd_file": pw / "agent2.usrpwd", "usrpwd_dictionary": pw / "passwords.txt"}
+        with open_session(connect=[ep], config_file=pw / "agent2.json5", **auth2) as b:
+            hold.append(b.declare_token("mcnd/lab/2/alive"))
+            want = ["mcnd/lab/1/alive", "mcnd/lab/2/alive"]
+            wait_for(lambda: a.tokens(tokens) == want, 20, "agent 2's token with its password")
+            b.put("mcnd/lab/2/to/1/desc", b"agent 2")
+            wait_for(lambda: keys_got() == ["mcnd/lab/2/to/1/desc"], 10, "agent 2's put")
+        with open_session(
+            connect=[ep], config_file=pw / "observer.json5", usrpwd_file=pw / "observer.usrpwd"
+        ) as o:
+            wait_for(lambda: o.tokens(tokens) == ["mcnd/lab/1/alive"], 20, "the observer's view")
+    del hold
 
 
 def test_mutual_tls_and_access_control(swarms):
@@ -191,16 +312,17 @@ def test_daemon_over_tls_hears_its_peer_and_not_an_impostor(swarms, synth_scene,
 
 
 def test_launch_and_status_over_tls(swarms, synth_scene, tmp_path, capsys):
-    """`mcnd launch --tls`: the daemons speak tls/ with their own certificates; `mcnd status
-    --tls` joins as the observer and sees both; a swarm name the certificates are not for
-    is one line and exit 2."""
+    """`mcnd launch --tls` on a --passwords folder: the daemons speak tls/ with their own
+    certificates and user/passwords; `mcnd status --tls` joins as the observer and sees
+    both, and with a wrong observer password sees none; a swarm name the certificates are
+    not for is one line and exit 2."""
     import subprocess
     import sys
 
     from cli.main import main
     from tests.integration.test_daemons import CHEAP, ROOT, read_json
 
-    lab = swarms / "lab"
+    lab = swarms / "pw"
     data = synth_scene(agents=2, frames=12, width=160, height=120)
     assert main(["launch", "--agents", "2", "--data", str(data), "--tls", str(lab)]) == 2
     assert "are for swarm 'lab', not 'default'" in capsys.readouterr().err
@@ -235,6 +357,19 @@ def test_launch_and_status_over_tls(swarms, synth_scene, tmp_path, capsys):
             90,
             "each agent's hello at the other",
         )
+        # the observer's certificate with a wrong password sees no agent (the daemons
+        # check user/passwords: without it this observer would see both)
+        bad = tmp_path / "bad-observer"
+        bad.mkdir()
+        for f in ("observer.json5", "swarm.json"):
+            shutil.copy(lab / f, bad / f)
+        (bad / "observer.usrpwd").write_text("observer:" + "x" * 32 + "\n")
+        (bad / "observer.usrpwd").chmod(0o600)
+        r = subprocess.run(
+            status[:-5] + ["--tls", str(bad), "--json", "--timeout", "3"],
+            cwd=ROOT, capture_output=True, text=True,
+        )  # fmt: skip
+        assert r.returncode == 0 and json.loads(r.stdout) == [], (r.stdout, r.stderr[-500:])
         # plain TCP is refused as an observer of a TLS swarm
         r = subprocess.run(
             status[:-5] + ["--connect", "tcp/127.0.0.1:1", "--tls", str(lab)],
