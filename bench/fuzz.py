@@ -34,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.scaling import proc_sample  # noqa: E402
 from mcnd.net.session import free_tcp_ports, open_session  # noqa: E402
 from protocol import keys  # noqa: E402
 from tests.fuzzer import BAD_QUERIES, Fuzzer, expected_counts  # noqa: E402
@@ -46,19 +47,6 @@ CHEAP = [
     "--set", "field.hash_color_log2_size=10", "--set", "field.triplane_channels=4",
     "--set", "net.report_period_s=0.5",
 ]  # fmt: skip
-CLK = os.sysconf("SC_CLK_TCK")
-
-
-def proc_sample(pid: int) -> tuple[float, float]:
-    """(RSS MB, CPU seconds user+system) of a process."""
-    rss = 0.0
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                rss = int(line.split()[1]) / 1024
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return rss, (int(fields[11]) + int(fields[12])) / CLK
 
 
 class Sampler(threading.Thread):

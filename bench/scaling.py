@@ -22,6 +22,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +39,18 @@ def _env() -> dict:
     return env
 
 
+def proc_sample(pid: int) -> tuple[float, float]:
+    """(RSS MB, CPU seconds user+system) of a process, from /proc (OSError once it is gone)."""
+    rss = 0.0
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                rss = int(line.split()[1]) / 1024
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return rss, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def synth(work: Path, n: int, frames: int, size: str) -> Path:
     scene = work / f"scene_{n}x{frames}_{size}"
     if not (scene / f"agent{n}" / "traj.txt").is_file():
@@ -47,20 +60,39 @@ def synth(work: Path, n: int, frames: int, size: str) -> Path:
     return scene
 
 
-def run_swarm(scene: Path, out: Path, n: int, budget: str, linger: float, sets: list[str]):
-    """mcnd launch; (wall seconds, load average before, exit code)."""
+def run_swarm(
+    scene: Path,
+    out: Path,
+    n: int,
+    budget: str,
+    linger: float,
+    sets: list[str],
+    watch: Callable[[subprocess.Popen], None] | None = None,
+    extra: list[str] = (),
+):
+    """mcnd launch; (wall seconds, load average before, exit code).
+
+    watch(proc), if given, runs while the launch does (it returns once proc has ended,
+    bench/soak.py samples the daemons there); extra: more `mcnd launch` arguments."""
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
     cmd = _mcnd() + ["launch", "--agents", str(n), "--data", str(scene), "--out", str(out)]
-    cmd += ["--budget", budget, "--linger", str(linger)]
+    cmd += ["--budget", budget, "--linger", str(linger), *extra]
     for s in sets:
         cmd += ["--set", s]
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    with open(out.parent / f"{out.name}.launch.log", "w") as log:
-        rc = subprocess.run(cmd, cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
-    return time.perf_counter() - t0, load, rc.returncode
+    with open(launch_log(out), "w") as log:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
+        if watch is not None:
+            watch(proc)
+        rc = proc.wait()
+    return time.perf_counter() - t0, load, rc
+
+
+def launch_log(out: Path) -> Path:
+    return out.parent / f"{out.name}.launch.log"
 
 
 def agent_rows(scene: Path, out: Path, n: int, wall: float) -> list[dict]:

@@ -1,0 +1,234 @@
+"""Soak: N daemons on this machine for a long sequence, memory over time, budgets (issue #11 item 6).
+
+    nice -n 5 .venv/bin/python bench/soak.py [--agents 4] [--frames 600] [--size 160x120]
+        [--budget 250kB/s] [--every 3] [--warmup 100] [--set K=V ...] [--work DIR] [--json OUT]
+
+The swarm is bench/scaling.py's (same synthetic scene, same `mcnd launch`, same
+per-agent rows: fps over the SLAM loop, CPU share, peak RSS, ATE). While it runs,
+every `--every` seconds each daemon's RSS (/proc/PID/status VmRSS; the pid from its
+status.json) is sampled with its frame and state. At the end, per agent:
+
+- the RSS curve (at every 100 frames), RSS at the end of warm-up (the first sample at
+  frame >= --warmup) and at the end of the SLAM loop (the last sample in state
+  running), and the slope of a least-squares line through the running samples after
+  warm-up, in MB per 100 frames (flat: |slope| small against the RSS);
+- the exit code (from the launch's log);
+- per link (links.json): the most bytes sent in any 5 s window (sliding, on the
+  link's cumulative send series) against the budget's bound rate x 5 s + burst, and
+  the fixed 5 s windows over rate x 5 s (a bucket may spend its burst in one);
+- starved: an agent whose fps is under half the fastest one's (issue #12's 2x rule).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.scaling import agent_rows, launch_log, proc_sample, run_swarm, synth  # noqa: E402
+
+WINDOW_S = 5.0
+
+
+def sample_daemons(proc: subprocess.Popen, out: Path, n: int, every_s: float) -> dict:
+    """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes), ...]}."""
+    from mcnd.agent.launch import read_status
+
+    samples: dict[int, list] = {k: [] for k in range(1, n + 1)}
+    t0 = time.monotonic()
+    while proc.poll() is None:
+        for k in samples:
+            st = read_status(out / f"agent{k}")
+            if not st or "pid" not in st:
+                continue
+            try:
+                rss, cpu = proc_sample(int(st["pid"]))
+            except (OSError, ValueError, IndexError):
+                continue  # gone (or not yet the daemon's own status.json)
+            t = time.monotonic() - t0
+            samples[k].append(
+                (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"))
+            )
+        time.sleep(every_s)
+    return samples
+
+
+def exit_codes(log: Path, n: int) -> dict[int, int | None]:
+    """Each daemon's exit code as `mcnd launch` reported it (None: not reported)."""
+    codes: dict[int, int | None] = {k: None for k in range(1, n + 1)}
+    for line in log.read_text(errors="replace").splitlines():
+        m = re.match(r"agent (\d+): .*\bexit 0$", line)
+        if m:
+            codes[int(m.group(1))] = 0
+        m = re.match(r"agent (\d+): DIED with exit code (-?\d+)", line)
+        if m:
+            codes[int(m.group(1))] = int(m.group(2))
+    return codes
+
+
+def rss_summary(s: list, warmup: int, n_frames: int) -> dict:
+    """RSS at warm-up / end of the SLAM loop, slope MB per 100 frames, the curve by 100 frames.
+
+    s: sample_daemons' samples of one daemon. The SLAM loop's samples: state running up
+    to the first at its last frame (after it: the end-of-run mesh and evaluation, then
+    the linger, whose RSS is `final_mb` / in `peak_mb`)."""
+    import numpy as np
+
+    run = []
+    for x in s:
+        if x[2] == "running":
+            run.append(x)
+            if x[1] >= n_frames:
+                break
+    after = [x for x in run if x[1] >= warmup]
+    res: dict = {"samples": len(s), "peak_mb": max((x[3] for x in s), default=None)}
+    if after:
+        res["warmup_mb"], res["warmup_frame"] = after[0][3], after[0][1]
+        res["end_mb"], res["end_frame"] = after[-1][3], after[-1][1]
+        if len(after[0]) > 5:  # keyframes sampled too
+            res["warmup_kf"], res["end_kf"] = after[0][5], after[-1][5]
+    if len(after) >= 3 and after[-1][1] > after[0][1]:
+        f = np.array([x[1] for x in after], float)
+        r = np.array([x[3] for x in after], float)
+        res["slope_mb_per_100f"] = float(np.polyfit(f, r, 1)[0] * 100)
+    curve = {}
+    for at in range(0, n_frames + 1, 100):
+        near = [x for x in run if x[1] >= at]
+        if near:
+            curve[at] = round(near[0][3])
+    res["curve"] = curve
+    res["final_mb"] = s[-1][3] if s else None  # the last sample (mesh, linger included)
+    return res
+
+
+def link_windows(out: Path, n: int) -> list[dict]:
+    """Per link: max sliding 5 s bytes vs rate x 5 s + burst, fixed 5 s windows over rate x 5 s."""
+    from mcnd.eval.linkreport import binned_rate, max_window_bytes
+
+    rows = []
+    for k in range(1, n + 1):
+        links = json.loads((out / f"agent{k}" / "links.json").read_text()).get("links", {})
+        for dst, l in sorted(links.items(), key=lambda kv: int(kv[0])):
+            series, rate, burst = l["series"], l["budget_Bps"], l["burst_bytes"]
+            t_end = series[-1][0] if series else 0.0
+            _, rates = binned_rate(series, WINDOW_S, t_end)
+            win = [r * WINDOW_S for r in rates]
+            rows.append(
+                {
+                    "src": k,
+                    "dst": int(dst),
+                    "sent_bytes": l["sent_bytes"],
+                    "rate_Bps": rate,
+                    "burst_bytes": burst,
+                    "max_5s_bytes": max_window_bytes(series, WINDOW_S),
+                    "bound_5s_bytes": None if rate is None else rate * WINDOW_S + burst,
+                    "mean_5s_bytes": sum(win) / len(win) if win else 0.0,
+                    "windows": len(win),
+                    "windows_over_rate": 0
+                    if rate is None
+                    else sum(w > rate * WINDOW_S for w in win),
+                    "deferred_bytes": l["deferred_bytes"],
+                    "abandoned_bytes": l["abandoned_bytes"],
+                    "max_delay_s": l["max_delay_s"],
+                    "dropped": sum(l["dropped"].values()),
+                }
+            )
+    return rows
+
+
+def report(doc: dict, warmup: int) -> None:
+    """Print the soak's tables from its document (what --json saved)."""
+    n, frames = doc["agents"], doc["frames"]
+    rows, links = doc["rows"], doc["links"]
+    codes = {int(k): v for k, v in doc["exit_codes"].items()}
+    samples = {int(k): v for k, v in doc["samples"].items()}
+    rss = {k: rss_summary(samples.get(k, []), warmup, frames) for k in range(1, n + 1)}
+    doc["rss"] = {str(k): v for k, v in rss.items()}
+    fps = [r["fps"] for r in rows if r["fps"]]
+    doc["starved"] = starved = bool(fps) and min(fps) < 0.5 * max(fps)
+
+    def f(x, spec):
+        return format(x, spec) if x is not None else "-"
+
+    print(f"\n== soak: {n} agents x {frames} frames {doc['size']}, budget {doc['budget']}: launch"
+          f" {doc['wall_s']:.0f} s wall (load {doc['load']:.1f} before), launch exit {doc['launch_rc']}")  # fmt: skip
+    print(f"  RSS MB: at the first sample at frame >= {warmup} (wu), at the end of the SLAM loop,"
+          " slope of a line through the SLAM-loop samples after warm-up, peak over the run")  # fmt: skip
+    print(f"  {'agent':>5} {'exit':>4} {'state':>6} {'frames':>6} {'kf':>4} {'fps':>5} {'CPU s':>6}"
+          f" {'RSS@wu':>7} {'RSS end':>7} {'MB/100f':>7} {'peak':>6} {'ATE cm':>7}  RSS by 100 frames")  # fmt: skip
+    for r in rows:
+        s = rss[r["agent"]]
+        curve = " ".join(f"{fr}:{mb}" for fr, mb in s["curve"].items())
+        print(
+            f"  {r['agent']:>5} {f(codes[r['agent']], '>4')} {str(r['state'])[:6]:>6}"
+            f" {r['frames']:>6} {r['keyframes']:>4} {f(r['fps'], '5.2f')} {f(r['cpu_s'], '6.0f')}"
+            f" {f(s.get('warmup_mb'), '7.0f')} {f(s.get('end_mb'), '7.0f')}"
+            f" {f(s.get('slope_mb_per_100f'), '7.1f')} {f(s['peak_mb'], '6.0f')}"
+            f" {f(r['ate_cm'], '7.3f')}  {curve}"
+        )
+    print(f"  fps spread: max/min {max(fps) / min(fps):.2f}" if fps else "  no fps",
+          "(an agent STARVES: under half the fastest)" if starved else "(none starved)")  # fmt: skip
+    held = all(
+        l["bound_5s_bytes"] is None or l["max_5s_bytes"] <= l["bound_5s_bytes"] for l in links
+    )
+    print(f"\n  links: max bytes in any 5 s window vs rate x 5 s + burst: "
+          f"{'held on every link' if held else 'EXCEEDED'}")  # fmt: skip
+    print(f"  {'link':>6} {'sent kB':>8} {'max 5s kB':>9} {'bound kB':>8} {'mean 5s kB':>10}"
+          f" {'windows':>7} {'>rate':>5} {'deferred kB':>11} {'aband.':>6} {'delay s':>7} {'drops':>5}")  # fmt: skip
+    for l in links:
+        print(
+            f"  {l['src']:>2}->{l['dst']:<2} {l['sent_bytes'] / 1e3:8.0f} {l['max_5s_bytes'] / 1e3:9.1f}"
+            f" {f(l['bound_5s_bytes'] and l['bound_5s_bytes'] / 1e3, '8.1f')}"
+            f" {l['mean_5s_bytes'] / 1e3:10.1f} {l['windows']:>7} {l['windows_over_rate']:>5}"
+            f" {l['deferred_bytes'] / 1e3:11.1f} {l['abandoned_bytes']:>6} {l['max_delay_s']:7.2f}"
+            f" {l['dropped']:>5}"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--agents", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--size", default="160x120")
+    ap.add_argument("--budget", default="250kB/s")
+    ap.add_argument("--linger", type=float, default=5.0)
+    ap.add_argument("--every", type=float, default=3.0, help="RSS sample period, seconds")
+    ap.add_argument("--warmup", type=int, default=100, help="frames of warm-up")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="K=V")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_soak"))
+    ap.add_argument("--json", type=Path, help="save the samples and figures here")
+    ap.add_argument("--report", type=Path, metavar="JSON", help="only print a saved run's tables")
+    a = ap.parse_args()
+    if a.report is not None:
+        report(json.loads(a.report.read_text()), a.warmup)
+        return
+    a.work.mkdir(parents=True, exist_ok=True)
+    n = a.agents
+    scene = synth(a.work, n, a.frames, a.size)
+    out = a.work / f"soak_{n}"
+    got: dict = {}
+
+    def watch(proc):
+        got.update(sample_daemons(proc, out, n, a.every))
+
+    wall, load, rc = run_swarm(scene, out, n, a.budget, a.linger, a.sets, watch=watch)
+    doc = {"agents": n, "frames": a.frames, "size": a.size, "budget": a.budget, "sets": a.sets,
+           "wall_s": wall, "load": load, "launch_rc": rc,
+           "exit_codes": exit_codes(launch_log(out), n), "rows": agent_rows(scene, out, n, wall),
+           "links": link_windows(out, n), "samples": got}  # fmt: skip
+    if a.json:  # first: the samples are kept even if the report fails
+        a.json.write_text(json.dumps(doc, indent=1))
+    report(doc, a.warmup)
+    if a.json:
+        a.json.write_text(json.dumps(doc, indent=1))
+
+
+if __name__ == "__main__":
+    main()
