@@ -29,8 +29,9 @@ def merge(
         raise InputError("--voxel", "must be > 0")
     maps = load_agent_maps(run, anchor)
     d = run / f"agent{maps[0].agent}" if (run / f"agent{maps[0].agent}").is_dir() else run
-    trunc = load_config(path=d / "config.toml").mapping.truncation_m
-    mesh = global_mesh(maps, voxel, trunc)
+    cfg = load_config(path=d / "config.toml")
+    trunc = cfg.mapping.truncation_m
+    mesh = global_mesh(maps, voxel, trunc, keep_near_m=cfg.fusion.global_mesh_keep_m)
     path = out or run / "global_mesh.ply"
     tmp = path.with_name(f".{path.name}.tmp.ply")
     mesh.write_ply(tmp)

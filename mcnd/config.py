@@ -254,6 +254,7 @@ class FusionConfig:
     min_interval_s: float = 5.0  # at most one round per peer in this time
     global_mesh: bool = True  # write global_mesh.ply (own + registered peers' fields) at the end
     global_mesh_voxel_m: float = 0.04  # marching-cubes voxel of global_mesh.ply
+    global_mesh_keep_m: float = 0.05  # global mesh: drop vertices this far off all observed surface
     send_min_change: float = 0.02  # a weight row goes to a peer once it moved more than this
     send_min_change_outside: float = 0.5  # the same off the overlap (new surfaces), until SLAM ends
     send_full_step: float = 0.015625  # 1st snapshot: tables fp16 on this step (0: exact)
@@ -261,12 +262,16 @@ class FusionConfig:
     agree_cm: float = 0.8  # overlap disagreement (cm) at which fields agree: weight pulls back off
     pull_max_period_s: float = 60.0  # longest wait between weight pulls once fields agree (s)
     pull_small_bytes: int = 4096  # a weights reply this small: the peer rests, pulls back off
+    weights_budget_kb: float = 850.0  # weights bytes (kB) to one peer for the whole run (0: none)
+    send_min_overlap_change: float = 0.05  # a delta goes mid-run once the overlap rows moved this
 
     @classmethod
     def for_preset(cls, name: str) -> FusionConfig:
         if name == "cpu":
             return cls()
-        return cls(iters=20, points=4096, own_rays=1024, global_mesh_voxel_m=0.02)
+        return cls(  # larger fields: no budget measured for them yet
+            iters=20, points=4096, own_rays=1024, global_mesh_voxel_m=0.02, weights_budget_kb=0.0
+        )
 
 
 @dataclass

@@ -280,8 +280,17 @@ class DeltaEncoder:
         version: int,
         since: int | None = None,
         focus: dict[str, np.ndarray] | None = None,
+        *,
+        full: bool = False,
+        full_step: float | None = None,
+        commit: bool = True,
     ) -> WeightsDelta | WeightsFull:
         """The message that brings the peer from ``since`` to ``current`` at ``version``.
+
+        full: a full snapshot whatever the peer holds (full_step: its coarse step instead
+        of the encoder's, e.g. coarser to fit a byte budget). commit False: a proposal; the
+        mirrors are left as they were until :meth:`commit` of the message that is sent
+        (a proposal never sent changes nothing: the peer still holds ``since``).
 
         focus: tensor name -> (n_rows,) bool, the rows that go at ``skip_below``; the other
         rows of those tensors wait until their change exceeds ``outside_below``; tensors
@@ -298,13 +307,35 @@ class DeltaEncoder:
         if isinstance(version, bool) or not isinstance(version, int) or version < 1:
             raise ValueError(f"version must be an int >= 1, got {version!r}")
         with self._lock:
-            return self._encode(current, version, since, focus or {})
+            msg, base = self._encode(current, version, since, focus or {}, full, full_step)
+            if commit:
+                self._commit(msg, base)
+            return msg
 
-    def _full(self, current: dict[str, np.ndarray], version: int) -> WeightsFull:
-        if self.always_full or self.full_step <= 0:
+    def commit(self, msg: WeightsDelta | WeightsFull) -> None:
+        """The proposal ``msg`` (encode(commit=False)) is sent: the peer will hold its result."""
+        with self._lock:
+            base = None
+            if isinstance(msg, WeightsDelta):
+                base = self._mirrors.get(msg.base_version)
+                if base is None:
+                    raise ValueError(f"no mirror of version {msg.base_version} to commit onto")
+            self._commit(msg, base)
+
+    def _commit(self, msg: WeightsDelta | WeightsFull, base: WeightsState | None) -> None:
+        if isinstance(msg, WeightsFull):
+            self._mirrors = {msg.version: apply(None, msg)}
+        elif msg.version != msg.base_version:
+            self._mirrors = {base.version: base, msg.version: apply(base, msg)}
+
+    def _full(
+        self, current: dict[str, np.ndarray], version: int, step: float | None = None
+    ) -> WeightsFull:
+        step = self.full_step if step is None else float(step)
+        if self.always_full or step <= 0:
             return full_snapshot(current, version, self.full_dtype)
         return full_snapshot(
-            current, version, self.full_dtype, zero_below=self.skip_below, step=self.full_step
+            current, version, self.full_dtype, zero_below=self.skip_below, step=step
         )
 
     def _threshold(self, name: str, n_rows: int, focus: dict[str, np.ndarray]):
@@ -323,17 +354,19 @@ class DeltaEncoder:
         version: int,
         since: int | None,
         focus: dict[str, np.ndarray],
-    ) -> WeightsDelta | WeightsFull:
+        full: bool = False,
+        full_step: float | None = None,
+    ) -> tuple[WeightsDelta | WeightsFull, WeightsState | None]:
+        """(message, the mirror it applies to: None for a full snapshot)."""
         base_v = max(self._mirrors) if since is None and self._mirrors else since
         base = self._mirrors.get(base_v) if base_v else None
         if base is not None and version < base.version:
             raise ValueError(f"version {version} is older than the peer's {base.version}")
-        if version == getattr(base, "version", None) and _same_layout(base.tensors, current):
-            return WeightsDelta(base_version=version, version=version, block=self.block)
-        if base is None or self.always_full or not _same_layout(base.tensors, current):
-            msg: WeightsDelta | WeightsFull = self._full(current, version)
-            self._mirrors = {version: apply(None, msg)}
-            return msg
+        same = base is not None and _same_layout(base.tensors, current)
+        if not full and version == getattr(base, "version", None) and same:
+            return WeightsDelta(base_version=version, version=version, block=self.block), base
+        if full or base is None or self.always_full or not same:
+            return self._full(current, version, full_step), None
         entries = []
         for name, held in base.tensors.items():
             delta = np.asarray(current[name], dtype=np.float32) - held
@@ -344,8 +377,7 @@ class DeltaEncoder:
         msg = WeightsDelta(
             base_version=base.version, version=version, block=self.block, entries=entries
         )
-        self._mirrors = {base.version: base, version: apply(base, msg)}
-        return msg
+        return msg, base
 
 
 def _same_layout(held: dict[str, np.ndarray], current: dict[str, np.ndarray]) -> bool:

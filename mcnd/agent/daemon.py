@@ -206,10 +206,13 @@ class Daemon:
         inbox_total_mb: float = 256.0,
         refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
+        global_mesh_keep_m: float = 0.05,
         view: Any = None,
         resume_every_s: float = 0.0,
         pull_schedule: Callable[[], Any] | None = None,
+        weights_budget: Callable[[], Any] | None = None,
     ):
+        from mcnd.collab.fusion import WeightsBudget
         from protocol import keys
 
         self.keys = keys
@@ -218,6 +221,7 @@ class Daemon:
         self.pipeline, self.sequence = pipeline, sequence
         self.describe, self.descriptor_method = describe, descriptor_method
         self.new_encoder = delta_encoder
+        self.new_budget = weights_budget or WeightsBudget  # () -> one peer's weights budget
         self.run_dir = Path(run_dir)
         self.preset = preset
         self.linger_s = linger_s
@@ -246,6 +250,7 @@ class Daemon:
         self._viewed_edges: set = set()
         self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
+        self.global_mesh_keep_m = global_mesh_keep_m  # floaters: off every observed surface
         self.queries_refused = 0
         self.resume_dir = self.run_dir / "resume"
         self.resume = ResumeWriter(
@@ -263,6 +268,7 @@ class Daemon:
         self.progress = Progress(n_frames=len(sequence))
         self.records: dict[int, PeerRecord] = {}
         self.encoders: dict[int, Any] = {}
+        self.budgets: dict[int, Any] = {}  # peer -> WeightsBudget of what it is sent
         self._seq: dict[tuple[int, str], int] = {}
         # our keyframes: id -> (frame index, timestamp, descriptor); poses as last sent
         self.my_kfs: dict[int, tuple[int, float, np.ndarray]] = {}
@@ -277,6 +283,7 @@ class Daemon:
         self.bad_unknown = 0
         self.queries_answered = 0
         self.queries_empty = 0
+        self.queries_held = 0  # weights replies held back by the budget or a still overlap
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -840,7 +847,10 @@ class Daemon:
             p.store.stride,
             p.store.stride // 2,
         )
-        mesh = blended_mesh(parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m)
+        mesh = blended_mesh(
+            parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m,
+            keep_near_m=self.global_mesh_keep_m,
+        )  # fmt: skip
         tmp = self.run_dir / ".global_mesh.tmp.ply"
         mesh.write_ply(tmp)
         tmp.replace(self.run_dir / "global_mesh.ply")
@@ -1025,6 +1035,7 @@ class Daemon:
         return True
 
     def _on_weights_query(self, req: Request) -> None:
+        from mcnd.collab.fusion import budgeted_reply
         from protocol import ProtocolError, encode
 
         try:
@@ -1067,13 +1078,26 @@ class Daemon:
         slow = fp32_bytes / link.rate > self.weights_period_s and not enc.always_full
         enc.full_dtype = "float16" if slow else "float32"
         with self.lock:
-            focus = None if self._slam_over else self._focus.get(peer)
-        try:
-            msg = enc.encode(state, version=version, since=since, focus=focus)
-            payload = encode(msg, src=self.agent, seq=self._next_seq(peer, "weights"))
+            final = self._slam_over
+            focus = None if final else self._focus.get(peer)
+            budget = self.budgets.get(peer)
+            if budget is None:
+                budget = self.budgets[peer] = self.new_budget()
+        try:  # the run's weights budget for this peer (mcnd.collab.fusion.budgeted_reply)
+            seq = self._next_seq(peer, "weights")
+            out = budgeted_reply(
+                enc, budget, state, version, since, focus, final,
+                lambda m: encode(m, src=self.agent, seq=seq),
+            )  # fmt: skip
         except Exception:
             req.finish()  # end the query now rather than leave the peer waiting its timeout
             raise
+        if out is None:  # held back (budget, or the overlap did not move): asked again later
+            with self.lock:
+                self.queries_held += 1
+            req.finish()
+            return
+        payload = out[1]
         link.reply(req, "weights", self.keys.weights_key(self.swarm, self.agent), payload)
         with self.lock:
             self.queries_answered += 1
@@ -1236,6 +1260,8 @@ class Daemon:
                 "queries_answered": self.queries_answered,
                 "queries_empty": self.queries_empty,
                 "queries_refused": self.queries_refused,
+                "queries_held": self.queries_held,
+                "weights_budgets": {str(a): b.report() for a, b in self.budgets.items()},
                 "bad_unknown": self.bad_unknown,
                 "dropped_unknown": self.links.drops.counts(None),
             }
@@ -1382,7 +1408,7 @@ def run_agent(
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.collab.checkpacket import extract_features
-    from mcnd.collab.fusion import PullSchedule
+    from mcnd.collab.fusion import PullSchedule, WeightsBudget
     from mcnd.collab.loops import LoopManager, LoopParams
     from mcnd.collab.stagetwo import StageTwoParams
     from mcnd.config import save_config
@@ -1484,12 +1510,17 @@ def run_agent(
             if ag.stage_two
             else None,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
+            global_mesh_keep_m=fc.global_mesh_keep_m,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
             pull_schedule=None
             if fc.send_full_fp32
             else lambda: PullSchedule(
                 ag.weights_period_s, fc.pull_max_period_s, fc.agree_cm, fc.pull_small_bytes
+            ),
+            weights_budget=lambda: WeightsBudget(
+                0 if fc.send_full_fp32 else int(fc.weights_budget_kb * 1000),
+                0.0 if fc.send_full_fp32 else fc.send_min_overlap_change,
             ),
         )
         daemon.loops = LoopManager(

@@ -11,6 +11,14 @@ with views_k the number of agent k's keyframes whose frustum holds x within
 the depth range, dist_k the distance to the nearest of those cameras. The
 blended SDF is sum_k w_k s_k / sum_k w_k (free space where no agent saw).
 
+Floaters: a field answers for its agent's frusta, but it is trained only near the
+surfaces its agent observed; between them (seams, occluded space inside a frustum)
+its zero level can leave stray sheets. The mesh keeps only what lies within
+keep_near_m of a surface some agent observed (its keyframes' depth, or a peer's
+depth rendered from its field). Measured (bench/fusion.py's 100-frame run, the
+merge of its run folder at 4 cm): Acc 1.12 -> 0.94 cm, Comp 1.14 -> 1.11 cm,
+CR 98.6 -> 98.9 % at 5 cm (3 cm: Acc 0.91 but Comp 1.28; 8 cm: 1.01 / 1.12).
+
 The representation choice ("room for the other's space", issue 9): an
 agent does not grow its own field into the peer's space; the global map
 queries the peer's field there (rebuilt from the weights received). That
@@ -99,11 +107,14 @@ def blended_mesh(
     truncation_m: float,
     sigma_m: float = 3.0,
     device="cpu",
+    keep_near_m: float = 0.05,
 ):
     """Marching cubes of the blended field of `parts` around `points` (N, 3), the observed
     surface of all agents (global frame), culled to `views` (a mesh.extract.ViewSet of
     every agent's keyframes in the global frame, with their depth: sensor depth for the
-    own keyframes, or depth rendered from a peer's field at its keyframes)."""
+    own keyframes, or depth rendered from a peer's field at its keyframes); vertices
+    farther than keep_near_m from every point of `points` go, with their faces (0: all
+    kept)."""
     from mcnd.field.bounds import Box
     from mcnd.mesh.extract import Mesh, extract_mesh
 
@@ -111,7 +122,7 @@ def blended_mesh(
         return Mesh.concat([])
     query = blended_query(parts, sigma_m)
     box = Box(points.min(0) - 2 * voxel_m, points.max(0) + 2 * voxel_m)
-    return extract_mesh(
+    mesh = extract_mesh(
         lambda x: query(x, with_color=False).sdf,
         lambda x: query(x).rgb,
         box,
@@ -120,3 +131,19 @@ def blended_mesh(
         truncation_m,
         device=device,
     )
+    if keep_near_m <= 0 or not len(mesh.vertices):
+        return mesh
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(points).query(mesh.vertices, distance_upper_bound=keep_near_m)[0]
+    return keep_vertices(mesh, np.isfinite(near))
+
+
+def keep_vertices(mesh, keep: np.ndarray):
+    """The mesh with only the vertices keep (V,) bool and the faces all of whose corners
+    are kept (indices renumbered)."""
+    from mcnd.mesh.extract import Mesh
+
+    new = np.cumsum(keep) - 1
+    faces = mesh.faces[keep[mesh.faces].all(1)]
+    return Mesh(mesh.vertices[keep], new[faces].astype(np.int32), mesh.colors[keep])

@@ -132,7 +132,11 @@ def load_agent_maps(run: str | Path, anchor: int | None = None) -> list[AgentMap
 
 
 def global_mesh(
-    maps: list[AgentMap], voxel_m: float, truncation_m: float, sigma_m: float = 3.0
+    maps: list[AgentMap],
+    voxel_m: float,
+    truncation_m: float,
+    sigma_m: float = 3.0,
+    keep_near_m: float = 0.05,
 ) -> Mesh:
     """Marching cubes of the blended field over what the agents observed, culled to their views."""
     from mcnd.collab.region import backproject_depths
@@ -158,7 +162,7 @@ def global_mesh(
         ref.stride,
         ref.offset,
     )
-    return blended_mesh(parts, pts, views, voxel_m, truncation_m, sigma_m)
+    return blended_mesh(parts, pts, views, voxel_m, truncation_m, sigma_m, keep_near_m=keep_near_m)
 
 
 def grid_K(K: np.ndarray, stride: int) -> np.ndarray:

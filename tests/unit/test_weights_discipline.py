@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mcnd.collab.fusion import PullSchedule
+from mcnd.collab.fusion import PullSchedule, WeightsBudget, budgeted_reply
 from mcnd.collab.region import field_rows
 from mcnd.field.hybrid import SubmapChain
 from protocol import decode, encode
@@ -151,6 +151,84 @@ def test_pull_schedule_backs_off_once_the_fields_agree():
     assert s.next(80_000, 0.9) == 3.0  # disagree, the peer's field moves again
     assert s.next(100, 0.3) == 6.0
     assert s.next(100, 0.3, final=True) == 3.0  # own SLAM over: fetch the last map
+
+
+def _trained_weights(rng) -> dict[str, np.ndarray]:
+    """A field-like state: a hash table half trained (the rest at init scale), an MLP."""
+    table = rng.uniform(-1e-4, 1e-4, (8, 4096, 2)).astype(np.float32)
+    trained = rng.random((8, 4096)) < 0.5
+    table[trained] = rng.normal(0, 0.25, (int(trained.sum()), 2)).astype(np.float32)
+    return {"table": table, "mlp": rng.normal(0, 0.3, (16, 16)).astype(np.float32)}
+
+
+def _reply(enc, budget, w, version, held, focus, final):
+    """One query answered under the budget, as the daemon does; the peer's new state."""
+    out = budgeted_reply(
+        enc, budget, w, version, held.version if held else 0, focus, final,
+        lambda m: encode(m, 1, version),
+    )  # fmt: skip
+    return held if out is None else apply(held, decode(out[1]).msg)
+
+
+def test_a_delta_waits_while_the_overlap_rows_did_not_move():
+    rng = np.random.default_rng(4)
+    w = _trained_weights(rng)
+    enc = DeltaEncoder(skip_below=0.01, outside_below=0.5, full_step=2.0**-7)
+    budget = WeightsBudget(0, min_overlap_change=0.05)
+    focus = {"table": np.zeros(8 * 4096, bool)}
+    focus["table"][:4096] = True  # the overlap: level 0
+    held = _reply(enc, budget, w, 1, None, focus, False)  # the first snapshot goes
+    assert held is not None and held.version == 1
+    w["table"][1] += 0.2  # a new surface, outside the overlap
+    w["table"][0, :40] += 0.02  # the overlap barely moved (0.4 % of its norm)
+    held2 = _reply(enc, budget, w, 2, held, focus, False)
+    assert held2 is held and budget.held_back == {"still": 1}  # no new version sent
+    assert enc.mirror().version == 1  # the encoder still knows what the peer holds
+    w["table"][0] *= 1.2  # the overlap moved (20 %): a round would change something
+    held = _reply(enc, budget, w, 3, held, focus, False)
+    assert held.version == 3
+    np.testing.assert_allclose(held.tensors["table"][0], w["table"][0], atol=0.01)
+    # the outside change waited in the residual, not lost: it goes once SLAM is over
+    assert np.abs(held.tensors["table"][1] - w["table"][1]).max() > 0.1
+    held = _reply(enc, budget, w, 3, held, None, True)
+    held = _reply(enc, budget, w, 4, held, None, True)
+    np.testing.assert_allclose(held.tensors["table"], w["table"], atol=0.01)
+
+
+def test_the_weights_budget_is_held_and_the_final_map_still_arrives():
+    rng = np.random.default_rng(5)
+    w = _trained_weights(rng)
+    mk = lambda: DeltaEncoder(skip_below=0.01, full_step=2.0**-7)  # noqa: E731
+    full = len(encode(mk().encode(w, 1, since=0), 1, 1))
+    # room for one full snapshot, not two: nothing goes while SLAM runs (the final map
+    # needs the reserve), the last field goes at the end
+    enc, budget = mk(), WeightsBudget(int(1.6 * full))
+    held = None
+    for v in range(1, 4):
+        w["table"][v] += 0.3
+        held = _reply(enc, budget, w, v, held, None, False)
+        assert held is None
+    assert budget.held_back == {"budget": 3} and budget.held_back_bytes >= 3 * full
+    held = _reply(enc, budget, w, 4, held, None, True)
+    assert held.version == 4 and budget.spent <= budget.budget_bytes
+    np.testing.assert_allclose(held.tensors["table"], w["table"], atol=2.0**-8 + 0.01)
+    # room for two: the first goes at once, the final map later as a delta or a snapshot
+    enc, budget = mk(), WeightsBudget(int(2.6 * full))
+    held = _reply(enc, budget, w, 5, None, None, False)
+    assert held.version == 5
+    w["table"][5] += 0.3
+    held = _reply(enc, budget, w, 6, held, None, True)
+    assert held.version == 6 and budget.spent <= budget.budget_bytes
+    # too tight for the snapshot at its step: a coarser one that fits, never more bytes
+    enc, budget = mk(), WeightsBudget(int(0.9 * full))
+    held = _reply(enc, budget, w, 7, None, None, True)
+    assert budget.spent <= budget.budget_bytes
+    assert held is not None and held.version == 7
+    assert np.abs(held.tensors["table"] - w["table"]).max() <= 4 * 2.0**-8 + 0.01
+    # nothing fits: held back and counted, the budget still held
+    enc, budget = mk(), WeightsBudget(1000)
+    assert _reply(enc, budget, w, 8, None, None, True) is None
+    assert budget.spent == 0 and budget.held_back == {"budget": 1}
 
 
 def _own_accuracy_cm(chain, trunc: float) -> float:
