@@ -290,3 +290,44 @@ def test_own_data_term_keeps_what_only_the_own_keyframes_saw():
     assert out[0] > 1.0  # measured 1.9 cm: forgotten where only the own keyframes saw
     assert out[fc.own_rays] < 0.4 and out[fc.own_rays] < 0.3 * out[0]  # measured 0.14
     assert dis[fc.own_rays][1] < 0.5 * dis[fc.own_rays][0]  # measured 3.98 -> 1.39 cm
+
+
+def test_global_mesh_drops_sheets_off_every_observed_surface():
+    """Two agents saw a floor; agent 2's field also holds a ball in the free space above it
+    (what a field can leave where its agent saw no surface): the blend meshes the ball
+    unless vertices off every observed surface go (fusion.global_mesh_keep_m)."""
+    from mcnd.collab.globalmap import blended_mesh
+    from mcnd.mesh.extract import ViewSet
+
+    def plane(x, with_color=True, color_mask=None, ball=False):
+        s = x[:, 2]
+        if ball:
+            s = torch.minimum(s, (x - torch.tensor([0.3, 0.0, 0.4])).norm(dim=1) - 0.1)
+        sdf = torch.clamp(s / TRUNC, -1, 1)
+        from mcnd.field.hybrid import FieldOutput
+
+        return FieldOutput(sdf, torch.full((len(x), 3), 0.5) if with_color else None)
+
+    c2w = [_look_down(-0.2, 0, 1.0), _look_down(0.2, 0, 1.0)]
+    parts = [
+        AgentView(1, plane, c2w[0][None], K, 80, 60, 0.1, 3.0),
+        AgentView(2, lambda x, with_color=True, color_mask=None: plane(x, with_color, ball=True),
+                  c2w[1][None], K, 80, 60, 0.1, 3.0),
+    ]  # fmt: skip
+    depth = np.ones((2, 60, 80), np.float32)  # both looked at the floor 1 m below
+    pts = np.concatenate([backproject_depths(depth[i : i + 1], c2w[i][None], K)[0] for i in (0, 1)])
+    pts = np.r_[pts, [[-0.5, 0.0, 0.6]]]  # one observed point up there: the box reaches it
+    views = ViewSet(
+        torch.tensor(K, dtype=torch.float32),
+        torch.tensor(np.linalg.inv(np.stack(c2w)), dtype=torch.float32),
+        torch.from_numpy(depth),
+        1,
+        0,
+    )
+    kept = blended_mesh(parts, pts, views, 0.04, TRUNC, keep_near_m=0.05)
+    every = blended_mesh(parts, pts, views, 0.04, TRUNC, keep_near_m=0.0)
+    assert (every.vertices[:, 2] > 0.2).sum() > 20  # the ball is meshed without the rule
+    assert len(kept.vertices) and (kept.vertices[:, 2] > 0.2).sum() == 0
+    floor = np.abs(every.vertices[:, 2]) <= 0.05
+    assert np.abs(kept.vertices[:, 2]).max() <= 0.05
+    assert len(kept.vertices) >= 0.95 * floor.sum()  # the floor stays, whole
