@@ -30,6 +30,7 @@ distils one final round.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -489,6 +490,7 @@ class WeightsBudget:
         self.held_back: dict[str, int] = {}
         self.held_back_bytes = 0
         self.reserve_of: tuple[int, int] = (-1, 0)  # (version, bytes of its full snapshot)
+        self.lock = threading.Lock()  # one reply at a time: two could pass one check
 
     def left(self) -> float:
         return float("inf") if not self.budget_bytes else self.budget_bytes - self.spent
@@ -545,6 +547,15 @@ def budgeted_reply(
     encoder's reply goes when it fits what is left, else a full snapshot (the peer's
     whole last field) at the encoder's step, then at `coarser` multiples of it: the
     first that fits. Returns (message, payload); the encoder is committed to what goes."""
+    with budget.lock:
+        return _budgeted_reply(
+            enc, budget, state, version, since, focus, final, to_bytes, reserve_margin, coarser
+        )
+
+
+def _budgeted_reply(
+    enc, budget, state, version, since, focus, final, to_bytes, reserve_margin, coarser
+):
     from protocol.messages import WeightsDelta
 
     msg = enc.encode(state, version=version, since=since, focus=focus, commit=False)
