@@ -187,6 +187,31 @@ class Hello(Message):
     software: str = ""
 
 
+@dataclass
+class SlamOver(Message):
+    """The sender's SLAM is over: its field and keyframe poses are final.
+
+    weights_version: the sender's final field version (0: none; nothing to pull);
+    pose_version: the version of its last PoseUpdates (0: none sent); done: the
+    sender holds the receiver's final weights and poses (as announced by the
+    receiver's own SlamOver), has no loop exchange open with it and asks it for
+    no more checks. Sent to each live peer when the sender's SLAM ends, again
+    when `done` becomes true, and to a peer that joins later. Both ends done: the
+    pair has nothing left to exchange (an agent may end its linger).
+    """
+
+    TYPE: ClassVar[str] = "slam_over"
+    CHANNEL: ClassVar[Channel] = Channel.CONTROL
+
+    weights_version: int = 0
+    pose_version: int = 0
+    done: bool = False
+
+    def validate(self) -> None:
+        if self.weights_version < 0 or self.pose_version < 0:
+            raise ProtocolError("slam_over: versions must be >= 0")
+
+
 # ---------------------------------------------------------------- desc / pose
 
 
@@ -610,6 +635,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     c.TYPE: c
     for c in (
         Hello,
+        SlamOver,
         KeyframeDescriptors,
         PoseUpdates,
         LoopRequest,

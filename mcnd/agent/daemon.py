@@ -32,8 +32,10 @@ verified overlaps); weights flow only between verified pairs. At the end
 `global_traj.txt` (every frame, global frame) and `frames.json` are
 written.
 
-At the end of the sequence the pipeline's outputs are written and the daemon
-keeps serving for `linger_s`, then exits 0. SIGINT/SIGTERM stop the SLAM
+At the end of the sequence the daemon tells its peers what is final (SlamOver,
+mcnd.collab.endgame), writes the pipeline's outputs and keeps serving for
+`linger_s` (less once it and every live peer hold each other's final state),
+then exits 0. SIGINT/SIGTERM stop the SLAM
 loop between frames, flush everything and exit 0; a step (or the pipeline's
 output writing) still running `stop_grace_s` after the signal is abandoned:
 the network reports are flushed, the pipeline's outputs are not. Nothing here fakes SLAM:
@@ -64,6 +66,7 @@ from mcnd.agent.checkpoint import (
     save_json_atomic,
     save_npz_atomic,
 )
+from mcnd.collab.endgame import EndGame
 from mcnd.data.frames import usable_frames
 from mcnd.net.inbox import Inbox, MiB
 from mcnd.net.links import Links, write_json_atomic
@@ -121,6 +124,7 @@ class PeerRecord:
     last_weights_s: float | None = None
     first_weights_s: float | None = None
     weights_replies: list[list] = field(default_factory=list)  # [t_s, type, bytes, version]
+    pull_now: threading.Event = field(default_factory=threading.Event)  # wakes its puller
 
     def bad(self, reason: str) -> None:
         self.bad_msgs += 1
@@ -236,6 +240,9 @@ class Daemon:
         self.pull_schedule = pull_schedule  # () -> PullSchedule (None: every weights_period_s)
         self._focus: dict[int, dict[str, np.ndarray]] = {}  # peer -> own rows of the overlap
         self._slam_over = False  # the final map: no focus any more, every row at one threshold
+        self.endgame = EndGame()  # when the linger may end (mcnd.collab.endgame)
+        self._final: tuple[int, int] | None = None  # final (weights, pose) versions once over
+        self._wrap_lock = threading.Lock()  # _wrap_up; taken before self.lock, never under it
         self.refine_rays = refine_rays  # consistency-loss refinement of edges (0: off)
         self.stage_two = stage_two  # StageTwoParams: bend global_traj.txt (None: rigid move)
         self.stage_two_result: Any = None  # its StageTwoResult, for frames.json
@@ -326,6 +333,19 @@ class Daemon:
             T = self.sent_poses.get(kf_id)
             return None if T is None else T.copy()
 
+    def own_check_features(self, kf_id: int) -> Any:
+        """Check features of an own keyframe, from its frame read again from the sequence
+        (the LoopManager asks for the few it checks); None if unknown or unreadable.
+        Called under the LoopManager's lock: no self.lock (my_kfs.get is one atomic read)."""
+        entry = self.my_kfs.get(kf_id)
+        if entry is None or self.check_features is None:
+            return None
+        try:
+            return self.check_features(self.sequence.frame(entry[0]))
+        except Exception:
+            log.exception("agent %d: check features of keyframe %d", self.agent, kf_id)
+            return None
+
     def _loop_loop(self) -> None:
         if self.loops is None:
             return
@@ -382,6 +402,9 @@ class Daemon:
             self._linger()
         self._set_state("stopping")
         self.finished.set()
+        with self.lock:
+            for r in self.records.values():
+                r.pull_now.set()
         self.inbox.put(None)
         for l in self.links.all():
             l.flush(1.0)
@@ -416,16 +439,55 @@ class Daemon:
     def _linger(self) -> None:
         """Serve peers for linger_s after the sequence, or until the peers live when it
         began have all left (nobody is left to serve: the last agent of a swarm does not
-        wait for nothing). With no peer live at its start it waits the whole linger_s
-        (a peer may still come, or come back)."""
+        wait for nothing), or until this agent and every live peer hold each other's
+        final state (mcnd.collab.endgame). With no peer live at its start it waits the
+        whole linger_s (a peer may still come, or come back), unless every peer it knew
+        left with both sides done."""
         deadline = time.monotonic() + self.linger_s
         served = bool(self.live_peers())
+        with self.lock:
+            known = [a for a, r in self.records.items() if r.joins > 0]
+        if not served and self.endgame.all_parted(known):
+            log.info("agent %d: every peer left with the final state; no linger", self.agent)
+            return
         while not self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic()))):
             if time.monotonic() >= deadline:
                 return
             if served and not self.live_peers():
                 log.info("agent %d: every peer has left; the linger ends", self.agent)
                 return
+            if self._wrap_up():
+                log.info("agent %d: every peer and this agent hold the final state; the"
+                         " linger ends", self.agent)  # fmt: skip
+                return
+
+    def _done_with(self, peer: int) -> bool:
+        """This agent holds the peer's final weights and poses, and their registration is
+        settled (mcnd.collab.endgame)."""
+        rec = self.record(peer)
+        with self.lock:
+            held_w = int(rec.weights.version) if rec.weights is not None else 0
+            held_p = rec.pose_version
+        settled = self.loops.settled(peer) if self.loops is not None else True
+        return self.endgame.done_with(peer, held_w, held_p, settled)
+
+    def _wrap_up(self) -> bool:
+        """Once SLAM is over: a SlamOver to each live peer not yet told, or whose `done`
+        changed. True when every live peer and this agent are done with each other."""
+        with self.lock:
+            final = self._final
+        if final is None:
+            return False
+        from protocol.messages import SlamOver
+
+        with self._wrap_lock:  # one at a time: a stale `done` is never sent after a newer one
+            live = self.live_peers()
+            for peer in live:
+                done = self._done_with(peer)
+                if self.endgame.should_send(peer, done):
+                    msg = SlamOver(weights_version=final[0], pose_version=final[1], done=done)
+                    self._send(peer, msg)
+            return self.endgame.all_done(live, self._done_with)
 
     def _set_state(self, state: str) -> None:
         with self.lock:
@@ -479,6 +541,10 @@ class Daemon:
             if focused:  # what waited off the overlap goes now: a version to carry it
                 self.pipeline.mark_field_changed()
             self._take_snapshot()
+            with self.lock:
+                snap = self.snapshot
+                self._final = (snap[0] if snap is not None else 0, self.pose_version)
+            self._wrap_up()  # tell the peers what is final (SlamOver)
             self.pipeline.write_outputs(self.run_dir)
         except Exception as e:
             log.exception("agent %d: SLAM failed", self.agent)
@@ -499,7 +565,7 @@ class Daemon:
                 self.sent_poses[kf_id] = pose.copy()
             self.progress.keyframes = len(self.my_kfs)
         if self.loops is not None and self.check_features is not None:
-            self.loops.add_own_keyframe(kf_id, desc, self.check_features(frame))
+            self.loops.add_own_keyframe(kf_id, desc)  # features: own_check_features, if checked
         msg = self._kf_batch([kf_id])
         for peer in self.live_peers():
             self._send(peer, msg)
@@ -927,14 +993,18 @@ class Daemon:
                 self._send(ev.agent, self._kf_batch(backlog))
             if self.loops is not None:
                 self._send_all(self.loops.peer_joined(ev.agent))
+            self.endgame.peer_joined(ev.agent)  # a newcomer hears afresh what is final
+            self._wrap_up()
         else:
             log.info("agent %d: peer %d left; its transfers are abandoned", self.agent, ev.agent)
+            done = self._done_with(ev.agent)  # before its pose version is forgotten
             with self.lock:
                 rec.live, rec.leaves = False, rec.leaves + 1
                 rec.pose_version = 0  # a new process numbers its pose updates afresh
                 self.encoders.pop(ev.agent, None)  # it will ask from its own version again
             if self.loops is not None:
                 self.loops.peer_left(ev.agent)
+            self.endgame.peer_left(ev.agent, done)
             link.down()
 
     def _on_message(self, src: int, channel: str, payload: bytes) -> None:
@@ -943,6 +1013,7 @@ class Daemon:
             Hello,
             KeyframeDescriptors,
             PoseUpdates,
+            SlamOver,
         )
 
         rec = self.record(src)
@@ -996,6 +1067,10 @@ class Daemon:
                                 zip(msg.kf_ids.tolist(), poses_as_matrices(msg.poses), strict=True)
                             ),
                         )
+        if isinstance(msg, SlamOver):
+            self.endgame.on_slam_over(src, msg.weights_version, msg.pose_version, msg.done)
+            rec.pull_now.set()  # its final field: pull it now, not at the schedule
+            self._wrap_up()
         if channel == "loop" and self.loops is not None:
             try:
                 replies = self.loops.on_message(src, msg)
@@ -1087,15 +1162,21 @@ class Daemon:
         rec = self.record(peer)
         sched = self.pull_schedule() if self.pull_schedule is not None else None
         period, last, over = self.weights_period_s, -math.inf, False
-        while not self.finished.wait(self.weights_period_s):
+        while not self.finished.is_set():
+            rec.pull_now.wait(self.weights_period_s)  # or earlier: the peer's SlamOver
+            rec.pull_now.clear()
             with self.lock:
+                if self.finished.is_set():
+                    return
                 if not rec.live or self._pullers.get(peer) is not threading.current_thread():
                     return
                 ended = self.progress.state in ("lingering", "stopping", "done")
+                held = int(rec.weights.version) if rec.weights is not None else 0
             if not self.pair_verified(peer):
                 continue  # weights flow only once this pair has a verified overlap
             now = time.monotonic()
-            if now - last < period - 1e-3 and not (ended and not over):
+            final_due = self.endgame.pull_due(peer, held)  # its final field is not held yet
+            if now - last < period - 1e-3 and not (ended and not over) and not final_due:
                 continue
             over = over or ended
             try:
@@ -1107,6 +1188,7 @@ class Daemon:
             if sched is not None:
                 d = self.fusion.last_disagreement_cm(peer) if self.fusion is not None else None
                 period = sched.next(got, d, final=ended)
+            self._wrap_up()
 
     def _pull_weights(self, peer: int) -> int:
         """One query for the peer's weights since the version held; the reply bytes."""
@@ -1500,6 +1582,7 @@ def run_agent(
             daemon.elapsed,
             seed=ag.agent_id,
             progress=lambda: daemon.progress.frame / max(daemon.progress.n_frames, 1),
+            features_of=daemon.own_check_features,
         )
         if resume:
             daemon.restore(load_resume(daemon.resume.path, ag.agent_id, len(sequence)))

@@ -114,6 +114,12 @@ class LoopManager:
     pose_of(kf_id) -> (4, 4) current camera-to-world pose of an own keyframe
     (own frame) or None; it is called under this manager's lock, so it must not wait
     on a lock its caller may hold while calling the manager; intrinsics: of the own keyframes; clock: seconds.
+    features_of(kf_id) -> KeyframeFeatures of an own keyframe or None (unreadable):
+    the check features of keyframes added without them, computed when a check first
+    needs them (serving a peer's request, or checking a peer's packet) and then kept;
+    called under this manager's lock like pose_of. A few keyframes of a sequence are
+    ever checked, so this spares the SIFT of the others. None: only keyframes added
+    with their features take part.
     """
 
     def __init__(
@@ -125,8 +131,10 @@ class LoopManager:
         clock: Callable[[], float],
         seed: int = 0,
         progress: Callable[[], float | None] | None = None,
+        features_of: Callable[[int], KeyframeFeatures | None] | None = None,
     ):
         self.agent, self.intrinsics, self.pose_of = agent, intrinsics, pose_of
+        self.features_of = features_of
         self.p, self.clock = params, clock
         self.progress = progress  # () -> share of the own sequence done (None: unknown)
         self.t0 = clock()
@@ -136,7 +144,7 @@ class LoopManager:
         self.counts = LoopCounts()
         self._own_ids: list[int] = []
         self._own_desc: dict[int, np.ndarray] = {}
-        self._own_feats: dict[int, KeyframeFeatures] = {}
+        self._own_feats: dict[int, KeyframeFeatures] = {}  # given or computed (features_of)
         self._peer_desc: dict[int, dict[int, np.ndarray]] = {}
         self._peer_pose: dict[int, dict[int, np.ndarray]] = {}
         self._live: set[int] = set()
@@ -161,12 +169,31 @@ class LoopManager:
         self.refined: dict[tuple[int, int, int, int], dict] = {}  # key -> RefineResult json
 
     # ------------------------------------------------------------------ inputs
-    def add_own_keyframe(self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures) -> None:
+    def add_own_keyframe(
+        self, kf_id: int, desc: np.ndarray, feats: KeyframeFeatures | None = None
+    ) -> None:
+        """An own keyframe's descriptor and check features (None: from features_of when
+        a check needs them)."""
         with self.lock:
             if kf_id not in self._own_desc:
                 self._own_ids.append(kf_id)
             self._own_desc[kf_id] = np.asarray(desc)
-            self._own_feats[kf_id] = feats
+            if feats is not None:
+                self._own_feats[kf_id] = feats
+            else:
+                self._own_feats.pop(kf_id, None)  # a re-added keyframe: computed afresh
+
+    def _features(self, kf_id: int) -> KeyframeFeatures | None:
+        """Check features of an own keyframe: as given, else computed once by features_of."""
+        f = self._own_feats.get(kf_id)
+        if f is None and self.features_of is not None and kf_id in self._own_desc:
+            f = self.features_of(kf_id)
+            if f is not None:
+                self._own_feats[kf_id] = f
+        return f
+
+    def _checkable(self, kf_id: int) -> bool:
+        return kf_id in self._own_feats or self.features_of is not None
 
     def add_peer_keyframes(
         self,
@@ -209,6 +236,16 @@ class LoopManager:
                 {e.a, e.b} == {self.agent, peer} and k not in bad
                 for k, e in self.graph.edges.items()
             )
+
+    def settled(self, peer: int) -> bool:
+        """The pair's registration is over for good: verified, nothing open with `peer`,
+        and this agent will ask it for no more checks (enough_edges accepted, or the
+        pair's max_checks spent, both directions), so no later edge comes from this side."""
+        with self.lock:
+            n_edges = sum(1 for e in self.graph.edges.values() if {e.a, e.b} == {self.agent, peer})
+            spent = len(self._tried.get(peer, ())) + self._served_n.get(peer, 0)
+            final = n_edges >= self.p.enough_edges or spent >= self.p.max_checks
+            return peer not in self._open and final and self.verified(peer)
 
     def T_to_global(self) -> np.ndarray:
         with self.lock:
@@ -254,7 +291,7 @@ class LoopManager:
     def _next_candidate(self, peer: int):
         tried = self._tried.get(peer, set())
         pd = self._peer_desc.get(peer, {})
-        own = [k for k in self._own_ids if k in self._own_feats]
+        own = [k for k in self._own_ids if self._checkable(k)]
         earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
         done = self.progress() if self.progress is not None else None
         if done is not None and done < 1.0:  # a sequence of known length, still running:
@@ -380,7 +417,7 @@ class LoopManager:
         if mine is not None and mine.result is None:
             del self._open[peer]  # the higher id gives way; its candidate is tried later
             self._tried.get(peer, set()).discard((mine.my_kf, mine.peer_kf))
-        feats = self._own_feats.get(msg.target_kf)
+        feats = self._features(msg.target_kf)
         pose = self.pose_of(msg.target_kf) if feats is not None else None
         if feats is None or pose is None:
             return []
@@ -409,7 +446,7 @@ class LoopManager:
             return []
         if o.result is not None:
             return []  # a resent packet: the check is done, the result is on its way
-        mine = self._own_feats.get(o.my_kf)
+        mine = self._features(o.my_kf)
         my_pose = self.pose_of(o.my_kf)
         if mine is None or my_pose is None:
             del self._open[peer]
@@ -563,7 +600,8 @@ class LoopManager:
     REQUEST_ID_SKIP = 1 << 16  # a resumed agent's request ids jump past any it may have sent
 
     def state_dict(self) -> dict:
-        """What a restarted agent keeps: its keyframes (descriptors, check features), the
+        """What a restarted agent keeps: its keyframes (descriptors, the check features
+        given or computed so far; features_of computes the others again), the
         agent-frame graph and its history. Peer keyframes and open checks are not kept:
         the peers re-send their keyframes and announcements when they see it join."""
         with self.lock:

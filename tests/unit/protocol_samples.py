@@ -19,6 +19,7 @@ from protocol.messages import (
     LoopRequest,
     PeerLink,
     PoseUpdates,
+    SlamOver,
     WeightsDelta,
     WeightsFull,
 )
@@ -59,6 +60,7 @@ def sample_messages() -> dict[str, object]:
             budget_Bps=250000.0,
             software="mcnd 0.1.0",
         ),
+        "slam_over": SlamOver(weights_version=25, pose_version=41, done=True),
         "kf_desc": KeyframeDescriptors(
             kf_ids=np.arange(n, dtype=np.int64),
             frame_indices=np.array([0, 9, 17], dtype=np.int64),

@@ -352,3 +352,56 @@ def test_an_edge_known_only_from_the_announcement_follows_the_poses_too(agents):
     for k, e in b.graph.edges.items():
         assert k in b._cam  # camera-level from the announced T and the poses b knows
         np.testing.assert_allclose(e.T_ab, a.graph.edges[k].T_ab, atol=1e-6)
+
+
+def test_check_features_computed_on_demand_give_the_same_checks(agents):
+    """Keyframes added without their check features (features_of computes them when a
+    check needs them, once) register exactly as with every keyframe's features given:
+    the same checks, matches, inliers and edges, and only the checked keyframes'
+    features are ever computed."""
+    eager_clock, lazy_clock = Clock(), Clock()
+    eager = {k: make(agents, k, eager_clock) for k in (1, 2)}
+    asked: dict[int, list[int]] = {1: [], 2: []}
+
+    def lazy_manager(k):
+        intr, poses, descs, feats, _ = agents[k]
+
+        def features_of(kf):
+            asked[k].append(kf)
+            return feats.get(kf)
+
+        m = LoopManager(k, intr, poses.get, LoopParams(), lazy_clock, features_of=features_of)
+        for kf in poses:
+            m.add_own_keyframe(kf, descs[kf])
+        return m
+
+    lazy = {k: lazy_manager(k) for k in (1, 2)}
+    assert run(eager, eager_clock) == run(lazy, lazy_clock)
+    assert lazy[1].log + lazy[2].log, "checks were made"
+    for k in (1, 2):
+        assert lazy[k].log == eager[k].log
+        assert set(lazy[k].graph.edges) == set(eager[k].graph.edges)
+        for key, e in eager[k].graph.edges.items():
+            np.testing.assert_array_equal(lazy[k].graph.edges[key].T_ab, e.T_ab)
+        assert len(asked[k]) == len(set(asked[k])), "each keyframe's features computed once"
+        assert 0 < len(asked[k]) < len(agents[k][1])  # only the checked or served ones
+        # a restart keeps what was computed; features_of gives the rest again
+        assert set(lazy[k].state_dict()["own_feats"]) == set(asked[k])
+
+
+def test_a_pair_is_settled_once_no_check_can_follow(agents):
+    """settled(peer): verified, nothing open, and no more checks will be asked (enough
+    edges or the pair's checks spent); a registered pair with checks and edges to go
+    is not."""
+    clock = Clock()
+    mgrs = {k: make(agents, k, clock, check_every_s=0.5) for k in (1, 2)}  # checks come fast
+    assert not mgrs[1].settled(2) and not mgrs[2].settled(1)
+    run(mgrs, clock, rounds=60)
+    for k, m in mgrs.items():
+        assert m.settled(3 - k)
+        clock.t += 1000.0  # time earns checks, but none is asked of a settled pair
+        assert not [o for _, o in m.tick() if o.TYPE == "loop_req"]
+    clock = Clock()
+    more = {k: make(agents, k, clock, max_checks=100, enough_edges=100) for k in (1, 2)}
+    run(more, clock, rounds=10)
+    assert more[1].verified(2) and not more[1].settled(2) and not more[2].settled(1)

@@ -1,4 +1,5 @@
-"""The linger after the sequence serves peers; it ends once the peers live at its start left."""
+"""The linger after the sequence serves peers; it ends once the peers live at its start left,
+or once every peer and this agent hold each other's final state (SlamOver)."""
 
 from __future__ import annotations
 
@@ -54,3 +55,80 @@ def test_a_stop_signal_ends_the_linger(tmp_path):
     d = _daemon(tmp_path, 600.0, first=[2], then=[2])
     d.stop.set()
     assert _linger_s(d) < 10.0
+
+
+class _Held:
+    def __init__(self, version: int):
+        self.version = version
+
+
+class _Loops:
+    def __init__(self, settled: bool):
+        self.is_settled = settled
+
+    def settled(self, peer: int) -> bool:
+        return self.is_settled
+
+
+def _over_daemon(tmp_path, linger_s, held_w, held_p, peer_done, settled=True):
+    """Agent 1, SLAM over (final weights v5, poses v3), peer 2 live throughout; peer 2
+    announced its final weights v7 and poses v4 (and `peer_done`); agent 1 holds
+    held_w / held_p of them. Returns the daemon and the messages it sent."""
+    d = _daemon(tmp_path, linger_s, first=[2], then=[2])
+    sent = []
+    d._send = lambda peer, msg: sent.append((peer, msg))
+    d.loops = _Loops(settled)
+    d._final = (5, 3)
+    rec = d.record(2)
+    rec.weights, rec.pose_version = _Held(held_w), held_p
+    d.endgame.on_slam_over(2, 7, 4, peer_done)
+    return d, sent
+
+
+def test_linger_ends_once_every_peer_and_this_agent_hold_the_final_state(tmp_path):
+    d, sent = _over_daemon(tmp_path, 600.0, held_w=7, held_p=4, peer_done=True)
+    assert _linger_s(d) < 10.0
+    ((peer, msg),) = sent  # it told the peer it holds the peer's final state
+    assert peer == 2 and (msg.weights_version, msg.pose_version, msg.done) == (5, 3, True)
+
+
+def test_linger_goes_on_while_either_side_lacks_the_final_state(tmp_path):
+    """Not the peer's final weights, not its final poses, a registration not settled, or
+    the peer not done: the linger serves its whole length."""
+    for held_w, held_p, peer_done, settled in (
+        (6, 4, True, True),
+        (7, 3, True, True),
+        (7, 4, True, False),
+        (7, 4, False, True),
+    ):
+        d, sent = _over_daemon(tmp_path, 1.0, held_w, held_p, peer_done, settled)
+        assert _linger_s(d) >= 1.0, (held_w, held_p, peer_done, settled)
+        assert [m.done for _, m in sent] == [held_w == 7 and held_p == 4 and settled]
+
+
+def test_the_peers_done_ends_a_lingering_agent(tmp_path):
+    """Lingering, holding the peer's final state: the peer's SlamOver saying done (it now
+    holds this agent's) ends the linger; no fixed wait."""
+    d, sent = _over_daemon(tmp_path, 600.0, held_w=7, held_p=4, peer_done=False)
+    t = threading.Thread(target=d._linger, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 10.0
+    while not sent and time.monotonic() < deadline:  # it has told the peer it is done
+        time.sleep(0.01)
+    assert sent and sent[0][1].done and t.is_alive()
+    d.endgame.on_slam_over(2, 7, 4, True)
+    t.join(10.0)
+    assert not t.is_alive(), "the linger did not end"
+
+
+def test_no_linger_once_every_peer_left_with_the_final_state(tmp_path):
+    """Peer 2 left while this agent was still writing its outputs: if both sides were
+    done when it left, the linger that starts with nobody live ends at once; if this
+    agent lacked its final poses, the linger waits its whole length as before."""
+    for held_p, parted in ((4, True), (3, False)):
+        d, _ = _over_daemon(tmp_path, 1.0 if not parted else 600.0, 7, held_p, True)
+        d.peers = _Peers(first=[], then=[])
+        d.record(2).joins = 1
+        d.endgame.peer_left(2, d._done_with(2))
+        took = _linger_s(d)
+        assert (took < 10.0) if parted else (took >= 1.0), (held_p, took)
