@@ -117,38 +117,50 @@ def visible_mask(
     tol_m: float = 0.03,
     max_width: int = 320,
     far_m: float = 10.0,
+    depth_cache: dict[int, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(N,) bool: the point is in some camera's frustum and not occluded by `occluder`.
 
     poses: camera-to-world (4, 4), OpenCV axes; every `stride`-th is used.
-    An occluder without triangles (a point cloud) occludes nothing.
+    An occluder without triangles (a point cloud) occludes nothing. depth_cache:
+    camera index -> the occluder's (H, W) depth from it, filled as cameras are
+    rendered and read by later calls with the same occluder, cameras and arguments
+    (sample_visible asks in batches: each camera is ray cast once).
     """
     import open3d as o3d
 
     from mcnd.data.synth import mul3
 
     rc = None
-    if occluder.triangles is not None:
-        rc = o3d.t.geometry.RaycastingScene()
-        rc.add_triangles(
+
+    def scene():
+        r = o3d.t.geometry.RaycastingScene()
+        r.add_triangles(
             o3d.core.Tensor(occluder.vertices.astype(np.float32)),
             o3d.core.Tensor(occluder.triangles.astype(np.uint32)),
         )
+        return r
+
+    cache = {} if depth_cache is None else depth_cache
     if intr.width > max_width:
         intr = intr.scaled(max_width, max(1, round(intr.height * max_width / intr.width)))
     W, H = intr.width, intr.height
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     dirs_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
     seen = np.zeros(len(points), bool)
-    for T in poses[::stride]:
+    for ci, T in enumerate(poses[::stride]):
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
         R, c = T[:3, :3], T[:3, 3]
-        if rc is not None:
+        depth = cache.get(ci)
+        if depth is None and occluder.triangles is not None:
+            rc = scene() if rc is None else rc
             rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), mul3(dirs_cam, R)], -1)
-            depth = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        else:
+            depth = cache[ci] = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))[
+                "t_hit"
+            ].numpy()
+        elif depth is None:
             depth = np.full((H, W), np.inf)
         pc = mul3(points[todo] - c, R.T)  # camera coordinates
         z = pc[:, 2]
@@ -240,7 +252,8 @@ def evaluate_mesh(
             raise InputError(gt_g.path, "culling by cameras needs a GT mesh, got a point cloud")
 
         def seen_by(g: Geometry):
-            return lambda p: visible_mask(p, g, intr, poses, stride=cull_stride)
+            cache: dict[int, np.ndarray] = {}  # this occluder's depth per camera, once
+            return lambda p: visible_mask(p, g, intr, poses, stride=cull_stride, depth_cache=cache)
 
         if cull == "both":
             rec_pts, _ = sample_visible(rec_g, points, rng, seen_by(rec_g))

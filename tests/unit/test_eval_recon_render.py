@@ -77,6 +77,29 @@ def test_culling_keeps_what_the_camera_saw():
     assert culled.completion_ratio_pct > 99 and culled.culled == "both"
 
 
+def test_depth_cache_renders_each_camera_once_and_changes_no_mask(tiny_scene):
+    """visible_mask with a depth cache (sample_visible's batches): every camera ray cast
+    once, on the first call; each call's mask equal to an uncached one's."""
+    from mcnd.data.camera import read_camera_file
+    from mcnd.eval.recon import load_geometry, sample_surface
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = read_trajectory(tiny_scene / "agent1" / "traj.txt").poses
+    g = load_geometry(tiny_scene / "mesh.ply")
+    rng = np.random.default_rng(0)
+    cache: dict[int, np.ndarray] = {}
+    for n in (3000, 5000):
+        pts = sample_surface(g, n, rng)
+        cached = visible_mask(pts, g, intr, poses, stride=5, depth_cache=cache)
+        np.testing.assert_array_equal(cached, visible_mask(pts, g, intr, poses, stride=5))
+        assert 0 < cached.sum() < n
+    assert len(cache) == len(poses[::5])  # the cache holds the first call's renders
+    first = {k: v.copy() for k, v in cache.items()}
+    visible_mask(sample_surface(g, 100, rng), g, intr, poses, stride=5, depth_cache=cache)
+    assert all(cache[k] is not None and np.array_equal(cache[k], first[k]) for k in first)
+
+
 def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
     from mcnd.data.camera import read_camera_file
     from mcnd.eval.trajectory import read_trajectory
