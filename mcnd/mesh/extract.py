@@ -2,8 +2,9 @@
 with unobserved space culled (a voxel must lie inside some keyframe frustum, in
 front of or just behind the depth that keyframe observed).
 
-The SDF is evaluated coarse-to-fine: block corners first, then only the voxels
-of blocks near a surface, so a room at 2 cm costs a fraction of its full grid.
+The SDF is evaluated coarse-to-fine: block corners first, then the corners of
+the half-size sub-blocks inside the blocks near a surface, then only the voxels
+of sub-blocks near a surface, so a room at 2 cm costs a fraction of its full grid.
 """
 
 from __future__ import annotations
@@ -119,6 +120,24 @@ def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
     return out
 
 
+def block_voxels(active: np.ndarray, idx: list[np.ndarray], dims: list[int]) -> np.ndarray:
+    """(Bx, By, Bz) bool blocks, block b of axis d spanning voxels idx[d][b]..idx[d][b + 1]
+    (idx[d]: increasing corner indices from 0 to dims[d] - 1) -> dims bool: the voxels of
+    the active blocks, their faces included."""
+    owners = []
+    for c, n in zip(idx, dims, strict=True):
+        i = np.arange(n)
+        b = (np.searchsorted(c, i, side="right") - 1).clip(0, len(c) - 2)
+        # voxel i lies in block b; on a corner between two blocks, also in block b - 1
+        owners.append((b, np.where((i == c[b]) & (b > 0), b - 1, b)))
+    out = np.zeros(dims, bool)
+    for bx in owners[0]:
+        for by in owners[1]:
+            for bz in owners[2]:
+                out |= active[np.ix_(bx, by, bz)]
+    return out
+
+
 def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
     return [np.arange(lo, hi + 1e-9, voxel) for lo, hi in zip(box.lo, box.hi, strict=True)]
 
@@ -135,12 +154,17 @@ def extract_mesh(
     block: int = 4,
     chunk: int = 65536,
     device: torch.device | str = "cpu",
+    sub_near: float = 0.45,
 ) -> Mesh:
     """Marching cubes of sdf_fn's zero level inside `box` at `voxel` metres.
 
     sdf_fn: (M, 3) world -> (M,) sdf (any positive scale, 0 at surfaces);
     color_fn: (M, 3) world -> (M, 3) rgb or None; views: cull unobserved
     voxels; keep: (M, 3) -> (M,) bool extra mask (inside some submap box).
+    block: voxels a coarse block spans (a block is active when a corner has
+    |sdf| < 0.95 or its corners' signs differ); an even block is split into
+    sub-blocks of block // 2, active when a corner has |sdf| < sub_near or their
+    signs differ (0: no sub-blocks, every voxel of an active block evaluated).
     """
     from skimage.measure import marching_cubes
 
@@ -186,10 +210,26 @@ def extract_mesh(
         for c, n in zip(cidx, dims, strict=True)
     ]
     vol = cs[np.ix_(*near_c)].astype(np.float32)
-    mask = np.zeros(dims, bool)
-    for bi, bj, bk in np.argwhere(dil):
-        sl = tuple(slice(c[b], c[b + 1] + 1) for c, b in zip(cidx, (bi, bj, bk), strict=True))
-        mask[sl] = True
+    mask = block_voxels(dil, cidx, dims)
+    half = block // 2
+    if sub_near > 0 and half >= 1 and block % 2 == 0 and mask.any():
+        # sub-blocks: their corners (a refinement of the block corners) in the active blocks,
+        # then the voxels of the sub-blocks near a surface only
+        sidx = [np.unique(np.r_[np.arange(0, n, half), n - 1]) for n in dims]
+        need = mask[np.ix_(*sidx)]
+        ss = np.full(need.shape, np.nan, np.float32)
+        pos_c = [np.searchsorted(si, ci) for si, ci in zip(sidx, cidx, strict=True)]
+        ss[np.ix_(*pos_c)] = cs  # the block corners are sub-block corners: known
+        todo = need & np.isnan(ss)
+        st = np.argwhere(todo)
+        ss[todo] = evaluate(np.stack([axes[d][sidx[d][st[:, d]]] for d in range(3)], -1))
+        s_act = corners_any(np.abs(ss) < sub_near) | (corners_any(ss > 0) & corners_any(ss <= 0))
+        near_s = [
+            np.searchsorted(c, np.arange(n) - half / 2).clip(0, len(c) - 1)
+            for c, n in zip(sidx, dims, strict=True)
+        ]
+        vol[mask] = ss[np.ix_(*near_s)][mask]  # in active blocks: the nearest sub-block corner
+        mask = block_voxels(s_act, sidx, dims)
     sel = np.argwhere(mask)
     if len(sel) == 0:
         return Mesh.concat([])

@@ -64,3 +64,32 @@ def test_extract_mesh_equals_fully_culled_mesh(seed):
     assert len(mesh.faces) > 100
     np.testing.assert_allclose(mesh.vertices, v_ref, atol=1e-9)
     np.testing.assert_array_equal(mesh.faces, f_ref)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sub_blocks_give_the_same_mesh_for_fewer_sdf_queries(seed):
+    """The sub-block level (half-size blocks inside the active ones) evaluates far fewer
+    voxels and gives the mesh of every voxel of the active blocks evaluated (sub_near=0),
+    here on bumpy spheres at 2 cm with a 10 cm truncation (as the pipeline's)."""
+    rng = np.random.default_rng(seed)
+    centres = torch.as_tensor(rng.uniform(-0.3, 0.3, (2, 3)), dtype=torch.float32)
+    k = torch.as_tensor(rng.uniform(8, 16, 3), dtype=torch.float32)
+
+    def sdf_fn(p):  # two bumpy spheres, in truncation units (0.1 m)
+        d = (p[:, None] - centres[None]).norm(dim=-1).min(1).values - 0.25
+        return (d + 0.02 * torch.sin(p * k).sum(-1)) / 0.1
+
+    calls = {"points": 0}
+
+    def counted(p):
+        calls["points"] += p.shape[0]
+        return sdf_fn(p)
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))
+    ref = extract_mesh(counted, None, box, 0.02, sub_near=0.0)
+    n_ref, calls["points"] = calls["points"], 0
+    mesh = extract_mesh(counted, None, box, 0.02)
+    assert len(ref.faces) > 1000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
+    assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
