@@ -162,15 +162,19 @@ def visible_mask(
             ].numpy()
         elif depth is None:
             depth = np.full((H, W), np.inf)
-        pc = mul3(points[todo] - c, R.T)  # camera coordinates
-        z = pc[:, 2]
-        front = (z > 1e-3) & (z < far_m)
-        zs = np.where(front, z, 1.0)
-        pu = np.round(intr.fx * pc[:, 0] / zs + intr.cx).astype(np.int64)
-        pv = np.round(intr.fy * pc[:, 1] / zs + intr.cy).astype(np.int64)
-        inside = front & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
-        idx = np.flatnonzero(inside)
-        d = depth[pv[idx], pu[idx]]
+        # camera coordinates, as mul3(points - c, R.T) computes them, the depth first: x and
+        # y only for the points in front (most of a room is behind or beside a camera)
+        q = points[todo] - c
+        z = q[:, 0] * R[0, 2] + q[:, 1] * R[1, 2] + q[:, 2] * R[2, 2]
+        fr = np.flatnonzero((z > 1e-3) & (z < far_m))
+        q, zf = q[fr], z[fr]
+        x = q[:, 0] * R[0, 0] + q[:, 1] * R[1, 0] + q[:, 2] * R[2, 0]
+        y = q[:, 0] * R[0, 1] + q[:, 1] * R[1, 1] + q[:, 2] * R[2, 1]
+        pu = np.round(intr.fx * x / zf + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * y / zf + intr.cy).astype(np.int64)
+        inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        idx = fr[inside]
+        d = depth[pv[inside], pu[inside]]
         ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
         seen[todo[idx[ok]]] = True
     return seen

@@ -100,6 +100,37 @@ def test_depth_cache_renders_each_camera_once_and_changes_no_mask(tiny_scene):
     assert all(cache[k] is not None and np.array_equal(cache[k], first[k]) for k in first)
 
 
+def test_visible_mask_equals_the_full_projection(tiny_scene):
+    """Depth first, x and y only in front: the same mask as projecting every point with
+    mul3 (the former code, kept here as the reference), cameras inside a room."""
+    from mcnd.data.camera import read_camera_file
+    from mcnd.data.synth import mul3
+    from mcnd.eval.recon import load_geometry, sample_surface
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = read_trajectory(tiny_scene / "agent2" / "traj.txt").poses[::5]
+    g = load_geometry(tiny_scene / "mesh.ply")
+    pts = sample_surface(g, 20000, np.random.default_rng(1))
+    cache: dict[int, np.ndarray] = {}
+    got = visible_mask(pts, g, intr, poses, stride=1, depth_cache=cache)
+    W, H = intr.width, intr.height
+    ref = np.zeros(len(pts), bool)
+    for i, T in enumerate(poses):
+        pc = mul3(pts - T[:3, 3], T[:3, :3].T)
+        z = pc[:, 2]
+        front = (z > 1e-3) & (z < 10.0)
+        zs = np.where(front, z, 1.0)
+        pu = np.round(intr.fx * pc[:, 0] / zs + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * pc[:, 1] / zs + intr.cy).astype(np.int64)
+        idx = np.flatnonzero(front & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H))
+        d = cache[i][pv[idx], pu[idx]]
+        ok = ~np.isfinite(d) | (z[idx] <= d + 0.03 + 1.5 * z[idx] / intr.fx)
+        ref[idx[ok]] = True
+    assert 0 < got.sum() < len(pts)
+    np.testing.assert_array_equal(got, ref)
+
+
 def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
     from mcnd.data.camera import read_camera_file
     from mcnd.eval.trajectory import read_trajectory
