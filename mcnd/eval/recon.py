@@ -117,48 +117,64 @@ def visible_mask(
     tol_m: float = 0.03,
     max_width: int = 320,
     far_m: float = 10.0,
+    depth_cache: dict[int, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(N,) bool: the point is in some camera's frustum and not occluded by `occluder`.
 
     poses: camera-to-world (4, 4), OpenCV axes; every `stride`-th is used.
-    An occluder without triangles (a point cloud) occludes nothing.
+    An occluder without triangles (a point cloud) occludes nothing. depth_cache:
+    camera index -> the occluder's (H, W) depth from it, filled as cameras are
+    rendered and read by later calls with the same occluder, cameras and arguments
+    (sample_visible asks in batches: each camera is ray cast once).
     """
     import open3d as o3d
 
     from mcnd.data.synth import mul3
 
     rc = None
-    if occluder.triangles is not None:
-        rc = o3d.t.geometry.RaycastingScene()
-        rc.add_triangles(
+
+    def scene():
+        r = o3d.t.geometry.RaycastingScene()
+        r.add_triangles(
             o3d.core.Tensor(occluder.vertices.astype(np.float32)),
             o3d.core.Tensor(occluder.triangles.astype(np.uint32)),
         )
+        return r
+
+    cache = {} if depth_cache is None else depth_cache
     if intr.width > max_width:
         intr = intr.scaled(max_width, max(1, round(intr.height * max_width / intr.width)))
     W, H = intr.width, intr.height
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     dirs_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
     seen = np.zeros(len(points), bool)
-    for T in poses[::stride]:
+    for ci, T in enumerate(poses[::stride]):
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
         R, c = T[:3, :3], T[:3, 3]
-        if rc is not None:
+        depth = cache.get(ci)
+        if depth is None and occluder.triangles is not None:
+            rc = scene() if rc is None else rc
             rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), mul3(dirs_cam, R)], -1)
-            depth = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        else:
+            depth = cache[ci] = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))[
+                "t_hit"
+            ].numpy()
+        elif depth is None:
             depth = np.full((H, W), np.inf)
-        pc = mul3(points[todo] - c, R.T)  # camera coordinates
-        z = pc[:, 2]
-        front = (z > 1e-3) & (z < far_m)
-        zs = np.where(front, z, 1.0)
-        pu = np.round(intr.fx * pc[:, 0] / zs + intr.cx).astype(np.int64)
-        pv = np.round(intr.fy * pc[:, 1] / zs + intr.cy).astype(np.int64)
-        inside = front & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
-        idx = np.flatnonzero(inside)
-        d = depth[pv[idx], pu[idx]]
+        # camera coordinates, as mul3(points - c, R.T) computes them, the depth first: x and
+        # y only for the points in front (most of a room is behind or beside a camera)
+        q = points[todo] - c
+        z = q[:, 0] * R[0, 2] + q[:, 1] * R[1, 2] + q[:, 2] * R[2, 2]
+        fr = np.flatnonzero((z > 1e-3) & (z < far_m))
+        q, zf = q[fr], z[fr]
+        x = q[:, 0] * R[0, 0] + q[:, 1] * R[1, 0] + q[:, 2] * R[2, 0]
+        y = q[:, 0] * R[0, 1] + q[:, 1] * R[1, 1] + q[:, 2] * R[2, 1]
+        pu = np.round(intr.fx * x / zf + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * y / zf + intr.cy).astype(np.int64)
+        inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        idx = fr[inside]
+        d = depth[pv[inside], pu[inside]]
         ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
         seen[todo[idx[ok]]] = True
     return seen
@@ -240,7 +256,8 @@ def evaluate_mesh(
             raise InputError(gt_g.path, "culling by cameras needs a GT mesh, got a point cloud")
 
         def seen_by(g: Geometry):
-            return lambda p: visible_mask(p, g, intr, poses, stride=cull_stride)
+            cache: dict[int, np.ndarray] = {}  # this occluder's depth per camera, once
+            return lambda p: visible_mask(p, g, intr, poses, stride=cull_stride, depth_cache=cache)
 
         if cull == "both":
             rec_pts, _ = sample_visible(rec_g, points, rng, seen_by(rec_g))

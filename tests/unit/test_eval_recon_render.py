@@ -77,6 +77,60 @@ def test_culling_keeps_what_the_camera_saw():
     assert culled.completion_ratio_pct > 99 and culled.culled == "both"
 
 
+def test_depth_cache_renders_each_camera_once_and_changes_no_mask(tiny_scene):
+    """visible_mask with a depth cache (sample_visible's batches): every camera ray cast
+    once, on the first call; each call's mask equal to an uncached one's."""
+    from mcnd.data.camera import read_camera_file
+    from mcnd.eval.recon import load_geometry, sample_surface
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = read_trajectory(tiny_scene / "agent1" / "traj.txt").poses
+    g = load_geometry(tiny_scene / "mesh.ply")
+    rng = np.random.default_rng(0)
+    cache: dict[int, np.ndarray] = {}
+    for n in (3000, 5000):
+        pts = sample_surface(g, n, rng)
+        cached = visible_mask(pts, g, intr, poses, stride=5, depth_cache=cache)
+        np.testing.assert_array_equal(cached, visible_mask(pts, g, intr, poses, stride=5))
+        assert 0 < cached.sum() < n
+    assert len(cache) == len(poses[::5])  # the cache holds the first call's renders
+    first = {k: v.copy() for k, v in cache.items()}
+    visible_mask(sample_surface(g, 100, rng), g, intr, poses, stride=5, depth_cache=cache)
+    assert all(cache[k] is not None and np.array_equal(cache[k], first[k]) for k in first)
+
+
+def test_visible_mask_equals_the_full_projection(tiny_scene):
+    """Depth first, x and y only in front: the same mask as projecting every point with
+    mul3 (the former code, kept here as the reference), cameras inside a room."""
+    from mcnd.data.camera import read_camera_file
+    from mcnd.data.synth import mul3
+    from mcnd.eval.recon import load_geometry, sample_surface
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = read_trajectory(tiny_scene / "agent2" / "traj.txt").poses[::5]
+    g = load_geometry(tiny_scene / "mesh.ply")
+    pts = sample_surface(g, 20000, np.random.default_rng(1))
+    cache: dict[int, np.ndarray] = {}
+    got = visible_mask(pts, g, intr, poses, stride=1, depth_cache=cache)
+    W, H = intr.width, intr.height
+    ref = np.zeros(len(pts), bool)
+    for i, T in enumerate(poses):
+        pc = mul3(pts - T[:3, 3], T[:3, :3].T)
+        z = pc[:, 2]
+        front = (z > 1e-3) & (z < 10.0)
+        zs = np.where(front, z, 1.0)
+        pu = np.round(intr.fx * pc[:, 0] / zs + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * pc[:, 1] / zs + intr.cy).astype(np.int64)
+        idx = np.flatnonzero(front & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H))
+        d = cache[i][pv[idx], pu[idx]]
+        ok = ~np.isfinite(d) | (z[idx] <= d + 0.03 + 1.5 * z[idx] / intr.fx)
+        ref[idx[ok]] = True
+    assert 0 < got.sum() < len(pts)
+    np.testing.assert_array_equal(got, ref)
+
+
 def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
     from mcnd.data.camera import read_camera_file
     from mcnd.eval.trajectory import read_trajectory
