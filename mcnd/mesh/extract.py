@@ -155,6 +155,7 @@ def extract_mesh(
     chunk: int = 65536,
     device: torch.device | str = "cpu",
     sub_near: float = 0.45,
+    max_voxels: int = 4_000_000,
 ) -> Mesh:
     """Marching cubes of sdf_fn's zero level inside `box` at `voxel` metres.
 
@@ -165,13 +166,68 @@ def extract_mesh(
     |sdf| < 0.95 or its corners' signs differ); an even block is split into
     sub-blocks of block // 2, active when a corner has |sdf| < sub_near or their
     signs differ (0: no sub-blocks, every voxel of an active block evaluated).
+    max_voxels: a larger grid is cut along x into slabs of at most about this
+    many voxels, whole blocks thick, sharing their boundary planes; each is
+    meshed on its own (memory is bounded by a slab, not the room) and the
+    vertices on the shared planes are welded: one surface.
     """
-    from skimage.measure import marching_cubes
-
     axes = _grid_axes(box, voxel)
     dims = [len(a) for a in axes]
     if min(dims) < 2:
         return Mesh.concat([])
+    step = max(block, (max_voxels // (dims[1] * dims[2])) // block * block)
+    parts, planes = [], []
+    for s in range(0, dims[0] - 1, step):
+        e = min(s + step, dims[0] - 1)
+        slab = [axes[0][s : e + 1], axes[1], axes[2]]
+        parts.append(
+            _extract_grid(
+                sdf_fn,
+                color_fn,
+                slab,
+                voxel,
+                views,
+                truncation,
+                keep,
+                block,
+                chunk,
+                device,
+                sub_near,
+            )  # fmt: skip
+        )
+        if e < dims[0] - 1:
+            planes.append(axes[0][e])
+    return _weld(Mesh.concat(parts), planes, voxel) if len(parts) > 1 else parts[0]
+
+
+def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
+    """Merge the vertices that two slabs both made on their shared planes x = planes[i]
+    (the same grid edges, so the same points up to rounding); faces reindexed."""
+    v = mesh.vertices
+    if not len(v) or not planes:
+        return mesh
+    tol = 1e-4 * voxel
+    on = np.zeros(len(v), bool)
+    for x in planes:
+        on |= np.abs(v[:, 0] - x) < tol
+    idx = np.arange(len(v))
+    sel = np.flatnonzero(on)
+    if len(sel):
+        key = np.round(v[sel] / tol).astype(np.int64)
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        idx[sel] = sel[first[inv.reshape(-1)]]
+    used, new_idx = np.unique(idx, return_inverse=True)
+    faces = new_idx.reshape(-1)[mesh.faces].astype(np.int32)
+    return Mesh(v[used], faces, mesh.colors[used])
+
+
+def _extract_grid(
+    sdf_fn, color_fn, axes, voxel, views, truncation, keep, block, chunk, device, sub_near
+) -> Mesh:
+    """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
+    from skimage.measure import marching_cubes
+
+    dims = [len(a) for a in axes]
 
     def evaluate(pts: np.ndarray) -> np.ndarray:
         out = []
@@ -258,7 +314,7 @@ def extract_mesh(
         verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(voxel,) * 3, mask=mc_mask)
     except (ValueError, RuntimeError):
         return Mesh.concat([])
-    verts = verts + box.lo
+    verts = verts + np.array([a[0] for a in axes])
     if len(faces) == 0:
         return Mesh.concat([])
     colors = np.full((len(verts), 3), 0.5)

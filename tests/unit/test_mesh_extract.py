@@ -93,3 +93,41 @@ def test_sub_blocks_give_the_same_mesh_for_fewer_sdf_queries(seed):
     np.testing.assert_array_equal(mesh.vertices, ref.vertices)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
+
+
+def _lexsorted(a: np.ndarray) -> np.ndarray:
+    """Rows in lexicographic order of their coordinates rounded to 1e-7 (ties robust to
+    rounding: points on one grid plane share x up to the last bits)."""
+    k = np.round(a / 1e-7).astype(np.int64)
+    return a[np.lexsort(k.T[::-1])]
+
+
+@pytest.mark.parametrize("layers", [4, 12])
+def test_slabs_give_one_welded_surface_equal_to_the_whole_grid(layers):
+    """A grid cut into slabs (max_voxels) meshes slab by slab, each SDF call within its
+    slab, and welds the shared planes: the same vertices and faces as the whole grid."""
+    rng = np.random.default_rng(3)
+    centres = torch.as_tensor(rng.uniform(-0.3, 0.3, (2, 3)), dtype=torch.float32)
+
+    def sdf_fn(p):
+        d = (p[:, None] - centres[None]).norm(dim=-1).min(1).values - 0.25
+        return (d + 0.02 * torch.sin(p * 11.0).sum(-1)) / 0.1
+
+    spans = []
+
+    def spanned(p):
+        spans.append(float(p[:, 0].max() - p[:, 0].min()) if len(p) else 0.0)
+        return sdf_fn(p)
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))  # 71^3 voxels at 2 cm
+    ref = extract_mesh(sdf_fn, None, box, 0.02)
+    mesh = extract_mesh(spanned, None, box, 0.02, max_voxels=71 * 71 * layers)
+    assert max(spans) <= layers * 0.02 + 1e-6  # every query stayed within one slab
+    assert len(ref.faces) > 1000
+    assert len(mesh.vertices) == len(ref.vertices)  # the planes' vertices welded, once each
+    assert len(mesh.faces) == len(ref.faces)
+    np.testing.assert_allclose(_lexsorted(mesh.vertices), _lexsorted(ref.vertices), atol=1e-6)
+    cm, cr = (m.vertices[m.faces].mean(1) for m in (mesh, ref))
+    np.testing.assert_allclose(_lexsorted(cm), _lexsorted(cr), atol=1e-6)
+    # welded: no two vertices at one point
+    assert len(np.unique(np.round(mesh.vertices / 1e-6), axis=0)) == len(mesh.vertices)
