@@ -633,16 +633,19 @@ class Tracker:
         return G[1].cpu().numpy(), f_kc, f_ck
 
     def _geo_term(
-        self, frames: list[_PhotoFrame | None], ii, jj, keep: bool = True
+        self, frames: list[_PhotoFrame | None], ii, jj, keep: bool | list[bool] = True
     ) -> dba.GeoTerm | None:
         """The depth term over `frames` (their photometric points against each other's
         sensor depth), or None when it is off or a frame has no depth kept. Used by the
         window BA: there it fixes what noisy flow on weak texture cannot (bench/tracking.py
-        --sweep); in the per-frame motion-only solve it gained nothing for 40 % more time."""
+        --sweep); in the per-frame motion-only solve it gained nothing for 40 % more time.
+        keep: hold each frame's depth image for the next use (one bool, or one a frame):
+        only the window's keyframes do, the others would hold theirs for the whole run."""
         if self.geo_weight <= 0 or any(f is None or f.depth_mm is None for f in frames):
             return None
+        keeps = [keep] * len(frames) if isinstance(keep, bool) else list(keep)
         return dba.GeoTerm(
-            torch.cat([f.geo_image(keep).to(self.dev) for f in frames]),
+            torch.cat([f.geo_image(k).to(self.dev) for f, k in zip(frames, keeps, strict=True)]),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
@@ -772,6 +775,7 @@ class Tracker:
                 [self.kfs[i].photo for i in ids],
                 torch.tensor([local[i] for i, _ in keys], device=self.dev),
                 torch.tensor([local[j] for _, j in keys], device=self.dev),
+                keep=[i in win for i in ids],  # loop-joined historical keyframes: not kept
             ),
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]

@@ -82,6 +82,15 @@ def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
         results = [tracker.track(f) for f in frames]
         traj = tracker.trajectory()
         drift = ate(Trajectory(traj), gt, align="origin").rmse_cm
+        # memory: only the window's keyframes hold their derived (photometric, depth-term)
+        # images; keyframes joined to a window BA by loop edges held their depth image for
+        # the rest of the run (~0.5 MB a keyframe at 160x120 in a 600-frame soak)
+        held = [
+            n
+            for n, kf in enumerate(tracker.kfs[: -tracker.window])
+            if kf.photo is not None and (kf.photo.image is not None or kf.photo.geo is not None)
+        ]
+        assert not held, held
         return tracker.stats, results, drift, ate(Trajectory(traj), gt).rmse_cm
 
     stats, results, drift, rmse = run(True)
