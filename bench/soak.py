@@ -76,17 +76,18 @@ def exit_codes(log: Path, n: int) -> dict[int, int | None]:
 def rss_summary(s: list, warmup: int, n_frames: int) -> dict:
     """RSS at warm-up / end of the SLAM loop, slope MB per 100 frames, the curve by 100 frames.
 
-    s: sample_daemons' samples of one daemon. The SLAM loop's samples: state running up
-    to the first at its last frame (after it: the end-of-run mesh and evaluation, then
-    the linger, whose RSS is `final_mb` / in `peak_mb`)."""
+    s: sample_daemons' samples of one daemon. The SLAM loop's samples: state running
+    before its last frame is done (from then on, still "running", the pipeline writes
+    its outputs: the end-of-run mesh and evaluation; then the linger; their RSS is in
+    `final_mb` / `peak_mb`)."""
     import numpy as np
 
     run = []
     for x in s:
         if x[2] == "running":
-            run.append(x)
             if x[1] >= n_frames:
                 break
+            run.append(x)
     after = [x for x in run if x[1] >= warmup]
     res: dict = {"samples": len(s), "peak_mb": max((x[3] for x in s), default=None)}
     if after:
