@@ -28,6 +28,7 @@ class Stopwatch:
         self.wall: dict[str, float] = defaultdict(float)
         self.cpu: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
+        self.points: dict[str, int] = defaultdict(int)  # rows of the first argument
 
     def wrap(self, name, fn):
         def timed(*a, **k):
@@ -38,6 +39,7 @@ class Stopwatch:
                 self.wall[name] += time.perf_counter() - t0
                 self.cpu[name] += time.process_time() - c0
                 self.calls[name] += 1
+                self.points[name] += int(getattr(a[0], "shape", (0,))[0]) if a else 0
 
         return timed
 
@@ -48,6 +50,8 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=None, help="default: mapping.mesh_voxel_m")
     ap.add_argument("--out", type=Path, default=Path("/tmp/mcnd_bench_mesh.ply"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cull-blocks", type=int, default=None, help="extract_mesh's (0: off)")
+    ap.add_argument("--sub-near", type=float, default=None, help="extract_mesh's sub_near")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
 
@@ -85,11 +89,23 @@ def main() -> None:
     lo, hi = np.maximum(lo, pts.min(0) - 2 * voxel), np.minimum(hi, pts.max(0) + 2 * voxel)
     boxes = chain.boxes
 
+    opts = {}
+    if a.cull_blocks is not None:
+        opts["cull_blocks"] = a.cull_blocks
+    if a.sub_near is not None:
+        opts["sub_near"] = a.sub_near
     sw = Stopwatch()
     sdf_fn = sw.wrap("sdf", lambda p: chain.query(p, with_color=False).sdf)
     color_fn = sw.wrap("colour", lambda p: chain.query(p).rgb)
     keep = sw.wrap("keep", lambda p: torch.stack([b.depth_inside(p) >= 0 for b in boxes]).any(0))
-    real_mask, real_mc = ex.observed_mask, None
+    real_mask, real_balls, real_table, real_mc = (
+        ex.observed_mask,
+        ex.balls_observed,
+        ex.ball_views,
+        None,
+    )
+    ex.ball_views = sw.wrap("group views", real_table)
+    ex.balls_observed = sw.wrap("block culling", real_balls)
     ex.observed_mask = sw.wrap("view culling", real_mask)
     import skimage.measure
 
@@ -106,22 +122,27 @@ def main() -> None:
                 views,
                 cfg.mapping.truncation_m,
                 keep=keep if len(boxes) > 1 else None,
+                **opts,
             )
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         ex.observed_mask, skimage.measure.marching_cubes = real_mask, real_mc
+        ex.balls_observed, ex.ball_views = real_balls, real_table
     mesh.write_ply(a.out)
     dims = np.ceil((hi - lo) / voxel).astype(int) + 1
     print(
         f"{a.agent_dir}: voxel {voxel} m, grid {dims.tolist()} ({np.prod(dims) / 1e6:.1f} M voxels),"
         f" {len(kf['ids'])} keyframe views, {len(mesh.vertices)} vertices -> {a.out}"
     )
-    print(f"  {'stage':<16}{'calls':>6}{'wall s':>9}{'CPU s':>9}")
+    print(f"  {'stage':<16}{'calls':>6}{'points':>11}{'wall s':>9}{'CPU s':>9}")
     for name in sw.wall:
-        print(f"  {name:<16}{sw.calls[name]:>6}{sw.wall[name]:>9.2f}{sw.cpu[name]:>9.2f}")
+        print(
+            f"  {name:<16}{sw.calls[name]:>6}{sw.points[name]:>11}"
+            f"{sw.wall[name]:>9.2f}{sw.cpu[name]:>9.2f}"
+        )
     rest_w, rest_c = wall - sum(sw.wall.values()), cpu - sum(sw.cpu.values())
-    print(f"  {'rest (numpy)':<16}{'':>6}{rest_w:>9.2f}{rest_c:>9.2f}")
-    print(f"  {'total':<16}{'':>6}{wall:>9.2f}{cpu:>9.2f}")
+    print(f"  {'rest (numpy)':<16}{'':>17}{rest_w:>9.2f}{rest_c:>9.2f}")
+    print(f"  {'total':<16}{'':>17}{wall:>9.2f}{cpu:>9.2f}")
 
 
 if __name__ == "__main__":

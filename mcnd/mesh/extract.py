@@ -74,30 +74,212 @@ class ViewSet:
     offset: int
 
 
-def observed_mask(points: torch.Tensor, views: ViewSet, truncation: float) -> torch.Tensor:
-    """(N, 3) world points -> (N,) bool: inside some view's frustum with valid depth there
-    and no further than depth + truncation (space behind observed surfaces is unseen)."""
-    N = points.shape[0]
-    seen = torch.zeros(N, dtype=torch.bool, device=points.device)
-    todo = torch.arange(N, device=points.device)  # points not yet seen by any view
-    h, w = views.depth.shape[1:]
-    for i in range(views.w2c.shape[0]):
+def spread_order(n: int) -> np.ndarray:
+    """(n,) a permutation of range(n) that visits it coarse to fine (the van der Corput
+    order: 0, n/2, n/4, 3n/4, ...): keyframes far apart in time first, so that an early
+    exit over views meets a view that sees a point after a few tries, not after the
+    whole stretch of the trajectory that looked elsewhere."""
+    bits = max(1, int(np.ceil(np.log2(max(n, 2)))))
+    i = np.arange(n)
+    rev = np.zeros(n, np.int64)
+    for b in range(bits):
+        rev |= ((i >> b) & 1) << (bits - 1 - b)
+    return np.argsort(rev, kind="stable")
+
+
+@dataclass
+class ViewHints:
+    """The views worth trying for each of N points: group (N,) long, the point's group;
+    table (G, V) bool, the views that may observe some point of each group (from
+    ball_views: the others are known to see none of it)."""
+
+    group: torch.Tensor
+    table: torch.Tensor
+
+
+def _first_views(
+    n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
+) -> torch.Tensor:
+    """(n,) bool: some view passes test(idx (M,) long, vs (B,) long views) -> (M, B) bool
+    for the item. Views in spread_order, `batch` at a time, each batch tried only on the
+    items no earlier view passed (and, with hints, only where the item's group allows)."""
+    seen = torch.zeros(n, dtype=torch.bool, device=dev)
+    todo = torch.arange(n, device=dev)  # items not yet passed by any view
+    order = torch.as_tensor(spread_order(views.w2c.shape[0]), device=dev)
+    for j in range(0, len(order), batch):
         if todo.numel() == 0:
             break
-        p = points[todo]
-        pc = p @ views.w2c[i, :3, :3].T + views.w2c[i, :3, 3]
-        z = pc[:, 2]
+        vs = order[j : j + batch]
+        sub, allowed = todo, None
+        if hints is not None:
+            allowed = hints.table[hints.group[todo][:, None], vs[None, :]]  # (M, B)
+            rows = allowed.any(1)
+            sub, allowed = todo[rows], allowed[rows]
+            if sub.numel() == 0:
+                continue
+        ok = test(sub, vs)
+        if allowed is not None:
+            ok &= allowed
+        passed = ok.any(1)
+        if bool(passed.any()):
+            seen[sub[passed]] = True
+            todo = todo[~seen[todo]]
+    return seen
+
+
+def _to_cam(p: torch.Tensor, views: ViewSet, vs: torch.Tensor) -> torch.Tensor:
+    """(M, 3) world points, (B,) view indices -> (M, B, 3) in those cameras."""
+    return torch.einsum("mk,bjk->mbj", p, views.w2c[vs, :3, :3]) + views.w2c[vs, :3, 3]
+
+
+def observed_mask(
+    points: torch.Tensor, views: ViewSet, truncation: float, hints: ViewHints | None = None
+) -> torch.Tensor:
+    """(N, 3) world points -> (N,) bool: inside some view's frustum with valid depth there
+    and no further than depth + truncation (space behind observed surfaces is unseen).
+    hints: only the views they allow are tried for each point (the same result when
+    they are conservative, as ball_views' are)."""
+    h, w = views.depth.shape[1:]
+    depth = views.depth.reshape(-1)
+
+    def test(idx, vs):
+        pc = _to_cam(points[idx], views, vs)
+        z = pc[..., 2]
         zs = z.clamp(min=1e-6)
-        u = (pc[:, 0] / zs * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
-        v = (pc[:, 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
+        u = (pc[..., 0] / zs * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
+        v = (pc[..., 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
         ui, vi = u.round().long(), v.round().long()
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        d = torch.zeros_like(z)
-        d[inside] = views.depth[i][vi[inside], ui[inside]]
-        ok = inside & (d > 0) & (z <= d + truncation)
-        seen[todo[ok]] = True
-        todo = todo[~ok]
-    return seen
+        flat = (vs[None, :] * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
+        d = torch.where(inside, depth[flat], torch.zeros_like(z))
+        return inside & (d > 0) & (z <= d + truncation)
+
+    return _first_views(points.shape[0], views, test, hints, points.device)
+
+
+@dataclass
+class PooledDepth:
+    """Max-pooled depth of a ViewSet: maps (L, V, h, w), at level l the largest depth
+    within levels[l] pixels of each pixel (a (2 k + 1)^2 window clipped to the image);
+    whole (V,), the largest depth of each view."""
+
+    levels: tuple[int, ...]
+    maps: torch.Tensor
+    whole: torch.Tensor
+
+    @staticmethod
+    def of(depth: torch.Tensor, levels: tuple[int, ...] = (1, 2, 4, 8, 16, 32)) -> PooledDepth:
+        d = depth.float()
+        maps = [_window_max(_window_max(d, k, 1), k, 2) for k in levels]  # separable
+        return PooledDepth(tuple(levels), torch.stack(maps), d.amax((1, 2)))
+
+
+def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
+    """x's largest value within k places along dim (a window of 2 k + 1, clipped to x),
+    from a sparse table: the maxima of runs of 2^j, then two overlapping runs."""
+    n = x.shape[dim]
+    pad = [0, 0] * (x.dim() - 1 - dim) + [k, k]
+    xp = torch.nn.functional.pad(x, pad, value=-torch.inf)  # (.., n + 2 k, ..) along dim
+    run, j = xp, 1
+    while 2 * j <= 2 * k + 1:  # run[i]: the max of xp[i : i + 2 j] once doubled
+        m = run.shape[dim] - j
+        run = torch.maximum(run.narrow(dim, 0, m), run.narrow(dim, j, m))
+        j *= 2
+    # window [i, i + 2 k] of xp = runs of j starting at i and at i + 2 k + 1 - j
+    return torch.maximum(run.narrow(dim, 0, n), run.narrow(dim, 2 * k + 1 - j, n))
+
+
+def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
+    """test(idx (M,) long, vs (B,) long views) -> (M, B) bool for balls_observed and
+    ball_views."""
+    dev = centres.device
+    L, V = len(pooled.levels), views.w2c.shape[0]
+    h, w = views.depth.shape[1:]
+    ks = torch.as_tensor(pooled.levels, dtype=torch.float32, device=dev)
+    maps = pooled.maps.reshape(-1)
+    fx, fy = float(views.K[0, 0]) / views.stride, float(views.K[1, 1]) / views.stride
+    cx = (float(views.K[0, 2]) - views.offset) / views.stride
+    cy = (float(views.K[1, 2]) - views.offset) / views.stride
+    # the frustum's side planes through the borders of the pixels' squares (inward
+    # normals, unit length): a ball wholly outside one is outside the image
+    sides = torch.tensor(
+        [[fx, 0, cx + 0.5], [-fx, 0, w - 0.5 - cx], [0, fy, cy + 0.5], [0, -fy, h - 0.5 - cy]],
+        dtype=torch.float32,
+        device=dev,
+    )
+    sides = sides / sides.norm(dim=-1, keepdim=True)
+    reach = radius * (1 + 1e-5) + 1e-6
+
+    def test(idx, vs):
+        pc = _to_cam(centres[idx], views, vs)
+        x, y, z = pc.unbind(-1)
+        ok = ((pc @ sides.T) >= -reach).all(-1) & (z > -reach)
+        front = z > radius
+        zs = torch.where(front, z, torch.ones_like(z))
+        gap = (zs - radius).clamp(min=1e-6)
+        r_px = torch.maximum(fx * (1 + x.abs() / zs), fy * (1 + y.abs() / zs)) * (radius / gap)
+        k = torch.floor(r_px) + 1  # a half-width holding the balls' points' rounded pixels
+        lev = torch.searchsorted(ks, k.contiguous())  # L: wider than every window
+        lev = torch.where(front, lev, torch.full_like(lev, L))
+        wide = lev >= L
+        ui, vi = (x / zs * fx + cx).round(), (y / zs * fy + cy).round()
+        kk = torch.where(wide, torch.inf, ks[lev.clamp(max=L - 1)])
+        ok &= (ui + kk >= 0) & (ui - kk <= w - 1) & (vi + kk >= 0) & (vi - kk <= h - 1)
+        uc, vc = ui.clamp(0, w - 1).long(), vi.clamp(0, h - 1).long()
+        flat = ((lev.clamp(max=L - 1) * V + vs[None, :]) * h + vc) * w + uc
+        d = torch.where(wide, pooled.whole[vs][None, :], maps[flat])
+        return ok & (d > 0) & (z - radius <= d + truncation)
+
+    return test
+
+
+def balls_observed(
+    centres: torch.Tensor,
+    radius: float,
+    views: ViewSet,
+    truncation: float,
+    pooled: PooledDepth | None = None,
+    hints: ViewHints | None = None,
+) -> torch.Tensor:
+    """(N, 3) world centres of balls of `radius` m -> (N,) bool, conservative: False only
+    where no point of the ball can pass observed_mask (in no view does it project into
+    the image with valid depth and lie no further than that depth + truncation).
+
+    Per view, the ball's projection lies within R grid pixels of its centre's
+    (R = f r (1 + |x / z|) / (z - r) / stride on each image axis, z the centre's depth),
+    so its points' rounded pixels within floor(R) + 1 of the centre's rounded pixel;
+    the ball passes when its nearest depth z - r is at most the largest depth of such a
+    window around the centre's pixel (clamped into the image; PooledDepth) + truncation.
+    A ball reaching the camera plane (z <= r), or wider than the largest window, is
+    compared with the view's largest depth; a ball wholly outside one of the frustum's
+    side planes (or behind the camera) is not in the view. pooled:
+    PooledDepth.of(views.depth), when the caller has it already; hints: as observed_mask's.
+    """
+    if pooled is None:
+        pooled = PooledDepth.of(views.depth)
+    test = _ball_test(centres, radius, views, truncation, pooled)
+    return _first_views(centres.shape[0], views, test, hints, centres.device)
+
+
+def ball_views(
+    centres: torch.Tensor,
+    radius: float,
+    views: ViewSet,
+    truncation: float,
+    pooled: PooledDepth | None = None,
+) -> torch.Tensor:
+    """(N, 3) ball centres -> (N, V) bool: balls_observed's test in every view (no early
+    exit): the table of ViewHints for the points inside the balls."""
+    if pooled is None:
+        pooled = PooledDepth.of(views.depth)
+    test = _ball_test(centres, radius, views, truncation, pooled)
+    N, V = centres.shape[0], views.w2c.shape[0]
+    out = torch.zeros(N, V, dtype=torch.bool, device=centres.device)
+    vs = torch.arange(V, device=centres.device)
+    step = max(1, (1 << 20) // max(V, 1))  # about a million ball-view pairs at a time
+    for i in range(0, N, step):
+        out[i : i + step] = test(torch.arange(i, min(i + step, N), device=centres.device), vs)
+    return out
 
 
 def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
@@ -124,18 +306,21 @@ def block_voxels(active: np.ndarray, idx: list[np.ndarray], dims: list[int]) -> 
     """(Bx, By, Bz) bool blocks, block b of axis d spanning voxels idx[d][b]..idx[d][b + 1]
     (idx[d]: increasing corner indices from 0 to dims[d] - 1) -> dims bool: the voxels of
     the active blocks, their faces included."""
-    owners = []
-    for c, n in zip(idx, dims, strict=True):
+    out = active
+    for d, (c, n) in enumerate(zip(idx, dims, strict=True)):
         i = np.arange(n)
         b = (np.searchsorted(c, i, side="right") - 1).clip(0, len(c) - 2)
         # voxel i lies in block b; on a corner between two blocks, also in block b - 1
-        owners.append((b, np.where((i == c[b]) & (b > 0), b - 1, b)))
-    out = np.zeros(dims, bool)
-    for bx in owners[0]:
-        for by in owners[1]:
-            for bz in owners[2]:
-                out |= active[np.ix_(bx, by, bz)]
+        b2 = np.where((i == c[b]) & (b > 0), b - 1, b)
+        out = np.take(out, b, axis=d) | np.take(out, b2, axis=d)  # separable: axis by axis
     return out
+
+
+def _take3(a: np.ndarray, idx: list[np.ndarray]) -> np.ndarray:
+    """a[np.ix_(*idx)], one axis at a time (the small axes first: cheaper)."""
+    for d, i in enumerate(idx):
+        a = np.take(a, i, axis=d)
+    return a
 
 
 def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
@@ -156,6 +341,7 @@ def extract_mesh(
     device: torch.device | str = "cpu",
     sub_near: float = 0.45,
     max_voxels: int = 4_000_000,
+    cull_blocks: int = 8,
 ) -> Mesh:
     """Marching cubes of sdf_fn's zero level inside `box` at `voxel` metres.
 
@@ -170,12 +356,21 @@ def extract_mesh(
     many voxels, whole blocks thick, sharing their boundary planes; each is
     meshed on its own (memory is bounded by a slab, not the room) and the
     vertices on the shared planes are welded: one surface.
+    cull_blocks (with views): blocks no view can observe (balls_observed) are never
+    refined: first groups of cull_blocks^3 blocks are tested, the SDF is evaluated at
+    the block corners of the groups that pass (and one block around them), then the
+    active blocks (and their neighbours) are tested one by one; a block stays active
+    when it or a neighbour passed, so every cube whose faces the view culling keeps
+    has all its corners as without this pass: the same mesh. 0: no block culling.
     """
     axes = _grid_axes(box, voxel)
     dims = [len(a) for a in axes]
     if min(dims) < 2:
         return Mesh.concat([])
     step = max(block, (max_voxels // (dims[1] * dims[2])) // block * block)
+    pooled = None
+    if views is not None and cull_blocks > 0:
+        pooled = PooledDepth.of(torch.as_tensor(views.depth, device=device))
     parts, planes = [], []
     for s in range(0, dims[0] - 1, step):
         e = min(s + step, dims[0] - 1)
@@ -193,6 +388,8 @@ def extract_mesh(
                 chunk,
                 device,
                 sub_near,
+                cull_blocks,
+                pooled,
             )  # fmt: skip
         )
         if e < dims[0] - 1:
@@ -221,8 +418,57 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
     return Mesh(v[used], faces, mesh.colors[used])
 
 
+def dilate(m: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool -> (X, Y, Z) bool: True where m or any of the 26 neighbours is."""
+    p = np.pad(m, 1)
+    out = np.zeros_like(m)
+    X, Y, Z = m.shape
+    for dx in range(3):
+        for dy in range(3):
+            for dz in range(3):
+                out |= p[dx : dx + X, dy : dy + Y, dz : dz + Z]
+    return out
+
+
+def block_corners(m: np.ndarray) -> np.ndarray:
+    """(Bx, By, Bz) bool blocks -> (Bx + 1, By + 1, Bz + 1) bool: the corners of the True ones."""
+    out = np.zeros(tuple(n + 1 for n in m.shape), bool)
+    X, Y, Z = m.shape
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                out[dx : dx + X, dy : dy + Y, dz : dz + Z] |= m
+    return out
+
+
+def _block_balls(axes, idx, which=None):
+    """Blocks between consecutive corner indices idx[d] of the voxel axes (those where
+    `which`, a (Bx, By, Bz) bool mask, is True; all when None) -> centres (M, 3) float32
+    tensor, radius (of the ball around the largest block), sel (M, 3) block indices."""
+    lo = [a[c[:-1]] for a, c in zip(axes, idx, strict=True)]
+    hi = [a[c[1:]] for a, c in zip(axes, idx, strict=True)]
+    half = [float((h - lo_).max()) / 2 if len(h) else 0.0 for lo_, h in zip(lo, hi, strict=True)]
+    radius = float(np.linalg.norm(half)) * (1 + 1e-6) + 1e-9
+    shape = tuple(len(c) - 1 for c in idx)
+    sel = np.argwhere(which) if which is not None else np.indices(shape).reshape(3, -1).T
+    centres = np.stack([(lo[d][sel[:, d]] + hi[d][sel[:, d]]) / 2 for d in range(3)], -1)
+    return torch.as_tensor(centres, dtype=torch.float32), radius, sel
+
+
 def _extract_grid(
-    sdf_fn, color_fn, axes, voxel, views, truncation, keep, block, chunk, device, sub_near
+    sdf_fn,
+    color_fn,
+    axes,
+    voxel,
+    views,
+    truncation,
+    keep,
+    block,
+    chunk,
+    device,
+    sub_near,
+    cull_blocks=0,
+    pooled=None,
 ) -> Mesh:
     """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
     from skimage.measure import marching_cubes
@@ -239,7 +485,28 @@ def _extract_grid(
     # coarse pass on block corners
     cidx = [np.unique(np.r_[np.arange(0, n, block), n - 1]) for n in dims]
     cg = np.stack(np.meshgrid(*[a[i] for a, i in zip(axes, cidx, strict=True)], indexing="ij"), -1)
-    cs = evaluate(cg.reshape(-1, 3)).reshape(cg.shape[:3])
+    possible = None  # blocks some view may observe (None: all)
+    if views is not None and cull_blocks > 0:
+        pooled = pooled or PooledDepth.of(torch.as_tensor(views.depth, device=device))
+        # groups of cull_blocks^3 blocks: the views that may observe each (ViewHints)
+        gidx = [np.unique(np.r_[c[::cull_blocks], c[-1]]) for c in cidx]
+        gshape = tuple(len(g) - 1 for g in gidx)
+        gc, gr, _ = _block_balls(axes, gidx)
+        table = ball_views(gc.to(device), gr, views, truncation, pooled)  # (G, V)
+        # the group of each block, and of each voxel, along each axis
+        b_grp = [
+            np.searchsorted(g, c[:-1], side="right") - 1 for g, c in zip(gidx, cidx, strict=True)
+        ]
+        v_grp = [
+            (np.searchsorted(g, np.arange(n), side="right") - 1).clip(0, len(g) - 2)
+            for g, n in zip(gidx, dims, strict=True)
+        ]
+        possible = table.any(1).cpu().numpy().reshape(gshape)[np.ix_(*b_grp)]
+        need = block_corners(dilate(possible))
+        cs = np.full(cg.shape[:3], np.nan, np.float32)
+        cs[need] = evaluate(cg[need])
+    else:
+        cs = evaluate(cg.reshape(-1, 3)).reshape(cg.shape[:3])
     near = np.abs(cs) < 0.95
     pos, neg = cs > 0, cs <= 0
 
@@ -257,6 +524,17 @@ def _extract_grid(
         )
 
     active = corners_any(near) | (corners_any(pos) & corners_any(neg))
+    if possible is not None:
+        # a cube kept by the view culling lies in an observed block; its corners in that
+        # block's neighbours, which keep their state
+        bc, br, bsel = _block_balls(axes, cidx, dilate(active) & possible)
+        grp = np.ravel_multi_index(tuple(b_grp[d][bsel[:, d]] for d in range(3)), gshape)
+        hints = ViewHints(torch.as_tensor(grp, device=device), table)
+        seen = np.zeros(active.shape, bool)
+        seen[tuple(bsel.T)] = (
+            balls_observed(bc.to(device), br, views, truncation, pooled, hints).cpu().numpy()
+        )
+        active &= dilate(seen)
     # a block's half-diagonal must stay under the truncation so that any surface in it
     # leaves some corner with |sdf| < 1; no dilation is needed then
     dil = active
@@ -265,7 +543,7 @@ def _extract_grid(
         np.searchsorted(c, np.arange(n) - block / 2).clip(0, len(c) - 1)
         for c, n in zip(cidx, dims, strict=True)
     ]
-    vol = cs[np.ix_(*near_c)].astype(np.float32)
+    vol = np.nan_to_num(_take3(cs, near_c).astype(np.float32), nan=1.0)  # not evaluated: free
     mask = block_voxels(dil, cidx, dims)
     half = block // 2
     if sub_near > 0 and half >= 1 and block % 2 == 0 and mask.any():
@@ -280,11 +558,17 @@ def _extract_grid(
         st = np.argwhere(todo)
         ss[todo] = evaluate(np.stack([axes[d][sidx[d][st[:, d]]] for d in range(3)], -1))
         s_act = corners_any(np.abs(ss) < sub_near) | (corners_any(ss > 0) & corners_any(ss <= 0))
+        # only in active blocks (a sub-block of a culled block has one evaluated corner, a
+        # block corner, and near the surface it would pass on that corner alone)
+        parent = [
+            np.searchsorted(c, si[:-1], side="right") - 1 for c, si in zip(cidx, sidx, strict=True)
+        ]
+        s_act &= dil[np.ix_(*parent)]
         near_s = [
             np.searchsorted(c, np.arange(n) - half / 2).clip(0, len(c) - 1)
             for c, n in zip(sidx, dims, strict=True)
         ]
-        vol[mask] = ss[np.ix_(*near_s)][mask]  # in active blocks: the nearest sub-block corner
+        vol[mask] = _take3(ss, near_s)[mask]  # in active blocks: the nearest sub-block corner
         mask = block_voxels(s_act, sidx, dims)
     sel = np.argwhere(mask)
     if len(sel) == 0:
@@ -301,10 +585,16 @@ def _extract_grid(
         for i in range(0, len(pts), chunk * 4):
             p = torch.as_tensor(pts[i : i + chunk * 4], dtype=torch.float32, device=device)
             m = torch.ones(p.shape[0], dtype=torch.bool, device=device)
-            if views is not None:
-                m &= observed_mask(p, views, truncation)
             if keep is not None:
                 m &= keep(p)
+            if views is not None:  # the kept voxels only
+                idx = m.nonzero()[:, 0]
+                hints = None
+                if possible is not None:  # only the views that may observe the voxel's group
+                    s_ = sel[i : i + chunk * 4][idx.cpu().numpy()]
+                    g = np.ravel_multi_index(tuple(v_grp[d][s_[:, d]] for d in range(3)), gshape)
+                    hints = ViewHints(torch.as_tensor(g, device=device), table)
+                m[idx] = observed_mask(p[idx], views, truncation, hints)
             ok[i : i + chunk * 4] = m.cpu().numpy()
     mc_mask = np.zeros(dims, bool)
     mc_mask[tuple(sel[ok].T)] = True

@@ -6,7 +6,13 @@ import torch
 from skimage.measure import marching_cubes
 
 from mcnd.field.bounds import Box
-from mcnd.mesh.extract import ViewSet, extract_mesh, observed_mask, sign_change_corners
+from mcnd.mesh.extract import (
+    ViewSet,
+    balls_observed,
+    extract_mesh,
+    observed_mask,
+    sign_change_corners,
+)
 
 
 def _sphere_vol(n: int = 24) -> np.ndarray:
@@ -131,3 +137,82 @@ def test_slabs_give_one_welded_surface_equal_to_the_whole_grid(layers):
     np.testing.assert_allclose(_lexsorted(cm), _lexsorted(cr), atol=1e-6)
     # welded: no two vertices at one point
     assert len(np.unique(np.round(mesh.vertices / 1e-6), axis=0)) == len(mesh.vertices)
+
+
+def _room(p: torch.Tensor) -> torch.Tensor:
+    """A 2 m cube room seen from inside (walls at |x_i| = 1; positive inside), a ball on
+    its floor and a ball outside it, behind a wall (no camera sees it), in truncation
+    units (0.1 m)."""
+    walls = (1.0 - p.abs()).min(-1).values
+    inner = (p - torch.tensor([0.3, -0.2, -0.7])).norm(dim=-1) - 0.3
+    outer = (p - torch.tensor([1.45, 0.1, 0.0])).norm(dim=-1) - 0.3
+    return torch.minimum(torch.minimum(walls, inner), outer) / 0.1
+
+
+def _room_views(n: int = 6, w: int = 32, h: int = 24) -> ViewSet:
+    """n cameras at the room's centre turning about z, depth of the walls (the ball left
+    out: the depth test only has to keep what the walls let through)."""
+    f = 16.0
+    K = torch.tensor([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(jj - K[0, 2].item()) / f, (ii - K[1, 2].item()) / f, np.ones_like(jj)], -1)
+    w2c, depth = [], []
+    for a in np.linspace(0, np.pi, n, endpoint=False):
+        c2w = np.eye(4)
+        # camera z along (cos a, sin a, 0), camera y down (world -z)
+        fwd, down = np.array([np.cos(a), np.sin(a), 0.0]), np.array([0.0, 0.0, -1.0])
+        c2w[:3, :3] = np.stack([np.cross(down, fwd), down, fwd], 1)
+        c2w[:3, 3] = [0.1, -0.1, 0.2]
+        d = rays @ c2w[:3, :3].T  # world direction of z = 1
+        t = np.min((1.0 - np.sign(d) * c2w[:3, 3]) / np.maximum(np.abs(d), 1e-9), -1)
+        w2c.append(np.linalg.inv(c2w))
+        depth.append(t)  # z = t: the ray's z component is 1
+    return ViewSet(
+        K,
+        torch.tensor(np.stack(w2c), dtype=torch.float32),
+        torch.tensor(np.stack(depth), dtype=torch.float32),
+        1,
+        0,
+    )
+
+
+def test_balls_observed_keeps_every_observed_point():
+    """Conservative: a ball holding a point that observed_mask keeps is observed, for
+    balls from far smaller than a pixel's footprint to far larger."""
+    views = _room_views()
+    rng = np.random.default_rng(0)
+    pts = torch.as_tensor(rng.uniform(-1.3, 1.3, (20000, 3)), dtype=torch.float32)
+    seen = observed_mask(pts, views, 0.1)
+    assert 0.2 < seen.float().mean() < 0.8
+    for r in (0.005, 0.05, 0.3):  # ~0.1, 1 and 6 pixels at 1 m
+        off = rng.normal(size=(len(pts), 3))  # a point of the ball, anywhere in it
+        off *= r * 0.999 * rng.uniform(size=(len(pts), 1)) / np.linalg.norm(off, axis=1)[:, None]
+        off = torch.as_tensor(off, dtype=torch.float32)
+        balls = balls_observed(pts + off, r, views, 0.1)
+        assert bool(balls[seen].all()), r
+        assert r > 0.01 or balls.float().mean() < seen.float().mean() + 0.2  # not much more
+    # behind the walls by more than the truncation and the radius: never observed
+    far = torch.tensor([[1.5, 0.0, 0.0], [0.0, -1.5, 0.3], [0.0, 0.0, 1.6]])
+    assert not balls_observed(far, 0.05, views, 0.1).any()
+
+
+@pytest.mark.parametrize("cull", [2, 4])
+def test_block_culling_gives_the_same_mesh_for_fewer_sdf_queries(cull):
+    """Blocks no view observes are never refined (cull_blocks): the mesh of the room is
+    the one without block culling, vertex for vertex, for far fewer SDF queries (the
+    ball behind the wall and the space outside the room are not evaluated)."""
+    views = _room_views()
+    calls = {"points": 0}
+
+    def counted(p):
+        calls["points"] += p.shape[0]
+        return _room(p)
+
+    box = Box(np.array([-1.8, -1.8, -1.2]), np.array([1.8, 1.8, 1.2]))
+    ref = extract_mesh(counted, None, box, 0.03, views, 0.1, cull_blocks=0)
+    n_ref, calls["points"] = calls["points"], 0
+    mesh = extract_mesh(counted, None, box, 0.03, views, 0.1, cull_blocks=cull)
+    assert len(ref.faces) > 5000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
+    assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
