@@ -8,6 +8,22 @@ It rebuilds the agent's own mesh as the pipeline does at the end of a run (the c
 blended SDF over the boxes clipped to the keyframes' observed points, culled to the
 keyframes' views), from checkpoint/ and config.toml. Score the written mesh like
 scripts/demo.sh does (`mcnd eval mesh OUT.ply SCENE/mesh.ply --cams ... --align ...`).
+"points" counts the rows passed to each stage (SDF queries, balls, voxels culled).
+
+The 7 x 6 x 3 m room of issue 12 (400 frames of a loop at 320x240, ~17 min of SLAM
+on a loaded 2-core machine), then a version against another on it (a checkout of
+the older commit on PYTHONPATH; `git archive COMMIT | tar -x -C DIR`):
+
+    M="env PYTHONPATH=$PWD .venv/bin/python -m cli.main"
+    $M synth /tmp/m12/scene --agents 1 --frames 400 --size 320x240 --noise kinect \
+        --path loop --room 7x6x3
+    $M run --data /tmp/m12/scene/agent1 --out /tmp/m12/run --threads 1 --quiet
+    (cd DIR && PYTHONPATH=DIR $OLDPWD/.venv/bin/python $OLDPWD/bench/meshing.py \
+        /tmp/m12/run --out /tmp/m12/before.ply)
+    PYTHONPATH=$PWD .venv/bin/python bench/meshing.py /tmp/m12/run --out /tmp/m12/after.ply
+    $M eval mesh /tmp/m12/after.ply /tmp/m12/scene/mesh.ply --cams /tmp/m12/scene/cam.json \
+        --traj /tmp/m12/scene/agent1/traj.txt \
+        --align /tmp/m12/run/traj.txt:/tmp/m12/scene/agent1/traj.txt
 """
 
 from __future__ import annotations
@@ -90,7 +106,7 @@ def main() -> None:
     boxes = chain.boxes
 
     opts = {}
-    if a.cull_blocks is not None:
+    if a.cull_blocks is not None:  # (a version without them takes neither)
         opts["cull_blocks"] = a.cull_blocks
     if a.sub_near is not None:
         opts["sub_near"] = a.sub_near
@@ -98,15 +114,13 @@ def main() -> None:
     sdf_fn = sw.wrap("sdf", lambda p: chain.query(p, with_color=False).sdf)
     color_fn = sw.wrap("colour", lambda p: chain.query(p).rgb)
     keep = sw.wrap("keep", lambda p: torch.stack([b.depth_inside(p) >= 0 for b in boxes]).any(0))
-    real_mask, real_balls, real_table, real_mc = (
-        ex.observed_mask,
-        ex.balls_observed,
-        ex.ball_views,
-        None,
-    )
-    ex.ball_views = sw.wrap("group views", real_table)
-    ex.balls_observed = sw.wrap("block culling", real_balls)
-    ex.observed_mask = sw.wrap("view culling", real_mask)
+    # the stages extract_mesh calls through module globals (those this version has)
+    stages = {"ball_views": "group views", "balls_observed": "block culling"}
+    stages["observed_mask"] = "view culling"
+    real = {k: getattr(ex, k) for k in stages if hasattr(ex, k)}
+    for k, fn in real.items():
+        setattr(ex, k, sw.wrap(stages[k], fn))
+    real_mc = None
     import skimage.measure
 
     real_mc = skimage.measure.marching_cubes
@@ -126,8 +140,9 @@ def main() -> None:
             )
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
-        ex.observed_mask, skimage.measure.marching_cubes = real_mask, real_mc
-        ex.balls_observed, ex.ball_views = real_balls, real_table
+        skimage.measure.marching_cubes = real_mc
+        for k, fn in real.items():
+            setattr(ex, k, fn)
     mesh.write_ply(a.out)
     dims = np.ceil((hi - lo) / voxel).astype(int) + 1
     print(
