@@ -243,3 +243,24 @@ def test_sign_kept_sub_blocks_hold_no_sign_change(seed):
     )
     refined = (np.abs(corner) < sub_near).any(0)  # the corner rule's sub-blocks
     assert (kept & refined).sum() > 0.2 * refined.sum()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sign_kept_trusts_no_steeper_slope_than_a_true_sdf_at_coarse_voxels(seed):
+    """At 3 cm voxels (a sub-block's half-diagonal 0.52 truncations, more than sub_near)
+    sub-blocks are let go at a true SDF's slope, not at sub_near's: the mesh of every
+    voxel of the active blocks evaluated (sub_near=0), for a field of slope 1.2."""
+    rng = np.random.default_rng(seed)
+    centres = torch.as_tensor(rng.uniform(-0.3, 0.3, (3, 3)), dtype=torch.float32)
+    k = torch.as_tensor(rng.uniform(8, 12, 3), dtype=torch.float32)
+
+    def sdf_fn(p):  # bumpy balls, in truncation units (0.1 m)
+        d = (p[:, None] - centres[None]).norm(dim=-1).min(1).values - 0.22
+        return (d + 0.01 * torch.sin(p * k).sum(-1)) / 0.1
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))
+    ref = extract_mesh(sdf_fn, None, box, 0.03, sub_near=0.0)
+    mesh = extract_mesh(sdf_fn, None, box, 0.03)
+    assert len(ref.faces) > 1000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
