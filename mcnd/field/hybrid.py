@@ -100,8 +100,9 @@ class HybridField(nn.Module):
             geo_feats.append(self.tri_geo(xn))
         if self.grid_geo is not None:
             geo_feats.append(self.grid_geo(xn))
-        sdf, z = self.geo(torch.cat(parts + geo_feats, -1))
-        return sdf, z, parts, geo_feats
+        h = torch.cat(parts + geo_feats, -1)
+        sdf, z = self.geo(h)
+        return sdf, z, h
 
     def sdf(self, xn: torch.Tensor) -> torch.Tensor:
         """(N, 3) normalised -> (N,) sdf in truncation units."""
@@ -124,15 +125,15 @@ class HybridField(nn.Module):
         color_mask: (N,) bool; colour is decoded only there (0 elsewhere), which
         saves the colour encodings on samples that carry no rendering weight.
         """
-        sdf, z, blob, geo_feats = self._geometry(xn)
+        sdf, z, h = self._geometry(xn)
         if not with_color:
             return FieldOutput(sdf, None)
-        if color_mask is not None:
-            xc = xn[color_mask]
-            feats = [t[color_mask] for t in blob + [z]]
-            geo = [t[color_mask] for t in geo_feats]
+        if color_mask is not None:  # one gather of the geometry input, not one per encoding
+            xc, h, z = xn[color_mask], h[color_mask], z[color_mask]
         else:
-            xc, feats, geo = xn, blob + [z], geo_feats
+            xc = xn
+        nb = 3 * self.bins  # h = [blob, tri geo, grid geo]
+        feats, geo = [h[:, :nb], z], [h[:, nb:]]
         col = []
         if self.tri_col is not None:
             col.append(self.tri_col(xc))

@@ -103,6 +103,34 @@ def test_triplane_shape_and_gradients():
     assert x.grad is not None and torch.isfinite(x.grad).all()
 
 
+def test_triplane_backward_equals_grid_sample_autograd():
+    """The own backward gives grid_sample's gradients (planes and points), borders included."""
+    import torch.nn.functional as Fn
+
+    torch.manual_seed(0)
+    tp = TriPlane((7, 5, 4), 6).double()
+    x = torch.rand(300, 3, dtype=torch.float64) * 2 - 1
+    x[:20] = x[:20].sign()  # on the box's faces and corners
+    x[20:40, 1] = 1.0
+    x = x.requires_grad_()
+    g = torch.randn(300, 6, dtype=torch.float64)
+    ref = 0
+    for plane, (a, b) in zip((tp.xy, tp.xz, tp.yz), ((0, 1), (0, 2), (1, 2)), strict=True):
+        s = Fn.grid_sample(
+            plane, x[:, (a, b)].view(1, 1, -1, 2), "bilinear", "border", align_corners=True
+        )
+        ref = ref + s[0, :, 0].t()
+    want = torch.autograd.grad(ref, [x, tp.xy, tp.xz, tp.yz], g)
+    y = tp(x)
+    got = torch.autograd.grad(y, [x, tp.xy, tp.xz, tp.yz], g)
+    assert torch.allclose(y, ref, atol=1e-12)
+    for a, b in zip(got[1:], want[1:], strict=True):
+        assert torch.allclose(a, b, atol=1e-10)
+    inner = (x.detach().abs() < 1).all(-1)  # grid_sample's point gradient on a face is one-sided
+    assert torch.allclose(got[0][inner], want[0][inner], atol=1e-10)
+    assert torch.autograd.gradcheck(lambda p: tp(p), (x.detach()[40:60].clone().requires_grad_(),))
+
+
 def test_triplane_bilinear_at_vertices():
     tp = TriPlane((3, 3, 3), 1)
     with torch.no_grad():
