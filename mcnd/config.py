@@ -122,7 +122,8 @@ class MappingConfig:
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
         if name == "cpu":
-            return cls(iters=10, first_iters=100, rays=1024, threads=1)
+            # one end-of-run render (renders/, PSNR): each costs ~35 mapping iterations at 320x240
+            return cls(iters=10, first_iters=100, rays=1024, threads=1, eval_views=1)
         if name == "paper":
             return cls()
         return cls(iters=15, first_iters=300, rays=4000, kf_every=4)
