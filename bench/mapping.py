@@ -71,7 +71,12 @@ def run_mcnd(seq, preset: str, overrides: list[str], out: Path, gt_poses: bool =
 
     # the tracker starts at the first GT pose here (tracking.init=gt) so that its mesh is
     # scored in the GT frame like the others; nothing else of the GT enters
-    cfg = load_config(preset, None, overrides + ([] if gt_poses else ["tracking.init=gt"]))
+    # PSNR over 5 rendered keyframes (after the timed loop), as before the cpu preset's 1
+    cfg = load_config(
+        preset,
+        None,
+        ["mapping.eval_views=5", *overrides] + ([] if gt_poses else ["tracking.init=gt"]),
+    )
     if cfg.mapping.threads:
         torch.set_num_threads(cfg.mapping.threads)
     torch.manual_seed(0)
