@@ -135,8 +135,16 @@ def residual_weights(
 ) -> torch.Tensor:
     """(E, M, 2) residual, (E, M) confidence, (E, M) valid -> (E, M) IRLS weight (Huber)."""
     n = (r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1]).sqrt()
-    hub = torch.where(n <= huber_px, torch.ones_like(n), huber_px / n.clamp(min=1e-12))
-    return weight * hub * valid
+    return huber_weights(n, weight, valid, huber_px)
+
+
+def huber_weights(
+    a: torch.Tensor, weight: torch.Tensor | float, ok: torch.Tensor, delta: float
+) -> torch.Tensor:
+    """(...) residual magnitudes, confidence (broadcast), (...) valid -> (...) IRLS weight:
+    weight * min(1, delta / a) where valid, else 0 (Huber's loss, threshold delta)."""
+    hub = torch.where(a <= delta, torch.ones_like(a), delta / a.clamp(min=1e-12))
+    return weight * hub * ok
 
 
 def linearise(
@@ -430,9 +438,7 @@ def photometric_normal_equations(
     s = s.to(G.dtype).permute(0, 2, 1)  # (E, 3, P)
     r = term.ref[ii].to(G.dtype) - s[:, 0]  # target - prediction (E, P)
     ok = P.valid & inside & term.valid[ii]
-    a = r.abs()
-    hub = torch.where(a <= term.huber, torch.ones_like(a), term.huber / a.clamp(min=1e-12))
-    w = term.weight * hub * ok
+    w = huber_weights(r.abs(), term.weight, ok, term.huber)
     cost = float((w * r * r).sum())
     # d intensity / d xi = grad(u, v) . d uv / d xi
     gu, gv = s[:, 1, :, None], s[:, 2, :, None]  # (E, P, 1)
@@ -517,9 +523,7 @@ def geometric_normal_equations(
     r = Zc - s[..., 0]  # target 0 - prediction (D(uv) - Z), as in the other terms
     ok = P.valid & inside & corners & term.valid[ii] & (r.abs() < term.max_m)
     ok &= (gu.abs() < term.max_grad) & (gv.abs() < term.max_grad)
-    a = r.abs()
-    hub = torch.where(a <= term.huber_m, torch.ones_like(a), term.huber_m / a.clamp(min=1e-12))
-    w = term.weight * hub * ok
+    w = huber_weights(r.abs(), term.weight, ok, term.huber_m)
     cost = float((w * r * r).sum())
     # d prediction / d xi_j = grad D . d uv / d xi_j - d Z / d xi_j, d Z / d xi_j = [0 0 1 Y -X 0]
     o = torch.zeros_like(Zc)

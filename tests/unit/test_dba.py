@@ -229,3 +229,14 @@ def test_depth_term_gradient_matches_finite_differences(rendered):
     G1 = G0.clone()
     G1[1] = se3.exp(dx) @ G0[1]
     assert dba.geometric_normal_equations(G1, cam, term)[2] < 0.5 * c0
+
+
+def test_huber_weights_are_quadratic_inside_linear_outside_zero_when_invalid():
+    from mcnd.tracking.dba import huber_weights
+
+    a = torch.tensor([0.5, 1.0, 4.0, 4.0])
+    ok = torch.tensor([True, True, True, False])
+    w = huber_weights(a, 2.0, ok, delta=1.0)
+    assert torch.allclose(w, torch.tensor([2.0, 2.0, 0.5, 0.0]))
+    # the IRLS weight times a^2 is Huber's loss gradient / a: w * a = weight * delta outside
+    assert torch.isclose(w[2] * a[2], torch.tensor(2.0))
