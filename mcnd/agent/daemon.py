@@ -849,13 +849,9 @@ class Daemon:
         fields (from the weights received) where they did, blended, in the global frame.
         The peers' depth never crossed the network: what a peer saw is the first surface
         of its field along the rays of its keyframes (Fusion.rendered_views)."""
-        import torch
-
         from mcnd.collab.distill import FrameQuery
-        from mcnd.collab.globalmap import AgentView, blended_mesh
-        from mcnd.collab.merge import grid_K
-        from mcnd.collab.region import backproject_depths
-        from mcnd.mesh.extract import ViewSet
+        from mcnd.collab.globalmap import AgentView, blended_mesh, observed_support
+        from mcnd.collab.region import DepthViews
 
         if self.global_mesh_voxel_m <= 0 or self.fusion is None:
             return
@@ -877,13 +873,13 @@ class Daemon:
         def own_q(x, with_color=True, color_mask=None):
             return p.chain.query(x, None, with_color, color_mask)
 
+        st, tr = p.store.stride, fu.truncation_m
         parts = [
             AgentView(
                 self.agent, FrameQuery(own_q, np.linalg.inv(T_own)), own_c2w, fu.K,
-                fu.width, fu.height, 0.1, far,
+                fu.width, fu.height, 0.1, far, DepthViews(own_depth, st, st // 2, tr),
             )
         ]  # fmt: skip
-        c2ws, depths = [own_c2w], [own_depth]
         for peer, pf in sorted(fu.peers.items()):
             if peer not in frames or not pf.kf_poses:
                 continue
@@ -897,23 +893,12 @@ class Daemon:
             parts.append(
                 AgentView(
                     peer, FrameQuery(peer_q, np.linalg.inv(T)), c2w_g, fu.K,
-                    fu.width, fu.height, 0.1, far,
+                    fu.width, fu.height, 0.1, far, DepthViews(depth_p, st, st // 2, tr),
                 )
             )  # fmt: skip
-            c2ws.append(c2w_g)
-            depths.append(depth_p)
         if len(parts) < 2:
             return
-        c2w_all, depth_all = np.concatenate(c2ws), np.concatenate(depths)
-        Ks = grid_K(fu.K, p.store.stride)
-        pts = backproject_depths(depth_all, c2w_all, Ks, stride=2)[0]
-        views = ViewSet(
-            torch.tensor(fu.K, dtype=torch.float32),
-            torch.tensor(np.linalg.inv(c2w_all), dtype=torch.float32),
-            torch.from_numpy(depth_all),
-            p.store.stride,
-            p.store.stride // 2,
-        )
+        pts, views = observed_support(parts)
         mesh = blended_mesh(
             parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m,
             keep_near_m=self.global_mesh_keep_m,

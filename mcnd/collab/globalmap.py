@@ -7,8 +7,11 @@ field answers for space its agent never saw:
 
     w_k(x) = views_k(x) / (views_k(x) + 1) * exp(-(dist_k(x) / sigma)^2)
 
-with views_k the number of agent k's keyframes whose frustum holds x within
-the depth range, dist_k the distance to the nearest of those cameras. The
+with views_k the number of agent k's keyframes that saw x (in the frustum, within
+the depth range and, given the depth they observed, not behind it by more than the
+truncation: a field is trained only where its agent's rays went, so space its
+agent's cameras looked at through a wall is not its to answer), dist_k the
+distance to the nearest of those cameras. The
 blended SDF is sum_k w_k s_k / sum_k w_k (free space where no agent saw).
 
 Floaters: a field answers for its agent's frusta, but it is trained only near the
@@ -18,6 +21,12 @@ keep_near_m of a surface some agent observed (its keyframes' depth, or a peer's
 depth rendered from its field). Measured (bench/fusion.py's 100-frame run, the
 merge of its run folder at 4 cm): Acc 1.12 -> 0.94 cm, Comp 1.14 -> 1.11 cm,
 CR 98.6 -> 98.9 % at 5 cm (3 cm: Acc 0.91 but Comp 1.28; 8 cm: 1.01 / 1.12).
+
+On the 300-frame run (`mcnd merge` of its run folder, Acc / Comp cm / CR %, TSDF with
+GT poses 0.97 / 1.05 / 99.4), 4 cm: 1.09 / 1.29 / 98.5 in 30 CPU s before; weights
+counting only cameras that saw a point 1.09 / 1.29 (17 s); every depth pixel as
+support 1.10 / 1.27; weights on a lattice near observed points 1.08 / 1.26 / 98.8 in
+7.9 s. At 2 cm: 1.10 / 1.27 / 98.6 in 159 s before, 1.09 / 1.25 / 98.8 in 30 s.
 
 The representation choice ("room for the other's space", issue 9): an
 agent does not grow its own field into the peer's space; the global map
@@ -33,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mcnd.collab.region import in_frusta
+from mcnd.collab.region import DepthViews, in_frusta
 from mcnd.field.hybrid import FieldOutput
 
 
@@ -52,12 +61,15 @@ class AgentView:
     height: int
     near_m: float
     far_m: float
+    depth: DepthViews | None = None
 
     def weight(self, x: np.ndarray, sigma_m: float = 3.0) -> np.ndarray:
         """(N,) blending weight of this agent at global points x (N, 3)."""
         if not len(self.c2w):
             return np.zeros(len(x))
-        views = in_frusta(x, self.c2w, self.K, self.width, self.height, self.near_m, self.far_m)
+        views = in_frusta(
+            x, self.c2w, self.K, self.width, self.height, self.near_m, self.far_m, self.depth
+        )
         from scipy.spatial import cKDTree
 
         # nearest camera centre: a k-d tree, 20x faster than all point-camera distances
@@ -65,13 +77,83 @@ class AgentView:
         return views / (views + 1.0) * np.exp(-((dist / sigma_m) ** 2))
 
 
-def blended_query(parts: list[AgentView], sigma_m: float = 3.0):
-    """A query over the global frame that blends the agents' fields by their weights."""
+@dataclass
+class WeightLattice:
+    """The agents' blending weights on a regular lattice, read back trilinearly: weights
+    (A, X, Y, Z) float32 at lo + spacing * (i, j, k). The weight of a point is a count
+    of keyframes (hundreds) for every query point of a mesh (millions); on the lattice
+    it is computed once per lattice point (spacing 2 voxels: an eighth of the queries,
+    measured 64 % of the 300-frame global mesh's CPU time before). It is smooth at the
+    scale of a lattice cell, which is what a blend wants."""
+
+    lo: np.ndarray
+    spacing: float
+    weights: np.ndarray
+
+    @staticmethod
+    def build(
+        parts: list[AgentView],
+        box,
+        spacing: float,
+        sigma_m: float,
+        near: np.ndarray | None = None,
+        reach_m: float = 0.0,
+    ) -> WeightLattice:
+        """Weights at the lattice points of `box`; with `near` (P, 3), only at those within
+        reach_m (and a cell) of a point of it, 0 elsewhere: a surface can only be meshed
+        near observed points (the global mesh keeps nothing farther than keep_near_m), and
+        weight 0 reads as free space."""
+        from scipy.ndimage import binary_dilation
+
+        lo = np.asarray(box.lo, np.float64)
+        n = np.maximum(np.ceil((np.asarray(box.hi) - lo) / spacing).astype(int) + 1, 2)
+        todo = np.ones(n, bool)
+        if near is not None:
+            todo[:] = False
+            c = np.rint((near - lo) / spacing).astype(np.int64)
+            c = c[((c >= 0) & (c < n)).all(1)]
+            todo[tuple(c.T)] = True
+            r = int(np.ceil(reach_m / spacing)) + 1
+            todo = binary_dilation(todo, np.ones((3, 3, 3), bool), iterations=r)
+        idx = np.argwhere(todo)
+        g = lo + spacing * idx
+        W = np.zeros((len(parts), *n), np.float32)
+        for k, p in enumerate(parts):
+            W[k][tuple(idx.T)] = p.weight(g, sigma_m)
+        return WeightLattice(lo, float(spacing), W)
+
+    def at(self, x: np.ndarray) -> np.ndarray:
+        """(N, 3) points -> (N, A) weights (trilinear; points outside read the border)."""
+        A, *n = self.weights.shape
+        f = (x - self.lo) / self.spacing
+        i0 = np.floor(f).astype(np.int64)
+        i0 = np.clip(i0, 0, np.array(n) - 2)
+        t = np.clip(f - i0, 0.0, 1.0)
+        out = np.zeros((len(x), A))
+        for dx in (0, 1):
+            wx = t[:, 0] if dx else 1 - t[:, 0]
+            for dy in (0, 1):
+                wy = t[:, 1] if dy else 1 - t[:, 1]
+                for dz in (0, 1):
+                    wz = t[:, 2] if dz else 1 - t[:, 2]
+                    c = self.weights[:, i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]  # (A, N)
+                    out += (wx * wy * wz)[:, None] * c.T
+        return out
+
+
+def blended_query(
+    parts: list[AgentView], sigma_m: float = 3.0, lattice: WeightLattice | None = None
+):
+    """A query over the global frame that blends the agents' fields by their weights
+    (exact at each point, or read from `lattice`)."""
 
     @torch.no_grad()
     def query(x: torch.Tensor, with_color: bool = True, color_mask=None) -> FieldOutput:
         xn = x.detach().cpu().double().numpy()
-        W = np.stack([p.weight(xn, sigma_m) for p in parts], 1)  # (N, A)
+        if lattice is not None:
+            W = lattice.at(xn)
+        else:
+            W = np.stack([p.weight(xn, sigma_m) for p in parts], 1)  # (N, A)
         total = W.sum(1)
         sdf = torch.ones(len(x), dtype=x.dtype, device=x.device)
         rgb = torch.zeros(len(x), 3, dtype=x.dtype, device=x.device) if with_color else None
@@ -99,6 +181,42 @@ def blended_query(parts: list[AgentView], sigma_m: float = 3.0):
     return query
 
 
+def observed_support(parts: list[AgentView], dtype=torch.float32):
+    """What the agents observed, for the global mesh: the points (P, 3) of every part's
+    depth (each pixel of its grid, global frame) and one ViewSet of all their views.
+    Every part needs its depth, all on one camera and grid (else InputError).
+
+    Every pixel, not every other: at 3 m a store pixel spans ~5 cm, and with one point
+    in four the 5 cm keep rule cut holes in far walls (300-frame run, merge at 4 cm:
+    Comp 1.285 -> 1.268 cm with every pixel)."""
+    from mcnd.collab.merge import grid_K
+    from mcnd.collab.region import backproject_depths
+    from mcnd.errors import InputError
+    from mcnd.mesh.extract import ViewSet
+
+    ref = parts[0]
+    for p in parts:
+        if p.depth is None:
+            raise InputError(f"agent{p.agent}", "no depth for its views: nothing observed")
+        same = p.depth.depth.shape[1:] == ref.depth.depth.shape[1:]
+        same &= p.depth.stride == ref.depth.stride and p.depth.offset == ref.depth.offset
+        if not same or not np.allclose(p.K, ref.K):
+            raise InputError(
+                f"agent{p.agent}", "agents with different cameras cannot share one view set yet"
+            )
+    c2w = np.concatenate([p.c2w for p in parts])
+    depth = np.concatenate([p.depth.depth for p in parts]).astype(np.float32)
+    pts = backproject_depths(depth, c2w, grid_K(ref.K, ref.depth.stride), stride=1)[0]
+    views = ViewSet(
+        torch.tensor(ref.K, dtype=dtype),
+        torch.tensor(np.linalg.inv(c2w), dtype=dtype),
+        torch.from_numpy(depth),
+        ref.depth.stride,
+        ref.depth.offset,
+    )
+    return pts, views
+
+
 def blended_mesh(
     parts: list[AgentView],
     points: np.ndarray,
@@ -120,8 +238,9 @@ def blended_mesh(
 
     if not len(points) or not parts:
         return Mesh.concat([])
-    query = blended_query(parts, sigma_m)
     box = Box(points.min(0) - 2 * voxel_m, points.max(0) + 2 * voxel_m)
+    lattice = WeightLattice.build(parts, box, 2 * voxel_m, sigma_m, points, truncation_m)
+    query = blended_query(parts, sigma_m, lattice)
     mesh = extract_mesh(
         lambda x: query(x, with_color=False).sdf,
         lambda x: query(x).rgb,

@@ -18,11 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from mcnd.collab.globalmap import AgentView, blended_mesh
 from mcnd.errors import InputError
-from mcnd.mesh.extract import Mesh, ViewSet
+from mcnd.mesh.extract import Mesh
 
 
 @dataclass
@@ -139,29 +138,19 @@ def global_mesh(
     keep_near_m: float = 0.05,
 ) -> Mesh:
     """Marching cubes of the blended field over what the agents observed, culled to their views."""
-    from mcnd.collab.region import backproject_depths
+    from mcnd.collab.globalmap import observed_support
+    from mcnd.collab.region import DepthViews
 
     if not maps:
         return Mesh.concat([])
-    ref = maps[0]
-    for m in maps[1:]:
-        if m.depth.shape[1:] != ref.depth.shape[1:] or not np.allclose(m.K, ref.K):
-            raise InputError(
-                f"agent{m.agent}", "agents with different cameras cannot share one view set yet"
-            )
     parts = [
-        AgentView(m.agent, m.query, m.c2w, m.K, m.width, m.height, 0.05, m.far_m) for m in maps
-    ]
-    pts = np.concatenate(
-        [backproject_depths(m.depth, m.c2w, grid_K(m.K, m.stride), stride=2)[0] for m in maps]
-    )
-    views = ViewSet(
-        torch.tensor(ref.K, dtype=torch.float32),
-        torch.tensor(np.linalg.inv(np.concatenate([m.c2w for m in maps])), dtype=torch.float32),
-        torch.from_numpy(np.concatenate([m.depth for m in maps])),
-        ref.stride,
-        ref.offset,
-    )
+        AgentView(
+            m.agent, m.query, m.c2w, m.K, m.width, m.height, 0.05, m.far_m,
+            DepthViews(m.depth, m.stride, m.offset, truncation_m),
+        )
+        for m in maps
+    ]  # fmt: skip
+    pts, views = observed_support(parts)
     return blended_mesh(parts, pts, views, voxel_m, truncation_m, sigma_m, keep_near_m=keep_near_m)
 
 

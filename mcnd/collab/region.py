@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 
 def backproject_depths(
@@ -58,22 +59,54 @@ def in_frusta(
     height: int,
     near_m: float,
     far_m: float | np.ndarray,
+    depth: DepthViews | None = None,
+    chunk: int = 4096,
 ) -> np.ndarray:
     """(N,) int: how many of the cameras c2w (M, 4, 4) hold each point in their image and
-    within [near_m, far_m] (one far for all, or (M,) one per camera)."""
-    count = np.zeros(len(points), np.int64)
-    far = np.broadcast_to(np.asarray(far_m, np.float64), (len(c2w),))
-    for m in range(len(c2w)):
-        w2c = np.linalg.inv(c2w[m])
-        q = points @ w2c[:3, :3].T + w2c[:3, 3]
-        z = q[:, 2]
-        ok = (z > near_m) & (z < far[m])
-        zs = np.where(ok, z, 1.0)
-        u = K[0, 0] * q[:, 0] / zs + K[0, 2]
-        v = K[1, 1] * q[:, 1] / zs + K[1, 2]
+    within [near_m, far_m] (one far for all, or (M,) one per camera); with `depth`, the
+    depth those cameras observed, only those that saw the point: valid depth at its pixel
+    and the point no farther than that depth + depth.behind_m (not occluded).
+
+    All cameras at once on `chunk` points at a time, in float32 (a camera-by-camera
+    float64 loop was 64 % of a 300-frame global mesh's CPU time)."""
+    N, M = len(points), len(c2w)
+    count = np.zeros(N, np.int64)
+    if N == 0 or M == 0:
+        return count
+    w2c = torch.from_numpy(np.linalg.inv(np.asarray(c2w, np.float64))).float()
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    far = torch.from_numpy(np.broadcast_to(np.asarray(far_m, np.float64), (M,)).copy()).float()
+    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    if depth is not None:
+        dimg = torch.from_numpy(np.ascontiguousarray(depth.depth, np.float32)).reshape(M, -1)
+        h, w = depth.depth.shape[1:]
+    for s in range(0, N, chunk):
+        p = torch.from_numpy(np.asarray(points[s : s + chunk], np.float32))
+        q = torch.einsum("mij,nj->mni", R, p) + t[:, None]  # (M, C, 3)
+        z = q[..., 2]
+        ok = (z > near_m) & (z < far[:, None])
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u = fx * q[..., 0] / zs + cx
+        v = fy * q[..., 1] / zs + cy
         ok &= (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-        count += ok
+        if depth is not None:
+            j = torch.round((u - depth.offset) / depth.stride).long().clamp(0, w - 1)
+            i = torch.round((v - depth.offset) / depth.stride).long().clamp(0, h - 1)
+            d = torch.gather(dimg, 1, i * w + j)  # (M, C)
+            ok &= (d > 0) & (z <= d + depth.behind_m)
+        count[s : s + len(p)] = ok.sum(0).numpy()
     return count
+
+
+@dataclass
+class DepthViews:
+    """What cameras observed: depth (M, h, w) metres (0: none) on a pixel grid whose
+    (i, j) is full-resolution pixel (offset + j * stride, offset + i * stride)."""
+
+    depth: np.ndarray
+    stride: int
+    offset: int
+    behind_m: float
 
 
 @dataclass

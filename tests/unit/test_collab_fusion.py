@@ -293,16 +293,18 @@ def test_own_data_term_keeps_what_only_the_own_keyframes_saw():
 
 
 def test_global_mesh_drops_sheets_off_every_observed_surface():
-    """Two agents saw a floor; agent 2's field also holds a ball in the free space above it
-    (what a field can leave where its agent saw no surface): the blend meshes the ball
-    unless vertices off every observed surface go (fusion.global_mesh_keep_m)."""
+    """Two agents saw a floor; agent 2's field also holds balls in the free space above it
+    (what a field can leave where its agent saw no surface): the blend meshes the near
+    one unless vertices off every observed surface go (fusion.global_mesh_keep_m); the
+    far one (beyond the blend weights' reach of any observed point) reads free space."""
     from mcnd.collab.globalmap import blended_mesh
     from mcnd.mesh.extract import ViewSet
 
     def plane(x, with_color=True, color_mask=None, ball=False):
         s = x[:, 2]
         if ball:
-            s = torch.minimum(s, (x - torch.tensor([0.3, 0.0, 0.4])).norm(dim=1) - 0.1)
+            s = torch.minimum(s, (x - torch.tensor([0.55, 0.0, 0.2])).norm(dim=1) - 0.08)
+            s = torch.minimum(s, (x - torch.tensor([0.35, 0.0, 0.6])).norm(dim=1) - 0.07)
         sdf = torch.clamp(s / TRUNC, -1, 1)
         from mcnd.field.hybrid import FieldOutput
 
@@ -326,8 +328,41 @@ def test_global_mesh_drops_sheets_off_every_observed_surface():
     )
     kept = blended_mesh(parts, pts, views, 0.04, TRUNC, keep_near_m=0.05)
     every = blended_mesh(parts, pts, views, 0.04, TRUNC, keep_near_m=0.0)
-    assert (every.vertices[:, 2] > 0.2).sum() > 20  # the ball is meshed without the rule
-    assert len(kept.vertices) and (kept.vertices[:, 2] > 0.2).sum() == 0
+    assert (every.vertices[:, 2] > 0.1).sum() > 20  # the near ball is meshed without the rule
+    assert (every.vertices[:, 2] > 0.4).sum() == 0  # the far one never
+    assert len(kept.vertices) and (kept.vertices[:, 2] > 0.1).sum() == 0
     floor = np.abs(every.vertices[:, 2]) <= 0.05
     assert np.abs(kept.vertices[:, 2]).max() <= 0.05
     assert len(kept.vertices) >= 0.95 * floor.sum()  # the floor stays, whole
+
+
+def test_blend_weight_counts_only_cameras_that_saw_the_point():
+    """A camera that looked at a point through a wall (its depth ends 0.5 m before the
+    point) did not see it: with the depth its keyframes observed, it adds no weight."""
+    from mcnd.collab.region import DepthViews
+
+    cam = _look_down(0.0, 0.0, 2.0)[None]
+    x = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.2]])  # on the floor; above the wall
+    wall = np.full((1, 60, 80), 1.5, np.float32)  # the camera saw a surface 1.5 m away
+    frusta = AgentView(1, None, cam, K, 80, 60, 0.1, 3.0)
+    seen = AgentView(1, None, cam, K, 80, 60, 0.1, 3.0, DepthViews(wall, 1, 0, TRUNC))
+    assert (frusta.weight(x) > 0.3).all()  # both in the frustum
+    w = seen.weight(x)
+    assert w[0] == 0.0 and w[1] > 0.3  # the floor is behind the wall: not seen
+
+
+def test_weight_lattice_reads_back_trilinearly_and_only_near_observed_points():
+    from mcnd.collab.globalmap import WeightLattice
+    from mcnd.field.bounds import Box
+
+    class Linear:  # an agent whose weight is linear in x: trilinear reads it exactly
+        def weight(self, g, sigma_m):
+            return 0.1 + 0.2 * g[:, 0] + 0.05 * g[:, 2]
+
+    box = Box(np.zeros(3), np.array([1.0, 1.0, 1.0]))
+    lat = WeightLattice.build([Linear()], box, 0.25, 3.0)
+    x = np.random.default_rng(0).uniform(0, 1, (50, 3))
+    assert np.allclose(lat.at(x)[:, 0], 0.1 + 0.2 * x[:, 0] + 0.05 * x[:, 2], atol=1e-6)
+    near = WeightLattice.build([Linear()], box, 0.25, 3.0, np.array([[0.0, 0.0, 0.0]]), 0.0)
+    assert near.at(np.array([[0.1, 0.1, 0.1]]))[0, 0] > 0  # within a cell of the point
+    assert near.at(np.array([[1.0, 1.0, 1.0]]))[0, 0] == 0  # far: free space
