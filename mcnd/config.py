@@ -255,6 +255,7 @@ class FusionConfig:
     own_rays: int = 256  # own keyframe rays a step for the own data loss (no forgetting)
     own_weight: float = 0.01  # weight of that own data loss (the mapping loss) in a round
     lr: float = 0.005  # Adam step size of a round
+    warmup_steps: int = 10  # a new Adam's first steps ramp linearly up to lr over this many
     voxel_m: float = 0.1  # overlap-region voxel
     min_change: float = 0.02  # relative change of a peer's parameters that calls for a new round
     min_interval_s: float = 5.0  # at most one round per peer in this time

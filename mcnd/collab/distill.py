@@ -85,17 +85,26 @@ def distill_loss(
     w_sdf: float = 1.0,
     w_rgb: float = 1.0,
     w_depth: float = 1.0,
+    rgb_band: float = 0.3,
 ) -> tuple[torch.Tensor, DistillTerms]:
     """The distillation loss; gradients flow into `own` only.
 
     points (N, 3) global; rays: (origins (R, 3), dirs (R, 3), sensor depth (R,)) of own
-    keyframes that see the region, rendered through both fields, or None."""
+    keyframes that see the region, rendered through both fields, or None. The points'
+    colour term counts only points the peer puts within rgb_band (truncation units) of
+    its surface: colour off surfaces is never rendered, never observed, and pulling it
+    together moved the shared encodings against the SDF (`bench/distill_rounds.py` on the
+    300-frame run, agent 1, one round: disagreement 0.62 -> 0.82 cm with the colour of
+    every point, 0.62 -> 0.53 without)."""
     zero = torch.zeros((), dtype=points.dtype, device=points.device)
     a = own(points, with_color=True)
     with torch.no_grad():
         b = peer(points, with_color=True)
     l_sdf = ((a.sdf - b.sdf) ** 2).mean() if len(points) else zero
-    l_rgb = ((a.rgb - b.rgb) ** 2).mean() if len(points) and a.rgb is not None else zero
+    l_rgb = zero
+    if len(points) and a.rgb is not None:
+        near = (b.sdf.abs() < rgb_band).to(a.rgb.dtype)[:, None]
+        l_rgb = (near * (a.rgb - b.rgb) ** 2).sum() / (3 * near.sum()).clamp(min=1.0)
     l_depth = zero
     if rays is not None and len(rays[0]):
         o, d, dep = rays
@@ -125,12 +134,13 @@ def distill_round(
     own_loss_fn: Callable[[], torch.Tensor] | None = None,
     band_m: float = 0.05,
     device: torch.device | str = "cpu",
+    scheduler=None,
 ) -> DistillResult:
     """`iters` steps of the own parameters on L (+ the own data loss), bounded in time by iters.
 
     Region points are drawn anew every step (n_points, within band_m of the region's
     voxels); rays_fn gives a fresh batch of own keyframe rays, own_loss_fn the own
-    data loss (both optional)."""
+    data loss (both optional); scheduler: stepped after every optimizer step."""
     t0 = time.perf_counter()
     probe = torch.as_tensor(region.sample(4096, np.random.default_rng(0), 0.0), dtype=torch.float32)
     probe = probe.to(device)
@@ -148,6 +158,8 @@ def distill_round(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
         first = first or terms
         last = terms
     after = disagreement_cm(own, peer, probe, truncation_m)

@@ -106,6 +106,7 @@ class Fusion:
         own_weight: float = 1.0,
         min_interval_s: float = 0.0,
         clock: Callable[[], float] | None = None,
+        warmup_steps: int = 0,
     ):
         self.make_chain = make_chain
         self.K, self.width, self.height = np.asarray(K, np.float64), int(width), int(height)
@@ -116,6 +117,7 @@ class Fusion:
         self.n_rays, self.n_own_rays, self.loss_weights = n_rays, n_own_rays, loss_weights
         self.own_weight = float(own_weight)
         self.min_interval_s = min_interval_s
+        self.warmup_steps = int(warmup_steps)
         import time
 
         self.clock = clock or time.monotonic
@@ -123,7 +125,7 @@ class Fusion:
         self._regions: dict[int, OverlapRegion] = {}  # the last round's region per peer
         self.peers: dict[int, PeerField] = {}
         self.rounds: list[FusionRound] = []
-        self._opt: tuple[tuple[int, ...], torch.optim.Optimizer] | None = None
+        self._opt: tuple[tuple[int, ...], torch.optim.Optimizer, object] | None = None
 
     # ---- what arrives from the peer ----------------------------------------------------
 
@@ -191,6 +193,7 @@ class Fusion:
             loss_weights=loss_weights,
             own_weight=fc.own_weight,
             min_interval_s=fc.min_interval_s,
+            warmup_steps=fc.warmup_steps,
         )
 
     # ---- a round -------------------------------------------------------------------------
@@ -267,10 +270,11 @@ class Fusion:
                 # no forgetting: the own data loss on rays of all own keyframes
                 w = self.own_weight
                 own_loss_fn = lambda: w * self._own_loss(own_q, renderer, store, dev)  # noqa: E731
+            opt, sched = self._optimizer(chain)
             res = distill_round(
                 own_q,
                 peer_q,
-                self._optimizer(chain),
+                opt,
                 reg,
                 renderer,
                 self.truncation_m,
@@ -280,6 +284,7 @@ class Fusion:
                 rays_fn=rays_fn,
                 own_loss_fn=own_loss_fn,
                 device=dev,
+                scheduler=sched,
             )
         pf._ref, pf.changed = _param_vector(pf.chain), 0.0
         self._last_round[peer] = self.clock()
@@ -288,19 +293,24 @@ class Fusion:
         self.rounds.append(rnd)
         return rnd
 
-    def _optimizer(self, chain) -> torch.optim.Optimizer:
+    def _optimizer(self, chain):
         """Adam on the own chain's encodings, kept from round to round (its moments are
         what scale a step: a fresh Adam moves every entry with any gradient by about lr
         at its first steps); a new one when the parameters changed (a submap was added,
         a field reloaded). Only the encodings (tri-plane cells, hash entries): they are
         spatial, so the overlap's points move the overlap; the decoders are shared by
         the whole field and stepping them moved every surface (own accuracy 0.67 -> 2.5
-        cm in a round)."""
+        cm in a round). Returns it and its step-size schedule: a new Adam's first
+        warmup_steps steps ramp linearly up to lr (its first steps move every entry with a
+        gradient by about lr, whatever the gradient's size)."""
         enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
         key = tuple(id(p) for p in enc)
         if self._opt is None or self._opt[0] != key:
-            self._opt = (key, torch.optim.Adam(enc, lr=self.lr))
-        return self._opt[1]
+            opt = torch.optim.Adam(enc, lr=self.lr)
+            n = max(1, self.warmup_steps)
+            sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min(1.0, (k + 1) / n))
+            self._opt = (key, opt, sched)
+        return self._opt[1], self._opt[2]
 
     def focus(self, peer: int, chain) -> dict[str, np.ndarray] | None:
         """The own chain's parameter rows (state() names -> (n_rows,) bool) that carry the

@@ -366,3 +366,40 @@ def test_weight_lattice_reads_back_trilinearly_and_only_near_observed_points():
     near = WeightLattice.build([Linear()], box, 0.25, 3.0, np.array([[0.0, 0.0, 0.0]]), 0.0)
     assert near.at(np.array([[0.1, 0.1, 0.1]]))[0, 0] > 0  # within a cell of the point
     assert near.at(np.array([[1.0, 1.0, 1.0]]))[0, 0] == 0  # far: free space
+
+
+def test_distilled_colour_counts_only_points_near_the_peers_surface():
+    """Colour off surfaces is never observed: two fields that differ in colour only far
+    from the floor give no colour loss; a difference on the floor does."""
+    from mcnd.collab.distill import distill_loss
+    from mcnd.field.hybrid import FieldOutput
+
+    def field(off_surface_rgb: float, on_surface_rgb: float):
+        def q(x, with_color=True, color_mask=None):
+            sdf = torch.clamp(x[:, 2] / TRUNC, -1, 1)
+            near = (sdf.abs() < 0.3)[:, None]
+            rgb = torch.where(near, on_surface_rgb, off_surface_rgb).expand(len(x), 3)
+            return FieldOutput(sdf, rgb.clone())
+
+        return q
+
+    pts = torch.stack([torch.zeros(64), torch.zeros(64), torch.linspace(-0.1, 0.1, 64)], 1)
+    _, off = distill_loss(field(0.9, 0.5), field(0.1, 0.5), pts, None, None)
+    _, on = distill_loss(field(0.9, 0.5), field(0.9, 0.2), pts, None, None)
+    assert off.rgb == 0.0 and off.sdf == 0.0
+    assert on.rgb == pytest.approx(0.09, rel=1e-5)  # (0.5 - 0.2)^2 over the near points
+
+
+def test_a_new_distillation_optimiser_warms_up():
+    from mcnd.collab.fusion import Fusion
+
+    chain = _tiny_chain(0)
+    fu = Fusion(lambda: _tiny_chain(1), K, 80, 60, TRUNC, 3.0, lr=0.01, warmup_steps=4)
+    opt, sched = fu._optimizer(chain)
+    lrs = []
+    for _ in range(6):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs == pytest.approx([0.0025, 0.005, 0.0075, 0.01, 0.01, 0.01])
+    assert fu._optimizer(chain)[0] is opt  # kept from round to round: no second warm-up
