@@ -239,7 +239,7 @@ def blended_mesh(
     if not len(points) or not parts:
         return Mesh.concat([])
     box = Box(points.min(0) - 2 * voxel_m, points.max(0) + 2 * voxel_m)
-    lattice = WeightLattice.build(parts, box, 2 * voxel_m, sigma_m, points, truncation_m)
+    lattice = WeightLattice.build(parts, box, max(2 * voxel_m, 0.08), sigma_m, points, truncation_m)
     query = blended_query(parts, sigma_m, lattice)
     mesh = extract_mesh(
         lambda x: query(x, with_color=False).sdf,
