@@ -261,7 +261,7 @@ class FusionConfig:
     min_change: float = 0.02  # relative change of a peer's parameters that calls for a new round
     min_interval_s: float = 5.0  # at most one round per peer in this time
     global_mesh: bool = True  # write global_mesh.ply (own + registered peers' fields) at the end
-    global_mesh_voxel_m: float = 0.04  # marching-cubes voxel of global_mesh.ply
+    global_mesh_voxel_m: float = 0.02  # marching-cubes voxel of global_mesh.ply
     global_mesh_keep_m: float = 0.05  # global mesh: drop vertices this far off all observed surface
     send_min_change: float = 0.02  # a weight row goes to a peer once it moved more than this
     send_min_change_outside: float = 0.5  # the same off the overlap (new surfaces), until SLAM ends
@@ -278,7 +278,7 @@ class FusionConfig:
         if name == "cpu":
             return cls()
         return cls(  # larger fields: no budget measured for them yet
-            iters=20, points=4096, own_rays=1024, global_mesh_voxel_m=0.02, weights_budget_kb=0.0
+            iters=20, points=4096, own_rays=1024, weights_budget_kb=0.0
         )
 
 
