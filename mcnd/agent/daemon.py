@@ -409,6 +409,7 @@ class Daemon:
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
             self._linger()
         self._set_state("stopping")
+        self.links.stopping()
         self.finished.set()
         with self.lock:
             for r in self.records.values():
@@ -1628,6 +1629,7 @@ def run_agent(
 
         def on_signal(signum, _frame):
             log.info("agent %d: signal %d, stopping", ag.agent_id, signum)
+            daemon.links.stopping()  # what is in flight now is lost at the stop, not mid-run
             daemon.stop.set()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

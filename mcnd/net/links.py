@@ -21,7 +21,13 @@ peer goes through that peer's Link, which
   counted as deferred. A producer that has a coarser form chooses it from
   the link's `rate` and `backlog_s()` (the daemon answers with a float16
   full snapshot when a float32 one could not cross within a weights period). When the peer vanishes, `down()` abandons the
-  queued sends (counted) and ends pending replies so nothing stalls.
+  queued sends (counted) and ends pending replies so nothing stalls. Once this
+  agent is stopping (`stopping()`: a signal, the end of its run), what a peer's
+  leaving abandons is counted apart (`stop_abandoned_bytes`,
+  `stop_incomplete_msgs`): a swarm stopped at once cannot deliver what was in
+  flight at that moment (a metered queue needs backlog / rate seconds, the peer
+  leaves after its own 1 s flush); `abandoned_bytes` and `incomplete_msgs` count
+  only what a peer's leaving lost while this agent ran.
 
 Receiving never trusts the chunk attachment (protocol/SPEC.md, "Chunk
 framing"): a message's chunks are kept in a dict as they arrive (a header
@@ -331,6 +337,9 @@ class LinkTotals:
     # bytes that had to wait for the budget (on a slow link urgent channels must not)
     channel_max_delay_s: dict[str, float] = field(default_factory=dict)
     channel_deferred_bytes: dict[str, int] = field(default_factory=dict)
+    # what a peer's leaving abandoned once this agent was stopping (not in the two above)
+    stop_abandoned_bytes: int = 0
+    stop_incomplete_msgs: int = 0
 
     def to_json(self) -> dict:
         return {
@@ -346,6 +355,8 @@ class LinkTotals:
             "max_queued_bytes": self.max_queued_bytes,
             "max_delay_s": round(self.max_delay_s, 4),
             "incomplete_msgs": self.incomplete_msgs,
+            "stop_abandoned_bytes": self.stop_abandoned_bytes,
+            "stop_incomplete_msgs": self.stop_incomplete_msgs,
             "send_errors": self.send_errors,
             "dropped": dict(self.drops),
             "partial_msgs": self.partial_msgs,
@@ -405,6 +416,9 @@ class Link:
         self._stop = False
         self.deferred_bytes = 0
         self.abandoned_bytes = 0
+        self._stopping = False  # this agent is stopping (see stopping())
+        self.stop_abandoned_bytes = 0
+        self.stop_incomplete_msgs = 0
         self.expired_bytes = 0
         self.max_queued_bytes = 0
         self.max_delay_s = 0.0
@@ -437,7 +451,7 @@ class Link:
     def _enqueue(self, item: _Outgoing) -> bool:
         with self._cond:
             if not self._up or self._stop:
-                self.abandoned_bytes += item.remaining_bytes()
+                self._abandon(item.remaining_bytes())
                 up = False
             else:
                 if self._thread is None:  # a link that only receives costs no thread
@@ -657,20 +671,31 @@ class Link:
         self.pool.release(part.nbytes)
         return b"".join(part.parts[i] for i in range(count))
 
-    def _drop(self, dropped: list[tuple[str, str]], reason: str, detail: str) -> None:
+    def _drop(
+        self, dropped: list[tuple[str, str]], reason: str, detail: str, at_stop: bool = False
+    ) -> None:
         self.drops[reason] = self.drops.get(reason, 0) + 1
-        self.incomplete_msgs += 1
+        if at_stop:
+            self.stop_incomplete_msgs += 1
+        else:
+            self.incomplete_msgs += 1
         dropped.append((reason, detail))
 
     def _forget(
-        self, key: tuple[str, int], dropped: list[tuple[str, str]], reason: str, detail: str
+        self,
+        key: tuple[str, int],
+        dropped: list[tuple[str, str]],
+        reason: str,
+        detail: str,
+        at_stop: bool = False,
     ) -> None:
-        """Drop a partial message (lock held), releasing its bytes."""
+        """Drop a partial message (lock held), releasing its bytes; at_stop: counted in
+        stop_incomplete_msgs, not incomplete_msgs."""
         part = self._partials.pop(key, None)
         if part is not None:
             self._held -= part.nbytes
             self.pool.release(part.nbytes)
-        self._drop(dropped, reason, detail)
+        self._drop(dropped, reason, detail, at_stop)
 
     def _evict_oldest(
         self, dropped: list[tuple[str, str]], reason: str, keep: tuple[str, int] | None = None
@@ -730,9 +755,9 @@ class Link:
             self._up = False
             items = [it for _, _, it in self._heap]
             self._heap.clear()
-            self.abandoned_bytes += sum(it.remaining_bytes() for it in items)
+            self._abandon(sum(it.remaining_bytes() for it in items))
             for k in list(self._partials):
-                self._forget(k, dropped, "abandoned", f"message {k[1]}")
+                self._forget(k, dropped, "abandoned", f"message {k[1]}", at_stop=self._stopping)
             self._seqs.clear()
             self._cond.notify_all()
         for it in items:
@@ -741,6 +766,19 @@ class Link:
                     it.finish()
                 except Exception:
                     pass
+
+    def _abandon(self, nbytes: int) -> None:
+        """Count queued bytes given up (lock held)."""
+        if self._stopping:
+            self.stop_abandoned_bytes += nbytes
+        else:
+            self.abandoned_bytes += nbytes
+
+    def stopping(self) -> None:
+        """This agent is stopping: from now on, what a peer's leaving abandons (queued
+        sends, its partial messages) counts in stop_abandoned_bytes / stop_incomplete_msgs.
+        Takes no lock (a signal handler may call it)."""
+        self._stopping = True
 
     def up(self) -> None:
         """The peer (re)joined: sends flow again; its sequence numbers start afresh."""
@@ -798,6 +836,8 @@ class Link:
                 },
                 channel_max_delay_s=dict(self.channel_max_delay_s),
                 channel_deferred_bytes=dict(self.channel_deferred_bytes),
+                stop_abandoned_bytes=self.stop_abandoned_bytes,
+                stop_incomplete_msgs=self.stop_incomplete_msgs,
             )
 
 
@@ -826,6 +866,7 @@ class Links:
 
     def __post_init__(self):
         self.t0 = self.clock()
+        self._stopping = False
         self._links: dict[int, Link] = {}
         self._lock = threading.Lock()
         self.pool = ReassemblyPool(self.limits.total_bytes)
@@ -850,7 +891,16 @@ class Links:
                     drop_log=self.drops,
                 )
                 self._links[remote] = link
+                if self._stopping:  # after the insert: stopping() sees it or this sees it
+                    link.stopping()
             return link
+
+    def stopping(self) -> None:
+        """This agent is stopping (Link.stopping on every link, and on any made later).
+        Takes no lock: the daemon calls it from its signal handler."""
+        self._stopping = True
+        for link in list(self._links.values()):
+            link.stopping()
 
     def receive(self, remote: int, channel: str, msg: Message) -> bytes | None:
         """`Link.receive` on remote's link; a new sender beyond `max_links` is dropped."""

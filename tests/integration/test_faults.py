@@ -239,7 +239,8 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
             f" {counter.every_s} s), counted {counted:.0f} B, budget bound {bound:.0f} B;"
             f" deferred by channel {deferred} B, max delay by channel {delay} s; full weights"
             f" {full} B of {fp32} B in float32; keyframes {sent['keyframes']} sent,"
-            f" {rec['keyframes']} held, pose version {rec['pose_version']}"
+            f" {rec['keyframes']} held, pose version {rec['pose_version']}; abandoned by the"
+            f" stop {l['stop_abandoned_bytes']} B, {l['stop_incomplete_msgs']} messages"
         )
         assert len(counter.samples[side]) >= 20
         # the kernel's count (TCP/IP headers, acks and zenoh's own keep-alives included)
@@ -251,6 +252,8 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
         assert max(delay.get("desc", 0), delay.get("pose", 0)) < delay["weights"]
         # and went coarser: the full snapshot in float16, not the float32 of the field
         assert full and max(full) < 0.6 * fp32
+        # nothing was given up while both ran (what was still queued or half received when
+        # both were stopped at once, by SIGTERM, is counted apart: stop_abandoned_bytes)
         assert l["abandoned_bytes"] == 0 and l["incomplete_msgs"] == 0
 
 

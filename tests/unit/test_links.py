@@ -22,6 +22,7 @@ from mcnd.net.links import (
 )
 from mcnd.net.memory import MemoryBus, MemoryTransport, key_matches
 from mcnd.net.peers import Peers, restarted
+from mcnd.net.transport import Message
 
 
 def wait_for(pred, timeout=5.0):
@@ -310,3 +311,33 @@ def test_a_session_close_that_times_out_is_logged_not_raised(caplog):
     t.session, t._pubs, t._lock = Session(), {}, threading.Lock()
     t.close()
     assert "close operation timed out" in caplog.text
+
+
+def test_what_a_stop_leaves_queued_is_counted_apart_from_mid_run_losses():
+    """A swarm stopped at once (SIGTERM to every daemon): a peer that leaves while this
+    agent is stopping abandons what was still metered out; that is counted in
+    stop_abandoned_bytes / stop_incomplete_msgs, abandoned_bytes / incomplete_msgs stay
+    the losses of a peer leaving mid-run (test_faults asserts those 0 on a 50 kB/s link)."""
+    bus = MemoryBus()
+    links = Links(MemoryTransport(bus, "a"), 1, 1_000, 2_000, chunk_bytes=1_500)
+    running, stopped = links.get(2), links.get(3)
+    for link in (running, stopped):
+        assert link.send("weights", "x/w", b"w" * 20_000)  # 20 s at 1 kB/s: stays queued
+        link.receive("desc", Message("k/d", b"half", CHUNK_HEADER.pack(1, 0, 2)))
+    assert wait_for(lambda: running.totals().sent_bytes > 0 and stopped.totals().sent_bytes > 0)
+    running.down()  # peer 2 left mid-run
+    links.stopping()  # then this agent began to stop: peer 3 leaves during the stop
+    late = links.get(4)  # a link made after the stop began counts its losses as the stop's
+    stopped.down()
+    a, s = running.totals(), stopped.totals()
+    assert a.abandoned_bytes > 15_000 and a.incomplete_msgs == 1
+    assert a.stop_abandoned_bytes == 0 and a.stop_incomplete_msgs == 0
+    assert s.abandoned_bytes == 0 and s.incomplete_msgs == 0
+    assert s.stop_abandoned_bytes > 15_000 and s.stop_incomplete_msgs == 1
+    assert s.drops == a.drops == {"abandoned": 1}
+    late.down()
+    assert not late.send("desc", "x/d", b"1" * 100)  # to a peer gone during the stop
+    assert late.totals().stop_abandoned_bytes > 100 and late.totals().abandoned_bytes == 0
+    doc = links.report()["links"]["3"]
+    assert doc["stop_abandoned_bytes"] == s.stop_abandoned_bytes and doc["abandoned_bytes"] == 0
+    links.close()
