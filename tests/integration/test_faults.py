@@ -240,7 +240,8 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
             f" deferred by channel {deferred} B, max delay by channel {delay} s; full weights"
             f" {full} B of {fp32} B in float32; keyframes {sent['keyframes']} sent,"
             f" {rec['keyframes']} held, pose version {rec['pose_version']}; abandoned by the"
-            f" stop {l['stop_abandoned_bytes']} B, {l['stop_incomplete_msgs']} messages"
+            f" stop {l['stop_abandoned_bytes']} B, {l['stop_incomplete_msgs']} messages; {b}"
+            f" saw {a} join {rec['joins']}x, leave {rec['leaves']}x"
         )
         assert len(counter.samples[side]) >= 20
         # the kernel's count (TCP/IP headers, acks and zenoh's own keep-alives included)
