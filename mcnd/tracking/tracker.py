@@ -26,6 +26,14 @@ the origin (identity), unless init="gt" asks for the first frame's GT pose
 (for comparisons in the GT frame; the evaluation's alignment makes it
 irrelevant otherwise).
 
+Memory: every keyframe is kept (loops, the global BA, relocalisation), no
+cap. In the window a keyframe holds its raw images and the derived float32
+ones (photometric, depth term: ~0.6 MB at 160x120); once out of it, its rgb
+and depth (mm) as PNG, its small float32 depth and grid arrays (~88 kB at
+160x120 on the soak's scene, about 4x at 320x240; was ~140 kB), and its edges
+in the flow's float32 (3.6 kB an edge at 160x120, was 7.2); what is dropped is
+rebuilt bit for bit when a loop, the global BA or relocalisation needs it.
+
 Failure detection and recovery (mcnd.tracking.recovery): every frame's pose
 is judged on the flow's inlier share, the depth agreement of the warped
 keyframe and a physical speed bound (max_speed_m_s, max_rot_deg_s over the
@@ -80,9 +88,44 @@ from mcnd.types import Frame, Intrinsics, TrackQuality, TrackResult
 
 
 @dataclass
+class _Png:
+    """An image held losslessly as PNG bytes ((H, W, 3) uint8 or (H, W) uint16; about
+    2 / 3 and 3 / 5 of the raw bytes on the synthetic scenes); array() gives it back bit
+    for bit."""
+
+    data: bytes
+
+    @classmethod
+    def of(cls, a: np.ndarray) -> _Png:
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        if not ok:
+            raise ValueError(f"cannot PNG-encode a {a.dtype} {a.shape} image")
+        return cls(buf.tobytes())
+
+    def array(self) -> np.ndarray:
+        return cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def _unpacked(a):
+    return a.array() if isinstance(a, _Png) else a
+
+
+def _nbytes(a) -> int:
+    if isinstance(a, _Png):
+        return len(a.data)
+    if isinstance(a, torch.Tensor):
+        return a.numel() * a.element_size()
+    return 0 if a is None else int(a.nbytes)
+
+
+@dataclass
 class _Keyframe:
+    """A keyframe of the tracker. Out of the window (`pack`) it keeps only what loops, the
+    global BA and relocalisation read, in compact form: no flow images (rebuilt from rgb),
+    rgb and depth_mm as PNG, no derived images (see _PhotoFrame), no ICP cloud."""
+
     frame_index: int
-    image: FlowImage  # grey images for flow
+    image: FlowImage | None  # grey images for flow (None out of the window: Tracker._image)
     depth_small: np.ndarray  # (h, w) float32 m at flow resolution
     z_prior: torch.Tensor  # (M,) inverse depth from the sensor
     prior_valid: torch.Tensor  # (M,) bool
@@ -91,6 +134,26 @@ class _Keyframe:
     cloud: object | None = None  # open3d cloud for the ICP fallback, made on first use
     texture: float = 1.0  # recovery.texture_share of its image
 
+    def pack(self) -> None:
+        """It left the window: drop what is rebuilt, identical, on use; PNG its images
+        (only with a photometric frame: the flow images come from its rgb)."""
+        if self.photo is not None:
+            self.photo.pack()
+            self.image = None
+        self.cloud = None
+
+    def nbytes(self) -> int:
+        """Bytes of the images and arrays it holds (its edges are the tracker's)."""
+        n = _nbytes(self.depth_small) + _nbytes(self.z_prior) + _nbytes(self.prior_valid)
+        if self.image is not None:
+            n += _nbytes(self.image.small) + (
+                0 if self.image.full is self.image.small else _nbytes(self.image.full)
+            )
+        p = self.photo
+        if p is not None:
+            n += sum(_nbytes(a) for a in (p.rgb, p.image, p.ref, p.z, p.valid, p.depth_mm, p.geo))
+        return n
+
 
 @dataclass
 class _PhotoFrame:
@@ -98,22 +161,34 @@ class _PhotoFrame:
     `image` (H * W, 3) float32 [grey, du, dv] is derived (kept only while the
     keyframe is in the window: 4x the bytes of rgb; rebuilt, identical, when
     a loop or the global BA needs it); ref, z: (P,) grey and sensor inverse
-    depth at the photometric points; valid (P,)."""
+    depth at the photometric points; valid (P,). Out of the window rgb and
+    depth_mm are PNG bytes (`pack`; `rgb_image()` reads either form)."""
 
-    rgb: np.ndarray
+    rgb: np.ndarray | _Png
     image: torch.Tensor | None
     ref: torch.Tensor
     z: torch.Tensor
     valid: torch.Tensor
-    depth_mm: np.ndarray | None = None  # (H, W) uint16 sensor depth (mm), for the depth term
+    depth_mm: np.ndarray | _Png | None = None  # (H, W) uint16 sensor depth (mm), depth term
     geo: torch.Tensor | None = None  # its depth_gradient_image, kept like `image`
+
+    def rgb_image(self) -> np.ndarray:
+        return _unpacked(self.rgb)
+
+    def pack(self) -> None:
+        """Drop the derived images, hold rgb and depth_mm as PNG (lossless)."""
+        self.image = self.geo = None
+        if isinstance(self.rgb, np.ndarray):
+            self.rgb = _Png.of(self.rgb)
+        if isinstance(self.depth_mm, np.ndarray):
+            self.depth_mm = _Png.of(self.depth_mm)
 
     def geo_image(self, keep: bool = True) -> torch.Tensor | None:
         """The depth term's image of this frame (None without depth); keep: hold it for the
         next use (a window keyframe) or not (the global BA over all keyframes)."""
         if self.geo is not None or self.depth_mm is None:
             return self.geo
-        g = dba.depth_gradient_image(self.depth_mm.astype(np.float32) * 1e-3)
+        g = dba.depth_gradient_image(_unpacked(self.depth_mm).astype(np.float32) * 1e-3)
         if keep:
             self.geo = g
         return g
@@ -121,6 +196,9 @@ class _PhotoFrame:
 
 @dataclass
 class _Edge:
+    """A flow edge, target and weight in the flow's own dtype (float32 from DenseFlow:
+    half the bytes of the BA's float64; _stack_edges converts, exactly)."""
+
     target: torch.Tensor  # (M, 2)
     weight: torch.Tensor  # (M,)
     loop: bool = False
@@ -503,7 +581,7 @@ class Tracker:
         for k in self._reloc_candidates():
             kf = self.kfs[k]
             if kf.orb is None:
-                kf.orb = orb_features(kf.image.full, kf.depth_small, K, orb=self._orb)
+                kf.orb = orb_features(self._image(kf).full, kf.depth_small, K, orb=self._orb)
             m = match_rigid(cur, kf.orb)
             if m is None or m.inliers < self.reloc_min_inliers:
                 continue
@@ -516,7 +594,7 @@ class Tracker:
         Gk = self.G[k].cpu().numpy()
         G_ck = np.linalg.inv(m.T)  # m.T maps current camera points into keyframe k's
         T = rgbd_odometry(
-            kf.image.small, kf.depth_small, image.small, depth_small, self.K_small, G_ck
+            self._image(kf).small, kf.depth_small, image.small, depth_small, self.K_small, G_ck
         )
         G = (T if T is not None else G_ck) @ Gk
         q = self._assess(k, G, depth_small, frame, "reloc", m.inliers / max(1, m.matches))
@@ -573,6 +651,10 @@ class Tracker:
             _depth_mm(frame.depth) if self.geo_weight > 0 else None,
         )
 
+    def _image(self, kf: _Keyframe) -> FlowImage:
+        """A keyframe's flow images (rebuilt from its rgb out of the window, identical)."""
+        return kf.image if kf.image is not None else self.flow.prepare(kf.photo.rgb_image())
+
     def _photo_image(self, img: np.ndarray) -> torch.Tensor:
         """(3, H, W) photometric_image -> (H * W, 3) float32 tensor on the device."""
         t = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32, device=self.dev)
@@ -581,7 +663,7 @@ class Tracker:
     def _photo_term(self, frames: list[_PhotoFrame], ii, jj) -> dba.PhotoTerm:
         """The photometric term over `frames` (images rebuilt where evicted, not kept)."""
         images = [
-            f.image if f.image is not None else self._photo_image(photometric_image(f.rgb))
+            f.image if f.image is not None else self._photo_image(photometric_image(f.rgb_image()))
             for f in frames
         ]
         return dba.PhotoTerm(
@@ -601,7 +683,7 @@ class Tracker:
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy()
-        f_kc, f_ck = self._flow(kf.image, image, kf.depth_small, depth_small, Gk, G_pred)
+        f_kc, f_ck = self._flow(self._image(kf), image, kf.depth_small, depth_small, Gk, G_pred)
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
             torch.tensor([0, 1], device=self.dev),
@@ -664,9 +746,9 @@ class Tracker:
         kf.texture = texture_share(image.full)
         self.kfs.append(kf)
         self._kf_frame.append(len(self.frames))
-        old = len(self.kfs) - self.window - 1  # just left the window: drop its derived image
-        if old >= 0 and self.kfs[old].photo is not None:
-            self.kfs[old].photo.image = self.kfs[old].photo.geo = None
+        old = len(self.kfs) - self.window - 1  # just left the window: compact form
+        if old >= 0:
+            self.kfs[old].pack()
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])
@@ -674,7 +756,7 @@ class Tracker:
         return len(self.kfs) - 1
 
     def _put_edge(self, i: int, j: int, f: GridFlow, loop: bool = False) -> None:
-        t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
+        t = lambda a: torch.as_tensor(np.asarray(a), device=self.dev)  # its dtype (see _Edge)
         prev = self.edges.get((i, j))
         self.edges[(i, j)] = _Edge(t(f.target), t(f.weight), loop)
         self.stats.edges = len(self.edges)
@@ -730,8 +812,8 @@ class Tracker:
         return dba.Edges(
             torch.tensor([local[i] for i, _ in keys], device=self.dev),
             torch.tensor([local[j] for _, j in keys], device=self.dev),
-            torch.stack([self.edges[k].target for k in keys]),
-            torch.stack([self.edges[k].weight for k in keys]),
+            torch.stack([self.edges[k].target for k in keys]).to(self.dt),
+            torch.stack([self.edges[k].weight for k in keys]).to(self.dt),
         )
 
     def _window_ba(self, kid: int) -> None:
@@ -845,8 +927,8 @@ class Tracker:
         """Flow both ways between keyframes i and j under the current poses (no edges added)."""
         a, b = self.kfs[i], self.kfs[j]
         return self._flow(
-            a.image,
-            b.image,
+            self._image(a),
+            self._image(b),
             a.depth_small,
             b.depth_small,
             self.G[i].cpu().numpy(),
@@ -947,7 +1029,7 @@ class Tracker:
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
         for kf in self.kfs[-self.window :]:  # the window's derived images, rebuilt
             if kf.photo is not None and kf.photo.image is None:
-                kf.photo.image = self._photo_image(photometric_image(kf.photo.rgb))
+                kf.photo.image = self._photo_image(photometric_image(kf.photo.rgb_image()))
 
     # ------------------------------------------------------------------ outputs
     def _c2w(self, i: int) -> np.ndarray:

@@ -128,3 +128,34 @@ def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
     n = seq.intrinsics.width * seq.intrinsics.height
     assert torch.equal(term.images[:n], expect)
     assert torch.equal(term.images[n:], tr.kfs[-1].photo.image)
+
+
+def test_keyframes_out_of_the_window_hold_compact_images_rebuilt_bit_for_bit(tiny_scene):
+    """Memory (issue #11, soak): every keyframe is kept for loops and the global BA; out of
+    the window it holds no flow images (rebuilt from rgb) and rgb / depth_mm as PNG, each
+    rebuilt exactly as the tracker first made it from its frame."""
+    from mcnd.config import TrackingConfig
+    from mcnd.data import open_sequence
+    from mcnd.tracking.tracker import _depth_mm, make_tracker
+
+    seq = open_sequence(tiny_scene / "agent1")
+    tr = make_tracker(TrackingConfig(kf_flow_px=2.0), seq.intrinsics)
+    for i in range(len(seq)):
+        tr.track(seq.frame(i))
+    old, new = tr.kfs[: -tr.window], tr.kfs[-tr.window :]
+    assert len(old) >= 2 and all(kf.image is not None for kf in new)
+    for kf in old:
+        f = seq.frame(kf.frame_index)
+        assert kf.image is None and kf.cloud is None
+        grey = tr.flow.prepare(f.rgb)
+        img = tr._image(kf)
+        assert np.array_equal(img.full, grey.full) and np.array_equal(img.small, grey.small)
+        assert np.array_equal(kf.photo.rgb_image(), f.rgb)
+        depth = kf.photo.geo_image(keep=False)
+        expect = tr._photo_frame(f)
+        assert torch.equal(depth, expect.geo_image(keep=False))
+        assert np.array_equal(expect.depth_mm, _depth_mm(f.depth))
+        # the same keyframe with raw rgb and depth_mm and its flow images (as it was held)
+        packed = len(kf.photo.rgb.data) + len(kf.photo.depth_mm.data)
+        raw = f.rgb.nbytes + expect.depth_mm.nbytes + grey.full.nbytes + grey.small.nbytes
+        assert kf.nbytes() < 0.75 * (kf.nbytes() - packed + raw), (kf.nbytes(), packed, raw)
