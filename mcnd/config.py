@@ -110,6 +110,7 @@ class MappingConfig:
     train_local: bool = True  # several submaps: train those the frame sees, from their keyframes
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
+    heap_trim_every: int = 25  # frames between glibc malloc_trim calls (free heap to the OS; 0 off)
     w_rgb: float = 5.0  # weight of the colour loss
     w_depth: float = 0.1  # weight of the depth loss
     w_sdf_middle: float = 200.0  # weight of the SDF loss in the middle of the band

@@ -170,6 +170,23 @@ def setup_torch(threads: int, seed: int = 0, where: str = "mapping.threads") -> 
     torch.manual_seed(seed)
 
 
+def trim_heap() -> bool:
+    """Give the free pages of the C heap back to the OS (glibc's malloc_trim(0), over every
+    thread's arena); False where there is no glibc. The mapper's and tracker's temporaries
+    (rays, renders, flow, BA systems) are freed every frame, but glibc keeps what it freed
+    inside its heaps: at 160x120 a Pipeline loop held 88-111 MB of free heap beside
+    ~370 MB in use, RSS that looks like growth and is nobody's. Costs a few ms."""
+    import ctypes
+
+    try:
+        trim = ctypes.CDLL(None).malloc_trim  # the process's own symbols: its libc
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -322,6 +339,9 @@ class Pipeline:
             tr.state,
         )
         self.steps.append(res)
+        every = self.mcfg.heap_trim_every
+        if every > 0 and len(self.steps) % every == 0:
+            trim_heap()
         return res
 
     def _track(self, frame: Frame) -> TrackResult:
