@@ -6,7 +6,8 @@
 The swarm is bench/scaling.py's (same synthetic scene, same `mcnd launch`, same
 per-agent rows: fps over the SLAM loop, CPU share, peak RSS, ATE). While it runs,
 every `--every` seconds each daemon's RSS (/proc/PID/status VmRSS; the pid from its
-status.json) is sampled with its frame and state. At the end, per agent:
+status.json) is sampled with its frame and state (each sample also goes to
+WORK/soak_N.samples.jsonl as it is taken: a cut run keeps its curve). At the end, per agent:
 
 - the RSS curve (at every 100 frames), RSS at the end of warm-up (the first sample at
   frame >= --warmup) and at the end of the SLAM loop (the last sample in state
@@ -37,8 +38,11 @@ from bench.scaling import agent_rows, launch_log, proc_sample, run_swarm, synth 
 WINDOW_S = 5.0
 
 
-def sample_daemons(proc: subprocess.Popen, out: Path, n: int, every_s: float) -> dict:
-    """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes), ...]}."""
+def sample_daemons(
+    proc: subprocess.Popen, out: Path, n: int, every_s: float, log: Path | None = None
+) -> dict:
+    """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes), ...]}; log:
+    each sample also appended there as a JSON line [agent, ...] (kept if the run is cut)."""
     from mcnd.agent.launch import read_status
 
     samples: dict[int, list] = {k: [] for k in range(1, n + 1)}
@@ -53,9 +57,11 @@ def sample_daemons(proc: subprocess.Popen, out: Path, n: int, every_s: float) ->
             except (OSError, ValueError, IndexError):
                 continue  # gone (or not yet the daemon's own status.json)
             t = time.monotonic() - t0
-            samples[k].append(
-                (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"))
-            )
+            x = (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"))
+            samples[k].append(x)
+            if log is not None:
+                with open(log, "a") as f:
+                    f.write(json.dumps([k, *x]) + "\n")
         time.sleep(every_s)
     return samples
 
@@ -216,8 +222,11 @@ def main() -> None:
     out = a.work / f"soak_{n}"
     got: dict = {}
 
+    samples_log = a.work / f"soak_{n}.samples.jsonl"
+    samples_log.unlink(missing_ok=True)
+
     def watch(proc):
-        got.update(sample_daemons(proc, out, n, a.every))
+        got.update(sample_daemons(proc, out, n, a.every, samples_log))
 
     wall, load, rc = run_swarm(scene, out, n, a.budget, a.linger, a.sets, watch=watch)
     doc = {"agents": n, "frames": a.frames, "size": a.size, "budget": a.budget, "sets": a.sets,
