@@ -1260,10 +1260,14 @@ class Daemon:
 
     # ------------------------------------------------------------------ reports
     def _report_loop(self) -> None:
+        from mcnd.agent.pipeline import trim_heap
+
         next_stats = 0.0
         while not self.finished.wait(self.report_period_s):
             try:
                 self.write_reports(final=False)
+                if self.pipeline.mcfg.heap_trim_every > 0:  # the other threads' freed heap too
+                    trim_heap()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:
