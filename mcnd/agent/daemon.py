@@ -409,6 +409,7 @@ class Daemon:
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
             self._linger()
         self._set_state("stopping")
+        self.links.stopping()
         self.finished.set()
         with self.lock:
             for r in self.records.values():
@@ -1244,10 +1245,14 @@ class Daemon:
 
     # ------------------------------------------------------------------ reports
     def _report_loop(self) -> None:
+        from mcnd.agent.pipeline import trim_heap
+
         next_stats = 0.0
         while not self.finished.wait(self.report_period_s):
             try:
                 self.write_reports(final=False)
+                if self.pipeline.mcfg.heap_trim_every > 0:  # the other threads' freed heap too
+                    trim_heap()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:
@@ -1613,6 +1618,7 @@ def run_agent(
 
         def on_signal(signum, _frame):
             log.info("agent %d: signal %d, stopping", ag.agent_id, signum)
+            daemon.links.stopping()  # what is in flight now is lost at the stop, not mid-run
             daemon.stop.set()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
