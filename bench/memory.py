@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import ctypes
 import gc
-import os
 import sys
 import time
 import tracemalloc
@@ -30,14 +29,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def rss_mb() -> float:
-    with open(f"/proc/{os.getpid()}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def torch_storages() -> tuple[float, list]:
@@ -72,7 +63,7 @@ def main() -> None:
     import numpy as np
 
     from cli.options import LoaderOptions
-    from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
+    from mcnd.agent.pipeline import Pipeline, make_pose_source, rss_mb, setup_torch
     from mcnd.config import load_config
 
     cfg = load_config(overrides=["mapping.eval_views=1", *a.sets])

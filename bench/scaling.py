@@ -41,11 +41,9 @@ def _env() -> dict:
 
 def proc_sample(pid: int) -> tuple[float, float]:
     """(RSS MB, CPU seconds user+system) of a process, from /proc (OSError once it is gone)."""
-    rss = 0.0
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                rss = int(line.split()[1]) / 1024
+    from mcnd.agent.pipeline import rss_mb
+
+    rss = rss_mb(pid)
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return rss, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

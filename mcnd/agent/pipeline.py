@@ -187,6 +187,16 @@ def trim_heap() -> bool:
     return True
 
 
+def rss_mb(pid: int | None = None) -> float:
+    """Resident set size (MB) of a process (default: this one), from /proc/PID/status;
+    OSError once it is gone (ProcessLookupError: exited, its status holds no VmRSS)."""
+    with open(f"/proc/{pid or 'self'}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise ProcessLookupError(f"/proc/{pid or 'self'}/status has no VmRSS: exited")
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -20,18 +20,12 @@ import time
 import numpy as np
 import pytest
 
+from mcnd.agent.pipeline import rss_mb
 from tests.fuzzer import BAD_QUERIES, Fuzzer, expected_counts
 from tests.integration.netutil import free_ports, wait_for
 from tests.integration.test_daemons import CHEAP, MCND, ROOT, log_tail, read_json, start
 
 pytestmark = pytest.mark.timeout(400)
-
-
-def rss_mb(pid: int) -> float:
-    for line in open(f"/proc/{pid}/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS")
 
 
 def test_fuzzed_daemon_stays_up_counts_drops_and_keeps_its_result(synth_scene, tmp_path):

@@ -7,15 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from mcnd.agent.pipeline import trim_heap
-
-
-def _rss_mb() -> float:
-    with open(f"/proc/{os.getpid()}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS")
+from mcnd.agent.pipeline import rss_mb, trim_heap
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs /proc")
@@ -25,13 +17,13 @@ def test_trim_heap_gives_freed_heap_back_while_a_later_block_lives():
     at the top of the heap keeps the 125 MB in RSS until trim_heap gives them back."""
     if not trim_heap():
         pytest.skip("no glibc malloc_trim here")  # (the call also emptied the heap's free pages)
-    before = _rss_mb()
+    before = rss_mb()
     blocks = [np.ones(8000) for _ in range(2000)]
     last = blocks[-1]
     del blocks
-    held = _rss_mb()
+    held = rss_mb()
     assert held - before > 100  # freed, still resident
     assert trim_heap()
-    after = _rss_mb()
+    after = rss_mb()
     assert held - after > 100 and after - before < 20, (before, held, after)
     assert last.sum() == 8000
