@@ -97,7 +97,9 @@ def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
     data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
     run.mkdir()
-    extra = ["--linger", "90", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
+    # linger as long as the wait below: under the weights budget a reply waits for the
+    # sender's SLAM to end, which at load ~20 took longer than a 90 s linger (agent 1 left)
+    extra = ["--linger", "180", "--set", "agent.wait_peers=1", "--set", "agent.fps=6"]
     extra += ["--set", f"net.lease_s={lease:g}"]
     procs = _start_pair(netns, data, run, extra)
     try:
