@@ -19,7 +19,6 @@ makes WORK/scene_4x600_160x120 (the same as `python -m cli.main synth DIR --agen
 from __future__ import annotations
 
 import argparse
-import ctypes
 import gc
 import sys
 import time
@@ -63,7 +62,7 @@ def main() -> None:
     import numpy as np
 
     from cli.options import LoaderOptions
-    from mcnd.agent.pipeline import Pipeline, make_pose_source, rss_mb, setup_torch
+    from mcnd.agent.pipeline import Pipeline, make_pose_source, rss_mb, setup_torch, trim_heap
     from mcnd.config import load_config
 
     cfg = load_config(overrides=["mapping.eval_views=1", *a.sets])
@@ -71,7 +70,6 @@ def main() -> None:
     seq = LoaderOptions("replica", 1, a.frames, None, None).open(a.data)
     pipe = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, False))
     tr = pipe.pose_source
-    trim = ctypes.CDLL(None).malloc_trim
     if a.trace:
         tracemalloc.start(8)
     snap0, t0 = None, time.perf_counter()
@@ -82,7 +80,7 @@ def main() -> None:
         gc.collect()
         before = rss_mb()
         t = time.perf_counter()
-        trim(0)
+        trim_heap()
         t = time.perf_counter() - t
         live, groups = torch_storages()
         kb = [kf.nbytes() for kf in tr.kfs]
