@@ -211,6 +211,7 @@ class Daemon:
         refine_at: str = "end",
         global_mesh_voxel_m: float = 0.0,
         global_mesh_keep_m: float = 0.05,
+        global_mesh_peer_views: int = 80,
         view: Any = None,
         resume_every_s: float = 0.0,
         resume_max_share: float = 0.0,
@@ -259,6 +260,7 @@ class Daemon:
         self._view_prev: dict[int, tuple[float, dict[str, int]]] = {}
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.global_mesh_keep_m = global_mesh_keep_m  # floaters: off every observed surface
+        self.global_mesh_peer_views = global_mesh_peer_views  # a peer's keyframes rendered
         self.queries_refused = 0
         self.resume_dir = self.run_dir / "resume"
         self.resume = ResumeWriter(
@@ -885,7 +887,9 @@ class Daemon:
             if peer not in frames or not pf.kf_poses:
                 continue
             T = frames[peer]
-            c2w_p, depth_p = fu.rendered_views(peer, p.store.uv, p.store.grid_hw, far)
+            c2w_p, depth_p = fu.rendered_views(
+                peer, p.store.uv, p.store.grid_hw, far, max_views=self.global_mesh_peer_views
+            )
 
             def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
                 return c.query(x, None, with_color, color_mask)
@@ -1587,6 +1591,7 @@ def run_agent(
             else None,
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             global_mesh_keep_m=fc.global_mesh_keep_m,
+            global_mesh_peer_views=fc.global_mesh_peer_views,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
             resume_max_share=ag.resume_max_share,

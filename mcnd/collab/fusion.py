@@ -334,7 +334,7 @@ class Fusion:
         uv: torch.Tensor,
         grid_hw: tuple[int, int],
         far_m: float,
-        max_views: int = 30,
+        max_views: int = 80,
         step: int = 2,
         samples: int = 32,
         refine: int = 2,
