@@ -216,7 +216,8 @@ def mul3(x: np.ndarray, M: np.ndarray) -> np.ndarray:
     """x @ M.T for x (..., 3) and M (J, 3), as three broadcast products.
 
     Not BLAS on purpose: OpenBLAS threads spin on these skinny products and,
-    on a few shared cores, double the CPU time of rendering.
+    on a few shared cores, double the CPU time of rendering (albedo's matrix
+    products run on one BLAS thread instead (_render_agent)).
     """
     return x[..., 0:1] * M[:, 0] + x[..., 1:2] * M[:, 1] + x[..., 2:3] * M[:, 2]
 
@@ -239,12 +240,12 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
     for m, a, b in zip(ids, starts, bounds, strict=True):
         idx = order[a:b]
         k = mats.k[m].astype(np.float32)  # (J, 3)
-        kp = mul3(p32[idx], k)  # (n, J)
-        kn = mul3(n32[idx], k)
+        kp = p32[idx] @ k.T  # (n, J)
+        kn = n32[idx] @ k.T
         kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
         att = np.exp(-0.5 * kt2 * (0.5 * fp[idx, None]) ** 2)
         s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
-        out[idx] = mats.base[m][None, :] + np.einsum("nj,jc->nc", s, mats.amp[m].astype(np.float32))
+        out[idx] = mats.base[m][None, :] + s @ mats.amp[m].astype(np.float32)
     return np.clip(out, 0.0, 1.0)
 
 
@@ -1386,7 +1387,10 @@ def _render_agent(
 ) -> list[np.ndarray]:
     """Render one agent's frames (poses (F, 4, 4)) with its noise seed into `out` (Replica
     layout); returns depth samples of every 5th frame. scene None: build it from spec
-    (a worker process)."""
+    (a worker process). BLAS runs one thread here: albedo's skinny matrix products
+    (N x 3 by 3 x 16) cost 10x more CPU with OpenBLAS's threads spinning on shared cores."""
+    from threadpoolctl import threadpool_limits
+
     from mcnd.data.replica import REPLICA_DEPTH_SCALE, ReplicaWriter
     from mcnd.o3d import skip_open3d_ml
 
@@ -1396,7 +1400,7 @@ def _render_agent(
     intr = spec.intrinsics()
     rng = np.random.default_rng(seed)
     depths = []
-    with ReplicaWriter(out, intr, REPLICA_DEPTH_SCALE) as w:
+    with threadpool_limits(1, user_api="blas"), ReplicaWriter(out, intr, REPLICA_DEPTH_SCALE) as w:
         n = 0
         for i, T in enumerate(poses):
             if _in(i, spec.cut):
