@@ -53,6 +53,20 @@ class PeerField:
     _ref: np.ndarray | None = None  # parameter vector at the last round
 
 
+def spaced_views(poses: np.ndarray, min_step_m: float, min_step_deg: float, max_views: int):
+    """Indices of poses (N, 4, 4) along a path, the first and then each one min_step_m or
+    min_step_deg from the last kept (keyframes come every few cm: most views of a slow
+    camera repeat their neighbours), then at most max_views of those, evenly spaced."""
+    keep = [0] if len(poses) else []
+    for i in range(1, len(poses)):
+        A, B = poses[keep[-1]], poses[i]
+        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
+        deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        if np.linalg.norm(B[:3, 3] - A[:3, 3]) >= min_step_m or deg >= min_step_deg:
+            keep.append(i)
+    return keep[:: max(1, -(-len(keep) // max(1, max_views)))]
+
+
 @dataclass
 class FusionRound:
     peer: int
@@ -335,15 +349,19 @@ class Fusion:
         grid_hw: tuple[int, int],
         far_m: float,
         max_views: int = 80,
+        min_step_m: float = 0.05,
+        min_step_deg: float = 3.0,
         step: int = 2,
         samples: int = 32,
         refine: int = 2,
     ) -> tuple[np.ndarray, np.ndarray]:
         """What the peer saw, without its images: depth of the first surface of the peer's
-        field along the rays of (up to max_views of) its keyframes, on the own store's pixel
+        field along the rays of its keyframes, on the own store's pixel
         grid uv (P, 2) of shape grid_hw (every `step`-th grid pixel cast, the rest copied;
         `samples` SDF samples a ray from 0.1 m to far_m, then `refine` false-position steps
-        inside the first sign change). Returns c2w (M, 4, 4) in the peer's frame and depth
+        inside the first sign change). The keyframes: one every min_step_m or min_step_deg
+        of the peer's path (spaced_views), at most max_views of them evenly. Returns c2w
+        (M, 4, 4) in the peer's frame and depth
         (M, h, w), 0 = no surface. Measured on a 300-frame agent (30 views): 64 samples and
         no refinement took 3.9 s CPU, 32 + 2 took 2.2 s; they differ by 0.15 cm (median),
         both 1.2 cm from the sensor depth."""
@@ -351,7 +369,9 @@ class Fusion:
 
         pf = self.peers[peer]
         ids = sorted(pf.kf_poses)
-        ids = ids[:: max(1, -(-len(ids) // max_views))]
+        if ids:
+            poses = np.stack([pf.kf_poses[k] for k in ids])
+            ids = [ids[i] for i in spaced_views(poses, min_step_m, min_step_deg, max_views)]
         h, w = grid_hw
         sub = uv.float().cpu().view(h, w, 2)[::step, ::step].reshape(-1, 2)
         hs, ws = -(-h // step), -(-w // step)

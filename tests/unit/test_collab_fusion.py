@@ -233,6 +233,24 @@ def test_rendered_views_find_the_peers_surface():
     assert abs(float(np.median(depth[1])) - 0.8) < 0.03
 
 
+def test_spaced_views_keep_one_view_a_step_of_the_path():
+    from mcnd.collab.fusion import spaced_views
+
+    slide = np.stack([_look_down(0.01 * i, 0, 1.0) for i in range(21)])  # 1 cm a keyframe
+    assert spaced_views(slide, 0.045, 3.0, 80) == [0, 5, 10, 15, 20]
+    assert spaced_views(slide, 0.045, 3.0, 3) == [0, 10, 20]  # then at most max_views, evenly
+    turn = []
+    for i in range(10):  # standing still, turning 1 degree a keyframe
+        T = _look_down(0, 0, 1.0)
+        a = np.radians(i)
+        Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        T[:3, :3] = Rz @ T[:3, :3]
+        turn.append(T)
+    assert spaced_views(np.stack(turn), 0.05, 2.9, 80) == [0, 3, 6, 9]
+    assert spaced_views(np.stack(turn[:1] * 5), 0.05, 3.0, 80) == [0]  # a camera at rest
+    assert spaced_views(np.zeros((0, 4, 4)), 0.05, 3.0, 80) == []
+
+
 def _floor_error_cm(chain, x_lo: float, x_hi: float) -> float:
     """Mean |sdf| (cm) of a field on the floor z = 0 over x in [x_lo, x_hi], |y| < 0.5."""
     g = np.random.default_rng(9)
