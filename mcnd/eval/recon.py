@@ -128,8 +128,7 @@ def visible_mask(
     (sample_visible asks in batches: each camera is ray cast once).
     """
     import open3d as o3d
-
-    from mcnd.data.synth import mul3
+    from threadpoolctl import threadpool_limits
 
     rc = None
 
@@ -148,35 +147,33 @@ def visible_mask(
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     dirs_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
     seen = np.zeros(len(points), bool)
-    for ci, T in enumerate(poses[::stride]):
-        todo = np.flatnonzero(~seen)
-        if len(todo) == 0:
-            break
-        R, c = T[:3, :3], T[:3, 3]
-        depth = cache.get(ci)
-        if depth is None and occluder.triangles is not None:
-            rc = scene() if rc is None else rc
-            rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), mul3(dirs_cam, R)], -1)
-            depth = cache[ci] = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))[
-                "t_hit"
-            ].numpy()
-        elif depth is None:
-            depth = np.full((H, W), np.inf)
-        # camera coordinates, as mul3(points - c, R.T) computes them, the depth first: x and
-        # y only for the points in front (most of a room is behind or beside a camera)
-        q = points[todo] - c
-        z = q[:, 0] * R[0, 2] + q[:, 1] * R[1, 2] + q[:, 2] * R[2, 2]
-        fr = np.flatnonzero((z > 1e-3) & (z < far_m))
-        q, zf = q[fr], z[fr]
-        x = q[:, 0] * R[0, 0] + q[:, 1] * R[1, 0] + q[:, 2] * R[2, 0]
-        y = q[:, 0] * R[0, 1] + q[:, 1] * R[1, 1] + q[:, 2] * R[2, 1]
-        pu = np.round(intr.fx * x / zf + intr.cx).astype(np.int64)
-        pv = np.round(intr.fy * y / zf + intr.cy).astype(np.int64)
-        inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
-        idx = fr[inside]
-        d = depth[pv[inside], pu[inside]]
-        ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
-        seen[todo[idx[ok]]] = True
+    with threadpool_limits(1, user_api="blas"):  # skinny products: more threads only spin
+        for ci, T in enumerate(poses[::stride]):
+            todo = np.flatnonzero(~seen)
+            if len(todo) == 0:
+                break
+            R, c = T[:3, :3], T[:3, 3]
+            depth = cache.get(ci)
+            if depth is None and occluder.triangles is not None:
+                rc = scene() if rc is None else rc
+                rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), dirs_cam @ R.T], -1)
+                hit = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+                depth = cache[ci] = hit["t_hit"].numpy()
+            elif depth is None:
+                depth = np.full((H, W), np.inf)
+            # camera coordinates (x, y, z) = (points - c) R; the pixel only for the points
+            # in front (most of a room is behind or beside a camera)
+            cam = (points[todo] - c) @ R
+            z = cam[:, 2]
+            fr = np.flatnonzero((z > 1e-3) & (z < far_m))
+            zf = z[fr]
+            pu = np.round(intr.fx * cam[fr, 0] / zf + intr.cx).astype(np.int64)
+            pv = np.round(intr.fy * cam[fr, 1] / zf + intr.cy).astype(np.int64)
+            inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+            idx = fr[inside]
+            d = depth[pv[inside], pu[inside]]
+            ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
+            seen[todo[idx[ok]]] = True
     return seen
 
 
