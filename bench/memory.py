@@ -5,7 +5,7 @@ agent's sequence, sampled every --every frames (issue #11, soak).
         [--set K=V ...] [--traj OUT.npy]
 
 At each sample: RSS, then RSS after glibc's malloc_trim(0) (what is left is in use; the
-difference is freed heap glibc kept), the live torch storages (MB, by dtype and shape),
+difference is freed heap glibc kept), what malloc has handed out (mallinfo2), the live torch storages (MB, by dtype and shape),
 the tracker's keyframes (mcnd.tracking.tracker._Keyframe.nbytes: the last window
 keyframe, the mean of the older ones) and its edges; with --trace, tracemalloc's
 largest growths since the last sample by file and line (numpy's buffers included; slow:
@@ -49,6 +49,22 @@ def torch_storages() -> tuple[float, list]:
     return total / 1e6, [(k, round(v / 1e6, 2)) for k, v in by.most_common(6)]
 
 
+def malloc_mb() -> tuple[float, float]:
+    """glibc's mallinfo2 over every arena: (MB handed out by malloc and not freed, mmapped
+    chunks included; MB free inside the arenas, released pages included)."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+            "fordblks", "keepcost")]  # fmt: skip
+
+    f = ctypes.CDLL(None).mallinfo2
+    f.restype = MallInfo2
+    m = f()
+    return (m.uordblks + m.hblkhd) / 1e6, m.fordblks / 1e6
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("data", type=Path)
@@ -82,6 +98,8 @@ def main() -> None:
         t = time.perf_counter()
         trim_heap()
         t = time.perf_counter() - t
+        after = rss_mb()  # before the scans below allocate
+        used, free = malloc_mb()
         live, groups = torch_storages()
         kb = [kf.nbytes() for kf in tr.kfs]
         w = tr.window
@@ -89,7 +107,8 @@ def main() -> None:
         edges = sum(e.target.nbytes + e.weight.nbytes for e in tr.edges.values())
         print(
             f"frame {i + 1:4d} {time.perf_counter() - t0:6.0f} s: RSS {before:6.1f} MB, after"
-            f" malloc_trim {rss_mb():6.1f} MB ({1e3 * t:.1f} ms); torch {live:5.1f} MB;"
+            f" malloc_trim {after:6.1f} MB ({1e3 * t:.1f} ms); malloc in use {used:6.1f} MB;"
+            f" torch {live:5.1f} MB;"
             f" keyframes {len(kb)}: window {kb[-1] / 1e3:.1f} kB, older"
             f" {sum(old) / max(1, len(old)) / 1e3:.1f} kB each, all {sum(kb) / 1e6:.2f} MB;"
             f" edges {len(tr.edges)}, {edges / 1e6:.2f} MB",

@@ -12,7 +12,10 @@ WORK/soak_N.samples.jsonl as it is taken: a cut run keeps its curve). At the end
 - the RSS curve (at every 100 frames), RSS at the end of warm-up (the first sample at
   frame >= --warmup) and at the end of the SLAM loop (the last sample in state
   running), and the slope of a least-squares line through the running samples after
-  warm-up, in MB per 100 frames (flat: |slope| small against the RSS);
+  warm-up, in MB per 100 frames (flat: |slope| small against the RSS); the median of
+  each 100-frame bin and the slope of those medians, of the RSS and of status.json's
+  rss_trimmed_mb (the RSS after the daemon's last heap trim: what is in use, without
+  the 50-150 MB of a frame's freed temporaries a sample may catch);
 - the exit code (from the launch's log);
 - per link (links.json): the most bytes sent in any 5 s window (sliding, on the
   link's cumulative send series) against the budget's bound rate x 5 s + burst, and
@@ -41,7 +44,8 @@ WINDOW_S = 5.0
 def sample_daemons(
     proc: subprocess.Popen, out: Path, n: int, every_s: float, log: Path | None = None
 ) -> dict:
-    """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes), ...]}; log:
+    """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes,
+    rss_trimmed_mb), ...]} (the last: status.json's RSS after the daemon's last trim); log:
     each sample also appended there as a JSON line [agent, ...] (kept if the run is cut)."""
     from mcnd.agent.launch import read_status
 
@@ -57,7 +61,8 @@ def sample_daemons(
             except (OSError, ValueError, IndexError):
                 continue  # gone (or not yet the daemon's own status.json)
             t = time.monotonic() - t0
-            x = (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"))
+            x = (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"),
+                 st.get("rss_trimmed_mb"))  # fmt: skip
             samples[k].append(x)
             if log is not None:
                 with open(log, "a") as f:
@@ -105,6 +110,16 @@ def rss_summary(s: list, warmup: int, n_frames: int) -> dict:
         f = np.array([x[1] for x in after], float)
         r = np.array([x[3] for x in after], float)
         res["slope_mb_per_100f"] = float(np.polyfit(f, r, 1)[0] * 100)
+    for name, i in (("bins", 3), ("trimmed_bins", 6)):  # medians of 100-frame bins, their slope
+        bins = {}
+        for lo in range(0, n_frames, 100):
+            b = [x[i] for x in run if lo <= x[1] < lo + 100 and len(x) > i and x[i] is not None]
+            if b:
+                bins[lo] = round(float(np.median(b)), 1)
+        res[name] = bins
+        late = [(lo + 50, m) for lo, m in bins.items() if lo >= warmup]
+        if len(late) > 1:
+            res[f"{name}_slope"] = float(np.polyfit(*zip(*late, strict=True), 1)[0] * 100)
     curve = {}
     for at in range(0, n_frames + 1, 100):
         near = [x for x in run if x[1] >= at]
@@ -180,6 +195,15 @@ def report(doc: dict, warmup: int) -> None:
             f" {f(s.get('slope_mb_per_100f'), '7.1f')} {f(s['peak_mb'], '6.0f')}"
             f" {f(r['ate_cm'], '7.3f')}  {curve}"
         )
+    print("  RSS medians of each 100-frame bin (robust to single samples; 'trimmed': the"
+          " daemon's RSS after its last heap trim, in status.json), slope of the medians after"
+          " warm-up, MB / 100 frames:")  # fmt: skip
+    for r in rows:
+        s = rss[r["agent"]]
+        for name in ("bins", "trimmed_bins"):
+            if s.get(name):
+                meds = " ".join(f"{lo}:{m:.0f}" for lo, m in s[name].items())
+                print(f"  {r['agent']:>5} {name:>12} {f(s.get(name + '_slope'), '6.1f')}  {meds}")
     print(f"  fps spread: max/min {max(fps) / min(fps):.2f}" if fps else "  no fps",
           "(an agent STARVES: under half the fastest)" if starved else "(none starved)")  # fmt: skip
     held = all(

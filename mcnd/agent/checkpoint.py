@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mcnd.fileio import write_atomic
+from mcnd.fileio import write_atomic, write_atomic_with
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -60,12 +60,12 @@ def load_checkpoint(ckpt_dir: str | Path):
 
 def save_state_atomic(path: str | Path, state: dict) -> None:
     """torch.save of a resume state (nested dicts/dataclasses of tensors and arrays),
-    written atomically: a crash leaves the previous state or this one, never half."""
+    written atomically: a crash leaves the previous state or this one, never half.
+    Streamed into the file: no in-memory copy of the whole file (two, with getvalue, made
+    a save's peak ~2x the state's size above the state itself)."""
     import torch
 
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    write_atomic(path, buf.getvalue())
+    write_atomic_with(path, lambda f: torch.save(state, f))
 
 
 def load_state(path: str | Path) -> dict:

@@ -292,6 +292,7 @@ class Daemon:
         self.queries_answered = 0
         self.queries_empty = 0
         self.queries_held = 0  # weights replies held back by the budget or a still overlap
+        self.rss_trimmed_mb: float | None = None  # RSS just after the last trim_heap: in use
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -1244,15 +1245,22 @@ class Daemon:
         return got
 
     # ------------------------------------------------------------------ reports
-    def _report_loop(self) -> None:
-        from mcnd.agent.pipeline import trim_heap
+    def _trim_heap(self) -> None:
+        """The freed C heap of every thread back to the OS; the RSS left (what is in use,
+        plus what the SLAM step holds right then) goes to status.json: flatter than a
+        sample of the RSS, which holds a frame's freed temporaries too (bench/soak.py)."""
+        from mcnd.agent.pipeline import rss_mb, trim_heap
 
+        trim_heap()
+        self.rss_trimmed_mb = rss_mb()
+
+    def _report_loop(self) -> None:
         next_stats = 0.0
         while not self.finished.wait(self.report_period_s):
             try:
                 self.write_reports(final=False)
                 if self.pipeline.mcfg.heap_trim_every > 0:  # the other threads' freed heap too
-                    trim_heap()
+                    self._trim_heap()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:
@@ -1296,6 +1304,9 @@ class Daemon:
         return {
             "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
             "max_rss_mb": round(ru.ru_maxrss / 1024, 1),  # kB on Linux
+            "rss_trimmed_mb": None
+            if self.rss_trimmed_mb is None
+            else round(self.rss_trimmed_mb, 1),
             "slam_s": None if slam_s is None else round(slam_s, 2),
         }
 

@@ -1,4 +1,5 @@
-"""status.json reports the daemon's CPU seconds, peak RSS and SLAM wall time (bench/scaling)."""
+"""status.json reports the daemon's CPU seconds, peak RSS, RSS after its last heap trim and
+SLAM wall time (bench/scaling, bench/soak)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ def test_usage_counts_cpu_rss_and_the_slam_time(tmp_path):
     )  # fmt: skip
     u = d._usage()
     assert u["cpu_s"] > 0 and u["max_rss_mb"] > 10 and u["slam_s"] is None
+    assert u["rss_trimmed_mb"] is None  # no trim yet
+    d._trim_heap()
+    assert 10 < d._usage()["rss_trimmed_mb"] <= d._usage()["max_rss_mb"]
     c0 = u["cpu_s"]
     sum(i * i for i in range(2_000_000))  # some CPU
     assert d._usage()["cpu_s"] > c0

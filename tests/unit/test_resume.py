@@ -212,3 +212,33 @@ def test_resume_writer_bounds_the_share_of_time_spent_saving(tmp_path, monkeypat
     assert unbounded.interval_s() == 10.0
     clock[0] += 10.0
     assert unbounded.due(4)
+
+
+def test_a_resume_state_is_streamed_to_its_file_not_held_whole_in_memory(tmp_path):
+    """save_state_atomic writes torch.save straight into the tmp file: the Python heap at
+    its peak holds no copy of the file (before: a BytesIO of the whole file, then its
+    getvalue copy, ~2x the tensors' bytes at the peak); a writer that fails leaves the
+    previous state in place."""
+    import tracemalloc
+
+    big = torch.arange(4_000_000, dtype=torch.float32)  # 16 MB, a storage record
+    small = np.arange(1000, dtype=np.float64)  # pickled inline with the rest
+    p = tmp_path / "state.pt"
+    tracemalloc.start()
+    try:
+        ck.save_state_atomic(p, {"format": 1, "t": big, "a": small})
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 0.25 * big.numel() * 4, peak  # no buffer of the file on the heap
+    back = ck.load_state(p)
+    assert torch.equal(back["t"], big) and np.array_equal(back["a"], small)
+
+    class Unpicklable:
+        def __reduce__(self):
+            raise RuntimeError("cannot pickle")
+
+    with pytest.raises(RuntimeError):
+        ck.save_state_atomic(p, {"format": 1, "x": Unpicklable()})
+    assert torch.equal(ck.load_state(p)["t"], big)  # the previous state, whole
+    assert [q.name for q in tmp_path.iterdir()] == ["state.pt"]  # no tmp file left
