@@ -357,6 +357,68 @@ def _sign_kept(
     return out
 
 
+def _closed_voxels(sb: np.ndarray, sidx: list[np.ndarray], dims: list[int]) -> np.ndarray:
+    """(K, 3) sub-block indices -> (K, P) flat voxel indices of each closed sub-block
+    (its faces included; a sub-block narrower than the largest repeats its last plane)."""
+    span = max(int(np.diff(c).max()) for c in sidx)
+    o = np.arange(span + 1)
+    ax = [np.minimum(c[sb[:, d], None] + o, c[sb[:, d] + 1, None]) for d, c in enumerate(sidx)]
+    flat = (ax[0][:, :, None, None] * dims[1] + ax[1][:, None, :, None]) * dims[2]
+    return (flat + ax[2][:, None, None, :]).reshape(len(sb), -1)
+
+
+def _flood_sub_blocks(
+    vol: np.ndarray,
+    s_act: np.ndarray,
+    seeds: np.ndarray,
+    sidx: list[np.ndarray],
+    known: np.ndarray,
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    axes: list[np.ndarray],
+) -> np.ndarray:
+    """Evaluate, in place in vol (X, Y, Z), the voxels of the active sub-blocks (s_act,
+    (Sx, Sy, Sz) bool) that a surface reaches; vol holds in s_act each voxel's nearest
+    sub-block corner's value (the sign all corners of a sub-block share, where they
+    do); known (X, Y, Z) bool: voxels whose vol is evaluated already (updated). Returns
+    the (X, Y, Z) bool mask of the evaluated sub-blocks' voxels (faces included).
+
+    First the seeds (the sub-blocks whose corners change sign); then, until none is
+    left, every other active sub-block next to one just evaluated some voxel of which
+    (on its boundary, evaluated by that neighbour) differs in sign from its corners: a
+    surface that leaves an evaluated sub-block through a face or an edge changes the
+    sign of a voxel there. So the faces are those of a full evaluation of s_act, less
+    the surfaces wholly inside active sub-blocks whose corners and boundary voxels
+    share one sign (a surface smaller than a sub-block, or thinner than one between
+    its corner planes)."""
+    dims = list(vol.shape)
+    sshape = s_act.shape
+    flat_vol, flat_known = vol.reshape(-1), known.reshape(-1)
+    mask = np.zeros(vol.size, bool)
+    done = np.zeros(s_act.size, bool)
+    new = np.argwhere(seeds & s_act)
+    off = np.indices((3, 3, 3)).reshape(3, -1).T - 1  # (27, 3) neighbour offsets
+    while len(new):
+        done[np.ravel_multi_index(tuple(new.T), sshape)] = True
+        vox = np.unique(_closed_voxels(new, sidx, dims))
+        mask[vox] = True
+        todo = vox[~flat_known[vox]]
+        if len(todo):
+            sel = np.stack(np.unravel_index(todo, dims), -1)
+            flat_vol[todo] = evaluate(np.stack([axes[d][sel[:, d]] for d in range(3)], -1))
+            flat_known[todo] = True
+        # the active sub-blocks next to the new ones whose closed voxels change sign now
+        nb = (new[:, None, :] + off[None]).reshape(-1, 3)
+        nb = nb[((nb >= 0) & (nb < np.array(sshape))).all(1)]
+        f = np.unique(np.ravel_multi_index(tuple(nb.T), sshape))
+        f = f[s_act.reshape(-1)[f] & ~done[f]]
+        if not len(f):
+            break
+        cand = np.stack(np.unravel_index(f, sshape), -1)
+        v = flat_vol[_closed_voxels(cand, sidx, dims)]
+        new = cand[(v > 0).any(1) & (v <= 0).any(1)]
+    return mask.reshape(dims)
+
+
 def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
     return [np.arange(lo, hi + 1e-9, voxel) for lo, hi in zip(box.lo, box.hi, strict=True)]
 
@@ -611,12 +673,22 @@ def _extract_grid(
             for c, n in zip(sidx, dims, strict=True)
         ]
         vol[mask] = _take3(ss, near_s)[mask]  # in active blocks: the nearest sub-block corner
-        mask = block_voxels(s_act, sidx, dims)
-    sel = np.argwhere(mask)
-    if len(sel) == 0:
+        # the sub-block corners are known: then the voxels of the sub-blocks a surface reaches
+        ix = np.ix_(*sidx)
+        sub = vol[ix]
+        sub[need] = ss[need]
+        vol[ix] = sub
+        known = np.zeros(dims, bool)
+        known[ix] = need
+        seeds = corners_any(ss > 0) & corners_any(ss <= 0)
+        mask = _flood_sub_blocks(vol, s_act, seeds, sidx, known, evaluate, axes)
+    else:
+        sel = np.argwhere(mask)
+        if len(sel) == 0:
+            return Mesh.concat([])
+        vol[mask] = evaluate(np.stack([axes[d][sel[:, d]] for d in range(3)], -1))
+    if not mask.any():
         return Mesh.concat([])
-    pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
-    vol[mask] = evaluate(pts)
     # marching cubes makes faces only in cubes whose corners change sign, and reads the mask
     # at a cube's last corner: only those voxels need the (costly) view culling
     cand = mask & sign_change_corners(vol)
