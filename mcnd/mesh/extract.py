@@ -282,6 +282,92 @@ def ball_views(
     return out
 
 
+@dataclass
+class ObservedHull:
+    """A convex polytope holding every point observed_mask can pass: the points p with
+    lo (K,) <= normals (K, 3) @ p <= hi (K,) (world metres, unit normals)."""
+
+    normals: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @staticmethod
+    def of(views: ViewSet, truncation: float) -> ObservedHull:
+        """The slabs, along 13 directions (the axes of the observed points' spread, their
+        face and body diagonals), holding the cameras and every valid depth pixel's
+        point, widened by the margin observed_mask allows: a passing point lies on a ray
+        through its pixel's square (half a grid pixel around the centre) from the camera
+        no further than depth + truncation, so within truncation |ray| of the segment
+        from the camera to the pixel's point, plus (depth + truncation) times the
+        square's half-width (normalised). The convex hull of the cameras and points
+        holds those segments."""
+        depth = torch.as_tensor(views.depth).detach().cpu().double().numpy()  # (V, h, w)
+        V, h, w = depth.shape
+        K = torch.as_tensor(views.K).detach().cpu().double().numpy()
+        w2c = torch.as_tensor(views.w2c).detach().cpu().double().numpy()
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        u = views.offset + np.arange(w) * views.stride
+        v = views.offset + np.arange(h) * views.stride
+        rx, ry = (u - cx) / fx, (v - cy) / fy
+        R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+        cams = -np.einsum("vji,vj->vi", R, t)  # (V, 3) camera centres
+        ok = depth > 0
+        vi, ii, jj = np.nonzero(ok)
+        d = depth[ok]
+        pc = np.stack([rx[jj] * d, ry[ii] * d, d], -1)  # (P, 3) in the cameras
+        pts = np.einsum("pji,pj->pi", R[vi], pc - t[vi])  # R^T (pc - t)
+        allp = np.concatenate([pts, cams])
+        c = allp[:: max(1, len(allp) // 20000)]
+        _, _, axes = np.linalg.svd(c - c.mean(0), full_matrices=False)  # (3, 3) rows
+        e = [axes[0], axes[1], axes[2]]
+        dirs = list(e)
+        for a in range(3):
+            for b in range(a + 1, 3):
+                dirs += [(e[a] + e[b]) / np.sqrt(2), (e[a] - e[b]) / np.sqrt(2)]
+        for s1 in (1, -1):
+            for s2 in (1, -1):
+                dirs.append((e[0] + s1 * e[1] + s2 * e[2]) / np.sqrt(3))
+        n = np.stack(dirs)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        proj = allp @ n.T
+        half = 0.5 * views.stride
+        ray = np.sqrt(
+            1 + ((np.abs(rx).max() + half / fx) ** 2) + ((np.abs(ry).max() + half / fy) ** 2)
+        )
+        width = half * np.hypot(1 / fx, 1 / fy)
+        dmax = float(d.max()) if len(d) else 0.0
+        margin = truncation * ray + (dmax + truncation) * width
+        margin = margin * (1 + 1e-4) + 1e-5
+        if len(d) == 0:  # nothing observed: no point passes
+            return ObservedHull(n, np.full(len(n), np.inf), np.full(len(n), -np.inf))
+        return ObservedHull(n, proj.min(0) - margin, proj.max(0) + margin)
+
+    def holds(self, centres: np.ndarray, radius: float) -> np.ndarray:
+        """(N, 3) centres of balls of `radius` m -> (N,) bool: the ball meets the hull's
+        slabs (False: none of its points can be observed)."""
+        p = np.asarray(centres, np.float64) @ self.normals.T
+        return ((p >= self.lo - radius) & (p <= self.hi + radius)).all(1)
+
+    def extent(self, x0: float, x1: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box (lo (3,), hi (3,)) of the hull's points with x0 <= x <= x1 (None: none)."""
+        from scipy.optimize import linprog
+
+        A = np.concatenate([self.normals, -self.normals])
+        b = np.concatenate([self.hi, -self.lo])
+        if not np.isfinite(b).all():
+            return None
+        lo, hi = np.array([x0, 0.0, 0.0]), np.array([x1, 0.0, 0.0])
+        for d in (1, 2):
+            for sgn in (1.0, -1.0):
+                c = np.zeros(3)
+                c[d] = sgn
+                r = linprog(c, A_ub=A, b_ub=b, bounds=[(x0, x1), (None, None), (None, None)])
+                if r.status != 0:
+                    return None
+                (lo if sgn > 0 else hi)[d] = r.x[d]
+        return lo, hi
+
+
 def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
     """(X, Y, Z) volume -> (X, Y, Z) bool: True at the last corner (highest index) of every
     cube whose 8 corners are not all on one side of `level` (the cubes marching cubes
@@ -467,33 +553,63 @@ def extract_mesh(
     if min(dims) < 2:
         return Mesh.concat([])
     step = max(block, (max_voxels // (dims[1] * dims[2])) // block * block)
-    pooled = None
+    pooled = hull = None
     if views is not None and cull_blocks > 0:
         pooled = PooledDepth.of(torch.as_tensor(views.depth, device=device))
+        hull = ObservedHull.of(views, truncation)
     parts, planes = [], []
     for s in range(0, dims[0] - 1, step):
         e = min(s + step, dims[0] - 1)
         slab = [axes[0][s : e + 1], axes[1], axes[2]]
-        parts.append(
-            _extract_grid(
-                sdf_fn,
-                color_fn,
-                slab,
-                voxel,
-                views,
-                truncation,
-                keep,
-                block,
-                chunk,
-                device,
-                sub_near,
-                cull_blocks,
-                pooled,
-            )  # fmt: skip
-        )
+        if hull is not None:
+            slab = _crop_to_hull(slab, hull, voxel, block * cull_blocks)
+        if slab is None:
+            parts.append(Mesh.concat([]))
+        else:
+            parts.append(
+                _extract_grid(
+                    sdf_fn,
+                    color_fn,
+                    slab,
+                    voxel,
+                    views,
+                    truncation,
+                    keep,
+                    block,
+                    chunk,
+                    device,
+                    sub_near,
+                    cull_blocks,
+                    pooled,
+                    hull,
+                )  # fmt: skip
+            )
         if e < dims[0] - 1:
             planes.append(axes[0][e])
     return _weld(Mesh.concat(parts), planes, voxel) if len(parts) > 1 else parts[0]
+
+
+def _crop_to_hull(
+    slab: list[np.ndarray], hull: ObservedHull, voxel: float, lattice: int
+) -> list[np.ndarray] | None:
+    """A slab's voxel axes cut, along y and z, to the box of the hull's points in its x
+    range (two voxels wider, for the corners of the cubes that hold observed voxels),
+    starting at multiples of `lattice` voxels and ending on one or at the axis' end, so
+    the blocks and groups are those of the whole slab. None: the hull misses the slab."""
+    box = hull.extent(float(slab[0][0]), float(slab[0][-1]))
+    if box is None:
+        return None
+    out = [slab[0]]
+    for d in (1, 2):
+        a = slab[d]
+        i0 = int(np.floor((box[0][d] - 2 * voxel - a[0]) / voxel))
+        i1 = int(np.ceil((box[1][d] + 2 * voxel - a[0]) / voxel))
+        i0 = max(0, i0 // lattice * lattice)
+        i1 = min(len(a) - 1, -(-i1 // lattice) * lattice)
+        if i1 - i0 < 1:
+            return None
+        out.append(a[i0 : i1 + 1])
+    return out
 
 
 def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
@@ -508,10 +624,16 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
         on |= np.abs(v[:, 0] - x) < tol
     idx = np.arange(len(v))
     sel = np.flatnonzero(on)
-    if len(sel):
-        key = np.round(v[sel] / tol).astype(np.int64)
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        idx[sel] = sel[first[inv.reshape(-1)]]
+    if len(sel) > 1:  # pairs within tol (not rounded keys: two roundings may straddle one)
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(v[sel]).query_pairs(tol, output_type="ndarray")
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), (len(sel),) * 2)
+        _, label = connected_components(g, directed=False)
+        _, first = np.unique(label, return_index=True)
+        idx[sel] = sel[first[label]]
     used, new_idx = np.unique(idx, return_inverse=True)
     faces = new_idx.reshape(-1)[mesh.faces].astype(np.int32)
     return Mesh(v[used], faces, mesh.colors[used])
@@ -568,6 +690,7 @@ def _extract_grid(
     sub_near,
     cull_blocks=0,
     pooled=None,
+    hull=None,
 ) -> Mesh:
     """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
     from skimage.measure import marching_cubes
@@ -591,7 +714,11 @@ def _extract_grid(
         gidx = [np.unique(np.r_[c[::cull_blocks], c[-1]]) for c in cidx]
         gshape = tuple(len(g) - 1 for g in gidx)
         gc, gr, _ = _block_balls(axes, gidx)
-        table = ball_views(gc.to(device), gr, views, truncation, pooled)  # (G, V)
+        table = torch.zeros(len(gc), views.w2c.shape[0], dtype=torch.bool, device=device)
+        g_in = np.ones(len(gc), bool) if hull is None else hull.holds(gc.numpy(), gr)
+        if g_in.any():  # (G, V): only the groups that meet the hull
+            gi = torch.as_tensor(np.flatnonzero(g_in), device=device)
+            table[gi] = ball_views(gc[g_in].to(device), gr, views, truncation, pooled)
         # the group of each block, and of each voxel, along each axis
         b_grp = [
             np.searchsorted(g, c[:-1], side="right") - 1 for g, c in zip(gidx, cidx, strict=True)
@@ -601,6 +728,9 @@ def _extract_grid(
             for g, n in zip(gidx, dims, strict=True)
         ]
         possible = table.any(1).cpu().numpy().reshape(gshape)[np.ix_(*b_grp)]
+        if hull is not None and possible.any():  # and the blocks that meet the hull
+            pc_, pr_, psel = _block_balls(axes, cidx, possible)
+            possible[tuple(psel.T)] = hull.holds(pc_.numpy(), pr_)
         need = block_corners(dilate(possible))
         cs = np.full(cg.shape[:3], np.nan, np.float32)
         cs[need] = evaluate(cg[need])

@@ -214,7 +214,8 @@ def test_block_culling_gives_the_same_mesh_for_fewer_sdf_queries(cull):
     n_ref, calls["points"] = calls["points"], 0
     mesh = extract_mesh(counted, None, box, 0.03, views, 0.1, cull_blocks=cull)
     assert len(ref.faces) > 5000
-    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    # the grid cut to the observed hull starts elsewhere: the same vertices up to float32
+    np.testing.assert_allclose(mesh.vertices, ref.vertices, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
 
