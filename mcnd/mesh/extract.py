@@ -105,6 +105,7 @@ def _first_views(
     items no earlier view passed (and, with hints, only where the item's group allows)."""
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
+    g_todo = hints.group if hints is not None else None  # their groups
     order = torch.as_tensor(spread_order(views.w2c.shape[0]), device=dev)
     for j in range(0, len(order), batch):
         if todo.numel() == 0:
@@ -112,7 +113,10 @@ def _first_views(
         vs = order[j : j + batch]
         sub, allowed = todo, None
         if hints is not None:
-            allowed = hints.table[hints.group[todo][:, None], vs[None, :]]  # (M, B)
+            tb = hints.table[:, vs]  # (G, B)
+            if not bool(tb.any()):
+                continue
+            allowed = tb[g_todo]  # (M, B)
             rows = allowed.any(1)
             sub, allowed = todo[rows], allowed[rows]
             if sub.numel() == 0:
@@ -123,7 +127,10 @@ def _first_views(
         passed = ok.any(1)
         if bool(passed.any()):
             seen[sub[passed]] = True
-            todo = todo[~seen[todo]]
+            left = ~seen[todo]
+            todo = todo[left]
+            if g_todo is not None:
+                g_todo = g_todo[left]
     return seen
 
 
@@ -309,15 +316,17 @@ class ObservedHull:
         u = views.offset + np.arange(w) * views.stride
         v = views.offset + np.arange(h) * views.stride
         rx, ry = (u - cx) / fx, (v - cy) / fy
+        rays = np.stack(np.broadcast_arrays(rx[None, :], ry[:, None], 1.0), -1).reshape(-1, 3)
         R, t = w2c[:, :3, :3], w2c[:, :3, 3]
         cams = -np.einsum("vji,vj->vi", R, t)  # (V, 3) camera centres
-        ok = depth > 0
-        vi, ii, jj = np.nonzero(ok)
-        d = depth[ok]
-        pc = np.stack([rx[jj] * d, ry[ii] * d, d], -1)  # (P, 3) in the cameras
-        pts = np.einsum("pji,pj->pi", R[vi], pc - t[vi])  # R^T (pc - t)
-        allp = np.concatenate([pts, cams])
-        c = allp[:: max(1, len(allp) // 20000)]
+        d = depth.reshape(V, -1)  # (V, P)
+        ok = d > 0
+        # the axes of the spread of a sample of the points (any axes would do)
+        vi, pi = np.nonzero(ok)
+        pick = np.arange(0, len(vi), max(1, len(vi) // 20000))
+        vi, pi = vi[pick], pi[pick]
+        pc = rays[pi] * d[vi, pi, None]
+        c = np.concatenate([np.einsum("pji,pj->pi", R[vi], pc - t[vi]), cams])
         _, _, axes = np.linalg.svd(c - c.mean(0), full_matrices=False)  # (3, 3) rows
         e = [axes[0], axes[1], axes[2]]
         dirs = list(e)
@@ -329,18 +338,28 @@ class ObservedHull:
                 dirs.append((e[0] + s1 * e[1] + s2 * e[2]) / np.sqrt(3))
         n = np.stack(dirs)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        proj = allp @ n.T
+        # n . p = (R n) . (d ray) - (R n) . t for the pixels' points, per view
+        rn = np.einsum("vij,kj->vik", R, n)  # (V, 3, N)
+        off = np.einsum("vi,vik->vk", t, rn)  # (V, N)
+        cp = cams @ n.T
+        lo_p, hi_p = cp.min(0), cp.max(0)
+        for i in range(0, V, 16):  # (16, P, N) at a time
+            along = np.einsum("pi,vik->vpk", rays, rn[i : i + 16]) * d[i : i + 16, :, None]
+            along -= off[i : i + 16, None, :]
+            m = ok[i : i + 16]
+            if m.any():
+                lo_p = np.minimum(lo_p, np.where(m[..., None], along, np.inf).min((0, 1)))
+                hi_p = np.maximum(hi_p, np.where(m[..., None], along, -np.inf).max((0, 1)))
         half = 0.5 * views.stride
         ray = np.sqrt(
             1 + ((np.abs(rx).max() + half / fx) ** 2) + ((np.abs(ry).max() + half / fy) ** 2)
         )
         width = half * np.hypot(1 / fx, 1 / fy)
-        dmax = float(d.max()) if len(d) else 0.0
-        margin = truncation * ray + (dmax + truncation) * width
-        margin = margin * (1 + 1e-4) + 1e-5
-        if len(d) == 0:  # nothing observed: no point passes
+        if not ok.any():  # nothing observed: no point passes
             return ObservedHull(n, np.full(len(n), np.inf), np.full(len(n), -np.inf))
-        return ObservedHull(n, proj.min(0) - margin, proj.max(0) + margin)
+        margin = truncation * ray + (float(d.max()) + truncation) * width
+        margin = margin * (1 + 1e-4) + 1e-5
+        return ObservedHull(n, lo_p - margin, hi_p + margin)
 
     def holds(self, centres: np.ndarray, radius: float) -> np.ndarray:
         """(N, 3) centres of balls of `radius` m -> (N,) bool: the ball meets the hull's
