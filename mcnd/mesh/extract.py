@@ -462,6 +462,15 @@ def _sign_kept(
     return out
 
 
+def _full_size(idx: list[np.ndarray], size: int) -> np.ndarray:
+    """(len(idx[0]) - 1, ...) bool: the blocks between consecutive corner indices idx[d]
+    that span `size` voxels along every axis."""
+    out = np.ones(tuple(len(c) - 1 for c in idx), bool)
+    for d, c in enumerate(idx):
+        out &= (np.diff(c) == size).reshape([-1 if e == d else 1 for e in range(3)])
+    return out
+
+
 def _closed_voxels(sb: np.ndarray, sidx: list[np.ndarray], dims: list[int]) -> np.ndarray:
     """(K, 3) sub-block indices -> (K, P) flat voxel indices of each closed sub-block
     (its faces included; a sub-block narrower than the largest repeats its last plane)."""
@@ -830,6 +839,18 @@ def _extract_grid(
         known = np.zeros(dims, bool)
         known[ix] = need
         seeds = corners_any(ss > 0) & corners_any(ss <= 0)
+        # and those whose centre voxel is not on the side their corners share: a sheet
+        # thinner than a sub-block that passes between its corners changes no corner's sign
+        # (e.g. a plate parallel to the grid), but it holds the centre when at least a
+        # voxel thick along the grid's axes
+        cen = np.argwhere(s_act & ~seeds & _full_size(sidx, half))
+        if len(cen):
+            cv = [sidx[d][cen[:, d]] + half // 2 for d in range(3)]
+            val = evaluate(np.stack([axes[d][cv[d]] for d in range(3)], -1))
+            vol[tuple(cv)] = val
+            known[tuple(cv)] = True
+            corner = ss[tuple(cen.T)]  # the low corner's sign: all corners share it
+            seeds[tuple(cen[(val > 0) != (corner > 0)].T)] = True
         mask = _flood_sub_blocks(vol, s_act, seeds, sidx, known, evaluate, axes)
     else:
         sel = np.argwhere(mask)

@@ -102,6 +102,26 @@ def test_sub_blocks_give_the_same_mesh_for_fewer_sdf_queries(seed):
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
 
 
+def test_thin_plate_between_sub_block_corners_is_meshed():
+    """A plate 2.6 cm thick parallel to the grid, between two planes of sub-block corners
+    (4 cm apart at 2 cm voxels): no corner changes sign, but the sub-blocks' centres lie
+    inside it, so it is meshed as with every voxel of the active blocks evaluated."""
+    zc = -0.7 + 0.04 * 17 + 0.02  # halfway between two planes of sub-block corners
+
+    def sdf_fn(p):  # the plate and a ball (both about Lipschitz 1), in truncation units
+        plate = torch.maximum((p[:, 2] - zc).abs() - 0.013, p[:, :2].abs().max(1).values - 0.3)
+        ball = (p - torch.tensor([0.0, 0.0, 0.4])).norm(dim=-1) - 0.15
+        return torch.minimum(plate, ball) / 0.1
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))
+    ref = extract_mesh(sdf_fn, None, box, 0.02, sub_near=0.0)
+    mesh = extract_mesh(sdf_fn, None, box, 0.02)
+    on_plate = np.abs(np.abs(ref.vertices[:, 2] - zc) - 0.013) < 0.01
+    assert on_plate.sum() > 1000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
+
+
 def _lexsorted(a: np.ndarray) -> np.ndarray:
     """Rows in lexicographic order of their coordinates rounded to 1e-7 (ties robust to
     rounding: points on one grid plane share x up to the last bits)."""
