@@ -100,43 +100,50 @@ class ViewHints:
 def _first_views(
     n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
 ) -> torch.Tensor:
-    """(n,) bool: some view passes test(idx (M,) long, vs (B,) long views) -> (M, B) bool
-    for the item. Views in spread_order, `batch` at a time, each batch tried only on the
-    items no earlier view passed (and, with hints, only where the item's group allows)."""
+    """(n,) bool: some view passes test(idx (P,) long items, vs (P,) long views) -> (P,)
+    bool for the item. Each item tries the views its group allows (all without hints) in
+    spread_order, `batch` at a time, until one passes: all the items that are left take
+    their next batch together."""
+    V = views.w2c.shape[0]
+    order = torch.as_tensor(spread_order(V), device=dev)
+    if hints is None:
+        group = torch.zeros(n, dtype=torch.long, device=dev)
+        allowed = torch.ones(1, V, dtype=torch.bool, device=dev)
+    else:
+        group, allowed = hints.group, hints.table
+    t = allowed[:, order]  # (G, V) in spread order
+    count = t.sum(1)  # (G,) the views each group allows
+    pos = torch.argsort((~t).to(torch.int8), dim=1, stable=True)  # allowed ones first
+    gviews = order[pos]  # (G, V): the k-th view each group allows, at [g, k]
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
-    g_todo = hints.group if hints is not None else None  # their groups
-    order = torch.as_tensor(spread_order(views.w2c.shape[0]), device=dev)
-    for j in range(0, len(order), batch):
+    g_todo = group
+    top = int(count.max()) if count.numel() else 0
+    for k0 in range(0, top, batch):
+        left = count[g_todo] > k0
+        todo, g_todo = todo[left], g_todo[left]
         if todo.numel() == 0:
             break
-        vs = order[j : j + batch]
-        sub, allowed = todo, None
-        if hints is not None:
-            tb = hints.table[:, vs]  # (G, B)
-            if not bool(tb.any()):
-                continue
-            allowed = tb[g_todo]  # (M, B)
-            rows = allowed.any(1)
-            sub, allowed = todo[rows], allowed[rows]
-            if sub.numel() == 0:
-                continue
-        ok = test(sub, vs)
-        if allowed is not None:
-            ok &= allowed
-        passed = ok.any(1)
-        if bool(passed.any()):
-            seen[sub[passed]] = True
+        ks = torch.arange(k0, min(k0 + batch, V), device=dev)
+        valid = ks[None, :] < count[g_todo][:, None]  # (M, B)
+        vs = gviews[g_todo[:, None], ks[None, :]][valid]
+        items = todo[:, None].expand(-1, len(ks))[valid]
+        ok = test(items, vs)
+        if bool(ok.any()):
+            seen[items[ok]] = True
             left = ~seen[todo]
-            todo = todo[left]
-            if g_todo is not None:
-                g_todo = g_todo[left]
+            todo, g_todo = todo[left], g_todo[left]
     return seen
 
 
 def _to_cam(p: torch.Tensor, views: ViewSet, vs: torch.Tensor) -> torch.Tensor:
-    """(M, 3) world points, (B,) view indices -> (M, B, 3) in those cameras."""
-    return torch.einsum("mk,bjk->mbj", p, views.w2c[vs, :3, :3]) + views.w2c[vs, :3, 3]
+    """(..., 3) world points, (...) view indices (broadcast together, e.g. (P,) pairs, or
+    (M, 1) points by (1, B) views) -> (..., 3): each point in its view's camera."""
+    if p.dim() == 3 and vs.dim() == 2 and p.shape[1] == 1 and vs.shape[0] == 1:  # a grid
+        m = views.w2c[vs[0]]
+        return torch.einsum("mk,bjk->mbj", p[:, 0], m[:, :3, :3]) + m[:, :3, 3]
+    m = views.w2c[vs]  # (..., 4, 4)
+    return (m[..., :3, :3] * p[..., None, :]).sum(-1) + m[..., :3, 3]
 
 
 def observed_mask(
@@ -157,7 +164,7 @@ def observed_mask(
         v = (pc[..., 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
         ui, vi = u.round().long(), v.round().long()
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        flat = (vs[None, :] * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
+        flat = (vs * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
         d = torch.where(inside, depth[flat], torch.zeros_like(z))
         return inside & (d > 0) & (z <= d + truncation)
 
@@ -197,8 +204,9 @@ def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
 
 
 def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
-    """test(idx (M,) long, vs (B,) long views) -> (M, B) bool for balls_observed and
-    ball_views."""
+    """test(idx (P,) long, vs (P,) long views) -> (P,) bool for balls_observed and
+    ball_views: ball idx[i] may be observed in view vs[i] (or any shapes that
+    broadcast, e.g. (M, 1) balls by (1, V) views)."""
     dev = centres.device
     L, V = len(pooled.levels), views.w2c.shape[0]
     h, w = views.depth.shape[1:]
@@ -233,8 +241,8 @@ def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
         kk = torch.where(wide, torch.inf, ks[lev.clamp(max=L - 1)])
         ok &= (ui + kk >= 0) & (ui - kk <= w - 1) & (vi + kk >= 0) & (vi - kk <= h - 1)
         uc, vc = ui.clamp(0, w - 1).long(), vi.clamp(0, h - 1).long()
-        flat = ((lev.clamp(max=L - 1) * V + vs[None, :]) * h + vc) * w + uc
-        d = torch.where(wide, pooled.whole[vs][None, :], maps[flat])
+        flat = ((lev.clamp(max=L - 1) * V + vs) * h + vc) * w + uc
+        d = torch.where(wide, pooled.whole[vs], maps[flat])
         return ok & (d > 0) & (z - radius <= d + truncation)
 
     return test
@@ -281,11 +289,12 @@ def ball_views(
         pooled = PooledDepth.of(views.depth)
     test = _ball_test(centres, radius, views, truncation, pooled)
     N, V = centres.shape[0], views.w2c.shape[0]
-    out = torch.zeros(N, V, dtype=torch.bool, device=centres.device)
-    vs = torch.arange(V, device=centres.device)
+    dev = centres.device
+    out = torch.zeros(N, V, dtype=torch.bool, device=dev)
     step = max(1, (1 << 20) // max(V, 1))  # about a million ball-view pairs at a time
+    vs = torch.arange(V, device=dev)[None, :]
     for i in range(0, N, step):
-        out[i : i + step] = test(torch.arange(i, min(i + step, N), device=centres.device), vs)
+        out[i : i + step] = test(torch.arange(i, min(i + step, N), device=dev)[:, None], vs)
     return out
 
 
