@@ -437,40 +437,6 @@ def _take3(a: np.ndarray, idx: list[np.ndarray]) -> np.ndarray:
     return a
 
 
-SDF_SLOPE = 2.0  # the steepest |grad sdf| _sign_kept trusts, in truncation units a truncation
-
-
-def _sign_kept(
-    ss: np.ndarray, act: np.ndarray, half: int, sub_near: float, sizes: list[np.ndarray]
-) -> np.ndarray:
-    """(Sx+1, Sy+1, Sz+1) sub-block corner values, (Sx, Sy, Sz) bool active sub-blocks of
-    half voxels (sizes[d]: each one's size along d) -> (Sx, Sy, Sz) bool: the active
-    sub-blocks of full size whose corners share one sign and whose every voxel is sure
-    to share it too at a slope of `sub_near` per half-diagonal: for each voxel some
-    corner c has |sdf(c)| > sub_near * |voxel - c| / half-diagonal.
-    Such a sub-block holds no face; its voxels need no query."""
-    out = np.zeros(act.shape, bool)
-    full = np.ones(act.shape, bool)
-    for d, n in enumerate(sizes):
-        full &= (n == half).reshape([-1 if e == d else 1 for e in range(3)])
-    sel = np.argwhere(act & full)
-    if len(sel) == 0:
-        return out
-    corners = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-    vals = np.stack([ss[tuple((sel + k).T)] for k in corners], 1)  # (M, 8)
-    one_sign = (vals > 0).all(1) | (vals < 0).all(1)
-    mag = np.abs(vals)
-    t = np.arange(half + 1) / half
-    lattice = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
-    lattice = lattice[~np.isin(lattice, (0.0, 1.0)).all(1)]  # the corners are known
-    dist = np.linalg.norm(lattice[:, None] - corners[None], axis=-1) / (np.sqrt(3) / 2)  # (P, 8)
-    safe = one_sign.copy()
-    for row in dist:
-        safe &= (mag - sub_near * row[None]).max(1) > 0
-    out[tuple(sel[safe].T)] = True
-    return out
-
-
 def _full_size(idx: list[np.ndarray], size: int) -> np.ndarray:
     """(len(idx[0]) - 1, ...) bool: the blocks between consecutive corner indices idx[d]
     that span `size` voxels along every axis."""
@@ -570,10 +536,10 @@ def extract_mesh(
     block: voxels a coarse block spans (a block is active when a corner has
     |sdf| < 0.95 or its corners' signs differ); an even block is split into
     sub-blocks of block // 2, active when a corner has |sdf| < sub_near or their
-    signs differ, unless their corners share a sign that every voxel inside is sure
-    to keep at a slope of sub_near per half-diagonal, or SDF_SLOPE truncation units
-    a truncation where steeper (_sign_kept; sdf in truncation units) (0: no
-    sub-blocks, every voxel of an active block evaluated).
+    signs differ (sdf in truncation units); the voxels of the active sub-blocks are
+    evaluated where a surface reaches them (_flood_sub_blocks: from the sub-blocks
+    whose corners, or centre voxel, change sign, across the boundary voxels that do)
+    (sub_near 0: no sub-blocks, every voxel of an active block evaluated).
     max_voxels: a larger grid is cut along x into slabs of at most about this
     many voxels, whole blocks thick, sharing their boundary planes; each is
     meshed on its own (memory is bounded by a slab, not the room) and the
@@ -830,11 +796,6 @@ def _extract_grid(
             np.searchsorted(c, si[:-1], side="right") - 1 for c, si in zip(cidx, sidx, strict=True)
         ]
         s_act &= dil[np.ix_(*parent)]
-        # the slope sub_near assumes (per half-diagonal), and no less than a true SDF's with
-        # a margin (SDF_SLOPE truncation units a truncation): coarser voxels, steeper
-        hd_t = half * voxel * np.sqrt(3) / 2 / truncation
-        slope = max(sub_near, SDF_SLOPE * hd_t)
-        s_act &= ~_sign_kept(ss, s_act, half, slope, [np.diff(si) for si in sidx])
         near_s = [
             np.searchsorted(c, np.arange(n) - half / 2).clip(0, len(c) - 1)
             for c, n in zip(sidx, dims, strict=True)

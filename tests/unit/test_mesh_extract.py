@@ -8,7 +8,6 @@ from skimage.measure import marching_cubes
 from mcnd.field.bounds import Box
 from mcnd.mesh.extract import (
     ViewSet,
-    _sign_kept,
     balls_observed,
     extract_mesh,
     observed_mask,
@@ -240,37 +239,12 @@ def test_block_culling_gives_the_same_mesh_for_fewer_sdf_queries(cull):
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_sign_kept_sub_blocks_hold_no_sign_change(seed):
-    """A sub-block that _sign_kept lets go has all its voxels on its corners' side for a
-    field as steep as sub_near allows (sub_near per half-diagonal), and many sub-blocks
-    that the corner rule alone (a corner with |sdf| < sub_near) refines are let go."""
-    rng = np.random.default_rng(seed)
-    n, half, sub_near = 33, 2, 0.45
-    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).astype(np.float64)
-    slope = 0.999 * sub_near / (half * np.sqrt(3) / 2)  # per voxel
-    c = rng.uniform(8, 24, (2, 3))
-    d = np.linalg.norm(g[..., None, :] - c, axis=-1) - rng.uniform(5, 9, 2)
-    vol = slope * np.where(d.argmin(-1) == 0, d[..., 0], -d[..., 1])  # a ball and a hollow
-    ss = vol[::half, ::half, ::half]
-    act = np.ones(tuple(s - 1 for s in ss.shape), bool)
-    sizes = [np.full(s - 1, half) for s in ss.shape]
-    kept = _sign_kept(ss, act, half, sub_near, sizes)
-    for i, j, k in np.argwhere(kept):
-        cube = vol[2 * i : 2 * i + 3, 2 * j : 2 * j + 3, 2 * k : 2 * k + 3]
-        assert (cube > 0).all() or (cube < 0).all()
-    corner = np.stack(
-        [ss[a : a + 16, b : b + 16, e : e + 16] for a in (0, 1) for b in (0, 1) for e in (0, 1)]
-    )
-    refined = (np.abs(corner) < sub_near).any(0)  # the corner rule's sub-blocks
-    assert (kept & refined).sum() > 0.2 * refined.sum()
-
-
 @pytest.mark.parametrize("seed", [0, 1])
-def test_sign_kept_trusts_no_steeper_slope_than_a_true_sdf_at_coarse_voxels(seed):
+def test_coarse_voxels_give_the_mesh_of_every_active_voxel(seed):
     """At 3 cm voxels (a sub-block's half-diagonal 0.52 truncations, more than sub_near)
-    sub-blocks are let go at a true SDF's slope, not at sub_near's: the mesh of every
-    voxel of the active blocks evaluated (sub_near=0), for a field of slope 1.2."""
+    the voxels the flood leaves out hold no face: the mesh of every voxel of the active
+    blocks evaluated (sub_near=0), for a field of slope 1.2 (a slope rule at sub_near's
+    slope lost faces here)."""
     rng = np.random.default_rng(seed)
     centres = torch.as_tensor(rng.uniform(-0.3, 0.3, (3, 3)), dtype=torch.float32)
     k = torch.as_tensor(rng.uniform(8, 12, 3), dtype=torch.float32)
