@@ -9,6 +9,7 @@ of sub-blocks near a surface, so a room at 2 cm costs a fraction of its full gri
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -347,18 +348,18 @@ class ObservedHull:
                 dirs.append((e[0] + s1 * e[1] + s2 * e[2]) / np.sqrt(3))
         n = np.stack(dirs)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        # n . p = (R n) . (d ray) - (R n) . t for the pixels' points, per view
-        rn = np.einsum("vij,kj->vik", R, n)  # (V, 3, N)
-        off = np.einsum("vi,vik->vk", t, rn)  # (V, N)
+        # the pixels' points in the world, in float32 (a margin of 1e-4 m covers its rounding)
         cp = cams @ n.T
         lo_p, hi_p = cp.min(0), cp.max(0)
-        for i in range(0, V, 16):  # (16, P, N) at a time
-            along = np.einsum("pi,vik->vpk", rays, rn[i : i + 16]) * d[i : i + 16, :, None]
-            along -= off[i : i + 16, None, :]
-            m = ok[i : i + 16]
-            if m.any():
-                lo_p = np.minimum(lo_p, np.where(m[..., None], along, np.inf).min((0, 1)))
-                hi_p = np.maximum(hi_p, np.where(m[..., None], along, -np.inf).max((0, 1)))
+        Rt, tt = torch.as_tensor(R, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
+        rays_t, nt = torch.as_tensor(rays, dtype=torch.float32), torch.as_tensor(n.T).float()
+        dt, okt = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(ok)
+        for i in range(0, V, 64):
+            pc = rays_t[None] * dt[i : i + 64, :, None] - tt[i : i + 64, None, :]  # (B, P, 3)
+            pw = torch.einsum("bji,bpj->bpi", Rt[i : i + 64], pc)[okt[i : i + 64]]
+            if len(pw):
+                proj = (pw @ nt).double().numpy()
+                lo_p, hi_p = np.minimum(lo_p, proj.min(0)), np.maximum(hi_p, proj.max(0))
         half = 0.5 * views.stride
         ray = np.sqrt(
             1 + ((np.abs(rx).max() + half / fx) ** 2) + ((np.abs(ry).max() + half / fy) ** 2)
@@ -367,7 +368,7 @@ class ObservedHull:
         if not ok.any():  # nothing observed: no point passes
             return ObservedHull(n, np.full(len(n), np.inf), np.full(len(n), -np.inf))
         margin = truncation * ray + (float(d.max()) + truncation) * width
-        margin = margin * (1 + 1e-4) + 1e-5
+        margin = margin * (1 + 1e-4) + 1e-4
         return ObservedHull(n, lo_p - margin, hi_p + margin)
 
     def holds(self, centres: np.ndarray, radius: float) -> np.ndarray:
@@ -377,22 +378,23 @@ class ObservedHull:
         return ((p >= self.lo - radius) & (p <= self.hi + radius)).all(1)
 
     def extent(self, x0: float, x1: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """The box (lo (3,), hi (3,)) of the hull's points with x0 <= x <= x1 (None: none)."""
-        from scipy.optimize import linprog
-
-        A = np.concatenate([self.normals, -self.normals])
-        b = np.concatenate([self.hi, -self.lo])
-        if not np.isfinite(b).all():
+        """The box (lo (3,), hi (3,)) of the hull's points with x0 <= x <= x1 (None: none),
+        from the polytope's vertices: the points where three of its planes meet and no
+        other plane is crossed (a bounded polytope's extremes lie on them)."""
+        if not (np.isfinite(self.lo).all() and np.isfinite(self.hi).all()):
             return None
-        lo, hi = np.array([x0, 0.0, 0.0]), np.array([x1, 0.0, 0.0])
-        for d in (1, 2):
-            for sgn in (1.0, -1.0):
-                c = np.zeros(3)
-                c[d] = sgn
-                r = linprog(c, A_ub=A, b_ub=b, bounds=[(x0, x1), (None, None), (None, None)])
-                if r.status != 0:
-                    return None
-                (lo if sgn > 0 else hi)[d] = r.x[d]
+        ex = np.array([[1.0, 0.0, 0.0]])
+        A = np.concatenate([self.normals, -self.normals, ex, -ex])  # A p <= b
+        b = np.concatenate([self.hi, -self.lo, [x1], [-x0]])
+        i, j, k = np.array(list(itertools.combinations(range(len(A)), 3))).T
+        M = np.stack([A[i], A[j], A[k]], 1)  # (T, 3, 3)
+        ok = np.abs(np.linalg.det(M)) > 1e-9
+        p = np.linalg.solve(M[ok], np.stack([b[i], b[j], b[k]], 1)[ok][..., None])[..., 0]
+        p = p[(p @ A.T <= b + 1e-7 * (1 + np.abs(b))).all(1)]
+        if not len(p):
+            return None
+        lo, hi = p.min(0), p.max(0)
+        lo[0], hi[0] = x0, x1
         return lo, hi
 
 
@@ -486,9 +488,16 @@ def _flood_sub_blocks(
     done = np.zeros(s_act.size, bool)
     new = np.argwhere(seeds & s_act)
     off = np.indices((3, 3, 3)).reshape(3, -1).T - 1  # (27, 3) neighbour offsets
+    slot = np.empty(max(vol.size, s_act.size), np.int64)  # for _distinct
+
+    def _distinct(ids: np.ndarray) -> np.ndarray:  # ids without repeats (unsorted)
+        slot[ids] = np.arange(len(ids))
+        return ids[slot[ids] == np.arange(len(ids))]
+
     while len(new):
         done[np.ravel_multi_index(tuple(new.T), sshape)] = True
-        vox = np.unique(_closed_voxels(new, sidx, dims))
+        vox = _closed_voxels(new, sidx, dims).reshape(-1)
+        vox = _distinct(vox[~mask[vox]])
         mask[vox] = True
         todo = vox[~flat_known[vox]]
         if len(todo):
@@ -498,8 +507,8 @@ def _flood_sub_blocks(
         # the active sub-blocks next to the new ones whose closed voxels change sign now
         nb = (new[:, None, :] + off[None]).reshape(-1, 3)
         nb = nb[((nb >= 0) & (nb < np.array(sshape))).all(1)]
-        f = np.unique(np.ravel_multi_index(tuple(nb.T), sshape))
-        f = f[s_act.reshape(-1)[f] & ~done[f]]
+        f = np.ravel_multi_index(tuple(nb.T), sshape)
+        f = _distinct(f[s_act.reshape(-1)[f] & ~done[f]])
         if not len(f):
             break
         cand = np.stack(np.unravel_index(f, sshape), -1)
