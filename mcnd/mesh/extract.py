@@ -768,7 +768,8 @@ def _extract_grid(
     if possible is not None:
         # a cube kept by the view culling lies in an observed block; its corners in that
         # block's neighbours, which keep their state
-        bc, br, bsel = _block_balls(axes, cidx, dilate(active) & possible)
+        tested = dilate(active) & possible
+        bc, br, bsel = _block_balls(axes, cidx, tested)
         grp = np.ravel_multi_index(tuple(b_grp[d][bsel[:, d]] for d in range(3)), gshape)
         hints = ViewHints(torch.as_tensor(grp, device=device), table)
         seen = np.zeros(active.shape, bool)
@@ -776,6 +777,9 @@ def _extract_grid(
             balls_observed(bc.to(device), br, views, truncation, pooled, hints).cpu().numpy()
         )
         active &= dilate(seen)
+        # the blocks that may hold an observed point: no voxel of the others (of their
+        # closed cube, which their ball holds) needs the view culling
+        observable = seen | (possible & ~tested)
     # a block's half-diagonal must stay under the truncation so that any surface in it
     # leaves some corner with |sdf| < 1; no dilation is needed then
     dil = active
@@ -844,10 +848,16 @@ def _extract_grid(
     sel = np.argwhere(cand)
     pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
     ok = np.ones(len(pts), bool)
+    if possible is not None:  # a voxel of an unobservable block is not observed
+        blk = [
+            (np.searchsorted(c, sel[:, d], side="right") - 1).clip(0, len(c) - 2)
+            for d, c in enumerate(cidx)
+        ]
+        ok = observable[tuple(blk)]
     if views is not None or keep is not None:
         for i in range(0, len(pts), chunk * 4):
             p = torch.as_tensor(pts[i : i + chunk * 4], dtype=torch.float32, device=device)
-            m = torch.ones(p.shape[0], dtype=torch.bool, device=device)
+            m = torch.as_tensor(ok[i : i + chunk * 4], device=device)
             if keep is not None:
                 m &= keep(p)
             if views is not None:  # the kept voxels only
