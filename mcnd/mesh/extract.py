@@ -663,6 +663,23 @@ def dilate(m: np.ndarray) -> np.ndarray:
     return out
 
 
+def reach_low(m: np.ndarray, low: bool = True) -> np.ndarray:
+    """(X, Y, Z) bool blocks -> (X, Y, Z) bool: True at b where m is True at b + o for some
+    o in {0, 1}^3 (low=False: at b - o). Marching cubes reads its mask at a cube's last
+    corner, so a cube whose last corner lies in block b has its corners in the blocks
+    b - o: the blocks reach_low(observed) hold every corner of the cubes kept."""
+    out = m.copy()
+    X, Y, Z = m.shape
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                if low:
+                    out[: X - dx, : Y - dy, : Z - dz] |= m[dx:, dy:, dz:]
+                else:
+                    out[dx:, dy:, dz:] |= m[: X - dx, : Y - dy, : Z - dz]
+    return out
+
+
 def block_corners(m: np.ndarray) -> np.ndarray:
     """(Bx, By, Bz) bool blocks -> (Bx + 1, By + 1, Bz + 1) bool: the corners of the True ones."""
     out = np.zeros(tuple(n + 1 for n in m.shape), bool)
@@ -743,7 +760,7 @@ def _extract_grid(
         if hull is not None and possible.any():  # and the blocks that meet the hull
             pc_, pr_, psel = _block_balls(axes, cidx, possible)
             possible[tuple(psel.T)] = hull.holds(pc_.numpy(), pr_)
-        need = block_corners(dilate(possible))
+        need = block_corners(reach_low(possible))
         cs = np.full(cg.shape[:3], np.nan, np.float32)
         cs[need] = evaluate(cg[need])
     else:
@@ -766,9 +783,9 @@ def _extract_grid(
 
     active = corners_any(near) | (corners_any(pos) & corners_any(neg))
     if possible is not None:
-        # a cube kept by the view culling lies in an observed block; its corners in that
-        # block's neighbours, which keep their state
-        tested = dilate(active) & possible
+        # a cube kept by the view culling has its last corner in an observed block b and
+        # its corners in the blocks b - o (reach_low), which keep their state
+        tested = reach_low(active, low=False) & possible
         bc, br, bsel = _block_balls(axes, cidx, tested)
         grp = np.ravel_multi_index(tuple(b_grp[d][bsel[:, d]] for d in range(3)), gshape)
         hints = ViewHints(torch.as_tensor(grp, device=device), table)
@@ -776,7 +793,7 @@ def _extract_grid(
         seen[tuple(bsel.T)] = (
             balls_observed(bc.to(device), br, views, truncation, pooled, hints).cpu().numpy()
         )
-        active &= dilate(seen)
+        active &= reach_low(seen)
         # the blocks that may hold an observed point: no voxel of the others (of their
         # closed cube, which their ball holds) needs the view culling
         observable = seen | (possible & ~tested)
