@@ -636,16 +636,27 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
         on |= np.abs(v[:, 0] - x) < tol
     idx = np.arange(len(v))
     sel = np.flatnonzero(on)
-    if len(sel) > 1:  # pairs within tol (not rounded keys: two roundings may straddle one)
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-        from scipy.spatial import cKDTree
-
-        pairs = cKDTree(v[sel]).query_pairs(tol, output_type="ndarray")
-        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), (len(sel),) * 2)
-        _, label = connected_components(g, directed=False)
-        _, first = np.unique(label, return_index=True)
-        idx[sel] = sel[first[label]]
+    if len(sel) > 1:
+        # copies differ by float rounding (far under tol), so they share their cell in one
+        # of the tol grids shifted by 0 or tol / 2 along each axis (one shift splits no
+        # coordinate of theirs): merge along all 8 (the least index of each connected set)
+        shifts = np.stack(np.meshgrid(*[[0.0, 0.5]] * 3, indexing="ij"), -1).reshape(-1, 3)
+        q = v[sel] / tol
+        keys = [
+            np.unique(np.floor(q + s).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
+            for s in shifts
+        ]
+        label = np.arange(len(sel))
+        while True:
+            new = label.copy()
+            for k in keys:
+                low = np.full(k.max() + 1, len(sel))
+                np.minimum.at(low, k, new)
+                new = low[k]
+            if np.array_equal(new, label):
+                break
+            label = new
+        idx[sel] = sel[label]
     used, new_idx = np.unique(idx, return_inverse=True)
     faces = new_idx.reshape(-1)[mesh.faces].astype(np.int32)
     return Mesh(v[used], faces, mesh.colors[used])
