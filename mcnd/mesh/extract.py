@@ -379,23 +379,41 @@ class ObservedHull:
 
     def extent(self, x0: float, x1: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The box (lo (3,), hi (3,)) of the hull's points with x0 <= x <= x1 (None: none),
-        from the polytope's vertices: the points where three of its planes meet and no
-        other plane is crossed (a bounded polytope's extremes lie on them)."""
+        from the vertices of that polytope: where three of its planes meet and no other
+        plane is crossed (its extremes lie on them): the hull's vertices in the range,
+        and where two of its planes meet the planes x = x0 and x = x1."""
         if not (np.isfinite(self.lo).all() and np.isfinite(self.hi).all()):
             return None
-        ex = np.array([[1.0, 0.0, 0.0]])
-        A = np.concatenate([self.normals, -self.normals, ex, -ex])  # A p <= b
-        b = np.concatenate([self.hi, -self.lo, [x1], [-x0]])
-        i, j, k = np.array(list(itertools.combinations(range(len(A)), 3))).T
-        M = np.stack([A[i], A[j], A[k]], 1)  # (T, 3, 3)
-        ok = np.abs(np.linalg.det(M)) > 1e-9
-        p = np.linalg.solve(M[ok], np.stack([b[i], b[j], b[k]], 1)[ok][..., None])[..., 0]
-        p = p[(p @ A.T <= b + 1e-7 * (1 + np.abs(b))).all(1)]
+        A = np.concatenate([self.normals, -self.normals])  # A p <= b
+        b = np.concatenate([self.hi, -self.lo])
+        i, j = np.triu_indices(len(A), 1)
+        ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), (len(i), 3))
+        pts = [_hull_vertices(A, b)]
+        for x in (x0, x1):
+            M = np.stack([A[i], A[j], ex], 1)
+            pts.append(_solve3(M, np.stack([b[i], b[j], np.full(len(i), x)], 1)))
+        p = np.concatenate(pts)
+        tol = 1e-7 * (1 + np.abs(b))
+        p = p[(p @ A.T <= b + tol).all(1) & (p[:, 0] >= x0 - 1e-9) & (p[:, 0] <= x1 + 1e-9)]
         if not len(p):
             return None
         lo, hi = p.min(0), p.max(0)
         lo[0], hi[0] = x0, x1
         return lo, hi
+
+
+def _solve3(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) systems, (T, 3) right-hand sides -> (T', 3): the solutions of the
+    non-singular ones."""
+    ok = np.abs(np.linalg.det(M)) > 1e-9
+    return np.linalg.solve(M[ok], rhs[ok][..., None])[..., 0]
+
+
+def _hull_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(T, 3): the points where three planes of A p <= b meet (not all vertices: the
+    caller keeps those inside)."""
+    i, j, k = np.array(list(itertools.combinations(range(len(A)), 3))).T
+    return _solve3(np.stack([A[i], A[j], A[k]], 1), np.stack([b[i], b[j], b[k]], 1))
 
 
 def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:

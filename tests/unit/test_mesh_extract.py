@@ -7,6 +7,7 @@ from skimage.measure import marching_cubes
 
 from mcnd.field.bounds import Box
 from mcnd.mesh.extract import (
+    ObservedHull,
     ViewSet,
     balls_observed,
     extract_mesh,
@@ -214,6 +215,27 @@ def test_balls_observed_keeps_every_observed_point():
     # behind the walls by more than the truncation and the radius: never observed
     far = torch.tensor([[1.5, 0.0, 0.0], [0.0, -1.5, 0.3], [0.0, 0.0, 1.6]])
     assert not balls_observed(far, 0.05, views, 0.1).any()
+
+
+def test_observed_hull_holds_every_observed_point():
+    """Every point observed_mask keeps lies in the hull and in its extent over any x
+    range (the hull only culls what no view observes); the space outside the room's
+    walls by more than the margin is outside it."""
+    views = _room_views()
+    hull = ObservedHull.of(views, 0.1)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1.6, 1.6, (40000, 3))
+    seen = observed_mask(torch.as_tensor(pts, dtype=torch.float32), views, 0.1).numpy()
+    assert seen.mean() > 0.1
+    assert hull.holds(pts[seen], 0.0).all()
+    # the room is [-1, 1]^3, the margin about 0.25 m: 0.5 m beyond the corners is out
+    assert not hull.holds(np.array([[1.5, 1.5, 1.5], [-1.5, 1.5, -1.5]]), 0.05).any()
+    assert hull.holds(pts, 0.0).mean() < 0.9  # the corners of the box are cut off
+    for x0 in (-1.6, -0.5, 0.7):
+        lo, hi = hull.extent(x0, x0 + 0.4)
+        p = pts[seen & (pts[:, 0] >= x0) & (pts[:, 0] <= x0 + 0.4)]
+        assert (p >= lo - 1e-9).all() and (p <= hi + 1e-9).all()
+    assert hull.extent(3.0, 3.5) is None
 
 
 @pytest.mark.parametrize("cull", [2, 4])
