@@ -9,6 +9,7 @@ of sub-blocks near a surface, so a room at 2 cm costs a fraction of its full gri
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -100,36 +101,50 @@ class ViewHints:
 def _first_views(
     n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
 ) -> torch.Tensor:
-    """(n,) bool: some view passes test(idx (M,) long, vs (B,) long views) -> (M, B) bool
-    for the item. Views in spread_order, `batch` at a time, each batch tried only on the
-    items no earlier view passed (and, with hints, only where the item's group allows)."""
+    """(n,) bool: some view passes test(idx (P,) long items, vs (P,) long views) -> (P,)
+    bool for the item. Each item tries the views its group allows (all without hints) in
+    spread_order, `batch` at a time, until one passes: all the items that are left take
+    their next batch together."""
+    V = views.w2c.shape[0]
+    order = torch.as_tensor(spread_order(V), device=dev)
+    if hints is None:
+        group = torch.zeros(n, dtype=torch.long, device=dev)
+        allowed = torch.ones(1, V, dtype=torch.bool, device=dev)
+    else:
+        group, allowed = hints.group, hints.table
+    t = allowed[:, order]  # (G, V) in spread order
+    count = t.sum(1)  # (G,) the views each group allows
+    pos = torch.argsort((~t).to(torch.int8), dim=1, stable=True)  # allowed ones first
+    gviews = order[pos]  # (G, V): the k-th view each group allows, at [g, k]
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
-    order = torch.as_tensor(spread_order(views.w2c.shape[0]), device=dev)
-    for j in range(0, len(order), batch):
+    g_todo = group
+    top = int(count.max()) if count.numel() else 0
+    for k0 in range(0, top, batch):
+        left = count[g_todo] > k0
+        todo, g_todo = todo[left], g_todo[left]
         if todo.numel() == 0:
             break
-        vs = order[j : j + batch]
-        sub, allowed = todo, None
-        if hints is not None:
-            allowed = hints.table[hints.group[todo][:, None], vs[None, :]]  # (M, B)
-            rows = allowed.any(1)
-            sub, allowed = todo[rows], allowed[rows]
-            if sub.numel() == 0:
-                continue
-        ok = test(sub, vs)
-        if allowed is not None:
-            ok &= allowed
-        passed = ok.any(1)
-        if bool(passed.any()):
-            seen[sub[passed]] = True
-            todo = todo[~seen[todo]]
+        ks = torch.arange(k0, min(k0 + batch, V), device=dev)
+        valid = ks[None, :] < count[g_todo][:, None]  # (M, B)
+        vs = gviews[g_todo[:, None], ks[None, :]][valid]
+        items = todo[:, None].expand(-1, len(ks))[valid]
+        ok = test(items, vs)
+        if bool(ok.any()):
+            seen[items[ok]] = True
+            left = ~seen[todo]
+            todo, g_todo = todo[left], g_todo[left]
     return seen
 
 
 def _to_cam(p: torch.Tensor, views: ViewSet, vs: torch.Tensor) -> torch.Tensor:
-    """(M, 3) world points, (B,) view indices -> (M, B, 3) in those cameras."""
-    return torch.einsum("mk,bjk->mbj", p, views.w2c[vs, :3, :3]) + views.w2c[vs, :3, 3]
+    """(..., 3) world points, (...) view indices (broadcast together, e.g. (P,) pairs, or
+    (M, 1) points by (1, B) views) -> (..., 3): each point in its view's camera."""
+    if p.dim() == 3 and vs.dim() == 2 and p.shape[1] == 1 and vs.shape[0] == 1:  # a grid
+        m = views.w2c[vs[0]]
+        return torch.einsum("mk,bjk->mbj", p[:, 0], m[:, :3, :3]) + m[:, :3, 3]
+    m = views.w2c[vs]  # (..., 4, 4)
+    return (m[..., :3, :3] * p[..., None, :]).sum(-1) + m[..., :3, 3]
 
 
 def observed_mask(
@@ -150,7 +165,7 @@ def observed_mask(
         v = (pc[..., 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
         ui, vi = u.round().long(), v.round().long()
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        flat = (vs[None, :] * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
+        flat = (vs * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
         d = torch.where(inside, depth[flat], torch.zeros_like(z))
         return inside & (d > 0) & (z <= d + truncation)
 
@@ -190,8 +205,9 @@ def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
 
 
 def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
-    """test(idx (M,) long, vs (B,) long views) -> (M, B) bool for balls_observed and
-    ball_views."""
+    """test(idx (P,) long, vs (P,) long views) -> (P,) bool for balls_observed and
+    ball_views: ball idx[i] may be observed in view vs[i] (or any shapes that
+    broadcast, e.g. (M, 1) balls by (1, V) views)."""
     dev = centres.device
     L, V = len(pooled.levels), views.w2c.shape[0]
     h, w = views.depth.shape[1:]
@@ -226,8 +242,8 @@ def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
         kk = torch.where(wide, torch.inf, ks[lev.clamp(max=L - 1)])
         ok &= (ui + kk >= 0) & (ui - kk <= w - 1) & (vi + kk >= 0) & (vi - kk <= h - 1)
         uc, vc = ui.clamp(0, w - 1).long(), vi.clamp(0, h - 1).long()
-        flat = ((lev.clamp(max=L - 1) * V + vs[None, :]) * h + vc) * w + uc
-        d = torch.where(wide, pooled.whole[vs][None, :], maps[flat])
+        flat = ((lev.clamp(max=L - 1) * V + vs) * h + vc) * w + uc
+        d = torch.where(wide, pooled.whole[vs], maps[flat])
         return ok & (d > 0) & (z - radius <= d + truncation)
 
     return test
@@ -274,12 +290,130 @@ def ball_views(
         pooled = PooledDepth.of(views.depth)
     test = _ball_test(centres, radius, views, truncation, pooled)
     N, V = centres.shape[0], views.w2c.shape[0]
-    out = torch.zeros(N, V, dtype=torch.bool, device=centres.device)
-    vs = torch.arange(V, device=centres.device)
+    dev = centres.device
+    out = torch.zeros(N, V, dtype=torch.bool, device=dev)
     step = max(1, (1 << 20) // max(V, 1))  # about a million ball-view pairs at a time
+    vs = torch.arange(V, device=dev)[None, :]
     for i in range(0, N, step):
-        out[i : i + step] = test(torch.arange(i, min(i + step, N), device=centres.device), vs)
+        out[i : i + step] = test(torch.arange(i, min(i + step, N), device=dev)[:, None], vs)
     return out
+
+
+@dataclass
+class ObservedHull:
+    """A convex polytope holding every point observed_mask can pass: the points p with
+    lo (K,) <= normals (K, 3) @ p <= hi (K,) (world metres, unit normals)."""
+
+    normals: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @staticmethod
+    def of(views: ViewSet, truncation: float) -> ObservedHull:
+        """The slabs, along 13 directions (the axes of the observed points' spread, their
+        face and body diagonals), holding the cameras and every valid depth pixel's
+        point, widened by the margin observed_mask allows: a passing point lies on a ray
+        through its pixel's square (half a grid pixel around the centre) from the camera
+        no further than depth + truncation, so within truncation |ray| of the segment
+        from the camera to the pixel's point, plus (depth + truncation) times the
+        square's half-width (normalised). The convex hull of the cameras and points
+        holds those segments."""
+        depth = torch.as_tensor(views.depth).detach().cpu().double().numpy()  # (V, h, w)
+        V, h, w = depth.shape
+        K = torch.as_tensor(views.K).detach().cpu().double().numpy()
+        w2c = torch.as_tensor(views.w2c).detach().cpu().double().numpy()
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        u = views.offset + np.arange(w) * views.stride
+        v = views.offset + np.arange(h) * views.stride
+        rx, ry = (u - cx) / fx, (v - cy) / fy
+        rays = np.stack(np.broadcast_arrays(rx[None, :], ry[:, None], 1.0), -1).reshape(-1, 3)
+        R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+        cams = -np.einsum("vji,vj->vi", R, t)  # (V, 3) camera centres
+        d = depth.reshape(V, -1)  # (V, P)
+        ok = d > 0
+        # the axes of the spread of a sample of the points (any axes would do)
+        vi, pi = np.nonzero(ok)
+        pick = np.arange(0, len(vi), max(1, len(vi) // 20000))
+        vi, pi = vi[pick], pi[pick]
+        pc = rays[pi] * d[vi, pi, None]
+        c = np.concatenate([np.einsum("pji,pj->pi", R[vi], pc - t[vi]), cams])
+        _, _, axes = np.linalg.svd(c - c.mean(0), full_matrices=False)  # (3, 3) rows
+        e = [axes[0], axes[1], axes[2]]
+        dirs = list(e)
+        for a in range(3):
+            for b in range(a + 1, 3):
+                dirs += [(e[a] + e[b]) / np.sqrt(2), (e[a] - e[b]) / np.sqrt(2)]
+        for s1 in (1, -1):
+            for s2 in (1, -1):
+                dirs.append((e[0] + s1 * e[1] + s2 * e[2]) / np.sqrt(3))
+        n = np.stack(dirs)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        # the pixels' points in the world, in float32 (a margin of 1e-4 m covers its rounding)
+        cp = cams @ n.T
+        lo_p, hi_p = cp.min(0), cp.max(0)
+        Rt, tt = torch.as_tensor(R, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
+        rays_t, nt = torch.as_tensor(rays, dtype=torch.float32), torch.as_tensor(n.T).float()
+        dt, okt = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(ok)
+        for i in range(0, V, 64):
+            pc = rays_t[None] * dt[i : i + 64, :, None] - tt[i : i + 64, None, :]  # (B, P, 3)
+            pw = torch.einsum("bji,bpj->bpi", Rt[i : i + 64], pc)[okt[i : i + 64]]
+            if len(pw):
+                proj = (pw @ nt).double().numpy()
+                lo_p, hi_p = np.minimum(lo_p, proj.min(0)), np.maximum(hi_p, proj.max(0))
+        half = 0.5 * views.stride
+        ray = np.sqrt(
+            1 + ((np.abs(rx).max() + half / fx) ** 2) + ((np.abs(ry).max() + half / fy) ** 2)
+        )
+        width = half * np.hypot(1 / fx, 1 / fy)
+        if not ok.any():  # nothing observed: no point passes
+            return ObservedHull(n, np.full(len(n), np.inf), np.full(len(n), -np.inf))
+        margin = truncation * ray + (float(d.max()) + truncation) * width
+        margin = margin * (1 + 1e-4) + 1e-4
+        return ObservedHull(n, lo_p - margin, hi_p + margin)
+
+    def holds(self, centres: np.ndarray, radius: float) -> np.ndarray:
+        """(N, 3) centres of balls of `radius` m -> (N,) bool: the ball meets the hull's
+        slabs (False: none of its points can be observed)."""
+        p = np.asarray(centres, np.float64) @ self.normals.T
+        return ((p >= self.lo - radius) & (p <= self.hi + radius)).all(1)
+
+    def extent(self, x0: float, x1: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box (lo (3,), hi (3,)) of the hull's points with x0 <= x <= x1 (None: none),
+        from the vertices of that polytope: where three of its planes meet and no other
+        plane is crossed (its extremes lie on them): the hull's vertices in the range,
+        and where two of its planes meet the planes x = x0 and x = x1."""
+        if not (np.isfinite(self.lo).all() and np.isfinite(self.hi).all()):
+            return None
+        A = np.concatenate([self.normals, -self.normals])  # A p <= b
+        b = np.concatenate([self.hi, -self.lo])
+        i, j = np.triu_indices(len(A), 1)
+        ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), (len(i), 3))
+        pts = [_hull_vertices(A, b)]
+        for x in (x0, x1):
+            M = np.stack([A[i], A[j], ex], 1)
+            pts.append(_solve3(M, np.stack([b[i], b[j], np.full(len(i), x)], 1)))
+        p = np.concatenate(pts)
+        tol = 1e-7 * (1 + np.abs(b))
+        p = p[(p @ A.T <= b + tol).all(1) & (p[:, 0] >= x0 - 1e-9) & (p[:, 0] <= x1 + 1e-9)]
+        if not len(p):
+            return None
+        lo, hi = p.min(0), p.max(0)
+        lo[0], hi[0] = x0, x1
+        return lo, hi
+
+
+def _solve3(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) systems, (T, 3) right-hand sides -> (T', 3): the solutions of the
+    non-singular ones."""
+    ok = np.abs(np.linalg.det(M)) > 1e-9
+    return np.linalg.solve(M[ok], rhs[ok][..., None])[..., 0]
+
+
+def _hull_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(T, 3): the points where three planes of A p <= b meet (not all vertices: the
+    caller keeps those inside)."""
+    i, j, k = np.array(list(itertools.combinations(range(len(A)), 3))).T
+    return _solve3(np.stack([A[i], A[j], A[k]], 1), np.stack([b[i], b[j], b[k]], 1))
 
 
 def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
@@ -323,38 +457,82 @@ def _take3(a: np.ndarray, idx: list[np.ndarray]) -> np.ndarray:
     return a
 
 
-SDF_SLOPE = 2.0  # the steepest |grad sdf| _sign_kept trusts, in truncation units a truncation
-
-
-def _sign_kept(
-    ss: np.ndarray, act: np.ndarray, half: int, sub_near: float, sizes: list[np.ndarray]
-) -> np.ndarray:
-    """(Sx+1, Sy+1, Sz+1) sub-block corner values, (Sx, Sy, Sz) bool active sub-blocks of
-    half voxels (sizes[d]: each one's size along d) -> (Sx, Sy, Sz) bool: the active
-    sub-blocks of full size whose corners share one sign and whose every voxel is sure
-    to share it too at a slope of `sub_near` per half-diagonal: for each voxel some
-    corner c has |sdf(c)| > sub_near * |voxel - c| / half-diagonal.
-    Such a sub-block holds no face; its voxels need no query."""
-    out = np.zeros(act.shape, bool)
-    full = np.ones(act.shape, bool)
-    for d, n in enumerate(sizes):
-        full &= (n == half).reshape([-1 if e == d else 1 for e in range(3)])
-    sel = np.argwhere(act & full)
-    if len(sel) == 0:
-        return out
-    corners = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-    vals = np.stack([ss[tuple((sel + k).T)] for k in corners], 1)  # (M, 8)
-    one_sign = (vals > 0).all(1) | (vals < 0).all(1)
-    mag = np.abs(vals)
-    t = np.arange(half + 1) / half
-    lattice = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
-    lattice = lattice[~np.isin(lattice, (0.0, 1.0)).all(1)]  # the corners are known
-    dist = np.linalg.norm(lattice[:, None] - corners[None], axis=-1) / (np.sqrt(3) / 2)  # (P, 8)
-    safe = one_sign.copy()
-    for row in dist:
-        safe &= (mag - sub_near * row[None]).max(1) > 0
-    out[tuple(sel[safe].T)] = True
+def _full_size(idx: list[np.ndarray], size: int) -> np.ndarray:
+    """(len(idx[0]) - 1, ...) bool: the blocks between consecutive corner indices idx[d]
+    that span `size` voxels along every axis."""
+    out = np.ones(tuple(len(c) - 1 for c in idx), bool)
+    for d, c in enumerate(idx):
+        out &= (np.diff(c) == size).reshape([-1 if e == d else 1 for e in range(3)])
     return out
+
+
+def _closed_voxels(sb: np.ndarray, sidx: list[np.ndarray], dims: list[int]) -> np.ndarray:
+    """(K, 3) sub-block indices -> (K, P) flat voxel indices of each closed sub-block
+    (its faces included; a sub-block narrower than the largest repeats its last plane)."""
+    span = max(int(np.diff(c).max()) for c in sidx)
+    o = np.arange(span + 1)
+    ax = [np.minimum(c[sb[:, d], None] + o, c[sb[:, d] + 1, None]) for d, c in enumerate(sidx)]
+    flat = (ax[0][:, :, None, None] * dims[1] + ax[1][:, None, :, None]) * dims[2]
+    return (flat + ax[2][:, None, None, :]).reshape(len(sb), -1)
+
+
+def _flood_sub_blocks(
+    vol: np.ndarray,
+    s_act: np.ndarray,
+    seeds: np.ndarray,
+    sidx: list[np.ndarray],
+    known: np.ndarray,
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    axes: list[np.ndarray],
+) -> np.ndarray:
+    """Evaluate, in place in vol (X, Y, Z), the voxels of the active sub-blocks (s_act,
+    (Sx, Sy, Sz) bool) that a surface reaches; vol holds in s_act each voxel's nearest
+    sub-block corner's value (the sign all corners of a sub-block share, where they
+    do); known (X, Y, Z) bool: voxels whose vol is evaluated already (updated). Returns
+    the (X, Y, Z) bool mask of the evaluated sub-blocks' voxels (faces included).
+
+    First the seeds (the sub-blocks whose corners change sign); then, until none is
+    left, every other active sub-block next to one just evaluated some voxel of which
+    (on its boundary, evaluated by that neighbour) differs in sign from its corners: a
+    surface that leaves an evaluated sub-block through a face or an edge changes the
+    sign of a voxel there. So the faces are those of a full evaluation of s_act, less
+    the surfaces wholly inside active sub-blocks whose corners and boundary voxels
+    share one sign (a surface smaller than a sub-block, or thinner than one between
+    its corner planes)."""
+    dims = list(vol.shape)
+    sshape = s_act.shape
+    flat_vol, flat_known = vol.reshape(-1), known.reshape(-1)
+    mask = np.zeros(vol.size, bool)
+    done = np.zeros(s_act.size, bool)
+    new = np.argwhere(seeds & s_act)
+    off = np.indices((3, 3, 3)).reshape(3, -1).T - 1  # (27, 3) neighbour offsets
+    slot = np.empty(max(vol.size, s_act.size), np.int64)  # for _distinct
+
+    def _distinct(ids: np.ndarray) -> np.ndarray:  # ids without repeats (unsorted)
+        slot[ids] = np.arange(len(ids))
+        return ids[slot[ids] == np.arange(len(ids))]
+
+    while len(new):
+        done[np.ravel_multi_index(tuple(new.T), sshape)] = True
+        vox = _closed_voxels(new, sidx, dims).reshape(-1)
+        vox = _distinct(vox[~mask[vox]])
+        mask[vox] = True
+        todo = vox[~flat_known[vox]]
+        if len(todo):
+            sel = np.stack(np.unravel_index(todo, dims), -1)
+            flat_vol[todo] = evaluate(np.stack([axes[d][sel[:, d]] for d in range(3)], -1))
+            flat_known[todo] = True
+        # the active sub-blocks next to the new ones whose closed voxels change sign now
+        nb = (new[:, None, :] + off[None]).reshape(-1, 3)
+        nb = nb[((nb >= 0) & (nb < np.array(sshape))).all(1)]
+        f = np.ravel_multi_index(tuple(nb.T), sshape)
+        f = _distinct(f[s_act.reshape(-1)[f] & ~done[f]])
+        if not len(f):
+            break
+        cand = np.stack(np.unravel_index(f, sshape), -1)
+        v = flat_vol[_closed_voxels(cand, sidx, dims)]
+        new = cand[(v > 0).any(1) & (v <= 0).any(1)]
+    return mask.reshape(dims)
 
 
 def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
@@ -385,10 +563,10 @@ def extract_mesh(
     block: voxels a coarse block spans (a block is active when a corner has
     |sdf| < 0.95 or its corners' signs differ); an even block is split into
     sub-blocks of block // 2, active when a corner has |sdf| < sub_near or their
-    signs differ, unless their corners share a sign that every voxel inside is sure
-    to keep at a slope of sub_near per half-diagonal, or SDF_SLOPE truncation units
-    a truncation where steeper (_sign_kept; sdf in truncation units) (0: no
-    sub-blocks, every voxel of an active block evaluated).
+    signs differ (sdf in truncation units); the voxels of the active sub-blocks are
+    evaluated where a surface reaches them (_flood_sub_blocks: from the sub-blocks
+    whose corners, or centre voxel, change sign, across the boundary voxels that do)
+    (sub_near 0: no sub-blocks, every voxel of an active block evaluated).
     max_voxels: a larger grid is cut along x into slabs of at most about this
     many voxels, whole blocks thick, sharing their boundary planes; each is
     meshed on its own (memory is bounded by a slab, not the room) and the
@@ -405,33 +583,63 @@ def extract_mesh(
     if min(dims) < 2:
         return Mesh.concat([])
     step = max(block, (max_voxels // (dims[1] * dims[2])) // block * block)
-    pooled = None
+    pooled = hull = None
     if views is not None and cull_blocks > 0:
         pooled = PooledDepth.of(torch.as_tensor(views.depth, device=device))
+        hull = ObservedHull.of(views, truncation)
     parts, planes = [], []
     for s in range(0, dims[0] - 1, step):
         e = min(s + step, dims[0] - 1)
         slab = [axes[0][s : e + 1], axes[1], axes[2]]
-        parts.append(
-            _extract_grid(
-                sdf_fn,
-                color_fn,
-                slab,
-                voxel,
-                views,
-                truncation,
-                keep,
-                block,
-                chunk,
-                device,
-                sub_near,
-                cull_blocks,
-                pooled,
-            )  # fmt: skip
-        )
+        if hull is not None:
+            slab = _crop_to_hull(slab, hull, voxel, block * cull_blocks)
+        if slab is None:
+            parts.append(Mesh.concat([]))
+        else:
+            parts.append(
+                _extract_grid(
+                    sdf_fn,
+                    color_fn,
+                    slab,
+                    voxel,
+                    views,
+                    truncation,
+                    keep,
+                    block,
+                    chunk,
+                    device,
+                    sub_near,
+                    cull_blocks,
+                    pooled,
+                    hull,
+                )  # fmt: skip
+            )
         if e < dims[0] - 1:
             planes.append(axes[0][e])
     return _weld(Mesh.concat(parts), planes, voxel) if len(parts) > 1 else parts[0]
+
+
+def _crop_to_hull(
+    slab: list[np.ndarray], hull: ObservedHull, voxel: float, lattice: int
+) -> list[np.ndarray] | None:
+    """A slab's voxel axes cut, along y and z, to the box of the hull's points in its x
+    range (two voxels wider, for the corners of the cubes that hold observed voxels),
+    starting at multiples of `lattice` voxels and ending on one or at the axis' end, so
+    the blocks and groups are those of the whole slab. None: the hull misses the slab."""
+    box = hull.extent(float(slab[0][0]), float(slab[0][-1]))
+    if box is None:
+        return None
+    out = [slab[0]]
+    for d in (1, 2):
+        a = slab[d]
+        i0 = int(np.floor((box[0][d] - 2 * voxel - a[0]) / voxel))
+        i1 = int(np.ceil((box[1][d] + 2 * voxel - a[0]) / voxel))
+        i0 = max(0, i0 // lattice * lattice)
+        i1 = min(len(a) - 1, -(-i1 // lattice) * lattice)
+        if i1 - i0 < 1:
+            return None
+        out.append(a[i0 : i1 + 1])
+    return out
 
 
 def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
@@ -446,10 +654,27 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
         on |= np.abs(v[:, 0] - x) < tol
     idx = np.arange(len(v))
     sel = np.flatnonzero(on)
-    if len(sel):
-        key = np.round(v[sel] / tol).astype(np.int64)
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        idx[sel] = sel[first[inv.reshape(-1)]]
+    if len(sel) > 1:
+        # copies differ by float rounding (far under tol), so they share their cell in one
+        # of the tol grids shifted by 0 or tol / 2 along each axis (one shift splits no
+        # coordinate of theirs): merge along all 8 (the least index of each connected set)
+        shifts = np.stack(np.meshgrid(*[[0.0, 0.5]] * 3, indexing="ij"), -1).reshape(-1, 3)
+        q = v[sel] / tol
+        keys = [
+            np.unique(np.floor(q + s).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
+            for s in shifts
+        ]
+        label = np.arange(len(sel))
+        while True:
+            new = label.copy()
+            for k in keys:
+                low = np.full(k.max() + 1, len(sel))
+                np.minimum.at(low, k, new)
+                new = low[k]
+            if np.array_equal(new, label):
+                break
+            label = new
+        idx[sel] = sel[label]
     used, new_idx = np.unique(idx, return_inverse=True)
     faces = new_idx.reshape(-1)[mesh.faces].astype(np.int32)
     return Mesh(v[used], faces, mesh.colors[used])
@@ -464,6 +689,23 @@ def dilate(m: np.ndarray) -> np.ndarray:
         for dy in range(3):
             for dz in range(3):
                 out |= p[dx : dx + X, dy : dy + Y, dz : dz + Z]
+    return out
+
+
+def reach_low(m: np.ndarray, low: bool = True) -> np.ndarray:
+    """(X, Y, Z) bool blocks -> (X, Y, Z) bool: True at b where m is True at b + o for some
+    o in {0, 1}^3 (low=False: at b - o). Marching cubes reads its mask at a cube's last
+    corner, so a cube whose last corner lies in block b has its corners in the blocks
+    b - o: the blocks reach_low(observed) hold every corner of the cubes kept."""
+    out = m.copy()
+    X, Y, Z = m.shape
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                if low:
+                    out[: X - dx, : Y - dy, : Z - dz] |= m[dx:, dy:, dz:]
+                else:
+                    out[dx:, dy:, dz:] |= m[: X - dx, : Y - dy, : Z - dz]
     return out
 
 
@@ -506,6 +748,7 @@ def _extract_grid(
     sub_near,
     cull_blocks=0,
     pooled=None,
+    hull=None,
 ) -> Mesh:
     """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
     from skimage.measure import marching_cubes
@@ -529,7 +772,11 @@ def _extract_grid(
         gidx = [np.unique(np.r_[c[::cull_blocks], c[-1]]) for c in cidx]
         gshape = tuple(len(g) - 1 for g in gidx)
         gc, gr, _ = _block_balls(axes, gidx)
-        table = ball_views(gc.to(device), gr, views, truncation, pooled)  # (G, V)
+        table = torch.zeros(len(gc), views.w2c.shape[0], dtype=torch.bool, device=device)
+        g_in = np.ones(len(gc), bool) if hull is None else hull.holds(gc.numpy(), gr)
+        if g_in.any():  # (G, V): only the groups that meet the hull
+            gi = torch.as_tensor(np.flatnonzero(g_in), device=device)
+            table[gi] = ball_views(gc[g_in].to(device), gr, views, truncation, pooled)
         # the group of each block, and of each voxel, along each axis
         b_grp = [
             np.searchsorted(g, c[:-1], side="right") - 1 for g, c in zip(gidx, cidx, strict=True)
@@ -539,7 +786,10 @@ def _extract_grid(
             for g, n in zip(gidx, dims, strict=True)
         ]
         possible = table.any(1).cpu().numpy().reshape(gshape)[np.ix_(*b_grp)]
-        need = block_corners(dilate(possible))
+        if hull is not None and possible.any():  # and the blocks that meet the hull
+            pc_, pr_, psel = _block_balls(axes, cidx, possible)
+            possible[tuple(psel.T)] = hull.holds(pc_.numpy(), pr_)
+        need = block_corners(reach_low(possible))
         cs = np.full(cg.shape[:3], np.nan, np.float32)
         cs[need] = evaluate(cg[need])
     else:
@@ -562,16 +812,20 @@ def _extract_grid(
 
     active = corners_any(near) | (corners_any(pos) & corners_any(neg))
     if possible is not None:
-        # a cube kept by the view culling lies in an observed block; its corners in that
-        # block's neighbours, which keep their state
-        bc, br, bsel = _block_balls(axes, cidx, dilate(active) & possible)
+        # a cube kept by the view culling has its last corner in an observed block b and
+        # its corners in the blocks b - o (reach_low), which keep their state
+        tested = reach_low(active, low=False) & possible
+        bc, br, bsel = _block_balls(axes, cidx, tested)
         grp = np.ravel_multi_index(tuple(b_grp[d][bsel[:, d]] for d in range(3)), gshape)
         hints = ViewHints(torch.as_tensor(grp, device=device), table)
         seen = np.zeros(active.shape, bool)
         seen[tuple(bsel.T)] = (
             balls_observed(bc.to(device), br, views, truncation, pooled, hints).cpu().numpy()
         )
-        active &= dilate(seen)
+        active &= reach_low(seen)
+        # the blocks that may hold an observed point: no voxel of the others (of their
+        # closed cube, which their ball holds) needs the view culling
+        observable = seen | (possible & ~tested)
     # a block's half-diagonal must stay under the truncation so that any surface in it
     # leaves some corner with |sdf| < 1; no dilation is needed then
     dil = active
@@ -601,32 +855,55 @@ def _extract_grid(
             np.searchsorted(c, si[:-1], side="right") - 1 for c, si in zip(cidx, sidx, strict=True)
         ]
         s_act &= dil[np.ix_(*parent)]
-        # the slope sub_near assumes (per half-diagonal), and no less than a true SDF's with
-        # a margin (SDF_SLOPE truncation units a truncation): coarser voxels, steeper
-        hd_t = half * voxel * np.sqrt(3) / 2 / truncation
-        slope = max(sub_near, SDF_SLOPE * hd_t)
-        s_act &= ~_sign_kept(ss, s_act, half, slope, [np.diff(si) for si in sidx])
         near_s = [
             np.searchsorted(c, np.arange(n) - half / 2).clip(0, len(c) - 1)
             for c, n in zip(sidx, dims, strict=True)
         ]
         vol[mask] = _take3(ss, near_s)[mask]  # in active blocks: the nearest sub-block corner
-        mask = block_voxels(s_act, sidx, dims)
-    sel = np.argwhere(mask)
-    if len(sel) == 0:
+        # the sub-block corners are known: then the voxels of the sub-blocks a surface reaches
+        ix = np.ix_(*sidx)
+        sub = vol[ix]
+        sub[need] = ss[need]
+        vol[ix] = sub
+        known = np.zeros(dims, bool)
+        known[ix] = need
+        seeds = corners_any(ss > 0) & corners_any(ss <= 0)
+        # and those whose centre voxel is not on the side their corners share: a sheet
+        # thinner than a sub-block that passes between its corners changes no corner's sign
+        # (e.g. a plate parallel to the grid), but it holds the centre when at least a
+        # voxel thick along the grid's axes
+        cen = np.argwhere(s_act & ~seeds & _full_size(sidx, half))
+        if len(cen):
+            cv = [sidx[d][cen[:, d]] + half // 2 for d in range(3)]
+            val = evaluate(np.stack([axes[d][cv[d]] for d in range(3)], -1))
+            vol[tuple(cv)] = val
+            known[tuple(cv)] = True
+            corner = ss[tuple(cen.T)]  # the low corner's sign: all corners share it
+            seeds[tuple(cen[(val > 0) != (corner > 0)].T)] = True
+        mask = _flood_sub_blocks(vol, s_act, seeds, sidx, known, evaluate, axes)
+    else:
+        sel = np.argwhere(mask)
+        if len(sel) == 0:
+            return Mesh.concat([])
+        vol[mask] = evaluate(np.stack([axes[d][sel[:, d]] for d in range(3)], -1))
+    if not mask.any():
         return Mesh.concat([])
-    pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
-    vol[mask] = evaluate(pts)
     # marching cubes makes faces only in cubes whose corners change sign, and reads the mask
     # at a cube's last corner: only those voxels need the (costly) view culling
     cand = mask & sign_change_corners(vol)
     sel = np.argwhere(cand)
     pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
     ok = np.ones(len(pts), bool)
+    if possible is not None:  # a voxel of an unobservable block is not observed
+        blk = [
+            (np.searchsorted(c, sel[:, d], side="right") - 1).clip(0, len(c) - 2)
+            for d, c in enumerate(cidx)
+        ]
+        ok = observable[tuple(blk)]
     if views is not None or keep is not None:
         for i in range(0, len(pts), chunk * 4):
             p = torch.as_tensor(pts[i : i + chunk * 4], dtype=torch.float32, device=device)
-            m = torch.ones(p.shape[0], dtype=torch.bool, device=device)
+            m = torch.as_tensor(ok[i : i + chunk * 4], device=device)
             if keep is not None:
                 m &= keep(p)
             if views is not None:  # the kept voxels only

@@ -7,8 +7,8 @@ from skimage.measure import marching_cubes
 
 from mcnd.field.bounds import Box
 from mcnd.mesh.extract import (
+    ObservedHull,
     ViewSet,
-    _sign_kept,
     balls_observed,
     extract_mesh,
     observed_mask,
@@ -100,6 +100,26 @@ def test_sub_blocks_give_the_same_mesh_for_fewer_sdf_queries(seed):
     np.testing.assert_array_equal(mesh.vertices, ref.vertices)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
+
+
+def test_thin_plate_between_sub_block_corners_is_meshed():
+    """A plate 2.6 cm thick parallel to the grid, between two planes of sub-block corners
+    (4 cm apart at 2 cm voxels): no corner changes sign, but the sub-blocks' centres lie
+    inside it, so it is meshed as with every voxel of the active blocks evaluated."""
+    zc = -0.7 + 0.04 * 17 + 0.02  # halfway between two planes of sub-block corners
+
+    def sdf_fn(p):  # the plate and a ball (both about Lipschitz 1), in truncation units
+        plate = torch.maximum((p[:, 2] - zc).abs() - 0.013, p[:, :2].abs().max(1).values - 0.3)
+        ball = (p - torch.tensor([0.0, 0.0, 0.4])).norm(dim=-1) - 0.15
+        return torch.minimum(plate, ball) / 0.1
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))
+    ref = extract_mesh(sdf_fn, None, box, 0.02, sub_near=0.0)
+    mesh = extract_mesh(sdf_fn, None, box, 0.02)
+    on_plate = np.abs(np.abs(ref.vertices[:, 2] - zc) - 0.013) < 0.01
+    assert on_plate.sum() > 1000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
 
 
 def _lexsorted(a: np.ndarray) -> np.ndarray:
@@ -197,6 +217,27 @@ def test_balls_observed_keeps_every_observed_point():
     assert not balls_observed(far, 0.05, views, 0.1).any()
 
 
+def test_observed_hull_holds_every_observed_point():
+    """Every point observed_mask keeps lies in the hull and in its extent over any x
+    range (the hull only culls what no view observes); the space outside the room's
+    walls by more than the margin is outside it."""
+    views = _room_views()
+    hull = ObservedHull.of(views, 0.1)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1.6, 1.6, (40000, 3))
+    seen = observed_mask(torch.as_tensor(pts, dtype=torch.float32), views, 0.1).numpy()
+    assert seen.mean() > 0.1
+    assert hull.holds(pts[seen], 0.0).all()
+    # the room is [-1, 1]^3, the margin about 0.25 m: 0.5 m beyond the corners is out
+    assert not hull.holds(np.array([[1.5, 1.5, 1.5], [-1.5, 1.5, -1.5]]), 0.05).any()
+    assert hull.holds(pts, 0.0).mean() < 0.9  # the corners of the box are cut off
+    for x0 in (-1.6, -0.5, 0.7):
+        lo, hi = hull.extent(x0, x0 + 0.4)
+        p = pts[seen & (pts[:, 0] >= x0) & (pts[:, 0] <= x0 + 0.4)]
+        assert (p >= lo - 1e-9).all() and (p <= hi + 1e-9).all()
+    assert hull.extent(3.0, 3.5) is None
+
+
 @pytest.mark.parametrize("cull", [2, 4])
 def test_block_culling_gives_the_same_mesh_for_fewer_sdf_queries(cull):
     """Blocks no view observes are never refined (cull_blocks): the mesh of the room is
@@ -214,42 +255,18 @@ def test_block_culling_gives_the_same_mesh_for_fewer_sdf_queries(cull):
     n_ref, calls["points"] = calls["points"], 0
     mesh = extract_mesh(counted, None, box, 0.03, views, 0.1, cull_blocks=cull)
     assert len(ref.faces) > 5000
-    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    # the grid cut to the observed hull starts elsewhere: the same vertices up to float32
+    np.testing.assert_allclose(mesh.vertices, ref.vertices, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
     assert calls["points"] < 0.75 * n_ref, (calls["points"], n_ref)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_sign_kept_sub_blocks_hold_no_sign_change(seed):
-    """A sub-block that _sign_kept lets go has all its voxels on its corners' side for a
-    field as steep as sub_near allows (sub_near per half-diagonal), and many sub-blocks
-    that the corner rule alone (a corner with |sdf| < sub_near) refines are let go."""
-    rng = np.random.default_rng(seed)
-    n, half, sub_near = 33, 2, 0.45
-    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).astype(np.float64)
-    slope = 0.999 * sub_near / (half * np.sqrt(3) / 2)  # per voxel
-    c = rng.uniform(8, 24, (2, 3))
-    d = np.linalg.norm(g[..., None, :] - c, axis=-1) - rng.uniform(5, 9, 2)
-    vol = slope * np.where(d.argmin(-1) == 0, d[..., 0], -d[..., 1])  # a ball and a hollow
-    ss = vol[::half, ::half, ::half]
-    act = np.ones(tuple(s - 1 for s in ss.shape), bool)
-    sizes = [np.full(s - 1, half) for s in ss.shape]
-    kept = _sign_kept(ss, act, half, sub_near, sizes)
-    for i, j, k in np.argwhere(kept):
-        cube = vol[2 * i : 2 * i + 3, 2 * j : 2 * j + 3, 2 * k : 2 * k + 3]
-        assert (cube > 0).all() or (cube < 0).all()
-    corner = np.stack(
-        [ss[a : a + 16, b : b + 16, e : e + 16] for a in (0, 1) for b in (0, 1) for e in (0, 1)]
-    )
-    refined = (np.abs(corner) < sub_near).any(0)  # the corner rule's sub-blocks
-    assert (kept & refined).sum() > 0.2 * refined.sum()
-
-
 @pytest.mark.parametrize("seed", [0, 1])
-def test_sign_kept_trusts_no_steeper_slope_than_a_true_sdf_at_coarse_voxels(seed):
+def test_coarse_voxels_give_the_mesh_of_every_active_voxel(seed):
     """At 3 cm voxels (a sub-block's half-diagonal 0.52 truncations, more than sub_near)
-    sub-blocks are let go at a true SDF's slope, not at sub_near's: the mesh of every
-    voxel of the active blocks evaluated (sub_near=0), for a field of slope 1.2."""
+    the voxels the flood leaves out hold no face: the mesh of every voxel of the active
+    blocks evaluated (sub_near=0), for a field of slope 1.2 (a slope rule at sub_near's
+    slope lost faces here)."""
     rng = np.random.default_rng(seed)
     centres = torch.as_tensor(rng.uniform(-0.3, 0.3, (3, 3)), dtype=torch.float32)
     k = torch.as_tensor(rng.uniform(8, 12, 3), dtype=torch.float32)
