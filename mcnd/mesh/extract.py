@@ -18,6 +18,11 @@ import torch
 
 from mcnd.field.bounds import Box
 
+# points per field query on the CPU: the cpu preset's hash-grid field costs 0.57 s of CPU
+# per 400 k points in chunks of 16384 (0.60 at 8192, 0.85 at 65536: its (levels, 8, N)
+# index and weight tensors then outgrow the cache)
+QUERY_CHUNK_CPU = 16384
+
 
 @dataclass
 class Mesh:
@@ -554,6 +559,7 @@ def extract_mesh(
     sub_near: float = 0.45,
     max_voxels: int = 4_000_000,
     cull_blocks: int = 4,
+    query_chunk: int | None = None,
 ) -> Mesh:
     """Marching cubes of sdf_fn's zero level inside `box` at `voxel` metres.
 
@@ -577,7 +583,12 @@ def extract_mesh(
     active blocks (and their neighbours) are tested one by one; a block stays active
     when it or a neighbour passed, so every cube whose faces the view culling keeps
     has all its corners as without this pass: the same mesh. 0: no block culling.
+    query_chunk: points per sdf_fn / color_fn call (None: QUERY_CHUNK_CPU on the CPU,
+    where a field's per-point intermediates then stay in cache, else chunk); the
+    view culling takes chunk * 4 voxels at a time.
     """
+    if query_chunk is None:
+        query_chunk = QUERY_CHUNK_CPU if torch.device(device).type == "cpu" else chunk
     axes = _grid_axes(box, voxel)
     dims = [len(a) for a in axes]
     if min(dims) < 2:
@@ -612,6 +623,7 @@ def extract_mesh(
                     cull_blocks,
                     pooled,
                     hull,
+                    query_chunk,
                 )  # fmt: skip
             )
         if e < dims[0] - 1:
@@ -749,16 +761,18 @@ def _extract_grid(
     cull_blocks=0,
     pooled=None,
     hull=None,
+    query_chunk=None,
 ) -> Mesh:
     """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
     from skimage.measure import marching_cubes
 
     dims = [len(a) for a in axes]
+    query_chunk = query_chunk or chunk
 
     def evaluate(pts: np.ndarray) -> np.ndarray:
         out = []
-        for i in range(0, len(pts), chunk):
-            p = torch.as_tensor(pts[i : i + chunk], dtype=torch.float32, device=device)
+        for i in range(0, len(pts), query_chunk):
+            p = torch.as_tensor(pts[i : i + query_chunk], dtype=torch.float32, device=device)
             out.append(sdf_fn(p).float().cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0, np.float32)
 
@@ -929,8 +943,8 @@ def _extract_grid(
     colors = np.full((len(verts), 3), 0.5)
     if color_fn is not None:
         cl = []
-        for i in range(0, len(verts), chunk):
-            p = torch.as_tensor(verts[i : i + chunk], dtype=torch.float32, device=device)
+        for i in range(0, len(verts), query_chunk):
+            p = torch.as_tensor(verts[i : i + query_chunk], dtype=torch.float32, device=device)
             cl.append(color_fn(p).float().cpu().numpy())
         colors = np.concatenate(cl).astype(np.float64)
     return Mesh(verts.astype(np.float64), faces.astype(np.int32), colors)
