@@ -106,10 +106,12 @@ class ViewHints:
 def _first_views(
     n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
 ) -> torch.Tensor:
-    """(n,) bool: some view passes test(idx (P,) long items, vs (P,) long views) -> (P,)
-    bool for the item. Each item tries the views its group allows (all without hints) in
-    spread_order, `batch` at a time, until one passes: all the items that are left take
-    their next batch together."""
+    """(n,) bool: some view passes test(idx (M, 1) long items, vs (M, B) long views) ->
+    (M, B) bool (item idx[i] in view vs[i, j]). Each item tries the views its group
+    allows (all without hints) in spread_order, `batch` at a time, until one passes: all
+    the items that are left take their next batch together (an item with fewer views
+    left than `batch` fills its row with views its group rules out, whose results are
+    dropped)."""
     V = views.w2c.shape[0]
     order = torch.as_tensor(spread_order(V), device=dev)
     if hints is None:
@@ -123,33 +125,44 @@ def _first_views(
     gviews = order[pos]  # (G, V): the k-th view each group allows, at [g, k]
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
+    c_todo = count[group]  # (n,) the views each item may try
     g_todo = group
     top = int(count.max()) if count.numel() else 0
     for k0 in range(0, top, batch):
-        left = count[g_todo] > k0
-        todo, g_todo = todo[left], g_todo[left]
+        left = c_todo > k0
+        if not bool(left.all()):
+            todo, g_todo, c_todo = todo[left], g_todo[left], c_todo[left]
         if todo.numel() == 0:
             break
         ks = torch.arange(k0, min(k0 + batch, V), device=dev)
-        valid = ks[None, :] < count[g_todo][:, None]  # (M, B)
-        vs = gviews[g_todo[:, None], ks[None, :]][valid]
-        items = todo[:, None].expand(-1, len(ks))[valid]
-        ok = test(items, vs)
-        if bool(ok.any()):
-            seen[items[ok]] = True
-            left = ~seen[todo]
-            todo, g_todo = todo[left], g_todo[left]
+        vs = gviews[g_todo[:, None], ks[None, :]]  # (M, B)
+        ok = test(todo[:, None], vs)
+        if k0 + batch > int(c_todo.min()):  # some rows hold views their group rules out
+            ok &= ks[None, :] < c_todo[:, None]
+        hit = ok.any(1)
+        if bool(hit.any()):
+            seen[todo[hit]] = True
+            miss = ~hit
+            todo, g_todo, c_todo = todo[miss], g_todo[miss], c_todo[miss]
     return seen
 
 
-def _to_cam(p: torch.Tensor, views: ViewSet, vs: torch.Tensor) -> torch.Tensor:
-    """(..., 3) world points, (...) view indices (broadcast together, e.g. (P,) pairs, or
-    (M, 1) points by (1, B) views) -> (..., 3): each point in its view's camera."""
-    if p.dim() == 3 and vs.dim() == 2 and p.shape[1] == 1 and vs.shape[0] == 1:  # a grid
-        m = views.w2c[vs[0]]
-        return torch.einsum("mk,bjk->mbj", p[:, 0], m[:, :3, :3]) + m[:, :3, 3]
-    m = views.w2c[vs]  # (..., 4, 4)
-    return (m[..., :3, :3] * p[..., None, :]).sum(-1) + m[..., :3, 3]
+def _cam_rows(views: ViewSet) -> torch.Tensor:
+    """(3, 4, V) float32, contiguous: [j, k] the (V,) entries w2c[:, j, k] of the views
+    (row j of the camera transform, column k; 3 the translation)."""
+    return views.w2c[:, :3, :].permute(1, 2, 0).contiguous()
+
+
+def _to_cam(cols: torch.Tensor, rows: torch.Tensor, idx: torch.Tensor, vs: torch.Tensor):
+    """cols (3, N) world points (a coordinate a row), rows: _cam_rows; idx, vs: point and
+    view indices that broadcast together (e.g. (M, 1) points by (M, B) or (1, V) views) ->
+    x, y, z, each of their broadcast shape: the points in their views' cameras."""
+    p = [c[idx] for c in cols]
+    out = []
+    for j in range(3):
+        r = rows[j]
+        out.append(r[0][vs] * p[0] + r[1][vs] * p[1] + r[2][vs] * p[2] + r[3][vs])
+    return out
 
 
 def observed_mask(
@@ -161,13 +174,14 @@ def observed_mask(
     they are conservative, as ball_views' are)."""
     h, w = views.depth.shape[1:]
     depth = views.depth.reshape(-1)
+    cols, rows = points.T.contiguous(), _cam_rows(views)
+    fx, fy, cx, cy = views.K[0, 0], views.K[1, 1], views.K[0, 2], views.K[1, 2]
 
     def test(idx, vs):
-        pc = _to_cam(points[idx], views, vs)
-        z = pc[..., 2]
+        x, y, z = _to_cam(cols, rows, idx, vs)
         zs = z.clamp(min=1e-6)
-        u = (pc[..., 0] / zs * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
-        v = (pc[..., 1] / zs * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
+        u = (x / zs * fx + cx - views.offset) / views.stride
+        v = (y / zs * fy + cy - views.offset) / views.stride
         ui, vi = u.round().long(), v.round().long()
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
         flat = (vs * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
@@ -210,9 +224,9 @@ def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
 
 
 def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
-    """test(idx (P,) long, vs (P,) long views) -> (P,) bool for balls_observed and
-    ball_views: ball idx[i] may be observed in view vs[i] (or any shapes that
-    broadcast, e.g. (M, 1) balls by (1, V) views)."""
+    """test(idx long balls, vs long views, broadcasting together, e.g. (M, 1) balls by
+    (M, B) or (1, V) views) -> bool of their shape for balls_observed and ball_views:
+    ball idx[i] may be observed in view vs[i]."""
     dev = centres.device
     L, V = len(pooled.levels), views.w2c.shape[0]
     h, w = views.depth.shape[1:]
@@ -231,10 +245,14 @@ def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
     sides = sides / sides.norm(dim=-1, keepdim=True)
     reach = radius * (1 + 1e-5) + 1e-6
 
+    cols, rows = centres.T.contiguous(), _cam_rows(views)
+    sides = sides.tolist()
+
     def test(idx, vs):
-        pc = _to_cam(centres[idx], views, vs)
-        x, y, z = pc.unbind(-1)
-        ok = ((pc @ sides.T) >= -reach).all(-1) & (z > -reach)
+        x, y, z = _to_cam(cols, rows, idx, vs)
+        ok = z > -reach
+        for (a, b, c), q in zip(sides, (x, x, y, y), strict=True):  # b or a is 0
+            ok &= (a * q + c * z if b == 0 else b * q + c * z) >= -reach
         front = z > radius
         zs = torch.where(front, z, torch.ones_like(z))
         gap = (zs - radius).clamp(min=1e-6)

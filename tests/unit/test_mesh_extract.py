@@ -281,3 +281,63 @@ def test_coarse_voxels_give_the_mesh_of_every_active_voxel(seed):
     assert len(ref.faces) > 1000
     np.testing.assert_array_equal(mesh.vertices, ref.vertices)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
+
+
+def _observed_in(points: torch.Tensor, views: ViewSet, trunc: float, k: int) -> torch.Tensor:
+    """observed_mask's test in view k alone, with the whole (3, 4) transform at once."""
+    w2c = views.w2c[k]
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pc[:, 2].clamp(min=1e-6)
+    u = (pc[:, 0] / z * views.K[0, 0] + views.K[0, 2] - views.offset) / views.stride
+    v = (pc[:, 1] / z * views.K[1, 1] + views.K[1, 2] - views.offset) / views.stride
+    ui, vi = u.round().long(), v.round().long()
+    h, w = views.depth.shape[1:]
+    inside = (pc[:, 2] > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    d = views.depth[k][vi.clamp(0, h - 1), ui.clamp(0, w - 1)]
+    return inside & (d > 0) & (pc[:, 2] <= d + trunc)
+
+
+@pytest.mark.parametrize("batch", [1, 4, 5])
+def test_observed_mask_with_hints_is_any_allowed_view(batch, monkeypatch):
+    """With hints, a point passes when some view its group allows passes it: groups
+    allowing from no view to all of them (rows of a batch padded with ruled-out views
+    that would pass drop them), each view's test as on its own."""
+    import mcnd.mesh.extract as ex
+
+    views = _room_views(n=9)
+    rng = np.random.default_rng(1)
+    pts = torch.as_tensor(rng.uniform(-1.3, 1.3, (6000, 3)), dtype=torch.float32)
+    each = torch.stack([_observed_in(pts, views, 0.1, k) for k in range(9)], 1)  # (N, V)
+    table = torch.as_tensor(rng.uniform(size=(7, 9)) < np.linspace(0, 1, 7)[:, None])
+    table[0], table[-1] = False, True
+    group = torch.as_tensor(rng.integers(0, 7, len(pts)))
+    ref = (each & table[group]).any(1)
+    assert 0.1 < ref.float().mean() < 0.9
+    first = ex._first_views
+    monkeypatch.setattr(ex, "_first_views", lambda *a: first(*a, batch=batch))
+    got = observed_mask(pts, views, 0.1, ex.ViewHints(group, table))
+    np.testing.assert_array_equal(got.numpy(), ref.numpy())
+    np.testing.assert_array_equal(observed_mask(pts, views, 0.1).numpy(), each.any(1).numpy())
+
+
+def test_query_chunk_bounds_the_field_calls_and_keeps_the_mesh():
+    """query_chunk caps the points of each sdf_fn and color_fn call, and the mesh and its
+    colours do not depend on it."""
+    views = _room_views()
+    sizes = []
+
+    def sdf_fn(p):
+        sizes.append(len(p))
+        return _room(p)
+
+    def color_fn(p):
+        sizes.append(len(p))
+        return (p + 2) / 4
+
+    box = Box(np.array([-1.2, -1.2, -1.2]), np.array([1.2, 1.2, 1.2]))
+    ref = extract_mesh(_room, lambda p: (p + 2) / 4, box, 0.04, views, 0.1, query_chunk=1 << 20)
+    mesh = extract_mesh(sdf_fn, color_fn, box, 0.04, views, 0.1, query_chunk=1000)
+    assert len(ref.faces) > 1000 and max(sizes) <= 1000
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
+    np.testing.assert_array_equal(mesh.colors, ref.colors)
