@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from mcnd.field.bounds import Box
 
@@ -204,7 +205,12 @@ class PooledDepth:
     @staticmethod
     def of(depth: torch.Tensor, levels: tuple[int, ...] = (1, 2, 4, 8, 16, 32)) -> PooledDepth:
         d = depth.float()
-        maps = [_window_max(_window_max(d, k, 1), k, 2) for k in levels]  # separable
+        maps, m, prev = [], d, 0
+        for k in levels:  # a window of k is one of k - prev around each of prev's (clipped)
+            if k > prev:
+                m = _window_max(_window_max(m, k - prev, 1), k - prev, 2)  # separable
+            maps.append(m)
+            prev = max(prev, k)
         return PooledDepth(tuple(levels), torch.stack(maps), d.amax((1, 2)))
 
 
@@ -371,18 +377,21 @@ class ObservedHull:
                 dirs.append((e[0] + s1 * e[1] + s2 * e[2]) / np.sqrt(3))
         n = np.stack(dirs)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        # the pixels' points in the world, in float32 (a margin of 1e-4 m covers its rounding)
+        # the pixels' points in the world along each normal, in float32 (a margin of 1e-4 m
+        # covers its rounding): n . R^T (d ray - t) = d ray . (R n) - t . (R n)
         cp = cams @ n.T
         lo_p, hi_p = cp.min(0), cp.max(0)
-        Rt, tt = torch.as_tensor(R, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
-        rays_t, nt = torch.as_tensor(rays, dtype=torch.float32), torch.as_tensor(n.T).float()
+        Rn = R @ n.T  # (V, 3, K): the normals in each camera
+        nR = torch.as_tensor(Rn.transpose(0, 2, 1), dtype=torch.float32)  # (V, K, 3)
+        c = torch.as_tensor(np.einsum("vj,vjk->vk", t, Rn), dtype=torch.float32)
+        rays_t = torch.as_tensor(rays.T, dtype=torch.float32)  # (3, P)
         dt, okt = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(ok)
         for i in range(0, V, 64):
-            pc = rays_t[None] * dt[i : i + 64, :, None] - tt[i : i + 64, None, :]  # (B, P, 3)
-            pw = torch.einsum("bji,bpj->bpi", Rt[i : i + 64], pc)[okt[i : i + 64]]
-            if len(pw):
-                proj = (pw @ nt).double().numpy()
-                lo_p, hi_p = np.minimum(lo_p, proj.min(0)), np.maximum(hi_p, proj.max(0))
+            proj = (nR[i : i + 64] @ rays_t) * dt[i : i + 64, None, :] - c[i : i + 64, :, None]
+            valid = okt[i : i + 64, None, :]  # proj: (B, K, P)
+            lo_b = torch.where(valid, proj, torch.inf).amin((0, 2)).double().numpy()
+            hi_b = torch.where(valid, proj, -torch.inf).amax((0, 2)).double().numpy()
+            lo_p, hi_p = np.minimum(lo_p, lo_b), np.maximum(hi_p, hi_b)
         half = 0.5 * views.stride
         ray = np.sqrt(
             1 + ((np.abs(rx).max() + half / fx) ** 2) + ((np.abs(ry).max() + half / fy) ** 2)
@@ -563,6 +572,7 @@ def _grid_axes(box: Box, voxel: float) -> list[np.ndarray]:
 
 
 @torch.no_grad()
+@threadpool_limits.wrap(limits=1, user_api="blas")  # skinny products: more threads only spin
 def extract_mesh(
     sdf_fn: Callable[[torch.Tensor], torch.Tensor],
     color_fn: Callable[[torch.Tensor], torch.Tensor] | None,

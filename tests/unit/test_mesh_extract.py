@@ -341,3 +341,22 @@ def test_query_chunk_bounds_the_field_calls_and_keeps_the_mesh():
     np.testing.assert_array_equal(mesh.vertices, ref.vertices)
     np.testing.assert_array_equal(mesh.faces, ref.faces)
     np.testing.assert_array_equal(mesh.colors, ref.colors)
+
+
+def test_pooled_depth_is_the_window_maximum():
+    """Each level's map is the largest depth within its half-width of each pixel (the
+    window clipped to the image), built level on level."""
+    from mcnd.mesh.extract import PooledDepth
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 4.0, (3, 13, 17)).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.3] = 0
+    pooled = PooledDepth.of(torch.as_tensor(depth), levels=(1, 2, 3, 8, 20))
+    for level, k in enumerate(pooled.levels):
+        ref = np.zeros_like(depth)
+        for i in range(13):
+            for j in range(17):
+                win = depth[:, max(0, i - k) : i + k + 1, max(0, j - k) : j + k + 1]
+                ref[:, i, j] = win.max((1, 2))
+        np.testing.assert_array_equal(pooled.maps[level].numpy(), ref)
+    np.testing.assert_array_equal(pooled.whole.numpy(), depth.max((1, 2)))
