@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cull-blocks", type=int, default=None, help="extract_mesh's (0: off)")
     ap.add_argument("--sub-near", type=float, default=None, help="extract_mesh's sub_near")
+    ap.add_argument("--max-voxels", type=int, default=None, help="extract_mesh's max_voxels")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
 
@@ -110,6 +111,8 @@ def main() -> None:
         opts["cull_blocks"] = a.cull_blocks
     if a.sub_near is not None:
         opts["sub_near"] = a.sub_near
+    if a.max_voxels is not None:
+        opts["max_voxels"] = a.max_voxels
     sw = Stopwatch()
     sdf_fn = sw.wrap("sdf", lambda p: chain.query(p, with_color=False).sdf)
     color_fn = sw.wrap("colour", lambda p: chain.query(p).rgb)

@@ -508,6 +508,30 @@ def _closed_voxels(sb: np.ndarray, sidx: list[np.ndarray], dims: list[int]) -> n
     return (flat + ax[2][:, None, None, :]).reshape(len(sb), -1)
 
 
+def _seed_from_plane(vol, s_act, seeds, ss, sidx, known, evaluate, axes, layer: int) -> None:
+    """Seed (in place) the active sub-blocks of x layer `layer` (the first or the last)
+    whose voxels on the slab's outer x plane differ in sign from their corners (which
+    share one sign where they are no seed); those voxels are evaluated into vol and
+    known."""
+    dims = list(vol.shape)
+    yz = np.argwhere(s_act[layer] & ~seeds[layer])
+    if not len(yz):
+        return
+    sb = np.concatenate([np.full((len(yz), 1), layer), yz], 1)
+    cube = _closed_voxels(sb, sidx, dims)  # (K, P) flat voxel indices, x offset major
+    face = cube.reshape(len(sb), max(int(np.diff(c).max()) for c in sidx) + 1, -1)
+    face = face[:, 0 if layer == 0 else -1]  # (K, Q) the voxels on plane x
+    flat_vol, flat_known = vol.reshape(-1), known.reshape(-1)
+    todo = np.unique(face[~flat_known[face]])
+    if len(todo):
+        sel = np.stack(np.unravel_index(todo, dims), -1)
+        flat_vol[todo] = evaluate(np.stack([axes[d][sel[:, d]] for d in range(3)], -1))
+        flat_known[todo] = True
+    corner = ss[tuple(sb.T)] > 0  # the low corner's sign: all corners share it
+    diff = ((flat_vol[face] > 0) != corner[:, None]).any(1)
+    seeds[tuple(sb[diff].T)] = True
+
+
 def _flood_sub_blocks(
     vol: np.ndarray,
     s_act: np.ndarray,
@@ -604,7 +628,9 @@ def extract_mesh(
     max_voxels: a larger grid is cut along x into slabs of at most about this
     many voxels, whole blocks thick, sharing their boundary planes; each is
     meshed on its own (memory is bounded by a slab, not the room) and the
-    vertices on the shared planes are welded: one surface.
+    vertices on the shared planes are welded: one surface (each slab seeds its flood
+    also from the sign changes on its shared planes, where a surface arrives from the
+    other slab: the whole grid's mesh).
     cull_blocks (with views): blocks no view can observe (balls_observed) are never
     refined: first groups of cull_blocks^3 blocks are tested, the SDF is evaluated at
     the block corners of the groups that pass (and one block around them), then the
@@ -652,6 +678,7 @@ def extract_mesh(
                     pooled,
                     hull,
                     query_chunk,
+                    (s > 0, e < dims[0] - 1),
                 )  # fmt: skip
             )
         if e < dims[0] - 1:
@@ -790,8 +817,10 @@ def _extract_grid(
     pooled=None,
     hull=None,
     query_chunk=None,
+    cut=(False, False),
 ) -> Mesh:
-    """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels."""
+    """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels;
+    cut: whether its first and its last x plane are shared with another slab."""
     from skimage.measure import marching_cubes
 
     dims = [len(a) for a in axes]
@@ -922,6 +951,11 @@ def _extract_grid(
             known[tuple(cv)] = True
             corner = ss[tuple(cen.T)]  # the low corner's sign: all corners share it
             seeds[tuple(cen[(val > 0) != (corner > 0)].T)] = True
+        for layer in [0] * cut[0] + [s_act.shape[0] - 1] * cut[1]:
+            # on a plane this slab shares with another, the sub-blocks the surface enters
+            # from the other side: their voxels on the plane change sign (the whole grid's
+            # flood would arrive from the neighbour's sub-blocks, which this slab lacks)
+            _seed_from_plane(vol, s_act, seeds, ss, sidx, known, evaluate, axes, layer)
         mask = _flood_sub_blocks(vol, s_act, seeds, sidx, known, evaluate, axes)
     else:
         sel = np.argwhere(mask)

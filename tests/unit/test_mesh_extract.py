@@ -360,3 +360,27 @@ def test_pooled_depth_is_the_window_maximum():
                 ref[:, i, j] = win.max((1, 2))
         np.testing.assert_array_equal(pooled.maps[level].numpy(), ref)
     np.testing.assert_array_equal(pooled.whole.numpy(), depth.max((1, 2)))
+
+
+@pytest.mark.parametrize("layers", [4, 12])
+def test_a_surface_crossing_a_slab_plane_between_corners_is_meshed_on_both_sides(layers):
+    """A ball of 2.5 cm centred one voxel past a shared slab plane (x index 24) at a
+    sub-block face's centre: no sub-block corner changes sign on either side, the next
+    slab seeds it at its sub-block's centre, and the slab before it meets it only on the
+    plane; it is meshed on both sides, as in the whole grid."""
+    x0 = -0.7 + 0.02 * 25  # the ball's centre: voxel (25, 35, 35)
+
+    def sdf_fn(p):
+        big = (p - torch.tensor([0.3, 0.1, -0.1])).norm(dim=-1) - 0.25
+        small = (p - torch.tensor([x0, 0.0, 0.0])).norm(dim=-1) - 0.025
+        return torch.minimum(big, small) / 0.1
+
+    box = Box(np.array([-0.7, -0.7, -0.7]), np.array([0.7, 0.7, 0.7]))
+    ref = extract_mesh(sdf_fn, None, box, 0.02)
+    mesh = extract_mesh(sdf_fn, None, box, 0.02, max_voxels=71 * 71 * layers)
+    cap = (ref.vertices[:, 0] < x0 - 0.01) & (np.abs(ref.vertices[:, 1:]).max(1) < 0.03)
+    assert cap.sum() >= 4  # the whole grid meshes the ball's cap before the plane
+    assert len(mesh.vertices) == len(ref.vertices) and len(mesh.faces) == len(ref.faces)
+    a, b = (torch.as_tensor(m.vertices) for m in (mesh, ref))
+    gap = torch.cdist(a, b)  # each vertex's nearest in the other mesh: the same points
+    assert float(gap.min(1).values.max()) < 1e-6 and float(gap.min(0).values.max()) < 1e-6
