@@ -468,6 +468,25 @@ def sign_change_corners(vol: np.ndarray, level: float = 0.0) -> np.ndarray:
     return out
 
 
+def _sign_change_at(vol: np.ndarray, flat: np.ndarray, level: float = 0.0) -> np.ndarray:
+    """sign_change_corners(vol, level).reshape(-1)[flat] for (N,) flat indices, from their
+    cubes' 8 corners only."""
+    _, Y, Z = vol.shape
+    i = np.unravel_index(flat, vol.shape)
+    inner = (i[0] > 0) & (i[1] > 0) & (i[2] > 0)
+    f = flat[inner]
+    v = vol.reshape(-1)
+    any_a = np.zeros(len(f), bool)
+    all_a = np.ones(len(f), bool)
+    for o in (0, 1, Z, Z + 1, Y * Z, Y * Z + 1, Y * Z + Z, Y * Z + Z + 1):
+        c = v[f - o] > level
+        any_a |= c
+        all_a &= c
+    out = np.zeros(len(flat), bool)
+    out[inner] = any_a & ~all_a
+    return out
+
+
 def block_voxels(active: np.ndarray, idx: list[np.ndarray], dims: list[int]) -> np.ndarray:
     """(Bx, By, Bz) bool blocks, block b of axis d spanning voxels idx[d][b]..idx[d][b + 1]
     (idx[d]: increasing corner indices from 0 to dims[d] - 1) -> dims bool: the voxels of
@@ -727,10 +746,7 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
         # coordinate of theirs): merge along all 8 (the least index of each connected set)
         shifts = np.stack(np.meshgrid(*[[0.0, 0.5]] * 3, indexing="ij"), -1).reshape(-1, 3)
         q = v[sel] / tol
-        keys = [
-            np.unique(np.floor(q + s).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
-            for s in shifts
-        ]
+        keys = [_row_labels(np.floor(q + s).astype(np.int64)) for s in shifts]
         label = np.arange(len(sel))
         while True:
             new = label.copy()
@@ -745,6 +761,18 @@ def _weld(mesh: Mesh, planes: list[float], voxel: float) -> Mesh:
     used, new_idx = np.unique(idx, return_inverse=True)
     faces = new_idx.reshape(-1)[mesh.faces].astype(np.int32)
     return Mesh(v[used], faces, mesh.colors[used])
+
+
+def _row_labels(k: np.ndarray) -> np.ndarray:
+    """(N, 3) int64 rows -> (N,) int64, equal where the rows are (np.unique(k, axis=0)'s
+    inverse up to numbering): one 1-D unique of the rows packed into one integer, each
+    column first ranked by its own unique values (the planes' few x cells)."""
+    ranks = [np.unique(c, return_inverse=True) for c in k.T]
+    size = [len(u) for u, _ in ranks]
+    if float(size[0]) * size[1] * size[2] >= 2.0**62:
+        return np.unique(k, axis=0, return_inverse=True)[1].ravel()
+    packed = (ranks[0][1].ravel() * size[1] + ranks[1][1].ravel()) * size[2] + ranks[2][1].ravel()
+    return np.unique(packed, return_inverse=True)[1].ravel()
 
 
 def dilate(m: np.ndarray) -> np.ndarray:
@@ -905,7 +933,7 @@ def _extract_grid(
         np.searchsorted(c, np.arange(n) - block / 2).clip(0, len(c) - 1)
         for c, n in zip(cidx, dims, strict=True)
     ]
-    vol = np.nan_to_num(_take3(cs, near_c).astype(np.float32), nan=1.0)  # not evaluated: free
+    vol = _take3(np.nan_to_num(cs, nan=1.0), near_c)  # not evaluated: free (float32)
     mask = block_voxels(dil, cidx, dims)
     half = block // 2
     if sub_near > 0 and half >= 1 and block % 2 == 0 and mask.any():
@@ -930,7 +958,8 @@ def _extract_grid(
             np.searchsorted(c, np.arange(n) - half / 2).clip(0, len(c) - 1)
             for c, n in zip(sidx, dims, strict=True)
         ]
-        vol[mask] = _take3(ss, near_s)[mask]  # in active blocks: the nearest sub-block corner
+        np.copyto(vol, _take3(ss, near_s), where=mask)  # in active blocks: the nearest
+        # sub-block corner (copyto: no boolean gather and scatter of the slab)
         # the sub-block corners are known: then the voxels of the sub-blocks a surface reaches
         ix = np.ix_(*sidx)
         sub = vol[ix]
@@ -966,8 +995,9 @@ def _extract_grid(
         return Mesh.concat([])
     # marching cubes makes faces only in cubes whose corners change sign, and reads the mask
     # at a cube's last corner: only those voxels need the (costly) view culling
-    cand = mask & sign_change_corners(vol)
-    sel = np.argwhere(cand)
+    flat = np.flatnonzero(mask)
+    flat = flat[_sign_change_at(vol, flat)]  # = mask & sign_change_corners(vol), in C order
+    sel = np.stack(np.unravel_index(flat, dims), -1)
     pts = np.stack([axes[d][sel[:, d]] for d in range(3)], -1)
     ok = np.ones(len(pts), bool)
     if possible is not None:  # a voxel of an unobservable block is not observed

@@ -384,3 +384,26 @@ def test_a_surface_crossing_a_slab_plane_between_corners_is_meshed_on_both_sides
     a, b = (torch.as_tensor(m.vertices) for m in (mesh, ref))
     gap = torch.cdist(a, b)  # each vertex's nearest in the other mesh: the same points
     assert float(gap.min(1).values.max()) < 1e-6 and float(gap.min(0).values.max()) < 1e-6
+
+
+def test_sign_change_at_is_sign_change_corners_at_those_voxels():
+    from mcnd.mesh.extract import _sign_change_at
+
+    vol = _sphere_vol(20)
+    vol[3, :, 5] = 0.0  # on the level: not above it
+    flat = np.flatnonzero(np.random.default_rng(0).uniform(size=vol.shape) < 0.5)
+    ref = sign_change_corners(vol).reshape(-1)[flat]
+    assert 100 < ref.sum() < len(flat) - 100
+    np.testing.assert_array_equal(_sign_change_at(vol, flat), ref)
+
+
+def test_row_labels_partition_rows_as_unique_rows_do():
+    from mcnd.mesh.extract import _row_labels
+
+    rng = np.random.default_rng(0)
+    k = rng.integers(-3, 3, (5000, 3)) * np.array([1, 10**6, 10**12])  # wide columns
+    ref = np.unique(k, axis=0, return_inverse=True)[1].ravel()
+    got = _row_labels(k)
+    # the same partition: label i <-> label j one to one
+    pairs = np.unique(np.stack([ref, got], 1), axis=0)
+    assert len(pairs) == len(np.unique(ref)) == len(np.unique(got))
