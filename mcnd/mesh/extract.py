@@ -672,11 +672,13 @@ def extract_mesh(
         pooled = PooledDepth.of(torch.as_tensor(views.depth, device=device))
         hull = ObservedHull.of(views, truncation)
     parts, planes = [], []
+    shared: dict = {"out": None}  # the SDF a slab knows on its last plane, for the next
     for s in range(0, dims[0] - 1, step):
         e = min(s + step, dims[0] - 1)
         slab = [axes[0][s : e + 1], axes[1], axes[2]]
         if hull is not None:
             slab = _crop_to_hull(slab, hull, voxel, block * cull_blocks)
+        shared["in"], shared["out"] = shared["out"], None
         if slab is None:
             parts.append(Mesh.concat([]))
         else:
@@ -698,11 +700,36 @@ def extract_mesh(
                     hull,
                     query_chunk,
                     (s > 0, e < dims[0] - 1),
+                    shared,
                 )  # fmt: skip
             )
         if e < dims[0] - 1:
             planes.append(axes[0][e])
     return _weld(Mesh.concat(parts), planes, voxel) if len(parts) > 1 else parts[0]
+
+
+@dataclass
+class PlaneValues:
+    """The SDF a slab evaluated on its last x plane: ys (Y,), zs (Z,) its voxel axes,
+    values (Y, Z) float32, NaN where not evaluated; the next slab's first plane is that
+    plane (the same floats on a sub-range of the same axes), so it looks them up."""
+
+    ys: np.ndarray
+    zs: np.ndarray
+    values: np.ndarray
+
+    def lookup(self, pts: np.ndarray, x: float) -> np.ndarray:
+        """(N, 3) points -> (N,) float32: their values where they lie on plane x at a
+        voxel of the axes, NaN elsewhere."""
+        out = np.full(len(pts), np.nan, np.float32)
+        on = np.flatnonzero(pts[:, 0] == x)
+        if not len(on):
+            return out
+        iy = np.searchsorted(self.ys, pts[on, 1]).clip(0, len(self.ys) - 1)
+        iz = np.searchsorted(self.zs, pts[on, 2]).clip(0, len(self.zs) - 1)
+        hit = (self.ys[iy] == pts[on, 1]) & (self.zs[iz] == pts[on, 2])
+        out[on[hit]] = self.values[iy[hit], iz[hit]]
+        return out
 
 
 def _crop_to_hull(
@@ -846,6 +873,7 @@ def _extract_grid(
     hull=None,
     query_chunk=None,
     cut=(False, False),
+    shared=None,
 ) -> Mesh:
     """extract_mesh on one grid: axes, the (X,), (Y,), (Z,) world coordinates of its voxels;
     cut: whether its first and its last x plane are shared with another slab."""
@@ -853,13 +881,22 @@ def _extract_grid(
 
     dims = [len(a) for a in axes]
     query_chunk = query_chunk or chunk
+    given = shared.get("in") if shared is not None else None  # PlaneValues on axes[0][0]
 
-    def evaluate(pts: np.ndarray) -> np.ndarray:
+    def query(pts: np.ndarray) -> np.ndarray:
         out = []
         for i in range(0, len(pts), query_chunk):
             p = torch.as_tensor(pts[i : i + query_chunk], dtype=torch.float32, device=device)
             out.append(sdf_fn(p).float().cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+    def evaluate(pts: np.ndarray) -> np.ndarray:
+        if given is None or not len(pts):
+            return query(pts)
+        val = given.lookup(pts, float(axes[0][0]))  # NaN: not known on the shared plane
+        todo = np.isnan(val)
+        val[todo] = query(pts[todo])
+        return val
 
     # coarse pass on block corners
     cidx = [np.unique(np.r_[np.arange(0, n, block), n - 1]) for n in dims]
@@ -986,6 +1023,11 @@ def _extract_grid(
             # flood would arrive from the neighbour's sub-blocks, which this slab lacks)
             _seed_from_plane(vol, s_act, seeds, ss, sidx, known, evaluate, axes, layer)
         mask = _flood_sub_blocks(vol, s_act, seeds, sidx, known, evaluate, axes)
+        if shared is not None and cut[1]:  # what the next slab's first plane knows
+            last = np.where(known[-1], vol[-1], np.nan).astype(np.float32)
+            ci = np.ix_(cidx[1], cidx[2])
+            last[ci] = np.where(np.isnan(last[ci]), cs[-1], last[ci])  # the block corners
+            shared["out"] = PlaneValues(axes[1], axes[2], last)
     else:
         sel = np.argwhere(mask)
         if len(sel) == 0:

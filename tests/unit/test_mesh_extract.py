@@ -407,3 +407,33 @@ def test_row_labels_partition_rows_as_unique_rows_do():
     # the same partition: label i <-> label j one to one
     pairs = np.unique(np.stack([ref, got], 1), axis=0)
     assert len(pairs) == len(np.unique(ref)) == len(np.unique(got))
+
+
+@pytest.mark.parametrize("layers", [4, 12])
+def test_slabs_query_no_point_twice(layers):
+    """A slab takes what the slab before it evaluated on their shared plane (PlaneValues)
+    instead of querying it again: no point is queried twice, with or without views, and
+    the mesh is the one of slabs that query it again."""
+    import mcnd.mesh.extract as ex
+
+    views = _room_views()
+    box = Box(np.array([-1.2, -1.2, -1.2]), np.array([1.2, 1.2, 1.2]))  # 61^3 at 4 cm
+    for v in (None, views):
+        seen = []
+
+        def sdf_fn(p, seen=seen):
+            seen.append(p.numpy().copy())
+            return _room(p)
+
+        mesh = extract_mesh(sdf_fn, None, box, 0.04, v, 0.1, max_voxels=61 * 61 * layers)
+        pts = np.concatenate(seen)
+        assert len(np.unique(pts, axis=0)) == len(pts)
+        lookup = ex.PlaneValues.lookup
+        try:  # every shared-plane value queried again instead
+            ex.PlaneValues.lookup = lambda self, p, x: np.full(len(p), np.nan, np.float32)
+            ref = extract_mesh(_room, None, box, 0.04, v, 0.1, max_voxels=61 * 61 * layers)
+        finally:
+            ex.PlaneValues.lookup = lookup
+        assert len(ref.faces) > 1000
+        np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+        np.testing.assert_array_equal(mesh.faces, ref.faces)
