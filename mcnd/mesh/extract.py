@@ -387,7 +387,8 @@ class ObservedHull:
         rays_t = torch.as_tensor(rays.T, dtype=torch.float32)  # (3, P)
         dt, okt = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(ok)
         for i in range(0, V, 64):
-            proj = (nR[i : i + 64] @ rays_t) * dt[i : i + 64, None, :] - c[i : i + 64, :, None]
+            a = (nR[i : i + 64].reshape(-1, 3) @ rays_t).view(-1, len(n), rays_t.shape[1])
+            proj = a * dt[i : i + 64, None, :] - c[i : i + 64, :, None]
             valid = okt[i : i + 64, None, :]  # proj: (B, K, P)
             lo_b = torch.where(valid, proj, torch.inf).amin((0, 2)).double().numpy()
             hi_b = torch.where(valid, proj, -torch.inf).amax((0, 2)).double().numpy()
