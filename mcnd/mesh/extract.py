@@ -104,6 +104,12 @@ class ViewHints:
     table: torch.Tensor
 
 
+def _gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """src[idx] for a 1-D src and long idx of any shape, by index_select (several times
+    faster than advanced indexing on the CPU)."""
+    return src.index_select(0, idx.reshape(-1)).view(idx.shape)
+
+
 def _first_views(
     n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
 ) -> torch.Tensor:
@@ -126,7 +132,7 @@ def _first_views(
     gviews = order[pos]  # (G, V): the k-th view each group allows, at [g, k]
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
-    c_todo = count[group]  # (n,) the views each item may try
+    c_todo = _gather(count, group)  # (n,) the views each item may try
     g_todo = group
     top = int(count.max()) if count.numel() else 0
     for k0 in range(0, top, batch):
@@ -136,7 +142,7 @@ def _first_views(
         if todo.numel() == 0:
             break
         ks = torch.arange(k0, min(k0 + batch, V), device=dev)
-        vs = gviews[g_todo[:, None], ks[None, :]]  # (M, B)
+        vs = gviews[:, k0 : k0 + batch].index_select(0, g_todo)  # (M, B)
         ok = test(todo[:, None], vs)
         if k0 + batch > int(c_todo.min()):  # some rows hold views their group rules out
             ok &= ks[None, :] < c_todo[:, None]
@@ -158,11 +164,11 @@ def _to_cam(cols: torch.Tensor, rows: torch.Tensor, idx: torch.Tensor, vs: torch
     """cols (3, N) world points (a coordinate a row), rows: _cam_rows; idx, vs: point and
     view indices that broadcast together (e.g. (M, 1) points by (M, B) or (1, V) views) ->
     x, y, z, each of their broadcast shape: the points in their views' cameras."""
-    p = [c[idx] for c in cols]
+    p = [_gather(c, idx) for c in cols]
     out = []
     for j in range(3):
-        r = rows[j]
-        out.append(r[0][vs] * p[0] + r[1][vs] * p[1] + r[2][vs] * p[2] + r[3][vs])
+        r = [_gather(rows[j, k], vs) for k in range(4)]
+        out.append(r[0] * p[0] + r[1] * p[1] + r[2] * p[2] + r[3])
     return out
 
 
@@ -186,7 +192,7 @@ def observed_mask(
         ui, vi = u.round().long(), v.round().long()
         inside = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
         flat = (vs * h + vi.clamp(0, h - 1)) * w + ui.clamp(0, w - 1)
-        d = torch.where(inside, depth[flat], torch.zeros_like(z))
+        d = torch.where(inside, _gather(depth, flat), torch.zeros_like(z))
         return inside & (d > 0) & (z <= d + truncation)
 
     return _first_views(points.shape[0], views, test, hints, points.device)
@@ -268,11 +274,11 @@ def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
         lev = torch.where(front, lev, torch.full_like(lev, L))
         wide = lev >= L
         ui, vi = (x / zs * fx + cx).round(), (y / zs * fy + cy).round()
-        kk = torch.where(wide, torch.inf, ks[lev.clamp(max=L - 1)])
+        kk = torch.where(wide, torch.inf, _gather(ks, lev.clamp(max=L - 1)))
         ok &= (ui + kk >= 0) & (ui - kk <= w - 1) & (vi + kk >= 0) & (vi - kk <= h - 1)
         uc, vc = ui.clamp(0, w - 1).long(), vi.clamp(0, h - 1).long()
         flat = ((lev.clamp(max=L - 1) * V + vs) * h + vc) * w + uc
-        d = torch.where(wide, pooled.whole[vs], maps[flat])
+        d = torch.where(wide, _gather(pooled.whole, vs), _gather(maps, flat))
         return ok & (d > 0) & (z - radius <= d + truncation)
 
     return test
