@@ -113,11 +113,11 @@ def _gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def _first_views(
     n: int, views: ViewSet, test, hints: ViewHints | None, dev, batch: int = 4
 ) -> torch.Tensor:
-    """(n,) bool: some view passes test(idx (M, 1) long items, vs (M, B) long views) ->
-    (M, B) bool (item idx[i] in view vs[i, j]). Each item tries the views its group
+    """(n,) bool: some view passes test(idx (1, M) long items, vs (B, M) long views) ->
+    (B, M) bool (item idx[0, i] in view vs[j, i]). Each item tries the views its group
     allows (all without hints) in spread_order, `batch` at a time, until one passes: all
     the items that are left take their next batch together (an item with fewer views
-    left than `batch` fills its row with views its group rules out, whose results are
+    left than `batch` fills its column with views its group rules out, whose results are
     dropped)."""
     V = views.w2c.shape[0]
     order = torch.as_tensor(spread_order(V), device=dev)
@@ -129,7 +129,7 @@ def _first_views(
     t = allowed[:, order]  # (G, V) in spread order
     count = t.sum(1)  # (G,) the views each group allows
     pos = torch.argsort((~t).to(torch.int8), dim=1, stable=True)  # allowed ones first
-    gviews = order[pos]  # (G, V): the k-th view each group allows, at [g, k]
+    gvt = order[pos].T.contiguous()  # (V, G): the k-th view each group allows, at [k, g]
     seen = torch.zeros(n, dtype=torch.bool, device=dev)
     todo = torch.arange(n, device=dev)  # items not yet passed by any view
     c_todo = _gather(count, group)  # (n,) the views each item may try
@@ -142,11 +142,12 @@ def _first_views(
         if todo.numel() == 0:
             break
         ks = torch.arange(k0, min(k0 + batch, V), device=dev)
-        vs = gviews[:, k0 : k0 + batch].index_select(0, g_todo)  # (M, B)
-        ok = test(todo[:, None], vs)
-        if k0 + batch > int(c_todo.min()):  # some rows hold views their group rules out
-            ok &= ks[None, :] < c_todo[:, None]
-        hit = ok.any(1)
+        # (B, M): the items along the inner axis, so that every op runs long vector loops
+        vs = gvt[k0 : k0 + batch].index_select(1, g_todo)
+        ok = test(todo[None, :], vs)
+        if k0 + batch > int(c_todo.min()):  # some columns hold views their group rules out
+            ok &= ks[:, None] < c_todo[None, :]
+        hit = ok.any(0)
         if bool(hit.any()):
             seen[todo[hit]] = True
             miss = ~hit
@@ -162,8 +163,9 @@ def _cam_rows(views: ViewSet) -> torch.Tensor:
 
 def _to_cam(cols: torch.Tensor, rows: torch.Tensor, idx: torch.Tensor, vs: torch.Tensor):
     """cols (3, N) world points (a coordinate a row), rows: _cam_rows; idx, vs: point and
-    view indices that broadcast together (e.g. (M, 1) points by (M, B) or (1, V) views) ->
-    x, y, z, each of their broadcast shape: the points in their views' cameras."""
+    view indices that broadcast together (e.g. (1, M) points by (B, M) views, or (M, 1)
+    by (1, V)) -> x, y, z, each of their broadcast shape: the points in their views'
+    cameras."""
     p = [_gather(c, idx) for c in cols]
     out = []
     for j in range(3):
@@ -236,9 +238,9 @@ def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
 
 
 def _ball_test(centres, radius, views, truncation, pooled: PooledDepth):
-    """test(idx long balls, vs long views, broadcasting together, e.g. (M, 1) balls by
-    (M, B) or (1, V) views) -> bool of their shape for balls_observed and ball_views:
-    ball idx[i] may be observed in view vs[i]."""
+    """test(idx long balls, vs long views, broadcasting together, e.g. (1, M) balls by
+    (B, M) or (M, 1) by (1, V) views) -> bool of their shape for balls_observed and
+    ball_views: ball idx[i] may be observed in view vs[i]."""
     dev = centres.device
     L, V = len(pooled.levels), views.w2c.shape[0]
     h, w = views.depth.shape[1:]
