@@ -158,7 +158,7 @@ class TrackingConfig:
     photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points
     photo_depth_px: int = 1  # their depth: median of a (2r+1)^2 window on its side of an edge
-    geo_weight: float = 1e4  # window BA's depth term, per m^2 vs flow px^2; 0 = off
+    geo_weight: float = 1e5  # window BA's depth term, per m^2 vs flow px^2; 0 = off
     init: str = "identity"  # first camera: identity (its own origin) or gt (its GT pose)
     # failure detection and recovery (mcnd/tracking/recovery.py)
     max_speed_m_s: float = 4.0  # physical bound on camera speed between frames (m/s)
