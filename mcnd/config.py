@@ -159,6 +159,7 @@ class TrackingConfig:
     photo_stride: int = 8  # pixel stride of the photometric points
     photo_depth_px: int = 1  # their depth: median of a (2r+1)^2 window on its side of an edge
     geo_weight: float = 1e5  # window BA's depth term, per m^2 vs flow px^2; 0 = off
+    geo_sigma_m: float = 0.006  # geo_weight is for this depth sigma: x (it / the BA's)^2; 0 off
     init: str = "identity"  # first camera: identity (its own origin) or gt (its GT pose)
     # failure detection and recovery (mcnd/tracking/recovery.py)
     max_speed_m_s: float = 4.0  # physical bound on camera speed between frames (m/s)

@@ -17,6 +17,7 @@ on the left, G <- exp(xi) G, with twists (rho, phi) as in mcnd.geometry.se3.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -307,6 +308,7 @@ def bundle_adjust(
     photo, geo: optional photometric and depth terms added to the pose block. Shapes
     as in `linearise`."""
     cost = float("nan")
+    geo_scale = None  # the depth term's weight factor (GeoTerm.sigma_ref_m)
     for _ in range(iters):
         eq = linearise(
             G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px, not fixed_depths
@@ -318,8 +320,11 @@ def bundle_adjust(
             eq.B, eq.v, eq.cost = eq.B + Bp, eq.v + vp, eq.cost + cp
         if geo is not None:
             same = photo is not None and _same_points(photo, geo)  # one projection for both
-            Bg, vg, cg = geometric_normal_equations(G, cam, geo, P if same else None)
-            eq.B, eq.v, eq.cost = eq.B + Bg, eq.v + vg, eq.cost + cg
+            Bg, vg, cg, sigma = geometric_normal_equations(G, cam, geo, P if same else None)
+            if geo_scale is None:  # fixed at the first step: one cost for the whole solve
+                geo_scale = noise_scale(sigma, geo.sigma_ref_m)
+            eq.B, eq.v = eq.B + geo_scale * Bg, eq.v + geo_scale * vg
+            eq.cost = eq.cost + geo_scale * cg
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost
@@ -458,7 +463,10 @@ class GeoTerm:
     (`depth_gradient_image`), stacked; rays: (P, 3); z: (N, P) inverse depth (fixed);
     valid: (N, P); ii, jj: (E,); weight: of a squared metre relative to a squared flow
     pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion) and pixels whose
-    depth changes by more than max_grad m a pixel (edges) are left out."""
+    depth changes by more than max_grad m a pixel (edges) are left out. sigma_ref_m > 0:
+    `weight` is meant for depth residuals of that robust sigma, and `bundle_adjust` scales
+    it by (sigma_ref_m / sigma)^2 (`noise_scale`), sigma the residuals' at its first step:
+    a noisier sensor's depth weighs less against the flow."""
 
     depth: torch.Tensor
     height: int
@@ -472,6 +480,7 @@ class GeoTerm:
     huber_m: float = 0.02
     max_m: float = 0.1
     max_grad: float = 0.05
+    sigma_ref_m: float = 0.0
 
 
 def depth_gradient_image(depth) -> torch.Tensor:
@@ -501,11 +510,21 @@ def _same_points(photo: PhotoTerm, geo: GeoTerm) -> bool:
     )
 
 
+def noise_scale(sigma: float, sigma_ref: float, max_scale: float = 10.0) -> float:
+    """Weight factor (sigma_ref / sigma)^2 of a term whose weight was set for residuals of
+    robust sigma sigma_ref, within [1 / max_scale, max_scale]; 1 when sigma_ref <= 0 (a
+    fixed weight) or sigma is not a positive number (no residuals)."""
+    if sigma_ref <= 0 or not math.isfinite(sigma) or sigma <= 0:
+        return 1.0
+    return float(min(max((sigma_ref / sigma) ** 2, 1.0 / max_scale), max_scale))
+
+
 def geometric_normal_equations(
     G: torch.Tensor, cam: Camera, term: GeoTerm, P: Projection | None = None
-) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Pose block (6N, 6N), gradient (6N,) and cost of the depth term at G (N, 4, 4);
-    P: the term's points already projected at G (`project`), if at hand."""
+) -> tuple[torch.Tensor, torch.Tensor, float, float]:
+    """Pose block (6N, 6N), gradient (6N,), cost and the residuals' robust sigma (m:
+    1.4826 x their median magnitude; nan without residuals) of the depth term at G
+    (N, 4, 4); P: the term's points already projected at G (`project`), if at hand."""
     N = G.shape[0]
     ii, jj = term.ii, term.jj
     z = term.z.to(G.dtype)
@@ -532,4 +551,6 @@ def geometric_normal_equations(
     dZi = -(dZj @ se3.adjoint(Gji))
     Ji = gu[..., None] * P.Ji[:, :, 0] + gv[..., None] * P.Ji[:, :, 1] - dZi
     B, v = pose_normal_equations(N, ii, jj, Ji, Jj, w, r)
-    return B, v, cost
+    a = r.abs()[ok]
+    sigma = 1.4826 * float(a.median()) if a.numel() else float("nan")
+    return B, v, cost, sigma

@@ -299,6 +299,7 @@ class Tracker:
         icp_min_conditioning: float = 0.01,
         photo_depth_px: int = 1,
         geo_weight: float = 0.0,
+        geo_sigma_m: float = 0.0,
         motion_tol: float = 1e-6,
         reinit_after: int = 15,
         min_texture: float = 0.25,
@@ -310,6 +311,7 @@ class Tracker:
         self.icp_min_conditioning = icp_min_conditioning
         self.photo_depth_px = photo_depth_px  # photometric points' depth: a window's median
         self.geo_weight = geo_weight  # depth term of the window BA (0: off)
+        self.geo_sigma_m = geo_sigma_m  # its weight is for residuals of this sigma (0: fixed)
         self.motion_tol = motion_tol  # motion-only solve: stop once a step is this small
         self.reinit_after = reinit_after
         self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
@@ -736,6 +738,7 @@ class Tracker:
             ii,
             jj,
             self.geo_weight,
+            sigma_ref_m=self.geo_sigma_m,
         )
 
     # ------------------------------------------------------------------ keyframes
@@ -1097,6 +1100,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         icp_min_conditioning=cfg.icp_min_conditioning,
         photo_depth_px=cfg.photo_depth_px,
         geo_weight=cfg.geo_weight,
+        geo_sigma_m=cfg.geo_sigma_m,
         motion_tol=cfg.motion_tol,
         reinit_after=cfg.reinit_after,
         min_texture=cfg.min_texture,

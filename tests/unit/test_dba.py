@@ -210,7 +210,7 @@ def test_depth_term_gradient_matches_finite_differences(rendered):
     G0 = G_true.clone()
     xi0 = torch.tensor([0.01, -0.008, 0.006, 0.004, -0.003, 0.004], dtype=torch.float64)
     G0[1] = se3.exp(xi0) @ G0[1]
-    B, v, c0 = dba.geometric_normal_equations(G0, cam, term)
+    B, v, c0, _ = dba.geometric_normal_equations(G0, cam, term)
     eps = 1e-6
     num = []
     for k in range(6):
@@ -240,3 +240,40 @@ def test_huber_weights_are_quadratic_inside_linear_outside_zero_when_invalid():
     assert torch.allclose(w, torch.tensor([2.0, 2.0, 0.5, 0.0]))
     # the IRLS weight times a^2 is Huber's loss gradient / a: w * a = weight * delta outside
     assert torch.isclose(w[2] * a[2], torch.tensor(2.0))
+
+
+def test_depth_term_reports_its_residual_sigma_and_noisier_depth_weighs_less(rendered):
+    """geometric_normal_equations' robust sigma follows the depth noise (at the true poses
+    the residuals are the noise of two frames' depths), and noise_scale turns it into the
+    weight factor (sigma_ref / sigma)^2 within [1/10, 10], 1 for a fixed weight."""
+    intr, frames = rendered
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    v, u = np.meshgrid(np.arange(2, intr.height, 4), np.arange(2, intr.width, 4), indexing="ij")
+    px = np.stack([u.ravel(), v.ravel()], 1)
+    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
+    G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames[:2]]))
+    rng = np.random.default_rng(0)
+    sigmas = []
+    for noise in (0.002, 0.008):
+        deps = [f.depth + (f.depth > 0) * rng.normal(0, noise, f.depth.shape) for f in frames[:2]]
+        d = np.stack([dp[px[:, 1], px[:, 0]] for dp in deps]).astype(np.float64)
+        term = dba.GeoTerm(
+            depth=torch.cat([dba.depth_gradient_image(dp.astype(np.float32)) for dp in deps]),
+            height=intr.height,
+            width=intr.width,
+            rays=rays,
+            z=torch.tensor(1.0 / np.where(d > 0, d, 1.0)),
+            valid=torch.tensor(d > 0),
+            ii=torch.tensor([0, 1]),
+            jj=torch.tensor([1, 0]),
+            weight=1.0,
+            max_grad=1.0,  # noisy depth has steep central differences everywhere
+        )
+        sigmas.append(dba.geometric_normal_equations(G, cam, term)[3])
+    lo, hi = sigmas
+    assert 0.5 * 0.002 < lo < 3 * 0.002 and 0.5 * 0.008 < hi < 3 * 0.008, sigmas
+    assert hi > 2.5 * lo
+    assert dba.noise_scale(hi, 0.0) == 1.0 and dba.noise_scale(float("nan"), 0.006) == 1.0
+    assert dba.noise_scale(0.012, 0.006) == pytest.approx(0.25)
+    assert dba.noise_scale(0.1, 0.006) == pytest.approx(0.1)  # clamped
+    assert dba.noise_scale(0.001, 0.006) == pytest.approx(10.0)
