@@ -185,27 +185,33 @@ def test_photometric_term_alone_recovers_small_perturbation(rendered):
     assert se3.rotation_angle_deg(D) < 0.02
 
 
-def test_depth_term_gradient_matches_finite_differences(rendered):
-    """The geometric term (points of each frame against the other's depth): its gradient
-    is the derivative of its cost, and a Gauss-Newton step lowers the cost."""
-    intr, frames = rendered
-    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+def _depth_term(intr, cam, depths, **kw) -> dba.GeoTerm:
+    """The depth term of two frames' depth images against each other (edges 0 -> 1 and
+    1 -> 0), on every 4th pixel; kw: GeoTerm's thresholds."""
     v, u = np.meshgrid(np.arange(2, intr.height, 4), np.arange(2, intr.width, 4), indexing="ij")
     px = np.stack([u.ravel(), v.ravel()], 1)
-    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
-    d = np.stack([f.depth[px[:, 1], px[:, 0]] for f in frames[:2]]).astype(np.float64)
-    term = dba.GeoTerm(
-        depth=torch.cat([dba.depth_gradient_image(f.depth) for f in frames[:2]]),
+    d = np.stack([dp[px[:, 1], px[:, 0]] for dp in depths]).astype(np.float64)
+    return dba.GeoTerm(
+        depth=torch.cat([dba.depth_gradient_image(dp.astype(np.float32)) for dp in depths]),
         height=intr.height,
         width=intr.width,
-        rays=rays,
+        rays=cam.rays(torch.tensor(px, dtype=torch.float64)),
         z=torch.tensor(1.0 / np.where(d > 0, d, 1.0)),
         valid=torch.tensor(d > 0),
         ii=torch.tensor([0, 1]),
         jj=torch.tensor([1, 0]),
         weight=1.0,
-        huber_m=10.0,  # quadratic: the cost is smooth for the finite differences
+        **kw,
     )
+
+
+def test_depth_term_gradient_matches_finite_differences(rendered):
+    """The geometric term (points of each frame against the other's depth): its gradient
+    is the derivative of its cost, and a Gauss-Newton step lowers the cost."""
+    intr, frames = rendered
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    # quadratic Huber: the cost is smooth for the finite differences
+    term = _depth_term(intr, cam, [f.depth for f in frames[:2]], huber_m=10.0)
     G_true = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames[:2]]))
     G0 = G_true.clone()
     xi0 = torch.tensor([0.01, -0.008, 0.006, 0.004, -0.003, 0.004], dtype=torch.float64)
@@ -248,27 +254,13 @@ def test_depth_term_reports_its_residual_sigma_and_noisier_depth_weighs_less(ren
     weight factor (sigma_ref / sigma)^2 within [1/10, 10], 1 for a fixed weight."""
     intr, frames = rendered
     cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
-    v, u = np.meshgrid(np.arange(2, intr.height, 4), np.arange(2, intr.width, 4), indexing="ij")
-    px = np.stack([u.ravel(), v.ravel()], 1)
-    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
     G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames[:2]]))
     rng = np.random.default_rng(0)
     sigmas = []
     for noise in (0.002, 0.008):
         deps = [f.depth + (f.depth > 0) * rng.normal(0, noise, f.depth.shape) for f in frames[:2]]
-        d = np.stack([dp[px[:, 1], px[:, 0]] for dp in deps]).astype(np.float64)
-        term = dba.GeoTerm(
-            depth=torch.cat([dba.depth_gradient_image(dp.astype(np.float32)) for dp in deps]),
-            height=intr.height,
-            width=intr.width,
-            rays=rays,
-            z=torch.tensor(1.0 / np.where(d > 0, d, 1.0)),
-            valid=torch.tensor(d > 0),
-            ii=torch.tensor([0, 1]),
-            jj=torch.tensor([1, 0]),
-            weight=1.0,
-            max_grad=1.0,  # noisy depth has steep central differences everywhere
-        )
+        # noisy depth has steep central differences everywhere: no edge test
+        term = _depth_term(intr, cam, deps, max_grad=1.0)
         sigmas.append(dba.geometric_normal_equations(G, cam, term)[3])
     lo, hi = sigmas
     assert 0.5 * 0.002 < lo < 3 * 0.002 and 0.5 * 0.008 < hi < 3 * 0.008, sigmas
