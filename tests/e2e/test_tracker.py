@@ -69,7 +69,10 @@ def test_tracker_holds_a_fast_camera(synth_scene, fps):
 
 def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
     """Once around the room (--path loop): the start is seen again only at the end; the
-    loop edge to keyframe 0 triggers the global solve, which closes the loop."""
+    loop edge to keyframe 0 triggers the global solve, which closes the loop. With the
+    default depth term the odometry drifts only ~0.4 cm over this loop (origin-aligned;
+    loop closure: 0.31); the drift the loop removes is measured on an odometry without
+    the depth term (1.4 cm -> 0.6 cm)."""
     root = synth_scene(
         agents=1, frames=200, width=160, height=120, noise="kinect", seed=3, path="loop"
     )
@@ -77,8 +80,9 @@ def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
     frames = [seq.frame(i) for i in range(len(seq))]
     gt = Trajectory(np.stack([f.pose for f in frames]))
 
-    def run(loop_closure: bool):
-        tracker = make_tracker(TrackingConfig(loop_closure=loop_closure), seq.intrinsics)
+    def run(loop_closure: bool, geo_weight: float = TrackingConfig.geo_weight):
+        cfg = TrackingConfig(loop_closure=loop_closure, geo_weight=geo_weight)
+        tracker = make_tracker(cfg, seq.intrinsics)
         results = [tracker.track(f) for f in frames]
         traj = tracker.trajectory()
         drift = ate(Trajectory(traj), gt, align="origin").rmse_cm
@@ -101,6 +105,10 @@ def test_loop_closure_removes_the_drift_of_a_loop(synth_scene):
     assert any(h < 5 and k > stats.keyframes - 15 for h, k, _, _ in stats.loop_log)
     closing = [r for r in results if r.loop_closed]
     assert closing and all(r.updated_keyframes for r in closing)
+    assert drift < 0.9 * drift0, (drift, drift0)
+    assert rmse <= 1.05 * rmse0 and rmse < 1.0, (rmse, rmse0)
+    _, _, drift, rmse = run(True, geo_weight=0.0)  # an odometry that drifts more
+    _, _, drift0, rmse0 = run(False, geo_weight=0.0)
     assert drift < 0.7 * drift0, (drift, drift0)
     assert rmse <= 1.05 * rmse0 and rmse < 1.0, (rmse, rmse0)
 
