@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from mcnd.collab.align import rigid_error
 from mcnd.collab.distill import DistillResult, FrameQuery, distill_round
 from mcnd.collab.region import OverlapRegion, backproject_depths, field_rows, overlap_region
 
@@ -59,10 +60,8 @@ def spaced_views(poses: np.ndarray, min_step_m: float, min_step_deg: float, max_
     camera repeat their neighbours), then at most max_views of those, evenly spaced."""
     keep = [0] if len(poses) else []
     for i in range(1, len(poses)):
-        A, B = poses[keep[-1]], poses[i]
-        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
-        deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        if np.linalg.norm(B[:3, 3] - A[:3, 3]) >= min_step_m or deg >= min_step_deg:
+        m, deg = rigid_error(poses[i], poses[keep[-1]])
+        if m >= min_step_m or deg >= min_step_deg:
             keep.append(i)
     return keep[:: max(1, -(-len(keep) // max(1, max_views)))]
 
