@@ -3,9 +3,11 @@
 A keyframe's check features are sparse SIFT keypoints (detected on the image
 upsampled 2x, so a 160x120 frame still has scale-space room), each with its
 descriptor (uint8, 64 values by default: each pair of neighbouring orientation bins summed, which at equal bytes beat 128 values on the synthetic pair, 36 vs 10 verified keyframe pairs) and its 3-D point in the keyframe's
-camera frame from the depth; plus a coarse grid of depth points with normals
-for point-to-plane ICP. On the wire (protocol CheckPacket) points are int16
-millimetres and normals int8, so a keyframe's packet stays under 20 kB.
+camera frame from the depth; plus a grid of depth points with normals for
+point-to-plane ICP: a coarse one that travels and, for the own keyframe of a
+check, a dense one as the ICP target (no bytes: the own depth is at hand). On
+the wire (protocol CheckPacket) points are int16 millimetres and normals int8,
+so a keyframe's packet stays under 20 kB.
 
     f = extract_features(rgb, depth, intrinsics)            # KeyframeFeatures
     r = verify_pair(mine, theirs, thresholds, rng)          # CheckOutcome: T, inliers, rmse
@@ -34,7 +36,10 @@ class KeyframeFeatures:
 
     keypoints (M, 2) float32 pixels; points (M, 3) float32 metres; features
     (M, F) uint8 descriptors; cloud (P, 3) float32 metres, normals (P, 3)
-    float32 unit vectors of the same P grid points.
+    float32 unit vectors of the same P grid points (what travels); target_cloud
+    (Q, 3), target_normals (Q, 3): a denser grid of the same depth, the ICP
+    target when this keyframe is the own end of a check (None for a peer's:
+    the check then uses cloud).
     """
 
     keypoints: np.ndarray
@@ -42,6 +47,14 @@ class KeyframeFeatures:
     features: np.ndarray
     cloud: np.ndarray
     normals: np.ndarray
+    target_cloud: np.ndarray | None = None
+    target_normals: np.ndarray | None = None
+
+    def icp_target(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 3) points and (Q, 3) normals ICP aligns a peer's cloud to."""
+        if self.target_cloud is not None and self.target_normals is not None:
+            return self.target_cloud, self.target_normals
+        return self.cloud, self.normals
 
 
 def backproject_pixels(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -75,30 +88,36 @@ def smooth_depth_at(depth: np.ndarray, uv: np.ndarray, max_jump: float = 0.05) -
     return np.where(ok, d, 0.0).astype(np.float64)
 
 
-def grid_cloud(depth: np.ndarray, K: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+def grid_cloud(
+    depth: np.ndarray, K: np.ndarray, stride: int, normal_px: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth (H, W) metres -> (P, 3) points on a stride grid and (P, 3) unit normals.
 
-    Normals from the cross product of the neighbouring points' differences
-    (one pixel either side), oriented towards the camera; pixels whose
-    neighbourhood has a missing depth or a depth jump over 5 % are dropped.
+    Normals from the cross product of the differences of the points normal_px
+    pixels either side, oriented towards the camera; pixels whose neighbourhood
+    has a missing depth or a depth jump over 5 % a pixel of span are dropped. One
+    pixel either side leaves a normal to the depth noise: 3.5 mm of noise at 1.5 m
+    against 6.5 mm between the points (320x240) tilts it by tens of degrees, and
+    point-to-plane ICP slides along the tilted planes.
     """
     h, w = depth.shape
+    r = max(1, int(normal_px))
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     z = depth.astype(np.float64)
     P = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
-    ys = np.arange(stride // 2, h - 1, stride)
-    xs = np.arange(stride // 2, w - 1, stride)
-    ys, xs = ys[ys >= 1], xs[xs >= 1]
+    ys = np.arange(stride // 2, h - r, stride)
+    xs = np.arange(stride // 2, w - r, stride)
+    ys, xs = ys[ys >= r], xs[xs >= r]
     yy, xx = np.meshgrid(ys, xs, indexing="ij")
     yy, xx = yy.ravel(), xx.ravel()
     c = P[yy, xx]
-    dx = P[yy, xx + 1] - P[yy, xx - 1]
-    dy = P[yy + 1, xx] - P[yy - 1, xx]
+    dx = P[yy, xx + r] - P[yy, xx - r]
+    dy = P[yy + r, xx] - P[yy - r, xx]
     n = np.cross(dx, dy)
     nn = np.linalg.norm(n, axis=1)
-    zs = np.stack([z[yy, xx], z[yy, xx + 1], z[yy, xx - 1], z[yy + 1, xx], z[yy - 1, xx]], 1)
+    zs = np.stack([z[yy, xx], z[yy, xx + r], z[yy, xx - r], z[yy + r, xx], z[yy - r, xx]], 1)
     ok = (zs.min(1) > 0) & (nn > 1e-12)
-    ok &= (zs.max(1) - zs.min(1)) < 0.05 * np.maximum(zs[:, 0], 1e-6)
+    ok &= (zs.max(1) - zs.min(1)) < 0.05 * r * np.maximum(zs[:, 0], 1e-6)
     n = n[ok] / nn[ok, None]
     c = c[ok]
     n *= np.where((n * c).sum(1) > 0, -1.0, 1.0)[:, None]  # face the camera
@@ -111,15 +130,19 @@ def extract_features(
     intrinsics: Intrinsics,
     max_features: int = 150,
     feature_dims: int = 64,
-    cloud_points: int = 300,
+    cloud_points: int = 1000,
+    target_points: int = 4000,
+    normal_px: int | None = None,
 ) -> KeyframeFeatures:
     """Check features of one RGB-D keyframe.
 
     rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = invalid). SIFT on
     the grey image upsampled 2x; keypoints without valid depth are dropped
     and the max_features strongest kept; feature_dims 64 sums each pair of
-    neighbouring orientation bins (half the bytes). The ICP grid's stride is
-    chosen so that at most about cloud_points points remain.
+    neighbouring orientation bins (half the bytes). The ICP grids' strides are
+    chosen so that at most about cloud_points (the one that travels) and
+    target_points (the own ICP target; 0: none) points remain; normals from
+    normal_px pixels either side (None: width / 64, 5 px at 320x240).
     """
     if feature_dims not in (64, 128):
         raise ValueError(f"feature_dims must be 64 or 128, got {feature_dims}")
@@ -146,9 +169,15 @@ def extract_features(
     feats = np.clip(np.rint(des), 0, 255).astype(np.uint8)
     pts = backproject_pixels(uv, d, K).astype(np.float32)
     n_valid = max(int((depth > 0).sum()), 1)
-    stride = max(2, int(np.ceil(np.sqrt(n_valid / max(cloud_points, 1)))))
-    cloud, normals = grid_cloud(depth, K, stride)
-    return KeyframeFeatures(uv.astype(np.float32), pts, feats, cloud, normals)
+    r = max(1, round(w / 64)) if normal_px is None else normal_px
+
+    def grid(n_pts: int) -> tuple[np.ndarray, np.ndarray]:
+        stride = max(2, int(np.ceil(np.sqrt(n_valid / max(n_pts, 1)))))
+        return grid_cloud(depth, K, stride, r)
+
+    cloud, normals = grid(cloud_points)
+    tc, tn = grid(target_points) if target_points > 0 else (None, None)
+    return KeyframeFeatures(uv.astype(np.float32), pts, feats, cloud, normals, tc, tn)
 
 
 def match_features(a: np.ndarray, b: np.ndarray, ratio: float = 0.9) -> np.ndarray:
@@ -217,7 +246,8 @@ def verify_pair(
     thr: CheckThresholds,
     rng: np.random.Generator,
 ) -> CheckOutcome:
-    """Match features, RANSAC on the 3-D/3-D matches, point-to-plane ICP on the grid clouds.
+    """Match features, RANSAC on the 3-D/3-D matches, point-to-plane ICP of b's cloud onto
+    a's ICP target (its dense grid when a is an own keyframe).
 
     Returns the outcome with T_ab (b's camera frame -> a's) and the reason of a
     rejection: too few matches or inliers, a low inlier ratio, an ICP that
@@ -235,9 +265,10 @@ def verify_pair(
         return CheckOutcome(eye, len(m), n, 0.0, 0.0, 0.0, False, "too few inliers")
     if r.n_inliers < thr.min_inlier_ratio * len(m):
         return CheckOutcome(r.T, len(m), r.n_inliers, r.rmse_m, 0, 0, False, "low inlier ratio")
-    if len(b.cloud) >= 6 and len(a.cloud) >= 6:
+    a_cloud, a_normals = a.icp_target()
+    if len(b.cloud) >= 6 and len(a_cloud) >= 6:
         icp = icp_point_to_plane(
-            b.cloud, a.cloud, a.normals, r.T, thr.icp_max_dist_m,
+            b.cloud, a_cloud, a_normals, r.T, thr.icp_max_dist_m,
             anchors=(src[r.inliers], dst[r.inliers]), anchor_weight=thr.anchor_weight,
         )  # fmt: skip
         # the sparse inliers stay in the final fit too: ICP must agree with them

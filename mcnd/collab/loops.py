@@ -45,7 +45,7 @@ from mcnd.types import Intrinsics
 class LoopParams:
     """retry_s, max_tries: of loop_req and align_res; max_checks: geometric checks a
     pair may make in all, both directions together (caps the pair's loop traffic:
-    about 13 kB a check at 320x240); kfs_per_check: the checks are
+    about 15-18 kB a check at 320x240); kfs_per_check: the checks are
     earned as keyframes arrive, 1 + min(own, peer keyframes) // kfs_per_check so far,
     so a pair whose overlap comes late still has checks left, plus one more every
     check_every_s (0: never) so a pair is not stuck once keyframes stop; for a sequence

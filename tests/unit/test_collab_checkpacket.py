@@ -30,11 +30,15 @@ def test_features_are_small_and_their_points_lie_on_the_depth(seqs):
     s1, _ = seqs
     f, _ = feats(s1, 10)
     assert 50 <= len(f.points) <= 200 and f.features.shape == (len(f.points), 64)
-    assert f.features.dtype == np.uint8 and 100 <= len(f.cloud) <= 320
+    assert f.features.dtype == np.uint8 and 500 <= len(f.cloud) <= 1050
     wire = f.keypoints.size * 2 + f.points.size * 2 + f.features.size + f.cloud.size * 3
     assert wire <= 20_000  # int16 mm points, int8 normals, float16 keypoints
-    np.testing.assert_allclose(np.linalg.norm(f.normals, axis=1), 1, atol=1e-5)
-    assert np.all((f.normals * f.cloud).sum(1) < 0)  # normals face the camera
+    # the own ICP target: a denser grid of the same depth, never on the wire
+    tc, tn = f.icp_target()
+    assert len(tc) >= 2 * len(f.cloud) and tc is f.target_cloud
+    for c, n in ((f.cloud, f.normals), (tc, tn)):
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+        assert np.all((n * c).sum(1) < 0)  # normals face the camera
     # a keypoint's point projects back onto its pixel
     K = s1.intrinsics.K
     uv = f.points[:, :2] / f.points[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
@@ -65,6 +69,62 @@ def test_overlapping_keyframes_of_two_agents_register_to_the_gt_motion(seqs):
             assert dt <= 0.02 and dr <= 1.0, (i, j, dt, dr, out)
             assert out.inliers >= 12 and out.icp_rmse_m <= 0.015
     assert accepted >= 3
+
+
+def _plane_depth(K: np.ndarray, n: np.ndarray, dist: float, hw: tuple[int, int]) -> np.ndarray:
+    """Depth (H, W) of the plane n . X = -dist seen by a camera with intrinsics K."""
+    v, u = np.mgrid[0 : hw[0], 0 : hw[1]]
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+    return (-dist / (ray @ n)).astype(np.float32)
+
+
+def test_normals_of_a_noisy_plane_are_not_the_noise():
+    """Kinect-like noise on a plane 1.5 m away at 320x240: the differences one pixel either
+    side tilt the normals by tens of degrees (what made ICP slide); 5 px either side
+    (extract_features' default at this width) keep them within a few degrees."""
+    from mcnd.data.synth import kinect_noise
+
+    K = np.array([[228.5, 0, 159.5], [0, 228.5, 119.5], [0, 0, 1]])
+    n_true = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    z = _plane_depth(K, n_true, 1.5, (240, 320))
+    _, z = kinect_noise(np.zeros((240, 320, 3), np.uint8), z, np.random.default_rng(0))
+    err = {}
+    for r in (1, 5):
+        c, n = grid_cloud(z, K, 8, r)
+        assert len(c) > 900
+        err[r] = np.median(np.degrees(np.arccos(np.clip(n @ n_true, -1, 1))))
+    assert err[1] > 15 and err[5] < 7, err
+
+
+def test_checks_of_noisy_keyframes_are_precise_with_the_dense_target(seqs):
+    """Kinect-like noise on the tiny scene's keyframes: the default features (1000 cloud
+    points on the wire, the own 4000-point target, wide normals) register each pair
+    within 1.5 cm and, on average, to under half the error of the former features
+    (300 points, no own target, normals one pixel either side: 0.9 vs 2.5 cm)."""
+    from mcnd.collab.checkpacket import from_packet, to_packet
+    from mcnd.data.synth import kinect_noise
+
+    s1, s2 = seqs
+
+    def noisy(seq, i, **kw):
+        f = seq.frame(i)
+        rgb, d = kinect_noise(f.rgb, f.depth, np.random.default_rng(i + 100 * (seq is s2)))
+        return extract_features(rgb, d, seq.intrinsics, **kw), f.pose
+
+    mean = {}
+    for name, kw in (("now", {}), ("before", dict(cloud_points=300, target_points=0, normal_px=1))):
+        errs = []
+        for i, j in ((15, 0), (15, 29), (14, 0), (16, 28), (12, 4)):
+            a, pa = noisy(s1, i, **kw)
+            b, pb = noisy(s2, j, **kw)
+            wire = to_packet(b, request_id=0, kf_id=j, intrinsics=s2.intrinsics, pose=pb)
+            out = verify_pair(a, from_packet(wire), CheckThresholds(), np.random.default_rng(0))
+            dt, _ = rigid_error(out.T_ab, np.linalg.inv(pa) @ pb)
+            if name == "now":
+                assert out.accepted and dt < 0.015, (i, j, dt, out)
+            errs.append(dt)
+        mean[name] = float(np.mean(errs))
+    assert mean["now"] < 0.5 * mean["before"], mean
 
 
 def test_keyframes_that_share_nothing_are_rejected(seqs):
