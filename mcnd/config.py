@@ -220,6 +220,7 @@ class AgentConfig:
 
     agent_id: int = 1  # this agent's id (mcnd start --agent)
     linger_s: float = 5.0  # after the sequence, keep serving peers this long (s)
+    linger_wait_s: float = 120.0  # then up to this long more for a registered peer's final state
     weights_period_s: float = 3.0  # pull a verified peer's weights this often (s)
     pose_period_s: float = 1.0  # send moved keyframe poses at most this often (s)
     query_timeout_s: float = 60.0  # give up on a weights query after this (s)

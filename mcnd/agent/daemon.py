@@ -34,8 +34,10 @@ written.
 
 At the end of the sequence the daemon tells its peers what is final (SlamOver,
 mcnd.collab.endgame), writes the pipeline's outputs and keeps serving for
-`linger_s` (less once it and every live peer hold each other's final state),
-then exits 0. SIGINT/SIGTERM stop the SLAM
+`linger_s` (less once it and every live peer hold each other's final state;
+longer, up to `linger_wait_s` more, while a live registered peer's SLAM is not over
+or its final state has not arrived: a receiver that finishes first still gets its
+peer's final field), then exits 0. SIGINT/SIGTERM stop the SLAM
 loop between frames, flush everything and exit 0; a step (or the pipeline's
 output writing) still running `stop_grace_s` after the signal is abandoned:
 the network reports are flushed, the pipeline's outputs are not. Nothing here fakes SLAM:
@@ -191,6 +193,7 @@ class Daemon:
         run_dir: Path,
         preset: str = "",
         linger_s: float = 5.0,
+        linger_wait_s: float = 0.0,
         weights_period_s: float = 3.0,
         pose_period_s: float = 1.0,
         report_period_s: float = 2.0,
@@ -231,6 +234,7 @@ class Daemon:
         self.run_dir = Path(run_dir)
         self.preset = preset
         self.linger_s = linger_s
+        self.linger_wait_s = linger_wait_s  # past linger_s, while a peer's final state is due
         self.weights_period_s = weights_period_s
         self.pose_period_s = pose_period_s
         self.report_period_s = report_period_s
@@ -454,17 +458,36 @@ class Daemon:
         wait for nothing), or until this agent and every live peer hold each other's
         final state (mcnd.collab.endgame). With no peer live at its start it waits the
         whole linger_s (a peer may still come, or come back), unless every peer it knew
-        left with both sides done."""
+        left with both sides done. Past linger_s it goes on, up to linger_wait_s more, while
+        a live peer it is registered with (a verified pair: weights travel) has not given
+        it its final state yet (_awaiting_final): a peer still in its sequence, or one
+        whose final weights are on their way."""
         deadline = time.monotonic() + self.linger_s
+        wait_end = deadline + self.linger_wait_s
+        told = False
         served = bool(self.live_peers())
         with self.lock:
             known = [a for a, r in self.records.items() if r.joins > 0]
         if not served and self.endgame.all_parted(known):
             log.info("agent %d: every peer left with the final state; no linger", self.agent)
             return
-        while not self.stop.wait(min(0.2, max(0.0, deadline - time.monotonic()))):
-            if time.monotonic() >= deadline:
+        while True:
+            rem = deadline - time.monotonic()
+            if self.stop.wait(0.2 if rem <= 0 else min(0.2, rem)):
                 return
+            now = time.monotonic()
+            if now >= deadline:
+                waiting = self._awaiting_final() if now < wait_end else []
+                if not waiting:
+                    if told:
+                        log.info("agent %d: the linger ends (%s)", self.agent,
+                                 "waited its most" if now >= wait_end else "final state held")  # fmt: skip
+                    return
+                if not told:
+                    log.info("agent %d: linger_s over; waiting up to %.0f s more for the final"
+                             " state of registered peer(s) %s", self.agent, self.linger_wait_s,
+                             waiting)  # fmt: skip
+                    told = True
             if served and not self.live_peers():
                 log.info("agent %d: every peer has left; the linger ends", self.agent)
                 return
@@ -472,6 +495,15 @@ class Daemon:
                 log.info("agent %d: every peer and this agent hold the final state; the"
                          " linger ends", self.agent)  # fmt: skip
                 return
+
+    def _awaiting_final(self) -> list[int]:
+        """Live peers this agent is registered with (a verified pair) whose final state it
+        does not hold yet (no SlamOver from them, or not their final weights and poses)."""
+        if self.loops is None:
+            return []
+        with self.loops.lock:
+            verified = set(self.loops.verified_s)
+        return [p for p in self.live_peers() if p in verified and not self._done_with(p)]
 
     def _done_with(self, peer: int) -> bool:
         """This agent holds the peer's final weights and poses, and their registration is
@@ -1579,6 +1611,7 @@ def run_agent(
             run_dir=run_dir,
             preset=cfg.preset,
             linger_s=ag.linger_s,
+            linger_wait_s=ag.linger_wait_s,
             weights_period_s=ag.weights_period_s,
             pose_period_s=ag.pose_period_s,
             report_period_s=net.report_period_s,

@@ -132,3 +132,48 @@ def test_no_linger_once_every_peer_left_with_the_final_state(tmp_path):
         d.endgame.peer_left(2, d._done_with(2))
         took = _linger_s(d)
         assert (took < 10.0) if parted else (took >= 1.0), (held_p, took)
+
+
+class _RegisteredLoops(_Loops):
+    """A LoopManager stand-in whose pair with peer 2 is verified (or not)."""
+
+    def __init__(self, verified: bool):
+        super().__init__(settled=True)
+        self.lock = threading.RLock()
+        self.verified_s = {2: 1.0} if verified else {}
+
+
+def _receiver(tmp_path, linger_s, linger_wait_s, verified=True):
+    """Agent 1, SLAM over, peer 2 live throughout and still in its sequence (no SlamOver)."""
+    d = _daemon(tmp_path, linger_s, first=[2], then=[2])
+    d.linger_wait_s = linger_wait_s
+    d._send = lambda peer, msg: None
+    d.loops = _RegisteredLoops(verified)
+    d._final = (5, 3)
+    return d
+
+
+def test_a_registered_peer_still_in_its_sequence_keeps_the_linger_going(tmp_path):
+    """The receiver that finishes first: past linger_s it waits for its registered peer's
+    final state (here: the SlamOver, then the final weights and poses it announced), and
+    ends once it holds them, not at linger_s."""
+    d = _receiver(tmp_path, 0.3, 600.0)
+    t = threading.Thread(target=d._linger, daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    time.sleep(1.0)
+    assert t.is_alive(), "the linger ended before the peer's final state came"
+    d.endgame.on_slam_over(2, 7, 4, True)  # the peer's SLAM is over: final v7, poses v4
+    time.sleep(0.6)
+    assert t.is_alive(), "it ended without the peer's final weights"
+    rec = d.record(2)
+    rec.weights, rec.pose_version = _Held(7), 4  # pulled
+    t.join(10.0)
+    assert not t.is_alive() and time.monotonic() - t0 < 10.0
+
+
+def test_the_wait_for_a_peers_final_state_is_bounded_and_only_for_registered_peers(tmp_path):
+    took = _linger_s(_receiver(tmp_path, 0.3, 1.0))  # the peer never ends: linger + the wait
+    assert 1.3 <= took < 10.0, took
+    took = _linger_s(_receiver(tmp_path, 0.3, 600.0, verified=False))  # no weights travel
+    assert 0.3 <= took < 5.0, took
