@@ -240,7 +240,8 @@ class AgentConfig:
     loop_refine_rays: int = 0  # rays to refine an edge by consistency loss (fusion); 0: off
     loop_refine_at: str = "end"  # refine at the final round (end) or at first weights (weights)
     stage_two: bool = True  # bend global_traj.txt to the inter-agent edges (collab/stagetwo.py)
-    stage_two_odom_m: float = 0.002  # stage two: odometry sigma between keyframes (m)
+    stage_two_odom_m: float = 0.0005  # stage two: odometry sigma between keyframes, tightest (m)
+    stage_two_odom_max_m: float = 0.004  # stage two: loosest, while the anchors are missed (m)
     stage_two_anchor_m: float = 0.01  # stage two: an inter-agent edge's sigma (m)
 
     @classmethod

@@ -1629,7 +1629,9 @@ def run_agent(
             inbox_peer_mb=net.inbox_peer_mb,
             inbox_total_mb=net.inbox_total_mb,
             stage_two=StageTwoParams(
-                sigma_odom_m=ag.stage_two_odom_m, sigma_anchor_m=ag.stage_two_anchor_m
+                sigma_odom_m=ag.stage_two_odom_m,
+                sigma_odom_max_m=ag.stage_two_odom_max_m,
+                sigma_anchor_m=ag.stage_two_anchor_m,
             )
             if ag.stage_two
             else None,

@@ -6,7 +6,10 @@ fits them on average and none exactly. Stage two keeps the aligned pairs fixed a
 bends the agent's own trajectory to them: a pose graph over its keyframes, with
 
 - odometry edges between consecutive keyframes (the relative poses its tracker
-  estimated, information from ``sigma_odom_m`` / ``sigma_odom_deg``), and
+  estimated, information from ``sigma_odom_m`` / ``sigma_odom_deg``; the tightest
+  sigma whose bent trajectory meets its anchors within half their sigma, doubled from
+  ``sigma_odom_m`` up to ``sigma_odom_max_m``: a good tracker's few-mm disagreements
+  with its anchors are mostly the anchors' noise, a drift of centimetres is not), and
 - one anchor per inter-agent edge to a peer of a lower id (the pair's fixed side):
   the camera pose that edge's measurement and the peer's keyframe pose give in the
   global frame, information from ``sigma_anchor_m`` / ``sigma_anchor_deg``, with a
@@ -36,10 +39,14 @@ from mcnd.tracking.posegraph import pose_graph_optimise
 @dataclass(frozen=True)
 class StageTwoParams:
     """Standard deviations of the pose-graph terms (metres, degrees): odometry between
-    consecutive keyframes, and anchors (an inter-agent edge's camera pose); cauchy_m: the
-    Cauchy kernel's scale on an anchor's translation residual; rounds: reweighting rounds."""
+    consecutive keyframes (sigma_odom_m the tightest tried, doubled up to
+    sigma_odom_max_m while the bent trajectory misses its inlier anchors by more than
+    half sigma_anchor_m on average), and anchors (an inter-agent edge's camera pose);
+    cauchy_m: the Cauchy kernel's scale on an anchor's translation residual; rounds:
+    reweighting rounds."""
 
-    sigma_odom_m: float = 0.002
+    sigma_odom_m: float = 0.0005
+    sigma_odom_max_m: float = 0.004
     sigma_odom_deg: float = 0.1
     sigma_anchor_m: float = 0.01
     sigma_anchor_deg: float = 0.5
@@ -62,13 +69,15 @@ class StageTwoResult:
     """poses (N, 4, 4) camera -> global of every frame; anchors: how many were used;
     anchor_before_m / anchor_after_m: mean translation distance of the anchored cameras
     from their anchors with the rigid move alone and after bending; moved_max_m: the
-    largest change of a camera position against the rigid move."""
+    largest change of a camera position against the rigid move; sigma_odom_m: the
+    odometry sigma used (0 with no anchor)."""
 
     poses: np.ndarray
     anchors: int
     anchor_before_m: float
     anchor_after_m: float
     moved_max_m: float
+    sigma_odom_m: float = 0.0
 
     def to_json(self) -> dict:
         return {
@@ -76,6 +85,7 @@ class StageTwoResult:
             "anchor_before_m": round(self.anchor_before_m, 6),
             "anchor_after_m": round(self.anchor_after_m, 6),
             "moved_max_m": round(self.moved_max_m, 6),
+            "sigma_odom_m": round(self.sigma_odom_m, 6),
         }
 
 
@@ -138,23 +148,32 @@ def bend_to_anchors(
     Z = torch.cat([W[odo_j] @ se3.inv(W[odo_i]), torch.eye(4, dtype=torch.float64).expand(A, 4, 4)])
     fixed = torch.zeros(K + A, dtype=torch.bool)
     fixed[K:] = True
-    info_odo = _info(params.sigma_odom_m, params.sigma_odom_deg, K - 1)
     info_anc0 = _info(params.sigma_anchor_m, params.sigma_anchor_deg, A)
     wts = torch.tensor([float(a.weight) for a in anchors], dtype=torch.float64)
-    G = G0
-    robust = torch.ones(A, dtype=torch.float64)
-    for _ in range(max(params.rounds, 1)):
-        info = torch.cat([info_odo, info_anc0 * (wts * robust)[:, None, None]])
-        G = pose_graph_optimise(G0, ii, jj, Z, info, fixed, iters=10)
-        dist = _anchor_dist(G[:K][anc_j], Wa)
-        robust = 1.0 / (1.0 + (dist / params.cauchy_m) ** 2)
+    sigma = params.sigma_odom_m
+    while True:
+        info_odo = _info(sigma, params.sigma_odom_deg, K - 1)
+        G = G0
+        robust = torch.ones(A, dtype=torch.float64)
+        for _ in range(max(params.rounds, 1)):
+            info = torch.cat([info_odo, info_anc0 * (wts * robust)[:, None, None]])
+            G = pose_graph_optimise(G0, ii, jj, Z, info, fixed, iters=10)
+            dist = _anchor_dist(G[:K][anc_j], Wa)
+            robust = 1.0 / (1.0 + (dist / params.cauchy_m) ** 2)
+        inl = robust > 0.5
+        miss = float(dist[inl].mean()) if bool(inl.any()) else 0.0
+        if miss <= 0.5 * params.sigma_anchor_m or sigma * 2 > params.sigma_odom_max_m + 1e-12:
+            break
+        sigma *= 2  # the anchors say the drift is larger than the odometry allows
     P_new_kf = se3.inv(G[:K]).numpy()
     C = P_new_kf @ np.linalg.inv(P[kf])
     out = interpolate_corrections(C, kf, len(P)) @ P
     before = _anchor_dist(W[anc_j], Wa)
     after = _anchor_dist(G[:K][anc_j], Wa)
     moved = np.linalg.norm(out[:, :3, 3] - P[:, :3, 3], axis=1)
-    return StageTwoResult(out, A, float(before.mean()), float(after.mean()), float(moved.max()))
+    return StageTwoResult(
+        out, A, float(before.mean()), float(after.mean()), float(moved.max()), sigma
+    )
 
 
 def _anchor_dist(W: torch.Tensor, Wa: torch.Tensor) -> torch.Tensor:
