@@ -220,6 +220,7 @@ class AgentConfig:
 
     agent_id: int = 1  # this agent's id (mcnd start --agent)
     linger_s: float = 5.0  # after the sequence, keep serving peers this long (s)
+    linger_wait_s: float = 120.0  # then up to this long more for a registered peer's final state
     weights_period_s: float = 3.0  # pull a verified peer's weights this often (s)
     pose_period_s: float = 1.0  # send moved keyframe poses at most this often (s)
     query_timeout_s: float = 60.0  # give up on a weights query after this (s)
@@ -239,7 +240,8 @@ class AgentConfig:
     loop_refine_rays: int = 0  # rays to refine an edge by consistency loss (fusion); 0: off
     loop_refine_at: str = "end"  # refine at the final round (end) or at first weights (weights)
     stage_two: bool = True  # bend global_traj.txt to the inter-agent edges (collab/stagetwo.py)
-    stage_two_odom_m: float = 0.002  # stage two: odometry sigma between keyframes (m)
+    stage_two_odom_m: float = 0.0005  # stage two: odometry sigma between keyframes, tightest (m)
+    stage_two_odom_max_m: float = 0.004  # stage two: loosest, while the anchors are missed (m)
     stage_two_anchor_m: float = 0.01  # stage two: an inter-agent edge's sigma (m)
 
     @classmethod
