@@ -168,6 +168,8 @@ class TrackingConfig:
     ok_inliers: float = 0.35  # flow-consistent share of keyframe points for an ok frame
     ok_agreement: float = 0.9  # warped keyframe depth agreeing with the frame's, to accept
     min_texture: float = 0.25  # textured share of the image below which flow is not trusted
+    spill: bool = True  # old keyframes' PNGs and flow depth on disk (unlinked temp file), not RAM
+    spill_dir: str = ""  # folder of that file ("": the system's temporary folder, $TMPDIR)
     min_depth_valid: float = 0.2  # below this share of pixels with depth, depth is missing
     fallback: bool = True  # point-to-plane ICP against the keyframe when the flow path is weak
     icp_min_fitness: float = 0.6  # share of keyframe points the fallback ICP must match

@@ -84,6 +84,7 @@ from mcnd.tracking.recovery import (
     step_within_bound,
     texture_share,
 )
+from mcnd.tracking.spill import Spilled, SpillFile
 from mcnd.types import Frame, Intrinsics, TrackQuality, TrackResult
 
 
@@ -107,12 +108,14 @@ class _Png:
 
 
 def _unpacked(a):
-    return a.array() if isinstance(a, _Png) else a
+    return a.array() if isinstance(a, _Png | Spilled) else a
 
 
 def _nbytes(a) -> int:
     if isinstance(a, _Png):
         return len(a.data)
+    if isinstance(a, Spilled):  # on disk, not in memory
+        return 0
     if isinstance(a, torch.Tensor):
         return a.numel() * a.element_size()
     return 0 if a is None else int(a.nbytes)
@@ -122,11 +125,12 @@ def _nbytes(a) -> int:
 class _Keyframe:
     """A keyframe of the tracker. Out of the window (`pack`) it keeps only what loops, the
     global BA and relocalisation read, in compact form: no flow images (rebuilt from rgb),
-    rgb and depth_mm as PNG, no derived images (see _PhotoFrame), no ICP cloud."""
+    rgb and depth_mm as PNG, no derived images (see _PhotoFrame), no ICP cloud; with a
+    spill file those PNGs and depth_small are on disk (spill.Spilled), read back on use."""
 
     frame_index: int
     image: FlowImage | None  # grey images for flow (None out of the window: Tracker._image)
-    depth_small: np.ndarray  # (h, w) float32 m at flow resolution
+    depth_small: np.ndarray | Spilled  # (h, w) float32 m at flow resolution (`depth()`)
     z_prior: torch.Tensor  # (M,) inverse depth from the sensor
     prior_valid: torch.Tensor  # (M,) bool
     photo: _PhotoFrame | None = None
@@ -134,13 +138,20 @@ class _Keyframe:
     cloud: object | None = None  # open3d cloud for the ICP fallback, made on first use
     texture: float = 1.0  # recovery.texture_share of its image
 
-    def pack(self) -> None:
+    def pack(self, spill: SpillFile | None = None) -> None:
         """It left the window: drop what is rebuilt, identical, on use; PNG its images
-        (only with a photometric frame: the flow images come from its rgb)."""
+        (only with a photometric frame: the flow images come from its rgb); with a spill
+        file, move those PNGs and depth_small there (read back bit for bit on use)."""
         if self.photo is not None:
-            self.photo.pack()
+            self.photo.pack(spill)
             self.image = None
         self.cloud = None
+        if spill is not None and isinstance(self.depth_small, np.ndarray):
+            self.depth_small = Spilled.raw(spill, self.depth_small)
+
+    def depth(self) -> np.ndarray:
+        """depth_small as an array (read back when spilled)."""
+        return _unpacked(self.depth_small)
 
     def nbytes(self) -> int:
         """Bytes of the images and arrays it holds (its edges are the tracker's)."""
@@ -164,24 +175,30 @@ class _PhotoFrame:
     depth at the photometric points; valid (P,). Out of the window rgb and
     depth_mm are PNG bytes (`pack`; `rgb_image()` reads either form)."""
 
-    rgb: np.ndarray | _Png
+    rgb: np.ndarray | _Png | Spilled
     image: torch.Tensor | None
     ref: torch.Tensor
     z: torch.Tensor
     valid: torch.Tensor
-    depth_mm: np.ndarray | _Png | None = None  # (H, W) uint16 sensor depth (mm), depth term
+    depth_mm: np.ndarray | _Png | Spilled | None = None  # (H, W) uint16 sensor depth (mm)
     geo: torch.Tensor | None = None  # its depth_gradient_image, kept like `image`
 
     def rgb_image(self) -> np.ndarray:
         return _unpacked(self.rgb)
 
-    def pack(self) -> None:
-        """Drop the derived images, hold rgb and depth_mm as PNG (lossless)."""
+    def pack(self, spill: SpillFile | None = None) -> None:
+        """Drop the derived images, hold rgb and depth_mm as PNG (lossless), in the
+        spill file when one is given."""
         self.image = self.geo = None
         if isinstance(self.rgb, np.ndarray):
             self.rgb = _Png.of(self.rgb)
         if isinstance(self.depth_mm, np.ndarray):
             self.depth_mm = _Png.of(self.depth_mm)
+        if spill is not None:
+            if isinstance(self.rgb, _Png):
+                self.rgb = Spilled.png(spill, self.rgb.data)
+            if isinstance(self.depth_mm, _Png):
+                self.depth_mm = Spilled.png(spill, self.depth_mm.data)
 
     def geo_image(self, keep: bool = True) -> torch.Tensor | None:
         """The depth term's image of this frame (None without depth); keep: hold it for the
@@ -199,10 +216,23 @@ class _Edge:
     """A flow edge, target and weight in the flow's own dtype (float32 from DenseFlow:
     half the bytes of the BA's float64; _stack_edges converts, exactly)."""
 
-    target: torch.Tensor  # (M, 2)
-    weight: torch.Tensor  # (M,)
+    target: torch.Tensor | Spilled  # (M, 2)
+    weight: torch.Tensor | Spilled  # (M,)
     loop: bool = False
     rel: torch.Tensor | None = None  # loop edges: measured G_j G_i^-1 (4, 4)
+
+    def pack(self, spill: SpillFile | None) -> None:
+        """Both its keyframes left the window: target and weight to the spill file."""
+        if spill is not None and isinstance(self.target, torch.Tensor):
+            self.target, self.weight = (
+                Spilled.raw(spill, self.target),
+                Spilled.raw(spill, self.weight),
+            )
+
+    def tensors(self, dev) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target, weight) in memory on dev (read back when spilled)."""
+        t = lambda a: a.value().to(dev) if isinstance(a, Spilled) else a  # noqa: E731
+        return t(self.target), t(self.weight)
 
 
 @dataclass
@@ -303,8 +333,12 @@ class Tracker:
         motion_tol: float = 1e-6,
         reinit_after: int = 15,
         min_texture: float = 0.25,
+        spill: bool = False,
+        spill_dir: str = "",
         device: str = "cpu",
     ):
+        # out-of-window keyframes' PNGs and flow-size depth go to an unlinked file there
+        self.spill = SpillFile(spill_dir) if spill else None
         self.icp_min_fitness = icp_min_fitness
         self.anchor_fitness = 0.75
         self.min_texture = min_texture
@@ -474,7 +508,7 @@ class Tracker:
         agree = float("nan")
         if dv >= self.min_depth_valid:
             G_ck = G @ np.linalg.inv(self.G[k].cpu().numpy())
-            a = depth_agreement(self.kfs[k].depth_small, depth_small, self.K_small, G_ck)
+            a = depth_agreement(self.kfs[k].depth(), depth_small, self.K_small, G_ck)
             agree = a.agree if a.n * a.overlap * a.observed >= 50 else 0.0
         ok, dm, dd = step_within_bound(
             self.motion.base, G, self._elapsed_s(frame), self.max_speed_m_s, self.max_rot_deg_s
@@ -518,7 +552,7 @@ class Tracker:
             Gk = self.G[k].cpu().numpy()
             kf = self.kfs[k]
             if kf.cloud is None:
-                kf.cloud = cloud(kf.depth_small, self.K_small)
+                kf.cloud = cloud(kf.depth(), self.K_small)
             r = icp(kf.cloud, cloud(depth_small, self.K_small), G_pred @ np.linalg.inv(Gk))
             if r.fitness >= self.icp_min_fitness and r.conditioning >= self.icp_min_conditioning:
                 q = self._assess(k, r.G_ck @ Gk, depth_small, frame, "icp", r.fitness)
@@ -583,7 +617,7 @@ class Tracker:
         for k in self._reloc_candidates():
             kf = self.kfs[k]
             if kf.orb is None:
-                kf.orb = orb_features(self._image(kf).full, kf.depth_small, K, orb=self._orb)
+                kf.orb = orb_features(self._image(kf).full, kf.depth(), K, orb=self._orb)
             m = match_rigid(cur, kf.orb)
             if m is None or m.inliers < self.reloc_min_inliers:
                 continue
@@ -596,7 +630,7 @@ class Tracker:
         Gk = self.G[k].cpu().numpy()
         G_ck = np.linalg.inv(m.T)  # m.T maps current camera points into keyframe k's
         T = rgbd_odometry(
-            self._image(kf).small, kf.depth_small, image.small, depth_small, self.K_small, G_ck
+            self._image(kf).small, kf.depth(), image.small, depth_small, self.K_small, G_ck
         )
         G = (T if T is not None else G_ck) @ Gk
         q = self._assess(k, G, depth_small, frame, "reloc", m.inliers / max(1, m.matches))
@@ -685,7 +719,7 @@ class Tracker:
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy()
-        f_kc, f_ck = self._flow(self._image(kf), image, kf.depth_small, depth_small, Gk, G_pred)
+        f_kc, f_ck = self._flow(self._image(kf), image, kf.depth(), depth_small, Gk, G_pred)
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
             torch.tensor([0, 1], device=self.dev),
@@ -751,7 +785,11 @@ class Tracker:
         self._kf_frame.append(len(self.frames))
         old = len(self.kfs) - self.window - 1  # just left the window: compact form
         if old >= 0:
-            self.kfs[old].pack()
+            self.kfs[old].pack(self.spill)
+            if self.spill is not None:  # the edges whose newer keyframe it is
+                for (i, j), e in self.edges.items():
+                    if max(i, j) == old:
+                        e.pack(self.spill)
         Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
         self.G = torch.cat([self.G, Gt])
         self.z = torch.cat([self.z, z_s[None]])
@@ -812,11 +850,12 @@ class Tracker:
         return keys, self._stack_edges(keys, {k: k for k in ids})
 
     def _stack_edges(self, keys, local: dict[int, int]) -> dba.Edges:
+        tw = [self.edges[k].tensors(self.dev) for k in keys]
         return dba.Edges(
             torch.tensor([local[i] for i, _ in keys], device=self.dev),
             torch.tensor([local[j] for _, j in keys], device=self.dev),
-            torch.stack([self.edges[k].target for k in keys]).to(self.dt),
-            torch.stack([self.edges[k].weight for k in keys]).to(self.dt),
+            torch.stack([t for t, _ in tw]).to(self.dt),
+            torch.stack([w for _, w in tw]).to(self.dt),
         )
 
     def _window_ba(self, kid: int) -> None:
@@ -932,8 +971,8 @@ class Tracker:
         return self._flow(
             self._image(a),
             self._image(b),
-            a.depth_small,
-            b.depth_small,
+            a.depth(),
+            b.depth(),
             self.G[i].cpu().numpy(),
             self.G[j].cpu().numpy(),
         )
@@ -1030,6 +1069,11 @@ class Tracker:
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
+        for kf in self.kfs[: -self.window] if self.spill is not None else ():
+            kf.pack(self.spill)  # the state holds them in memory: back to the spill file
+        for (i, j), e in self.edges.items() if self.spill is not None else ():
+            if max(i, j) < len(self.kfs) - self.window:
+                e.pack(self.spill)
         for kf in self.kfs[-self.window :]:  # the window's derived images, rebuilt
             if kf.photo is not None and kf.photo.image is None:
                 kf.photo.image = self._photo_image(photometric_image(kf.photo.rgb_image()))
@@ -1104,5 +1148,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         motion_tol=cfg.motion_tol,
         reinit_after=cfg.reinit_after,
         min_texture=cfg.min_texture,
+        spill=cfg.spill,
+        spill_dir=cfg.spill_dir,
         device="cuda" if torch.cuda.is_available() else "cpu",
     )

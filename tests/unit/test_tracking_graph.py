@@ -159,3 +159,55 @@ def test_keyframes_out_of_the_window_hold_compact_images_rebuilt_bit_for_bit(tin
         packed = len(kf.photo.rgb.data) + len(kf.photo.depth_mm.data)
         raw = f.rgb.nbytes + expect.depth_mm.nbytes + grey.full.nbytes + grey.small.nbytes
         assert kf.nbytes() < 0.75 * (kf.nbytes() - packed + raw), (kf.nbytes(), packed, raw)
+
+
+def test_spilled_keyframes_give_the_same_trajectory_and_pickle_in_memory(tiny_scene, tmp_path):
+    """Memory (issue #11, soak): out-of-window keyframes' PNGs and flow-size depth, and
+    their edges' flow, live in an unlinked spill file (not in RAM), read back bit for bit:
+    the trajectory is the one of a tracker that keeps them in memory; a snapshot pickles
+    them as bytes, arrays and tensors (a resume state needs no spill file) and a restored
+    tracker spills them again."""
+    import io
+
+    from mcnd.config import TrackingConfig
+    from mcnd.data import open_sequence
+    from mcnd.tracking.spill import Spilled
+    from mcnd.tracking.tracker import _Png, make_tracker
+
+    seq = open_sequence(tiny_scene / "agent1")
+    runs = {}
+    for spill in (False, True):
+        cfg = TrackingConfig(kf_flow_px=2.0, spill=spill, spill_dir=str(tmp_path))
+        tr = make_tracker(cfg, seq.intrinsics)
+        for i in range(len(seq)):
+            tr.track(seq.frame(i))
+        runs[spill] = tr
+    mem, disk = runs[False], runs[True]
+    assert np.array_equal(mem.trajectory(), disk.trajectory())
+    assert list(tmp_path.iterdir()) == []  # the file has no name
+    old = disk.kfs[: -disk.window]
+    assert len(old) >= 2 and disk.spill.nbytes > 0
+    for a, b in zip(mem.kfs[: -mem.window], old, strict=True):
+        assert isinstance(b.depth_small, Spilled) and isinstance(b.photo.rgb, Spilled)
+        assert isinstance(b.photo.depth_mm, Spilled)
+        assert np.array_equal(a.depth(), b.depth()) and b.depth().dtype == np.float32
+        assert a.photo.rgb.data == b.photo.rgb.data
+        assert np.array_equal(a.photo.rgb_image(), b.photo.rgb_image())
+        assert b.nbytes() < a.nbytes() - len(a.photo.rgb.data) - a.depth_small.nbytes + 1
+    n_old = len(disk.kfs) - disk.window
+    for key, e in disk.edges.items():
+        assert isinstance(e.target, Spilled) == (max(key) < n_old), key
+        t, w = e.tensors(disk.dev)
+        assert torch.equal(t, mem.edges[key].target) and torch.equal(w, mem.edges[key].weight)
+    buf = io.BytesIO()
+    torch.save(disk.snapshot(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=False)
+    kf = state.kfs[0]
+    assert isinstance(kf.photo.rgb, _Png) and isinstance(kf.depth_small, np.ndarray)
+    assert all(isinstance(e.target, torch.Tensor) for e in state.edges.values())
+    again = make_tracker(TrackingConfig(kf_flow_px=2.0, spill_dir=str(tmp_path)), seq.intrinsics)
+    again.restore(state)
+    assert all(isinstance(k.photo.rgb, Spilled) for k in again.kfs[: -again.window])
+    assert all(isinstance(e.target, Spilled) == (max(k) < n_old) for k, e in again.edges.items())
+    assert np.array_equal(again.kfs[0].depth(), mem.kfs[0].depth())
