@@ -1188,15 +1188,17 @@ def _views(poses: np.ndarray, max_views: int) -> np.ndarray:
     return poses[:: max(1, int(np.ceil(len(poses) / max_views)))]
 
 
-def _pair_overlap(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean over both directions of the fraction of one surface within 5 cm of the other."""
+def _pair_overlap(a: np.ndarray, b: np.ndarray, tree_a=None) -> float:
+    """Mean over both directions of the fraction of one surface within 5 cm of the other.
+    tree_a: a cKDTree of a, when the caller holds one (the bisection compares one a with
+    many b)."""
     from scipy.spatial import cKDTree
 
     if len(a) == 0 or len(b) == 0:
         return 0.0
     r = OVERLAP_RADIUS_M
     ab = np.mean(cKDTree(b).query(a, distance_upper_bound=r)[0] < r)
-    ba = np.mean(cKDTree(a).query(b, distance_upper_bound=r)[0] < r)
+    ba = np.mean((cKDTree(a) if tree_a is None else tree_a).query(b, distance_upper_bound=r)[0] < r)
     return float((ab + ba) / 2)
 
 
@@ -1221,6 +1223,8 @@ def measure_overlap(
 def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
     """Camera-to-world poses (F, 4, 4) of every agent: motion bounded by 2 cm and 2 degrees
     a frame, each a loop, neighbours' viewed areas overlapping by about spec.overlap."""
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 2]))
     F, N = spec.frames, spec.agents
     span0 = F / np.pi  # peak rate of the cosine profile is pi * span / F effort units a frame
@@ -1273,6 +1277,7 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
         starts = [s0]
         for k in range(1, N):
             prev = _surface(scene, intr, _views(poses(k - 1, starts[-1], span), 10))
+            prev_tree = cKDTree(prev) if len(prev) else None  # built once for the bisection
             if tour.closed:  # at most an even spread around the loop
                 hi = max(1.0, tour.length / (N * span))
             else:
@@ -1281,7 +1286,7 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
             for _ in range(10):
                 mid = (lo + hi) / 2
                 cur = _surface(scene, intr, _views(poses(k, starts[-1] + mid * span, span), 10))
-                ov = _pair_overlap(prev, cur)
+                ov = _pair_overlap(prev, cur, prev_tree)
                 best = min(best, (abs(ov - spec.overlap), mid))
                 lo, hi = (mid, hi) if ov > spec.overlap else (lo, mid)
             starts.append(starts[-1] + best[1] * span)
@@ -1396,7 +1401,7 @@ def _render_agent(
 
     skip_open3d_ml()
     if scene is None:
-        scene = build_scene(spec)
+        scene = _worker_scene(spec)
     intr = spec.intrinsics()
     rng = np.random.default_rng(seed)
     depths = []
@@ -1421,6 +1426,33 @@ def _render_agent(
     return depths
 
 
+_WORKER_SCENE: tuple[bytes, Scene] | None = None  # a worker process's scene, by pickled spec
+
+
+def _worker_scene(spec: SynthSpec) -> Scene:
+    """build_scene(spec), kept for the next call with the same spec (a worker process:
+    _warm_worker made it while the parent planned the trajectories)."""
+    import pickle
+
+    global _WORKER_SCENE
+    key = pickle.dumps(spec)
+    if _WORKER_SCENE is None or _WORKER_SCENE[0] != key:
+        _WORKER_SCENE = (key, build_scene(spec))
+    return _WORKER_SCENE[1]
+
+
+def _warm_worker(spec: SynthSpec) -> None:
+    """A worker's start-up (imports, its scene) done while the parent plans the trajectories
+    on one core: the other core is idle then."""
+    import threadpoolctl  # noqa: F401  (what _render_agent imports)
+
+    from mcnd.data import replica  # noqa: F401
+    from mcnd.o3d import skip_open3d_ml
+
+    skip_open3d_ml()
+    _worker_scene(spec)
+
+
 def generate(out_dir: str | Path, spec: SynthSpec, workers: int | None = None) -> SynthResult:
     """Build the scene, plan the agents, render and write every agent in the Replica layout,
     the GT mesh (mesh.ply, vertex colours) and cam.json into out_dir.
@@ -1438,26 +1470,35 @@ def generate(out_dir: str | Path, spec: SynthSpec, workers: int | None = None) -
     out = Path(out_dir)
     _clear_previous_output(out)
     out.mkdir(parents=True, exist_ok=True)
-    scene = build_scene(spec)
-    trajs = agent_trajectories(scene, spec)
-    intr = spec.intrinsics()
-    seeds = np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 3]).spawn(spec.agents)
-    dirs = [out / f"agent{k + 1}" for k in range(spec.agents)]
-    jobs = [(spec, dirs[k], trajs[k], seeds[k]) for k in range(spec.agents)]
     if workers is None:  # a worker costs about 1.5 s CPU to start: only for long renders
         big = spec.frames * spec.width * spec.height >= PARALLEL_MIN_PIXELS
         workers = min(spec.agents, os.cpu_count() or 1, 4) if big else 1
+    pool = None
     if workers > 1 and spec.agents > 1:
         # each agent's frames depend only on its poses and its own seed: one process an
         # agent (spawned: a fresh open3d; a worker builds the same scene again) gives the
-        # same files as one after the other, in about 1/workers of the wall time
+        # same files as one after the other, in about 1/workers of the wall time. The
+        # workers start (imports, their scene) while this process plans the trajectories
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        for _ in range(workers):
+            pool.submit(_warm_worker, spec)
+    try:
+        scene = build_scene(spec)
+        trajs = agent_trajectories(scene, spec)
+        intr = spec.intrinsics()
+        seeds = np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 3]).spawn(spec.agents)
+        dirs = [out / f"agent{k + 1}" for k in range(spec.agents)]
+        jobs = [(spec, dirs[k], trajs[k], seeds[k]) for k in range(spec.agents)]
+        if pool is not None:
             parts = list(pool.map(_render_agent, *zip(*jobs, strict=True)))
-    else:
-        parts = [_render_agent(*job, scene=scene) for job in jobs]
+        else:
+            parts = [_render_agent(*job, scene=scene) for job in jobs]
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     depths = [d for part in parts for d in part]
     write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
