@@ -97,7 +97,9 @@ class _Png:
 
     @classmethod
     def of(cls, a: np.ndarray) -> _Png:
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        # level 1: 6.5 / 5.2 ms a 320x240 rgb / depth image against 9.8 / 7.5 at level 3,
+        # for 1 % more bytes (0.60 / 0.73 of raw); decoding costs the same
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise ValueError(f"cannot PNG-encode a {a.dtype} {a.shape} image")
         return cls(buf.tobytes())
