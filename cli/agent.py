@@ -203,6 +203,19 @@ def start(
     sys.exit(rc)  # typer.Exit would be swallowed with standalone_mode=False (cli/main.py)
 
 
+def _agent_sets(items: list[str], agents: int) -> dict[int, list[str]]:
+    """--set-agent K:SECTION.KEY=VALUE items -> {K: [SECTION.KEY=VALUE, ...]}."""
+    from mcnd.errors import InputError
+
+    out: dict[int, list[str]] = {}
+    for it in items:
+        k, sep, kv = it.partition(":")
+        if not sep or not k.strip().isdigit() or not 1 <= int(k) <= agents:
+            raise InputError("--set-agent", f"{it!r}: want K:SECTION.KEY=VALUE, K in 1..{agents}")
+        out.setdefault(int(k), []).append(kv)
+    return out
+
+
 def launch(
     agents: Annotated[int, typer.Option("--agents", help="Number of agents (daemons).")],
     data: Annotated[
@@ -217,6 +230,16 @@ def launch(
     preset: PresetOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
+    set_agent: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set-agent",
+            metavar="K:SECTION.KEY=VALUE",
+            help="Override one config key of agent K only (repeatable, after --set), "
+            "e.g. 2:fusion.global_mesh=false.",
+            rich_help_panel="Configuration",
+        ),
+    ] = None,
     linger: LingerOpt = None,
     swarm: SwarmOpt = "default",
     zenoh_config: ZenohOpt = None,
@@ -246,6 +269,9 @@ def launch(
     from mcnd.viz.rerun_view import check_view_flags
 
     load_config(preset, config, set_ or [])  # bad config fails here, not in N daemons
+    own_sets = _agent_sets(set_agent or [], agents)
+    for kvs in own_sets.values():
+        load_config(preset, config, (set_ or []) + kvs)
     check_view_flags(viewer, Path("x.rrd") if rrd else None, viewer_addr, viewer_images)
     args: list[str] = ["--swarm", swarm]
     if viewer is not None:
@@ -290,9 +316,13 @@ def launch(
     if resize is not None:
         args += ["--resize", resize]
     run = out if out is not None else Path("runs") / "launch"
-    per_agent = None
-    if rrd and viewer is None:
-        per_agent = lambda k: ["--rrd", str(run / f"agent{k}" / "view.rrd")]  # noqa: E731
+
+    def per_agent(k: int) -> list[str]:
+        extra = [a for kv in own_sets.get(k, []) for a in ("--set", kv)]
+        if rrd and viewer is None:
+            extra += ["--rrd", str(run / f"agent{k}" / "view.rrd")]
+        return extra
+
     scheme = "tls" if tls is not None else "tcp"
     res = launch_agents(agents, data, run, args, per_agent_args=per_agent, scheme=scheme)
     print()

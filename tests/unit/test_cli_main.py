@@ -15,6 +15,9 @@ from cli.main import main
         (["run", "--bogus"], "No such option"),
         (["status", "--swarm", "bad name"], "invalid swarm name"),
         (["launch", "--agents", "2", "--data", ".", "--swarm", "a/b"], "invalid swarm name"),
+        (["launch", "--agents", "2", "--data", ".", "--set-agent", "3:a.b=1"], "K in 1..2"),
+        (["launch", "--agents", "2", "--data", ".", "--set-agent", "fusion.x=1"], "--set-agent"),
+        (["launch", "--agents", "2", "--data", ".", "--set-agent", "2:fusion.bogus=1"], "bogus"),
     ],
 )
 def test_usage_errors_exit_2_with_message(argv, needle, capsys):
@@ -32,3 +35,21 @@ def test_no_traceback_in_a_real_process():
 
 def test_version():
     assert main(["version"]) == 0
+
+
+def test_set_agent_goes_to_that_agent_only(monkeypatch, tmp_path):
+    """launch --set-agent K:KEY=VALUE: agent K's daemon gets --set KEY=VALUE after the --sets."""
+    import mcnd.agent.launch as launch_mod
+
+    seen = {}
+
+    def fake_launch(n, data, run, args, per_agent_args=None, scheme="tcp"):
+        seen.update(args=args, own={k: per_agent_args(k) for k in range(1, n + 1)})
+        raise SystemExit(0)
+
+    monkeypatch.setattr(launch_mod, "launch_agents", fake_launch)
+    argv = ["launch", "--agents", "2", "--data", str(tmp_path), "--out", str(tmp_path / "r")]
+    argv += ["--set", "mapping.eval_views=1", "--set-agent", "2:fusion.global_mesh=false"]
+    assert main(argv) == 0  # the fake launch exits 0 before the report
+    assert seen["args"][-2:] == ["--set", "mapping.eval_views=1"]
+    assert seen["own"] == {1: [], 2: ["--set", "fusion.global_mesh=false"]}
