@@ -40,12 +40,13 @@ stage_done synth
 
 echo "== 2/4 launching 2 agent daemons on loopback, $BUDGET per link, each in its own frame (tracker + mapper, descriptors, poses, loop checks, then weight deltas)"
 rm -rf "$OUT/swarm"
-# speed (issue 12): one keyframe rendered at the end (renders/, PSNR) instead of 5 and
-# the resume state every 30 s instead of 10 (the demo does not resume); neither changes
-# a score. DEMO_SET="k=v k=v" adds (or overrides) keys. Faster at a small cost, measured
-# on this demo: mapping.first_iters=50 (-10 % daemon CPU, global-mesh CR -0.2 %) and
-# mapping.rays=768 (-5 %, CR -0.1 %)
-SPEED=(--set mapping.eval_views=1 --set agent.resume_every_s=30)
+# speed (issue 12): one keyframe rendered at the end (renders/, PSNR) instead of 5, no
+# resume state (the demo does not resume; it cost 2-4 s of each daemon's CPU a run) and
+# no global_mesh.ply of agent 2 (only agent 1's is scored below; agent 2's was the last
+# work of the launch); none changes a score. DEMO_SET="k=v k=v" adds (or overrides) keys.
+# Faster at a small cost, measured on this demo: mapping.first_iters=50 (-10 % daemon
+# CPU, global-mesh CR -0.2 %) and mapping.rays=768 (-5 %, CR -0.1 %)
+SPEED=(--set mapping.eval_views=1 --set agent.resume_every_s=0 --set-agent 2:fusion.global_mesh=false)
 for kv in ${DEMO_SET:-}; do SPEED+=(--set "$kv"); done
 $MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10 \
   "${SPEED[@]}"
