@@ -48,8 +48,31 @@ rm -rf "$OUT/swarm"
 # CPU, global-mesh CR -0.2 %) and mapping.rays=768 (-5 %, CR -0.1 %)
 SPEED=(--set mapping.eval_views=1 --set agent.resume_every_s=0 --set-agent 2:fusion.global_mesh=false)
 for kv in ${DEMO_SET:-}; do SPEED+=(--set "$kv"); done
+# the mesh scores run in the background (each is one process on one core); their output
+# is printed in order below. Agent 2's own mesh score needs only its run folder: it starts
+# as soon as agent 2 is done, on the core its daemon leaves idle while agent 1 still makes
+# the global mesh (its CPU counts in the stage where it ends)
+S="$OUT/.scores"
+rm -rf "$S" && mkdir -p "$S"
+mesh_score() {  # mesh_score K: agent K's own mesh against the GT, in the background
+  $MCND eval mesh "$OUT/swarm/agent$1/mesh.ply" "$OUT/scene/mesh.ply" \
+    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$1/traj.txt" \
+    --align "$OUT/swarm/agent$1/traj.txt:$OUT/scene/agent$1/traj.txt" > "$S/mesh$1.txt" 2>&1 &
+  echo $! > "$S/mesh$1.pid"
+}
 $MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm" --linger 10 \
-  "${SPEED[@]}"
+  "${SPEED[@]}" &
+LAUNCH=$!
+# a background job ignores Ctrl-C: pass it on (launch stops its daemons, which flush)
+trap 'kill -TERM "$LAUNCH" 2>/dev/null; wait "$LAUNCH"; exit 130' INT TERM
+while kill -0 "$LAUNCH" 2>/dev/null; do
+  if [ ! -f "$S/mesh2.pid" ] && grep -qs '"state": "done"' "$OUT/swarm/agent2/status.json"; then
+    mesh_score 2
+  fi
+  sleep 0.2
+done
+wait "$LAUNCH"
+trap - INT TERM
 stage_done launch
 
 echo "== 3/4 per-link bandwidth report (plots under $OUT/swarm/plots/)"
@@ -67,15 +90,10 @@ for k in (1, 2):
           f"{len(d['edges'])} edges, checks {c['checks']} accepted {c['accepted']} "
           f"rejected {c['rejected']}, first accepted loop at {c['first_accept_s']} s")
 PY
-# the mesh scores and the one-page report run in the background, side by side (each is
-# one process on one core); their output is printed in order below
-S="$OUT/.scores"
-rm -rf "$S" && mkdir -p "$S"
+# the mesh scores (agent 2's may have started in the launch stage) and the one-page report
+# run in the background, side by side
 for k in 1 2; do
-  $MCND eval mesh "$OUT/swarm/agent$k/mesh.ply" "$OUT/scene/mesh.ply" \
-    --cams "$OUT/scene/cam.json" --traj "$OUT/scene/agent$k/traj.txt" \
-    --align "$OUT/swarm/agent$k/traj.txt:$OUT/scene/agent$k/traj.txt" > "$S/mesh$k.txt" 2>&1 &
-  echo $! > "$S/mesh$k.pid"
+  [ -f "$S/mesh$k.pid" ] || mesh_score "$k"
 done
 if [ -f "$OUT/swarm/agent1/global_mesh.ply" ]; then
   $MCND eval mesh "$OUT/swarm/agent1/global_mesh.ply" "$OUT/scene/mesh.ply" \
