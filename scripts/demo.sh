@@ -64,7 +64,7 @@ $MCND launch --agents 2 --data "$OUT/scene" --budget "$BUDGET" --out "$OUT/swarm
   "${SPEED[@]}" &
 LAUNCH=$!
 # a background job ignores Ctrl-C: pass it on (launch stops its daemons, which flush)
-trap 'kill -TERM "$LAUNCH" 2>/dev/null; wait "$LAUNCH"; exit 130' INT TERM
+trap 'kill -TERM "$LAUNCH" 2>/dev/null; wait "$LAUNCH" || true; exit 130' INT TERM
 while kill -0 "$LAUNCH" 2>/dev/null; do
   if [ ! -f "$S/mesh2.pid" ] && grep -qs '"state": "done"' "$OUT/swarm/agent2/status.json"; then
     mesh_score 2
