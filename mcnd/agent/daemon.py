@@ -662,6 +662,24 @@ class Daemon:
         for peer in self.live_peers():
             self._send(peer, msg)
 
+    def _poses_as_sent(self):
+        """Every keyframe pose as last sent, at the current pose version (None before the
+        first PoseUpdates): what a (re)joining peer needs, whose record of this agent
+        restarts at version 0 (a partition's updates are lost, and once SLAM is over no
+        pose moves to send them again, so its SlamOver's pose version would never be
+        met). Called under self.lock."""
+        from protocol.messages import PoseUpdates
+
+        with self._pose_lock:
+            if self.pose_version < 1 or not self.sent_poses:
+                return None
+            ids = sorted(self.sent_poses)
+            return PoseUpdates(
+                version=self.pose_version,
+                kf_ids=np.array(ids, dtype=np.int64),
+                poses=np.stack([self.sent_poses[k] for k in ids]),
+            )
+
     def _take_snapshot(self) -> None:
         version = int(self.pipeline.field_version())
         with self.lock:
@@ -1022,9 +1040,12 @@ class Daemon:
                     software=_version(),
                 )
                 backlog = sorted(self.my_kfs)
+                poses = self._poses_as_sent()
             self._send(ev.agent, hello)
             if backlog:
                 self._send(ev.agent, self._kf_batch(backlog))
+            if poses is not None:  # its record restarts at version 0: the latest, at once
+                self._send(ev.agent, poses)
             if self.loops is not None:
                 self._send_all(self.loops.peer_joined(ev.agent))
             self.endgame.peer_joined(ev.agent)  # a newcomer hears afresh what is final

@@ -129,17 +129,33 @@ def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
         )
         rejoined_after = time.monotonic() - t_heal
         weights_at_heal = {a: _rec(run, a, b)["weights_updates"] for a, b in ((1, 2), (2, 1))}
+
+        def holds_final(a: int, b: int) -> bool:
+            """a holds b's final field: b's SLAM is over and a has b's last map version
+            (sent after the heal, or before the cut when the exchange was that quick)."""
+            st = read_json(run / f"agent{b}" / "status.json") or {}
+            over = st.get("state") in ("lingering", "stopping", "done")
+            return over and _rec(run, a, b)["weights_version"] >= st.get("map_version", 1) > 0
+
+        def holds_poses(a: int, b: int) -> bool:
+            """a holds b's latest keyframe poses (b's PoseUpdates versions count its sends)."""
+            st = read_json(run / f"agent{b}" / "status.json") or {}
+            return _rec(run, a, b)["pose_version"] >= st.get("pose_update_batches", 1)
+
         wait_for(
             lambda: (
                 _alive(procs, run)
                 and pair_registered(run)
-                and all(
-                    _rec(run, a, b)["weights_updates"] > weights_at_heal[a]
-                    for a, b in ((1, 2), (2, 1))
-                )
+                and all(holds_final(a, b) for a, b in ((1, 2), (2, 1)))
             ),  # fmt: skip
             180,
-            "both registered, with weights sent after the heal",
+            "both registered, each holding the other's final field",
+        )
+        # the pair settles after the heal: the final poses reach the rejoined peer
+        wait_for(
+            lambda: all(holds_poses(a, b) for a, b in ((1, 2), (2, 1))),
+            60,
+            "the peers' latest poses after the heal",
         )
         registered_after = time.monotonic() - t_heal
         _stop(procs, run)
@@ -148,8 +164,9 @@ def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
     end = {k: _loops(run, k) for k in (1, 2)}
     print(
         f"partition {part_s:g} s (lease {lease:g} s): peers left {left_after:.1f} s after the"
-        f" cut; after the heal rejoined in {rejoined_after:.1f} s, registered with fresh"
-        f" weights in {registered_after:.1f} s; loop counts at the cut {at_cut}, at the end"
+        f" cut; after the heal rejoined in {rejoined_after:.1f} s, registered with the final"
+        f" weights in {registered_after:.1f} s (weight updates at the heal {weights_at_heal});"
+        f" loop counts at the cut {at_cut}, at the end"
         f" {end}"
     )
     for a, b in ((1, 2), (2, 1)):
