@@ -35,9 +35,9 @@ written.
 At the end of the sequence the daemon tells its peers what is final (SlamOver,
 mcnd.collab.endgame), writes the pipeline's outputs and keeps serving for
 `linger_s` (less once it and every live peer hold each other's final state;
-longer, up to `linger_wait_s` more, while a live registered peer's SLAM is not over
-or its final state has not arrived: a receiver that finishes first still gets its
-peer's final field), then exits 0. SIGINT/SIGTERM stop the SLAM
+longer, up to `linger_wait_s` more, while a live registered peer's SLAM is not over,
+its final state has not arrived, or it lacks this agent's: whichever agent finishes
+first or last, both end holding each other's final field), then exits 0. SIGINT/SIGTERM stop the SLAM
 loop between frames, flush everything and exit 0; a step (or the pipeline's
 output writing) still running `stop_grace_s` after the signal is abandoned:
 the network reports are flushed, the pipeline's outputs are not. Nothing here fakes SLAM:
@@ -459,9 +459,9 @@ class Daemon:
         final state (mcnd.collab.endgame). With no peer live at its start it waits the
         whole linger_s (a peer may still come, or come back), unless every peer it knew
         left with both sides done. Past linger_s it goes on, up to linger_wait_s more, while
-        a live peer it is registered with (a verified pair: weights travel) has not given
-        it its final state yet (_awaiting_final): a peer still in its sequence, or one
-        whose final weights are on their way."""
+        a live peer it is registered with (a verified pair: weights travel) has not ended
+        the exchange (_awaiting_final): a peer still in its sequence, one whose final
+        weights are on their way, or one that has not got this agent's final field yet."""
         deadline = time.monotonic() + self.linger_s
         wait_end = deadline + self.linger_wait_s
         told = False
@@ -481,7 +481,8 @@ class Daemon:
                 if not waiting:
                     if told:
                         log.info("agent %d: the linger ends (%s)", self.agent,
-                                 "waited its most" if now >= wait_end else "final state held")  # fmt: skip
+                                 "waited its most" if now >= wait_end
+                                 else "no registered live peer owes or lacks a final state")  # fmt: skip
                     return
                 if not told:
                     log.info("agent %d: linger_s over; waiting up to %.0f s more for the final"
@@ -497,13 +498,20 @@ class Daemon:
                 return
 
     def _awaiting_final(self) -> list[int]:
-        """Live peers this agent is registered with (a verified pair) whose final state it
-        does not hold yet (no SlamOver from them, or not their final weights and poses)."""
+        """Live peers this agent is registered with (a verified pair) that have not ended
+        the exchange: their final state is not held here yet (no SlamOver from them, or
+        not their final weights and poses), or they have not said `done` (they lack this
+        agent's final field: an agent that finishes last serves it before it leaves)."""
         if self.loops is None:
             return []
         with self.loops.lock:
             verified = set(self.loops.verified_s)
-        return [p for p in self.live_peers() if p in verified and not self._done_with(p)]
+
+        def settled(p: int) -> bool:  # both sides hold each other's final state
+            f = self.endgame.final_of(p)
+            return f is not None and f.done and self._done_with(p)
+
+        return [p for p in self.live_peers() if p in verified and not settled(p)]
 
     def _done_with(self, peer: int) -> bool:
         """This agent holds the peer's final weights and poses, and their registration is

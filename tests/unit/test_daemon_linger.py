@@ -177,3 +177,20 @@ def test_the_wait_for_a_peers_final_state_is_bounded_and_only_for_registered_pee
     assert 1.3 <= took < 10.0, took
     took = _linger_s(_receiver(tmp_path, 0.3, 600.0, verified=False))  # no weights travel
     assert 0.3 <= took < 5.0, took
+
+
+def test_the_agent_that_finishes_last_serves_until_its_peer_holds_its_final_field(tmp_path):
+    """Agent 1 holds its registered peer's final state, but the peer has not said done (it
+    lacks agent 1's final field): past linger_s agent 1 keeps serving; the peer's
+    done ends it."""
+    d = _receiver(tmp_path, 0.3, 600.0)
+    d.endgame.on_slam_over(2, 7, 4, False)  # the peer is over, and lacks agent 1's field
+    rec = d.record(2)
+    rec.weights, rec.pose_version = _Held(7), 4
+    t = threading.Thread(target=d._linger, daemon=True)
+    t.start()
+    time.sleep(1.0)
+    assert t.is_alive(), "it left before the peer held its final field"
+    d.endgame.on_slam_over(2, 7, 4, True)  # the peer pulled it
+    t.join(10.0)
+    assert not t.is_alive()
