@@ -504,14 +504,12 @@ class Daemon:
         agent's final field: an agent that finishes last serves it before it leaves)."""
         if self.loops is None:
             return []
-        with self.loops.lock:
-            verified = set(self.loops.verified_s)
 
         def settled(p: int) -> bool:  # both sides hold each other's final state
             f = self.endgame.final_of(p)
             return f is not None and f.done and self._done_with(p)
 
-        return [p for p in self.live_peers() if p in verified and not settled(p)]
+        return [p for p in self.live_peers() if self.pair_verified(p) and not settled(p)]
 
     def _done_with(self, peer: int) -> bool:
         """This agent holds the peer's final weights and poses, and their registration is

@@ -139,8 +139,10 @@ class _RegisteredLoops(_Loops):
 
     def __init__(self, verified: bool):
         super().__init__(settled=True)
-        self.lock = threading.RLock()
-        self.verified_s = {2: 1.0} if verified else {}
+        self.is_verified = verified
+
+    def verified(self, peer: int) -> bool:
+        return self.is_verified and peer == 2
 
 
 def _receiver(tmp_path, linger_s, linger_wait_s, verified=True):
