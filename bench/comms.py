@@ -173,6 +173,7 @@ class _Mapper:
 
         from mcnd.field.bounds import Box
         from mcnd.field.hybrid import SubmapChain
+        from mcnd.mapping.adam import Adam
 
         torch.manual_seed(seed)
         cfg = make_config(preset)
@@ -180,7 +181,7 @@ class _Mapper:
         self.lo, self.hi = np.array([-2.5, -2.0, 0.0]), np.array([2.5, 2.0, 2.6])
         self.chain = SubmapChain(cfg.field)
         self.chain.add(Box(self.lo - 0.2, self.hi + 0.2))
-        self.opt = torch.optim.Adam(self.chain.parameters(), lr=cfg.mapping.lr)
+        self.opt = Adam(self.chain.parameters(), lr=cfg.mapping.lr)
         self.iters, self.points, self.trunc = iters, points, cfg.mapping.truncation_m
         self.rng = np.random.default_rng(seed)
         self.what = f"mcnd.field SubmapChain, preset {preset}"

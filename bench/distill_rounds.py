@@ -47,6 +47,7 @@ def main() -> None:
     from mcnd.data import open_sequence
     from mcnd.eval.recon import evaluate_mesh, load_geometry, sample_visible, visible_mask
     from mcnd.eval.trajectory import global_ate, read_trajectory
+    from mcnd.mapping.adam import Adam
 
     A, B = a.agent, 3 - a.agent
     swarm, scene = a.work / "swarm", next(a.work.glob("scene_*"))
@@ -69,7 +70,7 @@ def main() -> None:
         class FreshAdam(Fusion):
             def _optimizer(self, chain):
                 enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
-                return torch.optim.Adam(enc, lr=self.lr)
+                return Adam(enc, lr=self.lr)
 
         cls = FreshAdam
     fusion = cls.from_config(cfg, intr, seed=A)

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from mcnd.collab.region import OverlapRegion
+from mcnd.mapping.adam import Adam
 
 Query = Callable[..., object]
 
@@ -123,7 +124,7 @@ def distill_loss(
 def distill_round(
     own: Query,
     peer: Query,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam,
     region: OverlapRegion,
     renderer,
     truncation_m: float,
@@ -134,13 +135,12 @@ def distill_round(
     own_loss_fn: Callable[[], torch.Tensor] | None = None,
     band_m: float = 0.05,
     device: torch.device | str = "cpu",
-    scheduler=None,
 ) -> DistillResult:
     """`iters` steps of the own parameters on L (+ the own data loss), bounded in time by iters.
 
     Region points are drawn anew every step (n_points, within band_m of the region's
     voxels); rays_fn gives a fresh batch of own keyframe rays, own_loss_fn the own
-    data loss (both optional); scheduler: stepped after every optimizer step."""
+    data loss (both optional)."""
     t0 = time.perf_counter()
     probe = torch.as_tensor(region.sample(4096, np.random.default_rng(0), 0.0), dtype=torch.float32)
     probe = probe.to(device)
@@ -158,8 +158,6 @@ def distill_round(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        if scheduler is not None:
-            scheduler.step()
         first = first or terms
         last = terms
     after = disagreement_cm(own, peer, probe, truncation_m)

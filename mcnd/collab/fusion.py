@@ -40,6 +40,7 @@ import torch
 from mcnd.collab.align import rigid_error
 from mcnd.collab.distill import DistillResult, FrameQuery, distill_round
 from mcnd.collab.region import OverlapRegion, backproject_depths, field_rows, overlap_region
+from mcnd.mapping.adam import Adam
 
 
 @dataclass
@@ -138,7 +139,7 @@ class Fusion:
         self._regions: dict[int, OverlapRegion] = {}  # the last round's region per peer
         self.peers: dict[int, PeerField] = {}
         self.rounds: list[FusionRound] = []
-        self._opt: tuple[tuple[int, ...], torch.optim.Optimizer, object] | None = None
+        self._opt: tuple[tuple[int, ...], Adam] | None = None
 
     # ---- what arrives from the peer ----------------------------------------------------
 
@@ -283,7 +284,7 @@ class Fusion:
                 # no forgetting: the own data loss on rays of all own keyframes
                 w = self.own_weight
                 own_loss_fn = lambda: w * self._own_loss(own_q, renderer, store, dev)  # noqa: E731
-            opt, sched = self._optimizer(chain)
+            opt = self._optimizer(chain)
             res = distill_round(
                 own_q,
                 peer_q,
@@ -297,7 +298,6 @@ class Fusion:
                 rays_fn=rays_fn,
                 own_loss_fn=own_loss_fn,
                 device=dev,
-                scheduler=sched,
             )
         pf._ref, pf.changed = _param_vector(pf.chain), 0.0
         self._last_round[peer] = self.clock()
@@ -306,24 +306,21 @@ class Fusion:
         self.rounds.append(rnd)
         return rnd
 
-    def _optimizer(self, chain):
+    def _optimizer(self, chain) -> Adam:
         """Adam on the own chain's encodings, kept from round to round (its moments are
         what scale a step: a fresh Adam moves every entry with any gradient by about lr
         at its first steps); a new one when the parameters changed (a submap was added,
         a field reloaded). Only the encodings (tri-plane cells, hash entries): they are
         spatial, so the overlap's points move the overlap; the decoders are shared by
         the whole field and stepping them moved every surface (own accuracy 0.67 -> 2.5
-        cm in a round). Returns it and its step-size schedule: a new Adam's first
-        warmup_steps steps ramp linearly up to lr (its first steps move every entry with a
-        gradient by about lr, whatever the gradient's size)."""
+        cm in a round). Its first warmup_steps steps ramp linearly up to lr (a new Adam's
+        first steps move every entry with a gradient by about lr, whatever the
+        gradient's size)."""
         enc = [p for f in chain.fields for p in f.encoding_parameters() if p.requires_grad]
         key = tuple(id(p) for p in enc)
         if self._opt is None or self._opt[0] != key:
-            opt = torch.optim.Adam(enc, lr=self.lr)
-            n = max(1, self.warmup_steps)
-            sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min(1.0, (k + 1) / n))
-            self._opt = (key, opt, sched)
-        return self._opt[1], self._opt[2]
+            self._opt = (key, Adam(enc, lr=self.lr, warmup_steps=max(1, self.warmup_steps)))
+        return self._opt[1]
 
     def focus(self, peer: int, chain) -> dict[str, np.ndarray] | None:
         """The own chain's parameter rows (state() names -> (n_rows,) bool) that carry the

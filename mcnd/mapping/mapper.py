@@ -26,6 +26,7 @@ import torch
 from mcnd.field.bounds import backproject
 from mcnd.field.hybrid import SubmapChain
 from mcnd.geometry import se3
+from mcnd.mapping.adam import Adam
 from mcnd.mapping.keyframes import KeyframeStore
 from mcnd.mapping.losses import LossTerms, LossWeights, mapping_loss
 from mcnd.render.rays import pixel_rays
@@ -82,13 +83,13 @@ class Mapper:
         self.optimize_poses, self.pose_lr = optimize_poses, pose_lr
         self.local = bool(local)
         self.gen = torch.Generator().manual_seed(seed)
-        self._opts: dict[int, torch.optim.Optimizer] = {}
-        self._beta_opt: torch.optim.Optimizer | None = None
+        self._opts: dict[int, Adam] = {}
+        self._beta_opt: Adam | None = None
         self.loss_level: float | None = None  # running mean of keyframes' first losses
         self.total_iters = 0
         self.last_terms: LossTerms | None = None
 
-    def _optimizer(self, submap: int) -> torch.optim.Optimizer:
+    def _optimizer(self, submap: int) -> Adam:
         if submap not in self._opts:
             f = self.chain.fields[submap]
             enc, dec = f.encoding_parameters(), f.decoder_parameters()
@@ -97,14 +98,12 @@ class Mapper:
                 groups.append({"params": enc, "lr": self.lr})
             # fused: one kernel over all tensors (CPU too), 5x faster than foreach for
             # the hash tables, whose every entry Adam moves each step
-            self._opts[submap] = torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
+            self._opts[submap] = Adam(groups, betas=(0.9, 0.99), fused=True)
         return self._opts[submap]
 
-    def _beta_optimizer(self) -> torch.optim.Optimizer:
+    def _beta_optimizer(self) -> Adam:
         if self._beta_opt is None:
-            self._beta_opt = torch.optim.Adam(
-                [self.renderer.log_beta], lr=self.decoder_lr, betas=(0.9, 0.99)
-            )
+            self._beta_opt = Adam([self.renderer.log_beta], lr=self.decoder_lr, betas=(0.9, 0.99))
         return self._beta_opt
 
     def reset_optimizers(self, submap: int | None = None) -> None:
@@ -184,7 +183,7 @@ class Mapper:
         pose_opt = None
         if self.optimize_poses and kf_poses is not None and len(self.store) > 1:
             xi = torch.zeros(len(self.store), 6, device=self.device, requires_grad=True)
-            pose_opt = torch.optim.Adam([xi], lr=self.pose_lr)
+            pose_opt = Adam([xi], lr=self.pose_lr)
         fixed = torch.ones(len(self.store), 1, device=self.device)
         if len(self.store):
             fixed[0] = 0  # the first keyframe anchors the gauge

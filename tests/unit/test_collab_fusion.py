@@ -413,11 +413,10 @@ def test_a_new_distillation_optimiser_warms_up():
 
     chain = _tiny_chain(0)
     fu = Fusion(lambda: _tiny_chain(1), K, 80, 60, TRUNC, 3.0, lr=0.01, warmup_steps=4)
-    opt, sched = fu._optimizer(chain)
+    opt = fu._optimizer(chain)
     lrs = []
     for _ in range(6):
         lrs.append(opt.param_groups[0]["lr"])
         opt.step()
-        sched.step()
     assert lrs == pytest.approx([0.0025, 0.005, 0.0075, 0.01, 0.01, 0.01])
-    assert fu._optimizer(chain)[0] is opt  # kept from round to round: no second warm-up
+    assert fu._optimizer(chain) is opt  # kept from round to round: no second warm-up
