@@ -42,7 +42,7 @@ PARTS: list[tuple[str, str]] = [
     ("mapping: hash grid encode", r"mcnd/field/hashgrid"),
     ("mapping: tri-planes, one-blob, MLPs", r"mcnd/field/"),
     ("mapping: ray sampling + compositing", r"mcnd/render/"),
-    ("mapping: optimiser step", r"torch/optim/"),
+    ("mapping: optimiser step", r"mcnd/mapping/adam"),
     ("mapping: keyframe store", r"mcnd/mapping/keyframes"),
     ("mapping: loop", r"mcnd/mapping/"),
     ("tracking: flow (DIS/LK)", r"mcnd/tracking/flow"),
