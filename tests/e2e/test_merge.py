@@ -27,6 +27,8 @@ def test_merge_covers_the_union(tiny_scene, tmp_path, capsys):
     for k in (1, 2):
         doc = {"agent": k, "component": [1, 2], "T_to_global": np.eye(4).tolist()}
         (run / f"agent{k}" / "frames.json").write_text(json.dumps(doc))
+    assert main(["merge", str(run), "--voxel", "0.04", "--threads", "-1"]) == 2
+    assert "--threads" in capsys.readouterr().err
     assert main(["merge", str(run), "--voxel", "0.04"]) == 0
     assert "agents 1, 2" in capsys.readouterr().out
     seqs = [open_sequence(tiny_scene / f"agent{k}") for k in (1, 2)]
