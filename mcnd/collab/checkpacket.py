@@ -133,12 +133,17 @@ def extract_features(
     cloud_points: int = 1000,
     target_points: int = 4000,
     normal_px: int | None = None,
+    contrast: float = 0.04,
+    min_contrast: float = 0.01,
 ) -> KeyframeFeatures:
     """Check features of one RGB-D keyframe.
 
     rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = invalid). SIFT on
-    the grey image upsampled 2x; keypoints without valid depth are dropped
-    and the max_features strongest kept; feature_dims 64 sums each pair of
+    the grey image upsampled 2x at SIFT's contrast threshold `contrast`
+    (OpenCV's default), again at min_contrast when fewer than max_features
+    keypoints with depth come out (weak texture: 16 instead of 150 on the
+    texture-0.3 room); keypoints without valid depth are dropped and the
+    max_features strongest kept; feature_dims 64 sums each pair of
     neighbouring orientation bins (half the bytes). The ICP grids' strides are
     chosen so that at most about cloud_points (the one that travels) and
     target_points (the own ICP target; 0: none) points remain; normals from
@@ -149,18 +154,21 @@ def extract_features(
     K = intrinsics.K
     gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
     up = cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
-    sift = cv2.SIFT_create(nfeatures=4 * max_features)
-    kps, des = sift.detectAndCompute(up, None)
     h, w = depth.shape
-    if des is None or not kps:
-        uv = np.zeros((0, 2), np.float32)
-        des = np.zeros((0, 128), np.float32)
-        resp = np.zeros(0)
-    else:
-        uv = np.array([k.pt for k in kps], np.float64) / 2 - 0.25  # back to pixel centres
-        resp = np.array([k.response for k in kps])
-    d = smooth_depth_at(depth, uv)
-    keep = np.flatnonzero(d > 0)
+    for c in (contrast, min_contrast) if min_contrast < contrast else (contrast,):
+        sift = cv2.SIFT_create(nfeatures=4 * max_features, contrastThreshold=c)
+        kps, des = sift.detectAndCompute(up, None)
+        if des is None or not kps:
+            uv = np.zeros((0, 2), np.float32)
+            des = np.zeros((0, 128), np.float32)
+            resp = np.zeros(0)
+        else:
+            uv = np.array([k.pt for k in kps], np.float64) / 2 - 0.25  # back to pixel centres
+            resp = np.array([k.response for k in kps])
+        d = smooth_depth_at(depth, uv)
+        keep = np.flatnonzero(d > 0)
+        if len(keep) >= max_features:
+            break
     keep = keep[np.argsort(-resp[keep], kind="stable")][:max_features]
     uv, d, des = uv[keep], d[keep], des[keep]
     if feature_dims == 64:
@@ -208,6 +216,13 @@ class CheckThresholds:
     point-to-plane residual; min_icp_fitness: share of the ICP cloud with a
     correspondence; max_icp_shift_m / max_icp_shift_deg: how far ICP may move
     away from the RANSAC estimate (a larger jump means the two disagree).
+    weak_min_inliers: fewer RANSAC inliers than min_inliers (but this many) still pass
+    when the dense ICP verifies the pair: ICP fitness >= weak_min_fitness (a third of
+    the peer's cloud on the own surfaces), and the inliers agree with ICP's motion as on
+    the strong path; ICP may then move up to weak_max_icp_shift_m / _deg from RANSAC
+    (a few inliers on one patch leave RANSAC's rotation loose: 5-27 cm off on the
+    texture-0.3 room, which ICP brings to under 1 cm). No non-overlapping pair of the
+    bench's rooms reached 5 inliers (at most 3; see the note).
     """
 
     ransac_m: float = 0.03
@@ -219,6 +234,10 @@ class CheckThresholds:
     max_icp_shift_m: float = 0.05
     max_icp_shift_deg: float = 3.0
     anchor_weight: float = 1.0
+    weak_min_inliers: int = 5
+    weak_min_fitness: float = 0.3
+    weak_max_icp_shift_m: float = 0.3
+    weak_max_icp_shift_deg: float = 10.0
 
 
 @dataclass
@@ -227,7 +246,8 @@ class CheckOutcome:
 
     T_ab (4, 4) maps b's camera frame into a's; matches: putative feature
     matches; inliers: RANSAC inliers; rmse_m: their residual; icp_rmse_m,
-    icp_fitness: of the refinement; accepted and the reason when not.
+    icp_fitness: of the refinement; accepted and the reason when not; weak: fewer than
+    min_inliers RANSAC inliers (accepted only on the weak path's ICP gates).
     """
 
     T_ab: np.ndarray
@@ -238,6 +258,7 @@ class CheckOutcome:
     icp_fitness: float
     accepted: bool
     reason: str = ""
+    weak: bool = False
 
 
 def verify_pair(
@@ -251,7 +272,10 @@ def verify_pair(
 
     Returns the outcome with T_ab (b's camera frame -> a's) and the reason of a
     rejection: too few matches or inliers, a low inlier ratio, an ICP that
-    diverges from RANSAC, a high ICP residual or a low ICP overlap.
+    diverges from RANSAC, a high ICP residual or a low ICP overlap. With
+    weak_min_inliers..min_inliers - 1 inliers (weak texture, strong noise) the
+    check takes the weak path: ICP may move further from RANSAC's loose start,
+    and must then find at least weak_min_fitness of b's cloud on a's surfaces.
     """
     eye = np.eye(4)
     m = match_features(a.features, b.features)
@@ -260,9 +284,10 @@ def verify_pair(
     src = b.points[m[:, 1]].astype(np.float64)
     dst = a.points[m[:, 0]].astype(np.float64)
     r = ransac_rigid(src, dst, thr.ransac_m, rng)
-    if r is None or r.n_inliers < thr.min_inliers:
+    if r is None or r.n_inliers < min(thr.weak_min_inliers, thr.min_inliers):
         n = 0 if r is None else r.n_inliers
         return CheckOutcome(eye, len(m), n, 0.0, 0.0, 0.0, False, "too few inliers")
+    weak = r.n_inliers < thr.min_inliers
     if r.n_inliers < thr.min_inlier_ratio * len(m):
         return CheckOutcome(r.T, len(m), r.n_inliers, r.rmse_m, 0, 0, False, "low inlier ratio")
     a_cloud, a_normals = a.icp_target()
@@ -277,9 +302,11 @@ def verify_pair(
         inl_err = np.linalg.norm(transform(T, src[r.inliers]) - dst[r.inliers], axis=1)
         out = CheckOutcome(
             T, len(m), r.n_inliers, float(np.sqrt((inl_err**2).mean())), icp.rmse_m,
-            icp.fitness, False,
+            icp.fitness, False, weak=weak,
         )  # fmt: skip
-        if dt > thr.max_icp_shift_m or dr > thr.max_icp_shift_deg:
+        max_dt = thr.weak_max_icp_shift_m if weak else thr.max_icp_shift_m
+        max_dr = thr.weak_max_icp_shift_deg if weak else thr.max_icp_shift_deg
+        if dt > max_dt or dr > max_dr:
             out.reason = "ICP moved away from RANSAC"
         elif icp.rmse_m > thr.max_icp_rmse_m:
             out.reason = "ICP residual too high"
@@ -287,11 +314,14 @@ def verify_pair(
             out.reason = "ICP overlap too low"
         elif out.rmse_m > thr.ransac_m:
             out.reason = "inliers disagree with ICP"
+        elif weak and icp.fitness < thr.weak_min_fitness:
+            out.reason = "too few inliers for this ICP overlap"
         else:
             out.accepted = True
         return out
     T = kabsch(src[r.inliers], dst[r.inliers])
-    return CheckOutcome(T, len(m), r.n_inliers, r.rmse_m, 0.0, 0.0, False, "no ICP cloud")
+    reason = "too few inliers" if weak else "no ICP cloud"
+    return CheckOutcome(T, len(m), r.n_inliers, r.rmse_m, 0.0, 0.0, False, reason, weak=weak)
 
 
 def to_packet(

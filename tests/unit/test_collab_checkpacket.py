@@ -151,3 +151,77 @@ def test_a_forged_packet_is_rejected(seqs):
     # identity motion, not a jump anywhere
     out = verify_pair(a, a, CheckThresholds(), rng)
     assert out.accepted and rigid_error(out.T_ab, np.eye(4))[0] < 1e-3
+
+
+@pytest.fixture(scope="module")
+def weak_seqs(synth_scene):
+    """Weak texture (contrast 0.3): SIFT at OpenCV's default contrast threshold finds a
+    few dozen keypoints a frame. Overlap 0.5 for overlapping pairs; the same room at
+    overlap 0.3 for pairs that share nothing."""
+    near = synth_scene(texture=0.3, overlap=0.5, seed=2)
+    apart = synth_scene(texture=0.3, overlap=0.3, seed=2)
+    return [(open_sequence(d / "agent1"), open_sequence(d / "agent2")) for d in (near, apart)]
+
+
+def _wire(seq, j, **kw):
+    from mcnd.collab.checkpacket import from_packet, to_packet
+
+    f = seq.frame(j)
+    x = extract_features(f.rgb, f.depth, seq.intrinsics, **kw)
+    return from_packet(to_packet(x, request_id=0, kf_id=j, intrinsics=seq.intrinsics, pose=f.pose))
+
+
+def test_weak_texture_keyframes_register_to_the_gt_motion(weak_seqs):
+    """SIFT again at a lower contrast threshold when a frame has few keypoints, and the
+    weak path (5..11 RANSAC inliers, accepted on the dense ICP's overlap): the pairs
+    register within 2 cm / 1 deg; the former features and thresholds accept none."""
+    s1, s2 = weak_seqs[0]
+    old_thr = CheckThresholds(weak_min_inliers=12)
+    weak = 0
+    for i, j in ((16, 8), (16, 10), (18, 8), (20, 6), (14, 0), (10, 28)):
+        fa = s1.frame(i)
+        T_gt = np.linalg.inv(fa.pose) @ s2.frame(j).pose
+        a0 = extract_features(fa.rgb, fa.depth, s1.intrinsics, min_contrast=0.04)
+        assert len(a0.points) < 60  # weak texture: few keypoints at the default threshold
+        old = verify_pair(a0, _wire(s2, j, min_contrast=0.04), old_thr, np.random.default_rng(0))
+        assert not old.accepted, (i, j, old)
+        a = extract_features(fa.rgb, fa.depth, s1.intrinsics)
+        assert len(a.points) == 150
+        out = verify_pair(a, _wire(s2, j), CheckThresholds(), np.random.default_rng(0))
+        dt, dr = rigid_error(out.T_ab, T_gt)
+        assert out.accepted and dt <= 0.02 and dr <= 1.0, (i, j, dt, dr, out)
+        weak += out.weak
+    assert weak >= 2
+
+
+def test_the_weak_path_needs_the_dense_overlap(weak_seqs):
+    """A weak pair's sparse features (10 RANSAC inliers) with a peer cloud of which a fifth
+    is the pair's own and the rest a frame elsewhere: ICP then finds 8 % of the cloud on
+    the own surfaces, enough for the strong path's gate (5 %) but not the weak path's
+    (30 %): rejected, and accepted without that gate."""
+    s1, s2 = weak_seqs[0]
+    fa = s1.frame(16)
+    a = extract_features(fa.rgb, fa.depth, s1.intrinsics)
+    b, far = _wire(s2, 8), _wire(s2, 28)
+    out = verify_pair(a, b, CheckThresholds(), np.random.default_rng(0))
+    assert out.accepted and out.weak and out.icp_fitness >= 0.3
+    k = np.random.default_rng(0).permutation(len(b.cloud))[: len(b.cloud) // 5]
+    mixed = KeyframeFeatures(
+        b.keypoints, b.points, b.features, np.concatenate([b.cloud[k], far.cloud]),
+        np.concatenate([b.normals[k], far.normals]),
+    )  # fmt: skip
+    out = verify_pair(a, mixed, CheckThresholds(), np.random.default_rng(0))
+    assert not out.accepted and out.weak and 0.05 < out.icp_fitness < 0.3, out
+    no_gate = CheckThresholds(weak_min_fitness=0.0)
+    assert verify_pair(a, mixed, no_gate, np.random.default_rng(0)).accepted
+
+
+def test_weak_texture_keyframes_that_share_nothing_are_rejected(weak_seqs):
+    """Pairs with no GT overlap (bench.checks.gt_overlap under 1 %) that have the most
+    putative matches among such pairs of the weak-texture room."""
+    s1, s2 = weak_seqs[1]
+    for i, j in ((28, 12), (24, 12), (24, 14), (24, 18), (28, 20), (8, 12), (26, 22)):
+        fa = s1.frame(i)
+        a = extract_features(fa.rgb, fa.depth, s1.intrinsics)
+        out = verify_pair(a, _wire(s2, j), CheckThresholds(), np.random.default_rng(0))
+        assert not out.accepted, (i, j, out)
