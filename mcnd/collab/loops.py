@@ -468,6 +468,7 @@ class LoopManager:
                 "icp_rmse_m": round(out.icp_rmse_m, 5),
                 "icp_fitness": round(out.icp_fitness, 4),
                 "accepted": out.accepted,
+                "weak": out.weak,
                 "reason": out.reason,
                 "t_s": round(self.clock() - self.t0, 3),
             }
