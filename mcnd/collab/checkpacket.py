@@ -215,9 +215,10 @@ class CheckThresholds:
     putative matches; icp_max_dist_m: ICP correspondence gate; max_icp_rmse_m:
     point-to-plane residual; min_icp_fitness: share of the ICP cloud with a
     correspondence; max_icp_shift_m / max_icp_shift_deg: how far ICP may move
-    away from the RANSAC estimate (a larger jump means the two disagree).
+    away from the RANSAC estimate (further: the weak path below).
     weak_min_inliers: fewer RANSAC inliers than min_inliers (but this many) still pass
-    when the dense ICP verifies the pair: ICP fitness >= weak_min_fitness (a third of
+    when the dense ICP verifies the pair (and so does a pair whose ICP moves beyond
+    max_icp_shift: the weak path): ICP fitness >= weak_min_fitness (a third of
     the peer's cloud on the own surfaces), and the inliers agree with ICP's motion as on
     the strong path; ICP may then move up to weak_max_icp_shift_m / _deg from RANSAC
     (a few inliers on one patch leave RANSAC's rotation loose: 5-27 cm off on the
@@ -247,7 +248,8 @@ class CheckOutcome:
     T_ab (4, 4) maps b's camera frame into a's; matches: putative feature
     matches; inliers: RANSAC inliers; rmse_m: their residual; icp_rmse_m,
     icp_fitness: of the refinement; accepted and the reason when not; weak: fewer than
-    min_inliers RANSAC inliers (accepted only on the weak path's ICP gates).
+    min_inliers RANSAC inliers or ICP beyond max_icp_shift from RANSAC (accepted only on
+    the weak path's ICP gates).
     """
 
     T_ab: np.ndarray
@@ -273,9 +275,10 @@ def verify_pair(
     Returns the outcome with T_ab (b's camera frame -> a's) and the reason of a
     rejection: too few matches or inliers, a low inlier ratio, an ICP that
     diverges from RANSAC, a high ICP residual or a low ICP overlap. With
-    weak_min_inliers..min_inliers - 1 inliers (weak texture, strong noise) the
-    check takes the weak path: ICP may move further from RANSAC's loose start,
-    and must then find at least weak_min_fitness of b's cloud on a's surfaces.
+    weak_min_inliers..min_inliers - 1 inliers (weak texture, strong noise), or
+    when ICP moves more than max_icp_shift from RANSAC's start, the check takes
+    the weak path: ICP may move up to weak_max_icp_shift from that start, and
+    must then find at least weak_min_fitness of b's cloud on a's surfaces.
     """
     eye = np.eye(4)
     m = match_features(a.features, b.features)
@@ -300,13 +303,13 @@ def verify_pair(
         T = icp.T
         dt, dr = rigid_error(T, r.T)
         inl_err = np.linalg.norm(transform(T, src[r.inliers]) - dst[r.inliers], axis=1)
+        # a loose RANSAC start (more than max_icp_shift from ICP) takes the weak path too
+        weak = weak or dt > thr.max_icp_shift_m or dr > thr.max_icp_shift_deg
         out = CheckOutcome(
             T, len(m), r.n_inliers, float(np.sqrt((inl_err**2).mean())), icp.rmse_m,
             icp.fitness, False, weak=weak,
         )  # fmt: skip
-        max_dt = thr.weak_max_icp_shift_m if weak else thr.max_icp_shift_m
-        max_dr = thr.weak_max_icp_shift_deg if weak else thr.max_icp_shift_deg
-        if dt > max_dt or dr > max_dr:
+        if dt > thr.weak_max_icp_shift_m or dr > thr.weak_max_icp_shift_deg:
             out.reason = "ICP moved away from RANSAC"
         elif icp.rmse_m > thr.max_icp_rmse_m:
             out.reason = "ICP residual too high"
@@ -315,7 +318,7 @@ def verify_pair(
         elif out.rmse_m > thr.ransac_m:
             out.reason = "inliers disagree with ICP"
         elif weak and icp.fitness < thr.weak_min_fitness:
-            out.reason = "too few inliers for this ICP overlap"
+            out.reason = "weak inliers and too little ICP overlap"
         else:
             out.accepted = True
         return out

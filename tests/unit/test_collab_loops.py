@@ -110,12 +110,12 @@ def test_two_agents_register_and_agree_on_agent_1s_frame(agents):
     doc = b.frames_doc()
     assert doc["registered"] and doc["component"] == [1, 2] and doc["edges"]
     assert doc["counts"]["verified_peers"] == [1]
-    # the log says which checks took the weak path (fewer inliers than min_inliers)
+    # the log says which checks took the weak path (at least those under min_inliers)
     thr = LoopParams().thresholds
     accepted = [rec for rec in a.log + b.log if rec["accepted"]]
     assert accepted
     for rec in accepted:
-        assert rec["weak"] == (rec["inliers"] < thr.min_inliers), rec
+        assert rec["weak"] or rec["inliers"] >= thr.min_inliers, rec
 
 
 def test_lost_messages_are_retried_and_repeats_are_idempotent(agents):
