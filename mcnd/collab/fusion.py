@@ -30,6 +30,7 @@ distils one final round.
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -499,10 +500,22 @@ class BudgetVerdict:
     reason: str  # "sent", "budget" (would pass the run's budget), "still" (overlap did not move)
 
 
+def field_submaps(state: dict[str, np.ndarray]) -> int:
+    """How many submaps a field's state dict holds (keys ``submap<k>.<name>``); 1 if none."""
+    ks = {k.split(".", 1)[0] for k in state if re.match(r"submap\d+\.", k)}
+    return max(len(ks), 1)
+
+
 class WeightsBudget:
     """The weights bytes this agent may send ONE peer over the whole run, and when.
 
-    budget_bytes (0: no budget): what the run may spend on this peer's weights replies.
+    budget_bytes (0: no budget): what the run may spend on this peer's weights replies,
+    per submap of this agent's field (`units`, the most submaps served so far, set by
+    budgeted_reply): a peer's global map needs the whole last field at least once, and a
+    field that opened a second submap maps twice the space. With the budget for one
+    submap whatever the chain, a two-submap field never fitted: in the 4-agent soak
+    (600 frames, 850 kB) agent 4's final snapshot was 1.03 MB even at 4x its step, and
+    all 54 of its peers' queries were held back for the whole run (0 replies).
     While SLAM runs, a reply goes only when it fits with `reserve` bytes left for the
     final map (the peer's global map needs this agent's last field; reserve: the size of
     a full snapshot of it, the caller's estimate) and, for a delta, when the rows that
@@ -514,6 +527,7 @@ class WeightsBudget:
 
     def __init__(self, budget_bytes: int = 0, min_overlap_change: float = 0.0):
         self.budget_bytes = max(int(budget_bytes), 0)
+        self.units = 1  # submaps of the field served: the budget is budget_bytes per submap
         self.min_overlap_change = float(min_overlap_change)
         self.spent = 0
         self.held_back: dict[str, int] = {}
@@ -522,7 +536,15 @@ class WeightsBudget:
         self.lock = threading.Lock()  # one reply at a time: two could pass one check
 
     def left(self) -> float:
-        return float("inf") if not self.budget_bytes else self.budget_bytes - self.spent
+        return float("inf") if not self.budget_bytes else self.total() - self.spent
+
+    def total(self) -> int:
+        """The run's budget for this peer now: budget_bytes per submap served (0: none)."""
+        return self.budget_bytes * self.units
+
+    def grow(self, units: int) -> None:
+        """The field served has `units` submaps: the budget follows (it never shrinks)."""
+        self.units = max(self.units, int(units))
 
     def judge(
         self,
@@ -549,6 +571,7 @@ class WeightsBudget:
     def report(self) -> dict:
         return {
             "budget_bytes": self.budget_bytes,
+            "units": self.units,
             "spent_bytes": self.spent,
             "held_back": dict(self.held_back),
             "held_back_bytes": self.held_back_bytes,
@@ -577,6 +600,7 @@ def budgeted_reply(
     whole last field) at the encoder's step, then at `coarser` multiples of it: the
     first that fits. Returns (message, payload); the encoder is committed to what goes."""
     with budget.lock:
+        budget.grow(field_submaps(state))
         return _budgeted_reply(
             enc, budget, state, version, since, focus, final, to_bytes, reserve_margin, coarser
         )

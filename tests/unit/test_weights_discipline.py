@@ -231,6 +231,35 @@ def test_the_weights_budget_is_held_and_the_final_map_still_arrives():
     assert budget.spent == 0 and budget.held_back == {"budget": 1}
 
 
+def test_the_budget_is_per_submap_so_a_two_submap_field_still_reaches_its_peer():
+    """The 4-agent soak's agent 4 (#9, #11): its chain opened a second submap, its final
+    snapshot (1.03 MB at 4x its step) never fitted the 850 kB sized for one, and its peers
+    got none of its weights in the whole run. The budget is per submap of the field served:
+    a field of two, each of which fits the budget, goes at the end, within twice it."""
+    rng = np.random.default_rng(5)
+    one = _trained_weights(rng)
+    two = {f"submap{k}.{n}": _trained_weights(rng)[n] for k in (0, 1) for n in one}
+    mk = lambda: DeltaEncoder(skip_below=0.01, full_step=2.0**-7)  # noqa: E731
+    full_one = len(encode(mk().encode({f"submap0.{n}": v for n, v in one.items()}, 1, 0), 1, 1))
+    coarsest_two = len(encode(mk().encode(two, 1, 0, full=True, full_step=4 * 2.0**-7), 1, 1))
+    per_submap = int(1.1 * full_one)
+    assert coarsest_two > per_submap  # it never fitted a budget for one submap
+    enc, budget = mk(), WeightsBudget(per_submap)
+    held = None
+    for v in range(1, 3):  # while SLAM runs: the reserve for the final map holds it back
+        held = _reply(enc, budget, two, v, held, None, False)
+    assert held is None
+    held = _reply(enc, budget, two, 3, held, None, True)
+    assert held is not None and held.version == 3 and set(held.tensors) == set(two)
+    assert budget.spent <= 2 * per_submap
+    assert budget.units == 2 and budget.report()["units"] == 2
+    # a one-submap field keeps the budget as it was: held back where it does not fit
+    enc, budget = mk(), WeightsBudget(full_one // 4)
+    sub0 = {f"submap0.{n}": v for n, v in one.items()}
+    assert _reply(enc, budget, sub0, 1, None, None, True) is None
+    assert budget.spent == 0 and budget.report()["units"] == 1
+
+
 def _own_accuracy_cm(chain, trunc: float) -> float:
     """Mean |sdf| (cm) of a field on the floor z = 0 it observed (x, y in [-1.2, 1.2])."""
     g = np.random.default_rng(9)
