@@ -277,7 +277,7 @@ class FusionConfig:
     agree_cm: float = 0.8  # overlap disagreement (cm) at which fields agree: weight pulls back off
     pull_max_period_s: float = 60.0  # longest wait between weight pulls once fields agree (s)
     pull_small_bytes: int = 4096  # a weights reply this small: the peer rests, pulls back off
-    weights_budget_kb: float = 850.0  # weights bytes (kB) to one peer for the whole run (0: none)
+    weights_budget_kb: float = 850.0  # weights kB to one peer, whole run, per submap (0: none)
     send_min_overlap_change: float = 0.05  # a delta goes mid-run once the overlap rows moved this
 
     @classmethod
