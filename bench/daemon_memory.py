@@ -33,67 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.memory import malloc_mb, torch_storages  # noqa: E402
-
-
-def held_bytes(root: object, max_depth: int = 12, seen: set | None = None) -> int:
-    """Bytes of numpy arrays (their base buffers), torch storages and bytes objects
-    reachable from root through dicts, lists, tuples, sets, deques and objects' __dict__ /
-    __slots__ (modules, classes, functions and threads not followed); buffers in `seen`
-    (ids, shared across calls) are not counted again."""
-    import numpy as np
-    import torch
-
-    seen = set() if seen is None else seen
-    total, stack = 0, [(root, 0)]
-    while stack:
-        o, d = stack.pop()
-        if isinstance(o, np.ndarray):
-            b = o
-            while isinstance(b.base, np.ndarray):
-                b = b.base
-            if id(b) not in seen:
-                seen.add(id(b))
-                total += b.nbytes
-            continue
-        if isinstance(o, torch.Tensor):
-            try:
-                s = o.untyped_storage()
-            except Exception:
-                continue
-            key = ("t", s.data_ptr())
-            if key not in seen:
-                seen.add(key)
-                total += s.nbytes()
-            if o.grad is not None:
-                stack.append((o.grad, d))
-            continue
-        if isinstance(o, bytes | bytearray | memoryview):
-            if id(o) not in seen:
-                seen.add(id(o))
-                total += len(o)
-            continue
-        if d >= max_depth or id(o) in seen or isinstance(o, str | int | float | bool | type(None)):
-            continue
-        if (
-            isinstance(o, type | type(sys) | threading.Thread)
-            or callable(o)
-            and not hasattr(o, "__dict__")
-        ):
-            continue
-        seen.add(id(o))
-        if isinstance(o, dict):
-            stack.extend((v, d + 1) for v in list(o.values()))
-            stack.extend((k, d + 1) for k in list(o.keys()) if not isinstance(k, str | int))
-        elif isinstance(o, list | tuple | set | frozenset) or type(o).__name__ == "deque":
-            stack.extend((v, d + 1) for v in list(o))
-        else:
-            vs = getattr(o, "__dict__", None)
-            if isinstance(vs, dict):
-                stack.extend((v, d + 1) for v in list(vs.values()))
-            for name in getattr(type(o), "__slots__", ()):
-                if hasattr(o, name):
-                    stack.append((getattr(o, name), d + 1))
-    return total
+from mcnd.agent.memprobe import attribute_table, held_bytes  # noqa: E402, F401
 
 
 def rss_parts() -> str:
@@ -104,23 +44,6 @@ def rss_parts() -> str:
             if line.startswith(("RssAnon:", "RssFile:")):
                 got[line.split(":")[0]] = int(line.split()[1]) / 1024
     return f"anon {got.get('RssAnon', 0):.1f}, file {got.get('RssFile', 0):.1f}"
-
-
-def attribute_table(daemon) -> dict[str, int]:
-    """Bytes held under each attribute of the pipeline, its pose source, and the daemon
-    (the pipeline's first: a buffer reached from both counts under the pipeline)."""
-    seen: set = set()
-    out: dict[str, int] = {}
-    p = daemon.pipeline
-    for name, v in sorted(vars(p.pose_source).items()):
-        out[f"tracker.{name}"] = held_bytes(v, seen=seen)
-    for name, v in sorted(vars(p).items()):
-        if name != "pose_source":
-            out[f"pipeline.{name}"] = held_bytes(v, seen=seen)
-    for name, v in sorted(vars(daemon).items()):
-        if name != "pipeline":
-            out[f"daemon.{name}"] = held_bytes(v, seen=seen)
-    return out
 
 
 def main() -> None:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -37,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.scaling import agent_rows, launch_log, proc_sample, run_swarm, synth  # noqa: E402
+from mcnd.agent import memprobe  # noqa: E402
 
 WINDOW_S = 5.0
 
@@ -223,6 +225,41 @@ def report(doc: dict, warmup: int) -> None:
         )
 
 
+def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
+    """Per agent, the attributes whose held bytes grew most (memory.jsonl, --memory-every):
+    MB per 100 frames between the first sample at frame >= warmup and the last one."""
+    print("\n  held by attribute (memory.jsonl: buffers and Python objects), growth after"
+          " warm-up, MB / 100 frames, and MB at the last sample:")  # fmt: skip
+    for k in range(1, n + 1):
+        path = out / f"agent{k}" / "memory.jsonl"
+        if not path.is_file():
+            print(f"  {k:>5} no memory.jsonl")
+            continue
+        samples = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        rows = memprobe.growth(samples, warmup)
+        total = sum(r[1] for r in rows)
+        last = samples[-1] if samples else {}
+        walk = sum(x.get("walk_s", 0) for x in samples)
+        print(f"  agent {k}: {len(samples)} samples (frames {samples[0]['frame']}-{last['frame']},"
+              f" walks {walk:.1f} s), all attributes {total:+.2f} MB/100f,"
+              f" RSS {samples[0]['rss_mb']:.0f} -> {last['rss_mb']:.0f} MB")  # fmt: skip
+        cols = ("rss_mb", "rss_trimmed_mb", "rss_anon_mb", "malloc_used_mb", "malloc_free_mb",
+                "torch_live_mb", "held_mb", "py_objects", "os_threads")  # fmt: skip
+        have = [c for c in cols if c in last]
+        if have:  # what the RSS is made of, at each sample
+            print(f"      {'frame':>5} " + " ".join(f"{c.replace('_mb', ''):>14}" for c in have))
+            for x in samples:
+                print(f"      {x['frame']:>5} " + " ".join(f"{x.get(c, 0):>14}" for c in have))
+        for name, mb, now in rows[:top]:
+            print(f"      {name:52s} {mb:+7.3f} {now / 1e6:8.2f}")
+        run = [x for x in samples if not x.get("final")]
+        if run and last.get("final"):  # after the linger: what the peers' final state adds
+            a, b = run[-1]["held"], last["held"]
+            end = sorted(((b.get(k, 0) - a.get(k, 0), k) for k in {*a, *b}), reverse=True)
+            print("      after the linger (MB more than at the last sample while running): "
+                  + ", ".join(f"{k} {d / 1e6:+.1f}" for d, k in end[:5]))  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--agents", type=int, default=4)
@@ -236,6 +273,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_soak"))
     ap.add_argument("--json", type=Path, help="save the samples and figures here")
     ap.add_argument("--report", type=Path, metavar="JSON", help="only print a saved run's tables")
+    ap.add_argument("--memory-every", type=int, default=0, metavar="N",
+                    help="each daemon writes memory.jsonl by attribute every N frames (0: off)")  # fmt: skip
     a = ap.parse_args()
     if a.report is not None:
         report(json.loads(a.report.read_text()), a.warmup)
@@ -252,6 +291,8 @@ def main() -> None:
     def watch(proc):
         got.update(sample_daemons(proc, out, n, a.every, samples_log))
 
+    if a.memory_every > 0:  # the daemons inherit it (mcnd.agent.memprobe)
+        os.environ[memprobe.ENV] = str(a.memory_every)
     wall, load, rc = run_swarm(scene, out, n, a.budget, a.linger, a.sets, watch=watch)
     doc = {"agents": n, "frames": a.frames, "size": a.size, "budget": a.budget, "sets": a.sets,
            "wall_s": wall, "load": load, "launch_rc": rc,
@@ -260,6 +301,8 @@ def main() -> None:
     if a.json:  # first: the samples are kept even if the report fails
         a.json.write_text(json.dumps(doc, indent=1))
     report(doc, a.warmup)
+    if a.memory_every > 0:
+        memory_report(out, n, a.warmup)
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))
 

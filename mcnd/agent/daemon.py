@@ -68,6 +68,7 @@ from mcnd.agent.checkpoint import (
     save_json_atomic,
     save_npz_atomic,
 )
+from mcnd.agent.memprobe import MemoryProbe
 from mcnd.collab.endgame import EndGame
 from mcnd.data.frames import usable_frames
 from mcnd.net.inbox import Inbox, MiB
@@ -298,7 +299,10 @@ class Daemon:
         self.queries_answered = 0
         self.queries_empty = 0
         self.queries_held = 0  # weights replies held back by the budget or a still overlap
+        self._final_held: set[int] = set()  # peers told their final field does not fit
         self.rss_trimmed_mb: float | None = None  # RSS just after the last trim_heap: in use
+        # memory.jsonl by attribute every N frames with MCND_MEMORY_EVERY=N (a diagnostic)
+        self.memprobe = MemoryProbe.from_env(self.run_dir, os.environ)
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -415,6 +419,8 @@ class Daemon:
             self._set_state("lingering")
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
             self._linger()
+        if self.memprobe is not None:  # what is held at the end, peers' final state in
+            self._memory_sample(final=True)
         self._set_state("stopping")
         self.links.stopping()
         self.finished.set()
@@ -1221,6 +1227,13 @@ class Daemon:
         if out is None:  # held back (budget, or the overlap did not move): asked again later
             with self.lock:
                 self.queries_held += 1
+                warn = final and peer not in self._final_held
+                self._final_held.add(peer)
+            if warn:  # never silently: the peer's wait for this field is bounded, not met
+                log.warning("agent %d: the final field for agent %d does not fit its weights"
+                            " budget (%.0f kB left of %.0f kB, %d submap(s)): not sent",
+                            self.agent, peer, budget.left() / 1e3, budget.total() / 1e3,
+                            budget.units)  # fmt: skip
             req.finish()
             return
         payload = out[1]
@@ -1317,6 +1330,14 @@ class Daemon:
         trim_heap()
         self.rss_trimmed_mb = rss_mb()
 
+    def _memory_sample(self, final: bool = False) -> None:
+        try:
+            doc = self.memprobe.sample(self, self.progress.frame, self.elapsed(), final)
+            log.info("agent %d: memory.jsonl at frame %d (RSS %.0f MB, walk %.1f s)",
+                     self.agent, doc["frame"], doc["rss_mb"], doc["walk_s"])  # fmt: skip
+        except Exception:
+            log.exception("agent %d: memory probe", self.agent)
+
     def _report_loop(self) -> None:
         next_stats = 0.0
         while not self.finished.wait(self.report_period_s):
@@ -1324,6 +1345,8 @@ class Daemon:
                 self.write_reports(final=False)
                 if self.pipeline.mcfg.heap_trim_every > 0:  # the other threads' freed heap too
                     self._trim_heap()
+                if self.memprobe is not None and self.memprobe.due(self.progress.frame):
+                    self._memory_sample()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:

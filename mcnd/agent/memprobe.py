@@ -1,0 +1,271 @@
+"""Where a daemon's memory goes, by attribute (issue #11, soak).
+
+`held_bytes` walks an object graph and counts the numpy buffers, torch storages and
+bytes it reaches (each once), and with py=True the Python objects themselves
+(sys.getsizeof of each container, object and scalar: the links' send series, the
+peers' dicts of poses are lists and dicts, not arrays). `attribute_table` gives that
+per attribute of the pipeline, its tracker and the daemon, with the daemon's
+collaboration state (loops, fusion, links, records, endgame, inbox) split one or two
+levels further, what a daemon holds only with peers. `MemoryProbe` appends a table to
+the run folder's memory.jsonl every `every` frames: a soak daemon started with the
+environment variable MCND_MEMORY_EVERY=N (frames) does it (a diagnostic, off by
+default; bench/soak.py --memory-every N sets it and prints the growth by attribute).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+ENV = "MCND_MEMORY_EVERY"
+
+# the daemon's attributes split further: what it holds with peers
+SPLIT = ("loops", "fusion", "links", "records", "endgame", "inbox", "peers", "budgets",
+         "encoders")  # fmt: skip
+
+
+def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: bool = False) -> int:
+    """Bytes of numpy arrays (their base buffers), torch storages and bytes objects
+    reachable from root through dicts, lists, tuples, sets, deques and objects' __dict__ /
+    __slots__ (modules, classes, functions and threads not followed); buffers in `seen`
+    (ids, shared across calls) are not counted again. py: also sys.getsizeof of each
+    container, object and scalar reached (once each)."""
+    import numpy as np
+    import torch
+
+    seen = set() if seen is None else seen
+    total, stack = 0, [(root, 0)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, np.ndarray):
+            b = o
+            while isinstance(b.base, np.ndarray):
+                b = b.base
+            if id(b) not in seen:
+                seen.add(id(b))
+                total += b.nbytes
+            continue
+        if isinstance(o, torch.Tensor):
+            try:
+                s = o.untyped_storage()
+            except Exception:
+                continue
+            key = ("t", s.data_ptr())
+            if key not in seen:
+                seen.add(key)
+                total += s.nbytes()
+            if o.grad is not None:
+                stack.append((o.grad, d))
+            continue
+        if isinstance(o, bytes | bytearray | memoryview):
+            if id(o) not in seen:
+                seen.add(id(o))
+                total += len(o)
+            continue
+        if isinstance(o, str | int | float | bool | type(None)):
+            if py and id(o) not in seen:
+                seen.add(id(o))
+                total += sys.getsizeof(o)
+            continue
+        if d >= max_depth or id(o) in seen:
+            continue
+        if (
+            isinstance(o, type | type(sys) | threading.Thread)
+            or callable(o)
+            and not hasattr(o, "__dict__")
+        ):
+            continue
+        seen.add(id(o))
+        if py:
+            total += sys.getsizeof(o)
+        if isinstance(o, dict):
+            stack.extend((v, d + 1) for v in list(o.values()))
+            stack.extend((k, d + 1) for k in list(o.keys()) if py or not isinstance(k, str | int))
+        elif isinstance(o, list | tuple | set | frozenset) or type(o).__name__ == "deque":
+            stack.extend((v, d + 1) for v in list(o))
+        else:
+            vs = getattr(o, "__dict__", None)
+            if isinstance(vs, dict):
+                stack.extend((v, d + 1) for v in list(vs.values()))
+            for name in getattr(type(o), "__slots__", ()):
+                if hasattr(o, name):
+                    stack.append((getattr(o, name), d + 1))
+    return total
+
+
+def _objects(v: object) -> list[object] | None:
+    """The values of a dict whose values are all plain objects (records, links), else None."""
+    if isinstance(v, dict) and v and all(hasattr(x, "__dict__") for x in v.values()):
+        return list(v.values())
+    return None
+
+
+def _split(v: object, prefix: str, seen: set, out: dict, py: bool, depth: int) -> None:
+    """out[prefix.attr] per attribute of v (summed over the values of a dict of objects,
+    as prefix[*].attr), `depth` levels down; the rest of v under prefix itself."""
+    many = _objects(v)
+    if depth > 0 and many is not None:
+        for o in many:
+            for name, x in sorted(vars(o).items()):
+                key = f"{prefix}[*].{name}"
+                out[key] = out.get(key, 0) + held_bytes(x, seen=seen, py=py)
+        return
+    if depth > 0 and hasattr(v, "__dict__") and not isinstance(v, type | type(sys)):
+        for name, x in sorted(vars(v).items()):
+            sub = _objects(x)
+            if sub is not None and depth > 1:
+                _split(x, f"{prefix}.{name}", seen, out, py, depth - 1)
+            else:
+                out[f"{prefix}.{name}"] = held_bytes(x, seen=seen, py=py)
+        return
+    out[prefix] = out.get(prefix, 0) + held_bytes(v, seen=seen, py=py)
+
+
+def attribute_table(daemon, py: bool = False, split: tuple[str, ...] = ()) -> dict[str, int]:
+    """Bytes held under each attribute of the pipeline, its pose source, and the daemon
+    (the pipeline's first: a buffer reached from both counts under the pipeline); the
+    daemon's attributes named in `split` per their own attributes (two levels)."""
+    seen: set = set()
+    out: dict[str, int] = {}
+    p = daemon.pipeline
+    for name, v in sorted(vars(p.pose_source).items()):
+        out[f"tracker.{name}"] = held_bytes(v, seen=seen, py=py)
+    for name, v in sorted(vars(p).items()):
+        if name != "pose_source":
+            out[f"pipeline.{name}"] = held_bytes(v, seen=seen, py=py)
+    for name, v in sorted(vars(daemon).items()):
+        if name == "pipeline":
+            continue
+        if name in split:
+            _split(v, f"daemon.{name}", seen, out, py, 2)
+        else:
+            out[f"daemon.{name}"] = held_bytes(v, seen=seen, py=py)
+    return out
+
+
+def malloc_mb() -> tuple[float, float]:
+    """glibc's mallinfo2 over every arena: (MB handed out and not freed, mmapped chunks
+    included; MB free inside the arenas); (0, 0) without glibc."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+            "fordblks", "keepcost")]  # fmt: skip
+
+    try:
+        f = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return 0.0, 0.0
+    f.restype = MallInfo2
+    m = f()
+    return (m.uordblks + m.hblkhd) / 1e6, m.fordblks / 1e6
+
+
+def torch_live_mb() -> float:
+    """MB of the distinct torch storages alive in this process (through gc)."""
+    import torch
+
+    seen, total = set(), 0
+    with warnings.catch_warnings():  # isinstance on torch's deprecated module aliases
+        warnings.simplefilter("ignore")
+        for o in gc.get_objects():
+            try:
+                if isinstance(o, torch.Tensor):
+                    s = o.untyped_storage()
+                    if s.data_ptr() not in seen:
+                        seen.add(s.data_ptr())
+                        total += s.nbytes()
+            except Exception:
+                pass
+    return total / 1e6
+
+
+def proc_status() -> dict:
+    """RssAnon, RssFile (MB) and Threads of this process, from /proc/self/status."""
+    out = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                k = line.split(":")[0]
+                if k in ("RssAnon", "RssFile"):
+                    out[k.lower().replace("rss", "rss_") + "_mb"] = round(
+                        int(line.split()[1]) / 1024, 1
+                    )
+                elif k == "Threads":
+                    out["os_threads"] = int(line.split()[1])
+    except OSError:
+        pass
+    return out
+
+
+class MemoryProbe:
+    """A line of memory.jsonl every `every` frames: RSS before and after gc + malloc_trim,
+    RssAnon / RssFile, glibc's in-use and free heap, every live torch storage, counts of
+    Python objects and threads, and attribute_table (py=True, SPLIT) as held: {attribute:
+    bytes} (rows of 10 kB and more). The walk takes none of the daemon's locks: a sample
+    is a little blurred, not wrong."""
+
+    def __init__(self, path: Path, every: int):
+        self.path, self.every = Path(path), int(every)
+        self.next = self.every
+        self.path.unlink(missing_ok=True)
+
+    @classmethod
+    def from_env(cls, run_dir: Path, environ: dict) -> MemoryProbe | None:
+        every = int(environ.get(ENV, "0") or 0)
+        return cls(Path(run_dir) / "memory.jsonl", every) if every > 0 else None
+
+    def due(self, frame: int) -> bool:
+        return frame >= self.next
+
+    def sample(self, daemon, frame: int, t_s: float, final: bool = False) -> dict:
+        """One line; final: the sample after the linger (the peers' fields held)."""
+        from mcnd.agent.pipeline import rss_mb, trim_heap
+
+        t = time.perf_counter()
+        rss = rss_mb()
+        gc.collect()
+        trim_heap()
+        table = attribute_table(daemon, py=True, split=SPLIT)
+        used, free = malloc_mb()
+        doc = {
+            "frame": int(frame),
+            "final": bool(final),
+            "t_s": round(float(t_s), 2),
+            "rss_mb": round(rss, 1),
+            "rss_trimmed_mb": round(rss_mb(), 1),  # after gc and malloc_trim(0)
+            **proc_status(),
+            "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
+            "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
+            "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
+            "py_objects": len(gc.get_objects()),
+            "threads": threading.active_count(),
+            "keyframes": len(getattr(daemon, "my_kfs", ())),
+            "held_mb": round(sum(table.values()) / 1e6, 2),
+            "walk_s": round(time.perf_counter() - t, 2),
+            "held": {k: int(v) for k, v in sorted(table.items()) if v >= 10_000},
+        }
+        with open(self.path, "a") as f:
+            f.write(json.dumps(doc) + "\n")
+        while self.next <= frame:
+            self.next += self.every
+        return doc
+
+
+def growth(samples: list[dict], from_frame: int = 100) -> list[tuple[str, float, int]]:
+    """(attribute, MB per 100 frames, bytes at the last sample) from memory.jsonl samples at
+    frames >= from_frame, the final one (after the linger) left out: the change between
+    the first and the last such sample, largest growth first."""
+    s = [x for x in samples if x["frame"] >= from_frame and not x.get("final")]
+    if len(s) < 2 or s[-1]["frame"] <= s[0]["frame"]:
+        return []
+    a, b = s[0]["held"], s[-1]["held"]
+    span = (s[-1]["frame"] - s[0]["frame"]) / 100
+    rows = [(k, (b.get(k, 0) - a.get(k, 0)) / 1e6 / span, b.get(k, 0)) for k in {*a, *b}]
+    return sorted(rows, key=lambda r: -r[1])

@@ -1,0 +1,54 @@
+"""mcnd.agent.memprobe: the by-attribute memory table a soak daemon writes (#11)."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+
+from mcnd.agent.memprobe import MemoryProbe, attribute_table, growth, held_bytes
+
+
+def test_held_bytes_counts_each_buffer_once_and_python_objects_with_py():
+    a = np.zeros(1000, np.float64)
+    root = {"x": a, "y": a[10:], "z": [a]}
+    assert held_bytes(root) == 8000  # a view and a second reference: the base once
+    series = [[float(i), i * 1000] for i in range(1000)]  # a links' send series: no arrays
+    assert held_bytes(series) == 0
+    assert held_bytes(series, py=True) > 1000 * 56  # a list and a float each, at least
+
+
+def _daemon(n_peers: int, n_poses: int):
+    recs = {
+        p: SimpleNamespace(kf_poses={k: np.eye(4) for k in range(n_poses)}, msgs={"hello": 1})
+        for p in range(2, 2 + n_peers)
+    }
+    loops = SimpleNamespace(_served={(2, k): SimpleNamespace(pts=np.zeros(500)) for k in range(3)})
+    pipe = SimpleNamespace(pose_source=SimpleNamespace(kfs=[np.zeros(100)]), chain=np.zeros(10))
+    return SimpleNamespace(pipeline=pipe, records=recs, loops=loops, my_kfs={0: 1}, other=b"ab")
+
+
+def test_attribute_table_splits_the_collaboration_state_per_attribute():
+    d = _daemon(3, 10)
+    t = attribute_table(d, split=("records", "loops"))
+    assert t["tracker.kfs"] == 800 and t["pipeline.chain"] == 80 and t["daemon.other"] == 2
+    assert t["daemon.records[*].kf_poses"] == 3 * 10 * 16 * 8  # summed over the peers
+    assert t["daemon.loops._served[*].pts"] == 3 * 500 * 8
+    assert "daemon.records" not in t and "daemon.loops" not in t
+
+
+def test_the_probe_writes_samples_and_growth_ranks_what_grew(tmp_path):
+    probe = MemoryProbe.from_env(tmp_path, {"MCND_MEMORY_EVERY": "50"})
+    assert MemoryProbe.from_env(tmp_path, {}) is None
+    assert not probe.due(49) and probe.due(50)
+    for frame, n_poses in ((50, 100), (100, 100), (200, 600)):
+        probe.sample(_daemon(2, n_poses), frame, 1.0)
+    assert not probe.due(200) and probe.due(250)
+    samples = [json.loads(s) for s in (tmp_path / "memory.jsonl").read_text().splitlines()]
+    assert [s["frame"] for s in samples] == [50, 100, 200]
+    rows = growth(samples, from_frame=100)
+    name, mb_per_100, now = rows[0]
+    assert name == "daemon.records[*].kf_poses"
+    # 2 peers x 500 more 4x4 float64 poses, 128 B each plus its array and key objects
+    assert now >= 2 * 600 * 128 and 2 * 500 * 128 / 1e6 <= mb_per_100 <= 2 * 500 * 400 / 1e6
