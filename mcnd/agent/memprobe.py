@@ -232,15 +232,15 @@ class MemoryProbe:
         rss = rss_mb()
         gc.collect()
         trim_heap()
+        trimmed, status, (used, free) = rss_mb(), proc_status(), malloc_mb()  # before the walk
         table = attribute_table(daemon, py=True, split=SPLIT)
-        used, free = malloc_mb()
         doc = {
             "frame": int(frame),
             "final": bool(final),
             "t_s": round(float(t_s), 2),
             "rss_mb": round(rss, 1),
-            "rss_trimmed_mb": round(rss_mb(), 1),  # after gc and malloc_trim(0)
-            **proc_status(),
+            "rss_trimmed_mb": round(trimmed, 1),  # after gc and malloc_trim(0)
+            **status,
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
             "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
