@@ -273,6 +273,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mcnd_bench_soak"))
     ap.add_argument("--json", type=Path, help="save the samples and figures here")
     ap.add_argument("--report", type=Path, metavar="JSON", help="only print a saved run's tables")
+    ap.add_argument("--max-frames", type=int, default=0, metavar="N",
+                    help="run the first N frames of the --frames scene (0: all)")  # fmt: skip
     ap.add_argument("--memory-every", type=int, default=0, metavar="N",
                     help="each daemon writes memory.jsonl by attribute every N frames (0: off)")  # fmt: skip
     a = ap.parse_args()
@@ -293,8 +295,9 @@ def main() -> None:
 
     if a.memory_every > 0:  # the daemons inherit it (mcnd.agent.memprobe)
         os.environ[memprobe.ENV] = str(a.memory_every)
-    wall, load, rc = run_swarm(scene, out, n, a.budget, a.linger, a.sets, watch=watch)
-    doc = {"agents": n, "frames": a.frames, "size": a.size, "budget": a.budget, "sets": a.sets,
+    extra = ["--max-frames", str(a.max_frames)] if a.max_frames > 0 else []
+    wall, load, rc = run_swarm(scene, out, n, a.budget, a.linger, a.sets, watch=watch, extra=extra)
+    doc = {"agents": n, "frames": a.max_frames or a.frames, "size": a.size, "budget": a.budget, "sets": a.sets,
            "wall_s": wall, "load": load, "launch_rc": rc,
            "exit_codes": exit_codes(launch_log(out), n), "rows": agent_rows(scene, out, n, wall),
            "links": link_windows(out, n), "samples": got}  # fmt: skip
