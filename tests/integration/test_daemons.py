@@ -268,9 +268,10 @@ def test_two_daemons_register_from_their_own_frames(synth_scene, tmp_path):
             for r in rounds
         ), fu
         assert (run / f"agent{k}" / "global_mesh.ply").stat().st_size > 0
-        # the run's weights budget to the peer was held (held-back replies are counted)
+        # the run's weights budget to the peer was held (held-back replies are counted); it is
+        # budget_bytes per submap of the field served (units)
         b = read_json(run / f"agent{k}" / "peers" / "summary.json")["weights_budgets"][str(3 - k)]
-        assert 0 < b["spent_bytes"] <= b["budget_bytes"], b
+        assert b["units"] >= 1 and 0 < b["spent_bytes"] <= b["budget_bytes"] * b["units"], b
 
     # agent 1's live view (a Rerun recording): its camera in its own and the global frame,
     # its link rates by channel, the inter-agent loop edges
