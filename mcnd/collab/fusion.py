@@ -30,7 +30,6 @@ distils one final round.
 
 from __future__ import annotations
 
-import re
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -498,9 +497,10 @@ class BudgetVerdict:
 
 
 def field_submaps(state: dict[str, np.ndarray]) -> int:
-    """How many submaps a field's state dict holds (keys ``submap<k>.<name>``); 1 if none."""
-    ks = {k.split(".", 1)[0] for k in state if re.match(r"submap\d+\.", k)}
-    return max(len(ks), 1)
+    """How many submaps a field's state dict holds (SubmapChain.state's layout); 1 if none."""
+    from mcnd.field.hybrid import SubmapChain
+
+    return max(len(SubmapChain.state_submaps(state)), 1)
 
 
 class WeightsBudget:

@@ -259,11 +259,15 @@ class SubmapChain(nn.Module):
                 out[f"submap{k}.{name}"] = p.detach().cpu().float().numpy().copy()
         return out
 
+    @staticmethod
+    def state_submaps(state: dict[str, np.ndarray]) -> list[int]:
+        """The submap indices a `state` dict holds (its keys ``submap<k>.<name>``), sorted."""
+        return sorted({int(n.split(".")[0][6:]) for n in state if n.startswith("submap")})
+
     def load_state(self, state: dict[str, np.ndarray]) -> None:
         """Inverse of `state`: rebuild submaps from their boxes, then load parameters."""
-        ks = sorted({int(n.split(".")[0][6:]) for n in state if n.startswith("submap")})
         self.boxes, self.fields = [], nn.ModuleList()
-        for k in ks:
+        for k in self.state_submaps(state):
             b = state[f"submap{k}.box"].astype(np.float64)
             self.add(Box(b[:3], b[3:]))
             sd = {
