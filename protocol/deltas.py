@@ -2,7 +2,9 @@
 
 The sender keeps, per peer, a *mirror*: the exact float32 reconstruction
 that peer holds (it applies every message it sends to the mirror with the
-same :func:`apply` the receiver runs, so both are bit-identical). A delta is
+same :func:`apply` the receiver runs, so both are bit-identical; a coarse
+snapshot's float16 tensors it keeps as float16, whose widening to float32 is
+exact: :func:`held_compact`). A delta is
 ``current - mirror``, quantised blockwise (int8 with one float32 scale per
 ``block`` values, or float16 of the value/scale): what quantisation drops
 stays in ``current - mirror`` and is sent in the next round. That is error
@@ -149,7 +151,11 @@ def apply(
             )
     tensors = state.tensors if inplace else dict(state.tensors)
     for e in msg.entries:
-        t = tensors[e.name] if inplace else tensors[e.name].copy()
+        t = tensors[e.name]
+        if t.dtype != np.float32:  # a sender's compact mirror (float16, exact): widened
+            t = t.astype(np.float32)
+        elif not inplace:
+            t = t.copy()
         rows = t.reshape(-1, e.row_len)
         change = _dequantise(e, msg.block).reshape(-1, e.row_len)
         if e.rows_kind == "all":
@@ -324,7 +330,7 @@ class DeltaEncoder:
 
     def _commit(self, msg: WeightsDelta | WeightsFull, base: WeightsState | None) -> None:
         if isinstance(msg, WeightsFull):
-            self._mirrors = {msg.version: apply(None, msg)}
+            self._mirrors = {msg.version: held_compact(msg)}
         elif msg.version != msg.base_version:
             self._mirrors = {base.version: base, msg.version: apply(base, msg)}
 
@@ -378,6 +384,22 @@ class DeltaEncoder:
             base_version=base.version, version=version, block=self.block, entries=entries
         )
         return msg, base
+
+
+def held_compact(msg: WeightsFull) -> WeightsState:
+    """What a peer holds after the full snapshot ``msg``, as the sender's mirror keeps it:
+    the message's float16 tensors (a coarse snapshot's large ones) as they are, since
+    widening a float16 to float32 is exact (what :func:`apply` does), the others as
+    float32 copies. Half the bytes of ``apply(None, msg)`` for the float16 tensors, the
+    same numbers: every reader widens (``current - held`` in numpy is float32, exactly
+    as against the float32 copy; :func:`apply` widens a tensor a delta changes)."""
+    return WeightsState(
+        version=msg.version,
+        tensors={
+            k: v if v.dtype == np.float16 else np.array(v, dtype=np.float32)
+            for k, v in msg.tensors.items()
+        },
+    )
 
 
 def _same_layout(held: dict[str, np.ndarray], current: dict[str, np.ndarray]) -> bool:

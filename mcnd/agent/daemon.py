@@ -420,7 +420,7 @@ class Daemon:
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
             self._linger()
         if self.memprobe is not None:  # what is held at the end, peers' final state in
-            self._memory_sample(final=True)
+            self._memory_sample(final=True, stage="linger")
         self._set_state("stopping")
         self.links.stopping()
         self.finished.set()
@@ -442,6 +442,8 @@ class Daemon:
                 self.write_global_mesh()
             except Exception:
                 log.exception("agent %d: final fusion / global_mesh.ply failed", self.agent)
+            if self.memprobe is not None:  # and after the last round (peers' chains built)
+                self._memory_sample(final=True, stage="end")
         self._set_state("failed" if failed else "done")
         self.write_reports(final=True)
         if self.view is not None:
@@ -1330,9 +1332,9 @@ class Daemon:
         trim_heap()
         self.rss_trimmed_mb = rss_mb()
 
-    def _memory_sample(self, final: bool = False) -> None:
+    def _memory_sample(self, final: bool = False, stage: str = "") -> None:
         try:
-            doc = self.memprobe.sample(self, self.progress.frame, self.elapsed(), final)
+            doc = self.memprobe.sample(self, self.progress.frame, self.elapsed(), final, stage)
             log.info("agent %d: memory.jsonl at frame %d (RSS %.0f MB, walk %.1f s)",
                      self.agent, doc["frame"], doc["rss_mb"], doc["walk_s"])  # fmt: skip
         except Exception:
@@ -1433,6 +1435,8 @@ class Daemon:
                 "queries_empty": self.queries_empty,
                 "queries_refused": self.queries_refused,
                 "queries_held": self.queries_held,
+                # of those, held back by the budget without an encode (WeightsBudget.can_skip)
+                "queries_held_unencoded": sum(b.skipped_encodes for b in self.budgets.values()),
                 "weights_budgets": {str(a): b.report() for a, b in self.budgets.items()},
                 "bad_unknown": self.bad_unknown,
                 "dropped_unknown": self.links.drops.counts(None),

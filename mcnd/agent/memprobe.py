@@ -14,6 +14,7 @@ default; bench/soak.py --memory-every N sets it and prints the growth by attribu
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import sys
@@ -33,7 +34,8 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
     """Bytes of numpy arrays (their base buffers), torch storages and bytes objects
     reachable from root through dicts, lists, tuples, sets, deques and objects' __dict__ /
     __slots__ (modules, classes, functions and threads not followed); buffers in `seen`
-    (ids, shared across calls) are not counted again. py: also sys.getsizeof of each
+    (keys shared across calls) are not counted again, and a buffer an array and a tensor
+    share (torch.from_numpy) is counted once: both are keyed by its address. py: also sys.getsizeof of each
     container, object and scalar reached (once each)."""
     import numpy as np
     import torch
@@ -46,8 +48,10 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
             b = o
             while isinstance(b.base, np.ndarray):
                 b = b.base
-            if id(b) not in seen:
-                seen.add(id(b))
+            # by address: a tensor made by torch.from_numpy shares the buffer (counted once)
+            key = ("buf", b.__array_interface__["data"][0]) if b.nbytes else ("np", id(b))
+            if key not in seen:
+                seen.add(key)
                 total += b.nbytes
             continue
         if isinstance(o, torch.Tensor):
@@ -55,7 +59,7 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
                 s = o.untyped_storage()
             except Exception:
                 continue
-            key = ("t", s.data_ptr())
+            key = ("buf", s.data_ptr()) if s.nbytes() else ("t", id(s))
             if key not in seen:
                 seen.add(key)
                 total += s.nbytes()
@@ -167,14 +171,38 @@ def malloc_mb() -> tuple[float, float]:
     return (m.uordblks + m.hblkhd) / 1e6, m.fordblks / 1e6
 
 
+@contextlib.contextmanager
+def no_thread_switch(hold_s: float = 100.0):
+    """While inside, the other threads of the process do not run (the switch interval at
+    hold_s; the calls inside must not block). gc.get_objects() returns tuples another
+    thread is still building (tuple(generator) resizes its tuple in place, which needs it
+    referenced once): a list of them alive across a thread switch made that thread fail
+    with "SystemError: Objects/tupleobject.c:927: bad argument to internal function" (a
+    4-daemon soak: a daemon's SLAM and net threads, during this probe's walk)."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(hold_s)
+    try:
+        time.sleep(0.02)  # the waits begun at the old interval run out
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
+def py_objects() -> int:
+    """Objects tracked by the garbage collector (none of another thread's tuples kept)."""
+    with no_thread_switch():
+        return len(gc.get_objects())
+
+
 def torch_live_mb() -> float:
     """MB of the distinct torch storages alive in this process (through gc)."""
     import torch
 
     seen, total = set(), 0
-    with warnings.catch_warnings():  # isinstance on torch's deprecated module aliases
+    with warnings.catch_warnings(), no_thread_switch():  # warnings: torch's module aliases
         warnings.simplefilter("ignore")
-        for o in gc.get_objects():
+        objs, o = gc.get_objects(), None
+        for o in objs:
             try:
                 if isinstance(o, torch.Tensor):
                     s = o.untyped_storage()
@@ -183,6 +211,7 @@ def torch_live_mb() -> float:
                         total += s.nbytes()
             except Exception:
                 pass
+        del objs, o  # before the other threads run again
     return total / 1e6
 
 
@@ -224,8 +253,10 @@ class MemoryProbe:
     def due(self, frame: int) -> bool:
         return frame >= self.next
 
-    def sample(self, daemon, frame: int, t_s: float, final: bool = False) -> dict:
-        """One line; final: the sample after the linger (the peers' fields held)."""
+    def sample(self, daemon, frame: int, t_s: float, final: bool = False, stage: str = "") -> dict:
+        """One line; final: a sample after the linger (the peers' fields held), stage
+        "linger" (the linger just ended) or "end" (after the last fusion round and the
+        global mesh: the peers' fields rebuilt for distillation too)."""
         from mcnd.agent.pipeline import rss_mb, trim_heap
 
         t = time.perf_counter()
@@ -237,6 +268,7 @@ class MemoryProbe:
         doc = {
             "frame": int(frame),
             "final": bool(final),
+            **({"stage": stage} if stage else {}),
             "t_s": round(float(t_s), 2),
             "rss_mb": round(rss, 1),
             "rss_trimmed_mb": round(trimmed, 1),  # after gc and malloc_trim(0)
@@ -244,7 +276,7 @@ class MemoryProbe:
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
             "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
-            "py_objects": len(gc.get_objects()),
+            "py_objects": py_objects(),
             "threads": threading.active_count(),
             "keyframes": len(getattr(daemon, "my_kfs", ())),
             "held_mb": round(sum(table.values()) / 1e6, 2),

@@ -52,7 +52,10 @@ class PeerField:
     version: int
     kf_poses: dict[int, np.ndarray] = field(default_factory=dict)  # peer frame
     changed: float = float("inf")  # relative change of its parameters since the last round
-    _ref: np.ndarray | None = None  # parameter vector at the last round
+    # the chain's parameter tensors at the last round (references, not a copy: a load
+    # builds new modules, so these are never written; once the chain holds the version of
+    # the last round they are its own tensors and cost nothing)
+    _ref: tuple[torch.Tensor, ...] | None = None
 
 
 def spaced_views(poses: np.ndarray, min_step_m: float, min_step_deg: float, max_views: int):
@@ -93,8 +96,18 @@ class FusionRound:
 
 
 def _param_vector(chain) -> np.ndarray:
+    return _flat(tuple(chain.parameters()))
+
+
+def _flat(tensors: tuple[torch.Tensor, ...]) -> np.ndarray:
+    """(N,) float32: the tensors flattened and concatenated, on the CPU."""
     with torch.no_grad():
-        return torch.cat([p.detach().reshape(-1).float().cpu() for p in chain.parameters()]).numpy()
+        return torch.cat([t.detach().reshape(-1).float().cpu() for t in tensors]).numpy()
+
+
+def _ref_of(chain) -> tuple[torch.Tensor, ...]:
+    """The chain's parameter tensors now, detached (sharing their storage)."""
+    return tuple(p.detach() for p in chain.parameters())
 
 
 class Fusion:
@@ -144,20 +157,27 @@ class Fusion:
     # ---- what arrives from the peer ----------------------------------------------------
 
     def set_peer_weights(self, peer: int, state: dict[str, np.ndarray], version: int) -> None:
-        """The peer's field state (SubmapChain.state() arrays) at `version`."""
+        """The peer's field state (SubmapChain.state() arrays) at `version`.
+
+        On a CPU chain the peer's field is built on the state's float32 arrays, not a copy
+        of them (SubmapChain.load_state share): the caller's received weights (the base its
+        next delta applies to) and the chain are one copy of the field; neither is written
+        in place (protocol.deltas.apply copies what a delta changes; the chain is only
+        queried, its parameters frozen)."""
         pf = self.peers.get(peer)
         if pf is None:
             pf = self.peers[peer] = PeerField(peer, self.make_chain(), version)
-        pf.chain.load_state({k: v for k, v in state.items() if k.startswith("submap")})
+        pf.chain.load_state({k: v for k, v in state.items() if k.startswith("submap")}, share=True)
         pf.chain.eval()
         for p in pf.chain.parameters():
             p.requires_grad_(False)
         pf.version = version
         vec = _param_vector(pf.chain)
-        if pf._ref is None or len(pf._ref) != len(vec):
+        ref = None if pf._ref is None else _flat(pf._ref)
+        if ref is None or len(ref) != len(vec):
             pf.changed = float("inf")
         else:
-            pf.changed = float(np.linalg.norm(vec - pf._ref) / (np.linalg.norm(pf._ref) + 1e-12))
+            pf.changed = float(np.linalg.norm(vec - ref) / (np.linalg.norm(ref) + 1e-12))
 
     def set_peer_keyframes(self, peer: int, poses: dict[int, np.ndarray]) -> None:
         """The peer's keyframe poses (peer frame), merged into what is known."""
@@ -299,7 +319,7 @@ class Fusion:
                 own_loss_fn=own_loss_fn,
                 device=dev,
             )
-        pf._ref, pf.changed = _param_vector(pf.chain), 0.0
+        pf._ref, pf.changed = _ref_of(pf.chain), 0.0
         self._last_round[peer] = self.clock()
         self._regions[peer] = reg
         rnd = FusionRound(peer, pf.version, len(reg), len(reg.own_kfs), len(reg.peer_kfs), res)
@@ -484,7 +504,7 @@ def overlap_change(
         if m.size * row != h.size:
             continue
         a = np.asarray(current[name], np.float32).reshape(-1, row)[m]
-        b = h.reshape(-1, row)[m]
+        b = h.reshape(-1, row)[m].astype(np.float32, copy=False)  # a float16 mirror: exact
         num += float(np.sum((a - b) ** 2))
         den += float(np.sum(b**2))
     return float(np.sqrt(num / den)) if den > 0 else float("inf")
@@ -520,15 +540,35 @@ class WeightsBudget:
     holds: a new round would change little otherwise. Once SLAM is over (final), a
     reply goes when it fits what is left. A reply held back is never lost: the peer
     keeps what it holds, the encoder keeps the change, the next query asks again; each
-    is counted (held_back, held_back_bytes) and reported."""
+    is counted (held_back, held_back_bytes) and reported.
 
-    def __init__(self, budget_bytes: int = 0, min_overlap_change: float = 0.0):
+    Skipped encodes (while SLAM runs only): a reply held back by the budget is remembered
+    (`_Held`: what the peer holds, the encoder's versions and full dtype, the focus, the
+    submaps, the budget left, the bytes it needed); the next query is held back without
+    an encode when it asks from the same base of the same encoder state, the field has
+    as many submaps, the budget left has not grown, and either the version is the same
+    (the encode would give the same bytes) or the held reply needed at least
+    1 + skip_slack times what was left (a newer field's snapshot, or its delta from the
+    same base, would have to be that much smaller: a field grows as it maps, and a delta
+    from the same base carries what the older one did plus what moved since). In the
+    soak 55-90 queries a daemon were held back this way, each fully encoded (0.06-0.11 s
+    CPU). The final exchange (final) never skips: it is always encoded and tried, and
+    a final field that does not fit is held back (and warned about) as before.
+    held_back counts the skipped queries too, held_back_bytes their remembered sizes;
+    skipped_encodes counts them."""
+
+    def __init__(
+        self, budget_bytes: int = 0, min_overlap_change: float = 0.0, skip_slack: float = 0.25
+    ):
         self.budget_bytes = max(int(budget_bytes), 0)
         self.units = 1  # submaps of the field served: the budget is budget_bytes per submap
         self.min_overlap_change = float(min_overlap_change)
+        self.skip_slack = max(float(skip_slack), 0.0)
         self.spent = 0
         self.held_back: dict[str, int] = {}
         self.held_back_bytes = 0
+        self.skipped_encodes = 0
+        self._held: _Held | None = None  # the last reply the budget held back, while SLAM runs
         self.reserve_of: tuple[int, int] = (-1, 0)  # (version, bytes of its full snapshot)
         self.lock = threading.Lock()  # one reply at a time: two could pass one check
 
@@ -565,6 +605,26 @@ class WeightsBudget:
         self.held_back[verdict.reason] = self.held_back.get(verdict.reason, 0) + 1
         self.held_back_bytes += int(nbytes)
 
+    def remember(self, held: _Held | None) -> None:
+        """The reply just held back by the budget (None: a reply went, or was held for
+        another reason: the next query encodes)."""
+        self._held = held
+
+    def can_skip(self, key: tuple, focus, version: int, since: int | None) -> bool:
+        """Whether a query while SLAM runs would be held back by the budget again, judged
+        from the last held-back reply without encoding (see the class doc)."""
+        h = self._held
+        if h is None or h.key != key or h.focus is not focus or h.units != self.units:
+            return False
+        if self.left() > h.left or version < h.version or version == since:
+            return False
+        return version == h.version or h.need >= (1.0 + self.skip_slack) * h.left
+
+    def skip(self) -> None:
+        """A query held back without an encode: counted as held back by the budget."""
+        self.skipped_encodes += 1
+        self.hold(BudgetVerdict(False, "budget"), self._held.nbytes if self._held else 0)
+
     def report(self) -> dict:
         return {
             "budget_bytes": self.budget_bytes,
@@ -572,7 +632,21 @@ class WeightsBudget:
             "spent_bytes": self.spent,
             "held_back": dict(self.held_back),
             "held_back_bytes": self.held_back_bytes,
+            "skipped_encodes": self.skipped_encodes,
         }
+
+
+@dataclass
+class _Held:
+    """A reply the budget held back while SLAM ran, as WeightsBudget.can_skip compares it."""
+
+    key: tuple  # (since asked, the encoder's mirror versions, its full dtype and step)
+    focus: object  # the focus dict encoded with (compared by identity)
+    units: int  # submaps of the field then
+    version: int
+    left: float  # the budget left then
+    nbytes: int  # the reply's bytes
+    need: int  # nbytes + the reserve it had to leave (the reserve: 0 if nbytes alone > left)
 
 
 def budgeted_reply(
@@ -608,10 +682,15 @@ def _budgeted_reply(
 ):
     from protocol.messages import WeightsDelta
 
+    key = (since, tuple(enc.versions), enc.full_dtype, enc.full_step)
+    if not final and budget.budget_bytes and budget.can_skip(key, focus, version, since):
+        budget.skip()  # it would not fit again: no encode (never for the final field)
+        return None
     msg = enc.encode(state, version=version, since=since, focus=focus, commit=False)
     payload = to_bytes(msg)
     empty = isinstance(msg, WeightsDelta) and msg.version == msg.base_version
     if empty or (not budget.budget_bytes and budget.min_overlap_change <= 0):
+        budget.remember(None)
         enc.commit(msg)
         budget.sent(len(payload))
         return msg, payload
@@ -635,7 +714,15 @@ def _budgeted_reply(
                 break
     if not verdict.send:
         budget.hold(verdict, len(payload))
+        held = None
+        if not final and verdict.reason == "budget":
+            held = _Held(
+                key, focus, budget.units, version, budget.left(), len(payload),
+                len(payload) + reserve,
+            )  # fmt: skip
+        budget.remember(held)
         return None
+    budget.remember(None)
     enc.commit(msg)
     budget.sent(len(payload))
     return msg, payload

@@ -264,18 +264,48 @@ class SubmapChain(nn.Module):
         """The submap indices a `state` dict holds (its keys ``submap<k>.<name>``), sorted."""
         return sorted({int(n.split(".")[0][6:]) for n in state if n.startswith("submap")})
 
-    def load_state(self, state: dict[str, np.ndarray]) -> None:
-        """Inverse of `state`: rebuild submaps from their boxes, then load parameters."""
+    def load_state(self, state: dict[str, np.ndarray], share: bool = False) -> None:
+        """Inverse of `state`: rebuild submaps from their boxes, then load parameters.
+
+        The submaps are new modules each call, so the parameter tensors of an earlier load
+        are never written to. share: on a CPU chain, each parameter that is a C-contiguous
+        writable float32 array of its shape becomes a view of that array (no copy; the
+        caller must not write to the arrays while the chain is in use: a peer's received
+        weights, which protocol.deltas.apply never changes in place); the others are
+        copied, as without share."""
         self.boxes, self.fields = [], nn.ModuleList()
         for k in self.state_submaps(state):
             b = state[f"submap{k}.box"].astype(np.float64)
             self.add(Box(b[:3], b[3:]))
             sd = {
-                n.split(".", 1)[1]: torch.from_numpy(v)
+                n.split(".", 1)[1]: v
                 for n, v in state.items()
                 if n.startswith(f"submap{k}.") and not n.endswith(".box")
             }
-            self.fields[k].load_state_dict(sd)
+            f = self.fields[k]
+            if share and self.device.type == "cpu":
+                own = f.state_dict()
+                alias = {
+                    n: torch.from_numpy(v)
+                    for n, v in sd.items()
+                    if n in own and _shareable(v, own[n])
+                }
+                if len(alias) == len(sd) == len(own):
+                    f.load_state_dict(alias, assign=True)
+                    continue
+            f.load_state_dict({n: torch.from_numpy(np.asarray(v)) for n, v in sd.items()})
 
     def size_bytes(self) -> int:
         return sum(p.numel() * p.element_size() for p in self.parameters())
+
+
+def _shareable(v, like: torch.Tensor) -> bool:
+    """Whether array v can back a parameter shaped and typed as `like` without a copy."""
+    return (
+        isinstance(v, np.ndarray)
+        and v.dtype == np.float32
+        and like.dtype == torch.float32
+        and tuple(v.shape) == tuple(like.shape)
+        and v.flags.c_contiguous
+        and v.flags.writeable
+    )

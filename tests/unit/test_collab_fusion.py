@@ -420,3 +420,47 @@ def test_a_new_distillation_optimiser_warms_up():
         opt.step()
     assert lrs == pytest.approx([0.0025, 0.005, 0.0075, 0.01, 0.01, 0.01])
     assert fu._optimizer(chain) is opt  # kept from round to round: no second warm-up
+
+
+def test_a_peers_field_is_held_once_by_the_record_the_chain_and_the_round_reference():
+    """#11: after the linger each peer's field was held three times on the receiving side:
+    the received weights (the base of the next delta), the chain rebuilt from them for
+    distillation, and a flat copy at the last round (only to measure `changed`). The chain
+    is built on the received arrays and the reference is its tensors: one copy, and the
+    change test gives the same number as against a copy."""
+    from mcnd.agent.memprobe import held_bytes
+    from mcnd.collab.fusion import Fusion
+    from protocol.deltas import DeltaEncoder, apply
+
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(peer, 0.0, 0.6, steps=20)
+    intr, store = _two_keyframe_store()
+    fusion = Fusion(lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=2)
+    enc = DeltaEncoder()  # exact float32 snapshots and int8 deltas, as a peer sends
+    held = apply(None, enc.encode(peer.state(), 1, since=0))  # the daemon's record
+    fusion.set_peer_weights(2, held.tensors, 1)
+    fusion.set_peer_keyframes(2, {5: _look_down(0.0, 0, 1.0)})
+    fusion.run_round(2, own, None, store, np.eye(4), np.eye(4))
+    pf = fusion.peers[2]
+    params = [k for k in held.tensors if not k.endswith(".box")]
+    field_bytes = sum(held.tensors[k].nbytes for k in params)
+    ptrs = {held.tensors[k].__array_interface__["data"][0] for k in params}
+    assert {p.data_ptr() for p in pf.chain.parameters()} == ptrs  # the chain: the record's
+    assert {t.data_ptr() for t in pf._ref} == ptrs  # the reference: the chain's tensors
+    assert held_bytes((held, pf)) < 1.1 * field_bytes  # was 3x (+ buffers and poses)
+    before = {k: held.tensors[k].copy() for k in params}
+    vec1 = np.concatenate([held.tensors[k].ravel() for k in params])  # the old _ref
+    # the peer maps on: a delta; the record moves to the new version, the old one intact
+    _fit_plane(peer, 0.02, 0.6, steps=10)
+    held2 = apply(held, enc.encode(peer.state(), 2, since=1))
+    fusion.set_peer_weights(2, held2.tensors, 2)
+    for k in params:  # the round and the new load wrote nothing into the received arrays
+        np.testing.assert_array_equal(held.tensors[k], before[k])
+    vec2 = np.concatenate([held2.tensors[k].ravel() for k in params])
+    want = float(np.linalg.norm(vec2 - vec1) / (np.linalg.norm(vec1) + 1e-12))
+    assert pf.changed == want and pf.changed > 0
+    with torch.no_grad():  # the chain answers with the new weights
+        x = torch.rand(64, 3)
+        ref = _tiny_chain(3)
+        ref.load_state(held2.tensors)
+        assert torch.equal(pf.chain.query(x).sdf, ref.query(x).sdf)

@@ -167,3 +167,36 @@ def test_encoder_argument_errors():
     enc.encode(_weights(), 5, since=0)
     with pytest.raises(ValueError):
         enc.encode(_weights(), 4, since=5)
+
+
+def test_the_mirror_of_a_coarse_snapshot_is_kept_in_float16_and_deltas_are_the_same():
+    """#11: the sender's mirror of a coarse (float16) snapshot was widened to float32, twice
+    the bytes for the same numbers. Kept as float16, the deltas against it are byte for
+    byte those against the float32 mirror, and the peer's state equals the mirror."""
+    from protocol import encode as wire
+
+    rng = np.random.default_rng(7)
+    table = rng.normal(0, 0.25, (8, 4096, 2)).astype(np.float32)
+    w = {"table": table, "mlp": rng.normal(0, 0.3, (16, 16)).astype(np.float32)}
+    mk = lambda: DeltaEncoder(skip_below=0.01, full_step=2.0**-7)  # noqa: E731
+    enc, wide = mk(), mk()
+    wide._commit = lambda msg, base, e=wide: (  # the float32 mirror it replaces
+        setattr(e, "_mirrors", {msg.version: apply(None, msg)})
+        if isinstance(msg, WeightsFull)
+        else DeltaEncoder._commit(e, msg, base)
+    )
+    held = apply(None, enc.encode(w, 1, since=0))
+    wide.encode(w, 1, since=0)
+    m = enc.mirror()
+    assert m.tensors["table"].dtype == np.float16 and m.tensors["mlp"].dtype == np.float32
+    assert m.tensors["table"].nbytes * 2 == wide.mirror().tensors["table"].nbytes
+    for v in range(2, 5):
+        w["table"][v - 2] += rng.normal(0, 0.05, (4096, 2)).astype(np.float32)
+        w["mlp"] += 0.01
+        msg, ref = enc.encode(w, v, since=v - 1), wide.encode(w, v, since=v - 1)
+        assert wire(msg, 1, v) == wire(ref, 1, v)  # the same bytes on the wire
+        held = apply(held, decode(wire(msg, 1, v)).msg)
+        for k in w:  # what the peer holds is the mirror, bit for bit
+            np.testing.assert_array_equal(held.tensors[k], enc.mirror(v).tensors[k])
+            assert held.tensors[k].dtype == np.float32
+    assert relative_error(enc.mirror(), w) == relative_error(wide.mirror(), w)

@@ -19,6 +19,35 @@ def test_held_bytes_counts_each_buffer_once_and_python_objects_with_py():
     assert held_bytes(series, py=True) > 1000 * 56  # a list and a float each, at least
 
 
+def test_held_bytes_counts_a_buffer_an_array_and_a_tensor_share_once():
+    import torch
+
+    a = np.zeros(1000, np.float32)
+    t = torch.from_numpy(a)  # a peer's chain built on its received weights (fusion)
+    assert held_bytes({"weights": a, "chain": [t], "ref": (t.detach(),)}) == 4000
+    assert held_bytes({"weights": a, "chain": [t.clone()]}) == 8000  # a copy: twice
+    assert held_bytes([np.zeros(0), torch.zeros(0), np.zeros(3)]) == 24
+
+
+def test_the_gc_walks_keep_the_other_threads_out(monkeypatch):
+    """gc.get_objects() hands out tuples another thread is still building; a thread switch
+    while its list is alive made that thread fail (SystemError in tupleobject.c, a soak
+    daemon's SLAM and net threads during a memory sample). The walks run with no switch."""
+    import gc
+    import sys
+
+    from mcnd.agent import memprobe
+
+    seen, real = [], gc.get_objects
+    monkeypatch.setattr(
+        memprobe.gc, "get_objects", lambda *a: seen.append(sys.getswitchinterval()) or real(*a)
+    )
+    before = sys.getswitchinterval()
+    assert memprobe.py_objects() > 1000 and memprobe.torch_live_mb() >= 0
+    assert len(seen) == 2 and min(seen) >= 50 * before and min(seen) >= 1.0
+    assert sys.getswitchinterval() == before
+
+
 def _daemon(n_peers: int, n_poses: int):
     recs = {
         p: SimpleNamespace(kf_poses={k: np.eye(4) for k in range(n_poses)}, msgs={"hello": 1})

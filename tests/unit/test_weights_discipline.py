@@ -11,7 +11,7 @@ from mcnd.collab.fusion import PullSchedule, WeightsBudget, budgeted_reply
 from mcnd.collab.region import field_rows
 from mcnd.field.hybrid import SubmapChain
 from protocol import decode, encode
-from protocol.deltas import DeltaEncoder, apply, full_snapshot
+from protocol.deltas import DeltaEncoder, WeightsState, apply, full_snapshot
 from protocol.messages import WeightsDelta, WeightsFull
 
 
@@ -258,6 +258,60 @@ def test_the_budget_is_per_submap_so_a_two_submap_field_still_reaches_its_peer()
     sub0 = {f"submap0.{n}": v for n, v in one.items()}
     assert _reply(enc, budget, sub0, 1, None, None, True) is None
     assert budget.spent == 0 and budget.report()["units"] == 1
+
+
+def _counting(enc):
+    """enc with its encode calls counted in enc.calls."""
+    enc.calls, inner = 0, enc.encode
+
+    def encode(*a, **k):
+        enc.calls += 1
+        return inner(*a, **k)
+
+    enc.encode = encode
+    return enc
+
+
+def test_a_query_that_cannot_fit_the_budget_is_held_back_without_an_encode():
+    """#9: in the soak a daemon fully encoded 55-90 queries that the budget then held back
+    (0.06-0.11 s CPU each). While SLAM runs, a query that would be held back again (same
+    base, budget not grown, the last reply well over what is left) is not encoded; the
+    final exchange always is, and still arrives."""
+    rng = np.random.default_rng(5)
+    w = _trained_weights(rng)
+    mk = lambda: _counting(DeltaEncoder(skip_below=0.01, full_step=2.0**-7))  # noqa: E731
+    full = len(encode(mk().encode(w, 1, since=0), 1, 1))
+    enc, budget = mk(), WeightsBudget(int(1.6 * full))  # snapshot + reserve: 2.25 x full
+    assert _reply(enc, budget, w, 1, None, None, False) is None
+    assert enc.calls == 2 and budget.skipped_encodes == 0  # the reply and its reserve
+    for v in (1, 2, 3):  # the same version, then newer ones: held back, not encoded
+        w["table"][v] += 0.3
+        assert _reply(enc, budget, w, v, None, None, False) is None
+    assert enc.calls == 2 and budget.skipped_encodes == 3
+    assert budget.held_back == {"budget": 4} and budget.report()["skipped_encodes"] == 3
+    assert budget.held_back_bytes >= 4 * full  # the skipped count the held reply's bytes
+    budget.grow(2)  # the budget grew (a second submap): encoded again, and it fits
+    held = _reply(enc, budget, w, 4, None, None, False)
+    assert held is not None and held.version == 4 and enc.calls > 2
+    # the final field is always encoded and tried, whatever was held back before
+    enc, budget = mk(), WeightsBudget(int(1.6 * full))
+    assert _reply(enc, budget, w, 5, None, None, False) is None
+    held = _reply(enc, budget, w, 5, None, None, True)
+    assert held is not None and held.version == 5 and budget.skipped_encodes == 0
+    # a reply that missed by little (2.25 x full against 2.0 x): a newer version may
+    # fit, so it is encoded; the same version is not
+    enc, budget = mk(), WeightsBudget(int(2.0 * full))
+    assert _reply(enc, budget, w, 6, None, None, False) is None
+    calls = enc.calls
+    assert _reply(enc, budget, w, 6, None, None, False) is None
+    assert enc.calls == calls and budget.skipped_encodes == 1
+    assert _reply(enc, budget, w, 7, None, None, False) is None
+    assert enc.calls > calls and budget.skipped_encodes == 1
+    # another base asked for (the peer says it holds 3): encoded, held back again
+    calls, n = enc.calls, budget.held_back["budget"]
+    assert _reply(enc, budget, w, 7, WeightsState(3, {}), None, False).version == 3
+    assert enc.calls > calls and budget.skipped_encodes == 1
+    assert budget.held_back["budget"] == n + 1
 
 
 def _own_accuracy_cm(chain, trunc: float) -> float:
