@@ -9,6 +9,9 @@ import types
 def skip_open3d_ml() -> None:
     """Keep `import open3d` from importing open3d.ml, whose datasets pull in scikit-learn,
     pandas and scipy.stats (1.3 s CPU, 3 s wall on a loaded machine, in every process that
-    reads a mesh or ray-casts); mcnd uses none of open3d.ml. A no-op once open3d is loaded."""
+    reads a mesh or ray-casts), and open3d.visualization, whose plotly viewer pulls in dash
+    and plotly (0.6 s wall on a quiet machine); mcnd uses neither. A no-op once open3d is
+    loaded."""
     if "open3d" not in sys.modules:
-        sys.modules.setdefault("open3d.ml", types.ModuleType("open3d.ml"))
+        for name in ("open3d.ml", "open3d.visualization"):
+            sys.modules.setdefault(name, types.ModuleType(name))

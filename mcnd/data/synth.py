@@ -212,6 +212,9 @@ def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
     return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
 
 
+ALBEDO_BLOCK = 4096  # rows of albedo's (rows, waves) temporaries at a time
+
+
 def mul3(x: np.ndarray, M: np.ndarray) -> np.ndarray:
     """x @ M.T for x (..., 3) and M (J, 3), as three broadcast products.
 
@@ -219,7 +222,10 @@ def mul3(x: np.ndarray, M: np.ndarray) -> np.ndarray:
     on a few shared cores, double the CPU time of rendering (albedo's matrix
     products run on one BLAS thread instead (_render_agent)).
     """
-    return x[..., 0:1] * M[:, 0] + x[..., 1:2] * M[:, 1] + x[..., 2:3] * M[:, 2]
+    out = x[..., 0:1] * M[:, 0]
+    out += x[..., 1:2] * M[:, 1]
+    out += x[..., 2:3] * M[:, 2]
+    return out
 
 
 def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, footprint):
@@ -238,14 +244,27 @@ def albedo(mats: Materials, mat_id: np.ndarray, p: np.ndarray, n: np.ndarray, fo
     ids, starts = np.unique(mat_id[order], return_index=True)
     bounds = list(starts[1:]) + [len(order)]
     for m, a, b in zip(ids, starts, bounds, strict=True):
-        idx = order[a:b]
         k = mats.k[m].astype(np.float32)  # (J, 3)
-        kp = p32[idx] @ k.T  # (n, J)
-        kn = n32[idx] @ k.T
-        kt2 = np.maximum((k * k).sum(1)[None, :] - kn * kn, 0.0)
-        att = np.exp(-0.5 * kt2 * (0.5 * fp[idx, None]) ** 2)
-        s = np.sin(kp + mats.phase[m].astype(np.float32)[None, :]) * att
-        out[idx] = mats.base[m][None, :] + s @ mats.amp[m].astype(np.float32)
+        k2 = (k * k).sum(1)[None, :]
+        phase = mats.phase[m].astype(np.float32)[None, :]
+        amp = mats.amp[m].astype(np.float32)
+        # blocks of rows: the (rows, J) temporaries stay in cache and are reused in place
+        for c in range(a, b, ALBEDO_BLOCK):
+            idx = order[c : min(c + ALBEDO_BLOCK, b)]
+            kp = p32[idx] @ k.T  # (n, J)
+            kt2 = n32[idx] @ k.T  # k.n, then |k_t|^2 = max(|k|^2 - (k.n)^2, 0)
+            np.multiply(kt2, kt2, out=kt2)
+            np.subtract(k2, kt2, out=kt2)
+            att = np.maximum(kt2, 0.0, out=kt2)
+            # exp(-0.5 |k_t|^2 (0.5 footprint)^2), in place
+            np.multiply(att, -0.5, out=att)
+            np.multiply(att, (0.5 * fp[idx, None]) ** 2, out=att)
+            np.exp(att, out=att)
+            # sin(k.p + phase) * att, in place
+            np.add(kp, phase, out=kp)
+            np.sin(kp, out=kp)
+            np.multiply(kp, att, out=kp)
+            out[idx] = mats.base[m][None, :] + kp @ amp
     return np.clip(out, 0.0, 1.0)
 
 
@@ -988,50 +1007,79 @@ def _weld(v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------- rendering
 
 
-def pixel_rays(intr: Intrinsics, pose: np.ndarray) -> np.ndarray:
-    """(H, W, 6) float32 rays: origin, direction R K^-1 [u, v, 1] (z-component 1 in camera)."""
+def camera_dirs(intr: Intrinsics) -> np.ndarray:
+    """(H, W, 3) float64 K^-1 [u, v, 1]: the camera-frame ray of every pixel."""
     u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
-    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
-    dw = mul3(d, pose[:3, :3])
-    o = np.broadcast_to(pose[:3, 3], dw.shape)
-    return np.concatenate([o, dw], -1).astype(np.float32)
+    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
 
 
-def _cast(scene: Scene, intr: Intrinsics, pose: np.ndarray):
+def pixel_rays(intr: Intrinsics, pose: np.ndarray, dirs: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 6) float32 rays: origin, direction R K^-1 [u, v, 1] (z-component 1 in camera).
+
+    dirs: camera_dirs(intr), when the caller keeps it for many poses."""
+    d = camera_dirs(intr) if dirs is None else dirs
+    rays = np.empty(d.shape[:2] + (6,), np.float32)
+    rays[..., :3] = pose[:3, 3]
+    rays[..., 3:] = mul3(d, pose[:3, :3])
+    return rays
+
+
+def _cast(scene: Scene, intr: Intrinsics, pose: np.ndarray, dirs: np.ndarray | None = None):
     import open3d as o3d
 
-    rays = pixel_rays(intr, pose)
+    rays = pixel_rays(intr, pose, dirs)
     ans = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
     t = ans["t_hit"].numpy()
     hit = np.isfinite(t) & (t < MAX_DEPTH_M)
     return rays, t, hit, ans
 
 
-def render_depth(scene: Scene, intr: Intrinsics, pose: np.ndarray) -> np.ndarray:
-    """(H, W) float32 z-depth in metres, 0 where nothing is hit within 10 m."""
-    _, t, hit, _ = _cast(scene, intr, pose)
+def render_depth(
+    scene: Scene, intr: Intrinsics, pose: np.ndarray, dirs: np.ndarray | None = None
+) -> np.ndarray:
+    """(H, W) float32 z-depth in metres, 0 where nothing is hit within 10 m (dirs: as
+    render's)."""
+    _, t, hit, _ = _cast(scene, intr, pose, dirs)
     return np.where(hit, t, 0.0).astype(np.float32)
 
 
-def render(scene: Scene, intr: Intrinsics, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free RGB (H, W, 3) uint8 and z-depth (H, W) float32 of a camera-to-world pose."""
-    rays, t, hit, ans = _cast(scene, intr, pose)
+def render(
+    scene: Scene, intr: Intrinsics, pose: np.ndarray, dirs: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free RGB (H, W, 3) uint8 and z-depth (H, W) float32 of a camera-to-world pose.
+
+    dirs: camera_dirs(intr), when the caller keeps it for many poses."""
+    rays, t, hit, ans = _cast(scene, intr, pose, dirs)
     H, W = t.shape
-    rgb = np.zeros((H, W, 3), np.float64)
+    rgb = np.zeros((H, W, 3), np.uint8)
     idx = np.flatnonzero(hit.reshape(-1))
-    r = rays.reshape(-1, 6)[idx].astype(np.float64)
-    z = t.reshape(-1)[idx].astype(np.float64)
+    every = len(idx) == H * W  # inside a room: no gathers then
+    r = (rays.reshape(-1, 6) if every else rays.reshape(-1, 6)[idx]).astype(np.float64)
+    z = (t.reshape(-1) if every else t.reshape(-1)[idx]).astype(np.float64)
     p = r[:, :3] + z[:, None] * r[:, 3:]
-    n = ans["primitive_normals"].numpy().reshape(-1, 3)[idx].astype(np.float64)
-    dnorm = r[:, 3:] / np.linalg.norm(r[:, 3:], axis=1, keepdims=True)
-    cos = (n * dnorm).sum(1)
-    n = np.where(cos[:, None] > 0, -n, n)  # face the viewer
-    tri = ans["primitive_ids"].numpy().reshape(-1)[idx].astype(np.int64)
+    n = ans["primitive_normals"].numpy().reshape(-1, 3)
+    n = (n if every else n[idx]).astype(np.float64)
+    # |d| and n . d / |d| as numpy's norm(axis=1) and sum(1) add 3 terms: (a + b) + c
+    d = r[:, 3:]
+    sq = d[:, 0] * d[:, 0]
+    sq += d[:, 1] * d[:, 1]
+    sq += d[:, 2] * d[:, 2]
+    dnorm = d / np.sqrt(sq)[:, None]
+    cos = n[:, 0] * dnorm[:, 0]
+    cos += n[:, 1] * dnorm[:, 1]
+    cos += n[:, 2] * dnorm[:, 2]
+    n[cos > 0] *= -1  # face the viewer
+    tri = ans["primitive_ids"].numpy().reshape(-1)
+    tri = (tri if every else tri[idx]).astype(np.int64)
     footprint = z / intr.fx / np.maximum(np.abs(cos), 0.25)
     col = scene.shade(p, n, albedo(scene.materials, scene.tri_material[tri], p, n, footprint))
-    rgb.reshape(-1, 3)[idx] = col
+    val = np.round(col.astype(np.float64) * 255)
+    if every:
+        rgb.reshape(-1, 3)[:] = val
+    else:
+        rgb.reshape(-1, 3)[idx] = val  # 0 where no hit
     depth = np.where(hit, t, 0.0).astype(np.float32)
-    return np.round(rgb * 255).astype(np.uint8), depth
+    return rgb, depth
 
 
 def kinect_noise(
@@ -1044,17 +1092,26 @@ def kinect_noise(
 
     z = depth.astype(np.float64)
     valid = z > 0
-    sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2
-    zn = z + rng.normal(size=z.shape) * sigma
+    sigma = z - 0.4  # 0.0012 + 0.0019 (z - 0.4)^2, in place
+    np.square(sigma, out=sigma)
+    sigma *= 0.0019
+    sigma += 0.0012
+    zn = rng.normal(size=z.shape)  # z + noise * sigma, in place
+    zn *= sigma
+    zn += z
     pad = np.pad(z, 1, mode="edge")
     jump = np.zeros_like(z)
+    step = np.empty_like(z)
     for dy, dx in ((0, 1), (1, 0), (2, 1), (1, 2)):
-        jump = np.maximum(jump, np.abs(pad[dy : dy + z.shape[0], dx : dx + z.shape[1]] - z))
+        np.subtract(pad[dy : dy + z.shape[0], dx : dx + z.shape[1]], z, out=step)
+        np.maximum(jump, np.abs(step, out=step), out=jump)
     edge = (jump > 0.04 + 0.03 * z) | ~valid
     edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     drop = (edge & (rng.uniform(size=z.shape) < 0.8)) | (rng.uniform(size=z.shape) < 0.003)
     zn = np.where(valid & ~drop & (zn > 0.3), zn, 0.0).astype(np.float32)
-    noisy = np.clip(np.round(rgb.astype(np.float64) + rng.normal(0, 2.0, rgb.shape)), 0, 255)
+    noisy = rng.normal(0, 2.0, rgb.shape)
+    noisy += rgb  # in place: round(rgb + noise) clipped to [0, 255]
+    np.clip(np.round(noisy, out=noisy), 0, 255, out=noisy)
     return noisy.astype(np.uint8), zn
 
 
@@ -1114,6 +1171,22 @@ def look_pose(pos: np.ndarray, yaw: float, pitch: float, roll: float = 0.0) -> n
     return T
 
 
+def look_poses(pos: np.ndarray, yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(F, 4, 4) look_pose of each row (pos (F, 3); yaw, pitch, roll (F,)), to the bit: the
+    same elementwise operations on arrays."""
+    cp = np.cos(pitch)
+    f = np.stack([cp * np.cos(yaw), cp * np.sin(yaw), np.sin(pitch)], 1)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    d = np.cross(f, r)
+    c, s = np.cos(roll)[:, None], np.sin(roll)[:, None]
+    r, d = c * r + s * d, -s * r + c * d
+    T = np.tile(np.eye(4), (len(f), 1, 1))
+    T[:, :3, :3] = np.stack([r, d, f], 2)
+    T[:, :3, 3] = pos
+    return T
+
+
 @dataclass
 class _Motion:
     """Per-agent hand-held motion parameters (fixed per seed; calibration moves sections only)."""
@@ -1144,7 +1217,7 @@ def _agent_poses(
     pos[:, 2] += mo.dh * sin
     yaw = yaw + mo.dyaw * sin + jit[:, 3]
     pitch = pitch + mo.dpitch * sin + jit[:, 4]
-    return np.stack([look_pose(pos[i], yaw[i], pitch[i], jit[i, 5]) for i in range(frames)])
+    return look_poses(pos, yaw, pitch, jit[:, 5])
 
 
 def motion_steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1159,8 +1232,9 @@ def _surface(scene: Scene, intr: Intrinsics, poses: np.ndarray) -> np.ndarray:
     """(P, 3) surface points the poses see, one per 2 cm voxel (first hit kept)."""
     pts = []
     u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    dirs = camera_dirs(intr)
     for T in poses:
-        z = render_depth(scene, intr, T)
+        z = render_depth(scene, intr, T, dirs)
         m = z > 0
         pc = np.stack(
             [(u[m] - intr.cx) / intr.fx * z[m], (v[m] - intr.cy) / intr.fy * z[m], z[m]], 1
@@ -1197,8 +1271,10 @@ def _pair_overlap(a: np.ndarray, b: np.ndarray, tree_a=None) -> float:
     if len(a) == 0 or len(b) == 0:
         return 0.0
     r = OVERLAP_RADIUS_M
-    ab = np.mean(cKDTree(b).query(a, distance_upper_bound=r)[0] < r)
-    ba = np.mean((cKDTree(a) if tree_a is None else tree_a).query(b, distance_upper_bound=r)[0] < r)
+    # trees built unbalanced (2x faster, the same nearest distances)
+    ab = np.mean(cKDTree(b, balanced_tree=False).query(a, distance_upper_bound=r)[0] < r)
+    tree_a = cKDTree(a, balanced_tree=False) if tree_a is None else tree_a
+    ba = np.mean(tree_a.query(b, distance_upper_bound=r)[0] < r)
     return float((ab + ba) / 2)
 
 
@@ -1277,7 +1353,8 @@ def agent_trajectories(scene: Scene, spec: SynthSpec) -> list[np.ndarray]:
         starts = [s0]
         for k in range(1, N):
             prev = _surface(scene, intr, _views(poses(k - 1, starts[-1], span), 10))
-            prev_tree = cKDTree(prev) if len(prev) else None  # built once for the bisection
+            # built once for the bisection (unbalanced as in _pair_overlap)
+            prev_tree = cKDTree(prev, balanced_tree=False) if len(prev) else None
             if tour.closed:  # at most an even spread around the loop
                 hi = max(1.0, tour.length / (N * span))
             else:
@@ -1405,12 +1482,13 @@ def _render_agent(
     intr = spec.intrinsics()
     rng = np.random.default_rng(seed)
     depths = []
+    dirs = camera_dirs(intr)
     with threadpool_limits(1, user_api="blas"), ReplicaWriter(out, intr, REPLICA_DEPTH_SCALE) as w:
         n = 0
         for i, T in enumerate(poses):
             if _in(i, spec.cut):
                 continue
-            rgb, depth = render(scene, intr, T)
+            rgb, depth = render(scene, intr, T, dirs)
             if spec.noise == "kinect":
                 rgb, depth = kinect_noise(rgb, depth, rng)
             elif spec.noise == "strong":
@@ -1492,16 +1570,20 @@ def generate(out_dir: str | Path, spec: SynthSpec, workers: int | None = None) -
         seeds = np.random.SeedSequence([spec.seed, SCENES.index(spec.scene), 3]).spawn(spec.agents)
         dirs = [out / f"agent{k + 1}" for k in range(spec.agents)]
         jobs = [(spec, dirs[k], trajs[k], seeds[k]) for k in range(spec.agents)]
-        if pool is not None:
-            parts = list(pool.map(_render_agent, *zip(*jobs, strict=True)))
+        # the workers render (map submits every job now) while this process writes the GT
+        # mesh and measures the overlaps (0.3-0.5 s it used to spend after the workers)
+        rendering = None if pool is None else pool.map(_render_agent, *zip(*jobs, strict=True))
+        write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
+        o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
+        overlaps = measure_overlap(scene, trajs) if spec.agents > 1 else []
+        if rendering is not None:
+            parts = list(rendering)
         else:
             parts = [_render_agent(*job, scene=scene) for job in jobs]
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     depths = [d for part in parts for d in part]
-    write_cam_json(out / "cam.json", intr, REPLICA_DEPTH_SCALE)
-    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), scene.mesh(), write_ascii=False)
     steps = [motion_steps(P) for P in trajs]
     dt = np.concatenate([s[0] for s in steps])
     dr = np.rad2deg(np.concatenate([s[1] for s in steps]))
@@ -1511,7 +1593,7 @@ def generate(out_dir: str | Path, spec: SynthSpec, workers: int | None = None) -
         agent_dirs=dirs,
         frames=spec.frames - (spec.cut[1] - spec.cut[0] if spec.cut else 0),
         intrinsics=intr,
-        overlaps=measure_overlap(scene, trajs) if spec.agents > 1 else [],
+        overlaps=overlaps,
         mean_step_cm=float(dt.mean() * 100),
         max_step_cm=float(dt.max() * 100),
         mean_step_deg=float(dr.mean()),

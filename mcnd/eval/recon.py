@@ -70,16 +70,37 @@ def sample_surface(geom: Geometry, n: int, rng: np.random.Generator) -> np.ndarr
     if geom.triangles is None:
         v = geom.vertices
         return v if len(v) <= n else v[rng.choice(len(v), n, replace=False)]
+    return _sample_triangles(*_triangle_table(geom), n, rng)
+
+
+def _triangle_table(geom: Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """The corners (T, 3, 3) of a mesh's triangles and their area CDF (T,), for
+    _sample_triangles (sample_visible draws its batches from one table)."""
     tri = geom.vertices[geom.triangles]  # (T, 3, 3)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     total = area.sum()
     if not total > 0:
         raise InputError(geom.path, "mesh has zero surface area")
-    pick = rng.choice(len(tri), size=n, p=area / total)
+    # Generator.choice(T, n, p=area / total) draws rng.random(n) into this CDF (numpy 2.x)
+    cdf = (area / total).cumsum()
+    cdf /= cdf[-1]
+    return tri, cdf
+
+
+def _sample_triangles(
+    tri: np.ndarray, cdf: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    """(n, 3) points uniform by area on triangles tri (T, 3, 3) with area CDF cdf (T,):
+    the same points, from the same draws of rng, as rng.choice(T, n, p=area / total) and
+    barycentric weights (the random keys are looked up in sorted order, which is faster)."""
+    u = rng.random(n)
+    order = np.argsort(u)
+    pick = np.empty(n, np.int64)
+    pick[order] = cdf.searchsorted(u[order], side="right")
     r1, r2 = rng.uniform(size=(2, n))
     s = np.sqrt(r1)
     a, b, c = 1 - s, s * (1 - r2), s * r2
-    t = tri[pick]
+    t = np.take(tri, pick, axis=0)
     return a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
 
 
@@ -97,9 +118,10 @@ def sample_visible(
         pts = sample_surface(geom, n, rng)
         keep = seen(pts)
         return pts[keep], float(keep.mean()) if len(keep) else 0.0
+    table = _triangle_table(geom)
     kept, drawn, hits, batch = [], 0, 0, n
     while hits < n and drawn < max_factor * n:
-        pts = sample_surface(geom, batch, rng)
+        pts = _sample_triangles(*table, batch, rng)
         keep = seen(pts)
         drawn, hits = drawn + batch, hits + int(keep.sum())
         kept.append(pts[keep])
@@ -147,12 +169,17 @@ def visible_mask(
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     dirs_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
     seen = np.zeros(len(points), bool)
+    if len(points) == 0:
+        return seen
+    cells = _CellGrid.of(points)
     with threadpool_limits(1, user_api="blas"):  # skinny products: more threads only spin
         for ci, T in enumerate(poses[::stride]):
-            todo = np.flatnonzero(~seen)
-            if len(todo) == 0:
-                break
             R, c = T[:3, :3], T[:3, 3]
+            # only the unseen points in cells that may meet the frustum: the others fail
+            # the test below for this camera anyway (`_CellGrid.may_see`)
+            todo = np.flatnonzero(cells.may_see(R, c, intr, far_m)[cells.cell] & ~seen)
+            if len(todo) == 0:
+                continue
             depth = cache.get(ci)
             if depth is None and occluder.triangles is not None:
                 rc = scene() if rc is None else rc
@@ -175,6 +202,56 @@ def visible_mask(
             ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
             seen[todo[idx[ok]]] = True
     return seen
+
+
+@dataclass
+class _CellGrid:
+    """Points binned into cubes of `size` m, for visible_mask to skip, camera by camera,
+    the cubes wholly outside the frustum.
+
+    cell: (N,) each point's cube (flat index); used: (C,) the cubes holding points;
+    corners: (C * 8, 3) their corners, padded by `pad` m (float rounding of the binning)."""
+
+    cell: np.ndarray
+    used: np.ndarray
+    corners: np.ndarray
+    n_cells: int
+
+    @classmethod
+    def of(
+        cls, points: np.ndarray, size: float = 0.25, pad: float = 1e-3, max_cells: int = 1 << 22
+    ) -> _CellGrid:
+        """points: (N >= 1, 3) finite. Cubes of `size` m, or larger (x2, x4 ...) where the
+        points' box would hold more than max_cells of them."""
+        lo = points.min(0)
+        while np.prod(np.floor((points.max(0) - lo) / size) + 1) > max_cells:
+            size *= 2
+        ijk = np.floor((points - lo) / size).astype(np.int64)
+        dims = ijk.max(0) + 1
+        cell = np.ravel_multi_index(ijk.T, dims)
+        n_cells = int(np.prod(dims))
+        used = np.flatnonzero(np.bincount(cell, minlength=n_cells))
+        u = np.stack(np.unravel_index(used, dims), -1)  # (C, 3)
+        offs = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        corners = lo + (u[:, None] + offs) * size + (2 * offs - 1) * pad  # (C, 8, 3)
+        return cls(cell, used, corners.reshape(-1, 3), n_cells)
+
+    def may_see(self, R: np.ndarray, c: np.ndarray, intr: Intrinsics, far_m: float) -> np.ndarray:
+        """(n_cells,) bool: False for the cubes whose every point fails visible_mask's
+        frustum test for the camera (R, c): z in (1e-3, far_m), the rounded pixel in the
+        W x H image. Each bound is affine in the point, so a cube is outside it when its 8
+        corners are (the pad keeps a margin >= 1 mm, i.e. >= fx * 1 mm pixel-metres
+        against rounding; a point behind the camera fails the z bound instead)."""
+        x, y, z = ((self.corners - c) @ R).reshape(-1, 8, 3).transpose(2, 0, 1)
+        out = (z < 1e-3).all(1) | (z > far_m).all(1)
+        # fx x / z + cx < -0.5 (pixel column < 0) and > W - 0.5 (>= W), times z > 0
+        out |= (intr.fx * x + (intr.cx + 0.5) * z < 0).all(1)
+        out |= (intr.fx * x + (intr.cx - intr.width + 0.5) * z > 0).all(1)
+        out |= (intr.fy * y + (intr.cy + 0.5) * z < 0).all(1)
+        out |= (intr.fy * y + (intr.cy - intr.height + 0.5) * z > 0).all(1)
+        may = np.zeros(self.n_cells, bool)
+        may[self.used[~out]] = True
+        return may
 
 
 @dataclass
@@ -204,8 +281,12 @@ def mesh_metrics(
 
     if len(rec_pts) == 0 or len(gt_pts) == 0:
         raise InputError("mesh", "no points to compare (empty reconstruction or all GT culled)")
-    d_acc = cKDTree(gt_pts).query(rec_pts)[0]
-    d_comp = cKDTree(rec_pts).query(gt_pts)[0]
+    gt_tree, rec_tree = cKDTree(gt_pts), cKDTree(rec_pts)
+    # each set queried in the other tree's leaf order (neighbouring queries one after the
+    # other: 3x faster than in sampling order); the same distances
+    d_acc, d_comp = np.empty(len(rec_pts)), np.empty(len(gt_pts))
+    d_acc[rec_tree.indices] = gt_tree.query(rec_pts[rec_tree.indices])[0]
+    d_comp[gt_tree.indices] = rec_tree.query(gt_pts[gt_tree.indices])[0]
     return MeshResult(
         accuracy_cm=float(d_acc.mean() * 100),
         completion_cm=float(d_comp.mean() * 100),

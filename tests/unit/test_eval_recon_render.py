@@ -131,6 +131,153 @@ def test_visible_mask_equals_the_full_projection(tiny_scene):
     np.testing.assert_array_equal(got, ref)
 
 
+def _visible_mask_reference(pts, occluder, intr, poses, cache, tol_m=0.03, far_m=10.0):
+    """visible_mask before its cell culling: every unseen point projected into every
+    camera; cache: camera index -> depth (filled by a visible_mask call, cameras it never
+    needed are rendered here)."""
+    import open3d as o3d
+
+    W, H = intr.width, intr.height
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    dirs = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(
+        o3d.core.Tensor(occluder.vertices.astype(np.float32)),
+        o3d.core.Tensor(occluder.triangles.astype(np.uint32)),
+    )
+    seen = np.zeros(len(pts), bool)
+    for i, T in enumerate(poses):
+        R, c = T[:3, :3], T[:3, 3]
+        if i not in cache:
+            rays = np.concatenate([np.broadcast_to(c, (H, W, 3)), dirs @ R.T], -1)
+            cache[i] = rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        todo = np.flatnonzero(~seen)
+        cam = (pts[todo] - c) @ R
+        z = cam[:, 2]
+        fr = np.flatnonzero((z > 1e-3) & (z < far_m))
+        pu = np.round(intr.fx * cam[fr, 0] / z[fr] + intr.cx).astype(np.int64)
+        pv = np.round(intr.fy * cam[fr, 1] / z[fr] + intr.cy).astype(np.int64)
+        inside = (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        idx = fr[inside]
+        d = cache[i][pv[inside], pu[inside]]
+        ok = ~np.isfinite(d) | (z[idx] <= d + tol_m + 1.5 * z[idx] / intr.fx)
+        seen[todo[idx[ok]]] = True
+    return seen
+
+
+def test_visible_mask_cell_culling_changes_no_point(tiny_scene):
+    """The cubes visible_mask skips per camera hold no point the full projection sees:
+    points on the room, scattered around it (behind, beside, beyond far_m of the cameras)
+    and on the frustum's edges (pixel centres +-0.5 +- 1e-9, z at 1e-3 and far_m)."""
+    from mcnd.data.camera import read_camera_file
+    from mcnd.eval.recon import load_geometry, sample_surface
+    from mcnd.eval.trajectory import read_trajectory
+
+    intr = read_camera_file(tiny_scene / "cam.json").intrinsics
+    poses = read_trajectory(tiny_scene / "agent1" / "traj.txt").poses[::6]
+    g = load_geometry(tiny_scene / "mesh.ply")
+    rng = np.random.default_rng(3)
+    lo, hi = g.vertices.min(0), g.vertices.max(0)
+    parts = [sample_surface(g, 20000, rng), rng.uniform(lo - 12, hi + 12, (20000, 3))]
+    W, H = intr.width, intr.height
+    for T in poses[:3]:  # rays through the image border, at the rounding edges
+        e = np.array([-0.5, 0.0, W - 1, W - 0.5]) + np.array([[-1e-9], [0.0], [1e-9]])
+        uu, vv = np.meshgrid(e.ravel(), np.linspace(-0.5, H - 0.5, 7))
+        for z in (1e-3, 1e-3 + 1e-9, 0.5, 9.999999, 10.0, 10.000001):
+            for a, b in ((uu, vv), (vv * W / H, uu * H / W)):
+                xc = np.stack([(a - intr.cx) / intr.fx * z, (b - intr.cy) / intr.fy * z], -1)
+                pc = np.concatenate([xc.reshape(-1, 2), np.full((xc[..., 0].size, 1), z)], 1)
+                parts.append(pc @ T[:3, :3].T + T[:3, 3])
+    pts = np.concatenate(parts)
+    cache: dict[int, np.ndarray] = {}
+    got = visible_mask(pts, g, intr, poses, stride=1, depth_cache=cache)
+    ref = _visible_mask_reference(pts, g, intr, poses, cache)
+    assert 0 < got[:20000].sum() < 20000 and got[20000:40000].sum() > 0
+    assert got[40000:].sum() > 0 and not got[40000:].all()
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_cell_grid_skips_only_cubes_outside_the_frustum():
+    """_CellGrid.may_see keeps the cube of every point visible_mask's frustum test takes,
+    down to points 1e-9 px inside the image border and 1e-9 m inside the z bounds (1 cm
+    cubes: a small part of a pixel at 5 m), and skips cubes 3 px outside; a far-flung
+    point set gets cubes larger than asked for, not a huge grid."""
+    from mcnd.eval.recon import _CellGrid
+
+    intr = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
+    W, H = intr.width, intr.height
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.normal(size=4)
+        R = o3d.geometry.get_rotation_matrix_from_quaternion(q / np.linalg.norm(q))
+        c = rng.uniform(-1, 1, 3)
+        uv, zs = [], []
+        for du in (-1e-9, 1e-9, 3.0):  # inside, just outside, 3 px outside each edge
+            for z in (1e-3 + 1e-9, 0.5, 5.0, 10.0 - 1e-9):
+                t = np.linspace(-0.5, W - 0.5, 9)
+                s_ = np.linspace(-0.5, H - 0.5, 9)
+                for uu, vv in (
+                    (np.full(9, -0.5 - du), s_),
+                    (np.full(9, W - 0.5 + du), s_),
+                    (t, np.full(9, -0.5 - du)),
+                    (t, np.full(9, H - 0.5 + du)),
+                ):
+                    uv.append(np.stack([uu, vv], 1))
+                    zs.append(np.full(9, z))
+        uv, z = np.concatenate(uv), np.concatenate(zs)
+        pc = np.stack(
+            [(uv[:, 0] - intr.cx) / intr.fx * z, (uv[:, 1] - intr.cy) / intr.fy * z, z], 1
+        )
+        pts = pc @ R.T + c
+        cam = (pts - c) @ R
+        zc = cam[:, 2]
+        pu = np.round(intr.fx * cam[:, 0] / zc + intr.cx)
+        pv = np.round(intr.fy * cam[:, 1] / zc + intr.cy)
+        taken = (zc > 1e-3) & (zc < 10.0) & (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+        # a grid of one cube per point: [p - 1 mm, p + 1.1 cm]
+        may = np.array([_CellGrid.of(p[None], size=0.01).may_see(R, c, intr, 10.0)[0] for p in pts])
+        assert taken.sum() > 100 and may[taken].all()
+        assert not may[-len(pts) // 3 :][z[-len(pts) // 3 :] > 0.4].any()  # 3 px outside
+    far = _CellGrid.of(np.array([[0.0, 0, 0], [1e4, 1e4, 1e4]]), max_cells=1000)
+    assert far.n_cells <= 1000 and far.cell.tolist() == [0, far.n_cells - 1]
+
+
+def test_surface_samples_are_those_of_rng_choice():
+    """sample_surface's sorted CDF look-up and take: the former rng.choice(p=area) draw,
+    point for point, and the generator left in the same state."""
+    from mcnd.eval.recon import sample_surface
+
+    g = _plane(0.0, size=2.0, n=7)
+    g.vertices[:, 2] = np.random.default_rng(0).uniform(0, 0.3, len(g.vertices))
+    for n in (1, 10, 5000):
+        r1, r2 = np.random.default_rng(n), np.random.default_rng(n)
+        tri = g.vertices[g.triangles]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        pick = r1.choice(len(tri), size=n, p=area / area.sum())
+        u1, u2 = r1.uniform(size=(2, n))
+        s = np.sqrt(u1)
+        a, b, c = 1 - s, s * (1 - u2), s * u2
+        t = tri[pick]
+        ref = a[:, None] * t[:, 0] + b[:, None] * t[:, 1] + c[:, None] * t[:, 2]
+        np.testing.assert_array_equal(sample_surface(g, n, r2), ref)
+        assert r1.random() == r2.random()
+
+
+def test_mesh_metrics_equal_plain_nearest_neighbour_queries():
+    """mesh_metrics queries in leaf order: the same distances as in sampling order."""
+    from scipy.spatial import cKDTree
+
+    from mcnd.eval.recon import mesh_metrics
+
+    rng = np.random.default_rng(5)
+    a, b = rng.uniform(0, 1, (3000, 3)), rng.uniform(0, 1, (2000, 3)) + [0.02, 0, 0]
+    r = mesh_metrics(a, b, points=3000, culled="none", cameras=0)
+    d_acc, d_comp = cKDTree(b).query(a)[0], cKDTree(a).query(b)[0]
+    assert r.accuracy_cm == float(d_acc.mean() * 100)
+    assert r.completion_cm == float(d_comp.mean() * 100)
+    assert r.completion_ratio_pct == float(np.mean(d_comp < 0.05) * 100)
+
+
 def test_synth_gt_mesh_culled_by_its_cameras(tiny_scene):
     from mcnd.data.camera import read_camera_file
     from mcnd.eval.trajectory import read_trajectory

@@ -57,10 +57,11 @@ def test_worker_processes_write_the_same_files(tmp_path):
     """generate() renders agents in worker processes for long sequences: same bytes."""
     spec = SynthSpec(agents=2, frames=8, width=64, height=48, noise="kinect", seed=3, cut=(3, 5))
     a, b = tmp_path / "a", tmp_path / "b"
-    generate(a, spec, workers=1)
-    generate(b, spec, workers=2)
+    ra = generate(a, spec, workers=1)
+    rb = generate(b, spec, workers=2)  # the parent measures the overlaps while they render
     ha = _hashes(a)
     assert len(ha) == 2 * (2 * 6 + 2) + 2 and ha == _hashes(b)
+    assert len(ra.overlaps) == 1 and ra.overlaps == rb.overlaps and ra.frames == rb.frames
 
 
 def test_same_seed_same_files(tmp_path):
