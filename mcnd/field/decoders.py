@@ -17,24 +17,50 @@ def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     )
 
 
+def mlp_split(net: nn.Sequential, fixed: torch.Tensor | None, rest: torch.Tensor) -> torch.Tensor:
+    """net (an `mlp`) on the input columns [fixed, rest], without forming them side by side.
+
+    fixed: (N, a) or None (a = 0): the first a input columns, an encoding without
+    parameters (one-blob) whose gradient nobody needs; rest: (N, in_dim - a). The first
+    layer is two products into one sum, so backward forms the input gradient of rest
+    only (autograd skips fixed's when it needs none), and neither the (N, in_dim) concat
+    nor its gradient is built. Equal to net(cat([fixed, rest], -1)) up to float rounding.
+    """
+    first = net[0]
+    if fixed is None or fixed.shape[1] == 0:
+        y = first(rest)
+    elif rest.shape[1] == 0:
+        y = first(fixed)
+    else:
+        a = fixed.shape[1]
+        y = torch.addmm(first.bias, rest, first.weight[:, a:].t())
+        y = torch.addmm(y, fixed, first.weight[:, :a].t())
+    for i in range(1, len(net)):
+        y = net[i](y)
+    return y
+
+
 class GeometryDecoder(nn.Module):
-    """(N, in_dim) -> sdf (N,) in [-1, 1] (tanh; units of the truncation), z (N, feature_dim)."""
+    """[fixed, rest] (N, in_dim) -> sdf (N,) in [-1, 1] (tanh; units of the truncation),
+    z (N, feature_dim); the two column groups as in mlp_split."""
 
     def __init__(self, in_dim: int, hidden: int, feature_dim: int):
         super().__init__()
         self.net = mlp(in_dim, hidden, 1 + feature_dim)
 
-    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.net(h)
+    def forward(
+        self, fixed: torch.Tensor | None, rest: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        out = mlp_split(self.net, fixed, rest)
         return torch.tanh(out[:, 0]), out[:, 1:]
 
 
 class ColorDecoder(nn.Module):
-    """(N, in_dim) -> rgb (N, 3) in [0, 1] (sigmoid)."""
+    """[fixed, rest] (N, in_dim) -> rgb (N, 3) in [0, 1] (sigmoid); see mlp_split."""
 
     def __init__(self, in_dim: int, hidden: int):
         super().__init__()
         self.net = mlp(in_dim, hidden, 3)
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.net(h))
+    def forward(self, fixed: torch.Tensor | None, rest: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(mlp_split(self.net, fixed, rest))

@@ -13,7 +13,8 @@ Inputs are points in [-1, 1]^3 (the submap's normalised box); outputs are
 `hash_encode` is a custom autograd Function that computes all levels in one
 pass over a fused (L * T, F) table and accumulates the table gradient with a
 single `index_add_` (no autograd graph of gathers), and also gives the point
-gradient analytically (needed for pose refinement).
+gradient analytically (needed for pose refinement). On the CPU in float32, where the
+points need no gradient, `hash_encode` runs the C kernels of native.c instead.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import math
 
 import torch
 from torch import nn
+
+from mcnd.field import native
 
 _PRIMES = (1, 2654435761, 805459861)
 # corner offsets (8, 3): bit d of corner c selects the upper vertex on axis d
@@ -141,6 +144,25 @@ def _trilinear_grad_lcn(frac: torch.Tensor) -> torch.Tensor:
     return torch.stack([gx.reshape(L, 8, N), gy.reshape(L, 8, N), gz.reshape(L, 8, N)], 1)
 
 
+class _NativeHashEncode(torch.autograd.Function):
+    """hash_encode by the C kernels (native.c): the table gradient only (points without
+    a gradient: `hash_encode` takes _HashEncode where a point gradient is needed)."""
+
+    @staticmethod
+    def forward(ctx, x, table, res, dense, lib):
+        ctx.save_for_backward(x, res, dense)
+        ctx.lib, ctx.shape = lib, tuple(table.shape)
+        return native.hash_forward(lib, x, table, res, dense)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, res, dense = ctx.saved_tensors
+        grad_table = None
+        if ctx.needs_input_grad[1]:
+            grad_table = native.hash_backward(ctx.lib, x, grad_out, ctx.shape, res, dense)
+        return None, grad_table, None, None, None
+
+
 class _HashEncode(torch.autograd.Function):
     """Fused all-level hash encoding with analytic backward (table and points)."""
 
@@ -203,6 +225,9 @@ def hash_encode(
     x: (N, 3) in [-1, 1]; table: (L, T, F); res: (L,) int64; dense: (L,) bool.
     Returns (N, L * F).
     """
+    lib = None if x.requires_grad else native.usable(x, table)
+    if lib is not None:
+        return _NativeHashEncode.apply(x, table, res, dense, lib)
     return _HashEncode.apply(x, table, res, dense)
 
 

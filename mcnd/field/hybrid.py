@@ -93,16 +93,20 @@ class HybridField(nn.Module):
         self.col = ColorDecoder(blob + feature_dim + 2 * tri + grid_c + grid_g, hidden)
 
     def _geometry(self, xn: torch.Tensor):
-        parts, geo_feats = [], []
-        if self.bins:
-            parts.append(oneblob(xn, self.bins))
+        """sdf (N,), z (N, feature_dim), blob (N, 3 bins) or None, geo (N, tri + grid):
+        the geometry decoder's input is [blob, geo] (blob has no parameters)."""
+        blob = oneblob(xn, self.bins) if self.bins else None
+        geo_feats = []
         if self.tri_geo is not None:
             geo_feats.append(self.tri_geo(xn))
         if self.grid_geo is not None:
             geo_feats.append(self.grid_geo(xn))
-        h = torch.cat(parts + geo_feats, -1)
-        sdf, z = self.geo(h)
-        return sdf, z, h
+        if not geo_feats:  # one-blob alone
+            geo = xn.new_zeros(xn.shape[0], 0)
+        else:
+            geo = geo_feats[0] if len(geo_feats) == 1 else torch.cat(geo_feats, -1)
+        sdf, z = self.geo(blob, geo)
+        return sdf, z, blob, geo
 
     def sdf(self, xn: torch.Tensor) -> torch.Tensor:
         """(N, 3) normalised -> (N,) sdf in truncation units."""
@@ -125,21 +129,20 @@ class HybridField(nn.Module):
         color_mask: (N,) bool; colour is decoded only there (0 elsewhere), which
         saves the colour encodings on samples that carry no rendering weight.
         """
-        sdf, z, h = self._geometry(xn)
+        sdf, z, blob, geo = self._geometry(xn)
         if not with_color:
             return FieldOutput(sdf, None)
-        if color_mask is not None:  # one gather of the geometry input, not one per encoding
-            xc, h, z = xn[color_mask], h[color_mask], z[color_mask]
+        if color_mask is not None:  # colour only where the mask says
+            xc, z, geo = xn[color_mask], z[color_mask], geo[color_mask]
+            blob = blob[color_mask] if blob is not None else None
         else:
             xc = xn
-        nb = 3 * self.bins  # h = [blob, tri geo, grid geo]
-        feats, geo = [h[:, :nb], z], [h[:, nb:]]
-        col = []
+        rest = [z]  # the colour decoder's input: [blob, z, tri colour, grid colour, geo]
         if self.tri_col is not None:
-            col.append(self.tri_col(xc))
+            rest.append(self.tri_col(xc))
         if self.grid_col is not None:
-            col.append(self.grid_col(xc))
-        rgb = self.col(torch.cat(feats + col + geo, -1))
+            rest.append(self.grid_col(xc))
+        rgb = self.col(blob, torch.cat(rest + [geo], -1))
         if color_mask is not None:
             full = torch.zeros(xn.shape[0], 3, dtype=rgb.dtype, device=rgb.device)
             rgb = full.index_put((color_mask,), rgb)

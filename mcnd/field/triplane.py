@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as Fn
 from torch import nn
 
+from mcnd.field import native
+
 _AXES = ((0, 1), (0, 2), (1, 2))  # plane k spans axes (a, b): W along a, H along b
 
 
@@ -38,10 +40,16 @@ def _corners(xa: torch.Tensor, xb: torch.Tensor, H: int, W: int):
 
 
 class _TriPlaneSample(torch.autograd.Function):
-    """Sum of the three planes' bilinear samples; grid_sample forward, own backward."""
+    """Sum of the three planes' bilinear samples; own backward. The forward is grid_sample,
+    or on the CPU in float32 the C kernel (native.c, the same corners and weights as
+    _corners)."""
 
     @staticmethod
     def forward(ctx, x, xy, xz, yz):
+        ctx.save_for_backward(x, xy, xz, yz)
+        lib = native.usable(x, xy, xz, yz)
+        if lib is not None:
+            return native.triplane_forward(lib, x, [xy, xz, yz], _AXES)
         out = 0
         for plane, (a, b) in zip((xy, xz, yz), _AXES, strict=True):
             grid = x[:, (a, b)].view(1, 1, -1, 2).to(plane.dtype)
@@ -49,7 +57,6 @@ class _TriPlaneSample(torch.autograd.Function):
                 plane, grid, mode="bilinear", padding_mode="border", align_corners=True
             )
             out = out + s[0, :, 0].t()
-        ctx.save_for_backward(x, xy, xz, yz)
         return out
 
     @staticmethod
@@ -61,8 +68,13 @@ class _TriPlaneSample(torch.autograd.Function):
         grad_x = torch.zeros_like(x) if ctx.needs_input_grad[0] else None
         for k, (plane, (a, b)) in enumerate(zip(planes, _AXES, strict=True)):
             H, W = plane.shape[2], plane.shape[3]
-            idx, w, frac, inside = _corners(x[:, a].to(g.dtype), x[:, b].to(g.dtype), H, W)
-            if ctx.needs_input_grad[1 + k]:
+            lib = native.usable(x, g) if ctx.needs_input_grad[1 + k] else None
+            if lib is None or grad_x is not None:
+                idx, w, frac, inside = _corners(x[:, a].to(g.dtype), x[:, b].to(g.dtype), H, W)
+            if lib is not None:
+                gp = native.plane_backward(lib, x, a, b, g, H, W)
+                grads.append(gp.reshape(1, C, H, W).to(plane.dtype))
+            elif ctx.needs_input_grad[1 + k]:
                 rows = (w[:, :, None] * g[None]).reshape(4 * N, C)
                 gp = torch.zeros(H * W, C, dtype=g.dtype, device=g.device)
                 gp.index_put_((idx.reshape(-1),), rows, accumulate=True)

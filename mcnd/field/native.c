@@ -1,0 +1,172 @@
+/* CPU kernels of the field encodings: the hash grid's forward and table gradient, the
+ * tri-plane's forward and plane gradient. One pass over the points, every corner computed and used in
+ * registers, no (L, 8, N) index or weight arrays. Built and loaded by mcnd/field/native.py
+ * (plain C, no Python or torch headers; float32 arithmetic in the order of the torch
+ * implementations in hashgrid.py and triplane.py, compiled without contraction, so the
+ * values agree with them to float rounding of the accumulations).
+ *
+ * Layouts (all contiguous, row-major):
+ *   x (N, 3) float32 in [-1, 1]; table (L, T, F) float32; res (L,) int64;
+ *   dense (L,) uint8, dense levels first; out / grad_out (N, L * F) float32, level-major;
+ *   grad_table (L, T, F) float32, accumulated into (the caller zeroes it).
+ *   tri-plane: plane (and its gradient) (C, H * W) float32; out / g (N, C); both
+ *   outputs accumulated into.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define P1 2654435761u
+#define P2 805459861u
+
+/* Cell, fractions and per-axis index terms of point x at level l (see _fused_index_weights). */
+static inline void level_terms(const float *x, int64_t r, int is_dense, uint32_t lo[3],
+                               uint32_t hi[3], float fr[3]) {
+    const float scale = (float)r;
+    const float top = (float)(r - 1);
+    uint32_t stride = 1u;
+    const uint32_t r1 = (uint32_t)(r + 1);
+    for (int d = 0; d < 3; d++) {
+        float u = (x[d] + 1.0f) * 0.5f;
+        u = u > 0.0f ? (u < 1.0f ? u : 1.0f) : 0.0f; /* NaN -> 0: no index out of range */
+        const float pos = u * scale;
+        float cf = floorf(pos);
+        if (cf > top) cf = top;
+        fr[d] = pos - cf;
+        const uint32_t c = (uint32_t)(int32_t)cf;
+        if (is_dense) {
+            lo[d] = c * stride;
+            hi[d] = lo[d] + stride;
+            stride *= r1;
+        } else {
+            const uint32_t p = d == 0 ? 1u : (d == 1 ? P1 : P2);
+            lo[d] = c * p;
+            hi[d] = lo[d] + p;
+        }
+    }
+}
+
+static inline uint32_t corner_index(const uint32_t lo[3], const uint32_t hi[3], int c,
+                                    int is_dense, uint32_t mask) {
+    const uint32_t tx = (c & 1) ? hi[0] : lo[0];
+    const uint32_t ty = (c & 2) ? hi[1] : lo[1];
+    const uint32_t tz = (c & 4) ? hi[2] : lo[2];
+    return is_dense ? tx + ty + tz : ((tx ^ ty ^ tz) & mask);
+}
+
+static inline float corner_weight(const float fr[3], int c) {
+    const float wx = (c & 1) ? fr[0] : 1.0f - fr[0];
+    const float wy = (c & 2) ? fr[1] : 1.0f - fr[1];
+    const float wz = (c & 4) ? fr[2] : 1.0f - fr[2];
+    return (wx * wy) * wz;
+}
+
+/* Table indices (in the level's table) and trilinear weights of the 8 cell corners of
+ * point x at a level of resolution r; corner c = bx + 2 by + 4 bz. */
+static inline void level_corners(const float *x, int64_t r, int is_dense, uint32_t mask,
+                                 uint32_t k[8], float w[8]) {
+    uint32_t lo[3], hi[3];
+    float fr[3];
+    level_terms(x, r, is_dense, lo, hi, fr);
+    for (int c = 0; c < 8; c++) {
+        k[c] = corner_index(lo, hi, c, is_dense, mask);
+        w[c] = corner_weight(fr, c);
+    }
+}
+
+void mcnd_hash_forward(const float *x, int64_t n, const float *table, int64_t levels,
+                       int64_t size, int64_t feats, const int64_t *res, const uint8_t *dense,
+                       float *out) {
+    const uint32_t mask = (uint32_t)(size - 1);
+    const int64_t width = levels * feats;
+    for (int64_t l = 0; l < levels; l++) {  /* level-major: one level's table in cache */
+        const float *tl = table + l * size * feats;
+        for (int64_t i = 0; i < n; i++) {
+            uint32_t k[8];
+            float w[8];
+            level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
+            float *oi = out + width * i + l * feats;
+            for (int64_t f = 0; f < feats; f++) {
+                float acc = 0.0f;
+                for (int c = 0; c < 8; c++) acc += tl[(int64_t)k[c] * feats + f] * w[c];
+                oi[f] = acc;
+            }
+        }
+    }
+}
+
+void mcnd_hash_backward(const float *x, int64_t n, const float *grad_out, int64_t levels,
+                        int64_t size, int64_t feats, const int64_t *res, const uint8_t *dense,
+                        float *grad_table) {
+    const uint32_t mask = (uint32_t)(size - 1);
+    const int64_t width = levels * feats;
+    for (int64_t l = 0; l < levels; l++) {  /* level-major: one level's table in cache */
+        float *gl = grad_table + l * size * feats;
+        for (int64_t i = 0; i < n; i++) {
+            uint32_t k[8];
+            float w[8];
+            level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
+            const float *gi = grad_out + width * i + l * feats;
+            for (int c = 0; c < 8; c++) {
+                float *gk = gl + (int64_t)k[c] * feats;
+                for (int64_t f = 0; f < feats; f++) gk[f] += w[c] * gi[f];
+            }
+        }
+    }
+}
+
+/* Bilinear corners of point i on an (H, W) plane (see triplane._corners): idx[4], w[4]. */
+static inline void plane_corners(const float *x, int64_t i, int64_t a, int64_t b, int64_t height,
+                                 int64_t width, int64_t idx[4], float w[4]) {
+    const float sx = (float)(0.5 * (double)(width - 1));
+    const float sy = (float)(0.5 * (double)(height - 1));
+    const float wmax = (float)(width - 1), hmax = (float)(height - 1);
+    const float cxmax = (float)(width > 2 ? width - 2 : 0);
+    const float cymax = (float)(height > 2 ? height - 2 : 0);
+    float ix = (x[3 * i + a] + 1.0f) * sx;
+    float iy = (x[3 * i + b] + 1.0f) * sy;
+    ix = ix > 0.0f ? (ix < wmax ? ix : wmax) : 0.0f; /* NaN -> 0: no index out of range */
+    iy = iy > 0.0f ? (iy < hmax ? iy : hmax) : 0.0f;
+    float cx = floorf(ix), cy = floorf(iy);
+    if (cx > cxmax) cx = cxmax;
+    if (cy > cymax) cy = cymax;
+    const float fx = ix - cx, fy = iy - cy;
+    const float gx = 1.0f - fx, gy = 1.0f - fy;
+    const int64_t i0 = (int64_t)cy * width + (int64_t)cx;
+    idx[0] = i0, idx[1] = i0 + 1, idx[2] = i0 + width, idx[3] = i0 + width + 1;
+    w[0] = gx * gy, w[1] = fx * gy, w[2] = gx * fy, w[3] = fx * fy;
+}
+
+/* out (N, C) += the bilinear samples (align_corners, border) of an (H, W) plane of C
+ * channels, plane (C, H * W), at the points (x[:, a], x[:, b]). */
+void mcnd_plane_forward(const float *x, int64_t n, int64_t a, int64_t b, const float *plane,
+                        int64_t channels, int64_t height, int64_t width, float *out) {
+    const int64_t hw = height * width;
+    for (int64_t i = 0; i < n; i++) {
+        int64_t idx[4];
+        float w[4];
+        plane_corners(x, i, a, b, height, width, idx, w);
+        float *oi = out + channels * i;
+        for (int64_t c = 0; c < channels; c++) {
+            const float *p = plane + c * hw;
+            oi[c] += ((w[0] * p[idx[0]] + w[1] * p[idx[1]]) + w[2] * p[idx[2]]) + w[3] * p[idx[3]];
+        }
+    }
+}
+
+/* Plane gradient of one tri-plane sample: grad_plane (C, H * W) += the transpose of
+ * mcnd_plane_forward applied to g (N, C). */
+void mcnd_plane_backward(const float *x, int64_t n, int64_t a, int64_t b, const float *g,
+                         int64_t channels, int64_t height, int64_t width, float *grad_plane) {
+    const int64_t hw = height * width;
+    for (int64_t i = 0; i < n; i++) {
+        int64_t idx[4];
+        float w[4];
+        plane_corners(x, i, a, b, height, width, idx, w);
+        const float *gi = g + channels * i;
+        for (int64_t c = 0; c < channels; c++) {
+            float *gp = grad_plane + c * hw;
+            const float v = gi[c];
+            for (int k = 0; k < 4; k++) gp[idx[k]] += w[k] * v;
+        }
+    }
+}
