@@ -279,6 +279,7 @@ class FusionConfig:
     pull_small_bytes: int = 4096  # a weights reply this small: the peer rests, pulls back off
     weights_budget_kb: float = 850.0  # weights kB to one peer, whole run, per submap (0: none)
     send_min_overlap_change: float = 0.05  # a delta goes mid-run once the overlap rows moved this
+    weights_skip_slack: float = 0.25  # skip re-encoding a held reply that needed 1+this x the rest
 
     @classmethod
     def for_preset(cls, name: str) -> FusionConfig:

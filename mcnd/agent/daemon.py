@@ -1703,6 +1703,7 @@ def run_agent(
             weights_budget=lambda: WeightsBudget(
                 0 if fc.send_full_fp32 else int(fc.weights_budget_kb * 1000),
                 0.0 if fc.send_full_fp32 else fc.send_min_overlap_change,
+                fc.weights_skip_slack,
             ),
         )
         daemon.loops = LoopManager(
