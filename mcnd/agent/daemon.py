@@ -300,7 +300,7 @@ class Daemon:
         self.queries_empty = 0
         self.queries_held = 0  # weights replies held back by the budget or a still overlap
         self._final_held: set[int] = set()  # peers told their final field does not fit
-        self.rss_trimmed_mb: float | None = None  # RSS just after the last trim_heap: in use
+        self._trimmed: tuple[float, float] | None = None  # (monotonic s, RSS MB) of _trim_heap
         # memory.jsonl by attribute every N frames with MCND_MEMORY_EVERY=N (a diagnostic)
         self.memprobe = MemoryProbe.from_env(self.run_dir, os.environ)
         self._handles: list[Any] = []
@@ -1330,7 +1330,18 @@ class Daemon:
         from mcnd.agent.pipeline import rss_mb, trim_heap
 
         trim_heap()
-        self.rss_trimmed_mb = rss_mb()
+        self._trimmed = (time.monotonic(), rss_mb())
+
+    def _slam_stepping(self) -> bool:
+        """Whether the SLAM loop is between its first and last frame."""
+        return self._slam_started is not None and self._slam_ended is None
+
+    @property
+    def rss_trimmed_mb(self) -> float | None:
+        """RSS (MB) just after the latest heap trim, the daemon's or its SLAM loop's."""
+        trims = [self._trimmed, getattr(self.pipeline, "last_trim", None)]
+        trims = [tr for tr in trims if tr is not None]
+        return max(trims)[1] if trims else None
 
     def _memory_sample(self, final: bool = False, stage: str = "") -> None:
         try:
@@ -1345,7 +1356,10 @@ class Daemon:
         while not self.finished.wait(self.report_period_s):
             try:
                 self.write_reports(final=False)
-                if self.pipeline.mcfg.heap_trim_every > 0:  # the other threads' freed heap too
+                if self.pipeline.mcfg.heap_trim_every > 0 and not self._slam_stepping():
+                    # while SLAM steps, its own trims every heap_trim_every frames free
+                    # every thread's heap: a trim every report period would hand back the
+                    # pages the next frame allocates again (3-6x the page faults, ~5 % CPU)
                     self._trim_heap()
                 if self.memprobe is not None and self.memprobe.due(self.progress.frame):
                     self._memory_sample()

@@ -279,6 +279,8 @@ class Pipeline:
         self.eval_views: list[EvalView] = []
         self.kf_log: list[dict] = []
         self.steps: list[StepResult] = []
+        # (monotonic s, RSS MB) just after this loop's last heap trim (heap_trim_every)
+        self.last_trim: tuple[float, float] | None = None
 
     @classmethod
     def from_config(cls, cfg: Config, intrinsics: Intrinsics, pose_source: PoseSource) -> Pipeline:
@@ -352,6 +354,7 @@ class Pipeline:
         every = self.mcfg.heap_trim_every
         if every > 0 and len(self.steps) % every == 0:
             trim_heap()
+            self.last_trim = (time.monotonic(), rss_mb())
         return res
 
     def _track(self, frame: Frame) -> TrackResult:

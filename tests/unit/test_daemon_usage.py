@@ -26,3 +26,27 @@ def test_usage_counts_cpu_rss_and_the_slam_time(tmp_path):
     assert d._usage()["slam_s"] >= 5.0  # running: up to now
     d._slam_ended = now - 2.0
     assert d._usage()["slam_s"] == 3.0  # done: to the last frame
+
+
+def test_rss_trimmed_is_the_latest_trim_and_slam_steps_trim_themselves(tmp_path):
+    """While SLAM steps, the report loop leaves trimming to the loop's own trims (every
+    heap_trim_every frames): status.json's rss_trimmed_mb is the newer of the two."""
+    from types import SimpleNamespace
+
+    pipe = SimpleNamespace(last_trim=None)
+    d = Daemon(
+        agent=1, swarm="default", transport=None, links=None, pipeline=pipe, sequence=[],
+        describe=None, descriptor_method="", delta_encoder=None, run_dir=tmp_path,
+    )  # fmt: skip
+    assert d.rss_trimmed_mb is None and not d._slam_stepping()
+    d._trim_heap()
+    own = d.rss_trimmed_mb
+    assert own > 10
+    pipe.last_trim = (time.monotonic(), 12345.0)  # the SLAM loop trimmed later
+    assert d.rss_trimmed_mb == 12345.0
+    d._trim_heap()  # and now the daemon again
+    assert d.rss_trimmed_mb != 12345.0
+    d._slam_started = time.monotonic()
+    assert d._slam_stepping()
+    d._slam_ended = time.monotonic()
+    assert not d._slam_stepping()

@@ -193,3 +193,23 @@ def test_local_mapping_trains_only_the_submaps_the_frame_sees(one_thread):
         )
         assert moved0
         assert moved1 == box1_moves, f"train_local={local}"
+
+
+def test_pipeline_trims_its_heap_every_n_frames_and_records_the_rss(one_thread):
+    """mapping.heap_trim_every: the SLAM loop's own trims (the daemon reads last_trim for
+    status.json's rss_trimmed_mb instead of trimming every report period)."""
+    cfg = load_config(
+        "cpu",
+        overrides=["mapping.first_iters=1", "mapping.iters=1", "mapping.rays=32",
+                   "mapping.heap_trim_every=3"],
+    )  # fmt: skip
+    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 128, np.uint8)
+    stamps = []
+    for i in range(7):
+        pipe.step(Frame(i, i / 30, rgb, depth, _down_pose(0.01 * i, 0, 1)))
+        stamps.append(pipe.last_trim)
+    assert stamps[:2] == [None, None] and stamps[2] is not None
+    assert stamps[3] == stamps[4] == stamps[2] and stamps[5][0] > stamps[2][0]
+    assert stamps[5][1] > 10  # MB
