@@ -31,3 +31,9 @@ def write_atomic_with(path: str | Path, write: Callable[[BinaryIO], object]) -> 
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def cache_root() -> Path:
+    """Where mcnd keeps what it can rebuild (compiled kernels, the descriptor model):
+    $MCND_CACHE, default ~/.cache/mcnd. Nothing in it is needed for correctness."""
+    return Path(os.environ.get("MCND_CACHE") or Path.home() / ".cache" / "mcnd")

@@ -17,10 +17,13 @@ VLAD over dense local features, made without pretrained data:
 
 The PCA basis and codebook come from k-means on features of procedurally
 generated textures (sinusoid sums, stripes, checkers, value noise, shaded
-boxes and edges) made with a fixed seed; building them takes well under a
-second, so every process builds its own. :attr:`VladDescriptor.name`
-carries a hash of the codebook so two agents compare descriptors only if
-their codebooks agree bit for bit.
+boxes and edges) made with a fixed seed. Building them takes 1.5-3 s of CPU
+(textures, features, PCA, k-means), so the model is cached under
+$MCND_CACHE/descriptors (default ~/.cache/mcnd), keyed by this module's
+source, the model's parameters and the numpy and OpenCV versions: a process
+loads what an earlier one built (the same arrays to the bit) or builds and
+stores it. :attr:`VladDescriptor.name` carries a hash of the codebook so two
+agents compare descriptors only if their codebooks agree bit for bit.
 
     model = VladDescriptor()          # or default_model()
     d = model.describe(rgb)           # (512,) uint8
@@ -31,9 +34,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import logging
+import zipfile
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+log = logging.getLogger("mcnd.descriptors")
 
 WIDTH = 160
 CELL = 4  # px per histogram cell
@@ -194,6 +202,46 @@ def _kmeans(x: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.n
     return c
 
 
+def _cache_path(words: int, pca_dim: int, colour_weight: float, seed: int, n: int) -> Path:
+    """The cache file of a model: keyed by this module's source (the training code), the
+    parameters and the numpy / OpenCV versions (whose arithmetic it runs)."""
+    from mcnd.fileio import cache_root
+
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(repr((words, pca_dim, float(colour_weight), seed, n)).encode())
+    h.update(f"numpy {np.__version__} cv2 {cv2.__version__}".encode())
+    return cache_root() / "descriptors" / f"vlad_{h.hexdigest()[:16]}.npz"
+
+
+def _load_model(path: Path, words: int, pca_dim: int):
+    """(mean, basis, codebook) from a cache file, or None (absent, unreadable, wrong shapes)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as z:
+            mean, basis, codebook = (np.asarray(z[k]) for k in ("mean", "basis", "codebook"))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        log.debug("descriptor cache %s unreadable (%s): rebuilding", path, e)
+        return None
+    shapes = ((GRAD_DIM,), (GRAD_DIM, pca_dim), (words, pca_dim + 3))
+    arrays = (mean, basis, codebook)
+    if any(a.shape != s or a.dtype != np.float32 for a, s in zip(arrays, shapes, strict=True)):
+        return None
+    if not all(np.isfinite(a).all() for a in arrays):
+        return None
+    return mean, basis, codebook
+
+
+def _store_model(path: Path, mean: np.ndarray, basis: np.ndarray, codebook: np.ndarray) -> None:
+    """Write the cache file atomically; a cache that cannot be written is skipped."""
+    from mcnd.fileio import write_atomic_with
+
+    try:
+        write_atomic_with(path, lambda f: np.savez(f, mean=mean, basis=basis, codebook=codebook))
+    except OSError as e:
+        log.debug("descriptor cache %s not written (%s)", path, e)
+
+
 def _nearest(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.argmin((x * x).sum(1)[:, None] - 2 * x @ c.T + (c * c).sum(1)[None], axis=1)
 
@@ -204,7 +252,8 @@ class VladDescriptor:
     words: codebook size K; pca_dim: gradient dims kept (the local feature
     is pca_dim + 3 colour dims, D); colour_weight: scale of the colour dims
     against the gradient ones; seed, n_textures: the training textures.
-    describe() returns K * D uint8 values (512 bytes by default).
+    describe() returns K * D uint8 values (512 bytes by default). cache: load the
+    trained model from (and store it in) the descriptor cache (module doc).
     """
 
     def __init__(
@@ -214,12 +263,29 @@ class VladDescriptor:
         colour_weight: float = 1.0,
         seed: int = 0,
         n_textures: int = 64,
+        cache: bool = True,
     ):
         if words * (pca_dim + 3) > 1024:
             raise ValueError(f"{words} x {pca_dim + 3} values exceed 1 KB")
         self.words = words
         self.pca_dim = pca_dim
         self.colour_weight = colour_weight
+        path = _cache_path(words, pca_dim, colour_weight, seed, n_textures) if cache else None
+        loaded = _load_model(path, words, pca_dim) if path is not None else None
+        if loaded is not None:
+            self.mean, self.basis, self.codebook = loaded
+        else:
+            self._train(seed, n_textures)
+            if path is not None:
+                _store_model(path, self.mean, self.basis, self.codebook)
+        h = hashlib.sha1()
+        for a in (self.mean, self.basis, self.codebook):
+            h.update(np.round(a.astype(np.float64), 3).tobytes())
+        self.fingerprint = h.hexdigest()[:8]
+
+    def _train(self, seed: int, n_textures: int) -> None:
+        """mean (128,), basis (128, pca_dim), codebook (words, D), float32, from the
+        procedural textures of `seed`."""
         rng = np.random.default_rng(seed)
         feats = [local_features(img) for img in procedural_textures(n_textures, seed)]
         g = np.concatenate([f[0] for f in feats]).astype(np.float64)
@@ -230,17 +296,13 @@ class VladDescriptor:
         vt = evecs[:, ::-1].T  # principal directions, largest variance first
         # fix each component's sign so the basis is unique
         vt *= np.where(vt[np.arange(len(vt)), np.abs(vt).argmax(1)] < 0, -1.0, 1.0)[:, None]
-        self.basis = vt[:pca_dim].T  # (128, pca_dim)
+        self.basis = vt[: self.pca_dim].T  # (128, pca_dim)
         x = self._project(g, col)
-        self.codebook = _kmeans(x, words, iters=25, rng=rng)
+        self.codebook = _kmeans(x, self.words, iters=25, rng=rng)
         # round the model so its fingerprint is stable to the last bits of the SVD/k-means
         self.mean = self.mean.astype(np.float32)
         self.basis = self.basis.astype(np.float32)
         self.codebook = self.codebook.astype(np.float32)
-        h = hashlib.sha1()
-        for a in (self.mean, self.basis, self.codebook):
-            h.update(np.round(a.astype(np.float64), 3).tobytes())
-        self.fingerprint = h.hexdigest()[:8]
 
     @property
     def dim(self) -> int:

@@ -52,7 +52,9 @@ _SIGNATURES = {
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("MCND_CACHE") or Path.home() / ".cache" / "mcnd") / "native"
+    from mcnd.fileio import cache_root
+
+    return cache_root() / "native"
 
 
 def _cpu_id() -> str:

@@ -102,3 +102,37 @@ def test_descriptors_travel_in_a_keyframe_message():
     data = encode(msg, 1, 1)
     np.testing.assert_array_equal(decode(data).msg.descriptors, d)
     assert len(data) < 3 * (MAX_DESCRIPTOR_BYTES + 300)
+
+
+def test_model_cache_gives_the_built_model_bit_for_bit(tmp_path, monkeypatch):
+    """The first process builds and stores the model; the next loads the same arrays
+    (no training); other parameters are another entry; a corrupt cache file is rebuilt;
+    cache=False never touches it."""
+    import mcnd.collab.descriptors as dm
+
+    monkeypatch.setenv("MCND_CACHE", str(tmp_path / "cache"))
+    img = procedural_textures(1, 5)[0]
+    small = {"words": 8, "pca_dim": 13, "n_textures": 8}
+    built = VladDescriptor(**small)
+    files = list((tmp_path / "cache" / "descriptors").glob("vlad_*.npz"))
+    assert len(files) == 1
+    fresh = VladDescriptor(**small, cache=False)
+    assert fresh.name == built.name
+    assert len(list(files[0].parent.iterdir())) == 1
+
+    trained = []
+    real = dm.procedural_textures
+    monkeypatch.setattr(dm, "procedural_textures", lambda *a: trained.append(a) or real(*a))
+    loaded = VladDescriptor(**small)
+    assert not trained  # loaded, not trained
+    for a in ("mean", "basis", "codebook"):
+        assert np.array_equal(getattr(loaded, a), getattr(fresh, a))
+    assert loaded.name == fresh.name
+    assert np.array_equal(loaded.describe(img), fresh.describe(img))
+    VladDescriptor(**{**small, "n_textures": 9})  # other parameters: trained and stored
+    assert len(trained) == 1 and len(list(files[0].parent.glob("vlad_*.npz"))) == 2
+    files[0].write_bytes(b"not a zip file")
+    again = VladDescriptor(**small)
+    assert len(trained) == 2 and again.name == built.name
+    with np.load(files[0]) as z:
+        assert z["codebook"].shape == (8, 16)  # rewritten
