@@ -49,9 +49,10 @@ rm -rf "$OUT/swarm"
 SPEED=(--set mapping.eval_views=1 --set agent.resume_every_s=0 --set-agent 2:fusion.global_mesh=false)
 for kv in ${DEMO_SET:-}; do SPEED+=(--set "$kv"); done
 # the mesh scores run in the background (each is one process on one core); their output
-# is printed in order below. Agent 2's own mesh score needs only its run folder: it starts
-# as soon as agent 2 is done, on the core its daemon leaves idle while agent 1 still makes
-# the global mesh (its CPU counts in the stage where it ends)
+# is printed in order below. An agent's own mesh score needs only its mesh.ply (written
+# once, by a rename, after traj.txt) and the scene: it starts as soon as that file is
+# there, on the cores the daemons leave idle while agent 1 still distils, renders and
+# makes the global mesh (its CPU counts in the stage where it ends)
 S="$OUT/.scores"
 rm -rf "$S" && mkdir -p "$S"
 mesh_score() {  # mesh_score K: agent K's own mesh against the GT, in the background
@@ -66,9 +67,11 @@ LAUNCH=$!
 # a background job ignores Ctrl-C: pass it on (launch stops its daemons, which flush)
 trap 'kill -TERM "$LAUNCH" 2>/dev/null; wait "$LAUNCH" || true; exit 130' INT TERM
 while kill -0 "$LAUNCH" 2>/dev/null; do
-  if [ ! -f "$S/mesh2.pid" ] && grep -qs '"state": "done"' "$OUT/swarm/agent2/status.json"; then
-    mesh_score 2
-  fi
+  for k in 1 2; do
+    if [ ! -f "$S/mesh$k.pid" ] && [ -f "$OUT/swarm/agent$k/mesh.ply" ]; then
+      mesh_score "$k"
+    fi
+  done
   sleep 0.2
 done
 wait "$LAUNCH"
