@@ -439,6 +439,8 @@ class Daemon:
             try:  # SLAM is over: a last round with what the peers sent, then the global map
                 if self._fuse(final=True):
                     self.pipeline.write_checkpoint(self.run_dir / "checkpoint")
+                if self.fusion is not None:  # the last round is done: its Adam moments go
+                    self.fusion.drop_optimizer()
                 self.write_global_mesh()
             except Exception:
                 log.exception("agent %d: final fusion / global_mesh.ply failed", self.agent)
@@ -593,6 +595,7 @@ class Daemon:
             with self.lock:
                 self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
+            self.pipeline.end_mapping()  # no frame is mapped from here: its Adam moments go
             self._send_pose_updates(force=True)
             with self.lock:
                 focused, self._slam_over = bool(self._focus), True
@@ -1578,6 +1581,7 @@ def run_agent(
     """
     import signal
 
+    from mcnd.agent.malloc import tune_malloc
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.collab.checkpacket import extract_features
@@ -1616,12 +1620,24 @@ def run_agent(
         raise InputError("agent.loop_refine_at", f"end or weights, got {ag.loop_refine_at!r}")
     if ag.loop_max_checks < 0:
         raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
+    mc = cfg.mapping
+    for name in ("malloc_arena_max", "malloc_mmap_threshold_kb", "malloc_trim_threshold_kb"):
+        if getattr(mc, name) < 0:
+            raise InputError(
+                f"mapping.{name}", f"must be >= 0 (0 = glibc's), got {getattr(mc, name)}"
+            )
     sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
     overrides = parse_peer_budgets(net.peer_budgets)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir / "config.toml")
 
+    # before the threads (SLAM, net, loops, zenoh's, torch's) and their arenas exist
+    tuned = tune_malloc(
+        mc.malloc_arena_max, mc.malloc_mmap_threshold_kb, mc.malloc_trim_threshold_kb
+    )
+    if tuned:
+        log.info("agent %d: glibc mallopt %s", ag.agent_id, tuned)
     setup_torch(cfg.mapping.threads)
     pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses=False)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)

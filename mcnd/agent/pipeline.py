@@ -715,6 +715,13 @@ class Pipeline:
             ]
         return rep
 
+    def end_mapping(self) -> None:
+        """SLAM is over: drop the mapper's Adam moments (two float32 copies of each
+        submap's parameters, ~9 MB a submap at the soak's size), which only a next mapped
+        frame reads. A resume state saved before keeps them (the daemon saves its last one
+        first); the field, renderer and keyframes stay for meshing, evaluation and fusion."""
+        self.mapper.reset_optimizers()
+
     def mapper_last_terms(self) -> dict | None:
         t = self.mapper.last_terms
         return asdict(t) if t is not None else None

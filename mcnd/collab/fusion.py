@@ -342,6 +342,12 @@ class Fusion:
             self._opt = (key, Adam(enc, lr=self.lr, warmup_steps=max(1, self.warmup_steps)))
         return self._opt[1]
 
+    def drop_optimizer(self) -> None:
+        """Forget the distillation's Adam (its moments: two float32 copies of the own
+        encodings, ~9 MB at the soak's size); a later round starts a fresh one, warm-up
+        included. The daemon calls it after its final round (#11 soak)."""
+        self._opt = None
+
     def focus(self, peer: int, chain) -> dict[str, np.ndarray] | None:
         """The own chain's parameter rows (state() names -> (n_rows,) bool) that carry the
         last round's overlap with `peer` (None before a round found one)."""

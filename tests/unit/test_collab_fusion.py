@@ -464,3 +464,32 @@ def test_a_peers_field_is_held_once_by_the_record_the_chain_and_the_round_refere
         ref = _tiny_chain(3)
         ref.load_state(held2.tensors)
         assert torch.equal(pf.chain.query(x).sdf, ref.query(x).sdf)
+
+
+def test_dropping_the_distillation_optimiser_frees_its_moments():
+    """#11 soak: the distillation's Adam (two float32 copies of the own encodings) was
+    held to the process's end after the final round; drop_optimizer lets it go, and a
+    later round starts a fresh one (warm-up again) and still distils."""
+    from mcnd.agent.memprobe import held_bytes
+    from mcnd.collab.fusion import Fusion
+
+    own, peer = _tiny_chain(0), _tiny_chain(1)
+    _fit_plane(peer, 0.0, 0.6, steps=20)
+    intr, store = _two_keyframe_store()
+    fusion = Fusion(
+        lambda: _tiny_chain(2), intr.K, 80, 60, TRUNC, 3.0, voxel_m=0.1, iters=3, warmup_steps=2
+    )
+    fusion.set_peer_weights(2, peer.state(), 1)
+    fusion.set_peer_keyframes(2, {5: _look_down(0.0, 0, 1.0)})
+    assert fusion.run_round(2, own, None, store, np.eye(4), np.eye(4)).result is not None
+    enc = sum(p.numel() * p.element_size() for f in own.fields for p in f.encoding_parameters())
+    seen = {("buf", p.untyped_storage().data_ptr()) for p in own.parameters()}
+    held = held_bytes(fusion, seen=set(seen))
+    assert fusion._opt is not None and fusion._opt[1].state
+    fusion.drop_optimizer()
+    assert fusion._opt is None
+    assert held - held_bytes(fusion, seen=set(seen)) >= 1.5 * enc  # the moments went
+    _fit_plane(peer, 0.02, 0.6, steps=10)
+    fusion.set_peer_weights(2, peer.state(), 2)
+    assert fusion.run_round(2, own, None, store, np.eye(4), np.eye(4)).result is not None
+    assert fusion._opt[1].calls == 3  # a fresh Adam: this round's steps only

@@ -27,3 +27,78 @@ def test_trim_heap_gives_freed_heap_back_while_a_later_block_lives():
     after = rss_mb()
     assert held - after > 100 and after - before < 20, (before, held, after)
     assert last.sum() == 8000
+
+
+def test_end_mapping_drops_the_mappers_adam_moments(tiny_scene, one_thread):
+    """#11 soak: once SLAM is over no frame is mapped, yet the mapper's Adam (two float32
+    copies of each submap's parameters) was held through the linger and the final fusion;
+    end_mapping lets it go and keeps the field."""
+    import torch
+
+    from mcnd.agent.memprobe import held_bytes
+    from mcnd.agent.pipeline import Pipeline, make_pose_source
+    from mcnd.config import load_config
+    from mcnd.data import open_sequence
+
+    seq = open_sequence(tiny_scene / "agent1")
+    cheap = ["mapping.iters=2", "mapping.first_iters=3", "mapping.rays=128", "mapping.kf_every=3",
+             "field.hash_levels=4", "field.hash_log2_size=12", "field.hash_color_levels=2",
+             "field.hash_color_log2_size=10", "field.triplane_channels=4"]  # fmt: skip
+    cfg = load_config("cpu", overrides=cheap)
+    torch.manual_seed(0)
+    pipe = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, True))
+    for i in range(4):
+        pipe.step(seq.frame(i))
+    assert pipe.mapper._opts
+    params = sum(p.numel() * p.element_size() for p in pipe.chain.parameters())
+    before = held_bytes(pipe)
+    x = torch.rand(256, 3) * 0.1
+    with torch.no_grad():
+        sdf = pipe.chain.query(x).sdf.clone()
+    pipe.end_mapping()
+    assert not pipe.mapper._opts
+    assert before - held_bytes(pipe) >= 1.5 * params  # the moments went
+    with torch.no_grad():
+        assert torch.equal(pipe.chain.query(x).sdf, sdf)  # the field stays
+
+
+_ARENAS = """
+import ctypes, sys, threading
+import numpy as np
+from mcnd.agent.malloc import tune_malloc
+print(tune_malloc(int(sys.argv[1])))
+held = []
+def work():
+    held.append([np.ones(100) for _ in range(200)])  # small blocks: from the thread's arena
+ts = [threading.Thread(target=work) for _ in range(4)]
+[t.start() for t in ts]
+[t.join() for t in ts]
+ctypes.CDLL(None).malloc_stats()  # per arena, to stderr
+"""
+
+
+@pytest.mark.parametrize("arena_max", [0, 1])
+def test_tune_malloc_bounds_the_threads_arenas(arena_max):
+    """mallopt(M_ARENA_MAX) at the start: threads allocating share at most that many arenas
+    (glibc gives each new thread its own otherwise, each keeping its freed heap)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from mcnd.agent.malloc import tune_malloc
+
+    assert tune_malloc() == {}  # nothing asked: nothing set
+    with pytest.raises(ValueError):
+        tune_malloc(arena_max=-1)
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-c", _ARENAS, str(arena_max)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    assert p.returncode == 0, p.stderr
+    arenas = p.stderr.count("Arena ")
+    if arenas == 0:
+        pytest.skip("no glibc malloc_stats here")
+    if arena_max:
+        assert p.stdout.strip() == "{-8: 1}" and arenas == 1, p.stderr
+    else:
+        assert p.stdout.strip() == "{}" and arenas >= 3, p.stderr
