@@ -67,9 +67,10 @@ import ctypes, sys, threading
 import numpy as np
 from mcnd.agent.malloc import tune_malloc
 print(tune_malloc(int(sys.argv[1])))
-held = []
+held, all_in = [], threading.Barrier(4)
 def work():
     held.append([np.ones(100) for _ in range(200)])  # small blocks: from the thread's arena
+    all_in.wait()  # all alive at once: an exited thread's arena would go to the next one
 ts = [threading.Thread(target=work) for _ in range(4)]
 [t.start() for t in ts]
 [t.join() for t in ts]
