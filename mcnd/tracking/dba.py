@@ -61,13 +61,22 @@ class Edges:
 @dataclass
 class Projection:
     """Reprojection of every edge. uv: (E, M, 2); valid: (E, M) bool;
-    Ji, Jj: (E, M, 2, 6) d uv / d xi_i, d xi_j; Jz: (E, M, 2) d uv / d z_i."""
+    Jj: (E, M, 2, 6) d uv / d xi_j; Jz: (E, M, 2) d uv / d z_i (None when not asked
+    for); Ad: (E, 6, 6) adjoint of G_j G_i^-1; Xj: (E, M, 3) the points in frame j.
+    Ji = d uv / d xi_i = -Jj Ad (a property: the normal equations use Ad directly)."""
 
     uv: torch.Tensor
     valid: torch.Tensor
-    Ji: torch.Tensor
     Jj: torch.Tensor
-    Jz: torch.Tensor
+    Jz: torch.Tensor | None
+    Ad: torch.Tensor
+    Xj: torch.Tensor
+
+    @property
+    def Ji(self) -> torch.Tensor:
+        """(E, M, 2, 6) d uv / d xi_i."""
+        E, M = self.uv.shape[:2]
+        return -(self.Jj.reshape(E, 2 * M, 6) @ self.Ad).reshape(E, M, 2, 6)
 
 
 @dataclass
@@ -97,10 +106,12 @@ def project(
     cam: Camera,
     ii: torch.Tensor,
     jj: torch.Tensor,
+    depth_jacobian: bool = True,
 ) -> Projection:
     """Project the grid of keyframes ii into frames jj, with Jacobians.
 
-    G: (N, 4, 4) world-to-camera; z: (N, M) inverse depth; rays: (M, 3).
+    G: (N, 4, 4) world-to-camera; z: (N, M) inverse depth; rays: (M, 3);
+    depth_jacobian=False leaves Jz out (None: motion-only and pose-only terms).
     """
     Gji = G[jj] @ se3.inv(G[ii])  # (E, 4, 4)
     zi = z[ii]  # (E, M)
@@ -111,24 +122,33 @@ def project(
     iz = 1.0 / torch.where(valid, Z, torch.ones_like(Z))
     x, y = X * iz, Y * iz
     fx, fy = cam.fx, cam.fy
-    uv = torch.stack([fx * x + cam.cx, fy * y + cam.cy], dim=-1)
-    o = torch.zeros_like(Z)
-    # d uv / d xi_j for G_j <- exp(xi_j) G_j, twists (rho, phi)
-    Jj = torch.stack(
-        [
-            torch.stack([fx * iz, o, -fx * x * iz, -fx * x * y, fx * (1 + x * x), -fx * y], -1),
-            torch.stack([o, fy * iz, -fy * y * iz, -fy * (1 + y * y), fy * x * y, fy * x], -1),
-        ],
-        dim=-2,
-    )  # (E, M, 2, 6)
     E, M = Z.shape
-    # Xj = exp(-Ad(Gji) xi_i) Gji Xi  =>  d uv / d xi_i = -Jj Ad(Gji)
-    Ji = -(Jj.reshape(E, 2 * M, 6) @ se3.adjoint(Gji)).reshape(E, M, 2, 6)
-    # d Xj / d z_i = -R ray / z^2
-    s = -1.0 / (zi * zi)
-    dX, dY, dZ = (Rr * s[..., None]).unbind(-1)
-    Jz = torch.stack([fx * iz * (dX - x * dZ), fy * iz * (dY - y * dZ)], dim=-1)
-    return Projection(uv, valid, Ji, Jj, Jz)
+    uv = torch.empty(E, M, 2, dtype=Z.dtype, device=Z.device)
+    torch.add(fx * x, cam.cx, out=uv[..., 0])
+    torch.add(fy * y, cam.cy, out=uv[..., 1])
+    # d uv / d xi_j for G_j <- exp(xi_j) G_j, twists (rho, phi), filled in place (no stacks)
+    Jj = torch.zeros(E, M, 2, 6, dtype=Z.dtype, device=Z.device)
+    J0, J1 = Jj[:, :, 0], Jj[:, :, 1]
+    fxx, fyx = -fx * x, fy * x  # the products in the order of the formulas below
+    torch.mul(iz, fx, out=J0[..., 0])  # [fx iz, 0, -fx x iz, -fx x y, fx (1 + x^2), -fx y]
+    torch.mul(fxx, iz, out=J0[..., 2])
+    torch.mul(fxx, y, out=J0[..., 3])
+    torch.mul(1 + x * x, fx, out=J0[..., 4])
+    torch.mul(y, -fx, out=J0[..., 5])
+    torch.mul(iz, fy, out=J1[..., 1])  # [0, fy iz, -fy y iz, -fy (1 + y^2), fy x y, fy x]
+    torch.mul(-fy * y, iz, out=J1[..., 2])
+    torch.mul(1 + y * y, -fy, out=J1[..., 3])
+    torch.mul(fyx, y, out=J1[..., 4])
+    J1[..., 5] = fyx
+    # Xj = exp(-Ad(Gji) xi_i) Gji Xi  =>  d uv / d xi_i = -Jj Ad(Gji) (Projection.Ji)
+    Ad = se3.adjoint(Gji)
+    Jz = None
+    if depth_jacobian:
+        # d Xj / d z_i = -R ray / z^2
+        s = -1.0 / (zi * zi)
+        dX, dY, dZ = (Rr * s[..., None]).unbind(-1)
+        Jz = torch.stack([fx * iz * (dX - x * dZ), fy * iz * (dY - y * dZ)], dim=-1)
+    return Projection(uv, valid, Jj, Jz, Ad, Xj)
 
 
 def residual_weights(
@@ -146,6 +166,28 @@ def huber_weights(
     weight * min(1, delta / a) where valid, else 0 (Huber's loss, threshold delta)."""
     hub = torch.where(a <= delta, torch.ones_like(a), delta / a.clamp(min=1e-12))
     return weight * hub * ok
+
+
+def _assemble(
+    N: int, ii: torch.Tensor, jj: torch.Tensor, Hjj: torch.Tensor, vj: torch.Tensor, Ad
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose block (6N, 6N) and gradient (6N,) from each edge's Hjj = (W Jj)^T Jj (E, 6, 6)
+    and vj = (W Jj)^T r (E, 6), with Ji = -Jj Ad (Ad: (E, 6, 6), `Projection.Ad`):
+    Hij = (W Ji)^T Jj = -Ad^T Hjj, Hii = Ad^T Hjj Ad, vi = -Ad^T vj (6x6 products instead
+    of three more (6 x P) @ (P x 6) ones and the Ji of every point)."""
+    AdT = Ad.transpose(-1, -2)
+    Hij = -(AdT @ Hjj)
+    Hii = -(Hij @ Ad)
+    vi = -(AdT @ vj[..., None])[..., 0]
+    B = torch.zeros(N, N, 6, 6, dtype=Hjj.dtype, device=Hjj.device)
+    B.index_put_((ii, ii), Hii, accumulate=True)
+    B.index_put_((ii, jj), Hij, accumulate=True)
+    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    B.index_put_((jj, jj), Hjj, accumulate=True)
+    v = torch.zeros(N, 6, dtype=Hjj.dtype, device=Hjj.device)
+    v.index_add_(0, ii, vi)
+    v.index_add_(0, jj, vj)
+    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1)
 
 
 def linearise(
@@ -167,7 +209,7 @@ def linearise(
     for motion-only solves.
     """
     N, M = z.shape
-    P = project(G, z, rays, cam, edges.ii, edges.jj)
+    P = project(G, z, rays, cam, edges.ii, edges.jj, depth_jacobian=with_depth)
     r = edges.target - P.uv
     w = residual_weights(r, edges.weight, P.valid, huber_px)  # (E, M)
     r0, r1 = r[..., 0], r[..., 1]
@@ -175,28 +217,16 @@ def linearise(
     ii, jj = edges.ii, edges.jj
     E = len(edges)
     w2 = w[..., None].expand(E, M, 2).reshape(E, 2 * M, 1)
-    Ji2, Jj2 = P.Ji.reshape(E, 2 * M, 6), P.Jj.reshape(E, 2 * M, 6)
-    WJi, WJj = Ji2 * w2, Jj2 * w2
-    Hii = WJi.transpose(1, 2) @ Ji2  # (E, 6, 6)
-    Hij = WJi.transpose(1, 2) @ Jj2
-    Hjj = WJj.transpose(1, 2) @ Jj2
-    r2 = r.reshape(E, 2 * M, 1)
-    vi = (WJi.transpose(1, 2) @ r2)[..., 0]  # (E, 6)
-    vj = (WJj.transpose(1, 2) @ r2)[..., 0]
-    B = torch.zeros(N, N, 6, 6, dtype=G.dtype, device=G.device)
-    B.index_put_((ii, ii), Hii, accumulate=True)
-    B.index_put_((ii, jj), Hij, accumulate=True)
-    B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    B.index_put_((jj, jj), Hjj, accumulate=True)
-    B = B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
-    v = torch.zeros(N, 6, dtype=G.dtype, device=G.device)
-    v.index_add_(0, ii, vi)
-    v.index_add_(0, jj, vj)
+    Jj2 = P.Jj.reshape(E, 2 * M, 6)
+    WJjT = (Jj2 * w2).transpose(1, 2)
+    Hjj = WJjT @ Jj2  # (E, 6, 6)
+    vj = (WJjT @ r.reshape(E, 2 * M, 1))[..., 0]  # (E, 6)
+    B, v = _assemble(N, ii, jj, Hjj, vj, P.Ad)
     if not with_depth:
         zero = torch.zeros(N, M, dtype=G.dtype, device=G.device)
         empty = torch.zeros(0, dtype=torch.long, device=G.device)
         Eb = torch.zeros(0, M, 6, dtype=G.dtype, device=G.device)
-        return NormalEquations(B, v.reshape(-1), zero, zero, Eb, empty, empty, cost)
+        return NormalEquations(B, v, zero, zero, Eb, empty, empty, cost)
     # depth block (diagonal) and gradient
     Cz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
     wz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
@@ -209,13 +239,14 @@ def linearise(
     cost += float((a * (z_prior - z) ** 2).sum())
     # pose-depth coupling: edge e touches depths of ii[e] from poses ii[e] and jj[e]
     wJz0, wJz1 = (w * Jz0)[..., None], (w * Jz1)[..., None]
-    Ei = P.Ji[:, :, 0] * wJz0 + P.Ji[:, :, 1] * wJz1  # (E, M, 6)
-    Ej = P.Jj[:, :, 0] * wJz0 + P.Jj[:, :, 1] * wJz1
+    Ej = P.Jj[:, :, 0] * wJz0 + P.Jj[:, :, 1] * wJz1  # (E, M, 6)
+    Ei = -(Ej @ P.Ad)  # Ji = -Jj Ad
     keys = torch.cat([ii * N + ii, jj * N + ii])
     uniq, inv = torch.unique(keys, return_inverse=True)
     Eb = torch.zeros(uniq.numel(), M, 6, dtype=G.dtype, device=G.device)
-    Eb.index_add_(0, inv, torch.cat([Ei, Ej]))
-    return NormalEquations(B, v.reshape(-1), Cz, wz, Eb, uniq // N, uniq % N, cost)
+    Eb.index_add_(0, inv[:E], Ei)  # the order of one index_add_ over [Ei, Ej]
+    Eb.index_add_(0, inv[E:], Ej)
+    return NormalEquations(B, v, Cz, wz, Eb, uniq // N, uniq % N, cost)
 
 
 def solve(
@@ -315,7 +346,8 @@ def bundle_adjust(
         )
         P = None
         if photo is not None:
-            P = project(G, photo.z.to(G.dtype), photo.rays.to(G.dtype), cam, photo.ii, photo.jj)
+            z_p, rays_p = photo.z.to(G.dtype), photo.rays.to(G.dtype)
+            P = project(G, z_p, rays_p, cam, photo.ii, photo.jj, depth_jacobian=False)
             Bp, vp, cp = photometric_normal_equations(G, cam, photo, P)
             eq.B, eq.v, eq.cost = eq.B + Bp, eq.v + vp, eq.cost + cp
         if geo is not None:
@@ -391,9 +423,11 @@ def sample_bilinear(
     y = uv[..., 1].clamp(0, H - 1.001)
     x0, y0 = x.floor(), y.floor()
     ax, ay = (x - x0).to(flat.dtype)[..., None], (y - y0).to(flat.dtype)[..., None]
-    base = jj[:, None] * (H * W) + y0.long() * W + x0.long()  # (E, P)
-    a00, a01 = flat[base], flat[base + 1]
-    a10, a11 = flat[base + W], flat[base + W + 1]
+    E, P = x.shape
+    base = (jj[:, None] * (H * W) + y0.long() * W + x0.long()).reshape(-1)  # (E P,)
+    # index_select on the flat index: the values of flat[base] at a tenth of the time
+    at = lambda b: flat.index_select(0, b).reshape(E, P, -1)  # noqa: E731
+    a00, a01, a10, a11 = at(base), at(base + 1), at(base + W), at(base + W + 1)
     s = (a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay
     inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
     lowest = torch.minimum(
@@ -406,25 +440,33 @@ def pose_normal_equations(
     N: int,
     ii: torch.Tensor,
     jj: torch.Tensor,
-    Ji: torch.Tensor,
+    Ji: torch.Tensor | None,
     Jj: torch.Tensor,
     w: torch.Tensor,
     r: torch.Tensor,
+    Ad: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gauss-Newton pose block (6N, 6N) and gradient (6N,) of per-point residuals.
 
     ii, jj: (E,) edges between N poses; Ji, Jj: (E, P, 6) d prediction / d xi of the two
-    poses; w: (E, P) weights; r: (E, P) residuals target - prediction."""
-    WJi, WJj = Ji * w[..., None], Jj * w[..., None]
-    Hij = WJi.transpose(1, 2) @ Jj
+    poses; w: (E, P) weights; r: (E, P) residuals target - prediction. Ad: (E, 6, 6) when
+    Ji = -Jj Ad (a prediction that depends on the poses through G_j G_i^-1 only, as every
+    term here: `Projection.Ad`); Ji is not read then (None)."""
+    WJjT = (Jj * w[..., None]).transpose(1, 2)
+    Hjj = WJjT @ Jj
+    vj = (WJjT @ r[..., None])[..., 0]
+    if Ad is not None:
+        return _assemble(N, ii, jj, Hjj, vj, Ad)
+    WJiT = (Ji * w[..., None]).transpose(1, 2)
+    Hij = WJiT @ Jj
     B = torch.zeros(N, N, 6, 6, dtype=Ji.dtype, device=Ji.device)
-    B.index_put_((ii, ii), WJi.transpose(1, 2) @ Ji, accumulate=True)
+    B.index_put_((ii, ii), WJiT @ Ji, accumulate=True)
     B.index_put_((ii, jj), Hij, accumulate=True)
     B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    B.index_put_((jj, jj), WJj.transpose(1, 2) @ Jj, accumulate=True)
+    B.index_put_((jj, jj), Hjj, accumulate=True)
     v = torch.zeros(N, 6, dtype=Ji.dtype, device=Ji.device)
-    v.index_add_(0, ii, (WJi * r[..., None]).sum(1))
-    v.index_add_(0, jj, (WJj * r[..., None]).sum(1))
+    v.index_add_(0, ii, (WJiT @ r[..., None])[..., 0])
+    v.index_add_(0, jj, vj)
     return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1)
 
 
@@ -436,7 +478,7 @@ def photometric_normal_equations(
     N = G.shape[0]
     ii, jj = term.ii, term.jj
     if P is None:
-        P = project(G, term.z.to(G.dtype), term.rays.to(G.dtype), cam, ii, jj)
+        P = project(G, term.z.to(G.dtype), term.rays.to(G.dtype), cam, ii, jj, False)
     H, W = term.height, term.width
     uv = P.uv
     s, inside, _ = sample_bilinear(term.images, uv, jj, H, W)
@@ -447,9 +489,8 @@ def photometric_normal_equations(
     cost = float((w * r * r).sum())
     # d intensity / d xi = grad(u, v) . d uv / d xi
     gu, gv = s[:, 1, :, None], s[:, 2, :, None]  # (E, P, 1)
-    Ji = gu * P.Ji[:, :, 0] + gv * P.Ji[:, :, 1]  # (E, P, 6)
-    Jj = gu * P.Jj[:, :, 0] + gv * P.Jj[:, :, 1]
-    B, v = pose_normal_equations(N, ii, jj, Ji, Jj, w, r)
+    Jj = gu * P.Jj[:, :, 0] + gv * P.Jj[:, :, 1]  # (E, P, 6); Ji = -Jj Ad
+    B, v = pose_normal_equations(N, ii, jj, None, Jj, w, r, Ad=P.Ad)
     return B, v, cost
 
 
@@ -530,10 +571,8 @@ def geometric_normal_equations(
     z = term.z.to(G.dtype)
     rays = term.rays.to(G.dtype)
     if P is None:
-        P = project(G, z, rays, cam, ii, jj)
-    Gji = G[jj] @ se3.inv(G[ii])
-    Xj = (rays[None] @ Gji[:, :3, :3].transpose(-1, -2)) / z[ii][..., None] + Gji[:, None, :3, 3]
-    X, Y, Zc = Xj.unbind(-1)
+        P = project(G, z, rays, cam, ii, jj, depth_jacobian=False)
+    X, Y, Zc = P.Xj.unbind(-1)
     H, W = term.height, term.width
     s, inside, lowest = sample_bilinear(term.depth, uv=P.uv, jj=jj, height=H, width=W)
     s = s.to(G.dtype)
@@ -548,9 +587,8 @@ def geometric_normal_equations(
     o = torch.zeros_like(Zc)
     dZj = torch.stack([o, o, torch.ones_like(Zc), Y, -X, o], -1)
     Jj = gu[..., None] * P.Jj[:, :, 0] + gv[..., None] * P.Jj[:, :, 1] - dZj
-    dZi = -(dZj @ se3.adjoint(Gji))
-    Ji = gu[..., None] * P.Ji[:, :, 0] + gv[..., None] * P.Ji[:, :, 1] - dZi
-    B, v = pose_normal_equations(N, ii, jj, Ji, Jj, w, r)
+    # Ji = grad D . d uv / d xi_i - d Z / d xi_i = -Jj Ad (both halves carry -Ad)
+    B, v = pose_normal_equations(N, ii, jj, None, Jj, w, r, Ad=P.Ad)
     a = r.abs()[ok]
     sigma = 1.4826 * float(a.median()) if a.numel() else float("nan")
     return B, v, cost, sigma

@@ -51,6 +51,7 @@ interpolated between its two ends (TrackResult.interpolated says which).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -237,6 +238,43 @@ class _Edge:
         return t(self.target), t(self.weight)
 
 
+class _RebuiltImages:
+    """Derived images (photometric, depth term) of keyframes out of the window, by (kind,
+    keyframe id), at most `capacity` of them (the least recently used goes): a keyframe's
+    are handed over when it leaves the window, and rebuilds land here too. The keyframes
+    just out of the window stay joined to it by edges and are fixed in the next window
+    BAs, which rebuilt their images (PNG decode, filters) in every BA. A rebuild gives the
+    same values bit for bit, so this changes no result, only the time; it holds at most
+    capacity images (~0.9 MB each at 320x240). hits / misses: lookups served / rebuilt."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._d: OrderedDict[tuple[str, int], torch.Tensor] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, kind: str, kid: int | None, make) -> torch.Tensor:
+        if kid is None or self.capacity <= 0:
+            return make()
+        key = (kind, kid)
+        if key in self._d:
+            self._d.move_to_end(key)
+            self.hits += 1
+            return self._d[key]
+        self.misses += 1
+        t = make()
+        self.put(kind, kid, t)
+        return t
+
+    def put(self, kind: str, kid: int, t: torch.Tensor) -> None:
+        self._d[(kind, kid)] = t
+        self._d.move_to_end((kind, kid))
+        while len(self._d) > self.capacity:
+            self._d.popitem(last=False)
+
+    def clear(self) -> None:
+        self._d.clear()
+
+
 @dataclass
 class TrackerStats:
     """Counts reported by the tracker."""
@@ -406,6 +444,7 @@ class Tracker:
         self._lost: list[int] = []  # numbers of the frames lost since the last accepted one
         self.states: list[str] = []  # per frame: ok, weak or lost
         self._orb = cv2.ORB_create(nfeatures=500, fastThreshold=10)
+        self._rebuilt = _RebuiltImages(2 * window)  # photometric + depth images of `window` KFs
         self.stats = TrackerStats()
 
     # ------------------------------------------------------------------ per frame
@@ -698,11 +737,19 @@ class Tracker:
         t = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32, device=self.dev)
         return t.contiguous()
 
-    def _photo_term(self, frames: list[_PhotoFrame], ii, jj) -> dba.PhotoTerm:
-        """The photometric term over `frames` (images rebuilt where evicted, not kept)."""
+    def _photo_term(
+        self, frames: list[_PhotoFrame], ii, jj, ids: list[int] | None = None
+    ) -> dba.PhotoTerm:
+        """The photometric term over `frames` (images rebuilt where evicted, not kept on the
+        keyframe; ids: their keyframe ids, which lets recent rebuilds be reused)."""
+        ids = ids if ids is not None else [None] * len(frames)
         images = [
-            f.image if f.image is not None else self._photo_image(photometric_image(f.rgb_image()))
-            for f in frames
+            f.image
+            if f.image is not None
+            else self._rebuilt.get(
+                "photo", k, lambda f=f: self._photo_image(photometric_image(f.rgb_image()))
+            )
+            for f, k in zip(frames, ids, strict=True)
         ]
         return dba.PhotoTerm(
             torch.cat(images),
@@ -748,24 +795,37 @@ class Tracker:
             huber_px=self.huber_px,
             photo=None
             if photo is None
-            else self._photo_term([kf.photo, photo], edges.ii, edges.jj),
+            else self._photo_term([kf.photo, photo], edges.ii, edges.jj, [k, None]),
         )
         return G[1].cpu().numpy(), f_kc, f_ck
 
     def _geo_term(
-        self, frames: list[_PhotoFrame | None], ii, jj, keep: bool | list[bool] = True
+        self,
+        frames: list[_PhotoFrame | None],
+        ii,
+        jj,
+        keep: bool | list[bool] = True,
+        ids: list[int] | None = None,
     ) -> dba.GeoTerm | None:
         """The depth term over `frames` (their photometric points against each other's
         sensor depth), or None when it is off or a frame has no depth kept. Used by the
         window BA: there it fixes what noisy flow on weak texture cannot (bench/tracking.py
         --sweep); in the per-frame motion-only solve it gained nothing for 40 % more time.
         keep: hold each frame's depth image for the next use (one bool, or one a frame):
-        only the window's keyframes do, the others would hold theirs for the whole run."""
+        only the window's keyframes do, the others would hold theirs for the whole run (ids:
+        the frames' keyframe ids, which lets those not kept reuse recent rebuilds)."""
         if self.geo_weight <= 0 or any(f is None or f.depth_mm is None for f in frames):
             return None
         keeps = [keep] * len(frames) if isinstance(keep, bool) else list(keep)
+        ids = ids if ids is not None else [None] * len(frames)
+        geo = [
+            f.geo_image(True)
+            if k or f.geo is not None
+            else self._rebuilt.get("geo", i, lambda f=f: f.geo_image(False))
+            for f, k, i in zip(frames, keeps, ids, strict=True)
+        ]
         return dba.GeoTerm(
-            torch.cat([f.geo_image(k).to(self.dev) for f, k in zip(frames, keeps, strict=True)]),
+            torch.cat([g.to(self.dev) for g in geo]),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
@@ -787,6 +847,10 @@ class Tracker:
         self._kf_frame.append(len(self.frames))
         old = len(self.kfs) - self.window - 1  # just left the window: compact form
         if old >= 0:
+            ph = self.kfs[old].photo
+            for kind, img in (("photo", ph and ph.image), ("geo", ph and ph.geo)):
+                if img is not None:  # the next window BAs fix it, joined by edges
+                    self._rebuilt.put(kind, old, img)
             self.kfs[old].pack(self.spill)
             if self.spill is not None:  # the edges whose newer keyframe it is
                 for (i, j), e in self.edges.items():
@@ -902,6 +966,7 @@ class Tracker:
                 torch.tensor([local[i] for i, _ in keys], device=self.dev),
                 torch.tensor([local[j] for _, j in keys], device=self.dev),
                 keep=[i in win for i in ids],  # loop-joined historical keyframes: not kept
+                ids=ids,
             ),
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]
@@ -914,7 +979,7 @@ class Tracker:
         pk = keys
         ii = torch.tensor([local[i] for i, _ in pk], device=self.dev)
         jj = torch.tensor([local[j] for _, j in pk], device=self.dev)
-        return self._photo_term([self.kfs[i].photo for i in ids], ii, jj)
+        return self._photo_term([self.kfs[i].photo for i in ids], ii, jj, ids)
 
     # ------------------------------------------------------------------ loops
     def _close_loops(self, kid: int) -> bool:
@@ -1016,9 +1081,12 @@ class Tracker:
         pv = torch.stack([kf.prior_valid for kf in self.kfs])
         photo = geo = None
         if self.photo_weight > 0 and self.global_ba_iters > 0:
-            photo = self._photo_term([kf.photo for kf in self.kfs], edges.ii, edges.jj)
+            photo = self._photo_term(
+                [kf.photo for kf in self.kfs], edges.ii, edges.jj, list(range(N))
+            )
         if self.global_ba_iters > 0:  # without it the global BA pulls back to flow's bias
-            geo = self._geo_term([kf.photo for kf in self.kfs], edges.ii, edges.jj, keep=False)
+            kfs = [kf.photo for kf in self.kfs]
+            geo = self._geo_term(kfs, edges.ii, edges.jj, keep=False, ids=list(range(N)))
         self.G, self.z = global_solve(
             self.G,
             self.z,
@@ -1071,6 +1139,7 @@ class Tracker:
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
+        self._rebuilt.clear()
         for kf in self.kfs[: -self.window] if self.spill is not None else ():
             kf.pack(self.spill)  # the state holds them in memory: back to the spill file
         for (i, j), e in self.edges.items() if self.spill is not None else ():
