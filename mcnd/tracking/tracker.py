@@ -33,6 +33,9 @@ and depth (mm) as PNG, its small float32 depth and grid arrays (~88 kB at
 160x120 on the soak's scene, about 4x at 320x240; was ~140 kB), and its edges
 in the flow's float32 (3.6 kB an edge at 160x120, was 7.2); what is dropped is
 rebuilt bit for bit when a loop, the global BA or relocalisation needs it.
+The derived images of the keyframes just out of the window (which the next
+window BAs fix, joined by edges) stay in a small LRU (_RebuiltImages, 2 x
+window images, ~9 MB at 320x240) instead of being rebuilt in every BA.
 
 Failure detection and recovery (mcnd.tracking.recovery): every frame's pose
 is judged on the flow's inlier share, the depth agreement of the warped
@@ -253,8 +256,6 @@ class _RebuiltImages:
         self.hits = self.misses = 0
 
     def get(self, kind: str, kid: int | None, make) -> torch.Tensor:
-        if kid is None or self.capacity <= 0:
-            return make()
         key = (kind, kid)
         if key in self._d:
             self._d.move_to_end(key)
@@ -262,7 +263,8 @@ class _RebuiltImages:
             return self._d[key]
         self.misses += 1
         t = make()
-        self.put(kind, kid, t)
+        if kid is not None:
+            self.put(kind, kid, t)
         return t
 
     def put(self, kind: str, kid: int, t: torch.Tensor) -> None:
@@ -462,13 +464,14 @@ class Tracker:
         G_pred = self.motion.predict()
         G_cur, f_kc, f_ck = self._motion_only(k, image, depth_small, z_s, z_ok, G_pred, photo)
         q = self._assess(k, G_cur, depth_small, frame, "flow", self._inlier_share(k, f_kc))
-        q.texture = min(texture_share(image.full), self.kfs[k].texture)
+        texture = texture_share(image.full)
+        q.texture = min(texture, self.kfs[k].texture)
         if not self._is_ok(q):
             return self._recover(frame, image, depth_small, G_pred, G_cur, q, (z_s, z_ok, photo))
         if f_kc.mean_flow(self.grid_np) < self.kf_flow_px:
             return self._finish(G_cur, None, {}, False, frame, q)
         before = self.G.clone()
-        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo, depth_small)
+        kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo, depth_small, texture)
         if self._textured(k):  # flow to a blank anchor measures nothing
             self._put_edge(k, kid, f_kc)
             self._put_edge(kid, k, f_ck)
@@ -838,11 +841,14 @@ class Tracker:
         )
 
     # ------------------------------------------------------------------ keyframes
-    def _add_keyframe(self, frame, image, z_s, z_ok, G, photo=None, depth_small=None) -> int:
+    def _add_keyframe(
+        self, frame, image, z_s, z_ok, G, photo=None, depth_small=None, texture=None
+    ) -> int:
+        """texture: texture_share(image.full) when already at hand."""
         if depth_small is None:
             depth_small = self._small_depth(frame.depth)
         kf = _Keyframe(frame.index, image, depth_small, z_s, z_ok, photo)
-        kf.texture = texture_share(image.full)
+        kf.texture = texture_share(image.full) if texture is None else texture
         self.kfs.append(kf)
         self._kf_frame.append(len(self.frames))
         old = len(self.kfs) - self.window - 1  # just left the window: compact form

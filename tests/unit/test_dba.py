@@ -53,6 +53,45 @@ def test_jacobians_match_finite_differences():
     assert torch.allclose(num, ana, atol=1e-3, rtol=1e-4)
 
 
+def test_normal_equations_equal_the_dense_jacobian_products():
+    """linearise builds the pose blocks from Hjj and the edge adjoint (Ji = -Jj Ad) and the
+    coupling as -Ej Ad: the same system as J^T W J over the full stacked Jacobian."""
+    G, z, rays, edges, z_prior = _random_problem()
+    N, M = z.shape
+    valid = torch.ones_like(z, dtype=torch.bool)
+    alpha = 0.05
+    eq = dba.linearise(G, z, rays, CAM, edges, z_prior, valid, alpha=alpha, huber_px=1e9)
+    H, b = dba.dense_normal_matrix(eq)
+    P = dba.project(G, z, rays, CAM, edges.ii, edges.jj)
+    n = 6 * N + N * M
+    H_ref = torch.zeros(n, n, dtype=torch.float64)
+    b_ref = torch.zeros(n, dtype=torch.float64)
+    for e, (i, j) in enumerate(zip(edges.ii.tolist(), edges.jj.tolist(), strict=True)):
+        J = torch.zeros(M, 2, n, dtype=torch.float64)
+        J[:, :, 6 * i : 6 * i + 6] = P.Ji[e]
+        J[:, :, 6 * j : 6 * j + 6] = P.Jj[e]
+        J[torch.arange(M), :, 6 * N + i * M + torch.arange(M)] = P.Jz[e]
+        w = (edges.weight[e] * P.valid[e])[:, None].expand(M, 2).reshape(-1)
+        J = J.reshape(2 * M, n)
+        H_ref += J.T @ (w[:, None] * J)
+        b_ref += J.T @ (w * (edges.target[e] - P.uv[e]).reshape(-1))
+    prior = alpha * CAM.fx**2
+    idx = 6 * N + torch.arange(N * M)
+    H_ref[idx, idx] += prior
+    b_ref[6 * N :] += prior * (z_prior - z).reshape(-1)
+    assert torch.allclose(H, H_ref, rtol=1e-10, atol=1e-6)
+    assert torch.allclose(b, b_ref, rtol=1e-10, atol=1e-8)
+    # the pose-only path of the photometric and depth terms: Ad in place of Ji
+    g = torch.Generator().manual_seed(1)
+    w = torch.rand(edges.weight.shape, generator=g, dtype=torch.float64)
+    r = torch.randn(edges.weight.shape, generator=g, dtype=torch.float64)
+    Ji, Jj = P.Ji[:, :, 0], P.Jj[:, :, 0]
+    B1, v1 = dba.pose_normal_equations(N, edges.ii, edges.jj, Ji, Jj, w, r)
+    B2, v2 = dba.pose_normal_equations(N, edges.ii, edges.jj, None, Jj, w, r, Ad=P.Ad)
+    assert torch.allclose(B1, B2, rtol=1e-10, atol=1e-6)
+    assert torch.allclose(v1, v2, rtol=1e-10, atol=1e-8)
+
+
 def test_schur_solve_equals_dense_solve():
     G, z, rays, edges, z_prior = _random_problem()
     valid = torch.ones_like(z, dtype=torch.bool)

@@ -130,6 +130,30 @@ def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
     assert torch.equal(term.images[n:], tr.kfs[-1].photo.image)
 
 
+def test_evicted_keyframes_images_are_reused_and_change_no_pose(tiny_scene):
+    """Speed (issue #12): the window BA fixes the keyframes just out of the window; their
+    derived images come from a small bounded LRU (handed over on eviction) instead of a PNG
+    decode and filters in every BA. The trajectory is the one without it, bit for bit."""
+    from mcnd.config import TrackingConfig
+    from mcnd.data import open_sequence
+    from mcnd.tracking.tracker import make_tracker
+
+    seq = open_sequence(tiny_scene / "agent1")
+    runs = []
+    for capacity in (None, 0):
+        tr = make_tracker(TrackingConfig(kf_flow_px=2.0), seq.intrinsics)
+        if capacity is not None:
+            tr._rebuilt.capacity = capacity
+        for i in range(len(seq)):
+            tr.track(seq.frame(i))
+        runs.append(tr)
+    reused, rebuilt = runs
+    assert len(reused.kfs) > reused.window + 2
+    assert reused._rebuilt.hits > 0 and rebuilt._rebuilt.hits == 0
+    assert rebuilt._rebuilt.misses > 0 and len(reused._rebuilt._d) <= reused._rebuilt.capacity
+    assert np.array_equal(reused.trajectory(), rebuilt.trajectory())
+
+
 def test_keyframes_out_of_the_window_hold_compact_images_rebuilt_bit_for_bit(tiny_scene):
     """Memory (issue #11, soak): every keyframe is kept for loops and the global BA; out of
     the window it holds no flow images (rebuilt from rgb) and rgb / depth_mm as PNG, each
