@@ -127,8 +127,10 @@ def project(
     torch.add(fx * x, cam.cx, out=uv[..., 0])
     torch.add(fy * y, cam.cy, out=uv[..., 1])
     # d uv / d xi_j for G_j <- exp(xi_j) G_j, twists (rho, phi), filled in place (no stacks)
-    Jj = torch.zeros(E, M, 2, 6, dtype=Z.dtype, device=Z.device)
+    Jj = torch.empty(E, M, 2, 6, dtype=Z.dtype, device=Z.device)
     J0, J1 = Jj[:, :, 0], Jj[:, :, 1]
+    J0[..., 1] = 0.0
+    J1[..., 0] = 0.0
     fxx, fyx = -fx * x, fy * x  # the products in the order of the formulas below
     torch.mul(iz, fx, out=J0[..., 0])  # [fx iz, 0, -fx x iz, -fx x y, fx (1 + x^2), -fx y]
     torch.mul(fxx, iz, out=J0[..., 2])
@@ -216,9 +218,8 @@ def linearise(
     cost = float((w * (r0 * r0 + r1 * r1)).sum())
     ii, jj = edges.ii, edges.jj
     E = len(edges)
-    w2 = w[..., None].expand(E, M, 2).reshape(E, 2 * M, 1)
     Jj2 = P.Jj.reshape(E, 2 * M, 6)
-    WJjT = (Jj2 * w2).transpose(1, 2)
+    WJjT = (P.Jj * w[..., None, None]).reshape(E, 2 * M, 6).transpose(1, 2)
     Hjj = WJjT @ Jj2  # (E, 6, 6)
     vj = (WJjT @ r.reshape(E, 2 * M, 1))[..., 0]  # (E, 6)
     B, v = _assemble(N, ii, jj, Hjj, vj, P.Ad)
@@ -411,13 +412,19 @@ class PhotoTerm:
 
 
 def sample_bilinear(
-    flat: torch.Tensor, uv: torch.Tensor, jj: torch.Tensor, height: int, width: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    flat: torch.Tensor,
+    uv: torch.Tensor,
+    jj: torch.Tensor,
+    height: int,
+    width: int,
+    lowest: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Bilinear samples of stacked per-pixel images by flat gathers (no per-edge copies).
 
     flat: (N * H * W, C) images of N frames; uv: (E, P, 2) pixel positions in frame jj[e]
     (E,). Returns the samples (E, P, C) in flat's dtype, inside (E, P): at least a pixel from
-    the border, and the smallest channel-0 value of the four neighbours (E, P)."""
+    the border, and the smallest channel-0 value of the four neighbours (E, P; None with
+    lowest=False)."""
     H, W = height, width
     x = uv[..., 0].clamp(0, W - 1.001)
     y = uv[..., 1].clamp(0, H - 1.001)
@@ -430,10 +437,12 @@ def sample_bilinear(
     a00, a01, a10, a11 = at(base), at(base + 1), at(base + W), at(base + W + 1)
     s = (a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay
     inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
-    lowest = torch.minimum(
+    if not lowest:
+        return s, inside, None
+    low = torch.minimum(
         torch.minimum(a00[..., 0], a01[..., 0]), torch.minimum(a10[..., 0], a11[..., 0])
     )
-    return s, inside, lowest
+    return s, inside, low
 
 
 def pose_normal_equations(
@@ -481,7 +490,7 @@ def photometric_normal_equations(
         P = project(G, term.z.to(G.dtype), term.rays.to(G.dtype), cam, ii, jj, False)
     H, W = term.height, term.width
     uv = P.uv
-    s, inside, _ = sample_bilinear(term.images, uv, jj, H, W)
+    s, inside, _ = sample_bilinear(term.images, uv, jj, H, W, lowest=False)
     s = s.to(G.dtype).permute(0, 2, 1)  # (E, 3, P)
     r = term.ref[ii].to(G.dtype) - s[:, 0]  # target - prediction (E, P)
     ok = P.valid & inside & term.valid[ii]
@@ -584,9 +593,10 @@ def geometric_normal_equations(
     w = huber_weights(r.abs(), term.weight, ok, term.huber_m)
     cost = float((w * r * r).sum())
     # d prediction / d xi_j = grad D . d uv / d xi_j - d Z / d xi_j, d Z / d xi_j = [0 0 1 Y -X 0]
-    o = torch.zeros_like(Zc)
-    dZj = torch.stack([o, o, torch.ones_like(Zc), Y, -X, o], -1)
-    Jj = gu[..., None] * P.Jj[:, :, 0] + gv[..., None] * P.Jj[:, :, 1] - dZj
+    Jj = gu[..., None] * P.Jj[:, :, 0] + gv[..., None] * P.Jj[:, :, 1]
+    Jj[..., 2] -= 1.0  # - d Z / d xi_j, only its nonzero entries
+    Jj[..., 3] -= Y
+    Jj[..., 4] += X
     # Ji = grad D . d uv / d xi_i - d Z / d xi_i = -Jj Ad (both halves carry -Ad)
     B, v = pose_normal_equations(N, ii, jj, None, Jj, w, r, Ad=P.Ad)
     a = r.abs()[ok]
