@@ -171,7 +171,12 @@ def huber_weights(
 
 
 def _assemble(
-    N: int, ii: torch.Tensor, jj: torch.Tensor, Hjj: torch.Tensor, vj: torch.Tensor, Ad
+    N: int,
+    ii: torch.Tensor,
+    jj: torch.Tensor,
+    Hjj: torch.Tensor,
+    vj: torch.Tensor,
+    Ad: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose block (6N, 6N) and gradient (6N,) from each edge's Hjj = (W Jj)^T Jj (E, 6, 6)
     and vj = (W Jj)^T r (E, 6), with Ji = -Jj Ad (Ad: (E, 6, 6), `Projection.Ad`):
