@@ -176,6 +176,11 @@ class _ScriptedSource:
 
 
 def test_tracker_keyframe_updates_and_mapping_ba(tiny_scene, one_thread):
+    # seeded: the field's initial weights come from torch's global generator, and with an
+    # untrained field the BA's pose moves depend on them (at pose_lr 0.01 the largest move
+    # ranged 2.4-9.3 cm over 12 seeds, so the test passed or failed with whatever ran
+    # before it; at 0.003: 0.8-4.0 cm)
+    torch.manual_seed(0)
     seq = open_sequence(tiny_scene / "agent1")
     cfg = load_config(
         "cpu",
@@ -184,7 +189,7 @@ def test_tracker_keyframe_updates_and_mapping_ba(tiny_scene, one_thread):
             "mapping.iters=3",
             "mapping.rays=256",
             "mapping.optimize_poses=true",
-            "mapping.pose_lr=0.01",
+            "mapping.pose_lr=0.003",
         ],
     )
     revised = seq.frame(0).pose.copy()
