@@ -130,7 +130,7 @@ def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
     assert torch.equal(term.images[n:], tr.kfs[-1].photo.image)
 
 
-def test_evicted_keyframes_images_are_reused_and_change_no_pose(tiny_scene):
+def test_evicted_keyframes_images_are_reused_and_change_no_pose(tiny_scene, one_thread):
     """Speed (issue #12): the window BA fixes the keyframes just out of the window; their
     derived images come from a small bounded LRU (handed over on eviction) instead of a PNG
     decode and filters in every BA. The trajectory is the one without it, bit for bit."""
