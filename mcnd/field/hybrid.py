@@ -133,8 +133,13 @@ class HybridField(nn.Module):
         if not with_color:
             return FieldOutput(sdf, None)
         if color_mask is not None:  # colour only where the mask says
-            xc, z, geo = xn[color_mask], z[color_mask], geo[color_mask]
-            blob = blob[color_mask] if blob is not None else None
+            # one nonzero and row gathers (index_select; its backward an index_add), not a
+            # boolean index per tensor (a nonzero each, and index_put in the backward): the
+            # same values, ~2x faster on the CPU
+            rows = color_mask.nonzero()[:, 0]
+            xc = xn.index_select(0, rows)
+            z, geo = z.index_select(0, rows), geo.index_select(0, rows)
+            blob = blob.index_select(0, rows) if blob is not None else None
         else:
             xc = xn
         rest = [z]  # the colour decoder's input: [blob, z, tri colour, grid colour, geo]
@@ -145,7 +150,7 @@ class HybridField(nn.Module):
         rgb = self.col(blob, torch.cat(rest + [geo], -1))
         if color_mask is not None:
             full = torch.zeros(xn.shape[0], 3, dtype=rgb.dtype, device=rgb.device)
-            rgb = full.index_put((color_mask,), rgb)
+            rgb = full.index_copy(0, rows, rgb)
         return FieldOutput(sdf, rgb)
 
 
