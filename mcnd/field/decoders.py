@@ -46,13 +46,16 @@ class GeometryDecoder(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int, feature_dim: int):
         super().__init__()
+        self.feature_dim = feature_dim
         self.net = mlp(in_dim, hidden, 1 + feature_dim)
 
     def forward(
         self, fixed: torch.Tensor | None, rest: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        out = mlp_split(self.net, fixed, rest)
-        return torch.tanh(out[:, 0]), out[:, 1:]
+        # split, not out[:, 0] and out[:, 1:]: the backward is one cat of the two gradients
+        # instead of two zero-filled (N, 1 + feature_dim) tensors and their sum (same values)
+        sdf, z = mlp_split(self.net, fixed, rest).split([1, self.feature_dim], dim=1)
+        return torch.tanh(sdf.squeeze(1)), z
 
 
 class ColorDecoder(nn.Module):
