@@ -85,6 +85,16 @@ void mcnd_hash_forward(const float *x, int64_t n, const float *table, int64_t le
             float w[8];
             level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
             float *oi = out + width * i + l * feats;
+            if (feats == 2) { /* the usual width: both features of a corner in one pass */
+                float a0 = 0.0f, a1 = 0.0f;
+                for (int c = 0; c < 8; c++) {
+                    const float *t = tl + 2 * (int64_t)k[c];
+                    a0 += t[0] * w[c];
+                    a1 += t[1] * w[c];
+                }
+                oi[0] = a0, oi[1] = a1;
+                continue;
+            }
             for (int64_t f = 0; f < feats; f++) {
                 float acc = 0.0f;
                 for (int c = 0; c < 8; c++) acc += tl[(int64_t)k[c] * feats + f] * w[c];
@@ -106,6 +116,15 @@ void mcnd_hash_backward(const float *x, int64_t n, const float *grad_out, int64_
             float w[8];
             level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
             const float *gi = grad_out + width * i + l * feats;
+            if (feats == 2) {
+                const float g0 = gi[0], g1 = gi[1];
+                for (int c = 0; c < 8; c++) {
+                    float *gk = gl + 2 * (int64_t)k[c];
+                    gk[0] += w[c] * g0;
+                    gk[1] += w[c] * g1;
+                }
+                continue;
+            }
             for (int c = 0; c < 8; c++) {
                 float *gk = gl + (int64_t)k[c] * feats;
                 for (int64_t f = 0; f < feats; f++) gk[f] += w[c] * gi[f];
