@@ -14,6 +14,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #define P1 2654435761u
 #define P2 805459861u
@@ -156,36 +157,79 @@ static inline void plane_corners(const float *x, int64_t i, int64_t a, int64_t b
 }
 
 /* out (N, C) += the bilinear samples (align_corners, border) of an (H, W) plane of C
- * channels, plane (C, H * W), at the points (x[:, a], x[:, b]). */
+ * channels, plane (C, H * W), at the points (x[:, a], x[:, b]). The plane is first copied
+ * cell-major, (H * W, C), so that a corner's C channels are contiguous (one vector load,
+ * not C loads H * W apart); each output element is summed in the same order as from the
+ * channel-major plane, so the values are the same bits. */
 void mcnd_plane_forward(const float *x, int64_t n, int64_t a, int64_t b, const float *plane,
                         int64_t channels, int64_t height, int64_t width, float *out) {
-    const int64_t hw = height * width;
+    const int64_t hw = height * width, C = channels;
+    float *cm = malloc((size_t)(hw * C) * sizeof(float));
+    if (cm == NULL) { /* no scratch: straight from the channel-major plane */
+        for (int64_t i = 0; i < n; i++) {
+            int64_t idx[4];
+            float w[4];
+            plane_corners(x, i, a, b, height, width, idx, w);
+            float *oi = out + C * i;
+            for (int64_t c = 0; c < C; c++) {
+                const float *p = plane + c * hw;
+                oi[c] += ((w[0] * p[idx[0]] + w[1] * p[idx[1]]) + w[2] * p[idx[2]]) +
+                         w[3] * p[idx[3]];
+            }
+        }
+        return;
+    }
+    for (int64_t c = 0; c < C; c++)
+        for (int64_t j = 0; j < hw; j++) cm[j * C + c] = plane[c * hw + j];
     for (int64_t i = 0; i < n; i++) {
         int64_t idx[4];
         float w[4];
         plane_corners(x, i, a, b, height, width, idx, w);
-        float *oi = out + channels * i;
-        for (int64_t c = 0; c < channels; c++) {
-            const float *p = plane + c * hw;
-            oi[c] += ((w[0] * p[idx[0]] + w[1] * p[idx[1]]) + w[2] * p[idx[2]]) + w[3] * p[idx[3]];
-        }
+        float *restrict oi = out + C * i;
+        const float *restrict p0 = cm + idx[0] * C, *restrict p1 = cm + idx[1] * C;
+        const float *restrict p2 = cm + idx[2] * C, *restrict p3 = cm + idx[3] * C;
+        for (int64_t c = 0; c < C; c++)
+            oi[c] += ((w[0] * p0[c] + w[1] * p1[c]) + w[2] * p2[c]) + w[3] * p3[c];
     }
+    free(cm);
 }
 
 /* Plane gradient of one tri-plane sample: grad_plane (C, H * W) += the transpose of
- * mcnd_plane_forward applied to g (N, C). */
+ * mcnd_plane_forward applied to g (N, C). Accumulated cell-major, (H * W, C), then added
+ * into grad_plane: every element gets its terms in the same order (points, then corners;
+ * a point's four corners are distinct cells), so the values are the same bits. */
 void mcnd_plane_backward(const float *x, int64_t n, int64_t a, int64_t b, const float *g,
                          int64_t channels, int64_t height, int64_t width, float *grad_plane) {
-    const int64_t hw = height * width;
+    const int64_t hw = height * width, C = channels;
+    float *acc = malloc((size_t)(hw * C) * sizeof(float));
+    if (acc == NULL) { /* no scratch: straight into the channel-major gradient */
+        for (int64_t i = 0; i < n; i++) {
+            int64_t idx[4];
+            float w[4];
+            plane_corners(x, i, a, b, height, width, idx, w);
+            const float *gi = g + C * i;
+            for (int64_t c = 0; c < C; c++) {
+                float *gp = grad_plane + c * hw;
+                const float v = gi[c];
+                for (int k = 0; k < 4; k++) gp[idx[k]] += w[k] * v;
+            }
+        }
+        return;
+    }
+    for (int64_t c = 0; c < C; c++) /* the caller's values first: += keeps its meaning */
+        for (int64_t j = 0; j < hw; j++) acc[j * C + c] = grad_plane[c * hw + j];
     for (int64_t i = 0; i < n; i++) {
         int64_t idx[4];
         float w[4];
         plane_corners(x, i, a, b, height, width, idx, w);
-        const float *gi = g + channels * i;
-        for (int64_t c = 0; c < channels; c++) {
-            float *gp = grad_plane + c * hw;
-            const float v = gi[c];
-            for (int k = 0; k < 4; k++) gp[idx[k]] += w[k] * v;
+        const float *restrict gi = g + C * i;
+        for (int k = 0; k < 4; k++) {
+            float *restrict ak = acc + idx[k] * C;
+            const float wk = w[k];
+            for (int64_t c = 0; c < C; c++) ak[c] += wk * gi[c];
         }
     }
+    for (int64_t c = 0; c < C; c++)
+        for (int64_t j = 0; j < hw; j++) grad_plane[c * hw + j] = acc[j * C + c];
+    free(acc);
 }
