@@ -161,6 +161,32 @@ def test_hybrid_field_ablations(switch):
     assert (part.rgb[~m] == 0).all()
 
 
+def test_colour_mask_gives_the_gradients_of_the_masked_rows():
+    # the colour mask's row gathers (index_select) and scatter back (index_copy): the
+    # parameters' gradients are those of the full forward with the unmasked rows' colour
+    # left out of the loss (torch's CPU kernels; the C kernels are tested in test_native)
+    torch.manual_seed(0)
+    f = make_field(FieldConfig.for_preset("cpu"), Box(np.zeros(3), np.ones(3) * 2))
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(200, 3, generator=g) * 2 - 1
+    m = torch.rand(200, generator=g) > 0.6
+    w = torch.randn(200, 3, generator=g)
+
+    def grads(loss):
+        f.zero_grad(set_to_none=True)
+        loss.backward()
+        return {n: p.grad.clone() for n, p in f.named_parameters() if p.grad is not None}
+
+    full = f(x)
+    a = grads(full.sdf.sum() + (full.rgb[m] * w[m]).sum())
+    part = f(x, color_mask=m)
+    assert (part.rgb[~m] == 0).all()
+    b = grads(part.sdf.sum() + (part.rgb * w).sum())
+    assert a.keys() == b.keys() and {"col.net.0.weight", "tri_col.xy", "grid_col.table"} <= a.keys()
+    for n in a:
+        torch.testing.assert_close(a[n], b[n], rtol=1e-4, atol=1e-6, msg=n)
+
+
 def test_hybrid_needs_an_encoding():
     cfg = FieldConfig(use_triplane=False, use_hashgrid=False, use_oneblob=False)
     with pytest.raises(InputError):
