@@ -33,3 +33,61 @@ def tune_malloc(arena_max: int = 0, mmap_threshold_kb: int = 0, trim_threshold_k
         return {}
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return {k: v for k, v in want.items() if mallopt(k, v) == 1}
+
+
+_MKL: list = []  # [CDLL or None], looked up once
+
+
+def _mkl():
+    """The library exporting MKL's service functions (torch's wheels link MKL statically
+    into libtorch_cpu.so, loaded RTLD_LOCAL: not in the process's global symbols), or
+    None: no MKL (or torch not imported yet, nothing of MKL's to free)."""
+    import ctypes
+    import os
+    import sys
+
+    if _MKL:
+        return _MKL[0]
+    names = [None]
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return None  # looked up again later: torch may be imported by then
+    names.append(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
+    lib = None
+    for name in names:
+        try:
+            cand = ctypes.CDLL(name)
+            _ = cand.mkl_serv_free_buffers, cand.mkl_serv_mem_stat  # AttributeError: none
+        except (OSError, AttributeError):
+            continue
+        lib = cand
+        lib.mkl_serv_mem_stat.restype = ctypes.c_int64
+        lib.mkl_serv_mem_stat.argtypes = [ctypes.POINTER(ctypes.c_int)]
+        lib.mkl_serv_free_buffers.restype = None
+        break
+    _MKL.append(lib)
+    return lib
+
+
+def mkl_pool_bytes() -> int:
+    """Bytes MKL's memory manager holds (mkl_mem_stat: its buffers in use and pooled for
+    reuse); 0 without MKL."""
+    import ctypes
+
+    lib = _mkl()
+    return int(lib.mkl_serv_mem_stat(ctypes.byref(ctypes.c_int()))) if lib is not None else 0
+
+
+def free_mkl_buffers() -> int:
+    """Give MKL's pooled buffers back (mkl_free_buffers: the unused buffers of every
+    thread). MKL keeps each thread's BLAS/LAPACK work buffers for reuse, sized by the
+    largest call so far: the pose graph's and the global BA's dense solves grow with the
+    keyframes (a 6K x 6K LU), so the pool grows all run (heaptrack, one agent at 160x120,
+    frames 300 -> 590: +3.5 MB of the +6.3 MB in use). Returns the bytes freed (0 without
+    MKL); the next call allocates its buffers again."""
+    lib = _mkl()
+    if lib is None:
+        return 0
+    before = mkl_pool_bytes()
+    lib.mkl_serv_free_buffers()
+    return max(0, before - mkl_pool_bytes())

@@ -235,10 +235,10 @@ def proc_status() -> dict:
 
 class MemoryProbe:
     """A line of memory.jsonl every `every` frames: RSS before and after gc + malloc_trim,
-    RssAnon / RssFile, glibc's in-use and free heap, every live torch storage, counts of
-    Python objects and threads, and attribute_table (py=True, SPLIT) as held: {attribute:
-    bytes} (rows of 10 kB and more). The walk takes none of the daemon's locks: a sample
-    is a little blurred, not wrong."""
+    RssAnon / RssFile, glibc's in-use and free heap, MKL's buffer pool (before the trim
+    frees it), every live torch storage, counts of Python objects and threads, and
+    attribute_table (py=True, SPLIT) as held: {attribute: bytes} (rows of 10 kB and more).
+    The walk takes none of the daemon's locks: a sample is a little blurred, not wrong."""
 
     def __init__(self, path: Path, every: int):
         self.path, self.every = Path(path), int(every)
@@ -257,10 +257,11 @@ class MemoryProbe:
         """One line; final: a sample after the linger (the peers' fields held), stage
         "linger" (the linger just ended) or "end" (after the last fusion round and the
         global mesh: the peers' fields rebuilt for distillation too)."""
+        from mcnd.agent.malloc import mkl_pool_bytes
         from mcnd.agent.pipeline import rss_mb, trim_heap
 
         t = time.perf_counter()
-        rss = rss_mb()
+        rss, mkl = rss_mb(), mkl_pool_bytes()  # MKL's pool before the trim frees it
         gc.collect()
         trim_heap()
         trimmed, status, (used, free) = rss_mb(), proc_status(), malloc_mb()  # before the walk
@@ -275,6 +276,7 @@ class MemoryProbe:
             **status,
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
+            "mkl_pool_mb": round(mkl / 1e6, 2),  # MKL's work buffers (freed by the trim)
             "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
             "py_objects": py_objects(),
             "threads": threading.active_count(),

@@ -175,9 +175,14 @@ def trim_heap() -> bool:
     thread's arena); False where there is no glibc. The mapper's and tracker's temporaries
     (rays, renders, flow, BA systems) are freed every frame, but glibc keeps what it freed
     inside its heaps: at 160x120 a Pipeline loop held 88-111 MB of free heap beside
-    ~370 MB in use, RSS that looks like growth and is nobody's. Costs a few ms."""
+    ~370 MB in use, RSS that looks like growth and is nobody's. Costs a few ms. MKL's
+    pooled work buffers go first (`malloc.free_mkl_buffers`): they grow with the largest
+    dense solve so far, i.e. with the keyframes."""
     import ctypes
 
+    from mcnd.agent.malloc import free_mkl_buffers
+
+    free_mkl_buffers()
     try:
         trim = ctypes.CDLL(None).malloc_trim  # the process's own symbols: its libc
     except (OSError, AttributeError):

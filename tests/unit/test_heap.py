@@ -103,3 +103,26 @@ def test_tune_malloc_bounds_the_threads_arenas(arena_max):
         assert p.stdout.strip() == "{-8: 1}" and arenas == 1, p.stderr
     else:
         assert p.stdout.strip() == "{}" and arenas >= 3, p.stderr
+
+
+def test_trim_heap_frees_mkls_pooled_solve_buffers(one_thread):
+    """MKL keeps the work buffers of a dense solve for reuse, sized by the largest one so
+    far (the pose graph's 6K x 6K LU grows with the keyframes: the soak's in-use heap
+    growth, heaptrack): trim_heap gives them back, and a later solve still works."""
+    import torch
+
+    from mcnd.agent.malloc import free_mkl_buffers, mkl_pool_bytes
+
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(600, 600, dtype=torch.float64, generator=g)
+    A = A @ A.T + 600 * torch.eye(600, dtype=torch.float64)
+    b = torch.randn(600, dtype=torch.float64, generator=g)
+    x = torch.linalg.solve(A, b)
+    if mkl_pool_bytes() == 0:
+        pytest.skip("torch without MKL's memory manager (nothing pooled)")
+    assert mkl_pool_bytes() > 500_000  # LU work buffers of a 600 x 600 solve, kept
+    assert trim_heap()
+    assert mkl_pool_bytes() == 0
+    assert free_mkl_buffers() == 0  # nothing left to free
+    assert torch.allclose(torch.linalg.solve(A, b), x)
+    assert mkl_pool_bytes() > 0  # pooled again by the next solve
