@@ -8,6 +8,8 @@ process imports it without torch.
 
 from __future__ import annotations
 
+import functools
+
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8  # glibc's malloc.h
 
 
@@ -35,38 +37,36 @@ def tune_malloc(arena_max: int = 0, mmap_threshold_kb: int = 0, trim_threshold_k
     return {k: v for k, v in want.items() if mallopt(k, v) == 1}
 
 
-_MKL: list = []  # [CDLL or None], looked up once
-
-
 def _mkl():
     """The library exporting MKL's service functions (torch's wheels link MKL statically
     into libtorch_cpu.so, loaded RTLD_LOCAL: not in the process's global symbols), or
     None: no MKL (or torch not imported yet, nothing of MKL's to free)."""
-    import ctypes
     import os
     import sys
 
-    if _MKL:
-        return _MKL[0]
-    names = [None]
     torch = sys.modules.get("torch")
     if torch is None:
         return None  # looked up again later: torch may be imported by then
-    names.append(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
-    lib = None
-    for name in names:
+    return _mkl_in(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
+
+
+@functools.cache
+def _mkl_in(torch_lib: str):
+    """The first of the process's own symbols and torch_lib that exports MKL's service
+    functions (looked up once a path), or None."""
+    import ctypes
+
+    for name in (None, torch_lib):
         try:
-            cand = ctypes.CDLL(name)
-            _ = cand.mkl_serv_free_buffers, cand.mkl_serv_mem_stat  # AttributeError: none
+            lib = ctypes.CDLL(name)
+            _ = lib.mkl_serv_free_buffers, lib.mkl_serv_mem_stat  # AttributeError: none
         except (OSError, AttributeError):
             continue
-        lib = cand
         lib.mkl_serv_mem_stat.restype = ctypes.c_int64
         lib.mkl_serv_mem_stat.argtypes = [ctypes.POINTER(ctypes.c_int)]
         lib.mkl_serv_free_buffers.restype = None
-        break
-    _MKL.append(lib)
-    return lib
+        return lib
+    return None
 
 
 def mkl_pool_bytes() -> int:
