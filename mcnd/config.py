@@ -99,8 +99,6 @@ class MappingConfig:
     optimize_poses: bool = False  # refine keyframe poses in the mapper too
     pose_lr: float = 0.001  # Adam step of the keyframe pose corrections
     kf_pixel_stride: int = 4  # pixel stride of the keyframe store's grid
-    kf_edge_pixels: int = 0  # also keep up to this many full-res depth-edge pixels a keyframe
-    kf_edge_grad: float = 2.5  # an edge pixel: 3x3 depth range over this many footprints a px
     max_keyframes: int = 2000  # keyframes kept (random eviction past it)
     kf_every: int = 5  # map at least every N keyframes (0 = by motion only)
     kf_translation_m: float = 0.15  # map when the camera moved this far since (m)

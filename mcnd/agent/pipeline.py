@@ -288,12 +288,7 @@ class Pipeline:
         chain = SubmapChain(cfg.field, device)
         renderer = make_renderer(cfg.render, cfg.mapping.truncation_m).to(device)
         store = KeyframeStore(
-            intrinsics,
-            cfg.mapping.kf_pixel_stride,
-            cfg.mapping.max_keyframes,
-            device,
-            edge_pixels=cfg.mapping.kf_edge_pixels,
-            edge_grad=cfg.mapping.kf_edge_grad,
+            intrinsics, cfg.mapping.kf_pixel_stride, cfg.mapping.max_keyframes, device
         )
         m = cfg.mapping
         mapper = Mapper(
