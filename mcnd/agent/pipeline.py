@@ -288,7 +288,11 @@ class Pipeline:
         chain = SubmapChain(cfg.field, device)
         renderer = make_renderer(cfg.render, cfg.mapping.truncation_m).to(device)
         store = KeyframeStore(
-            intrinsics, cfg.mapping.kf_pixel_stride, cfg.mapping.max_keyframes, device
+            intrinsics,
+            cfg.mapping.kf_pixel_stride,
+            cfg.mapping.max_keyframes,
+            device,
+            sample_stride=cfg.mapping.kf_sample_stride,
         )
         m = cfg.mapping
         mapper = Mapper(

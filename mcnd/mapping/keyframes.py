@@ -2,6 +2,13 @@
 
 Memory is bounded by `max_keyframes`: past it, a random keyframe other than
 the first and the newest is evicted. `nbytes()` reports what is held.
+
+With `sample_stride` s < stride S the store keeps the pixels of a denser grid (stride s,
+offset (S // 2) % s, of which the stride-S grid is a subset) and `sample` draws training
+rays from all of them; everything else (`uv`, `grid_hw`, `depth_image(s)`, `slots_seeing`,
+`to_arrays`: the keyframe depth that culls meshes, finds overlaps, seeds views and goes
+into checkpoints) sees the stride-S grid, as without it. It trains on 4x the distinct
+pixels at s = S / 2 for 4x the keyframe pixel memory, and no other cost.
 """
 
 from __future__ import annotations
@@ -25,24 +32,44 @@ class RaySample:
     depth: torch.Tensor
 
 
+def _grid(intr: Intrinsics, offset: int, stride: int) -> tuple[tuple[int, int], torch.Tensor]:
+    """(h, w) and (h * w, 2) float32 (u, v) of the pixel grid offset + k * stride."""
+    vs = np.arange(offset, intr.height, stride)
+    us = np.arange(offset, intr.width, stride)
+    v, u = np.meshgrid(vs, us, indexing="ij")
+    uv = torch.tensor(np.stack([u.ravel(), v.ravel()], -1), dtype=torch.float32)
+    return (len(vs), len(us)), uv
+
+
 class KeyframeStore:
-    """Keyframes of one agent: pixels on a stride grid (offset stride // 2), poses, submaps."""
+    """Keyframes of one agent: pixels on a stride grid (offset stride // 2), poses, submaps;
+    optionally the pixels of a denser grid (sample_stride) that training rays draw from."""
 
     def __init__(
-        self, intr: Intrinsics, stride: int, max_keyframes: int, device: torch.device | str = "cpu"
+        self,
+        intr: Intrinsics,
+        stride: int,
+        max_keyframes: int,
+        device: torch.device | str = "cpu",
+        sample_stride: int = 0,
     ):
         self.intr, self.stride, self.max_keyframes = intr, int(stride), int(max_keyframes)
         self.device = torch.device(device)
-        o = self.stride // 2
-        vs = np.arange(o, intr.height, self.stride)
-        us = np.arange(o, intr.width, self.stride)
-        self.grid_hw = (len(vs), len(us))
-        v, u = np.meshgrid(vs, us, indexing="ij")
-        self.uv = torch.tensor(np.stack([u.ravel(), v.ravel()], -1), dtype=torch.float32)
+        S = self.stride
+        s = int(sample_stride) or S
+        if s < 1 or s > S or S % s:
+            raise ValueError(f"sample stride {s} must divide the keyframe stride {S}")
+        self.sample_stride = s
+        self._so = S // 2 if s == S else (S // 2) % s  # the sample grid's offset
+        self.grid_hw, self.uv = _grid(intr, S // 2, S)
         self.uv = self.uv.to(self.device)
+        self._sgrid_hw, self._suv = _grid(intr, self._so, s)
+        self._suv = self._suv.to(self.device)
+        # the stride-S grid inside the sample grid: rows/cols start::step
+        self._sub = ((S // 2 - self._so) // s, S // s)
         self.ids: list[int] = []
         self.submaps: list[int] = []
-        P = self.uv.shape[0]
+        P = self._suv.shape[0]
         # growing buffers (capacity doubles), rows in slot order
         self._rgb = torch.zeros(0, P, 3, dtype=torch.uint8, device=self.device)
         self._depth = torch.zeros(0, P, dtype=torch.float32, device=self.device)
@@ -55,13 +82,13 @@ class KeyframeStore:
 
     def add(self, kf_id: int, frame: Frame, pose: np.ndarray, submap: int = 0) -> None:
         """Store frame's pixels on the stride grid and its (4, 4) c2w pose."""
-        o, s = self.stride // 2, self.stride
+        o, s = self._so, self.sample_stride
         rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb[o::s, o::s])).reshape(-1, 3)
         dep = torch.from_numpy(np.ascontiguousarray(frame.depth[o::s, o::s], np.float32))
         n = len(self.ids)
         if n == self._rgb.shape[0]:
             cap = max(8, 2 * n)
-            P = self.uv.shape[0]
+            P = self._suv.shape[0]
             self._rgb = torch.cat([self._rgb, self._rgb.new_zeros(cap - n, P, 3)])
             self._depth = torch.cat([self._depth, self._depth.new_zeros(cap - n, P)])
         self._rgb[n] = rgb.to(self.device)
@@ -102,13 +129,21 @@ class KeyframeStore:
         """(K, 4, 4) c2w poses in slot order."""
         return torch.tensor(np.stack(self._poses), dtype=dtype, device=self.device)
 
+    def _on_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """(K, P_sample, ...) rows -> (K, h, w, ...) on the stride grid."""
+        x = x.view(x.shape[0], *self._sgrid_hw, *x.shape[2:])
+        if self.sample_stride == self.stride:
+            return x
+        a, st = self._sub
+        return x[:, a::st, a::st].contiguous()
+
     def depth_image(self, slot: int) -> torch.Tensor:
         """(h, w) downsampled depth of one keyframe."""
-        return self._depth[slot].view(*self.grid_hw)
+        return self._on_grid(self._depth[slot : slot + 1])[0]
 
     def depth_images(self) -> torch.Tensor:
         """(K, h, w) downsampled depth of every keyframe, slot order."""
-        return self._depth[: len(self.ids)].view(len(self.ids), *self.grid_hw)
+        return self._on_grid(self._depth[: len(self.ids)])
 
     def slots_of_submap(self, submap: int) -> list[int]:
         return [i for i, s in enumerate(self.submaps) if s == submap]
@@ -123,7 +158,7 @@ class KeyframeStore:
             return []
         i = self.intr
         uv = self.uv[::stride].double()
-        d = self._depth[:K, ::stride].double()  # (K, P')
+        d = self.depth_images().reshape(K, -1)[:, ::stride].double()  # (K, P')
         ray = torch.stack(
             [(uv[:, 0] - i.cx) / i.fx, (uv[:, 1] - i.cy) / i.fy, torch.ones_like(uv[:, 0])], -1
         )
@@ -140,14 +175,14 @@ class KeyframeStore:
         return seen.nonzero()[:, 0].tolist()
 
     def sample(self, n: int, slots: list[int], gen: torch.Generator) -> RaySample:
-        """n pixels uniformly over the given keyframe slots."""
-        P = self.uv.shape[0]
+        """n pixels uniformly over the given keyframe slots (on the sample grid)."""
+        P = self._suv.shape[0]
         pick = torch.randint(0, len(slots), (n,), generator=gen)
         slot = torch.as_tensor(slots, dtype=torch.int64)[pick].to(self.device)
         pix = torch.randint(0, P, (n,), generator=gen).to(self.device)
         rgb = self._rgb[slot, pix].float() / 255.0
         depth = self._depth[slot, pix]
-        return RaySample(slot, self.uv[pix], rgb, depth)
+        return RaySample(slot, self._suv[pix], rgb, depth)
 
     def state_dict(self) -> dict:
         """Everything `add` and `sample` depend on, for a resume (load_state_dict)."""
@@ -164,7 +199,7 @@ class KeyframeStore:
 
     def load_state_dict(self, s: dict) -> None:
         """Continue from state_dict() of a store with the same intrinsics and stride."""
-        if s["rgb"].shape[1:] != (self.uv.shape[0], 3):
+        if s["rgb"].shape[1:] != (self._suv.shape[0], 3):
             raise ValueError(f"keyframe pixels {tuple(s['rgb'].shape)} do not match this store")
         self.ids, self.submaps = list(s["ids"]), list(s["submaps"])
         self._poses = [np.asarray(p, np.float64).copy() for p in s["poses"]]
@@ -188,7 +223,7 @@ class KeyframeStore:
             "ids": np.asarray(self.ids, np.int64),
             "submaps": np.asarray(self.submaps, np.int64),
             "poses": np.stack(self._poses) if K else np.zeros((0, 4, 4)),
-            "rgb": self._rgb[:K].cpu().numpy(),
-            "depth": self._depth[:K].cpu().numpy(),
+            "rgb": self._on_grid(self._rgb[:K]).reshape(K, -1, 3).cpu().numpy(),
+            "depth": self._on_grid(self._depth[:K]).reshape(K, -1).cpu().numpy(),
             "uv": self.uv.cpu().numpy(),
         }

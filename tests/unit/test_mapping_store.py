@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from mcnd.agent.checkpoint import load_checkpoint, save_checkpoint, write_atomic
@@ -57,3 +58,50 @@ def test_tum_writer_identity(tmp_path):
     write_tum(tmp_path / "t.txt", np.eye(4)[None], [1.5])
     line = (tmp_path / "t.txt").read_text().strip().split()
     assert [float(v) for v in line] == [1.5, 0, 0, 0, 0, 0, 0, 1]
+
+
+def _coded_frame(i: int, h=24, w=32) -> Frame:
+    """Colour and depth code the pixel (u, v) and the frame i."""
+    v, u = np.mgrid[0:h, 0:w]
+    rgb = np.stack([u * 7, v * 9, np.full_like(u, i)], -1).astype(np.uint8)
+    depth = (1.0 + 0.01 * u + 0.1 * v + i).astype(np.float32)
+    return Frame(i, i / 30.0, rgb, depth, np.eye(4))
+
+
+def test_sample_stride_trains_on_a_denser_grid_and_shows_the_stride_grid():
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    ref = KeyframeStore(intr, stride=4, max_keyframes=3)
+    st = KeyframeStore(intr, stride=4, max_keyframes=3, sample_stride=2)
+    for i in range(5):
+        T = np.eye(4)
+        T[0, 3] = 0.1 * i
+        ref.add(i, _coded_frame(i), T)
+        st.add(i, _coded_frame(i), T)
+    assert st.ids == ref.ids and st.grid_hw == ref.grid_hw and torch.equal(st.uv, ref.uv)
+    # everything but the training rays sees the stride-4 grid, as without sample_stride
+    assert torch.equal(st.depth_images(), ref.depth_images())
+    assert torch.equal(st.depth_image(1), ref.depth_image(1))
+    a, b = st.to_arrays(), ref.to_arrays()
+    for k in ("rgb", "depth", "uv", "poses"):
+        np.testing.assert_array_equal(a[k], b[k])
+    box = [(np.array([-9.0, -9, 6.75]), np.array([9.0, 9, 9]))]  # only frame 4 is this deep
+    assert st.slots_seeing(box) == ref.slots_seeing(box) == [st.ids.index(4)]
+    assert st.nbytes() > 3.5 * ref.nbytes() - 3 * 16 * 8
+    s = st.sample(4000, [0, 1, 2], torch.Generator().manual_seed(0))
+    uv = s.uv.long()
+    assert torch.equal((s.rgb[:, 0] * 255).round().long(), uv[:, 0] * 7)
+    assert torch.equal((s.rgb[:, 1] * 255).round().long(), uv[:, 1] * 9)
+    ids = torch.tensor(st.ids)[s.slot]
+    assert torch.equal((s.rgb[:, 2] * 255).round().long(), ids)
+    torch.testing.assert_close(s.depth, 1.0 + 0.01 * uv[:, 0] + 0.1 * uv[:, 1] + ids)
+    assert len({tuple(p) for p in uv.tolist()}) == 16 * 12  # the whole stride-2 grid
+    on_ref = ((uv % 4) == 2).all(-1).float().mean().item()
+    assert abs(on_ref - 0.25) < 0.03
+    st2 = KeyframeStore(intr, stride=4, max_keyframes=3, sample_stride=2)
+    st2.load_state_dict(st.state_dict())
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    assert torch.equal(st.sample(50, [0, 2], g1).uv, st2.sample(50, [0, 2], g2).uv)
+    with pytest.raises(ValueError):
+        ref.load_state_dict(st.state_dict())
+    with pytest.raises(ValueError):
+        KeyframeStore(intr, stride=4, max_keyframes=3, sample_stride=3)
