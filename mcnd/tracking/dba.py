@@ -18,7 +18,7 @@ on the left, G <- exp(xi) G, with twists (rho, phi) as in mcnd.geometry.se3.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -26,6 +26,7 @@ from mcnd.geometry import se3
 
 MIN_Z = 1e-2  # inverse depth bounds: 100 m .. 5 cm
 MAX_Z = 20.0
+CHUNK_POINTS = 1 << 18  # linearise's edge chunk, in grid points (~250 MB of temporaries)
 
 
 @dataclass
@@ -171,30 +172,28 @@ def huber_weights(
 
 
 def _assemble(
-    N: int,
+    B: torch.Tensor,
+    v: torch.Tensor,
     ii: torch.Tensor,
     jj: torch.Tensor,
     Hjj: torch.Tensor,
     vj: torch.Tensor,
     Ad: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pose block (6N, 6N) and gradient (6N,) from each edge's Hjj = (W Jj)^T Jj (E, 6, 6)
-    and vj = (W Jj)^T r (E, 6), with Ji = -Jj Ad (Ad: (E, 6, 6), `Projection.Ad`):
-    Hij = (W Ji)^T Jj = -Ad^T Hjj, Hii = Ad^T Hjj Ad, vi = -Ad^T vj (6x6 products instead
-    of three more (6 x P) @ (P x 6) ones and the Ji of every point)."""
+) -> None:
+    """Add each edge's pose blocks to B (N, N, 6, 6) and gradient v (N, 6), in place, from
+    Hjj = (W Jj)^T Jj (E, 6, 6) and vj = (W Jj)^T r (E, 6), with Ji = -Jj Ad (Ad: (E, 6, 6),
+    `Projection.Ad`): Hij = (W Ji)^T Jj = -Ad^T Hjj, Hii = Ad^T Hjj Ad, vi = -Ad^T vj (6x6
+    products instead of three more (6 x P) @ (P x 6) ones and the Ji of every point)."""
     AdT = Ad.transpose(-1, -2)
     Hij = -(AdT @ Hjj)
     Hii = -(Hij @ Ad)
     vi = -(AdT @ vj[..., None])[..., 0]
-    B = torch.zeros(N, N, 6, 6, dtype=Hjj.dtype, device=Hjj.device)
     B.index_put_((ii, ii), Hii, accumulate=True)
     B.index_put_((ii, jj), Hij, accumulate=True)
     B.index_put_((jj, ii), Hij.transpose(-1, -2), accumulate=True)
     B.index_put_((jj, jj), Hjj, accumulate=True)
-    v = torch.zeros(N, 6, dtype=Hjj.dtype, device=Hjj.device)
     v.index_add_(0, ii, vi)
     v.index_add_(0, jj, vj)
-    return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1)
 
 
 def linearise(
@@ -208,50 +207,68 @@ def linearise(
     alpha: float,
     huber_px: float = 2.0,
     with_depth: bool = True,
+    chunk_points: int = CHUNK_POINTS,
 ) -> NormalEquations:
     """Normal equations of the flow-reprojection + depth-prior cost at (G, z).
 
     G: (N, 4, 4); z, z_prior: (N, M); prior_valid: (N, M) bool; rays (M, 3).
     with_depth=False builds the pose block only (C, w zero, no coupling blocks),
-    for motion-only solves.
+    for motion-only solves. The edges are projected and summed in chunks of about
+    chunk_points grid points (E x M at once would be ~1 kB a point: 2.4 GB for a global BA
+    of 1500 edges at 320x240); a window BA is one chunk.
     """
     N, M = z.shape
-    P = project(G, z, rays, cam, edges.ii, edges.jj, depth_jacobian=with_depth)
-    r = edges.target - P.uv
-    w = residual_weights(r, edges.weight, P.valid, huber_px)  # (E, M)
-    r0, r1 = r[..., 0], r[..., 1]
-    cost = float((w * (r0 * r0 + r1 * r1)).sum())
+    dev, dt = G.device, G.dtype
     ii, jj = edges.ii, edges.jj
     E = len(edges)
-    Jj2 = P.Jj.reshape(E, 2 * M, 6)
-    WJjT = (P.Jj * w[..., None, None]).reshape(E, 2 * M, 6).transpose(1, 2)
-    Hjj = WJjT @ Jj2  # (E, 6, 6)
-    vj = (WJjT @ r.reshape(E, 2 * M, 1))[..., 0]  # (E, 6)
-    B, v = _assemble(N, ii, jj, Hjj, vj, P.Ad)
+    B = torch.zeros(N, N, 6, 6, dtype=dt, device=dev)
+    v = torch.zeros(N, 6, dtype=dt, device=dev)
+    Cz = torch.zeros(N, M, dtype=dt, device=dev)
+    wz = torch.zeros(N, M, dtype=dt, device=dev)
+    if with_depth:
+        # pose-depth coupling: edge e touches depths of ii[e] from poses ii[e] and jj[e]
+        keys = torch.cat([ii * N + ii, jj * N + ii])
+        uniq, inv = torch.unique(keys, return_inverse=True)
+        Eb = torch.zeros(uniq.numel(), M, 6, dtype=dt, device=dev)
+    cost = 0.0
+    step = max(1, chunk_points // max(M, 1))
+    for a in range(0, E, step):
+        b = min(E, a + step)
+        ic, jc = ii[a:b], jj[a:b]
+        P = project(G, z, rays, cam, ic, jc, depth_jacobian=with_depth)
+        r = edges.target[a:b] - P.uv
+        w = residual_weights(r, edges.weight[a:b], P.valid, huber_px)  # (e, M)
+        r0, r1 = r[..., 0], r[..., 1]
+        cost += float((w * (r0 * r0 + r1 * r1)).sum())
+        e = b - a
+        Jj2 = P.Jj.reshape(e, 2 * M, 6)
+        WJjT = (P.Jj * w[..., None, None]).reshape(e, 2 * M, 6).transpose(1, 2)
+        Hjj = WJjT @ Jj2  # (e, 6, 6)
+        vj = (WJjT @ r.reshape(e, 2 * M, 1))[..., 0]  # (e, 6)
+        _assemble(B, v, ic, jc, Hjj, vj, P.Ad)
+        if not with_depth:
+            continue
+        del Jj2, WJjT
+        Jz0, Jz1 = P.Jz[..., 0], P.Jz[..., 1]
+        Cz.index_add_(0, ic, w * (Jz0 * Jz0 + Jz1 * Jz1))
+        wz.index_add_(0, ic, w * (Jz0 * r0 + Jz1 * r1))
+        wJz0, wJz1 = (w * Jz0)[..., None], (w * Jz1)[..., None]
+        Ej = P.Jj[:, :, 0] * wJz0 + P.Jj[:, :, 1] * wJz1  # (e, M, 6)
+        Ei = -(Ej @ P.Ad)  # Ji = -Jj Ad
+        Eb.index_add_(0, inv[a:b], Ei)  # Ei's blocks (pose = source) never meet Ej's
+        Eb.index_add_(0, inv[E + a : E + b], Ej)
+    B = B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    v = v.reshape(-1)
     if not with_depth:
-        zero = torch.zeros(N, M, dtype=G.dtype, device=G.device)
-        empty = torch.zeros(0, dtype=torch.long, device=G.device)
-        Eb = torch.zeros(0, M, 6, dtype=G.dtype, device=G.device)
-        return NormalEquations(B, v, zero, zero, Eb, empty, empty, cost)
-    # depth block (diagonal) and gradient
-    Cz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
-    wz = torch.zeros(N, M, dtype=G.dtype, device=G.device)
-    Jz0, Jz1 = P.Jz[..., 0], P.Jz[..., 1]
-    Cz.index_add_(0, ii, w * (Jz0 * Jz0 + Jz1 * Jz1))
-    wz.index_add_(0, ii, w * (Jz0 * r0 + Jz1 * r1))
-    a = alpha * cam.fx * cam.fx * prior_valid.to(G.dtype)
-    Cz = Cz + a
-    wz = wz + a * (z_prior - z)
-    cost += float((a * (z_prior - z) ** 2).sum())
-    # pose-depth coupling: edge e touches depths of ii[e] from poses ii[e] and jj[e]
-    wJz0, wJz1 = (w * Jz0)[..., None], (w * Jz1)[..., None]
-    Ej = P.Jj[:, :, 0] * wJz0 + P.Jj[:, :, 1] * wJz1  # (E, M, 6)
-    Ei = -(Ej @ P.Ad)  # Ji = -Jj Ad
-    keys = torch.cat([ii * N + ii, jj * N + ii])
-    uniq, inv = torch.unique(keys, return_inverse=True)
-    Eb = torch.zeros(uniq.numel(), M, 6, dtype=G.dtype, device=G.device)
-    Eb.index_add_(0, inv[:E], Ei)  # the order of one index_add_ over [Ei, Ej]
-    Eb.index_add_(0, inv[E:], Ej)
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        return NormalEquations(
+            B, v, Cz, wz, torch.zeros(0, M, 6, dtype=dt, device=dev), empty, empty, cost
+        )
+    # depth prior: diagonal block and gradient
+    a_ = alpha * cam.fx * cam.fx * prior_valid.to(dt)
+    Cz = Cz + a_
+    wz = wz + a_ * (z_prior - z)
+    cost += float((a_ * (z_prior - z) ** 2).sum())
     return NormalEquations(B, v, Cz, wz, Eb, uniq // N, uniq % N, cost)
 
 
@@ -339,36 +356,102 @@ def bundle_adjust(
     tol: float = 1e-6,
     photo: PhotoTerm | None = None,
     geo: GeoTerm | None = None,
+    chunk_points: int = CHUNK_POINTS,
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Up to `iters` Gauss-Newton steps, stopping early once no pose moves more
     than `tol` (twist norm); returns (G, z, cost before the last step).
     photo, geo: optional photometric and depth terms added to the pose block. Shapes
-    as in `linearise`."""
+    as in `linearise`; every term is summed over edge chunks of about chunk_points points."""
     cost = float("nan")
     geo_scale = None  # the depth term's weight factor (GeoTerm.sigma_ref_m)
     for _ in range(iters):
         eq = linearise(
-            G, z, rays, cam, edges, z_prior, prior_valid, alpha, huber_px, not fixed_depths
+            G,
+            z,
+            rays,
+            cam,
+            edges,
+            z_prior,
+            prior_valid,
+            alpha,
+            huber_px,
+            not fixed_depths,
+            chunk_points,
         )
-        P = None
-        if photo is not None:
-            z_p, rays_p = photo.z.to(G.dtype), photo.rays.to(G.dtype)
-            P = project(G, z_p, rays_p, cam, photo.ii, photo.jj, depth_jacobian=False)
-            Bp, vp, cp = photometric_normal_equations(G, cam, photo, P)
-            eq.B, eq.v, eq.cost = eq.B + Bp, eq.v + vp, eq.cost + cp
-        if geo is not None:
-            same = photo is not None and _same_points(photo, geo)  # one projection for both
-            Bg, vg, cg, sigma = geometric_normal_equations(G, cam, geo, P if same else None)
+        tp, tg = pose_terms(G, cam, photo, geo, chunk_points)
+        if tp is not None:
+            eq.B, eq.v, eq.cost = eq.B + tp.B, eq.v + tp.v, eq.cost + tp.cost
+        if tg is not None:
             if geo_scale is None:  # fixed at the first step: one cost for the whole solve
-                geo_scale = noise_scale(sigma, geo.sigma_ref_m)
-            eq.B, eq.v = eq.B + geo_scale * Bg, eq.v + geo_scale * vg
-            eq.cost = eq.cost + geo_scale * cg
+                geo_scale = noise_scale(robust_sigma(tg.mags), geo.sigma_ref_m)
+            eq.B, eq.v = eq.B + geo_scale * tg.B, eq.v + geo_scale * tg.v
+            eq.cost = eq.cost + geo_scale * tg.cost
         dxi, dz = solve(eq, fixed_poses, fixed_depths=fixed_depths)
         G, z = retract(G, z, dxi, dz)
         cost = eq.cost
         if float(dxi.norm(dim=-1).max()) < tol:
             break
     return G, z, cost
+
+
+@dataclass
+class PoseTermSums:
+    """A pose-only term's Gauss-Newton pose block B (6N, 6N), gradient v (6N,) and cost,
+    summed over edges; mags: the residual magnitudes (K,) the depth term used (its
+    `robust_sigma`), None for the photometric term."""
+
+    B: torch.Tensor
+    v: torch.Tensor
+    cost: float
+    mags: torch.Tensor | None = None
+
+
+def pose_terms(
+    G: torch.Tensor,
+    cam: Camera,
+    photo: PhotoTerm | None,
+    geo: GeoTerm | None,
+    chunk_points: int = CHUNK_POINTS,
+) -> tuple[PoseTermSums | None, PoseTermSums | None]:
+    """The photometric and depth terms at G (N, 4, 4), each None when not given, summed over
+    edge chunks of about chunk_points points (a global BA's projections of every edge at once
+    held ~1 GB at 1500 edges at 320x240). A chunk's points are projected once for both terms
+    when they are the same points (`_same_points`)."""
+    if photo is not None and geo is not None and not _same_points(photo, geo):
+        return pose_terms(G, cam, photo, None, chunk_points)[0], pose_terms(
+            G, cam, None, geo, chunk_points
+        )[1]
+    term = photo if photo is not None else geo
+    if term is None:
+        return None, None
+    N, E, n = G.shape[0], int(term.ii.numel()), int(term.rays.shape[0])
+
+    def zero() -> PoseTermSums:
+        B = torch.zeros(6 * N, 6 * N, dtype=G.dtype, device=G.device)
+        return PoseTermSums(B, torch.zeros(6 * N, dtype=G.dtype, device=G.device), 0.0)
+
+    out_p = zero() if photo is not None else None
+    out_g = zero() if geo is not None else None
+    mags = []
+    z, rays = term.z.to(G.dtype), term.rays.to(G.dtype)
+    step = max(1, chunk_points // max(n, 1))
+    for a in range(0, E, step):
+        ii, jj = term.ii[a : a + step], term.jj[a : a + step]
+        P = project(G, z, rays, cam, ii, jj, depth_jacobian=False)
+        if out_p is not None:
+            B, v, c = photometric_normal_equations(G, cam, replace(photo, ii=ii, jj=jj), P)
+            out_p.B += B
+            out_p.v += v
+            out_p.cost += c
+        if out_g is not None:
+            B, v, c, m = _geometric(G, cam, replace(geo, ii=ii, jj=jj), P)
+            out_g.B += B
+            out_g.v += v
+            out_g.cost += c
+            mags.append(m)
+    if out_g is not None:
+        out_g.mags = torch.cat(mags) if mags else z.new_zeros(0)
+    return out_p, out_g
 
 
 def dense_normal_matrix(eq: NormalEquations) -> tuple[torch.Tensor, torch.Tensor]:
@@ -470,7 +553,10 @@ def pose_normal_equations(
     Hjj = WJjT @ Jj
     vj = (WJjT @ r[..., None])[..., 0]
     if Ad is not None:
-        return _assemble(N, ii, jj, Hjj, vj, Ad)
+        B = torch.zeros(N, N, 6, 6, dtype=Jj.dtype, device=Jj.device)
+        v = torch.zeros(N, 6, dtype=Jj.dtype, device=Jj.device)
+        _assemble(B, v, ii, jj, Hjj, vj, Ad)
+        return B.permute(0, 2, 1, 3).reshape(6 * N, 6 * N), v.reshape(-1)
     WJiT = (Ji * w[..., None]).transpose(1, 2)
     Hij = WJiT @ Jj
     B = torch.zeros(N, N, 6, 6, dtype=Ji.dtype, device=Ji.device)
@@ -580,6 +666,20 @@ def geometric_normal_equations(
     """Pose block (6N, 6N), gradient (6N,), cost and the residuals' robust sigma (m:
     1.4826 x their median magnitude; nan without residuals) of the depth term at G
     (N, 4, 4); P: the term's points already projected at G (`project`), if at hand."""
+    B, v, cost, a = _geometric(G, cam, term, P)
+    return B, v, cost, robust_sigma(a)
+
+
+def robust_sigma(a: torch.Tensor) -> float:
+    """1.4826 x the median of residual magnitudes a (K,); nan when K = 0."""
+    return 1.4826 * float(a.median()) if a.numel() else float("nan")
+
+
+def _geometric(
+    G: torch.Tensor, cam: Camera, term: GeoTerm, P: Projection | None = None
+) -> tuple[torch.Tensor, torch.Tensor, float, torch.Tensor]:
+    """`geometric_normal_equations` with the residual magnitudes (K,) of the points used in
+    place of their sigma."""
     N = G.shape[0]
     ii, jj = term.ii, term.jj
     z = term.z.to(G.dtype)
@@ -604,6 +704,4 @@ def geometric_normal_equations(
     Jj[..., 4] += X
     # Ji = grad D . d uv / d xi_i - d Z / d xi_i = -Jj Ad (both halves carry -Ad)
     B, v = pose_normal_equations(N, ii, jj, None, Jj, w, r, Ad=P.Ad)
-    a = r.abs()[ok]
-    sigma = 1.4826 * float(a.median()) if a.numel() else float("nan")
-    return B, v, cost, sigma
+    return B, v, cost, r.abs()[ok]

@@ -277,6 +277,18 @@ class _RebuiltImages:
         self._d.clear()
 
 
+def _cat_rows(parts, n: int, dev) -> torch.Tensor:
+    """torch.cat of n equal-shaped (R, ...) tensors from an iterator, on dev, filled one at a
+    time: an image rebuilt for the global BA is dropped before the next one is made (a list
+    and its cat held every frame twice: 700 MB of photometric images at 382 keyframes)."""
+    out = None
+    for k, t in enumerate(parts):
+        if out is None:
+            out = torch.empty((n * t.shape[0], *t.shape[1:]), dtype=t.dtype, device=dev)
+        out[k * t.shape[0] : (k + 1) * t.shape[0]] = t
+    return out
+
+
 @dataclass
 class TrackerStats:
     """Counts reported by the tracker."""
@@ -746,16 +758,16 @@ class Tracker:
         """The photometric term over `frames` (images rebuilt where evicted, not kept on the
         keyframe; ids: their keyframe ids, which lets recent rebuilds be reused)."""
         ids = ids if ids is not None else [None] * len(frames)
-        images = [
+        images = (
             f.image
             if f.image is not None
             else self._rebuilt.get(
                 "photo", k, lambda f=f: self._photo_image(photometric_image(f.rgb_image()))
             )
             for f, k in zip(frames, ids, strict=True)
-        ]
+        )
         return dba.PhotoTerm(
-            torch.cat(images),
+            _cat_rows(images, len(frames), self.dev),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
@@ -821,14 +833,14 @@ class Tracker:
             return None
         keeps = [keep] * len(frames) if isinstance(keep, bool) else list(keep)
         ids = ids if ids is not None else [None] * len(frames)
-        geo = [
+        geo = (
             f.geo_image(True)
             if k or f.geo is not None
             else self._rebuilt.get("geo", i, lambda f=f: f.geo_image(False))
             for f, k, i in zip(frames, keeps, ids, strict=True)
-        ]
+        )
         return dba.GeoTerm(
-            torch.cat([g.to(self.dev) for g in geo]),
+            _cat_rows(geo, len(frames), self.dev),
             self.intr.height,
             self.intr.width,
             self.photo_rays,

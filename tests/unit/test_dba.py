@@ -92,6 +92,36 @@ def test_normal_equations_equal_the_dense_jacobian_products():
     assert torch.allclose(v1, v2, rtol=1e-10, atol=1e-8)
 
 
+def test_linearise_in_edge_chunks_equals_one_chunk():
+    """The global BA linearises its edges in chunks (bounded memory): every chunk size gives
+    the system of one chunk, with and without the depth block."""
+    G, z, rays, edges, z_prior = _random_problem(N=4, M=10, seed=3)
+    valid = z > 0.6
+    for with_depth in (True, False):
+        ref = dba.linearise(G, z, rays, CAM, edges, z_prior, valid, 0.05, with_depth=with_depth)
+        for chunk in (1, 10, 25, 40):  # 1 and 10: an edge a chunk; 25: 2 edges; 40: 4 + 2
+            eq = dba.linearise(
+                G,
+                z,
+                rays,
+                CAM,
+                edges,
+                z_prior,
+                valid,
+                0.05,
+                with_depth=with_depth,
+                chunk_points=chunk,
+            )
+            for a, b in ((eq.B, ref.B), (eq.v, ref.v), (eq.C, ref.C), (eq.w, ref.w)):
+                assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+            assert eq.Eb.shape == ref.Eb.shape
+            assert torch.allclose(eq.Eb, ref.Eb, rtol=1e-12, atol=1e-12)
+            assert torch.equal(eq.block_pose, ref.block_pose)
+            assert torch.equal(eq.block_src, ref.block_src)
+            assert eq.cost == pytest.approx(ref.cost, rel=1e-12)
+    assert len(edges) == 6 and float(ref.B.abs().sum()) > 0
+
+
 def test_schur_solve_equals_dense_solve():
     G, z, rays, edges, z_prior = _random_problem()
     valid = torch.ones_like(z, dtype=torch.bool)
@@ -308,3 +338,55 @@ def test_depth_term_reports_its_residual_sigma_and_noisier_depth_weighs_less(ren
     assert dba.noise_scale(0.012, 0.006) == pytest.approx(0.25)
     assert dba.noise_scale(0.1, 0.006) == pytest.approx(0.1)  # clamped
     assert dba.noise_scale(0.001, 0.006) == pytest.approx(10.0)
+
+
+def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
+    """The photometric and depth terms summed over edge chunks (the global BA's bounded
+    memory) give the one-chunk pose block, gradient, cost and depth sigma, whether the two
+    terms share their points (one projection a chunk) or not."""
+    from mcnd.tracking.flow import photometric_image
+
+    intr, frames = rendered
+    cam = dba.Camera(intr.fx, intr.fy, intr.cx, intr.cy)
+    v, u = np.meshgrid(np.arange(2, intr.height, 6), np.arange(2, intr.width, 6), indexing="ij")
+    px = np.stack([u.ravel(), v.ravel()], 1)
+    rays = cam.rays(torch.tensor(px, dtype=torch.float64))
+    imgs = [photometric_image(f.rgb) for f in frames]
+    d = np.stack([f.depth[px[:, 1], px[:, 0]] for f in frames]).astype(np.float64)
+    ii = torch.tensor([0, 1, 1, 2, 0, 2])
+    jj = torch.tensor([1, 0, 2, 1, 2, 0])
+    z = torch.tensor(1.0 / np.where(d > 0, d, 1.0))
+    valid = torch.tensor(d > 0)
+    photo = dba.PhotoTerm(
+        torch.cat([torch.tensor(im.reshape(3, -1).T.copy()) for im in imgs]),
+        intr.height,
+        intr.width,
+        rays,
+        z,
+        torch.tensor(np.stack([im[0][px[:, 1], px[:, 0]] for im in imgs]), dtype=torch.float64),
+        valid,
+        ii,
+        jj,
+        weight=1.0,
+    )
+    depth = torch.cat([dba.depth_gradient_image(f.depth.astype(np.float32)) for f in frames])
+    geo = dba.GeoTerm(depth, intr.height, intr.width, rays, z, valid, ii, jj, weight=1.0)
+    G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames]))
+    G[1] = se3.exp(torch.tensor([0.01, -0.005, 0.004, 0.003, -0.002, 0.004]))[0].double() @ G[1]
+    n = len(px)
+    own_rays = dba.replace(geo, rays=rays.clone())  # not the photometric term's points
+    for g in (geo, own_rays):
+        ref_p, ref_g = dba.pose_terms(G, cam, photo, g, chunk_points=1 << 40)
+        for chunk in (n, 2 * n, 4 * n):  # one, two and four edges a chunk
+            tp, tg = dba.pose_terms(G, cam, photo, g, chunk_points=chunk)
+            for t, ref in ((tp, ref_p), (tg, ref_g)):
+                assert torch.allclose(t.B, ref.B, rtol=1e-11, atol=1e-9)
+                assert torch.allclose(t.v, ref.v, rtol=1e-11, atol=1e-9)
+                assert t.cost == pytest.approx(ref.cost, rel=1e-11)
+            assert dba.robust_sigma(tg.mags) == dba.robust_sigma(ref_g.mags)
+        assert float(ref_p.B.abs().sum()) > 0 and ref_g.mags.numel() > 100
+    # one chunk: the same bits as the terms' own functions
+    B, v, c = dba.photometric_normal_equations(G, cam, photo)
+    assert torch.equal(B, ref_p.B) and c == ref_p.cost
+    B, v, c, sigma = dba.geometric_normal_equations(G, cam, geo)
+    assert torch.equal(B, ref_g.B) and sigma == dba.robust_sigma(ref_g.mags)
