@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -374,7 +376,7 @@ def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
     G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames]))
     G[1] = se3.exp(torch.tensor([0.01, -0.005, 0.004, 0.003, -0.002, 0.004]))[0].double() @ G[1]
     n = len(px)
-    own_rays = dba.replace(geo, rays=rays.clone())  # not the photometric term's points
+    own_rays = replace(geo, rays=rays.clone())  # not the photometric term's points
     for g in (geo, own_rays):
         ref_p, ref_g = dba.pose_terms(G, cam, photo, g, chunk_points=1 << 40)
         for chunk in (n, 2 * n, 4 * n):  # one, two and four edges a chunk
