@@ -73,12 +73,22 @@ def _max_step_cm(poses: np.ndarray) -> float:
 
 
 def run_mcnd(
-    name: str, frames, intrinsics, loop_closure: bool, photo: bool = True, recovery: bool = True
+    name: str,
+    frames,
+    intrinsics,
+    loop_closure: bool,
+    photo: bool = True,
+    recovery: bool = True,
+    base=None,
 ) -> Row:
+    """mcnd's tracker on preloaded frames; `base` (a TrackingConfig, default the
+    preset's) is the configuration the row's switches start from."""
+    from dataclasses import replace
+
     from mcnd.config import TrackingConfig
     from mcnd.tracking.tracker import make_tracker
 
-    cfg = TrackingConfig(loop_closure=loop_closure)
+    cfg = replace(base or TrackingConfig(), loop_closure=loop_closure)
     if not photo:
         cfg.photo_weight = 0.0
     if not recovery:
@@ -171,7 +181,12 @@ def tum_sequence(work: Path, src: Path) -> Path:
 
 
 def bench(
-    name: str, path: Path, frames: int, skip_ablation: bool = False, photo_ablation: bool = False
+    name: str,
+    path: Path,
+    frames: int,
+    skip_ablation: bool = False,
+    photo_ablation: bool = False,
+    base=None,
 ) -> list[Row]:
     from mcnd.data import open_sequence
 
@@ -180,14 +195,14 @@ def bench(
     if any(f.pose is None for f in fs):
         raise SystemExit(f"{path}: every frame needs a GT pose for the ATE")
     label = f"{name} ({seq.layout}, {len(fs)} fr, {seq.intrinsics.width}x{seq.intrinsics.height})"
-    rows = [run_mcnd(label, fs, seq.intrinsics, True)]
+    rows = [run_mcnd(label, fs, seq.intrinsics, True, base=base)]
     print(fmt_row(rows[-1]), flush=True)
     if not skip_ablation:
-        rows.append(run_mcnd(label, fs, seq.intrinsics, False))
+        rows.append(run_mcnd(label, fs, seq.intrinsics, False, base=base))
         print(fmt_row(rows[-1]), flush=True)
     if photo_ablation:
         for lc in (True, False):
-            rows.append(run_mcnd(label, fs, seq.intrinsics, lc, photo=False))
+            rows.append(run_mcnd(label, fs, seq.intrinsics, lc, photo=False, base=base))
             print(fmt_row(rows[-1]), flush=True)
     rows.append(run_open3d(label, fs, seq.intrinsics))
     print(fmt_row(rows[-1]), flush=True)
@@ -227,7 +242,7 @@ def sweep_sequence(work: Path, frames: int, noise: str, texture: float, size: st
     return out / "agent1"
 
 
-def sweep(args) -> list[Row]:
+def sweep(args, base=None) -> list[Row]:
     """Rows over camera speed (a frame stride on a dense sequence, timestamps kept),
     depth noise, texture and layout; mcnd and Open3D on every row."""
     from mcnd.data import open_sequence
@@ -250,7 +265,7 @@ def sweep(args) -> list[Row]:
                         f"{noise}, texture {texture:g}, {layout}, {100 * dm.mean():.1f} cm "
                         f"{np.rad2deg(dr).mean():.1f} deg/fr ({len(fs)} fr)"
                     )
-                    for r in (run_mcnd(label, fs, seq.intrinsics, True),
+                    for r in (run_mcnd(label, fs, seq.intrinsics, True, base=base),
                               run_open3d(label, fs, seq.intrinsics)):  # fmt: skip
                         rows.append(r)
                         print(fmt_row(r), flush=True)
@@ -270,6 +285,14 @@ def main() -> None:
     ap.add_argument("--no-tum", action="store_true", help="skip the TUM-layout sequence")
     ap.add_argument("--no-loop", action="store_true", help="skip the once-around-the-room sequence")
     ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="tracking.K=V",
+        help="tracker config overrides for the mcnd rows (e.g. tracking.kf_flow_px=8)",
+    )
     sw = ap.add_argument_group("sweep (--sweep: speed x noise x texture x layout)")
     sw.add_argument("--sweep", action="store_true", help="run the sweep instead")
     sw.add_argument("--strides", default="1,4", help="frame strides (camera speed)")
@@ -285,6 +308,10 @@ def main() -> None:
     import cv2
     import torch
 
+    from mcnd.config import load_config
+
+    base = load_config(overrides=args.sets).tracking
+
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -292,19 +319,24 @@ def main() -> None:
     print("|" + "---|" * 10)
     rows: list[Row] = []
     if args.sweep:
-        rows += sweep(args)
+        rows += sweep(args, base)
     elif args.data is not None:
-        rows += bench(args.data.name, args.data, args.frames)
+        rows += bench(args.data.name, args.data, args.frames, base=base)
     else:
         rows += bench(
-            "(a) synth room kinect", synth_sequence(args.work, args.frames, seed=0), args.frames
+            "(a) synth room kinect",
+            synth_sequence(args.work, args.frames, seed=0),
+            args.frames,
+            base=base,
         )
         if not args.no_loop:
             loop = synth_sequence(args.work, args.frames, seed=0, path="loop")
-            rows += bench("(c) synth room kinect, one loop", loop, args.frames, photo_ablation=True)
+            rows += bench(
+                "(c) synth room kinect, one loop", loop, args.frames, photo_ablation=True, base=base
+            )
         if not args.no_tum:
             tum = tum_sequence(args.work, synth_sequence(args.work, args.frames, seed=1))
-            rows += bench("(b) synth room kinect", tum, args.frames, skip_ablation=True)
+            rows += bench("(b) synth room kinect", tum, args.frames, skip_ablation=True, base=base)
     if args.json:
         args.json.write_text(json.dumps([asdict(r) | {"fps": r.fps} for r in rows], indent=1))
 
