@@ -464,8 +464,10 @@ class Daemon:
 
     def _linger(self) -> None:
         """Serve peers for linger_s after the sequence, or until the peers live when it
-        began have all left (nobody is left to serve: the last agent of a swarm does not
-        wait for nothing), or until this agent and every live peer hold each other's
+        began have all left with both sides done (nobody is left to serve: the last agent
+        of a swarm does not wait for nothing; a peer that left before the end of the
+        exchange, e.g. killed, may come back with --resume, so that one gets linger_s),
+        or until this agent and every live peer hold each other's
         final state (mcnd.collab.endgame). With no peer live at its start it waits the
         whole linger_s (a peer may still come, or come back), unless every peer it knew
         left with both sides done. Past linger_s it goes on, up to linger_wait_s more, while
@@ -474,7 +476,7 @@ class Daemon:
         weights are on their way, or one that has not got this agent's final field yet."""
         deadline = time.monotonic() + self.linger_s
         wait_end = deadline + self.linger_wait_s
-        told = False
+        told = waited_for_restart = False
         served = bool(self.live_peers())
         with self.lock:
             known = [a for a, r in self.records.items() if r.joins > 0]
@@ -500,8 +502,15 @@ class Daemon:
                              waiting)  # fmt: skip
                     told = True
             if served and not self.live_peers():
-                log.info("agent %d: every peer has left; the linger ends", self.agent)
-                return
+                with self.lock:
+                    known = [a for a, r in self.records.items() if r.joins > 0]
+                if self.endgame.all_parted(known):
+                    log.info("agent %d: every peer has left; the linger ends", self.agent)
+                    return
+                if not waited_for_restart:  # one that crashed may come back (--resume)
+                    log.info("agent %d: peer(s) left before the end of the exchange; serving"
+                             " the linger out for a restart", self.agent)  # fmt: skip
+                    waited_for_restart = True
             if self._wrap_up():
                 log.info("agent %d: every peer and this agent hold the final state; the"
                          " linger ends", self.agent)  # fmt: skip

@@ -40,7 +40,16 @@ def _linger_s(d: Daemon, timeout: float = 20.0) -> float:
 
 
 def test_linger_ends_once_the_peers_it_served_have_left(tmp_path):
-    assert _linger_s(_daemon(tmp_path, 600.0, first=[2], then=[])) < 10.0
+    """Peer 2 left with both sides done: the linger ends at once. Peer 2 left before the
+    end of the exchange (killed: it may come back with --resume): the whole linger_s."""
+    for parted, linger_s in ((True, 600.0), (False, 1.0)):
+        d = _daemon(tmp_path, linger_s, first=[2], then=[])
+        d.record(2).joins = 1
+        if parted:
+            d.endgame.on_slam_over(2, 7, 4, True)
+            d.endgame.peer_left(2, True)
+        took = _linger_s(d)
+        assert (took < 10.0) if parted else (took >= 1.0), (parted, took)
 
 
 def test_linger_serves_a_live_peer_to_the_end(tmp_path):
