@@ -138,7 +138,7 @@ class MappingConfig:
 class TrackingConfig:
     """Dense flow + DBA tracker, keyframe graph, loop closure (mcnd/tracking/)."""
 
-    kf_flow_px: float = 4.0  # a new keyframe once the mean flow reaches this (px)
+    kf_flow_px: float = 8.0  # a new keyframe at this mean flow (px of a 320-wide frame; scaled)
     downsample: int = 8  # DBA grid stride (1/8 resolution)
     window: int = 5  # keyframes in the sliding BA window
     depth_prior_alpha: float = 0.05  # weight of (fx * (z - z_sensor))^2, z inverse depth

@@ -457,10 +457,11 @@ class Pipeline:
         if tr.keyframe_id is None:
             return 0, None, {}
         first = submap not in self._mapped_submaps
-        # The tracker makes a keyframe at every 4 px of mean flow (most frames of
-        # hand-held motion); all of them enter the keyframe store, but the field is
-        # optimised only at those the mapping rule selects, or that show enough new
-        # content, so mapping cost follows the scene coverage, not the graph density.
+        # The tracker makes a keyframe at every kf_flow_px of mean flow (half or more of
+        # the frames of hand-held motion at 320x240); all of them enter the keyframe
+        # store, but the field is optimised only at those the mapping rule selects, or
+        # that show enough new content, so mapping cost follows the scene coverage, not
+        # the graph density.
         n = len(self.steps)
         pix, pts = frame_points(frame.depth, self.intrinsics, tr.pose, NOVELTY_STRIDE)
         new = self.coverage.is_new(pts)

@@ -91,6 +91,10 @@ from mcnd.tracking.recovery import (
 from mcnd.tracking.spill import Spilled, SpillFile
 from mcnd.types import Frame, Intrinsics, TrackQuality, TrackResult
 
+# tracking.kf_flow_px is in pixels of a frame this wide (the flow a keyframe needs scales
+# with the image: the same camera motion at any resolution)
+KF_FLOW_WIDTH = 320
+
 
 @dataclass
 class _Png:
@@ -1202,7 +1206,7 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         intrinsics,
         flow,
         stride=cfg.downsample,
-        kf_flow_px=cfg.kf_flow_px,
+        kf_flow_px=cfg.kf_flow_px * intrinsics.width / KF_FLOW_WIDTH,  # at this frame size
         window=cfg.window,
         alpha=cfg.depth_prior_alpha,
         iters=cfg.iters,

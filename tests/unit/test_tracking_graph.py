@@ -235,3 +235,16 @@ def test_spilled_keyframes_give_the_same_trajectory_and_pickle_in_memory(tiny_sc
     assert all(isinstance(k.photo.rgb, Spilled) for k in again.kfs[: -again.window])
     assert all(isinstance(e.target, Spilled) == (max(k) < n_old) for k, e in again.edges.items())
     assert np.array_equal(again.kfs[0].depth(), mem.kfs[0].depth())
+
+
+def test_the_keyframe_flow_threshold_scales_with_the_frame_width():
+    """tracking.kf_flow_px is in pixels of a 320-wide frame: the same camera motion makes
+    a keyframe at any resolution."""
+    from mcnd.config import TrackingConfig
+    from mcnd.tracking.tracker import make_tracker
+    from mcnd.types import Intrinsics
+
+    cfg = TrackingConfig(kf_flow_px=8.0)
+    for w, h, px in ((160, 120, 4.0), (320, 240, 8.0), (640, 480, 16.0)):
+        intr = Intrinsics(w, h, 0.9 * w, 0.9 * w, w / 2 - 0.5, h / 2 - 0.5)
+        assert make_tracker(cfg, intr).kf_flow_px == px, (w, px)
