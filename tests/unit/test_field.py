@@ -18,7 +18,7 @@ from mcnd.field.bounds import (
 )
 from mcnd.field.hashgrid import HashGrid, hash_encode, hash_encode_naive, level_resolutions
 from mcnd.field.hybrid import SubmapChain, make_field
-from mcnd.field.oneblob import oneblob
+from mcnd.field.oneblob import EXP_MIN, oneblob
 from mcnd.field.triplane import TriPlane
 from mcnd.mesh.extract import extract_mesh
 from mcnd.types import Intrinsics
@@ -90,6 +90,34 @@ def test_oneblob_shape_and_peak():
     assert e.shape == (1, 48)
     assert int(e[0, :16].argmax()) == 0 and int(e[0, 16:32].argmax()) in (7, 8)
     assert int(e[0, 32:].argmax()) == 15
+
+
+def test_oneblob_far_bins_are_zero_and_the_rest_exact():
+    """Bins whose exp argument is below EXP_MIN (the CPU's slow exp range) are exactly 0;
+    the others equal the float64 Gaussian to float32 rounding; both paths (in place, and
+    with a point gradient) agree, and the gradient is the analytic one."""
+    torch.manual_seed(3)
+    x = torch.rand(4000, 3) * 2 - 1
+    e = oneblob(x, 16)
+    u = ((x.double() + 1) * 0.5).clamp(0, 1)
+    d = (u[..., None] - (torch.arange(16, dtype=torch.float64) + 0.5) / 16) * 16
+    a = (-0.5 * d * d).reshape(4000, -1)
+    far = a < EXP_MIN
+    assert int(far.sum()) > 1000  # the test sees the slow range
+    assert bool((e[far] == 0).all())
+    ref = a.exp()
+    keep = a > -60.0
+    torch.testing.assert_close(e[keep].double(), ref[keep], rtol=3e-5, atol=0.0)
+    assert float((e.double() - ref)[~keep].abs().max()) < 1e-26  # the tiny rest
+    xg = x[:300].clone().requires_grad_()
+    eg = oneblob(xg, 16)
+    torch.testing.assert_close(eg.detach(), e[:300], rtol=0.0, atol=0.0)
+    (g,) = torch.autograd.grad((eg * torch.linspace(-1, 1, 48)).sum(), xg)
+    dd = d[:300].reshape(300, 3, 16)
+    w = torch.linspace(-1, 1, 48, dtype=torch.float64).reshape(3, 16)
+    inside = ((x[:300] > -1) & (x[:300] < 1)).double()
+    g_ref = (ref[:300].reshape(300, 3, 16) * -dd * 8 * w).sum(-1) * inside
+    torch.testing.assert_close(g.double(), g_ref, rtol=1e-4, atol=1e-6)
 
 
 def test_triplane_shape_and_gradients():
