@@ -19,58 +19,55 @@
 #define P1 2654435761u
 #define P2 805459861u
 
-/* Cell, fractions and per-axis index terms of point x at level l (see _fused_index_weights). */
-static inline void level_terms(const float *x, int64_t r, int is_dense, uint32_t lo[3],
-                               uint32_t hi[3], float fr[3]) {
+/* The hash grid works on blocks of BLK points: the corners' table indices and trilinear
+ * weights of a whole block at one level are computed first, in loops over the block's points
+ * (no branches, so the compiler vectorises them), then used point by point. Each index and
+ * weight is the same expression as for one point alone (see _fused_index_weights), so the
+ * values are the same bits. */
+#define BLK 64
+
+/* Table indices k[c * BLK + j] (in the level's table) and trilinear weights w[c * BLK + j]
+ * of the 8 cell corners c = bx + 2 by + 4 bz of points x[j] (j < nb) at a level of
+ * resolution r. */
+static inline void block_corners(const float *restrict x, int64_t nb, int64_t r, int is_dense,
+                                 uint32_t mask, uint32_t *restrict k, float *restrict w) {
     const float scale = (float)r;
     const float top = (float)(r - 1);
-    uint32_t stride = 1u;
     const uint32_t r1 = (uint32_t)(r + 1);
+    uint32_t lo[3][BLK], hi[3][BLK];
+    float fr[3][BLK], gr[3][BLK];
+    uint32_t stride = 1u;
     for (int d = 0; d < 3; d++) {
-        float u = (x[d] + 1.0f) * 0.5f;
-        u = u > 0.0f ? (u < 1.0f ? u : 1.0f) : 0.0f; /* NaN -> 0: no index out of range */
-        const float pos = u * scale;
-        float cf = floorf(pos);
-        if (cf > top) cf = top;
-        fr[d] = pos - cf;
-        const uint32_t c = (uint32_t)(int32_t)cf;
-        if (is_dense) {
-            lo[d] = c * stride;
-            hi[d] = lo[d] + stride;
-            stride *= r1;
-        } else {
-            const uint32_t p = d == 0 ? 1u : (d == 1 ? P1 : P2);
-            lo[d] = c * p;
-            hi[d] = lo[d] + p;
+        /* dense: the cell's row-major index; else the spatial hash's per-axis product */
+        const uint32_t p = is_dense ? stride : (d == 0 ? 1u : (d == 1 ? P1 : P2));
+        for (int64_t j = 0; j < nb; j++) {
+            float u = (x[3 * j + d] + 1.0f) * 0.5f;
+            u = u > 0.0f ? u : 0.0f; /* NaN -> 0: no index out of range */
+            u = u < 1.0f ? u : 1.0f;
+            const float pos = u * scale;
+            float cf = floorf(pos);
+            cf = cf > top ? top : cf;
+            fr[d][j] = pos - cf;
+            gr[d][j] = 1.0f - fr[d][j];
+            lo[d][j] = (uint32_t)(int32_t)cf * p;
+            hi[d][j] = lo[d][j] + p;
         }
+        stride *= r1;
     }
-}
-
-static inline uint32_t corner_index(const uint32_t lo[3], const uint32_t hi[3], int c,
-                                    int is_dense, uint32_t mask) {
-    const uint32_t tx = (c & 1) ? hi[0] : lo[0];
-    const uint32_t ty = (c & 2) ? hi[1] : lo[1];
-    const uint32_t tz = (c & 4) ? hi[2] : lo[2];
-    return is_dense ? tx + ty + tz : ((tx ^ ty ^ tz) & mask);
-}
-
-static inline float corner_weight(const float fr[3], int c) {
-    const float wx = (c & 1) ? fr[0] : 1.0f - fr[0];
-    const float wy = (c & 2) ? fr[1] : 1.0f - fr[1];
-    const float wz = (c & 4) ? fr[2] : 1.0f - fr[2];
-    return (wx * wy) * wz;
-}
-
-/* Table indices (in the level's table) and trilinear weights of the 8 cell corners of
- * point x at a level of resolution r; corner c = bx + 2 by + 4 bz. */
-static inline void level_corners(const float *x, int64_t r, int is_dense, uint32_t mask,
-                                 uint32_t k[8], float w[8]) {
-    uint32_t lo[3], hi[3];
-    float fr[3];
-    level_terms(x, r, is_dense, lo, hi, fr);
     for (int c = 0; c < 8; c++) {
-        k[c] = corner_index(lo, hi, c, is_dense, mask);
-        w[c] = corner_weight(fr, c);
+        const uint32_t *tx = (c & 1) ? hi[0] : lo[0];
+        const uint32_t *ty = (c & 2) ? hi[1] : lo[1];
+        const uint32_t *tz = (c & 4) ? hi[2] : lo[2];
+        const float *wx = (c & 1) ? fr[0] : gr[0];
+        const float *wy = (c & 2) ? fr[1] : gr[1];
+        const float *wz = (c & 4) ? fr[2] : gr[2];
+        uint32_t *restrict kc = k + c * BLK;
+        float *restrict wc = w + c * BLK;
+        if (is_dense)
+            for (int64_t j = 0; j < nb; j++) kc[j] = tx[j] + ty[j] + tz[j];
+        else
+            for (int64_t j = 0; j < nb; j++) kc[j] = (tx[j] ^ ty[j] ^ tz[j]) & mask;
+        for (int64_t j = 0; j < nb; j++) wc[j] = (wx[j] * wy[j]) * wz[j];
     }
 }
 
@@ -79,27 +76,32 @@ void mcnd_hash_forward(const float *x, int64_t n, const float *table, int64_t le
                        float *out) {
     const uint32_t mask = (uint32_t)(size - 1);
     const int64_t width = levels * feats;
+    uint32_t k[8 * BLK];
+    float w[8 * BLK];
     for (int64_t l = 0; l < levels; l++) {  /* level-major: one level's table in cache */
         const float *tl = table + l * size * feats;
-        for (int64_t i = 0; i < n; i++) {
-            uint32_t k[8];
-            float w[8];
-            level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
-            float *oi = out + width * i + l * feats;
-            if (feats == 2) { /* the usual width: both features of a corner in one pass */
-                float a0 = 0.0f, a1 = 0.0f;
-                for (int c = 0; c < 8; c++) {
-                    const float *t = tl + 2 * (int64_t)k[c];
-                    a0 += t[0] * w[c];
-                    a1 += t[1] * w[c];
+        for (int64_t i0 = 0; i0 < n; i0 += BLK) {
+            const int64_t nb = n - i0 < BLK ? n - i0 : BLK;
+            block_corners(x + 3 * i0, nb, res[l], dense[l], mask, k, w);
+            for (int64_t j = 0; j < nb; j++) {
+                float *oi = out + width * (i0 + j) + l * feats;
+                if (feats == 2) { /* the usual width: both features of a corner in one pass */
+                    float a0 = 0.0f, a1 = 0.0f;
+                    for (int c = 0; c < 8; c++) {
+                        const float *t = tl + 2 * (int64_t)k[c * BLK + j];
+                        const float wc = w[c * BLK + j];
+                        a0 += t[0] * wc;
+                        a1 += t[1] * wc;
+                    }
+                    oi[0] = a0, oi[1] = a1;
+                    continue;
                 }
-                oi[0] = a0, oi[1] = a1;
-                continue;
-            }
-            for (int64_t f = 0; f < feats; f++) {
-                float acc = 0.0f;
-                for (int c = 0; c < 8; c++) acc += tl[(int64_t)k[c] * feats + f] * w[c];
-                oi[f] = acc;
+                for (int64_t f = 0; f < feats; f++) {
+                    float acc = 0.0f;
+                    for (int c = 0; c < 8; c++)
+                        acc += tl[(int64_t)k[c * BLK + j] * feats + f] * w[c * BLK + j];
+                    oi[f] = acc;
+                }
             }
         }
     }
@@ -110,25 +112,29 @@ void mcnd_hash_backward(const float *x, int64_t n, const float *grad_out, int64_
                         float *grad_table) {
     const uint32_t mask = (uint32_t)(size - 1);
     const int64_t width = levels * feats;
+    uint32_t k[8 * BLK];
+    float w[8 * BLK];
     for (int64_t l = 0; l < levels; l++) {  /* level-major: one level's table in cache */
         float *gl = grad_table + l * size * feats;
-        for (int64_t i = 0; i < n; i++) {
-            uint32_t k[8];
-            float w[8];
-            level_corners(x + 3 * i, res[l], dense[l], mask, k, w);
-            const float *gi = grad_out + width * i + l * feats;
-            if (feats == 2) {
-                const float g0 = gi[0], g1 = gi[1];
-                for (int c = 0; c < 8; c++) {
-                    float *gk = gl + 2 * (int64_t)k[c];
-                    gk[0] += w[c] * g0;
-                    gk[1] += w[c] * g1;
+        for (int64_t i0 = 0; i0 < n; i0 += BLK) {
+            const int64_t nb = n - i0 < BLK ? n - i0 : BLK;
+            block_corners(x + 3 * i0, nb, res[l], dense[l], mask, k, w);
+            for (int64_t j = 0; j < nb; j++) { /* points in order: the same sums as before */
+                const float *gi = grad_out + width * (i0 + j) + l * feats;
+                if (feats == 2) {
+                    const float g0 = gi[0], g1 = gi[1];
+                    for (int c = 0; c < 8; c++) {
+                        float *gk = gl + 2 * (int64_t)k[c * BLK + j];
+                        const float wc = w[c * BLK + j];
+                        gk[0] += wc * g0;
+                        gk[1] += wc * g1;
+                    }
+                    continue;
                 }
-                continue;
-            }
-            for (int c = 0; c < 8; c++) {
-                float *gk = gl + (int64_t)k[c] * feats;
-                for (int64_t f = 0; f < feats; f++) gk[f] += w[c] * gi[f];
+                for (int c = 0; c < 8; c++) {
+                    float *gk = gl + (int64_t)k[c * BLK + j] * feats;
+                    for (int64_t f = 0; f < feats; f++) gk[f] += w[c * BLK + j] * gi[f];
+                }
             }
         }
     }

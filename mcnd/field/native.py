@@ -30,7 +30,9 @@ import torch
 log = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("native.c")
-# no -ffast-math and no contraction into FMA: float arithmetic in the torch code's order
+# no -ffast-math and no contraction into FMA: float arithmetic in the torch code's order.
+# -fno-trapping-math (no FP exceptions are looked at) lets the compiler vectorise the hash
+# grid's corner loops (their compare-and-selects); it changes no value.
 _FLAGS = [
     "-O3",
     "-march=native",
@@ -39,6 +41,7 @@ _FLAGS = [
     "-shared",
     "-ffp-contract=off",
     "-fno-math-errno",
+    "-fno-trapping-math",
 ]
 
 _P = ctypes.c_void_p

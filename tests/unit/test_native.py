@@ -60,6 +60,28 @@ def test_native_hash_equals_naive_values_and_table_gradient(lib, levels, log2, F
 
 
 @needs_cc
+@pytest.mark.parametrize("F", [2, 3])
+def test_native_hash_blocks_give_each_point_its_own_value(lib, F):
+    """The kernels work on blocks of points (BLK = 64 in native.c): batches of any length
+    (partial blocks, a point alone) give each point the same bits, forward and table
+    gradient (one point's gradient alone = the batch's with the other rows' gradient 0)."""
+    g = _grid(5, 9, F)
+    x = torch.rand(200, 3, generator=torch.Generator().manual_seed(4)) * 2 - 1
+    t, res, dense = g.table.detach(), g.res, g.dense
+    full = native.hash_forward(lib, x, t, res, dense)
+    for n in (1, 63, 64, 65, 129):
+        assert torch.equal(native.hash_forward(lib, x[:n], t, res, dense), full[:n])
+    for i in (0, 63, 64, 130, 199):
+        alone = native.hash_forward(lib, x[i : i + 1], t, res, dense)
+        assert torch.equal(alone, full[i : i + 1])
+        go = torch.zeros_like(full)
+        go[i] = torch.linspace(-1, 1, full.shape[1])
+        gb = native.hash_backward(lib, x, go, tuple(t.shape), res, dense)
+        ga = native.hash_backward(lib, x[i : i + 1], go[i : i + 1], tuple(t.shape), res, dense)
+        assert torch.equal(ga, gb) and bool(ga.abs().sum() > 0)
+
+
+@needs_cc
 def test_native_hash_is_not_used_where_points_need_a_gradient(lib):
     g = _grid(4, 10)
     x = (torch.rand(200, 3) * 2 - 1).requires_grad_()
