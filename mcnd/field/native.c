@@ -1,6 +1,7 @@
 /* CPU kernels of the field encodings: the hash grid's forward and table gradient, the
- * tri-plane's forward and plane gradient. One pass over the points, every corner computed and used in
- * registers, no (L, 8, N) index or weight arrays. Built and loaded by mcnd/field/native.py
+ * tri-plane's forward and plane gradient. One pass over the points (the hash grid's by blocks
+ * of BLK points, whose corners sit in a small stack buffer), no (L, 8, N) index or weight
+ * arrays. Built and loaded by mcnd/field/native.py
  * (plain C, no Python or torch headers; float32 arithmetic in the order of the torch
  * implementations in hashgrid.py and triplane.py, compiled without contraction, so the
  * values agree with them to float rounding of the accumulations).
