@@ -7,7 +7,7 @@ RUN is a finished `mcnd run` folder that has resume/state.pt and config.toml, an
 sequence. The pipeline is restored from the state (one torch thread). Each phase then runs
 once while a thread samples the RSS every 10 ms and keeps the main thread's stack at the
 highest RSS it saw. Printed per phase: RSS before, the peak, CPU s, and that stack's last
-frames. The phases:
+frames, with the phase's CPU and wall s. The phases:
 
 - global_ba: Tracker._global_solve (pose graph + global BA over every keyframe: what a loop
   closure runs). If the state has no loop edge yet, the first odometry edge becomes one, at
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import shutil
 import sys
 import tempfile
 import threading
@@ -121,12 +122,16 @@ def main() -> None:
             continue
         gc.collect()
         trim_heap()
-        before, t0 = _rss_mb(), time.process_time()
+        before, t0, w0 = _rss_mb(), time.process_time(), time.perf_counter()
         with PeakSampler() as s:
             out = phases[name]()
-        cpu = time.process_time() - t0
-        print(f"== {name}: RSS {before} -> peak {s.peak} MB, CPU {cpu:.1f} s\n{s.stack}")
+        cpu, wall = time.process_time() - t0, time.perf_counter() - w0
+        print(
+            f"== {name}: RSS {before} -> peak {s.peak} MB, CPU {cpu:.1f} s, wall {wall:.1f} s"
+            f"\n{s.stack}"
+        )
         del out
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -10,12 +10,20 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
+import pickle
+import struct
+import sys
+import threading
 import time
+import types
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from mcnd.fileio import write_atomic, write_atomic_with
+from mcnd.tracking.spill import Spilled
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -58,19 +66,211 @@ def load_checkpoint(ckpt_dir: str | Path):
     return load_npz(d / "field.npz"), load_npz(d / "keyframes.npz"), versions
 
 
-def save_state_atomic(path: str | Path, state: dict) -> None:
-    """torch.save of a resume state (nested dicts/dataclasses of tensors and arrays),
-    written atomically: a crash leaves the previous state or this one, never half.
-    Streamed into the file: no in-memory copy of the whole file (two, with getvalue, made
-    a save's peak ~2x the state's size above the state itself)."""
-    import torch
+# resume/state.pt (save_state_atomic): one file, written to a tmp sibling and moved into
+# place. Layout: MAGIC, then three little-endian u64 (the torch.save zip's length, the
+# blob's offset and length), zero padding to _HEAD bytes, the zip, zero padding, the blob.
+# The zip holds the state; in it, numpy arrays and PNG bytes over INLINE_MAX_BYTES are
+# storage records of their own (zero-copy tensors, not inline in data.pkl, which torch
+# builds in memory twice), and spilled buffers (mcnd.tracking.spill) are references into
+# the blob, into which they are copied from the spill file in the kernel. A state written
+# by plain torch.save (before this layout) still loads.
+MAGIC = b"MCNDST\x00\x02"
+_HEAD = 64
+_BLOB_ALIGN = 4096
+INLINE_MAX_BYTES = 4096  # arrays and bytes up to this size stay inline in data.pkl
 
-    write_atomic_with(path, lambda f: torch.save(state, f))
+
+def _array_from_tensor(t, dtype, shape, fortran: bool) -> np.ndarray:
+    """The array a state's tensor record holds (save side: _StateSaver.reduce)."""
+    a = t.numpy()
+    if a.dtype != dtype:  # stored as its bytes
+        a = a.view(dtype)
+    return a.reshape(shape[::-1]).T if fortran else a.reshape(shape)
+
+
+def _png_from_tensor(t):
+    from mcnd.tracking.tracker import _Png
+
+    return _Png(t.numpy().tobytes())
+
+
+_blob = threading.local()  # the blob of the state being loaded: (fd, offset, length)
+
+
+def _from_blob(pos: int, n: int, dtype, shape, tensor: bool):
+    """A spilled buffer of the state being loaded, as Spilled.__reduce__ gives it: _Png
+    for PNG bytes (dtype None), else the array, or the tensor when it was made from one."""
+    src = getattr(_blob, "src", None)
+    if src is None:
+        raise ValueError("a resume state's spilled buffer read outside load_state")
+    fd, base, size = src
+    if pos < 0 or pos + n > size:
+        raise ValueError(f"spilled buffer [{pos}, {pos + n}) outside the blob of {size} bytes")
+    if dtype is None:
+        from mcnd.tracking.tracker import _Png
+
+        return _Png(_pread(fd, n, base + pos))
+    a = np.empty(shape, np.dtype(dtype))
+    if a.nbytes != n:
+        raise ValueError(f"spilled buffer of {n} bytes is not a {dtype} {shape} array")
+    view, done = memoryview(a.reshape(-1).view(np.uint8)), 0
+    while done < n:
+        k = os.preadv(fd, [view[done:]], base + pos + done)
+        if k <= 0:
+            raise ValueError("resume state truncated in its blob")
+        done += k
+    if tensor:
+        import torch
+
+        return torch.from_numpy(a)
+    return a
+
+
+def _pread(fd: int, n: int, off: int) -> bytes:
+    out = os.pread(fd, n, off)
+    while len(out) < n:
+        more = os.pread(fd, n - len(out), off + len(out))
+        if not more:
+            raise ValueError("resume state truncated in its blob")
+        out += more
+    return out
+
+
+class _StateSaver:
+    """One save's pickling rules (torch.save's pickle_module): see MAGIC above. `extents`
+    are the spilled buffers to copy into the blob: (store, offset, length, blob offset)."""
+
+    def __init__(self, arrays: bool = True):
+        self.arrays = arrays  # False: numpy arrays pickled inline, as torch.save does
+        self.extents: list[tuple[object, int, int, int]] = []
+        self.blob_len = 0
+        self._png = getattr(sys.modules.get("mcnd.tracking.tracker"), "_Png", None)
+        saver = self
+
+        class Pickler(pickle.Pickler):
+            def reducer_override(self, obj):
+                return saver.reduce(obj)
+
+        self.module = types.ModuleType("mcnd_state_pickle")
+        self.module.Pickler = Pickler
+
+    def reduce(self, obj):
+        t = type(obj)
+        if t is np.ndarray and self.arrays:
+            return self._array(obj)
+        if t is Spilled:
+            pos = self.blob_len
+            self.extents.append((obj.store, obj.off, obj.n, pos))
+            self.blob_len += obj.n
+            return _from_blob, (pos, obj.n, obj.dtype, obj.shape, obj.tensor)
+        if t is self._png and len(obj.data) > INLINE_MAX_BYTES:
+            import torch
+
+            with warnings.catch_warnings():  # read-only bytes: torch.save only reads them
+                warnings.filterwarnings("ignore", "The given buffer is not writable")
+                return _png_from_tensor, (torch.frombuffer(obj.data, dtype=torch.uint8),)
+        return NotImplemented
+
+    @staticmethod
+    def _array(a: np.ndarray):
+        if a.dtype.hasobject or a.nbytes <= INLINE_MAX_BYTES:
+            return NotImplemented
+        import torch
+
+        fortran = not a.flags.c_contiguous and a.flags.f_contiguous
+        c = a.T if fortran else np.ascontiguousarray(a)  # a copy only when neither
+        flat = c.reshape(-1)
+        if flat.dtype.byteorder == ">" or flat.dtype.kind not in "biufc":
+            flat = flat.view(np.uint8)  # torch has no such dtype: its bytes
+        with warnings.catch_warnings():  # read-only arrays: torch.save only reads them
+            warnings.filterwarnings("ignore", "The given NumPy array is not writable")
+            try:
+                t = torch.from_numpy(flat)
+            except TypeError:  # a dtype this torch lacks (uint16 on old ones)
+                t = torch.from_numpy(flat.view(np.uint8))
+        return _array_from_tensor, (t, a.dtype, a.shape, fortran)
+
+    def write(self, state: dict, f) -> None:
+        """The state to the open file f (at offset 0), in the layout above."""
+        import torch
+
+        f.write(bytes(_HEAD))
+        torch.save(state, f, pickle_module=self.module)
+        f.flush()
+        zip_len = f.tell() - _HEAD
+        blob_off = -(-f.tell() // _BLOB_ALIGN) * _BLOB_ALIGN
+        fd = f.fileno()
+        run = None  # adjacent extents of one store, copied at once
+        for store, off, n, pos in [*self.extents, (None, 0, 0, 0)]:
+            if run and run[0] is store and run[1] + run[2] == off and run[3] + run[2] == pos:
+                run[2] += n
+                continue
+            if run and run[2]:
+                run[0].copy_into(run[1], run[2], fd, blob_off + run[3])
+            run = [store, off, n, pos]
+        head = MAGIC + struct.pack("<QQQ", zip_len, blob_off, self.blob_len)
+        os.pwrite(fd, head.ljust(_HEAD, b"\0"), 0)
+
+
+def save_state_atomic(path: str | Path, state: dict) -> None:
+    """A resume state (nested dicts/dataclasses of tensors, arrays and spilled buffers)
+    written atomically: a crash leaves the previous state or this one, never half; the
+    file holds everything (spilled buffers too: it needs no spill file to load).
+    Streamed into the file: numpy arrays and PNG bytes go out as zero-copy storage records
+    and spilled buffers are copied file to file in the kernel (layout: MAGIC above), so the
+    save holds no copy of them (before: pickled inline, so data.pkl, a BytesIO of ~all of
+    them, and its getvalue copy, with the spilled buffers read back: 1334 MB peak over a
+    351 MB process on the 7x6x3 m room at frame 382)."""
+
+    def write(f) -> None:
+        try:
+            _StateSaver().write(state, f)
+        except RuntimeError as e:  # an array and a tensor of another dtype share memory
+            if "view the same data as different types" not in str(e):
+                raise
+            f.seek(0)
+            f.truncate()
+            _StateSaver(arrays=False).write(state, f)
+
+    write_atomic_with(path, write)
+
+
+class _Window(io.RawIOBase):
+    """Bytes [start, start + size) of the file fd as a seekable read-only file."""
+
+    def __init__(self, fd: int, start: int, size: int):
+        self._fd, self._start, self._size, self._pos = fd, start, size, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        self._pos = max(0, pos + (0, self._pos, self._size)[whence])
+        return self._pos
+
+    def readinto(self, b) -> int:
+        view = memoryview(b).cast("B")
+        n = min(len(view), max(0, self._size - self._pos))
+        done = 0
+        while done < n:
+            k = os.preadv(self._fd, [view[done:n]], self._start + self._pos + done)
+            if k <= 0:
+                break
+            done += k
+        self._pos += done
+        return done
 
 
 def load_state(path: str | Path) -> dict:
-    """A state written by save_state_atomic; InputError naming the file when it is
-    missing or cannot be read (truncated, not a state, from another layout)."""
+    """A state written by save_state_atomic (or, before its layout, by torch.save);
+    InputError naming the file when it is missing or cannot be read (truncated, not a
+    state, from another layout)."""
     import torch
 
     from mcnd.errors import InputError
@@ -79,7 +279,23 @@ def load_state(path: str | Path) -> dict:
     if not p.is_file():
         raise InputError(p, "no resume state (nothing was checkpointed; run without --resume)")
     try:
-        state = torch.load(p, map_location="cpu", weights_only=False)
+        with open(p, "rb") as f:
+            head = f.read(_HEAD)
+            if head[: len(MAGIC)] != MAGIC:  # a plain torch.save (or not a state)
+                state = torch.load(p, map_location="cpu", weights_only=False)
+            else:
+                if len(head) < _HEAD:
+                    raise ValueError("truncated header")
+                zip_len, blob_off, blob_len = struct.unpack_from("<QQQ", head, len(MAGIC))
+                size = os.fstat(f.fileno()).st_size
+                if _HEAD + zip_len > size or (blob_len and blob_off + blob_len > size):
+                    raise ValueError(f"truncated: {size} bytes, the header says more")
+                _blob.src = (f.fileno(), blob_off, blob_len)
+                try:
+                    window = _Window(f.fileno(), _HEAD, zip_len)
+                    state = torch.load(window, map_location="cpu", weights_only=False)
+                finally:
+                    _blob.src = None
     except Exception as e:  # torch raises many kinds on a truncated or foreign file
         raise InputError(p, f"unreadable resume state ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or "format" not in state:

@@ -8,7 +8,8 @@ with the process, a kill -9 included) and is read through the page cache, so a l
 run's keyframe history is no longer in the process's RSS.
 
 A `Spilled` pickles as what it holds (`Png` bytes or the array), so a resume state
-written with torch.save needs no spill file to load.
+written with torch.save needs no spill file to load. checkpoint.save_state_atomic does not
+read it back: it copies the bytes file to file (`SpillFile.copy_into`) into the state.
 """
 
 from __future__ import annotations
@@ -48,6 +49,22 @@ class SpillFile:
         while len(out) < n:  # a short read (signals, huge buffers)
             out += os.pread(fd, n - len(out), off + len(out))
         return out
+
+    def copy_into(self, off: int, n: int, fd: int, dst: int) -> None:
+        """Copy bytes [off, off + n) of the file to offset dst of the open file fd, in the
+        kernel where it can (copy_file_range), else through a 1 MB buffer: the bytes never
+        land in this process's heap whole (a resume state's spilled keyframes)."""
+        if self._f is None:
+            raise ValueError("spill file is closed")
+        src, end = self._f.fileno(), off + n
+        while off < end:
+            try:
+                k = os.copy_file_range(src, fd, end - off, off, dst)
+            except OSError:  # another filesystem, no such call: buffered
+                k = os.pwrite(fd, os.pread(src, min(end - off, 1 << 20), off), dst)
+            if k <= 0:
+                raise OSError(f"spill file: short copy at offset {off} of {end}")
+            off, dst = off + k, dst + k
 
     @property
     def nbytes(self) -> int:

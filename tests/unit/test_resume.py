@@ -242,3 +242,155 @@ def test_a_resume_state_is_streamed_to_its_file_not_held_whole_in_memory(tmp_pat
         ck.save_state_atomic(p, {"format": 1, "x": Unpicklable()})
     assert torch.equal(ck.load_state(p)["t"], big)  # the previous state, whole
     assert [q.name for q in tmp_path.iterdir()] == ["state.pt"]  # no tmp file left
+
+
+def _records(path) -> list[str]:
+    """The storage records of a state file (save_state_atomic's layout)."""
+    import struct
+    import zipfile
+
+    with open(path, "rb") as f:
+        head = f.read(64)
+        assert head.startswith(ck.MAGIC)
+        (zip_len,) = struct.unpack_from("<Q", head, len(ck.MAGIC))
+        with zipfile.ZipFile(ck._Window(f.fileno(), 64, zip_len)) as z:
+            return [n for n in z.namelist() if "/data/" in n]
+
+
+@pytest.mark.parametrize("inline_max", [ck.INLINE_MAX_BYTES, -1])
+def test_numpy_arrays_round_trip_as_storage_records(tmp_path, monkeypatch, inline_max):
+    """Arrays go out as zero-copy tensor records (not inline in data.pkl) and come back
+    with their dtype, shape, values and memory order: bool, 0-d, empty, non-contiguous,
+    Fortran-ordered, read-only, big-endian, structured, datetime; object arrays and
+    those up to INLINE_MAX_BYTES stay pickled inline (-1: every array a record)."""
+    from mcnd.tracking.tracker import _Png
+
+    monkeypatch.setattr(ck, "INLINE_MAX_BYTES", inline_max)
+    rng = np.random.default_rng(0)
+    f64 = rng.normal(size=(60, 50))
+    ro = np.frombuffer(rng.bytes(6000), np.uint8)
+    arrays = {
+        "f64": f64,
+        "f32": f64.astype(np.float32),
+        "f16": f64.astype(np.float16),
+        "bool": rng.random(7000) > 0.5,
+        "u16": rng.integers(0, 60000, (40, 70)).astype(np.uint16),
+        "i8": rng.integers(-100, 100, 9000).astype(np.int8),
+        "c64": (f64 + 1j * f64).astype(np.complex64),
+        "strided": f64[::2, ::3],
+        "reversed": f64[::-1],
+        "fortran": np.asfortranarray(f64),
+        "readonly": ro,
+        "bigendian": f64.astype(">f8"),
+        "record": np.zeros(500, [("a", "<i4"), ("b", "<f8")]),
+        "dates": np.arange(1000).astype("datetime64[s]"),
+        "zero_d": np.array(2.5),
+        "zero_d_bool": np.array(True),
+        "empty": np.zeros((0, 3), np.float32),
+        "objects": np.array([1, "a", None], dtype=object),
+    }
+    arrays["record"]["b"] = rng.normal(size=500)
+    png = _Png.of(rng.integers(0, 255, (40, 60, 3), dtype=np.uint8))
+    state = {"format": 1, **arrays, "again": f64, "png": png, "nested": [{"x": f64[:5]}]}
+    ck.save_state_atomic(tmp_path / "state.pt", state)
+    back = ck.load_state(tmp_path / "state.pt")
+    for k, a in arrays.items():
+        b = back[k]
+        assert type(b) is np.ndarray and b.dtype == a.dtype and b.shape == a.shape, k
+        assert b.tolist() == a.tolist() if a.dtype.hasobject else b.tobytes() == a.tobytes(), k
+        assert b.flags.f_contiguous == a.flags.f_contiguous or a.flags.c_contiguous, k
+    assert back["fortran"].flags.f_contiguous and not back["fortran"].flags.c_contiguous
+    assert back["again"] is back["f64"]  # one object, stored once, as pickle does
+    assert np.array_equal(back["nested"][0]["x"], f64[:5])
+    assert isinstance(back["png"], _Png) and back["png"].data == png.data
+    big = [k for k, a in arrays.items() if a.nbytes > inline_max and not a.dtype.hasobject]
+    # each big array a record of its own, the PNG's bytes one more, nested's slice one
+    assert len(_records(tmp_path / "state.pt")) == len(big) + 1 + (inline_max < 0)
+
+
+def test_numpy_arrays_and_png_bytes_are_not_copied_into_the_pickle(tmp_path):
+    """A 16 MB array and 8 MB of PNG bytes: the save's Python heap peak holds neither
+    (torch.save pickles them inline: data.pkl in a BytesIO, then its getvalue copy)."""
+    import tracemalloc
+
+    from mcnd.tracking.tracker import _Png
+
+    a = np.arange(2_000_000, dtype=np.float64)
+    png = _Png(np.random.default_rng(0).bytes(8_000_000))
+    tracemalloc.start()
+    try:
+        ck.save_state_atomic(tmp_path / "state.pt", {"format": 1, "a": a, "png": png})
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 2_000_000, peak
+    back = ck.load_state(tmp_path / "state.pt")
+    assert np.array_equal(back["a"], a) and back["png"].data == png.data
+
+
+@pytest.mark.parametrize("kernel_copy", [True, False])
+def test_spilled_buffers_are_copied_file_to_file_and_load_without_the_spill(
+    tmp_path, monkeypatch, kernel_copy
+):
+    """Spilled keyframe buffers (PNG bytes, raw arrays, tensors) go from the spill file
+    into the state's blob without passing through the heap (copy_file_range, or 1 MB at
+    a time where it fails: another filesystem); the state loads after the spill file is
+    gone, as what Spilled pickles as (_Png, array, tensor)."""
+    import os
+    import tracemalloc
+
+    from mcnd.tracking.spill import Spilled, SpillFile
+    from mcnd.tracking.tracker import _Png
+
+    if not kernel_copy:
+
+        def no_copy_file_range(*a):
+            raise OSError(18, "Invalid cross-device link")
+
+        monkeypatch.setattr(os, "copy_file_range", no_copy_file_range)
+
+    rng = np.random.default_rng(1)
+    spill = SpillFile(tmp_path)
+    depth = rng.random((1000, 2000), dtype=np.float32)  # 8 MB
+    png = rng.bytes(4_000_000)
+    flow = torch.randn(300_000, 2)
+    small = rng.random((3, 4))
+    s_png, s_depth = Spilled.png(spill, png), Spilled.raw(spill, depth)
+    s_flow, s_small = Spilled.raw(spill, flow), Spilled.raw(spill, small)
+    state = {"format": 1, "kfs": [s_png, s_depth, s_flow, s_small], "dup": s_depth}
+    p = tmp_path / "state.pt"
+    tracemalloc.start()
+    try:
+        ck.save_state_atomic(p, state)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 2_000_000, peak  # reading them back: 14.4 MB
+    spill.close()
+    back = ck.load_state(p)
+    b_png, b_depth, b_flow, b_small = back["kfs"]
+    assert isinstance(b_png, _Png) and b_png.data == png
+    assert type(b_depth) is np.ndarray and b_depth.dtype == np.float32
+    assert np.array_equal(b_depth, depth) and back["dup"] is b_depth
+    assert isinstance(b_flow, torch.Tensor) and torch.equal(b_flow, flow)
+    assert np.array_equal(b_small, small)
+    b_depth[0, 0] = 1.0  # writable, as Spilled.array gives it
+    with open(p, "r+b") as f:  # cut into the blob: one InputError naming the file
+        f.truncate(p.stat().st_size - 1000)
+    with pytest.raises(InputError, match="state.pt: unreadable resume state"):
+        ck.load_state(p)
+
+
+def test_a_state_written_before_this_layout_still_loads(tmp_path):
+    """resume/state.pt from before (a plain torch.save, numpy and PNG bytes inline) is
+    user data in a run folder: load_state still reads it."""
+    from mcnd.tracking.tracker import _Png
+
+    a = np.random.default_rng(2).normal(size=(100, 100))
+    png = _Png.of(np.zeros((20, 30), np.uint16))
+    p = tmp_path / "state.pt"
+    with open(p, "wb") as f:
+        torch.save({"format": 1, "a": a, "png": png, "t": torch.ones(3)}, f)
+    back = ck.load_state(p)
+    assert np.array_equal(back["a"], a) and back["png"].data == png.data
+    assert torch.equal(back["t"], torch.ones(3))
