@@ -213,13 +213,16 @@ class PooledDepth:
     @staticmethod
     def of(depth: torch.Tensor, levels: tuple[int, ...] = (1, 2, 4, 8, 16, 32)) -> PooledDepth:
         d = depth.float()
-        maps, m, prev = [], d, 0
-        for k in levels:  # a window of k is one of k - prev around each of prev's (clipped)
+        # each level written into the stacked maps as it is made (a list, then its stack,
+        # held both: twice the maps' bytes at the peak)
+        maps = torch.empty((len(levels), *d.shape), dtype=d.dtype, device=d.device)
+        m, prev = d, 0
+        for i, k in enumerate(levels):  # a window of k: one of k - prev around prev's
             if k > prev:
                 m = _window_max(_window_max(m, k - prev, 1), k - prev, 2)  # separable
-            maps.append(m)
+            maps[i] = m
             prev = max(prev, k)
-        return PooledDepth(tuple(levels), torch.stack(maps), d.amax((1, 2)))
+        return PooledDepth(tuple(levels), maps, d.amax((1, 2)))
 
 
 def _window_max(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
@@ -369,9 +372,9 @@ class ObservedHull:
         d = depth.reshape(V, -1)  # (V, P)
         ok = d > 0
         # the axes of the spread of a sample of the points (any axes would do)
-        vi, pi = np.nonzero(ok)
-        pick = np.arange(0, len(vi), max(1, len(vi) // 20000))
-        vi, pi = vi[pick], pi[pick]
+        flat = np.flatnonzero(ok)  # np.nonzero(ok)'s pairs, as one index (half the bytes)
+        vi, pi = np.divmod(flat[:: max(1, len(flat) // 20000)], d.shape[1])
+        del flat
         pc = rays[pi] * d[vi, pi, None]
         c = np.concatenate([np.einsum("pji,pj->pi", R[vi], pc - t[vi]), cams])
         _, _, axes = np.linalg.svd(c - c.mean(0), full_matrices=False)  # (3, 3) rows
@@ -394,10 +397,10 @@ class ObservedHull:
         c = torch.as_tensor(np.einsum("vj,vjk->vk", t, Rn), dtype=torch.float32)
         rays_t = torch.as_tensor(rays.T, dtype=torch.float32)  # (3, P)
         dt, okt = torch.as_tensor(d, dtype=torch.float32), torch.as_tensor(ok)
-        for i in range(0, V, 64):
-            a = (nR[i : i + 64].reshape(-1, 3) @ rays_t).view(-1, len(n), rays_t.shape[1])
-            proj = a * dt[i : i + 64, None, :] - c[i : i + 64, :, None]
-            valid = okt[i : i + 64, None, :]  # proj: (B, K, P)
+        for i in range(0, V, 16):  # (16, 13, P) float32: 4 MB at P = 4800 pixels
+            a = (nR[i : i + 16].reshape(-1, 3) @ rays_t).view(-1, len(n), rays_t.shape[1])
+            proj = a * dt[i : i + 16, None, :] - c[i : i + 16, :, None]
+            valid = okt[i : i + 16, None, :]  # proj: (B, K, P)
             lo_b = torch.where(valid, proj, torch.inf).amin((0, 2)).double().numpy()
             hi_b = torch.where(valid, proj, -torch.inf).amax((0, 2)).double().numpy()
             lo_p, hi_p = np.minimum(lo_p, lo_b), np.maximum(hi_p, hi_b)
