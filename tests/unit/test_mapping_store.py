@@ -105,3 +105,43 @@ def test_sample_stride_trains_on_a_denser_grid_and_shows_the_stride_grid():
         ref.load_state_dict(st.state_dict())
     with pytest.raises(ValueError):
         KeyframeStore(intr, stride=4, max_keyframes=3, sample_stride=3)
+
+
+def test_guided_sampling_prefers_pixels_with_a_high_depth_error():
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    plain = KeyframeStore(intr, stride=4, max_keyframes=5)
+    st = KeyframeStore(intr, stride=4, max_keyframes=5, err_gain=3.0, err_cap_m=0.05)
+    for i in range(3):
+        plain.add(i, _frame(i), np.eye(4))
+        st.add(i, _frame(i), np.eye(4))
+    slots = [0, 1, 2]
+    # unguided (and guided without a gain): the same draws as the plain store
+    a = plain.sample(50, slots, torch.Generator().manual_seed(1))
+    b = st.sample(50, slots, torch.Generator().manual_seed(1))
+    c = plain.sample(50, slots, torch.Generator().manual_seed(1), guided=True)
+    for x, y in ((a, b), (a, c)):
+        assert torch.equal(x.slot, y.slot) and torch.equal(x.pix, y.pix)
+    # every pixel rendered well (error 0) but keyframe 1's first 8 pixels (5 cm, the cap)
+    P = st.uv.shape[0]
+    slot = torch.arange(3).repeat_interleave(P)
+    pix = torch.arange(P).repeat(3)
+    err = ((slot == 1) & (pix < 8)).float() * 0.05
+    st.note_error(slot, pix, err)
+    s = st.sample(4000, slots, torch.Generator().manual_seed(2), guided=True)
+    bad = ((s.slot == 1) & (s.pix < 8)).float().mean().item()
+    share = 8 / (3 * P)  # their share under uniform sampling: 5.6 %
+    # weights 4 against 1: 4 * 8 / (4 * 8 + 136) = 19 % if drawn from all pixels; a quarter
+    # of a pool of 4 n kept without replacement gives 15 % (this draw 15.3 %)
+    assert 0.13 < bad < 0.2 and bad > 2.5 * share
+    torch.testing.assert_close(s.depth, 1.0 + s.slot.float())  # the pixels' own depth
+    # the errors survive a resume and an eviction keeps them with their keyframe
+    st2 = KeyframeStore(intr, stride=4, max_keyframes=5, err_gain=3.0)
+    st2.load_state_dict(st.state_dict())
+    assert torch.equal(st2._err, st._err[:3])
+    for i in range(3, 6):
+        st2.add(i, _frame(i), np.eye(4))
+    assert float(st2._err[len(st2) - 1].min()) == pytest.approx(0.05, abs=1e-4)  # unseen
+    rows = [st2.ids.index(1)] if 1 in st2.ids else []
+    for r in rows:
+        assert float(st2._err[r, :8].min()) == pytest.approx(0.05, abs=1e-4)
+        assert float(st2._err[r, 8:].max()) == 0.0
