@@ -100,8 +100,6 @@ class MappingConfig:
     pose_lr: float = 0.001  # Adam step of the keyframe pose corrections
     kf_pixel_stride: int = 4  # pixel stride of the keyframe store's grid
     kf_sample_stride: int = 0  # denser grid kept for training rays only (divides the above; 0 off)
-    kf_err_gain: float = 0.0  # kf pixels of high last depth error 1 + this more likely; 0 off
-    kf_err_cap_m: float = 0.05  # depth error (m) of the full kf_err_gain; unrendered: this
     max_keyframes: int = 2000  # keyframes kept (random eviction past it)
     kf_every: int = 5  # map at least every N keyframes (0 = by motion only)
     kf_translation_m: float = 0.15  # map when the camera moved this far since (m)

@@ -298,8 +298,6 @@ class Pipeline:
             cfg.mapping.max_keyframes,
             device,
             sample_stride=cfg.mapping.kf_sample_stride,
-            err_gain=cfg.mapping.kf_err_gain,
-            err_cap_m=cfg.mapping.kf_err_cap_m,
         )
         m = cfg.mapping
         mapper = Mapper(

@@ -9,13 +9,6 @@ rays from all of them; everything else (`uv`, `grid_hw`, `depth_image(s)`, `slot
 `to_arrays`: the keyframe depth that culls meshes, finds overlaps, seeds views and goes
 into checkpoints) sees the stride-S grid, as without it. It trains on 4x the distinct
 pixels at s = S / 2 for 4x the keyframe pixel memory, and no other cost.
-
-With `err_gain` g > 0 the store keeps each stored pixel's last depth error (|rendered -
-sensor depth|, m, float16; a pixel never rendered counts as `err_cap_m`), which the mapper
-reports with `note_error`, and `sample(..., guided=True)` prefers the pixels the field
-renders badly: it draws `GUIDE_POOL` times the rays uniformly, then keeps n of them without
-replacement with weights 1 + g * min(err, cap) / cap (holes and thin structures the field
-misses get more of the rays, surfaces it already renders get fewer).
 """
 
 from __future__ import annotations
@@ -37,7 +30,6 @@ class RaySample:
     uv: torch.Tensor
     rgb: torch.Tensor
     depth: torch.Tensor
-    pix: torch.Tensor | None = None  # (R,) index into the store's (sample-grid) pixels
 
 
 def _grid(intr: Intrinsics, offset: int, stride: int) -> tuple[tuple[int, int], torch.Tensor]:
@@ -47,9 +39,6 @@ def _grid(intr: Intrinsics, offset: int, stride: int) -> tuple[tuple[int, int], 
     v, u = np.meshgrid(vs, us, indexing="ij")
     uv = torch.tensor(np.stack([u.ravel(), v.ravel()], -1), dtype=torch.float32)
     return (len(vs), len(us)), uv
-
-
-GUIDE_POOL = 4  # guided sampling: uniform candidates a ray
 
 
 class KeyframeStore:
@@ -63,8 +52,6 @@ class KeyframeStore:
         max_keyframes: int,
         device: torch.device | str = "cpu",
         sample_stride: int = 0,
-        err_gain: float = 0.0,
-        err_cap_m: float = 0.05,
     ):
         self.intr, self.stride, self.max_keyframes = intr, int(stride), int(max_keyframes)
         self.device = torch.device(device)
@@ -73,7 +60,6 @@ class KeyframeStore:
         if s < 1 or s > S or S % s:
             raise ValueError(f"sample stride {s} must divide the keyframe stride {S}")
         self.sample_stride = s
-        self.err_gain, self.err_cap = float(err_gain), float(err_cap_m)
         self._so = S // 2 if s == S else (S // 2) % s  # the sample grid's offset
         self.grid_hw, self.uv = _grid(intr, S // 2, S)
         self.uv = self.uv.to(self.device)
@@ -87,8 +73,6 @@ class KeyframeStore:
         # growing buffers (capacity doubles), rows in slot order
         self._rgb = torch.zeros(0, P, 3, dtype=torch.uint8, device=self.device)
         self._depth = torch.zeros(0, P, dtype=torch.float32, device=self.device)
-        # last depth error of each pixel (err_gain > 0 only; else an empty (0, 0))
-        self._err = torch.zeros(0, P if self.err_gain > 0 else 0, dtype=torch.float16)
         self._poses: list[np.ndarray] = []  # (4, 4) float64 c2w
         self.evicted = 0
         self._rng = np.random.default_rng(0)
@@ -107,9 +91,7 @@ class KeyframeStore:
             P = self._suv.shape[0]
             self._rgb = torch.cat([self._rgb, self._rgb.new_zeros(cap - n, P, 3)])
             self._depth = torch.cat([self._depth, self._depth.new_zeros(cap - n, P)])
-            self._err = torch.cat([self._err, self._err.new_zeros(cap - n, self._err.shape[1])])
         self._rgb[n] = rgb.to(self.device)
-        self._err[n] = self.err_cap
         self._depth[n] = dep.reshape(-1).to(self.device)
         self.ids.append(int(kf_id))
         self.submaps.append(int(submap))
@@ -121,7 +103,6 @@ class KeyframeStore:
             keep = [i for i in range(n + 1) if i != victim]
             self._rgb[:n] = self._rgb[keep].clone()
             self._depth[:n] = self._depth[keep].clone()
-            self._err[:n] = self._err[keep].clone()
             self.evicted += 1
 
     def slot_of(self, kf_id: int) -> int | None:
@@ -193,32 +174,15 @@ class KeyframeStore:
             seen |= inside.any(1)
         return seen.nonzero()[:, 0].tolist()
 
-    def sample(
-        self, n: int, slots: list[int], gen: torch.Generator, guided: bool = False
-    ) -> RaySample:
-        """n pixels uniformly over the given keyframe slots (on the sample grid); guided
-        (with err_gain > 0): n of GUIDE_POOL * n uniform ones, weighted by their last
-        depth error (the module's docstring)."""
+    def sample(self, n: int, slots: list[int], gen: torch.Generator) -> RaySample:
+        """n pixels uniformly over the given keyframe slots (on the sample grid)."""
         P = self._suv.shape[0]
-        guide = guided and self.err_gain > 0
-        m = GUIDE_POOL * n if guide else n
-        pick = torch.randint(0, len(slots), (m,), generator=gen)
-        slot = torch.as_tensor(slots, dtype=torch.int64)[pick]
-        pix = torch.randint(0, P, (m,), generator=gen)
-        if guide:
-            e = self._err[slot, pix].float().clamp(max=self.err_cap) / self.err_cap
-            keep = torch.multinomial(1.0 + self.err_gain * e, n, generator=gen)
-            slot, pix = slot[keep], pix[keep]
-        slot, pix = slot.to(self.device), pix.to(self.device)
+        pick = torch.randint(0, len(slots), (n,), generator=gen)
+        slot = torch.as_tensor(slots, dtype=torch.int64)[pick].to(self.device)
+        pix = torch.randint(0, P, (n,), generator=gen).to(self.device)
         rgb = self._rgb[slot, pix].float() / 255.0
         depth = self._depth[slot, pix]
-        return RaySample(slot, self._suv[pix], rgb, depth, pix)
-
-    def note_error(self, slot: torch.Tensor, pix: torch.Tensor, err: torch.Tensor) -> None:
-        """Record the depth error err (R,) (m; |rendered - sensor|) of sampled pixels
-        (RaySample.slot, .pix) for guided sampling; nothing without err_gain."""
-        if self.err_gain > 0:
-            self._err[slot.cpu(), pix.cpu()] = err.detach().float().cpu().half()
+        return RaySample(slot, self._suv[pix], rgb, depth)
 
     def state_dict(self) -> dict:
         """Everything `add` and `sample` depend on, for a resume (load_state_dict)."""
@@ -231,7 +195,6 @@ class KeyframeStore:
             "depth": self._depth[:K].cpu().clone(),
             "evicted": self.evicted,
             "rng": self._rng.bit_generator.state,
-            "err": self._err[:K].clone(),
         }
 
     def load_state_dict(self, s: dict) -> None:
@@ -243,12 +206,6 @@ class KeyframeStore:
         self._rgb = s["rgb"].to(self.device).clone()
         self._depth = s["depth"].to(self.device).clone()
         self.evicted = int(s["evicted"])
-        err = s.get("err")
-        K = len(self.ids)
-        if err is not None and err.shape[1] == self._err.shape[1]:
-            self._err = err.clone()
-        else:  # saved without guided sampling (or with): every pixel counts as unseen
-            self._err = torch.full((K, self._err.shape[1]), self.err_cap, dtype=torch.float16)
         self._rng.bit_generator.state = s["rng"]
 
     def nbytes(self) -> int:
@@ -256,7 +213,6 @@ class KeyframeStore:
         return (
             self._rgb.numel() * self._rgb.element_size()
             + self._depth.numel() * self._depth.element_size()
-            + self._err.numel() * self._err.element_size()
             + len(self._poses) * 16 * 8
         )
 

@@ -198,9 +198,8 @@ class Mapper:
             uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur, pixel_weights)
             o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
             o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
-            s = None
             if n_kf:
-                s = self.store.sample(n_kf, slots, self.gen, guided=True)
+                s = self.store.sample(n_kf, slots, self.gen)
                 T = kf_poses[s.slot]
                 if xi is not None:
                     T = se3.exp(xi * fixed)[s.slot] @ T
@@ -209,9 +208,6 @@ class Mapper:
             o, d, rgb, dep = (torch.cat(a) for a in (o, d, rgb, dep))
             batch = self.renderer.render(query, o, d, dep, perturb=True)
             loss, last = mapping_loss(batch, rgb, dep, self.weights)
-            if s is not None and self.store.err_gain > 0:
-                d_k = batch.out.depth[n_cur:].detach()
-                self.store.note_error(s.slot, s.pix, (d_k - s.depth).abs() * (s.depth > 0))
             if first_loss is None:
                 first_loss = last.total
                 total = adaptive_iters(iters, max_iters, first_loss, self.loss_level)
