@@ -216,6 +216,7 @@ class Daemon:
         global_mesh_voxel_m: float = 0.0,
         global_mesh_keep_m: float = 0.05,
         global_mesh_peer_views: int = 80,
+        global_mesh_peer_step: int = 2,
         view: Any = None,
         resume_every_s: float = 0.0,
         resume_max_share: float = 0.0,
@@ -266,6 +267,7 @@ class Daemon:
         self.global_mesh_voxel_m = global_mesh_voxel_m  # 0: no global_mesh.ply
         self.global_mesh_keep_m = global_mesh_keep_m  # floaters: off every observed surface
         self.global_mesh_peer_views = global_mesh_peer_views  # a peer's keyframes rendered
+        self.global_mesh_peer_step = global_mesh_peer_step  # on every n-th store-grid pixel
         self.queries_refused = 0
         self.resume_dir = self.run_dir / "resume"
         self.resume = ResumeWriter(
@@ -956,7 +958,12 @@ class Daemon:
                 continue
             T = frames[peer]
             c2w_p, depth_p = fu.rendered_views(
-                peer, p.store.uv, p.store.grid_hw, far, max_views=self.global_mesh_peer_views
+                peer,
+                p.store.uv,
+                p.store.grid_hw,
+                far,
+                max_views=self.global_mesh_peer_views,
+                step=self.global_mesh_peer_step,
             )
 
             def peer_q(x, with_color=True, color_mask=None, c=pf.chain):
@@ -1722,6 +1729,7 @@ def run_agent(
             global_mesh_voxel_m=cfg.fusion.global_mesh_voxel_m if cfg.fusion.global_mesh else 0.0,
             global_mesh_keep_m=fc.global_mesh_keep_m,
             global_mesh_peer_views=fc.global_mesh_peer_views,
+            global_mesh_peer_step=fc.global_mesh_peer_step,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
             resume_max_share=ag.resume_max_share,
