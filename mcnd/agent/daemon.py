@@ -1650,6 +1650,10 @@ def run_agent(
         raise InputError("agent.loop_refine_at", f"end or weights, got {ag.loop_refine_at!r}")
     if ag.loop_max_checks < 0:
         raise InputError("agent.loop_max_checks", f"must be >= 0, got {ag.loop_max_checks}")
+    if fc.global_mesh_peer_step < 1:
+        raise InputError(
+            "fusion.global_mesh_peer_step", f"must be >= 1, got {fc.global_mesh_peer_step}"
+        )
     mc = cfg.mapping
     for name in ("malloc_arena_max", "malloc_mmap_threshold_kb", "malloc_trim_threshold_kb"):
         if getattr(mc, name) < 0:

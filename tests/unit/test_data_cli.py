@@ -155,3 +155,9 @@ def test_cli_prints_no_traceback(tmp_path):
     assert r.returncode == 2
     assert "Traceback" not in r.stderr + r.stdout
     assert r.stderr.strip().count("\n") == 0 and "unknown layout" in r.stderr
+
+
+def test_start_rejects_a_global_mesh_peer_step_below_one(capsys, replica, tmp_path):
+    argv = ["start", "--agent", "1", "--data", replica, "--out", tmp_path / "run"]
+    argv += ["--set", "fusion.global_mesh_peer_step=0"]
+    expect_error(capsys, argv, "fusion.global_mesh_peer_step", "must be >= 1")
