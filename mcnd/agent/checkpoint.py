@@ -8,13 +8,13 @@ os.replace, so a crash leaves either the old or the new file, never half.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import os
 import pickle
 import struct
 import sys
-import threading
 import time
 import types
 import warnings
@@ -94,15 +94,16 @@ def _png_from_tensor(t):
     return _Png(t.numpy().tobytes())
 
 
-_blob = threading.local()  # the blob of the state being loaded: (fd, offset, length)
-
-
 def _from_blob(pos: int, n: int, dtype, shape, tensor: bool):
-    """A spilled buffer of the state being loaded, as Spilled.__reduce__ gives it: _Png
-    for PNG bytes (dtype None), else the array, or the tensor when it was made from one."""
-    src = getattr(_blob, "src", None)
-    if src is None:
-        raise ValueError("a resume state's spilled buffer read outside load_state")
+    """What a state's spilled buffer pickles as; load_state's unpickler resolves it to
+    _read_blob on the file being loaded (_unpickle_module), nothing else can."""
+    raise ValueError("a resume state's spilled buffer read outside load_state")
+
+
+def _read_blob(src: tuple[int, int, int], pos: int, n: int, dtype, shape, tensor: bool):
+    """A spilled buffer of the state in the file src = (fd, blob offset, blob length), as
+    Spilled.__reduce__ gives it: _Png for PNG bytes (dtype None), else the array, or the
+    tensor when it was made from one."""
     fd, base, size = src
     if pos < 0 or pos + n > size:
         raise ValueError(f"spilled buffer [{pos}, {pos + n}) outside the blob of {size} bytes")
@@ -235,6 +236,21 @@ def save_state_atomic(path: str | Path, state: dict) -> None:
     write_atomic_with(path, write)
 
 
+def _unpickle_module(src: tuple[int, int, int]) -> types.ModuleType:
+    """A pickle module for torch.load whose unpickler reads the spilled buffers of the
+    state from the blob src = (fd, offset, length) of its file."""
+
+    class Unpickler(pickle.Unpickler):
+        def find_class(self, module, name):
+            if module == __name__ and name == "_from_blob":
+                return functools.partial(_read_blob, src)
+            return super().find_class(module, name)
+
+    m = types.ModuleType("mcnd_state_unpickle")
+    m.Unpickler, m.load = Unpickler, pickle.load
+    return m
+
+
 class _Window(io.RawIOBase):
     """Bytes [start, start + size) of the file fd as a seekable read-only file."""
 
@@ -290,12 +306,11 @@ def load_state(path: str | Path) -> dict:
                 size = os.fstat(f.fileno()).st_size
                 if _HEAD + zip_len > size or (blob_len and blob_off + blob_len > size):
                     raise ValueError(f"truncated: {size} bytes, the header says more")
-                _blob.src = (f.fileno(), blob_off, blob_len)
-                try:
-                    window = _Window(f.fileno(), _HEAD, zip_len)
-                    state = torch.load(window, map_location="cpu", weights_only=False)
-                finally:
-                    _blob.src = None
+                window = _Window(f.fileno(), _HEAD, zip_len)
+                module = _unpickle_module((f.fileno(), blob_off, blob_len))
+                state = torch.load(
+                    window, map_location="cpu", weights_only=False, pickle_module=module
+                )
     except Exception as e:  # torch raises many kinds on a truncated or foreign file
         raise InputError(p, f"unreadable resume state ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict) or "format" not in state:
