@@ -216,7 +216,7 @@ class Daemon:
         global_mesh_voxel_m: float = 0.0,
         global_mesh_keep_m: float = 0.05,
         global_mesh_peer_views: int = 80,
-        global_mesh_peer_step: int = 2,
+        global_mesh_peer_step: int = 1,
         view: Any = None,
         resume_every_s: float = 0.0,
         resume_max_share: float = 0.0,
