@@ -110,16 +110,15 @@ def _read_blob(src: tuple[int, int, int], pos: int, n: int, dtype, shape, tensor
     if dtype is None:
         from mcnd.tracking.tracker import _Png
 
-        return _Png(_pread(fd, n, base + pos))
+        buf = bytearray(n)
+        if _pread_into(fd, memoryview(buf), base + pos) < n:
+            raise ValueError("resume state truncated in its blob")
+        return _Png(bytes(buf))
     a = np.empty(shape, np.dtype(dtype))
     if a.nbytes != n:
         raise ValueError(f"spilled buffer of {n} bytes is not a {dtype} {shape} array")
-    view, done = memoryview(a.reshape(-1).view(np.uint8)), 0
-    while done < n:
-        k = os.preadv(fd, [view[done:]], base + pos + done)
-        if k <= 0:
-            raise ValueError("resume state truncated in its blob")
-        done += k
+    if _pread_into(fd, memoryview(a.reshape(-1).view(np.uint8)), base + pos) < n:
+        raise ValueError("resume state truncated in its blob")
     if tensor:
         import torch
 
@@ -127,14 +126,16 @@ def _read_blob(src: tuple[int, int, int], pos: int, n: int, dtype, shape, tensor
     return a
 
 
-def _pread(fd: int, n: int, off: int) -> bytes:
-    out = os.pread(fd, n, off)
-    while len(out) < n:
-        more = os.pread(fd, n - len(out), off + len(out))
-        if not more:
-            raise ValueError("resume state truncated in its blob")
-        out += more
-    return out
+def _pread_into(fd: int, view: memoryview, off: int) -> int:
+    """Fill the byte view from offset off of fd (short reads retried); the bytes read,
+    fewer than len(view) only at the end of the file."""
+    done = 0
+    while done < len(view):
+        k = os.preadv(fd, [view[done:]], off + done)
+        if k <= 0:
+            break
+        done += k
+    return done
 
 
 class _StateSaver:
@@ -273,12 +274,7 @@ class _Window(io.RawIOBase):
     def readinto(self, b) -> int:
         view = memoryview(b).cast("B")
         n = min(len(view), max(0, self._size - self._pos))
-        done = 0
-        while done < n:
-            k = os.preadv(self._fd, [view[done:n]], self._start + self._pos + done)
-            if k <= 0:
-                break
-            done += k
+        done = _pread_into(self._fd, view[:n], self._start + self._pos)
         self._pos += done
         return done
 

@@ -480,9 +480,7 @@ class Daemon:
         wait_end = deadline + self.linger_wait_s
         told = waited_for_restart = False
         served = bool(self.live_peers())
-        with self.lock:
-            known = [a for a, r in self.records.items() if r.joins > 0]
-        if not served and self.endgame.all_parted(known):
+        if not served and self.endgame.all_parted(self._known_peers()):
             log.info("agent %d: every peer left with the final state; no linger", self.agent)
             return
         while True:
@@ -504,9 +502,7 @@ class Daemon:
                              waiting)  # fmt: skip
                     told = True
             if served and not self.live_peers():
-                with self.lock:
-                    known = [a for a, r in self.records.items() if r.joins > 0]
-                if self.endgame.all_parted(known):
+                if self.endgame.all_parted(self._known_peers()):
                     log.info("agent %d: every peer has left; the linger ends", self.agent)
                     return
                 if not waited_for_restart:  # one that crashed may come back (--resume)
@@ -517,6 +513,11 @@ class Daemon:
                 log.info("agent %d: every peer and this agent hold the final state; the"
                          " linger ends", self.agent)  # fmt: skip
                 return
+
+    def _known_peers(self) -> list[int]:
+        """Peers that ever joined."""
+        with self.lock:
+            return [a for a, r in self.records.items() if r.joins > 0]
 
     def _awaiting_final(self) -> list[int]:
         """Live peers this agent is registered with (a verified pair) that have not ended
