@@ -230,11 +230,13 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
     counter = _KernelCounter(netns)
     procs = _start_pair(netns, data, run, extra)
     try:
+        # and the kernel sampled for >= 10 s (a fast exchange registers sooner than that)
         wait_for(
-            lambda: _alive(procs, run) and pair_registered(run),
+            lambda: _alive(procs, run) and pair_registered(run)
+            and min(len(v) for v in counter.samples.values()) >= 20,
             240,
-            "both registered, with weights from each other",
-        )
+            "both registered, with weights from each other, 10 s of kernel samples",
+        )  # fmt: skip
         _stop(procs, run)
     finally:
         _kill(procs)
