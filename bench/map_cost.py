@@ -62,8 +62,11 @@ def synth(work: Path, scene_kind: str, path: str, frames: int, size: str) -> Pat
     return scene
 
 
-def run_slam(scene: Path, out: Path, threads: int, sets: list[str]) -> tuple[dict, float, float]:
-    """mcnd run on scene/agent1 -> (report.json, wall s, user+sys CPU s of the run)."""
+def run_slam(
+    scene: Path, out: Path, threads: int, sets: list[str]
+) -> tuple[dict, float, float, float]:
+    """mcnd run on scene/agent1 -> (report.json, wall s, user+sys CPU s of the run, its
+    peak RSS MB: the largest of this process's children so far, i.e. of the run)."""
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
@@ -77,7 +80,7 @@ def run_slam(scene: Path, out: Path, threads: int, sets: list[str]) -> tuple[dic
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    return json.loads((out / "report.json").read_text()), wall, cpu
+    return json.loads((out / "report.json").read_text()), wall, cpu, r1.ru_maxrss / 1024
 
 
 def peer_frame_cpu(seq, voxel: float = 0.02) -> list[float]:
@@ -148,7 +151,7 @@ def main() -> None:
 
     scene = synth(a.work, a.scene, a.path, a.frames, a.size)
     load = os.getloadavg()[0]
-    rep, wall, cpu = run_slam(scene, a.work / "run", a.threads, a.sets)
+    rep, wall, cpu, peak_mb = run_slam(scene, a.work / "run", a.threads, a.sets)
     peer = None
     if not a.no_peer:
         import torch
@@ -166,7 +169,7 @@ def main() -> None:
     pworst = max((r.peer_ratio for r in later if r.peer_ratio is not None), default=None)
     print(
         f"== {a.scene} ({a.path}), {a.frames} frames {a.size}, {a.threads} thread(s), load {load:.1f}"
-        f" before: run {wall:.1f} s wall, {cpu:.1f} CPU s; {rep['keyframes']} mapped keyframes,"
+        f" before: run {wall:.1f} s wall, {cpu:.1f} CPU s, peak RSS {peak_mb:.0f} MB; {rep['keyframes']} mapped keyframes,"
         f" {rep['submaps']} submaps, mesh {rep.get('mesh_s', 0):.1f} s; ATE {ate_cm:.3f} cm,"
         f" PSNR {rep.get('psnr_db', 0):.2f} dB"
     )
@@ -199,6 +202,7 @@ def main() -> None:
                     "wall_s": wall,
                     "cpu_s": cpu,
                     "ate_cm": ate_cm,
+                    "peak_rss_mb": peak_mb,
                     "keyframes": rep["keyframes"],
                     "submaps": rep["submaps"],
                     "worst_ratio": worst,
