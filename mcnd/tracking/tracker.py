@@ -96,6 +96,16 @@ from mcnd.types import Frame, Intrinsics, TrackQuality, TrackResult
 KF_FLOW_WIDTH = 320
 
 
+_PNG_PARAMS = [
+    cv2.IMWRITE_PNG_COMPRESSION,
+    1,
+    cv2.IMWRITE_PNG_FILTER,
+    cv2.IMWRITE_PNG_FILTER_UP,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_RLE,
+]
+
+
 @dataclass
 class _Png:
     """An image held losslessly as PNG bytes ((H, W, 3) uint8 or (H, W) uint16; about
@@ -106,9 +116,11 @@ class _Png:
 
     @classmethod
     def of(cls, a: np.ndarray) -> _Png:
-        # level 1: 6.5 / 5.2 ms a 320x240 rgb / depth image against 9.8 / 7.5 at level 3,
-        # for 1 % more bytes (0.60 / 0.73 of raw); decoding costs the same
-        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        # level 1, the "up" filter on every row and zlib's RLE strategy: a 320x240 rgb + depth
+        # pair of the room in 6.6 ms (decode 3.3) against 15.7 (4.8) at level 1 with libpng's
+        # adaptive filters, for the same bytes (0.60 / 0.70 of raw, was 0.58 / 0.73); level 0
+        # would be 0.6 ms for all the raw bytes
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), _PNG_PARAMS)
         if not ok:
             raise ValueError(f"cannot PNG-encode a {a.dtype} {a.shape} image")
         return cls(buf.tobytes())

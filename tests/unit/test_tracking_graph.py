@@ -248,3 +248,35 @@ def test_the_keyframe_flow_threshold_scales_with_the_frame_width():
     for w, h, px in ((160, 120, 4.0), (320, 240, 8.0), (640, 480, 16.0)):
         intr = Intrinsics(w, h, 0.9 * w, 0.9 * w, w / 2 - 0.5, h / 2 - 0.5)
         assert make_tracker(cfg, intr).kf_flow_px == px, (w, px)
+
+
+def test_keyframe_png_is_lossless_up_filtered_and_compact():
+    """_Png.of (keyframes leaving the window): every row "up"-filtered (libpng's adaptive
+    filter choice was most of the encoding time), the images back bit for bit, and a smooth
+    rgb / depth pair in fewer bytes than raw."""
+    import zlib
+
+    from mcnd.tracking.tracker import _Png
+
+    rng = np.random.default_rng(0)
+    v, u = np.mgrid[0:48, 0:64]
+    rgb = np.stack([u * 3, v * 4, (u + v) * 2], -1).astype(np.uint8)
+    rgb[::7, ::5] = rng.integers(0, 255, (7, 13, 3), dtype=np.uint8)
+    depth = (1000 + 10 * u + 5 * v).astype(np.uint16)
+    depth[10:14, 20:30] = 0
+    for a in (rgb, depth):
+        p = _Png.of(a)
+        back = p.array()
+        assert back.dtype == a.dtype and np.array_equal(back, a)
+        assert len(p.data) < a.nbytes
+        # the rows' filter bytes: IDAT chunks after the 8-byte signature
+        data, i, idat = p.data, 8, b""
+        while i < len(data):
+            n = int.from_bytes(data[i : i + 4], "big")
+            if data[i + 4 : i + 8] == b"IDAT":
+                idat += data[i + 8 : i + 8 + n]
+            i += 12 + n
+        raw = zlib.decompress(idat)
+        row = 1 + a.shape[1] * (a.size // (a.shape[0] * a.shape[1])) * a.itemsize
+        assert len(raw) == a.shape[0] * row
+        assert set(raw[::row]) == {2}, set(raw[::row])  # filter type 2: up
