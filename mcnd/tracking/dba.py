@@ -476,9 +476,9 @@ class PhotoTerm:
     """Dense photometric residuals that refine poses (depth fixed at the sensor's).
 
     For an edge (i, j): r = J_j(pi(G_j G_i^-1 X_i)) - I_i(p), over keyframe i's
-    sample pixels p with sensor inverse depth. images: (N * H * W, 3) float32
-    [grey, d/du, d/dv] per pixel, frames stacked (channels last), of frames
-    H x W;
+    sample pixels p with sensor inverse depth. images: (3, N * H * W) float32
+    [grey, d/du, d/dv] planes, frames stacked along the pixels (`sample_bilinear`), of
+    frames H x W;
     rays: (P, 3); z: (N, P) inverse depth (fixed); ref: (N, P) grey at the
     points; valid: (N, P) bool; ii, jj: (E,) edges; weight: scalar weight of
     a squared intensity residual relative to a squared flow pixel; huber: in
@@ -507,29 +507,28 @@ def sample_bilinear(
     width: int,
     lowest: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Bilinear samples of stacked per-pixel images by flat gathers (no per-edge copies).
+    """Bilinear samples of stacked images by flat gathers (no per-edge copies).
 
-    flat: (N * H * W, C) images of N frames; uv: (E, P, 2) pixel positions in frame jj[e]
-    (E,). Returns the samples (E, P, C) in flat's dtype, inside (E, P): at least a pixel from
-    the border, and the smallest channel-0 value of the four neighbours (E, P; None with
-    lowest=False)."""
+    flat: (C, N * H * W) planes of N frames (channel-major: a gather of C contiguous rows
+    is ~3x faster than one of (N * H * W, C) rows); uv: (E, P, 2) pixel positions in frame
+    jj[e] (E,). Returns the samples (C, E, P) in flat's dtype, inside (E, P): at least a
+    pixel from the border, and the smallest channel-0 value of the four neighbours (E, P;
+    None with lowest=False)."""
     H, W = height, width
     x = uv[..., 0].clamp(0, W - 1.001)
     y = uv[..., 1].clamp(0, H - 1.001)
     x0, y0 = x.floor(), y.floor()
-    ax, ay = (x - x0).to(flat.dtype)[..., None], (y - y0).to(flat.dtype)[..., None]
+    ax, ay = (x - x0).to(flat.dtype), (y - y0).to(flat.dtype)
     E, P = x.shape
     base = (jj[:, None] * (H * W) + y0.long() * W + x0.long()).reshape(-1)  # (E P,)
-    # index_select on the flat index: the values of flat[base] at a tenth of the time
-    at = lambda b: flat.index_select(0, b).reshape(E, P, -1)  # noqa: E731
+    # index_select on the flat index: the values of flat[:, base] at a tenth of the time
+    at = lambda b: flat.index_select(1, b).reshape(-1, E, P)  # noqa: E731
     a00, a01, a10, a11 = at(base), at(base + 1), at(base + W), at(base + W + 1)
     s = (a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay
     inside = (uv[..., 0] >= 1) & (uv[..., 0] <= W - 2) & (uv[..., 1] >= 1) & (uv[..., 1] <= H - 2)
     if not lowest:
         return s, inside, None
-    low = torch.minimum(
-        torch.minimum(a00[..., 0], a01[..., 0]), torch.minimum(a10[..., 0], a11[..., 0])
-    )
+    low = torch.minimum(torch.minimum(a00[0], a01[0]), torch.minimum(a10[0], a11[0]))
     return s, inside, low
 
 
@@ -582,13 +581,13 @@ def photometric_normal_equations(
     H, W = term.height, term.width
     uv = P.uv
     s, inside, _ = sample_bilinear(term.images, uv, jj, H, W, lowest=False)
-    s = s.to(G.dtype).permute(0, 2, 1)  # (E, 3, P)
-    r = term.ref[ii].to(G.dtype) - s[:, 0]  # target - prediction (E, P)
+    s = s.to(G.dtype)  # (3, E, P)
+    r = term.ref[ii].to(G.dtype) - s[0]  # target - prediction (E, P)
     ok = P.valid & inside & term.valid[ii]
     w = huber_weights(r.abs(), term.weight, ok, term.huber)
     cost = float((w * r * r).sum())
     # d intensity / d xi = grad(u, v) . d uv / d xi
-    gu, gv = s[:, 1, :, None], s[:, 2, :, None]  # (E, P, 1)
+    gu, gv = s[1, :, :, None], s[2, :, :, None]  # (E, P, 1)
     Jj = gu * P.Jj[:, :, 0] + gv * P.Jj[:, :, 1]  # (E, P, 6); Ji = -Jj Ad
     B, v = pose_normal_equations(N, ii, jj, None, Jj, w, r, Ad=P.Ad)
     return B, v, cost
@@ -600,8 +599,8 @@ class GeoTerm:
     against frame j's sensor depth there (the geometric half of Open3D's hybrid odometry).
 
     For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame i's
-    sample pixels p. depth: (N * H * W, 3) float32 [depth m, d/du, d/dv] of each frame
-    (`depth_gradient_image`), stacked; rays: (P, 3); z: (N, P) inverse depth (fixed);
+    sample pixels p. depth: (3, N * H * W) float32 [depth m, d/du, d/dv] planes of each
+    frame (`depth_gradient_image`), stacked along the pixels; rays: (P, 3); z: (N, P) inverse depth (fixed);
     valid: (N, P); ii, jj: (E,); weight: of a squared metre relative to a squared flow
     pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion) and pixels whose
     depth changes by more than max_grad m a pixel (edges) are left out. sigma_ref_m > 0:
@@ -625,7 +624,7 @@ class GeoTerm:
 
 
 def depth_gradient_image(depth) -> torch.Tensor:
-    """(H, W) depth (m, 0 invalid) -> (H * W, 3) float32 [depth, d/du, d/dv] (central
+    """(H, W) depth (m, 0 invalid) -> (3, H * W) float32 [depth, d/du, d/dv] planes (central
     differences); pixels without a full valid 3x3 neighbourhood read as 0 (invalid)."""
     d = torch.as_tensor(depth, dtype=torch.float32)
     d = torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).clamp(min=0.0)
@@ -637,8 +636,7 @@ def depth_gradient_image(depth) -> torch.Tensor:
     for dy in range(3):
         for dx in range(3):
             ok &= p[dy : dy + H, dx : dx + W] > 0
-    out = torch.stack([torch.where(ok, d, 0.0), du * ok, dv * ok], -1)
-    return out.reshape(H * W, 3).contiguous()
+    return torch.stack([torch.where(ok, d, 0.0), du * ok, dv * ok]).reshape(3, H * W)
 
 
 def _same_points(photo: PhotoTerm, geo: GeoTerm) -> bool:
@@ -691,8 +689,8 @@ def _geometric(
     s, inside, lowest = sample_bilinear(term.depth, uv=P.uv, jj=jj, height=H, width=W)
     s = s.to(G.dtype)
     corners = lowest > 0  # all four neighbours have depth
-    gu, gv = s[..., 1], s[..., 2]
-    r = Zc - s[..., 0]  # target 0 - prediction (D(uv) - Z), as in the other terms
+    gu, gv = s[1], s[2]
+    r = Zc - s[0]  # target 0 - prediction (D(uv) - Z), as in the other terms
     ok = P.valid & inside & corners & term.valid[ii] & (r.abs() < term.max_m)
     ok &= (gu.abs() < term.max_grad) & (gv.abs() < term.max_grad)
     w = huber_weights(r.abs(), term.weight, ok, term.huber_m)

@@ -191,7 +191,7 @@ class _Keyframe:
 @dataclass
 class _PhotoFrame:
     """A frame's data for the photometric term: rgb (H, W, 3) uint8, from which
-    `image` (H * W, 3) float32 [grey, du, dv] is derived (kept only while the
+    `image` (3, H * W) float32 [grey, du, dv] planes are derived (kept only while the
     keyframe is in the window: 4x the bytes of rgb; rebuilt, identical, when
     a loop or the global BA needs it); ref, z: (P,) grey and sensor inverse
     depth at the photometric points; valid (P,). Out of the window rgb and
@@ -294,14 +294,16 @@ class _RebuiltImages:
 
 
 def _cat_rows(parts, n: int, dev) -> torch.Tensor:
-    """torch.cat of n equal-shaped (R, ...) tensors from an iterator, on dev, filled one at a
-    time: an image rebuilt for the global BA is dropped before the next one is made (a list
-    and its cat held every frame twice: 700 MB of photometric images at 382 keyframes)."""
+    """torch.cat along the last dimension of n equal-shaped (..., R) tensors (the images'
+    (C, H * W) planes) from an iterator, on dev, filled one at a time: an image rebuilt for
+    the global BA is dropped before the next one is made (a list and its cat held every
+    frame twice: 700 MB of photometric images at 382 keyframes)."""
     out = None
     for k, t in enumerate(parts):
+        R = t.shape[-1]
         if out is None:
-            out = torch.empty((n * t.shape[0], *t.shape[1:]), dtype=t.dtype, device=dev)
-        out[k * t.shape[0] : (k + 1) * t.shape[0]] = t
+            out = torch.empty((*t.shape[:-1], n * R), dtype=t.dtype, device=dev)
+        out[..., k * R : (k + 1) * R] = t
     return out
 
 
@@ -764,8 +766,8 @@ class Tracker:
         return kf.image if kf.image is not None else self.flow.prepare(kf.photo.rgb_image())
 
     def _photo_image(self, img: np.ndarray) -> torch.Tensor:
-        """(3, H, W) photometric_image -> (H * W, 3) float32 tensor on the device."""
-        t = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32, device=self.dev)
+        """(3, H, W) photometric_image -> (3, H * W) float32 planes on the device."""
+        t = torch.as_tensor(img.reshape(3, -1), dtype=torch.float32, device=self.dev)
         return t.contiguous()
 
     def _photo_term(

@@ -213,7 +213,7 @@ def test_photometric_term_alone_recovers_small_perturbation(rendered):
     imgs = [photometric_image(f.rgb) for f in frames[:2]]
     d = np.stack([f.depth[px[:, 1], px[:, 0]] for f in frames[:2]]).astype(np.float64)
     term = dba.PhotoTerm(
-        images=torch.cat([torch.tensor(im.reshape(3, -1).T.copy()) for im in imgs]),
+        images=torch.cat([torch.tensor(im.reshape(3, -1)) for im in imgs], 1),
         height=intr.height,
         width=intr.width,
         rays=rays,
@@ -263,7 +263,7 @@ def _depth_term(intr, cam, depths, **kw) -> dba.GeoTerm:
     px = np.stack([u.ravel(), v.ravel()], 1)
     d = np.stack([dp[px[:, 1], px[:, 0]] for dp in depths]).astype(np.float64)
     return dba.GeoTerm(
-        depth=torch.cat([dba.depth_gradient_image(dp.astype(np.float32)) for dp in depths]),
+        depth=torch.cat([dba.depth_gradient_image(dp.astype(np.float32)) for dp in depths], 1),
         height=intr.height,
         width=intr.width,
         rays=cam.rays(torch.tensor(px, dtype=torch.float64)),
@@ -360,7 +360,7 @@ def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
     z = torch.tensor(1.0 / np.where(d > 0, d, 1.0))
     valid = torch.tensor(d > 0)
     photo = dba.PhotoTerm(
-        torch.cat([torch.tensor(im.reshape(3, -1).T.copy()) for im in imgs]),
+        torch.cat([torch.tensor(im.reshape(3, -1)) for im in imgs], 1),
         intr.height,
         intr.width,
         rays,
@@ -371,7 +371,7 @@ def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
         jj,
         weight=1.0,
     )
-    depth = torch.cat([dba.depth_gradient_image(f.depth.astype(np.float32)) for f in frames])
+    depth = torch.cat([dba.depth_gradient_image(f.depth.astype(np.float32)) for f in frames], 1)
     geo = dba.GeoTerm(depth, intr.height, intr.width, rays, z, valid, ii, jj, weight=1.0)
     G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames]))
     G[1] = se3.exp(torch.tensor([0.01, -0.005, 0.004, 0.003, -0.002, 0.004]))[0].double() @ G[1]
@@ -392,3 +392,32 @@ def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
     assert torch.equal(B, ref_p.B) and c == ref_p.cost
     B, v, c, sigma = dba.geometric_normal_equations(G, cam, geo)
     assert torch.equal(B, ref_g.B) and sigma == dba.robust_sigma(ref_g.mags)
+
+
+def test_sample_bilinear_reads_each_frames_planes():
+    """sample_bilinear on (C, N * H * W) planes: each edge reads its own frame jj[e], each
+    channel its own plane, bilinearly (against a direct float64 evaluation), and `lowest`
+    is channel 0's smallest neighbour."""
+    g = torch.Generator().manual_seed(3)
+    N, H, W, C = 3, 9, 11, 3
+    imgs = torch.rand(N, C, H, W, generator=g)
+    flat = imgs.permute(1, 0, 2, 3).reshape(C, N * H * W)
+    uv = torch.stack(
+        [1 + torch.rand(2, 5, generator=g) * (W - 3), 1 + torch.rand(2, 5, generator=g) * (H - 3)],
+        -1,
+    ).double()
+    jj = torch.tensor([2, 0])
+    s, inside, low = dba.sample_bilinear(flat, uv, jj, H, W)
+    assert s.shape == (C, 2, 5) and bool(inside.all())
+    for e in range(2):
+        for p in range(5):
+            x, y = float(uv[e, p, 0]), float(uv[e, p, 1])
+            x0, y0 = int(np.floor(x)), int(np.floor(y))
+            ax, ay = x - x0, y - y0
+            im = imgs[int(jj[e])].double()
+            nb = im[:, y0 : y0 + 2, x0 : x0 + 2]
+            want = (nb[:, 0, 0] * (1 - ax) + nb[:, 0, 1] * ax) * (1 - ay) + (
+                nb[:, 1, 0] * (1 - ax) + nb[:, 1, 1] * ax
+            ) * ay
+            assert torch.allclose(s[:, e, p].double(), want, atol=1e-6)
+            assert float(low[e, p]) == float(nb[0].min())

@@ -124,10 +124,10 @@ def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
     old = tr.kfs[0]
     term = tr._photo_term([old.photo, tr.kfs[-1].photo], torch.tensor([0]), torch.tensor([1]))
     img = photometric_image(seq.frame(old.frame_index).rgb)
-    expect = torch.as_tensor(img.reshape(3, -1).T, dtype=torch.float32)
+    expect = torch.as_tensor(img.reshape(3, -1), dtype=torch.float32)
     n = seq.intrinsics.width * seq.intrinsics.height
-    assert torch.equal(term.images[:n], expect)
-    assert torch.equal(term.images[n:], tr.kfs[-1].photo.image)
+    assert torch.equal(term.images[:, :n], expect)
+    assert torch.equal(term.images[:, n:], tr.kfs[-1].photo.image)
 
 
 def test_evicted_keyframes_images_are_reused_and_change_no_pose(tiny_scene, one_thread):
