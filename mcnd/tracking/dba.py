@@ -598,15 +598,15 @@ class GeoTerm:
     """Dense depth residuals that refine poses: frame i's points moved into frame j
     against frame j's sensor depth there (the geometric half of Open3D's hybrid odometry).
 
-    For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame i's
-    sample pixels p. depth: (3, N * H * W) float32 [depth m, d/du, d/dv] planes of each
-    frame (`depth_gradient_image`), stacked along the pixels; rays: (P, 3); z: (N, P) inverse depth (fixed);
-    valid: (N, P); ii, jj: (E,); weight: of a squared metre relative to a squared flow
-    pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion) and pixels whose
-    depth changes by more than max_grad m a pixel (edges) are left out. sigma_ref_m > 0:
-    `weight` is meant for depth residuals of that robust sigma, and `bundle_adjust` scales
-    it by (sigma_ref_m / sigma)^2 (`noise_scale`), sigma the residuals' at its first step:
-    a noisier sensor's depth weighs less against the flow."""
+    For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame
+    i's sample pixels p. depth: (3, N * H * W) float32 [depth m, d/du, d/dv] planes of each
+    frame (`depth_gradient_image`), stacked along the pixels; rays: (P, 3); z: (N, P)
+    inverse depth (fixed); valid: (N, P); ii, jj: (E,); weight: of a squared metre relative
+    to a squared flow pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion)
+    and pixels whose depth changes by more than max_grad m a pixel (edges) are left out.
+    sigma_ref_m > 0: `weight` is meant for depth residuals of that robust sigma, and
+    `bundle_adjust` scales it by (sigma_ref_m / sigma)^2 (`noise_scale`), sigma the
+    residuals' at its first step: a noisier sensor's depth weighs less against the flow."""
 
     depth: torch.Tensor
     height: int
