@@ -157,6 +157,8 @@ def run(
             _warn(f"interrupted after {len(pipe.steps)} frames: writing what was done")
     if not pipe.steps:
         raise InputError(data, f"no usable frame: all {len(seq)} frames were skipped")
+    if not interrupted:
+        pipe.final_refine()  # mapping.final_iters over all keyframes (0: none)
     pipe.write_outputs(out)
     if skipped.total:
         from mcnd.agent.checkpoint import save_json_atomic

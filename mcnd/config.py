@@ -123,6 +123,8 @@ class MappingConfig:
     truncation_m: float = 0.1  # SDF truncation band (m)
     mesh_voxel_m: float = 0.02  # marching-cubes voxel of mesh.ply (m)
     eval_views: int = 5  # keyframes rendered at the end (renders/, the report's PSNR); 0 = none
+    final_iters: int = 0  # end of the sequence: iterations over all own keyframes (0 = none)
+    final_lr_scale: float = 1.0  # step sizes of those final iterations, times lr and decoder_lr
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:

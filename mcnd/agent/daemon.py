@@ -607,6 +607,14 @@ class Daemon:
             with self.lock:
                 self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
+            ref = self.pipeline.final_refine()  # mapping.final_iters over all own keyframes
+            if ref is not None:
+                log.info(
+                    "agent %d: final refinement, %d iterations: %.1f CPU s",
+                    self.agent,
+                    ref.iters,
+                    ref.cpu_seconds,
+                )
             self.pipeline.end_mapping()  # no frame is mapped from here: its Adam moments go
             self._send_pose_updates(force=True)
             with self.lock:

@@ -30,7 +30,7 @@ from mcnd.geometry.se3 import rotation_angle_deg
 from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
 from mcnd.mapping.keyframes import KeyframeStore
 from mcnd.mapping.losses import LossWeights
-from mcnd.mapping.mapper import Mapper
+from mcnd.mapping.mapper import Mapper, MapResult
 from mcnd.mesh.extract import Mesh, ViewSet, extract_mesh
 from mcnd.render.renderer import Renderer, make_renderer
 from mcnd.types import Frame, Intrinsics, PoseSource, TrackResult
@@ -283,6 +283,7 @@ class Pipeline:
         self._kf_stamps: dict[int, float] = {}
         self.eval_views: list[EvalView] = []
         self.kf_log: list[dict] = []
+        self.final_log: dict | None = None  # the end-of-run refinement (final_refine)
         self.steps: list[StepResult] = []
         # (monotonic s, RSS MB) just after this loop's last heap trim (heap_trim_every)
         self.last_trim: tuple[float, float] | None = None
@@ -718,6 +719,7 @@ class Pipeline:
             "beta_m": float(self.renderer.beta.detach()),
             "final_loss": last,
             "per_keyframe": self.kf_log,
+            "final_refine": self.final_log,
             "device": str(self.chain.device),
             "tracking": tracking_summary([s.track_state for s in self.steps]),
         }
@@ -727,6 +729,25 @@ class Pipeline:
                 {k: v[k] for k in ("kf_id", "frame", "psnr_db", "depth_l1_m")} for v in views
             ]
         return rep
+
+    def final_refine(self) -> MapResult | None:
+        """The sequence is over: mapping.final_iters iterations on every submap from all
+        own keyframes (no current frame) at final_lr_scale times the steps, before the
+        meshes and the last snapshot; a new field version. None when off or nothing is
+        mapped."""
+        n = self.mcfg.final_iters
+        if n <= 0 or not self._mapped_submaps or not len(self.store):
+            return None
+        res = self.mapper.refine(n, self.mcfg.final_lr_scale)
+        self._version += 1
+        self.final_log = {
+            "iters": res.iters,
+            "lr_scale": self.mcfg.final_lr_scale,
+            "map_s": res.seconds,
+            "map_cpu_s": res.cpu_seconds,
+            "loss": res.loss,
+        }
+        return res
 
     def end_mapping(self) -> None:
         """SLAM is over: drop the mapper's Adam moments (two float32 copies of each

@@ -154,30 +154,56 @@ class Mapper:
         x = torch.as_tensor(np.concatenate([pts, pose[None, :3, 3]]), dtype=torch.float64)
         return self.chain.touched(x)
 
+    def refine(self, iters: int, lr_scale: float = 1.0) -> MapResult:
+        """`iters` iterations on every submap with all the rays from the keyframe store
+        (no current frame), at lr_scale times the encoders' and decoders' steps: the
+        end-of-run refinement over all own keyframes. The Adam moments are kept."""
+        if iters <= 0 or not len(self.store):
+            return MapResult(0, None, None, None, 0.0, 0.0)
+        opts = [self._optimizer(k) for k in range(len(self.chain))]
+        saved = [[g["initial_lr"] for g in o.param_groups] for o in opts]
+        for o in opts:
+            for g in o.param_groups:
+                g["initial_lr"] = g["initial_lr"] * lr_scale
+            o._set_lr()
+        try:
+            return self.map(None, None, iters)
+        finally:
+            for o, lrs in zip(opts, saved, strict=True):
+                for g, lr in zip(o.param_groups, lrs, strict=True):
+                    g["initial_lr"] = lr
+                o._set_lr()
+
     def map(
         self,
-        frame: Frame,
-        pose: np.ndarray,
+        frame: Frame | None,
+        pose: np.ndarray | None,
         iters: int,
         max_iters: int | None = None,
         pixel_weights: torch.Tensor | None = None,
     ) -> MapResult:
         """Run `iters` iterations (up to `max_iters` where the first loss says the map is
-        new there) on every submap the rays reach; frame/pose: the current frame;
-        pixel_weights: (H * W,) non-negative sampling weights of its pixels, or None."""
+        new there) on every submap the rays reach; frame/pose: the current frame (None:
+        every ray from the keyframe store, every submap trained); pixel_weights: (H * W,)
+        non-negative sampling weights of its pixels, or None."""
         t0, c0 = time.perf_counter(), time.process_time()
         slots = list(range(len(self.store)))
         train: list[int] | None = None
-        if self.local and len(self.chain) > 1:
+        if frame is not None and self.local and len(self.chain) > 1:
             train = self.observed_submaps(frame, pose)
             boxes = [(self.chain.boxes[k].lo, self.chain.boxes[k].hi) for k in train]
             slots = self.store.slots_seeing(boxes)
         stepped = list(range(len(self.chain))) if train is None else train
         opts = {k: self._optimizer(k) for k in stepped}
         beta_opt = self._beta_optimizer()
-        n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
+        if frame is None:
+            n_cur = 0
+        else:
+            n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
         n_kf = self.rays - n_cur if slots else 0
-        pose_cur = torch.tensor(pose, dtype=torch.float32, device=self.device)
+        pose_cur = (
+            None if pose is None else torch.tensor(pose, dtype=torch.float32, device=self.device)
+        )
         kf_poses = self.store.poses_tensor().to(self.device) if slots else None
         xi = None
         pose_opt = None
@@ -195,9 +221,11 @@ class Mapper:
         total = iters
         it = 0
         while it < total:
-            uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur, pixel_weights)
-            o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
-            o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
+            o, d, rgb, dep = [], [], [], []
+            if n_cur:
+                uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur, pixel_weights)
+                o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
+                o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
             if n_kf:
                 s = self.store.sample(n_kf, slots, self.gen)
                 T = kf_poses[s.slot]

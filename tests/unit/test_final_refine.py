@@ -1,0 +1,71 @@
+"""The end-of-run refinement (mapping.final_iters): every submap from all keyframes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mcnd.agent.pipeline import Pipeline, make_pose_source
+from mcnd.config import load_config
+from mcnd.field.bounds import box_from_list
+from mcnd.types import Frame, Intrinsics
+
+INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
+
+
+def _down_pose(x: float, y: float, h: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [x, y, h]
+    return T
+
+
+def _pipe(*overrides: str) -> Pipeline:
+    cfg = load_config("cpu", overrides=["mapping.rays=64", *overrides])
+    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
+    pipe.chain.add(box_from_list([-1.0, -1.0, -0.3, 1.0, 1.0, 1.5]))
+    pipe.chain.add(box_from_list([3.0, -1.0, -0.3, 5.0, 1.0, 1.5]))
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 128, np.uint8)
+    for i, x in enumerate([0.0, 0.3, 4.0, 4.3]):  # two keyframes over each box
+        T = _down_pose(x, 0, 1)
+        pipe.store.add(i, Frame(i, i / 30, rgb, depth, T), T)
+    pipe._mapped_submaps.update({0, 1})
+    return pipe
+
+
+def _params(pipe: Pipeline, k: int) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in pipe.chain.fields[k].parameters()]
+
+
+def _moved(before: list[torch.Tensor], pipe: Pipeline, k: int) -> bool:
+    after = pipe.chain.fields[k].parameters()
+    return not all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
+def test_final_refine_trains_every_submap_and_restores_the_steps(one_thread):
+    """train_local is on, but the refinement has no current frame: both boxes are trained
+    from their keyframes; the optimisers' step sizes are back afterwards; a new version."""
+    torch.manual_seed(0)
+    pipe = _pipe("mapping.final_iters=3", "mapping.final_lr_scale=0.5")
+    lrs = [[g["lr"] for g in pipe.mapper._optimizer(k).param_groups] for k in (0, 1)]
+    b0, b1 = _params(pipe, 0), _params(pipe, 1)
+    v = pipe.field_version()
+    res = pipe.final_refine()
+    assert res is not None and res.iters == 3 and res.loss is not None
+    assert _moved(b0, pipe, 0) and _moved(b1, pipe, 1)
+    assert [[g["lr"] for g in pipe.mapper._optimizer(k).param_groups] for k in (0, 1)] == lrs
+    assert pipe.field_version() == v + 1
+    assert pipe.report()["final_refine"]["iters"] == 3
+
+
+def test_final_refine_lr_scale_zero_moves_nothing_and_off_by_default(one_thread):
+    torch.manual_seed(0)
+    pipe = _pipe("mapping.final_iters=2", "mapping.final_lr_scale=0")
+    b0 = _params(pipe, 0)
+    assert pipe.final_refine() is not None
+    assert not _moved(b0, pipe, 0)  # the scale reaches the encoders and decoders
+    off = _pipe()
+    v = off.field_version()
+    assert off.final_refine() is None and off.field_version() == v
+    assert off.report()["final_refine"] is None
