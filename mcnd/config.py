@@ -130,7 +130,17 @@ class MappingConfig:
     def for_preset(cls, name: str) -> MappingConfig:
         if name == "cpu":
             # one end-of-run render (renders/, PSNR): each costs ~35 mapping iterations at 320x240
-            return cls(iters=10, first_iters=100, rays=1024, threads=1, eval_views=1)
+            # final_iters: bench/fusion.py global Comp 1.152 -> 1.117 cm, merge 1.119 -> 1.088;
+            # ~6-7 CPU s an agent on one thread, +15-22 % of a 100-150-frame daemon's CPU
+            return cls(
+                iters=10,
+                first_iters=100,
+                rays=1024,
+                threads=1,
+                eval_views=1,
+                final_iters=100,
+                final_lr_scale=0.5,
+            )
         if name == "paper":
             return cls()
         return cls(iters=15, first_iters=300, rays=4000, kf_every=4)

@@ -59,13 +59,13 @@ def test_final_refine_trains_every_submap_and_restores_the_steps(one_thread):
     assert pipe.report()["final_refine"]["iters"] == 3
 
 
-def test_final_refine_lr_scale_zero_moves_nothing_and_off_by_default(one_thread):
+def test_final_refine_lr_scale_zero_moves_nothing_and_zero_iters_is_off(one_thread):
     torch.manual_seed(0)
     pipe = _pipe("mapping.final_iters=2", "mapping.final_lr_scale=0")
     b0 = _params(pipe, 0)
     assert pipe.final_refine() is not None
     assert not _moved(b0, pipe, 0)  # the scale reaches the encoders and decoders
-    off = _pipe()
+    off = _pipe("mapping.final_iters=0")
     v = off.field_version()
     assert off.final_refine() is None and off.field_version() == v
     assert off.report()["final_refine"] is None
