@@ -13,7 +13,8 @@ the first warmup_steps calls of step() (what LambdaLR(min(1, (k + 1) / n)) did).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 import torch
 
@@ -64,6 +65,21 @@ class Adam:
         ramp = 1.0 if self.warmup_steps <= 0 else min(1.0, (self.calls + 1) / self.warmup_steps)
         for g in self.param_groups:
             g["lr"] = g["initial_lr"] * ramp
+
+    @contextmanager
+    def lr_scaled(self, scale: float) -> Iterator[None]:
+        """Within the block every group steps at scale times its lr (the warm-up ramp
+        still applies); the lrs are back as they were after it, the moments kept."""
+        saved = [g["initial_lr"] for g in self.param_groups]
+        for g in self.param_groups:
+            g["initial_lr"] = g["initial_lr"] * scale
+        self._set_lr()
+        try:
+            yield
+        finally:
+            for g, lr in zip(self.param_groups, saved, strict=True):
+                g["initial_lr"] = lr
+            self._set_lr()
 
     @torch.no_grad()
     def step(self) -> None:

@@ -18,6 +18,7 @@ optimised jointly: the mapping-side bundle adjustment.
 from __future__ import annotations
 
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -160,19 +161,10 @@ class Mapper:
         end-of-run refinement over all own keyframes. The Adam moments are kept."""
         if iters <= 0 or not len(self.store):
             return MapResult(0, None, None, None, 0.0, 0.0)
-        opts = [self._optimizer(k) for k in range(len(self.chain))]
-        saved = [[g["initial_lr"] for g in o.param_groups] for o in opts]
-        for o in opts:
-            for g in o.param_groups:
-                g["initial_lr"] = g["initial_lr"] * lr_scale
-            o._set_lr()
-        try:
+        with ExitStack() as scaled:
+            for k in range(len(self.chain)):
+                scaled.enter_context(self._optimizer(k).lr_scaled(lr_scale))
             return self.map(None, None, iters)
-        finally:
-            for o, lrs in zip(opts, saved, strict=True):
-                for g, lr in zip(o.param_groups, lrs, strict=True):
-                    g["initial_lr"] = lr
-                o._set_lr()
 
     def map(
         self,

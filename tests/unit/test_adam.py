@@ -95,3 +95,20 @@ def test_warmup_matches_a_linear_lambda_schedule():
         sched.step()
         for x, y in zip(a, b, strict=True):
             assert torch.equal(x, y), f"step {step}"
+
+
+def test_lr_scaled_steps_at_the_scaled_rate_and_restores_it():
+    a, b = _params(2), _params(2)
+    ours = Adam([{"params": a[:1], "lr": 1e-2}, {"params": a[1:], "lr": 4e-3}], warmup_steps=3)
+    ref = Adam([{"params": b[:1], "lr": 5e-3}, {"params": b[1:], "lr": 2e-3}], warmup_steps=3)
+    _grads(0, a)
+    _grads(0, b)
+    with ours.lr_scaled(0.5):
+        assert [g["lr"] for g in ours.param_groups] == [g["lr"] for g in ref.param_groups]
+        ours.step()
+        ref.step()
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    assert [g["initial_lr"] for g in ours.param_groups] == [1e-2, 4e-3]
+    assert ours.param_groups[0]["lr"] == pytest.approx(1e-2 * 2 / 3)  # the warm-up goes on
+    assert ours.calls == 1 and len(ours.state) == len(a)  # the moments are kept
