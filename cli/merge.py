@@ -43,9 +43,7 @@ def merge(
     trunc = cfg.mapping.truncation_m
     mesh = global_mesh(maps, voxel, trunc, keep_near_m=cfg.fusion.global_mesh_keep_m)
     path = out or run / "global_mesh.ply"
-    tmp = path.with_name(f".{path.name}.tmp.ply")
-    mesh.write_ply(tmp)
-    tmp.replace(path)
+    mesh.write_ply(path)
     agents = ", ".join(str(m.agent) for m in maps)
     print(
         f"{path}: agents {agents} in agent {maps[0].agent}'s frame, {len(mesh.vertices)} vertices"

@@ -1,9 +1,11 @@
-"""Atomic file writes: readers see the old file or the new one, never half of one."""
+"""Atomic file writes: readers see the old file or the new one, never half of one, and the
+new one survives a power cut once the call returns (the file and its folder are fsynced)."""
 
 from __future__ import annotations
 
+import errno
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -16,11 +18,13 @@ def write_atomic(path: str | Path, data: bytes) -> None:
 
 def write_atomic_with(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
     """Atomically write what write(f) writes to the open file f (a tmp file in the same
-    folder, fsynced, then os.replace): a writer that streams (torch.save, np.savez) never
-    holds the whole file in memory. If write raises, path is left as it was."""
+    folder, fsynced, os.replace'd over path, then the folder fsynced so the rename itself is
+    on disk): a writer that streams (torch.save, np.savez) never holds the whole file in
+    memory. If write raises, path is left as it was. The file's mode is what open() would
+    give it (0o666 less the umask), not mkstemp's 0o600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = _new_tmp(path)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -31,6 +35,36 @@ def write_atomic_with(path: str | Path, write: Callable[[BinaryIO], object]) -> 
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    fsync_dir(path.parent)
+
+
+def _new_tmp(path: Path) -> tuple[int, str]:
+    """A new hidden file beside path, created exclusively (as mkstemp) with mode 0o666 so
+    that the umask applies."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    flags |= getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = str(path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+
+
+def fsync_dir(folder: str | Path) -> None:
+    """fsync a folder, so that a rename into it (or a new name in it) survives a power cut.
+    Nothing where folders cannot be opened (Windows) or a filesystem refuses to fsync one
+    (EINVAL): the rename is then as durable as that platform makes it."""
+    if os.name == "nt":
+        return
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno != errno.EINVAL:
+            raise
+    finally:
+        os.close(fd)
 
 
 def cache_root() -> Path:

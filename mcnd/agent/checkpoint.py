@@ -1,8 +1,9 @@
 """Run-folder persistence: atomic writes of field weights, keyframes, poses and versions
 (TUM trajectory files: mcnd.eval.trajectory.write_tum).
 
-Every file is written to a temporary sibling and moved into place with
-os.replace, so a crash leaves either the old or the new file, never half.
+Every file is written to a temporary sibling, fsynced and moved into place with
+os.replace, then the folder is fsynced (mcnd.fileio.write_atomic_with): a crash leaves
+either the old or the new file, never half, and after a power cut the new one stays.
 """
 
 from __future__ import annotations

@@ -993,9 +993,7 @@ class Daemon:
             parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m,
             keep_near_m=self.global_mesh_keep_m,
         )  # fmt: skip
-        tmp = self.run_dir / ".global_mesh.tmp.ply"
-        mesh.write_ply(tmp)
-        tmp.replace(self.run_dir / "global_mesh.ply")
+        mesh.write_ply(self.run_dir / "global_mesh.ply")
         log.info(
             "agent %d: global_mesh.ply from agents %s, %d vertices",
             self.agent,

@@ -759,9 +759,7 @@ class Pipeline:
         t0 = time.perf_counter()
         mesh = self.extract_mesh()
         mesh_s = time.perf_counter() - t0
-        tmp = run_dir / ".mesh.tmp.ply"
-        mesh.write_ply(tmp)
-        tmp.replace(run_dir / "mesh.ply")
+        mesh.write_ply(run_dir / "mesh.ply")
         views = self.evaluate_views()
         write_renders(run_dir / "renders", views, self.eval_views)
         rep = self.report(views)

@@ -18,6 +18,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from mcnd.field.bounds import Box
+from mcnd.fileio import write_atomic_with
 
 # points per field query on the CPU: the cpu preset's hash-grid field costs 0.57 s of CPU
 # per 400 k points in chunks of 16384 (0.60 at 8192, 0.85 at 65536: its (levels, 8, N)
@@ -37,7 +38,8 @@ class Mesh:
         """Binary little-endian PLY: float xyz, uchar rgb per vertex, int32 triangles.
 
         Written here rather than by open3d, which refuses (writes nothing) for a
-        mesh with no vertices, a legitimate result of an untrained field.
+        mesh with no vertices, a legitimate result of an untrained field. Atomic
+        (write_atomic_with): a reader, or a crash, sees the old file or the whole new one.
         """
         v = np.asarray(self.vertices, dtype="<f4").reshape(-1, 3)
         f = np.asarray(self.faces, dtype="<i4").reshape(-1, 3)
@@ -53,10 +55,13 @@ class Mesh:
             "property uchar red\nproperty uchar green\nproperty uchar blue\n"
             f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
         )
-        with open(path, "wb") as fh:
+
+        def write(fh) -> None:
             fh.write(header.encode("ascii"))
             fh.write(vert.tobytes())
             fh.write(face.tobytes())
+
+        write_atomic_with(path, write)
 
     @staticmethod
     def concat(meshes: list[Mesh]) -> Mesh:
