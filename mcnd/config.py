@@ -115,6 +115,7 @@ class MappingConfig:
     malloc_arena_max: int = 0  # daemon: most glibc malloc arenas (mallopt M_ARENA_MAX; 0 glibc's)
     malloc_mmap_threshold_kb: int = 0  # daemon: mmap blocks this big (M_MMAP_THRESHOLD; 0 glibc's)
     malloc_trim_threshold_kb: int = 0  # daemon: free heap top kept (M_TRIM_THRESHOLD; 0 glibc's)
+    numpy_hugepages: bool = True  # daemon: false stops numpy madvising arrays >= 4 MB to THP
     w_rgb: float = 5.0  # weight of the colour loss
     w_depth: float = 0.1  # weight of the depth loss
     w_sdf_middle: float = 200.0  # weight of the SDF loss in the middle of the band

@@ -1610,7 +1610,7 @@ def run_agent(
     """
     import signal
 
-    from mcnd.agent.malloc import tune_malloc
+    from mcnd.agent.malloc import numpy_hugepages, tune_malloc
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.collab.checkpacket import extract_features
@@ -1671,6 +1671,8 @@ def run_agent(
     )
     if tuned:
         log.info("agent %d: glibc mallopt %s", ag.agent_id, tuned)
+    if not mc.numpy_hugepages:  # true: numpy's own setting (its default, NUMPY_MADVISE_HUGEPAGE)
+        numpy_hugepages(False)
     setup_torch(cfg.mapping.threads)
     pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses=False)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)

@@ -37,6 +37,22 @@ def tune_malloc(arena_max: int = 0, mmap_threshold_kb: int = 0, trim_threshold_k
     return {k: v for k, v in want.items() if mallopt(k, v) == 1}
 
 
+def numpy_hugepages(on: bool) -> bool | None:
+    """Whether numpy madvises its buffers of 4 MB and more for transparent huge pages
+    (MADV_HUGEPAGE; numpy's default: on, where the kernel has THP). Such a buffer often
+    lies inside a glibc heap (the dynamic mmap threshold rises to 32 MB), so the madvise
+    marks that part of the heap for huge pages for good: after the buffer is freed and
+    malloc_trim gives its pages back, khugepaged (max_ptes_none 511 by default) collapses
+    the range into huge pages again, and the freed heap is resident once more. Returns the
+    previous setting, or None where this numpy has no such switch."""
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy 1.x
+        from numpy.core import multiarray
+    setter = getattr(multiarray, "_set_madvise_hugepage", None)
+    return None if setter is None else bool(setter(bool(on)))
+
+
 def _mkl():
     """The library exporting MKL's service functions (torch's wheels link MKL statically
     into libtorch_cpu.so, loaded RTLD_LOCAL: not in the process's global symbols), or

@@ -126,3 +126,42 @@ def test_trim_heap_frees_mkls_pooled_solve_buffers(one_thread):
     assert free_mkl_buffers() == 0  # nothing left to free
     assert torch.allclose(torch.linalg.solve(A, b), x)
     assert mkl_pool_bytes() > 0  # pooled again by the next solve
+
+
+def _vm_flags(addr: int) -> list[str]:
+    """VmFlags of the mapping holding addr (/proc/self/smaps)."""
+    cur = None
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split(" ", 1)[0]
+            if "-" in head and not line.startswith("VmFlags"):
+                try:
+                    cur = tuple(int(x, 16) for x in head.split("-"))
+                except ValueError:
+                    pass
+            elif line.startswith("VmFlags") and cur and cur[0] <= addr < cur[1]:
+                return line.split()[1:]
+    return []
+
+
+@pytest.mark.skipif(
+    not os.path.isdir("/sys/kernel/mm/transparent_hugepage"), reason="no transparent huge pages"
+)
+def test_numpy_hugepages_off_leaves_big_buffers_unmarked():
+    """numpy madvises buffers >= 4 MB for huge pages (the VMA's 'hg' flag); with
+    mapping.numpy_hugepages=false a daemon turns that off, so the heap range a freed buffer
+    leaves is not khugepaged's to collapse into resident huge pages again."""
+    from mcnd.agent.malloc import numpy_hugepages
+
+    before = numpy_hugepages(True)
+    if before is None:
+        pytest.skip("this numpy has no madvise switch")
+    try:
+        on = np.ones((16 << 20) // 8)
+        assert "hg" in _vm_flags(on.ctypes.data + (8 << 20))  # numpy's default marks it
+        assert numpy_hugepages(False) is True
+        off = np.ones((16 << 20) // 8)
+        assert "hg" not in _vm_flags(off.ctypes.data + (8 << 20))
+        assert numpy_hugepages(False) is False
+    finally:
+        numpy_hugepages(before)
