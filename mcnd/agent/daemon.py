@@ -1001,9 +1001,7 @@ class Daemon:
             parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m,
             keep_near_m=self.global_mesh_keep_m,
         )  # fmt: skip
-        tmp = self.run_dir / ".global_mesh.tmp.ply"
-        mesh.write_ply(tmp)
-        tmp.replace(self.run_dir / "global_mesh.ply")
+        mesh.write_ply(self.run_dir / "global_mesh.ply")
         log.info(
             "agent %d: global_mesh.ply from agents %s, %d vertices",
             self.agent,
@@ -1620,7 +1618,7 @@ def run_agent(
     """
     import signal
 
-    from mcnd.agent.malloc import tune_malloc
+    from mcnd.agent.malloc import numpy_hugepages, tune_malloc
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.collab import descriptors
     from mcnd.collab.checkpacket import extract_features
@@ -1681,6 +1679,8 @@ def run_agent(
     )
     if tuned:
         log.info("agent %d: glibc mallopt %s", ag.agent_id, tuned)
+    if not mc.numpy_hugepages:  # true: numpy's own setting (its default, NUMPY_MADVISE_HUGEPAGE)
+        numpy_hugepages(False)
     setup_torch(cfg.mapping.threads)
     pose_source = make_pose_source(cfg, sequence.intrinsics, gt_poses=False)
     pipeline = Pipeline.from_config(cfg, sequence.intrinsics, pose_source)
