@@ -147,6 +147,7 @@ def main() -> None:
     # CPU time would count as the peer's integration time
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
     sys.path.insert(0, str(ROOT))
+    from bench.mapping import fmt
     from mcnd.data import open_sequence
 
     scene = synth(a.work, a.scene, a.path, a.frames, a.size)
@@ -178,14 +179,10 @@ def main() -> None:
         f" {'ratio':>6} | {'TSDF ms/frame':>13} {'ratio':>6}"
     )
     for r in rows:
-
-        def f(x, spec):
-            return format(x, spec) if x is not None else "-"
-
         print(
             f"  {f'{r.kf_from}-{r.kf_to - 1}':>11} {f'{r.frame_from}-{r.frame_to - 1}':>11}"
-            f" {r.map_cpu_s:8.3f} {r.iters:6.1f} {r.ms_per_iter:7.1f} {f(r.ratio, '6.2f')}"
-            f" | {f(r.peer_ms_per_frame, '13.2f')} {f(r.peer_ratio, '6.2f')}"
+            f" {r.map_cpu_s:8.3f} {r.iters:6.1f} {r.ms_per_iter:7.1f} {fmt(r.ratio, '6.2f')}"
+            f" | {fmt(r.peer_ms_per_frame, '13.2f')} {fmt(r.peer_ratio, '6.2f')}"
         )
     if worst is not None:
         verdict = "flat (within 1.5x)" if worst <= 1.5 else "NOT flat"

@@ -18,6 +18,14 @@ from mcnd.types import Frame, Intrinsics
 INTR = Intrinsics(width=32, height=24, fx=30.0, fy=31.0, cx=15.5, cy=11.5)
 
 
+def down_pose(x: float, y: float, h: float) -> np.ndarray:
+    """c2w of a camera at (x, y, h) looking straight down (-z)."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [x, y, h]
+    return T
+
+
 def rot_y(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from data_fixtures import down_pose
 
 from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
@@ -11,13 +12,6 @@ from mcnd.field.bounds import box_from_list
 from mcnd.types import Frame, Intrinsics
 
 INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
-
-
-def _down_pose(x: float, y: float, h: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    T[:3, 3] = [x, y, h]
-    return T
 
 
 def _pipe(*overrides: str) -> Pipeline:
@@ -28,7 +22,7 @@ def _pipe(*overrides: str) -> Pipeline:
     depth = np.full((30, 40), 1.0, np.float32)
     rgb = np.full((30, 40, 3), 128, np.uint8)
     for i, x in enumerate([0.0, 0.3, 4.0, 4.3]):  # two keyframes over each box
-        T = _down_pose(x, 0, 1)
+        T = down_pose(x, 0, 1)
         pipe.store.add(i, Frame(i, i / 30, rgb, depth, T), T)
     pipe._mapped_submaps.update({0, 1})
     return pipe

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from data_fixtures import down_pose
 
 from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
@@ -15,22 +16,14 @@ from mcnd.types import Frame, Intrinsics
 INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
 
 
-def _down_pose(x: float, y: float, h: float) -> np.ndarray:
-    """A camera at (x, y, h) looking straight down (-z)."""
-    T = np.eye(4)
-    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    T[:3, 3] = [x, y, h]
-    return T
-
-
 def test_coverage_marks_new_content_and_weights_its_pixels():
     cov = Coverage(0.1)
     depth = np.full((30, 40), 1.0, np.float32)
-    pix, pts = frame_points(depth, INTR, _down_pose(0, 0, 1), 4)
+    pix, pts = frame_points(depth, INTR, down_pose(0, 0, 1), 4)
     assert cov.is_new(pts).all()
     cov.add(pts)
     assert not cov.is_new(pts).any()
-    pix2, pts2 = frame_points(depth, INTR, _down_pose(0.6, 0, 1), 4)  # half the view is new
+    pix2, pts2 = frame_points(depth, INTR, down_pose(0.6, 0, 1), 4)  # half the view is new
     new = cov.is_new(pts2)
     assert 0.2 < new.mean() < 0.8
     w = pixel_weights(depth.shape, pix2, new, 4, gain=3.0)
@@ -86,7 +79,7 @@ def test_mesh_across_a_submap_boundary_has_one_surface(one_thread):
     depth = np.full((30, 40), 1.0, np.float32)
     rgb = np.full((30, 40, 3), 128, np.uint8)
     for i, x in enumerate(np.arange(0.2, 2.5, 0.3)):
-        pipe.store.add(i, Frame(i, i / 30, rgb, depth, _down_pose(x, 0, 1)), _down_pose(x, 0, 1))
+        pipe.store.add(i, Frame(i, i / 30, rgb, depth, down_pose(x, 0, 1)), down_pose(x, 0, 1))
     mesh = pipe.extract_mesh()
     v = mesh.vertices
     band = (v[:, 0] > 0.9) & (v[:, 0] < 1.7) & (np.abs(v[:, 1]) < 0.4)  # the overlap and beyond
@@ -140,7 +133,7 @@ def test_submap_cap_warns_once_and_stops_adding(caplog, one_thread):
     rgb = np.full((30, 40, 3), 128, np.uint8)
     with caplog.at_level("WARNING", logger="mcnd.pipeline"):
         for i in range(8):
-            T = _down_pose(0.8 * i, 0, 1)
+            T = down_pose(0.8 * i, 0, 1)
             pipe.step(Frame(i, i / 30, rgb, depth, T))
     assert len(pipe.chain) == 2 and pipe.capped
     warns = [r for r in caplog.records if "cap" in r.getMessage()]
@@ -163,7 +156,7 @@ def _local_pipe(local: bool) -> Pipeline:
     depth = np.full((30, 40), 1.0, np.float32)
     rgb = np.full((30, 40, 3), 128, np.uint8)
     for i, x in enumerate([0.0, 0.3, 4.0, 4.3]):  # two keyframes over each box
-        T = _down_pose(x, 0, 1)
+        T = down_pose(x, 0, 1)
         pipe.store.add(i, Frame(i, i / 30, rgb, depth, T), T)
     return pipe
 
@@ -174,7 +167,7 @@ def test_local_mapping_trains_only_the_submaps_the_frame_sees(one_thread):
     test can fail)."""
     depth = np.full((30, 40), 1.0, np.float32)
     rgb = np.full((30, 40, 3), 200, np.uint8)
-    T = _down_pose(0.1, 0, 1)
+    T = down_pose(0.1, 0, 1)
     for local, box1_moves in ((True, False), (False, True)):
         torch.manual_seed(0)
         pipe = _local_pipe(local)
@@ -208,7 +201,7 @@ def test_pipeline_trims_its_heap_every_n_frames_and_records_the_rss(one_thread):
     rgb = np.full((30, 40, 3), 128, np.uint8)
     stamps = []
     for i in range(7):
-        pipe.step(Frame(i, i / 30, rgb, depth, _down_pose(0.01 * i, 0, 1)))
+        pipe.step(Frame(i, i / 30, rgb, depth, down_pose(0.01 * i, 0, 1)))
         stamps.append(pipe.last_trim)
     assert stamps[:2] == [None, None] and stamps[2] is not None
     assert stamps[3] == stamps[4] == stamps[2] and stamps[5][0] > stamps[2][0]
