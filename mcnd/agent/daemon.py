@@ -607,7 +607,9 @@ class Daemon:
             with self.lock:
                 self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
-            ref = self.pipeline.final_refine()  # mapping.final_iters over all own keyframes
+            # mapping.final_iters over all own keyframes, once the sequence is done (a stop
+            # writes what it has at once, as `mcnd run` does after an interrupt)
+            ref = None if self.stop.is_set() else self.pipeline.final_refine()
             if ref is not None:
                 log.info(
                     "agent %d: final refinement, %d iterations: %.1f CPU s",
