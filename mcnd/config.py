@@ -82,10 +82,9 @@ class RenderConfig:
     @classmethod
     def for_preset(cls, name: str) -> RenderConfig:
         if name == "cpu":
-            # 8 + 8 samples a ray (12 + 8 before): -4.6 % one-core CPU on the 7x6x3 m room;
-            # with mapping.final_iters=50 the room, apartment and corridor map as well or
-            # better than 12 without it (the corridor alone at 8 lost 2-5 % of Acc / Comp)
-            return cls(n_stratified=8, n_surface=8)
+            # 8 stratified samples: -4.6 % one-core CPU on the 7x6x3 m room, but the corridor
+            # lost 2-5 % of Acc / Comp and bench/fusion.py's global Comp 1.112 -> 1.169 cm
+            return cls(n_stratified=12, n_surface=8)
         return cls()
 
 
@@ -134,9 +133,9 @@ class MappingConfig:
     def for_preset(cls, name: str) -> MappingConfig:
         if name == "cpu":
             # one end-of-run render (renders/, PSNR): each costs ~35 mapping iterations at 320x240
-            # final_iters: 100 gave bench/fusion.py global Comp 1.152 -> 1.117 cm, merge 1.119
-            # -> 1.088 at +15-22 % of a 150-frame daemon's CPU; 50 (~3-4 CPU s) made the demo's
-            # own meshes better than 100 and keeps one core at 4 frames a second
+            # final_iters: bench/fusion.py global Comp 1.152 -> 1.112 cm (50) / 1.117 (100),
+            # merge 1.119 -> 1.095 / 1.088; 50 costs ~3-5 CPU s an agent, and made the demo's
+            # own meshes better than 100
             return cls(
                 iters=10,
                 first_iters=100,
