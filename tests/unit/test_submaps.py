@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from data_fixtures import down_pose
+from pipeline_fixtures import two_box_pipeline
 
 from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
@@ -142,23 +143,9 @@ def test_submap_cap_warns_once_and_stops_adding(caplog, one_thread):
 
 
 def _local_pipe(local: bool) -> Pipeline:
-    cfg = load_config(
-        "cpu",
-        overrides=[
-            "mapping.rays=64",
-            f"mapping.train_local={'true' if local else 'false'}",
-            "mapping.max_iters_factor=1",
-        ],
+    return two_box_pipeline(
+        f"mapping.train_local={'true' if local else 'false'}", "mapping.max_iters_factor=1"
     )
-    pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
-    pipe.chain.add(box_from_list([-1.0, -1.0, -0.3, 1.0, 1.0, 1.5]))
-    pipe.chain.add(box_from_list([3.0, -1.0, -0.3, 5.0, 1.0, 1.5]))
-    depth = np.full((30, 40), 1.0, np.float32)
-    rgb = np.full((30, 40, 3), 128, np.uint8)
-    for i, x in enumerate([0.0, 0.3, 4.0, 4.3]):  # two keyframes over each box
-        T = down_pose(x, 0, 1)
-        pipe.store.add(i, Frame(i, i / 30, rgb, depth, T), T)
-    return pipe
 
 
 def test_local_mapping_trains_only_the_submaps_the_frame_sees(one_thread):
