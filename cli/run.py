@@ -93,12 +93,13 @@ def run(
     from mcnd.agent.checkpoint import ResumeWriter, load_resume, restoring
     from mcnd.agent.pipeline import Pipeline, make_pose_source, setup_torch
     from mcnd.data.frames import SkipCount, usable_frames
+    from mcnd.fileio import make_dirs
 
     if threads is not None:
         setup_torch(threads, where="--threads")
     else:
         setup_torch(cfg.mapping.threads)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
     save_config(cfg, out / "config.toml")
     source = make_pose_source(cfg, seq.intrinsics, gt_poses)
     pipe = Pipeline.from_config(cfg, seq.intrinsics, source)

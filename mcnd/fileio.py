@@ -23,7 +23,7 @@ def write_atomic_with(path: str | Path, write: Callable[[BinaryIO], object]) -> 
     memory. If write raises, path is left as it was. The file's mode is what open() would
     give it (0o666 less the umask), not mkstemp's 0o600."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs(path.parent)
     fd, tmp = _new_tmp(path)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -49,6 +49,29 @@ def _new_tmp(path: Path) -> tuple[int, str]:
             return os.open(tmp, flags, 0o666), tmp
         except FileExistsError:
             continue
+
+
+def make_dirs(folder: str | Path) -> Path:
+    """mkdir -p that lasts: each folder it creates (parents first) is fsynced into its
+    parent, so that a new run folder's own entry survives a power cut, not only the files
+    written into it. A folder that exists already costs one stat and no fsync. As
+    Path.mkdir(parents=True, exist_ok=True): a file in the way raises."""
+    folder = Path(folder)
+    missing = []
+    p = folder
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    if not missing and not folder.is_dir():
+        raise FileExistsError(errno.EEXIST, "not a folder", str(folder))
+    for d in reversed(missing):  # a file in the way: mkdir raises NotADirectoryError
+        try:
+            d.mkdir()
+        except FileExistsError:
+            if not d.is_dir():
+                raise
+        fsync_dir(d.parent)
+    return folder
 
 
 def fsync_dir(folder: str | Path) -> None:

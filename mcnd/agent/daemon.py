@@ -71,6 +71,7 @@ from mcnd.agent.checkpoint import (
 from mcnd.agent.memprobe import MemoryProbe
 from mcnd.collab.endgame import EndGame
 from mcnd.data.frames import usable_frames
+from mcnd.fileio import make_dirs
 from mcnd.net.inbox import Inbox, MiB
 from mcnd.net.links import Links, write_json_atomic
 from mcnd.net.peers import PeerEvent, Peers
@@ -379,8 +380,7 @@ class Daemon:
     # ------------------------------------------------------------------ run
     def run(self) -> int:
         """Run to the end (or a stop signal); the process exit code."""
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "peers").mkdir(exist_ok=True)
+        make_dirs(self.run_dir / "peers")
         k = self.keys
         self._handles.append(
             self.transport.subscribe(k.inbox_pattern(self.swarm, self.agent), self._on_sample)
@@ -1672,7 +1672,7 @@ def run_agent(
     sequence = WithoutGroundTruth(sequence)  # GT is for scoring afterwards, never for SLAM
     overrides = parse_peer_budgets(net.peer_budgets)
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(run_dir)
     save_config(cfg, run_dir / "config.toml")
 
     # before the threads (SLAM, net, loops, zenoh's, torch's) and their arenas exist

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mcnd.errors import InputError
+from mcnd.fileio import make_dirs
 from mcnd.net.links import format_bytes, write_json_atomic
 
 
@@ -98,7 +99,7 @@ def launch_agents(
         raise InputError("--agents", "need at least one agent")
     dirs = agent_data_dirs(data, n)
     run = Path(run)
-    run.mkdir(parents=True, exist_ok=True)
+    make_dirs(run)
     ports = free_tcp_ports(n, host)
     endpoints = {k: f"{scheme}/{host}:{ports[k - 1]}" for k in range(1, n + 1)}
     write_json_atomic(run / "endpoints.json", {str(k): ep for k, ep in endpoints.items()})
@@ -113,7 +114,7 @@ def launch_agents(
         if per_agent_args is not None:
             cmd += per_agent_args(k)
         run_dir = run / f"agent{k}"
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_dirs(run_dir)
         (run_dir / "status.json").unlink(missing_ok=True)
         procs.append(AgentProc(k, cmd, run_dir, run_dir / "daemon.log"))
     for p in procs:

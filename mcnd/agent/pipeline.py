@@ -26,6 +26,7 @@ from mcnd.field.bounds import (
     uncovered,
 )
 from mcnd.field.hybrid import SubmapChain, make_field
+from mcnd.fileio import make_dirs
 from mcnd.geometry.se3 import rotation_angle_deg
 from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
 from mcnd.mapping.keyframes import KeyframeStore
@@ -766,7 +767,7 @@ class Pipeline:
         from mcnd.eval.trajectory import write_tum
 
         run_dir = Path(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_dirs(run_dir)
         self.write_checkpoint(run_dir / "checkpoint")
         traj = self.pose_source.trajectory()
         write_tum(run_dir / "traj.txt", traj, self._stamps[: len(traj)])

@@ -40,7 +40,7 @@ def _check(events, path):
 
 
 def test_write_atomic_fsyncs_the_folder_after_the_rename(tmp_path, syncs):
-    path = tmp_path / "sub" / "state.json"
+    path = tmp_path / "state.json"
     fileio.write_atomic(path, b"{}")
     assert path.read_bytes() == b"{}"
     _check(syncs, path)
@@ -71,3 +71,26 @@ def test_write_ply_is_atomic_with_the_umask_mode(tmp_path, syncs):
     _check(syncs, path)
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o644  # as open() gives, not mkstemp's 600
     assert os.listdir(tmp_path) == ["mesh.ply"]
+
+
+def test_make_dirs_fsyncs_each_new_folder_into_its_parent(tmp_path, syncs):
+    new = tmp_path / "runs" / "r1" / "agent1"
+    assert fileio.make_dirs(new) == new and new.is_dir()
+    ino = [os.stat(p).st_ino for p in (tmp_path, tmp_path / "runs", tmp_path / "runs" / "r1")]
+    assert syncs == [("dir", i) for i in ino]  # parents first, each into its own parent
+    syncs.clear()
+    fileio.make_dirs(new)  # there already: no fsync
+    assert syncs == []
+    (tmp_path / "f").write_bytes(b"")
+    with pytest.raises(FileExistsError):
+        fileio.make_dirs(tmp_path / "f")
+    with pytest.raises(NotADirectoryError):
+        fileio.make_dirs(tmp_path / "f" / "sub")
+
+
+def test_the_first_write_into_a_new_run_folder_makes_the_folder_durable(tmp_path, syncs):
+    path = tmp_path / "run" / "state.json"
+    fileio.write_atomic(path, b"{}")
+    # the new folder into tmp_path, then the file, its rename, its folder
+    assert syncs[0] == ("dir", os.stat(tmp_path).st_ino)
+    _check(syncs[1:], path)
