@@ -114,7 +114,7 @@ class MappingConfig:
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     heap_trim_every: int = 25  # frames between glibc malloc_trim calls (free heap to the OS; 0 off)
-    malloc_arena_max: int = 0  # daemon: most glibc malloc arenas (mallopt M_ARENA_MAX; 0 glibc's)
+    malloc_arena_max: int = 2  # daemon: most glibc malloc arenas (M_ARENA_MAX; 0: glibc's 8/core)
     malloc_mmap_threshold_kb: int = 0  # daemon: mmap blocks this big (M_MMAP_THRESHOLD; 0 glibc's)
     malloc_trim_threshold_kb: int = 0  # daemon: free heap top kept (M_TRIM_THRESHOLD; 0 glibc's)
     numpy_hugepages: bool = True  # daemon: false stops numpy madvising arrays >= 4 MB to THP

@@ -78,15 +78,21 @@ ctypes.CDLL(None).malloc_stats()  # per arena, to stderr
 """
 
 
-@pytest.mark.parametrize("arena_max", [0, 1])
+@pytest.mark.parametrize("arena_max", [0, 1, "default"])
 def test_tune_malloc_bounds_the_threads_arenas(arena_max):
     """mallopt(M_ARENA_MAX) at the start: threads allocating share at most that many arenas
-    (glibc gives each new thread its own otherwise, each keeping its freed heap)."""
+    (glibc gives each new thread its own otherwise, each keeping its freed heap). "default":
+    every preset's mapping.malloc_arena_max, 2: the main arena and one more (issue #11 soak)."""
     import subprocess
     import sys
     from pathlib import Path
 
     from mcnd.agent.malloc import tune_malloc
+    from mcnd.config import PRESETS, make_config
+
+    if arena_max == "default":
+        assert {make_config(k).mapping.malloc_arena_max for k in PRESETS} == {2}
+        arena_max = 2
 
     assert tune_malloc() == {}  # nothing asked: nothing set
     with pytest.raises(ValueError):
@@ -100,7 +106,7 @@ def test_tune_malloc_bounds_the_threads_arenas(arena_max):
     if arenas == 0:
         pytest.skip("no glibc malloc_stats here")
     if arena_max:
-        assert p.stdout.strip() == "{-8: 1}" and arenas == 1, p.stderr
+        assert p.stdout.strip() == f"{{-8: {arena_max}}}" and arenas == arena_max, p.stderr
     else:
         assert p.stdout.strip() == "{}" and arenas >= 3, p.stderr
 
