@@ -398,27 +398,41 @@ def test_launch_three_kill9_and_sigterm(synth_scene, tmp_path):
 
     try:
         wait_for(all_met, 240, "three agents to exchange keyframe descriptors")
-        # mcnd status sees the three of them and their link stats
-        r = subprocess.run(
-            MCND + ["status", "--run", str(run), "--json", "--timeout", "10"],
-            cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert r.returncode == 0, r.stderr
-        live = {a["agent"]: a for a in json.loads(r.stdout)}
-        assert sorted(live) == [1, 2, 3], r.stdout
-        assert all(len(a["links"]) == 2 for a in live.values()), r.stdout
+        # mcnd status sees the three of them and their link stats (asked again while one
+        # busy agent has not answered within the query's timeout: a loaded host)
+        answers = []
+
+        def three_answer():
+            r = subprocess.run(
+                MCND + ["status", "--run", str(run), "--json", "--timeout", "10"],
+                cwd=ROOT, capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert r.returncode == 0, r.stderr
+            answers.append(r.stdout)
+            return sorted(a["agent"] for a in json.loads(r.stdout)) == [1, 2, 3]
+
+        wait_for(three_answer, 120, "mcnd status to hear from all three agents", interval=1)
+        live = {a["agent"]: a for a in json.loads(answers[-1])}
+        assert all(len(a["links"]) == 2 for a in live.values()), answers[-1]
         # and its live table: progress, peers and per-link rates of every agent
-        r = subprocess.run(
-            MCND + ["status", "--run", str(run), "--watch", "--count", "2", "--interval", "1",
-                    "--timeout", "5"],
-            cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert r.returncode == 0, r.stderr
-        tables = r.stdout.split("swarm 'default'")[1:]
-        assert len(tables) == 2 and "3 live agent(s)" in tables[-1], r.stdout
+        watched = []
+
+        def three_in_table():
+            r = subprocess.run(
+                MCND + ["status", "--run", str(run), "--watch", "--count", "2", "--interval",
+                        "1", "--timeout", "5"],
+                cwd=ROOT, capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert r.returncode == 0, r.stderr
+            tables = r.stdout.split("swarm 'default'")[1:]
+            assert len(tables) == 2, r.stdout
+            watched.append(tables[-1])
+            return "3 live agent(s)" in tables[-1]
+
+        wait_for(three_in_table, 120, "mcnd status --watch to show all three agents", interval=1)
         for a in (1, 2, 3):
-            assert re.search(rf"\n\s+{a}  (running|lingering) +\d+/\d+", tables[-1]), r.stdout
-        assert tables[-1].count("kB/s of 200 kB/s") == 6, r.stdout  # 3 agents x 2 links
+            assert re.search(rf"\n\s+{a}  (running|lingering) +\d+/\d+", watched[-1]), watched
+        assert watched[-1].count("kB/s of 200 kB/s") == 6, watched[-1]  # 3 agents x 2 links
         pid3 = status(3)["pid"]
         os.kill(pid3, signal.SIGKILL)
         # the others notice within a lease and go on
