@@ -291,6 +291,7 @@ class FusionConfig:
     global_mesh_keep_m: float = 0.05  # global mesh: drop vertices this far off all observed surface
     global_mesh_peer_views: int = 80  # global mesh: a peer's keyframes rendered for what it saw
     global_mesh_peer_step: int = 1  # global mesh: those views cast every n-th grid pixel; 1 all
+    global_mesh_carve_m: float = 0.05  # global mesh: peer surface own depth saw past (m); 0 off
     send_min_change: float = 0.02  # a weight row goes to a peer once it moved more than this
     send_min_change_outside: float = 0.5  # the same off the overlap (new surfaces), until SLAM ends
     send_full_step: float = 0.015625  # 1st snapshot: tables fp16 on this step (0: exact)

@@ -217,6 +217,7 @@ class Daemon:
         global_mesh_keep_m: float = 0.05,
         global_mesh_peer_views: int = 80,
         global_mesh_peer_step: int = 1,
+        global_mesh_carve_m: float = 0.0,
         view: Any = None,
         resume_every_s: float = 0.0,
         resume_max_share: float = 0.0,
@@ -268,6 +269,7 @@ class Daemon:
         self.global_mesh_keep_m = global_mesh_keep_m  # floaters: off every observed surface
         self.global_mesh_peer_views = global_mesh_peer_views  # a peer's keyframes rendered
         self.global_mesh_peer_step = global_mesh_peer_step  # on every n-th store-grid pixel
+        self.global_mesh_carve_m = global_mesh_carve_m  # peers' surface own depth saw past
         self.queries_refused = 0
         self.resume_dir = self.run_dir / "resume"
         self.resume = ResumeWriter(
@@ -943,7 +945,13 @@ class Daemon:
         The peers' depth never crossed the network: what a peer saw is the first surface
         of its field along the rays of its keyframes (Fusion.rendered_views)."""
         from mcnd.collab.distill import FrameQuery
-        from mcnd.collab.globalmap import AgentView, blended_mesh, observed_support
+        from mcnd.collab.globalmap import (
+            AgentView,
+            blended_mesh,
+            free_space_votes,
+            observed_support,
+        )
+        from mcnd.collab.merge import grid_K
         from mcnd.collab.region import DepthViews
 
         if self.global_mesh_voxel_m <= 0 or self.fusion is None:
@@ -999,16 +1007,29 @@ class Daemon:
         if len(parts) < 2:
             return
         pts, views = observed_support(parts)
+        carved = 0
+        if self.global_mesh_carve_m > 0:
+            # a peer's field can hold floaters in front of what it saw; its rendered depth
+            # stops on them, so they would count as observed surface and stay in the mesh.
+            # Where the own sensor's rays went past such a point, it is free space: not kept.
+            n_own = int((own_depth > 0).sum())  # observed_support: own points come first
+            free = free_space_votes(
+                pts[n_own:], own_c2w, own_depth, grid_K(fu.K, st), self.global_mesh_carve_m
+            )
+            carved = int((free > 0).sum())
+            pts = np.concatenate([pts[:n_own], pts[n_own:][free == 0]])
         mesh = blended_mesh(
             parts, pts, views, self.global_mesh_voxel_m, fu.truncation_m,
             keep_near_m=self.global_mesh_keep_m,
         )  # fmt: skip
         mesh.write_ply(self.run_dir / "global_mesh.ply")
         log.info(
-            "agent %d: global_mesh.ply from agents %s, %d vertices",
+            "agent %d: global_mesh.ply from agents %s, %d vertices (%d peer surface points"
+            " carved by own depth)",
             self.agent,
             [q.agent for q in parts],
             len(mesh.vertices),
+            carved,
         )
 
     # ------------------------------------------------------------------ net
@@ -1754,6 +1775,7 @@ def run_agent(
             global_mesh_keep_m=fc.global_mesh_keep_m,
             global_mesh_peer_views=fc.global_mesh_peer_views,
             global_mesh_peer_step=fc.global_mesh_peer_step,
+            global_mesh_carve_m=fc.global_mesh_carve_m,
             view=_open_view(view, ag.agent_id, net.swarm),
             resume_every_s=ag.resume_every_s,
             resume_max_share=ag.resume_max_share,

@@ -217,6 +217,36 @@ def observed_support(parts: list[AgentView], dtype=torch.float32):
     return pts, views
 
 
+def free_space_votes(
+    points: np.ndarray, c2w: np.ndarray, depth: np.ndarray, K: np.ndarray, margin_m: float
+) -> np.ndarray:
+    """(N,) int: how many of the views c2w (M, 4, 4), with their depth (M, h, w) on the
+    pixel grid of camera K (3, 3) (0 = no depth), saw through each point (N, 3): the point
+    projects into the view, in front of the camera, and the view's depth at its pixel is
+    more than margin_m beyond it (the view's ray passed the point and ended farther on,
+    so the point is free space to that sensor)."""
+    votes = np.zeros(len(points), np.int64)
+    if not len(points) or not len(c2w):
+        return votes
+    M, h, w = depth.shape
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64)).astype(np.float32)
+    p = np.asarray(points, np.float32)
+    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    for m in range(M):
+        q = p @ w2c[m, :3, :3].T + w2c[m, :3, 3]
+        z = q[:, 2]
+        ok = z > 1e-3
+        zs = np.where(ok, z, 1.0)
+        u = np.rint(fx * q[:, 0] / zs + cx)
+        v = np.rint(fy * q[:, 1] / zs + cy)
+        ok &= (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        ui = np.clip(u, 0, w - 1).astype(np.int64)
+        vi = np.clip(v, 0, h - 1).astype(np.int64)
+        d = depth[m][vi, ui]
+        votes += ok & (d > 0) & (z < d - margin_m)
+    return votes
+
+
 def blended_mesh(
     parts: list[AgentView],
     points: np.ndarray,

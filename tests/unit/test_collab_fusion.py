@@ -493,3 +493,90 @@ def test_dropping_the_distillation_optimiser_frees_its_moments():
     fusion.set_peer_weights(2, peer.state(), 2)
     assert fusion.run_round(2, own, None, store, np.eye(4), np.eye(4)).result is not None
     assert fusion._opt[1].calls == 3  # a fresh Adam: this round's steps only
+
+
+def test_free_space_votes_count_views_that_saw_past_a_point():
+    """A view saw through a point when its depth at the point's pixel ends beyond it by more
+    than the margin; a point on or behind the observed surface, outside the image, or at a
+    pixel without depth gets no vote from it."""
+    from mcnd.collab.globalmap import free_space_votes
+
+    cams = np.stack([_look_down(0, 0, 1.0), _look_down(0.1, 0, 1.0)])
+    depth = np.ones((2, 60, 80), np.float32)  # both saw the floor 1 m below
+    depth[1, :, :40] = 0.0  # the second has no depth on its left half (x < 0.1)
+    pts = np.array(
+        [
+            [0.15, 0.0, 0.5],  # free space, seen past by both
+            [0.0, 0.0, 0.5],  # free space; the second has no depth there
+            [0.15, 0.0, 0.0],  # on the floor
+            [0.15, 0.0, 0.03],  # 3 cm in front of the floor: within a 5 cm margin
+            [0.15, 0.0, -0.3],  # behind the floor
+            [5.0, 0.0, 0.5],  # outside both images
+        ]
+    )
+    votes = free_space_votes(pts, cams, depth, K, 0.05)
+    assert votes.tolist() == [2, 1, 0, 0, 0, 0]
+    assert free_space_votes(pts, cams, depth, K, 0.02).tolist() == [2, 1, 0, 2, 0, 0]
+    assert free_space_votes(pts, cams, depth, K, 0.6).tolist() == [0] * 6
+
+
+def test_carving_drops_a_peers_floater_that_own_depth_saw_through():
+    """Agent 2's field holds a ball above the floor, and its rendered depth stops on it, so
+    the ball is 'observed' surface for the keep rule; agent 1's sensor saw the floor
+    through that space (its field, barely trained up there, does not cancel the ball in
+    the blend). Support points its depth saw past (free_space_votes) go, and with
+    them the ball; the floor stays."""
+    from mcnd.collab.globalmap import blended_mesh, free_space_votes
+    from mcnd.collab.region import DepthViews
+    from mcnd.field.hybrid import FieldOutput
+    from mcnd.mesh.extract import ViewSet
+
+    def field(x, with_color=True, color_mask=None, ball=False):
+        s = torch.clamp(x[:, 2] / TRUNC, -1, 1)
+        if ball:
+            s = torch.minimum(s, ((x - torch.tensor([0.1, 0.0, 0.4])).norm(dim=1) - 0.1) / TRUNC)
+        else:  # far above its floor agent 1's field is barely trained: small, positive
+            s = torch.where(x[:, 2] > 0.15, torch.full_like(s, 0.1), s)
+        return FieldOutput(s.clamp(-1, 1), torch.full((len(x), 3), 0.5) if with_color else None)
+
+    c2w = np.stack([_look_down(0.0, 0, 1.0), _look_down(0.2, 0, 1.0)])
+    floor = np.ones((60, 80), np.float32)
+    # agent 2's first surface along its rays: the ball's top where it is in the way
+    o = c2w[1, :3, 3]
+    v, u = np.mgrid[0:60, 0:80]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    dirs = rays @ c2w[1, :3, :3].T
+    c, r = np.array([0.1, 0.0, 0.4]), 0.1
+    oc = o - c
+    b = (dirs * oc).sum(-1)
+    a = (dirs * dirs).sum(-1)
+    disc = b * b - a * ((oc * oc).sum() - r * r)
+    t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    rendered = np.minimum(floor, t).astype(np.float32)  # z-depth (camera z = 1 rays)
+    assert (rendered < 0.9).sum() > 50  # the ball is in agent 2's view
+    # agent 2 looked from there 4 times: its blend weight there outweighs agent 1's
+    c2w = np.concatenate([c2w[:1], np.repeat(c2w[1:], 4, 0)])
+    depth = np.stack([floor] + [rendered] * 4)
+    parts = [
+        AgentView(1, field, c2w[:1], K, 80, 60, 0.1, 3.0, DepthViews(depth[:1], 1, 0, TRUNC)),
+        AgentView(2, lambda x, with_color=True, color_mask=None: field(x, with_color, ball=True),
+                  c2w[1:], K, 80, 60, 0.1, 3.0, DepthViews(depth[1:], 1, 0, TRUNC)),
+    ]  # fmt: skip
+    own = backproject_depths(depth[:1], c2w[:1], K)[0]
+    peer = backproject_depths(depth[1:], c2w[1:], K)[0]
+    views = ViewSet(
+        torch.tensor(K, dtype=torch.float32),
+        torch.tensor(np.linalg.inv(c2w), dtype=torch.float32),
+        torch.from_numpy(depth),
+        1,
+        0,
+    )
+    free = free_space_votes(peer, c2w[:1], depth[:1], K, 0.05)
+    assert (free > 0).sum() > 50
+    kept = np.concatenate([own, peer[free == 0]])
+    every = blended_mesh(parts, np.concatenate([own, peer]), views, 0.04, TRUNC, keep_near_m=0.05)
+    carved = blended_mesh(parts, kept, views, 0.04, TRUNC, keep_near_m=0.05)
+    assert (every.vertices[:, 2] > 0.2).sum() > 20  # uncarved: the ball is meshed
+    assert (carved.vertices[:, 2] > 0.2).sum() == 0  # carved: gone
+    n_floor = lambda m: (np.abs(m.vertices[:, 2]) <= 0.05).sum()  # noqa: E731
+    assert n_floor(carved) >= 0.95 * n_floor(every)
