@@ -943,7 +943,11 @@ class Daemon:
         """global_mesh.ply: the own field where this agent observed, the registered peers'
         fields (from the weights received) where they did, blended, in the global frame.
         The peers' depth never crossed the network: what a peer saw is the first surface
-        of its field along the rays of its keyframes (Fusion.rendered_views)."""
+        of its field along the rays of its keyframes (Fusion.rendered_views), less the
+        points the own sensor saw through (global_mesh_carve_m: floaters of the peer's
+        field, on which its rendered rays stop). Measured (bench/fusion.py, the same run
+        folder offline): Comp 1.108 -> 1.098 cm, Acc 0.894 -> 0.886; the peer's real depth
+        (`mcnd merge`) gives 1.086 / 0.850."""
         from mcnd.collab.distill import FrameQuery
         from mcnd.collab.globalmap import (
             AgentView,
