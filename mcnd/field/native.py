@@ -71,17 +71,20 @@ def _cpu_id() -> str:
     return platform.machine() + platform.processor()
 
 
-def build(out_dir: Path | None = None) -> Path:
-    """Compile native.c (if not cached) and return the shared object's path.
+def build(out_dir: Path | None = None, source: Path | None = None) -> Path:
+    """Compile native.c, or another plain C file `source` (if not cached), and return the
+    shared object's path (named after the source, keyed by its hash).
 
     Raises RuntimeError when no compiler is found or compilation fails."""
+    source = _SOURCE if source is None else Path(source)
+    stem = "mcnd_native" if source == _SOURCE else f"mcnd_{source.stem}"
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         raise RuntimeError("no C compiler (cc / gcc) on PATH")
-    src = _SOURCE.read_bytes()
+    src = source.read_bytes()
     key = hashlib.sha256(src + " ".join([cc, *_FLAGS, _cpu_id()]).encode()).hexdigest()[:16]
     out_dir = Path(out_dir) if out_dir is not None else cache_dir()
-    so = out_dir / f"mcnd_native_{key}.so"
+    so = out_dir / f"{stem}_{key}.so"
     if so.exists():
         return so
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -90,12 +93,12 @@ def build(out_dir: Path | None = None) -> Path:
     try:
         try:
             r = subprocess.run(
-                [cc, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True
+                [cc, *_FLAGS, str(source), "-o", tmp, "-lm"], capture_output=True, text=True
             )
         except OSError as e:
             raise RuntimeError(f"cannot run the C compiler {cc}: {e}") from e
         if r.returncode != 0:
-            raise RuntimeError(f"{cc} failed on {_SOURCE.name}: {r.stderr.strip()[:500]}")
+            raise RuntimeError(f"{cc} failed on {source.name}: {r.stderr.strip()[:500]}")
         os.replace(tmp, so)
     finally:
         if os.path.exists(tmp):

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from mcnd.geometry import se3
+from mcnd.tracking import native_ba
 
 MIN_Z = 1e-2  # inverse depth bounds: 100 m .. 5 cm
 MAX_Z = 20.0
@@ -232,9 +233,25 @@ def linearise(
         Eb = torch.zeros(uniq.numel(), M, 6, dtype=dt, device=dev)
     cost = 0.0
     step = max(1, chunk_points // max(M, 1))
+    lib = native_ba.usable(G, z, rays, edges.target, edges.weight)
     for a in range(0, E, step):
         b = min(E, a + step)
         ic, jc = ii[a:b], jj[a:b]
+        if lib is not None:  # the same sums from C, a pass a point (native_ba.c)
+            Gji = G[jc] @ se3.inv(G[ic])
+            Ad = se3.adjoint(Gji)
+            Hjj, vj, c, Cze, wze, Ej = native_ba.flow(
+                lib, Gji, z[ic], rays, edges.target[a:b], edges.weight[a:b], cam, huber_px,
+                with_depth,
+            )  # fmt: skip
+            cost += float(c.sum())
+            _assemble(B, v, ic, jc, Hjj, vj, Ad)
+            if with_depth:
+                Cz.index_add_(0, ic, Cze)
+                wz.index_add_(0, ic, wze)
+                Eb.index_add_(0, inv[a:b], -(Ej @ Ad))  # Ji = -Jj Ad
+                Eb.index_add_(0, inv[E + a : E + b], Ej)
+            continue
         P = project(G, z, rays, cam, ic, jc, depth_jacobian=with_depth)
         r = edges.target[a:b] - P.uv
         w = residual_weights(r, edges.weight[a:b], P.valid, huber_px)  # (e, M)
@@ -435,8 +452,33 @@ def pose_terms(
     mags = []
     z, rays = term.z.to(G.dtype), term.rays.to(G.dtype)
     step = max(1, chunk_points // max(n, 1))
+    lib = native_ba.usable(G)
     for a in range(0, E, step):
         ii, jj = term.ii[a : a + step], term.jj[a : a + step]
+        if lib is not None:  # the same sums from C, a pass a point (native_ba.c)
+            Gji = G[jj] @ se3.inv(G[ii])
+            Ad = se3.adjoint(Gji)
+            for t, out in ((photo, out_p), (geo, out_g)):
+                if t is None:
+                    continue
+                zt, rt = t.z.to(G.dtype)[ii], t.rays.to(G.dtype)
+                if t is photo:
+                    H, g, c = native_ba.photo(
+                        lib, Gji, zt, rt, t.ref[ii], t.valid[ii], t.images, jj, t.height,
+                        t.width, cam, t.weight, t.huber,
+                    )  # fmt: skip
+                else:
+                    H, g, c, m = native_ba.geo(
+                        lib, Gji, zt, rt, t.valid[ii], t.depth, jj, t.height, t.width, cam, t
+                    )
+                    mags.append(m)
+                Bt = torch.zeros(N, N, 6, 6, dtype=G.dtype)
+                vt = torch.zeros(N, 6, dtype=G.dtype)
+                _assemble(Bt, vt, ii, jj, H, g, Ad)
+                out.B += Bt.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+                out.v += vt.reshape(-1)
+                out.cost += float(c.sum())
+            continue
         P = project(G, z, rays, cam, ii, jj, depth_jacobian=False)
         if out_p is not None:
             B, v, c = photometric_normal_equations(G, cam, replace(photo, ii=ii, jj=jj), P)
