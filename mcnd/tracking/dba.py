@@ -320,8 +320,11 @@ def solve(
         rhs = rhs6.reshape(-1)
         # S -= E C^-1 E^T: blocks sharing a source keyframe couple their poses;
         # one (6k x M) @ (M x 6k) product per source keyframe with k blocks
-        S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).clone()
-        for src in torch.unique(bs).tolist():
+        S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).contiguous()  # a copy
+        lib = native_ba.usable(F, Eb, S4)
+        if lib is not None:  # the same products, a pass a block pair (native_ba.c)
+            native_ba.schur(lib, F, Eb, bs, bp, S4)
+        for src in torch.unique(bs).tolist() if lib is None else []:
             idx = (bs == src).nonzero()[:, 0]
             k = idx.numel()
             Fm = F[idx].permute(1, 0, 2).reshape(M, 6 * k)

@@ -199,3 +199,24 @@ void mcnd_ba_geo(const double *Gji, int64_t E, int64_t P, const double *z, const
         cost[e] = c;
     }
 }
+
+/* The Schur complement's pose-pose update (dba.solve): for every two coupling blocks b, c of
+ * the same source keyframe (bs[b] == bs[c]), S4[bp[b], bp[c]] -= F_b^T E_c over the M
+ * depths; F, Eb: (nb, M, 6); S4: (N, N, 6, 6), updated in place. */
+void mcnd_ba_schur(const double *F, const double *Eb, int64_t nb, int64_t M, const int64_t *bs,
+                   const int64_t *bp, int64_t N, double *S4) {
+    for (int64_t b = 0; b < nb; b++) {
+        for (int64_t c = 0; c < nb; c++) {
+            if (bs[b] != bs[c]) continue;
+            double acc[36] = {0};
+            const double *Fb = F + b * M * 6, *Ec = Eb + c * M * 6;
+            for (int64_t m = 0; m < M; m++) {
+                const double *f = Fb + 6 * m, *e = Ec + 6 * m;
+                for (int i = 0; i < 6; i++)
+                    for (int j = 0; j < 6; j++) acc[6 * i + j] += f[i] * e[j];
+            }
+            double *S = S4 + (bp[b] * N + bp[c]) * 36;
+            for (int k = 0; k < 36; k++) S[k] -= acc[k];
+        }
+    }
+}

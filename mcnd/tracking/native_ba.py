@@ -31,6 +31,7 @@ _SIGNATURES = {
         *[_P, _I, _I, _P, _P, _P, _P, _I, _P, _I, _I, _P],
         *[_D, _D, _D, _D, _P, _P, _P, _P, _P],
     ],
+    "mcnd_ba_schur": [_P, _P, _I, _I, _P, _P, _I, _P],
 }
 
 
@@ -127,3 +128,14 @@ def geo(lib, Gji, z, rays, valid, depth, jj, height: int, width: int, cam, term)
         float(term.max_grad), p(H), p(g), p(cost), p(mag), p(ok),
     )  # fmt: skip
     return H, g, cost, mag[ok.bool()]
+
+
+def schur(lib, F, Eb, bs, bp, S4) -> None:
+    """S4 (N, N, 6, 6) float64 contiguous, in place: S4[bp[b], bp[c]] -= F_b^T Eb_c for the
+    coupling blocks b, c (F, Eb: (nb, M, 6)) of the same source keyframe (bs[b] == bs[c])."""
+    F, Eb = _c(F, torch.float64), _c(Eb, torch.float64)
+    bs, bp = _c(bs, torch.int64), _c(bp, torch.int64)
+    assert S4.is_contiguous() and S4.dtype == torch.float64
+    nb, M = F.shape[0], F.shape[1]
+    p = lambda t: t.data_ptr()  # noqa: E731
+    lib.mcnd_ba_schur(p(F), p(Eb), nb, M, p(bs), p(bp), S4.shape[0], p(S4))

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mcnd.geometry import se3
-from mcnd.tracking import dba
+from mcnd.tracking import dba, native_ba
 from mcnd.tracking.flow import DenseFlow
 
 CAM = dba.Camera(250.0, 250.0, 159.5, 119.5)
@@ -342,10 +342,9 @@ def test_depth_term_reports_its_residual_sigma_and_noisier_depth_weighs_less(ren
     assert dba.noise_scale(0.001, 0.006) == pytest.approx(10.0)
 
 
-def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
-    """The photometric and depth terms summed over edge chunks (the global BA's bounded
-    memory) give the one-chunk pose block, gradient, cost and depth sigma, whether the two
-    terms share their points (one projection a chunk) or not."""
+def _rendered_terms(rendered):
+    """A photometric and a depth term over the rendered frames' points every 6 px, their
+    edges both ways, and the poses with frame 1 moved: (cam, photo, geo, G, points)."""
     from mcnd.tracking.flow import photometric_image
 
     intr, frames = rendered
@@ -375,6 +374,17 @@ def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered):
     geo = dba.GeoTerm(depth, intr.height, intr.width, rays, z, valid, ii, jj, weight=1.0)
     G = torch.tensor(np.stack([np.linalg.inv(f.pose) for f in frames]))
     G[1] = se3.exp(torch.tensor([0.01, -0.005, 0.004, 0.003, -0.002, 0.004]))[0].double() @ G[1]
+    return cam, photo, geo, G, px
+
+
+def test_pose_terms_in_edge_chunks_equal_one_chunk(rendered, monkeypatch):
+    """The photometric and depth terms summed over edge chunks (the global BA's bounded
+    memory) give the one-chunk pose block, gradient, cost and depth sigma, whether the two
+    terms share their points (one projection a chunk) or not (torch code: the C kernels
+    are compared with it in test_native_kernels_equal_the_torch_terms)."""
+    monkeypatch.setattr(native_ba, "usable", lambda *t: None)
+    cam, photo, geo, G, px = _rendered_terms(rendered)
+    rays = photo.rays
     n = len(px)
     own_rays = replace(geo, rays=rays.clone())  # not the photometric term's points
     for g in (geo, own_rays):
@@ -421,3 +431,51 @@ def test_sample_bilinear_reads_each_frames_planes():
             ) * ay
             assert torch.allclose(s[:, e, p].double(), want, atol=1e-6)
             assert float(low[e, p]) == float(nb[0].min())
+
+
+def _native_or_skip():
+    if native_ba.kernels() is None:
+        pytest.skip("no C compiler: the BA's C kernels are not built")
+
+
+def test_native_kernels_equal_the_torch_linearisation(monkeypatch):
+    """linearise by the C kernels (native_ba.c) gives the torch code's system up to float
+    rounding, with and without the depth block; points behind or at the camera (invalid)
+    and Huber-clipped residuals included."""
+    _native_or_skip()
+    G, z, rays, edges, z_prior = _random_problem(N=4, M=40, seed=5)
+    z[:, :3] = 40.0  # 2.5 cm in front of its camera: Z <= 5 cm in the others, invalid
+    edges.target[:, 3:6] += 5.0  # beyond the Huber threshold
+    valid = z > 0.6
+    for with_depth in (True, False):
+        args = (G, z, rays, CAM, edges, z_prior, valid, 0.05, 1.0, with_depth)
+        nat = dba.linearise(*args)
+        with monkeypatch.context() as m:
+            m.setattr(native_ba, "usable", lambda *t: None)
+            ref = dba.linearise(*args)
+        for a, b in ((nat.B, ref.B), (nat.v, ref.v), (nat.C, ref.C), (nat.w, ref.w)):
+            assert torch.allclose(a, b, rtol=1e-10, atol=1e-9)
+        assert nat.Eb.shape == ref.Eb.shape
+        assert torch.allclose(nat.Eb, ref.Eb, rtol=1e-10, atol=1e-9)
+        assert nat.cost == pytest.approx(ref.cost, rel=1e-12)
+        assert not torch.equal(nat.B, torch.zeros_like(nat.B))
+
+
+def test_native_kernels_equal_the_torch_terms(rendered, monkeypatch):
+    """The photometric and depth terms by the C kernels give the torch code's pose block,
+    gradient, cost and depth sigma up to float rounding (shared and separate points)."""
+    _native_or_skip()
+    cam, photo, geo, G, _ = _rendered_terms(rendered)
+    own_rays = replace(geo, rays=photo.rays.clone())
+    for g in (geo, own_rays):
+        nat = dba.pose_terms(G, cam, photo, g)
+        with monkeypatch.context() as m:
+            m.setattr(native_ba, "usable", lambda *t: None)
+            ref = dba.pose_terms(G, cam, photo, g)
+        for t, r in zip(nat, ref, strict=True):
+            assert torch.allclose(t.B, r.B, rtol=1e-10, atol=1e-6)
+            assert torch.allclose(t.v, r.v, rtol=1e-10, atol=1e-6)
+            assert t.cost == pytest.approx(r.cost, rel=1e-10)
+            assert float(t.B.abs().sum()) > 0
+        assert nat[1].mags.numel() == ref[1].mags.numel() > 100
+        assert dba.robust_sigma(nat[1].mags) == pytest.approx(dba.robust_sigma(ref[1].mags))
