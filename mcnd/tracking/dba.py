@@ -384,6 +384,9 @@ def bundle_adjust(
     as in `linearise`; every term is summed over edge chunks of about chunk_points points."""
     cost = float("nan")
     geo_scale = None  # the depth term's weight factor (GeoTerm.sigma_ref_m)
+    if native_ba.usable(G) is None:  # the torch code gathers from stacked planes: stack once
+        photo = photo if photo is None else replace(photo, images=stacked(photo.images))
+        geo = geo if geo is None else replace(geo, depth=stacked(geo.depth))
     for _ in range(iters):
         eq = linearise(
             G,
@@ -523,7 +526,8 @@ class PhotoTerm:
     For an edge (i, j): r = J_j(pi(G_j G_i^-1 X_i)) - I_i(p), over keyframe i's
     sample pixels p with sensor inverse depth. images: (3, N * H * W) float32
     [grey, d/du, d/dv] planes, frames stacked along the pixels (`sample_bilinear`), of
-    frames H x W;
+    frames H x W, or a list of the N frames' (3, H * W) planes (not stacked: the C kernels
+    read each frame where it is; `stacked`);
     rays: (P, 3); z: (N, P) inverse depth (fixed); ref: (N, P) grey at the
     points; valid: (N, P) bool; ii, jj: (E,) edges; weight: scalar weight of
     a squared intensity residual relative to a squared flow pixel; huber: in
@@ -531,7 +535,7 @@ class PhotoTerm:
     elimination of the flow depths is unchanged.
     """
 
-    images: torch.Tensor
+    images: torch.Tensor | list[torch.Tensor]
     height: int
     width: int
     rays: torch.Tensor
@@ -542,6 +546,11 @@ class PhotoTerm:
     jj: torch.Tensor
     weight: float
     huber: float = 10.0
+
+
+def stacked(planes: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+    """(C, N * H * W) planes of N frames from a list of N frames' (C, H * W) (or as given)."""
+    return planes if isinstance(planes, torch.Tensor) else torch.cat(list(planes), 1)
 
 
 def sample_bilinear(
@@ -560,6 +569,7 @@ def sample_bilinear(
     pixel from the border, and the smallest channel-0 value of the four neighbours (E, P;
     None with lowest=False)."""
     H, W = height, width
+    flat = stacked(flat)
     x = uv[..., 0].clamp(0, W - 1.001)
     y = uv[..., 1].clamp(0, H - 1.001)
     x0, y0 = x.floor(), y.floor()
@@ -645,7 +655,8 @@ class GeoTerm:
 
     For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame
     i's sample pixels p. depth: (3, N * H * W) float32 [depth m, d/du, d/dv] planes of each
-    frame (`depth_gradient_image`), stacked along the pixels; rays: (P, 3); z: (N, P)
+    frame (`depth_gradient_image`), stacked along the pixels, or a list of the N frames'
+    (3, H * W) (as PhotoTerm.images); rays: (P, 3); z: (N, P)
     inverse depth (fixed); valid: (N, P); ii, jj: (E,); weight: of a squared metre relative
     to a squared flow pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion)
     and pixels whose depth changes by more than max_grad m a pixel (edges) are left out.
@@ -653,7 +664,7 @@ class GeoTerm:
     `bundle_adjust` scales it by (sigma_ref_m / sigma)^2 (`noise_scale`), sigma the
     residuals' at its first step: a noisier sensor's depth weighs less against the flow."""
 
-    depth: torch.Tensor
+    depth: torch.Tensor | list[torch.Tensor]
     height: int
     width: int
     rays: torch.Tensor

@@ -104,18 +104,19 @@ void mcnd_ba_flow(const double *Gji, int64_t E, int64_t M, const double *zi, con
     }
 }
 
-/* Bilinear samples of C float32 planes (C, NHW) at (u, v) in frame j, as dba.sample_bilinear:
+/* Bilinear samples of frame j's C float32 planes (H x W each; img[j]: the address of its
+ * first, cs floats apart) at (u, v), as dba.sample_bilinear:
  * clamped to [0, W - 1.001] x [0, H - 1.001], weights in float32. low: smallest channel-0
  * corner. Returns whether (u, v) is inside (a pixel from the border). */
-static inline int sample(const float *img, int64_t NHW, int64_t C, int64_t j, int64_t Hh,
+static inline int sample(const int64_t *img, int64_t cs, int64_t C, int64_t j, int64_t Hh,
                          int64_t W, double u, double v, float *s, float *low) {
     double xx = u < 0 ? 0 : (u > W - 1.001 ? W - 1.001 : u);
     double yy = v < 0 ? 0 : (v > Hh - 1.001 ? Hh - 1.001 : v);
     double x0 = floor(xx), y0 = floor(yy);
     float ax = (float)(xx - x0), ay = (float)(yy - y0);
-    int64_t base = j * (Hh * W) + (int64_t)y0 * W + (int64_t)x0;
+    int64_t base = (int64_t)y0 * W + (int64_t)x0;
     for (int64_t c = 0; c < C; c++) {
-        const float *pl = img + c * NHW + base;
+        const float *pl = (const float *)(intptr_t)img[j] + c * cs + base;
         float a00 = pl[0], a01 = pl[1], a10 = pl[W], a11 = pl[W + 1];
         s[c] = (a00 * (1 - ax) + a01 * ax) * (1 - ay) + (a10 * (1 - ax) + a11 * ax) * ay;
         if (c == 0 && low) {
@@ -127,9 +128,10 @@ static inline int sample(const float *img, int64_t NHW, int64_t C, int64_t j, in
 }
 
 /* Photometric edges (dba.photometric_normal_equations): z, ref (E, P) and valid (E, P)
- * of each edge's source points; img (3, NHW) [grey, d/du, d/dv]; jj (E,) target frames. */
+ * of each edge's source points; img: each frame's 3 planes [grey, d/du, d/dv] (see sample);
+ * jj (E,) target frames. */
 void mcnd_ba_photo(const double *Gji, int64_t E, int64_t P, const double *z, const double *rays,
-                   const double *ref, const uint8_t *valid, const float *img, int64_t NHW,
+                   const double *ref, const uint8_t *valid, const int64_t *img, int64_t cs,
                    const int64_t *jj, int64_t Hh, int64_t W, const double *cam, double weight,
                    double delta, double *H, double *g, double *cost) {
     for (int64_t e = 0; e < E; e++) {
@@ -143,7 +145,7 @@ void mcnd_ba_photo(const double *Gji, int64_t E, int64_t P, const double *z, con
             project(G, z[q], rays + 3 * m, cam, &p);
             if (!(p.valid && valid[q]) || !isfinite(p.u) || !isfinite(p.v)) continue;
             float s[3];
-            int inside = sample(img, NHW, 3, jj[e], Hh, W, p.u, p.v, s, 0);
+            int inside = sample(img, cs, 3, jj[e], Hh, W, p.u, p.v, s, 0);
             double r = ref[q] - (double)s[0];
             double w = huber(fabs(r), weight, inside, delta);
             if (w == 0.0) continue;
@@ -157,10 +159,10 @@ void mcnd_ba_photo(const double *Gji, int64_t E, int64_t P, const double *z, con
     }
 }
 
-/* Depth edges (dba._geometric): depth (3, NHW) [depth m, d/du, d/dv]; r = Z - D(uv);
+/* Depth edges (dba._geometric): depth: each frame's [depth m, d/du, d/dv]; r = Z - D(uv);
  * mag (E, P): |r| where used, ok (E, P): used. */
 void mcnd_ba_geo(const double *Gji, int64_t E, int64_t P, const double *z, const double *rays,
-                 const uint8_t *valid, const float *depth, int64_t NHW, const int64_t *jj,
+                 const uint8_t *valid, const int64_t *depth, int64_t cs, const int64_t *jj,
                  int64_t Hh, int64_t W, const double *cam, double weight, double delta,
                  double max_m, double max_grad, double *H, double *g, double *cost,
                  double *mag, uint8_t *ok) {
@@ -177,7 +179,7 @@ void mcnd_ba_geo(const double *Gji, int64_t E, int64_t P, const double *z, const
             project(G, z[q], rays + 3 * m, cam, &p);
             if (!(p.valid && valid[q]) || !isfinite(p.u) || !isfinite(p.v)) continue;
             float s[3], low;
-            int inside = sample(depth, NHW, 3, jj[e], Hh, W, p.u, p.v, s, &low);
+            int inside = sample(depth, cs, 3, jj[e], Hh, W, p.u, p.v, s, &low);
             double gu = s[1], gv = s[2];
             double r = p.Z - (double)s[0], a = fabs(r);
             int used = inside && low > 0 && a < max_m && fabs(gu) < max_grad &&

@@ -71,6 +71,27 @@ def _sums(E: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return torch.empty(E, 6, 6, dtype=d), torch.empty(E, 6, dtype=d), torch.empty(E, dtype=d)
 
 
+def _frames(images, height: int, width: int, jj: torch.Tensor):
+    """(addresses (N,) int64 of each frame's first plane, the planes' stride in floats, the
+    tensors to keep alive) of stacked (C, N * H * W) float32 planes or a list of N (C, H * W)
+    ones; jj (E,) must name frames among them."""
+    hw = int(height) * int(width)
+    if isinstance(images, torch.Tensor):
+        img = _c(images, torch.float32)
+        n = img.shape[1] // hw
+        ptrs = img.data_ptr() + 4 * hw * torch.arange(n, dtype=torch.int64)
+        keep, cs = [img], img.shape[1]
+    else:
+        keep = [_c(t, torch.float32) for t in images]
+        if any(t.shape[-1] != hw for t in keep):
+            raise ValueError(f"frame planes of {hw} pixels expected")
+        ptrs = torch.tensor([t.data_ptr() for t in keep], dtype=torch.int64)
+        n, cs = len(keep), hw
+    if len(jj) and not (0 <= int(jj.min()) and int(jj.max()) < n):
+        raise IndexError(f"edge target frame out of the {n} frames")
+    return ptrs, cs, keep
+
+
 def flow(lib, Gji, zi, rays, target, weight, cam, huber_px: float, with_depth: bool):
     """Flow edges: Gji (E, 4, 4); zi (E, M) source inverse depths; rays (M, 3); target
     (E, M, 2); weight (E, M). Returns H, g, cost and, with_depth, Cz (E, M) = w |Jz|^2,
@@ -96,16 +117,18 @@ def flow(lib, Gji, zi, rays, target, weight, cam, huber_px: float, with_depth: b
 
 def photo(lib, Gji, z, rays, ref, valid, images, jj, height: int, width: int, cam, weight, huber):
     """Photometric edges: z, ref, valid (E, P) of each edge's source points; images
-    (3, N * H * W) float32 planes; jj (E,). Returns H, g, cost."""
+    (3, N * H * W) float32 planes or a list of N frames' (3, H * W); jj (E,). Returns H, g,
+    cost."""
     E, P = z.shape
     Gji, z, rays = _c(Gji, torch.float64), _c(z, torch.float64), _c(rays, torch.float64)
     ref, valid = _c(ref, torch.float64), _c(valid, torch.uint8)
-    img, jj = _c(images, torch.float32), _c(jj, torch.int64)
+    jj = _c(jj, torch.int64)
+    ptrs, cs, _keep = _frames(images, height, width, jj)
     H, g, cost = _sums(E)
     c = _cam(cam)
     p = lambda t: t.data_ptr()  # noqa: E731
     lib.mcnd_ba_photo(
-        p(Gji), E, P, p(z), p(rays), p(ref), p(valid), p(img), img.shape[1], p(jj),
+        p(Gji), E, P, p(z), p(rays), p(ref), p(valid), p(ptrs), cs, p(jj),
         int(height), int(width), p(c), float(weight), float(huber), p(H), p(g), p(cost),
     )  # fmt: skip
     return H, g, cost
@@ -113,17 +136,19 @@ def photo(lib, Gji, z, rays, ref, valid, images, jj, height: int, width: int, ca
 
 def geo(lib, Gji, z, rays, valid, depth, jj, height: int, width: int, cam, term):
     """Depth edges (a dba.GeoTerm's settings in term): z, valid (E, P); depth (3, N * H * W)
-    float32 planes; jj (E,). Returns H, g, cost and the used residuals' magnitudes (K,)."""
+    float32 planes or a list of N frames' (3, H * W); jj (E,). Returns H, g, cost and the
+    used residuals' magnitudes (K,)."""
     E, P = z.shape
     Gji, z, rays = _c(Gji, torch.float64), _c(z, torch.float64), _c(rays, torch.float64)
-    valid, img, jj = _c(valid, torch.uint8), _c(depth, torch.float32), _c(jj, torch.int64)
+    valid, jj = _c(valid, torch.uint8), _c(jj, torch.int64)
+    ptrs, cs, _keep = _frames(depth, height, width, jj)
     H, g, cost = _sums(E)
     mag = torch.empty(E, P, dtype=torch.float64)
     ok = torch.empty(E, P, dtype=torch.uint8)
     c = _cam(cam)
     p = lambda t: t.data_ptr()  # noqa: E731
     lib.mcnd_ba_geo(
-        p(Gji), E, P, p(z), p(rays), p(valid), p(img), img.shape[1], p(jj), int(height),
+        p(Gji), E, P, p(z), p(rays), p(valid), p(ptrs), cs, p(jj), int(height),
         int(width), p(c), float(term.weight), float(term.huber_m), float(term.max_m),
         float(term.max_grad), p(H), p(g), p(cost), p(mag), p(ok),
     )  # fmt: skip

@@ -112,16 +112,18 @@ def sample_depth(
     pixel itself; a pixel without depth keeps 0). The band keeps a depth edge where it
     is (only the pixel's own side of it is averaged) while a sensor's pixel noise drops
     by about 2 / sqrt(pi n / 2) x for n depths in the band."""
-    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    d = np.asarray(depth)
+    # invalid (non-finite) depths read as 0: at the gathered pixels only (the same values)
+    valid = lambda a: np.nan_to_num(a.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # noqa: E731
     u, v = np.asarray(px[:, 0], np.int64), np.asarray(px[:, 1], np.int64)
-    c = d[v, u]
+    c = valid(d[v, u])
     if radius <= 0:
         return c
     H, W = d.shape
     o = np.arange(-radius, radius + 1)
     vv = np.clip(v[:, None, None] + o[None, :, None], 0, H - 1)
     uu = np.clip(u[:, None, None] + o[None, None, :], 0, W - 1)
-    win = d[vv, uu].reshape(len(u), -1)
+    win = valid(d[vv, uu]).reshape(len(u), -1)
     keep = (win > 0) & (np.abs(win - c[:, None]) <= band_m)
     srt = np.sort(np.where(keep, win, np.inf), axis=1)  # kept depths first, in order
     n = keep.sum(1)

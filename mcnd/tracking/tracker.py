@@ -64,7 +64,7 @@ import torch
 from mcnd.config import TrackingConfig
 from mcnd.errors import InputError
 from mcnd.geometry import se3
-from mcnd.tracking import dba
+from mcnd.tracking import dba, native_ba
 from mcnd.tracking.covisibility import rigid_flow
 from mcnd.tracking.flow import (
     DenseFlow,
@@ -770,6 +770,14 @@ class Tracker:
         t = torch.as_tensor(img.reshape(3, -1), dtype=torch.float32, device=self.dev)
         return t.contiguous()
 
+    def _planes(self, parts, n: int) -> torch.Tensor | list[torch.Tensor]:
+        """The n frames' (3, H * W) planes of a BA term, from an iterator: the list itself
+        where the BA's C kernels read each frame where it is (native_ba, a CPU float64
+        tracker: no copy of the window's images for every BA), else stacked (`_cat_rows`)."""
+        if native_ba.usable(torch.empty(0, dtype=self.dt, device=self.dev)) is not None:
+            return list(parts)
+        return _cat_rows(parts, n, self.dev)
+
     def _photo_term(
         self, frames: list[_PhotoFrame], ii, jj, ids: list[int] | None = None
     ) -> dba.PhotoTerm:
@@ -785,7 +793,7 @@ class Tracker:
             for f, k in zip(frames, ids, strict=True)
         )
         return dba.PhotoTerm(
-            _cat_rows(images, len(frames), self.dev),
+            self._planes(images, len(frames)),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
@@ -858,7 +866,7 @@ class Tracker:
             for f, k, i in zip(frames, keeps, ids, strict=True)
         )
         return dba.GeoTerm(
-            _cat_rows(geo, len(frames), self.dev),
+            self._planes(geo, len(frames)),
             self.intr.height,
             self.intr.width,
             self.photo_rays,

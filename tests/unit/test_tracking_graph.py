@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from mcnd.geometry import se3
+from mcnd.tracking import dba, native_ba
 from mcnd.tracking.covisibility import rigid_flow, suppress_neighbours
 from mcnd.tracking.dba import Camera
 from mcnd.tracking.posegraph import pose_graph_optimise
@@ -126,8 +127,37 @@ def test_keyframe_photometric_images_kept_only_in_the_window(tiny_scene):
     img = photometric_image(seq.frame(old.frame_index).rgb)
     expect = torch.as_tensor(img.reshape(3, -1), dtype=torch.float32)
     n = seq.intrinsics.width * seq.intrinsics.height
-    assert torch.equal(term.images[:, :n], expect)
-    assert torch.equal(term.images[:, n:], tr.kfs[-1].photo.image)
+    images = dba.stacked(term.images)  # a list where the BA's C kernels read each frame
+    assert torch.equal(images[:, :n], expect)
+    assert torch.equal(images[:, n:], tr.kfs[-1].photo.image)
+
+
+def test_ba_terms_read_the_window_images_in_place_with_the_c_kernels(tiny_scene, monkeypatch):
+    """Speed (issue #12): with the BA's C kernels the photometric and depth terms hold the
+    window keyframes' own image tensors (no stacked copy for every BA); without them the
+    torch code gets the planes stacked, the same values."""
+    from mcnd.config import TrackingConfig
+    from mcnd.data import open_sequence
+    from mcnd.tracking.tracker import make_tracker
+
+    if native_ba.kernels() is None:
+        import pytest
+
+        pytest.skip("no C compiler: the BA's C kernels are not built")
+    seq = open_sequence(tiny_scene / "agent1")
+    tr = make_tracker(TrackingConfig(kf_flow_px=2.0), seq.intrinsics)
+    for i in range(len(seq)):
+        tr.track(seq.frame(i))
+    frames = [kf.photo for kf in tr.kfs[-3:]]
+    ii, jj = torch.tensor([0, 1]), torch.tensor([1, 2])
+    photo, geo = tr._photo_term(frames, ii, jj), tr._geo_term(frames, ii, jj)
+    assert isinstance(photo.images, list) and isinstance(geo.depth, list)
+    assert all(a is f.image for a, f in zip(photo.images, frames, strict=True))
+    assert all(a is f.geo for a, f in zip(geo.depth, frames, strict=True))
+    monkeypatch.setattr(native_ba, "usable", lambda *t: None)
+    photo_t, geo_t = tr._photo_term(frames, ii, jj), tr._geo_term(frames, ii, jj)
+    assert torch.equal(photo_t.images, dba.stacked(photo.images))
+    assert torch.equal(geo_t.depth, dba.stacked(geo.depth))
 
 
 def test_evicted_keyframes_images_are_reused_and_change_no_pose(tiny_scene, one_thread):
