@@ -435,7 +435,7 @@ def test_sample_bilinear_reads_each_frames_planes():
 
 def _native_or_skip():
     if native_ba.kernels() is None:
-        pytest.skip("no C compiler: the BA's C kernels are not built")
+        pytest.skip("the BA's C kernels are off (MCND_NATIVE=0) or not built (no C compiler)")
 
 
 def test_native_kernels_equal_the_torch_linearisation(monkeypatch):

@@ -143,7 +143,7 @@ def test_ba_terms_read_the_window_images_in_place_with_the_c_kernels(tiny_scene,
     if native_ba.kernels() is None:
         import pytest
 
-        pytest.skip("no C compiler: the BA's C kernels are not built")
+        pytest.skip("the BA's C kernels are off (MCND_NATIVE=0) or not built (no C compiler)")
     seq = open_sequence(tiny_scene / "agent1")
     tr = make_tracker(TrackingConfig(kf_flow_px=2.0), seq.intrinsics)
     for i in range(len(seq)):
