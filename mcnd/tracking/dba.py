@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from mcnd.geometry import se3
+from mcnd.tracking import native_ba
 
 MIN_Z = 1e-2  # inverse depth bounds: 100 m .. 5 cm
 MAX_Z = 20.0
@@ -232,9 +233,25 @@ def linearise(
         Eb = torch.zeros(uniq.numel(), M, 6, dtype=dt, device=dev)
     cost = 0.0
     step = max(1, chunk_points // max(M, 1))
+    lib = native_ba.usable(G, z, rays, edges.target, edges.weight)
     for a in range(0, E, step):
         b = min(E, a + step)
         ic, jc = ii[a:b], jj[a:b]
+        if lib is not None:  # the same sums from C, a pass a point (native_ba.c)
+            Gji = G[jc] @ se3.inv(G[ic])
+            Ad = se3.adjoint(Gji)
+            Hjj, vj, c, Cze, wze, Ej = native_ba.flow(
+                lib, Gji, z[ic], rays, edges.target[a:b], edges.weight[a:b], cam, huber_px,
+                with_depth,
+            )  # fmt: skip
+            cost += float(c.sum())
+            _assemble(B, v, ic, jc, Hjj, vj, Ad)
+            if with_depth:
+                Cz.index_add_(0, ic, Cze)
+                wz.index_add_(0, ic, wze)
+                Eb.index_add_(0, inv[a:b], -(Ej @ Ad))  # Ji = -Jj Ad
+                Eb.index_add_(0, inv[E + a : E + b], Ej)
+            continue
         P = project(G, z, rays, cam, ic, jc, depth_jacobian=with_depth)
         r = edges.target[a:b] - P.uv
         w = residual_weights(r, edges.weight[a:b], P.valid, huber_px)  # (e, M)
@@ -303,8 +320,11 @@ def solve(
         rhs = rhs6.reshape(-1)
         # S -= E C^-1 E^T: blocks sharing a source keyframe couple their poses;
         # one (6k x M) @ (M x 6k) product per source keyframe with k blocks
-        S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).clone()
-        for src in torch.unique(bs).tolist():
+        S4 = S.reshape(N, 6, N, 6).permute(0, 2, 1, 3).contiguous()  # a copy
+        lib = native_ba.usable(F, Eb, S4)
+        if lib is not None:  # the same products, a pass a block pair (native_ba.c)
+            native_ba.schur(lib, F, Eb, bs, bp, S4)
+        for src in torch.unique(bs).tolist() if lib is None else []:
             idx = (bs == src).nonzero()[:, 0]
             k = idx.numel()
             Fm = F[idx].permute(1, 0, 2).reshape(M, 6 * k)
@@ -364,6 +384,9 @@ def bundle_adjust(
     as in `linearise`; every term is summed over edge chunks of about chunk_points points."""
     cost = float("nan")
     geo_scale = None  # the depth term's weight factor (GeoTerm.sigma_ref_m)
+    if native_ba.usable(G) is None:  # the torch code gathers from stacked planes: stack once
+        photo = photo if photo is None else replace(photo, images=stacked(photo.images))
+        geo = geo if geo is None else replace(geo, depth=stacked(geo.depth))
     for _ in range(iters):
         eq = linearise(
             G,
@@ -435,8 +458,33 @@ def pose_terms(
     mags = []
     z, rays = term.z.to(G.dtype), term.rays.to(G.dtype)
     step = max(1, chunk_points // max(n, 1))
+    lib = native_ba.usable(G)
     for a in range(0, E, step):
         ii, jj = term.ii[a : a + step], term.jj[a : a + step]
+        if lib is not None:  # the same sums from C, a pass a point (native_ba.c)
+            Gji = G[jj] @ se3.inv(G[ii])
+            Ad = se3.adjoint(Gji)
+            for t, out in ((photo, out_p), (geo, out_g)):
+                if t is None:
+                    continue
+                zt, rt = t.z.to(G.dtype)[ii], t.rays.to(G.dtype)
+                if t is photo:
+                    H, g, c = native_ba.photo(
+                        lib, Gji, zt, rt, t.ref[ii], t.valid[ii], t.images, jj, t.height,
+                        t.width, cam, t.weight, t.huber,
+                    )  # fmt: skip
+                else:
+                    H, g, c, m = native_ba.geo(
+                        lib, Gji, zt, rt, t.valid[ii], t.depth, jj, t.height, t.width, cam, t
+                    )
+                    mags.append(m)
+                Bt = torch.zeros(N, N, 6, 6, dtype=G.dtype)
+                vt = torch.zeros(N, 6, dtype=G.dtype)
+                _assemble(Bt, vt, ii, jj, H, g, Ad)
+                out.B += Bt.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+                out.v += vt.reshape(-1)
+                out.cost += float(c.sum())
+            continue
         P = project(G, z, rays, cam, ii, jj, depth_jacobian=False)
         if out_p is not None:
             B, v, c = photometric_normal_equations(G, cam, replace(photo, ii=ii, jj=jj), P)
@@ -478,7 +526,8 @@ class PhotoTerm:
     For an edge (i, j): r = J_j(pi(G_j G_i^-1 X_i)) - I_i(p), over keyframe i's
     sample pixels p with sensor inverse depth. images: (3, N * H * W) float32
     [grey, d/du, d/dv] planes, frames stacked along the pixels (`sample_bilinear`), of
-    frames H x W;
+    frames H x W, or a list of the N frames' (3, H * W) planes (not stacked: the C kernels
+    read each frame where it is; `stacked`);
     rays: (P, 3); z: (N, P) inverse depth (fixed); ref: (N, P) grey at the
     points; valid: (N, P) bool; ii, jj: (E,) edges; weight: scalar weight of
     a squared intensity residual relative to a squared flow pixel; huber: in
@@ -486,7 +535,7 @@ class PhotoTerm:
     elimination of the flow depths is unchanged.
     """
 
-    images: torch.Tensor
+    images: torch.Tensor | list[torch.Tensor]
     height: int
     width: int
     rays: torch.Tensor
@@ -497,6 +546,11 @@ class PhotoTerm:
     jj: torch.Tensor
     weight: float
     huber: float = 10.0
+
+
+def stacked(planes: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+    """(C, N * H * W) planes of N frames from a list of N frames' (C, H * W) (or as given)."""
+    return planes if isinstance(planes, torch.Tensor) else torch.cat(list(planes), 1)
 
 
 def sample_bilinear(
@@ -515,6 +569,7 @@ def sample_bilinear(
     pixel from the border, and the smallest channel-0 value of the four neighbours (E, P;
     None with lowest=False)."""
     H, W = height, width
+    flat = stacked(flat)
     x = uv[..., 0].clamp(0, W - 1.001)
     y = uv[..., 1].clamp(0, H - 1.001)
     x0, y0 = x.floor(), y.floor()
@@ -600,7 +655,8 @@ class GeoTerm:
 
     For an edge (i, j): r = Z_j(X) - D_j(pi(X)), X = G_j G_i^-1 pi^-1(p, z_i), over frame
     i's sample pixels p. depth: (3, N * H * W) float32 [depth m, d/du, d/dv] planes of each
-    frame (`depth_gradient_image`), stacked along the pixels; rays: (P, 3); z: (N, P)
+    frame (`depth_gradient_image`), stacked along the pixels, or a list of the N frames'
+    (3, H * W) (as PhotoTerm.images); rays: (P, 3); z: (N, P)
     inverse depth (fixed); valid: (N, P); ii, jj: (E,); weight: of a squared metre relative
     to a squared flow pixel; huber_m: Huber threshold; residuals beyond max_m (occlusion)
     and pixels whose depth changes by more than max_grad m a pixel (edges) are left out.
@@ -608,7 +664,7 @@ class GeoTerm:
     `bundle_adjust` scales it by (sigma_ref_m / sigma)^2 (`noise_scale`), sigma the
     residuals' at its first step: a noisier sensor's depth weighs less against the flow."""
 
-    depth: torch.Tensor
+    depth: torch.Tensor | list[torch.Tensor]
     height: int
     width: int
     rays: torch.Tensor
