@@ -128,6 +128,8 @@ class MappingConfig:
     eval_views: int = 5  # keyframes rendered at the end (renders/, the report's PSNR); 0 = none
     final_iters: int = 0  # end of the sequence: iterations over all own keyframes (0 = none)
     final_lr_scale: float = 1.0  # step sizes of those final iterations, times lr and decoder_lr
+    final_hard_frac: float = 0.0  # share of those iterations' rays from floater pixels (0 off)
+    final_hard_margin_m: float = 0.05  # floater pixel: field's first surface this far before depth
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
@@ -136,6 +138,10 @@ class MappingConfig:
             # final_iters: bench/fusion.py global Comp 1.152 -> 1.112 cm (50) / 1.117 (100),
             # merge 1.119 -> 1.095 / 1.088; 50 costs ~3-5 CPU s an agent, and made the demo's
             # own meshes better than 100
+            # final_hard_frac 0.2 (rays at own keyframe pixels whose first surface is in front of
+            # the depth): bench/fusion.py (same registration) daemon global Comp 1.117 -> 1.096 cm,
+            # merge 1.111 -> 1.096, union 1.203 -> 1.135, own Acc 0.959 / 0.970 -> 0.949 / 0.954;
+            # ~6-7.5 CPU s more an agent (the first-surface search at every keyframe)
             return cls(
                 iters=10,
                 first_iters=100,
@@ -144,6 +150,7 @@ class MappingConfig:
                 eval_views=1,
                 final_iters=50,
                 final_lr_scale=0.5,
+                final_hard_frac=0.2,
             )
         if name == "paper":
             return cls()

@@ -739,7 +739,11 @@ class Pipeline:
         n = self.mcfg.final_iters
         if n <= 0 or not self._mapped_submaps or not len(self.store):
             return None
-        res = self.mapper.refine(n, self.mcfg.final_lr_scale)
+        hard, c0 = None, time.process_time()
+        if self.mcfg.final_hard_frac > 0:
+            hard = self.mapper.floater_pixels(self.mcfg.final_hard_margin_m)
+        mine_s = time.process_time() - c0
+        res = self.mapper.refine(n, self.mcfg.final_lr_scale, hard, self.mcfg.final_hard_frac)
         self._version += 1
         self.final_log = {
             "iters": res.iters,
@@ -747,6 +751,8 @@ class Pipeline:
             "map_s": res.seconds,
             "map_cpu_s": res.cpu_seconds,
             "loss": res.loss,
+            "hard_rays": None if hard is None else len(hard),
+            "hard_cpu_s": mine_s,
         }
         return res
 

@@ -184,6 +184,16 @@ class KeyframeStore:
         depth = self._depth[slot, pix]
         return RaySample(slot, self._suv[pix], rgb, depth)
 
+    def pixels(self, slot: torch.Tensor, pix: torch.Tensor) -> RaySample:
+        """The given (slot, sample-grid pixel) pairs, as `sample` returns them."""
+        slot, pix = slot.to(self.device), pix.to(self.device)
+        rgb = self._rgb[slot, pix].float() / 255.0
+        return RaySample(slot, self._suv[pix], rgb, self._depth[slot, pix])
+
+    def sample_pixels(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """uv (P, 2) of the sample grid and depth (K, P) of every keyframe on it."""
+        return self._suv, self._depth[: len(self.ids)]
+
     def state_dict(self) -> dict:
         """Everything `add` and `sample` depend on, for a resume (load_state_dict)."""
         K = len(self.ids)

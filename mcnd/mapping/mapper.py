@@ -28,9 +28,9 @@ from mcnd.field.bounds import backproject
 from mcnd.field.hybrid import SubmapChain
 from mcnd.geometry import se3
 from mcnd.mapping.adam import Adam
-from mcnd.mapping.keyframes import KeyframeStore
+from mcnd.mapping.keyframes import KeyframeStore, RaySample
 from mcnd.mapping.losses import LossTerms, LossWeights, mapping_loss
-from mcnd.render.rays import pixel_rays
+from mcnd.render.rays import first_crossing, pixel_rays
 from mcnd.render.renderer import Renderer
 from mcnd.types import Frame
 
@@ -88,6 +88,7 @@ class Mapper:
         self._beta_opt: Adam | None = None
         self.loss_level: float | None = None  # running mean of keyframes' first losses
         self.total_iters = 0
+        self._hard: tuple[torch.Tensor, float] | None = None  # refine's hard rays
         self.last_terms: LossTerms | None = None
 
     def _optimizer(self, submap: int) -> Adam:
@@ -155,16 +156,52 @@ class Mapper:
         x = torch.as_tensor(np.concatenate([pts, pose[None, :3, 3]]), dtype=torch.float64)
         return self.chain.touched(x)
 
-    def refine(self, iters: int, lr_scale: float = 1.0) -> MapResult:
+    def refine(
+        self,
+        iters: int,
+        lr_scale: float = 1.0,
+        hard: torch.Tensor | None = None,
+        hard_frac: float = 0.0,
+    ) -> MapResult:
         """`iters` iterations on every submap with all the rays from the keyframe store
         (no current frame), at lr_scale times the encoders' and decoders' steps: the
-        end-of-run refinement over all own keyframes. The Adam moments are kept."""
+        end-of-run refinement over all own keyframes. The Adam moments are kept.
+        hard: (N, 2) (slot, sample-grid pixel) pairs (floater_pixels) from which hard_frac
+        of each iteration's rays are drawn, the rest uniformly."""
         if iters <= 0 or not len(self.store):
             return MapResult(0, None, None, None, 0.0, 0.0)
         with ExitStack() as scaled:
             for k in range(len(self.chain)):
                 scaled.enter_context(self._optimizer(k).lr_scaled(lr_scale))
-            return self.map(None, None, iters)
+            self._hard = (hard, hard_frac) if hard is not None and len(hard) else None
+            try:
+                return self.map(None, None, iters)
+            finally:
+                self._hard = None
+
+    @torch.no_grad()
+    def floater_pixels(self, margin_m: float, samples: int = 32, chunk: int = 65536):
+        """(N, 2) (slot, sample-grid pixel) of the keyframe pixels whose depth is valid and
+        where the field's first surface along the ray (first_crossing from the renderer's
+        near to far) lies more than margin_m in front of it: a floater the sensor saw
+        through, or a surface drawn too far forward."""
+        uv, depth = self.store.sample_pixels()
+        poses = self.store.poses_tensor().to(self.device)
+        out = []
+        for slot in range(len(self.store)):
+            o, d = pixel_rays(uv, self.K, poses[slot])
+
+            def sdf_at(z, o=o, d=d):
+                pts = (o[:, None, :] + z[..., None] * d[:, None, :]).reshape(-1, 3)
+                q = [self.chain.query(c, None, with_color=False).sdf for c in pts.split(chunk)]
+                return torch.cat(q).view(z.shape)
+
+            z = first_crossing(sdf_at, self.renderer.near, self.renderer.far, len(o), samples)
+            dep = depth[slot].float()
+            out.append((dep > 0) & (z > 0) & (z < dep - margin_m))
+        if not out:
+            return torch.zeros(0, 2, dtype=torch.int64)
+        return torch.stack(out).nonzero()
 
     def map(
         self,
@@ -219,7 +256,18 @@ class Mapper:
                 o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
                 o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
             if n_kf:
-                s = self.store.sample(n_kf, slots, self.gen)
+                hard = self._hard
+                n_h = int(round(n_kf * hard[1])) if hard is not None else 0
+                s = self.store.sample(n_kf - n_h, slots, self.gen)
+                if n_h:
+                    j = torch.randint(0, len(hard[0]), (n_h,), generator=self.gen)
+                    h = self.store.pixels(hard[0][j, 0], hard[0][j, 1])
+                    s = RaySample(
+                        torch.cat([s.slot, h.slot]),
+                        torch.cat([s.uv, h.uv]),
+                        torch.cat([s.rgb, h.rgb]),
+                        torch.cat([s.depth, h.depth]),
+                    )
                 T = kf_poses[s.slot]
                 if xi is not None:
                     T = se3.exp(xi * fixed)[s.slot] @ T

@@ -62,3 +62,28 @@ def sample_depths(
     else:
         t = t_strat
     return t.sort(-1).values
+
+
+@torch.no_grad()
+def first_crossing(
+    sdf_at, near: float, far: float, n_rays: int, samples: int = 32, refine: int = 2
+) -> torch.Tensor:
+    """Depth (R,) of the first + to - sign change of sdf_at((R, S) depths) -> (R, S) along
+    R rays: `samples` depths from near to far, then `refine` false-position steps inside
+    the first change; 0 where there is none (as Fusion.rendered_views casts a peer)."""
+    t = torch.linspace(near, far, samples)
+    sdf = sdf_at(t.expand(n_rays, samples))
+    cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
+    has = cross.any(1)
+    i = cross.float().argmax(1)
+    s0, s1 = sdf.gather(1, i[:, None])[:, 0], sdf.gather(1, i[:, None] + 1)[:, 0]
+    z0, z1 = t[i], t[i + 1]
+    for it in range(refine + 1):  # s(z0) > 0 >= s(z1)
+        z = z0 + (z1 - z0) * s0 / (s0 - s1).clamp(min=1e-6)
+        if it == refine:
+            break
+        sz = sdf_at(z[:, None])[:, 0]
+        front = sz > 0
+        z0, s0 = torch.where(front, z, z0), torch.where(front, sz, s0)
+        z1, s1 = torch.where(front, z1, z), torch.where(front, s1, sz)
+    return torch.where(has, z, torch.zeros_like(z))

@@ -6,6 +6,7 @@ import torch
 from pipeline_fixtures import two_box_pipeline
 
 from mcnd.agent.pipeline import Pipeline
+from mcnd.render.rays import pixel_rays
 
 
 def _pipe(*overrides: str) -> Pipeline:
@@ -49,3 +50,60 @@ def test_final_refine_lr_scale_zero_moves_nothing_and_zero_iters_is_off(one_thre
     v = off.field_version()
     assert off.final_refine() is None and off.field_version() == v
     assert off.report()["final_refine"] is None
+
+
+def _fake_field(pipe: Pipeline, ball: bool) -> None:
+    """The floor z = 0 (sdf in truncation units, + above) and, with ball, a 0.15 m ball
+    at (0, 0, 0.5) floating between keyframe 0's camera (x 0, 1 m up) and the floor."""
+    from types import SimpleNamespace
+
+    def query(x, submap=None, with_color=True, color_mask=None, train=None):
+        sdf = x[:, 2] / 0.1
+        if ball:
+            c = torch.tensor([0.0, 0.0, 0.5])
+            sdf = torch.minimum(sdf, ((x - c).norm(dim=-1) - 0.15) / 0.1)
+        return SimpleNamespace(sdf=sdf.clamp(-1, 1))
+
+    pipe.chain.query = query
+
+
+def test_floater_pixels_are_where_the_first_surface_is_in_front_of_the_depth(one_thread):
+    """The ball is 0.35-0.65 m in front of the 1 m depth of the pixels that look at it:
+    those pixels of keyframes 0 and 1 (over it) are floater pixels, none of keyframes 2, 3
+    (4 m away), the centre pixel of keyframe 0 is one; without the ball there are none."""
+    pipe = _pipe("mapping.final_iters=1")
+    _fake_field(pipe, ball=False)
+    assert len(pipe.mapper.floater_pixels(0.05)) == 0
+    _fake_field(pipe, ball=True)
+    hard = pipe.mapper.floater_pixels(0.05)
+    assert len(hard) > 0 and set(hard[:, 0].tolist()) <= {0, 1}
+    uv, _ = pipe.store.sample_pixels()
+    o, d = pixel_rays(uv, pipe.mapper.K, pipe.store.poses_tensor()[0])
+    # rays of keyframe 0 through the ball's middle (a chord > the 0.25 m sample step): all found
+    t = ((torch.tensor([0.0, 0.0, 0.5]) - o) * d).sum(-1) / (d * d).sum(-1)
+    miss = (o + t[:, None] * d - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1)
+    inside = set((miss < 0.05).nonzero()[:, 0].tolist())
+    assert inside and inside <= set(hard[hard[:, 0] == 0][:, 1].tolist())
+
+
+def test_refine_draws_hard_frac_of_its_rays_from_the_hard_pixels(one_thread):
+    """mapping.rays=64, final_hard_frac 0.25: 16 rays an iteration are the given pixels,
+    48 uniform; the hard list is dropped afterwards; final_refine reports the count."""
+    torch.manual_seed(0)
+    pipe = _pipe("mapping.final_iters=2", "mapping.final_hard_frac=0.25")
+    calls = {"sample": [], "pixels": []}
+    sample, pixels = pipe.store.sample, pipe.store.pixels
+    pipe.store.sample = lambda n, *a: calls["sample"].append(n) or sample(n, *a)
+    pipe.store.pixels = lambda s, p: calls["pixels"].append((s, p)) or pixels(s, p)
+    hard = torch.tensor([[2, 5], [3, 7]])
+    res = pipe.mapper.refine(2, 0.5, hard, 0.25)
+    assert res.iters == 2 and calls["sample"] == [48, 48] and len(calls["pixels"]) == 2
+    for s, p in calls["pixels"]:
+        pairs = set(zip(s.tolist(), p.tolist(), strict=True))
+        assert len(s) == 16 and pairs <= {(2, 5), (3, 7)}
+    assert pipe.mapper._hard is None
+    pipe.mapper.refine(1, 0.5)  # no hard list: all uniform
+    assert calls["sample"][-1] == 64 and len(calls["pixels"]) == 2
+    pipe.mapper.floater_pixels = lambda margin: hard
+    pipe.final_refine()
+    assert pipe.report()["final_refine"]["hard_rays"] == 2 and calls["sample"][-1] == 48
