@@ -387,7 +387,7 @@ class Fusion:
         (M, h, w), 0 = no surface. Measured on a 300-frame agent (30 views): 64 samples and
         no refinement took 3.9 s CPU, 32 + 2 took 2.2 s; they differ by 0.15 cm (median),
         both 1.2 cm from the sensor depth."""
-        from mcnd.render.rays import pixel_rays
+        from mcnd.render.rays import first_crossing, pixel_rays
 
         pf = self.peers[peer]
         ids = sorted(pf.kf_poses)
@@ -398,7 +398,6 @@ class Fusion:
         sub = uv.float().cpu().view(h, w, 2)[::step, ::step].reshape(-1, 2)
         hs, ws = -(-h // step), -(-w // step)
         K = torch.as_tensor(self.K, dtype=torch.float32)
-        t = torch.linspace(0.1, far_m, samples)
         c2w, depth = [], []
         for k in ids:
             T = pf.kf_poses[k]
@@ -409,21 +408,7 @@ class Fusion:
                 q = [pf.chain.query(c, None, with_color=False).sdf for c in pts.split(65536)]
                 return torch.cat(q).view(z.shape)
 
-            sdf = sdf_at(t.expand(len(o), samples))
-            cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
-            has = cross.any(1)
-            i = cross.float().argmax(1)
-            s0, s1 = sdf.gather(1, i[:, None])[:, 0], sdf.gather(1, i[:, None] + 1)[:, 0]
-            z0, z1 = t[i], t[i + 1]
-            for it in range(refine + 1):  # false position in [z0, z1]: s(z0) > 0 >= s(z1)
-                z = z0 + (z1 - z0) * s0 / (s0 - s1).clamp(min=1e-6)
-                if it == refine:
-                    break
-                sz = sdf_at(z[:, None])[:, 0]
-                front = sz > 0
-                z0, s0 = torch.where(front, z, z0), torch.where(front, sz, s0)
-                z1, s1 = torch.where(front, z1, z), torch.where(front, s1, sz)
-            z = torch.where(has, z, torch.zeros_like(z)).view(hs, ws)
+            z = first_crossing(sdf_at, 0.1, far_m, len(o), samples, refine).view(hs, ws)
             full = z.repeat_interleave(step, 0).repeat_interleave(step, 1)[:h, :w]
             c2w.append(T)
             depth.append(full.numpy())

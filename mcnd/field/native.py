@@ -106,21 +106,27 @@ def build(out_dir: Path | None = None, source: Path | None = None) -> Path:
     return so
 
 
-@functools.lru_cache(maxsize=1)
-def kernels() -> ctypes.CDLL | None:
-    """The loaded kernels, or None (MCND_NATIVE=0, no compiler, or a failed build: logged
-    once, and the torch implementations run)."""
+def load(source: Path, signatures: dict, what: str) -> ctypes.CDLL | None:
+    """The kernels of source built (build) and loaded, their argument types set from
+    signatures (name -> ctypes argtypes; they return nothing); None with MCND_NATIVE=0, no
+    compiler, or a failed build (logged, naming `what`: the torch implementations run)."""
     if os.environ.get("MCND_NATIVE", "1") == "0":
         return None
     try:
-        lib = ctypes.CDLL(str(build()))
+        lib = ctypes.CDLL(str(build(source=source)))
     except (OSError, RuntimeError) as e:
-        log.warning("native field kernels unavailable (%s); using the torch implementations", e)
+        log.warning("native %s kernels unavailable (%s); using the torch implementations", what, e)
         return None
-    for name, args in _SIGNATURES.items():
+    for name, args in signatures.items():
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
     return lib
+
+
+@functools.lru_cache(maxsize=1)
+def kernels() -> ctypes.CDLL | None:
+    """The loaded field kernels, or None (see load): looked up once."""
+    return load(_SOURCE, _SIGNATURES, "field")
 
 
 def usable(*tensors: torch.Tensor) -> ctypes.CDLL | None:

@@ -70,7 +70,7 @@ def first_crossing(
 ) -> torch.Tensor:
     """Depth (R,) of the first + to - sign change of sdf_at((R, S) depths) -> (R, S) along
     R rays: `samples` depths from near to far, then `refine` false-position steps inside
-    the first change; 0 where there is none (as Fusion.rendered_views casts a peer)."""
+    the first change; 0 where there is none (Fusion.rendered_views casts a peer with it)."""
     t = torch.linspace(near, far, samples)
     sdf = sdf_at(t.expand(n_rays, samples))
     cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)

@@ -12,15 +12,11 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
-import os
 from pathlib import Path
 
 import torch
 
 from mcnd.field import native
-
-log = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("native_ba.c")
 _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
@@ -38,17 +34,7 @@ _SIGNATURES = {
 @functools.lru_cache(maxsize=1)
 def kernels() -> ctypes.CDLL | None:
     """The loaded kernels, or None (MCND_NATIVE=0, no compiler, a failed build: logged once)."""
-    if os.environ.get("MCND_NATIVE", "1") == "0":
-        return None
-    try:
-        lib = ctypes.CDLL(str(native.build(source=_SOURCE)))
-    except (OSError, RuntimeError) as e:
-        log.warning("native BA kernels unavailable (%s); using the torch implementations", e)
-        return None
-    for name, args in _SIGNATURES.items():
-        fn = getattr(lib, name)
-        fn.argtypes, fn.restype = args, None
-    return lib
+    return native.load(_SOURCE, _SIGNATURES, "BA")
 
 
 def usable(*tensors: torch.Tensor) -> ctypes.CDLL | None:
