@@ -55,6 +55,12 @@ static inline void add_outer(double *H, double *g, const double *J, double w, do
     }
 }
 
+/* An edge's sums start at 0: its 6x6 block and 6-vector. */
+static inline void zero_edge(double *He, double *ge) {
+    for (int k = 0; k < 36; k++) He[k] = 0.0;
+    for (int k = 0; k < 6; k++) ge[k] = 0.0;
+}
+
 static inline void mirror(double *H) {
     for (int a = 0; a < 6; a++)
         for (int b = 0; b < a; b++) H[6 * a + b] = H[6 * b + a];
@@ -71,8 +77,7 @@ void mcnd_ba_flow(const double *Gji, int64_t E, int64_t M, const double *zi, con
     for (int64_t e = 0; e < E; e++) {
         const double *G = Gji + 16 * e;
         double *He = H + 36 * e, *ge = g + 6 * e, c = 0.0;
-        for (int k = 0; k < 36; k++) He[k] = 0.0;
-        for (int k = 0; k < 6; k++) ge[k] = 0.0;
+        zero_edge(He, ge);
         for (int64_t m = 0; m < M; m++) {
             int64_t q = e * M + m;
             double z = zi[q];
@@ -137,8 +142,7 @@ void mcnd_ba_photo(const double *Gji, int64_t E, int64_t P, const double *z, con
     for (int64_t e = 0; e < E; e++) {
         const double *G = Gji + 16 * e;
         double *He = H + 36 * e, *ge = g + 6 * e, c = 0.0;
-        for (int k = 0; k < 36; k++) He[k] = 0.0;
-        for (int k = 0; k < 6; k++) ge[k] = 0.0;
+        zero_edge(He, ge);
         for (int64_t m = 0; m < P; m++) {
             int64_t q = e * P + m;
             Proj p;
@@ -169,8 +173,7 @@ void mcnd_ba_geo(const double *Gji, int64_t E, int64_t P, const double *z, const
     for (int64_t e = 0; e < E; e++) {
         const double *G = Gji + 16 * e;
         double *He = H + 36 * e, *ge = g + 6 * e, c = 0.0;
-        for (int k = 0; k < 36; k++) He[k] = 0.0;
-        for (int k = 0; k < 6; k++) ge[k] = 0.0;
+        zero_edge(He, ge);
         for (int64_t m = 0; m < P; m++) {
             int64_t q = e * P + m;
             ok[q] = 0;
