@@ -130,6 +130,7 @@ class MappingConfig:
     final_lr_scale: float = 1.0  # step sizes of those final iterations, times lr and decoder_lr
     final_hard_frac: float = 0.0  # share of those iterations' rays from floater pixels (0 off)
     final_hard_margin_m: float = 0.05  # floater pixel: field's first surface this far before depth
+    final_hard_step: int = 1  # the floater search casts every n-th row and column of the grid
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
@@ -141,7 +142,10 @@ class MappingConfig:
             # final_hard_frac 0.2 (rays at own keyframe pixels whose first surface is in front of
             # the depth): bench/fusion.py (same registration) daemon global Comp 1.117 -> 1.096 cm,
             # merge 1.111 -> 1.096, union 1.203 -> 1.135, own Acc 0.959 / 0.970 -> 0.949 / 0.954;
-            # ~6-7.5 CPU s more an agent (the first-surface search at every keyframe)
+            # ~6-7.5 CPU s more an agent (the first-surface search at every keyframe);
+            # final_hard_step 2 (every 2nd grid row and column cast): daemon 1.098 -> 1.104,
+            # union 1.136 -> 1.137 (no hard rays: 1.116 / 1.200), search 6.5 -> 2.0 CPU s
+            # an agent; 17.2 s on the 7x6x3 m room's mcnd run (400 frames) at step 1
             return cls(
                 iters=10,
                 first_iters=100,
@@ -151,6 +155,7 @@ class MappingConfig:
                 final_iters=50,
                 final_lr_scale=0.5,
                 final_hard_frac=0.2,
+                final_hard_step=2,
             )
         if name == "paper":
             return cls()

@@ -741,7 +741,9 @@ class Pipeline:
             return None
         hard, c0 = None, time.process_time()
         if self.mcfg.final_hard_frac > 0:
-            hard = self.mapper.floater_pixels(self.mcfg.final_hard_margin_m)
+            hard = self.mapper.floater_pixels(
+                self.mcfg.final_hard_margin_m, self.mcfg.final_hard_step
+            )
         mine_s = time.process_time() - c0
         res = self.mapper.refine(n, self.mcfg.final_lr_scale, hard, self.mcfg.final_hard_frac)
         self._version += 1

@@ -194,6 +194,11 @@ class KeyframeStore:
         """uv (P, 2) of the sample grid and depth (K, P) of every keyframe on it."""
         return self._suv, self._depth[: len(self.ids)]
 
+    def sample_grid_pixels(self, step: int) -> torch.Tensor:
+        """Indices into the sample grid's P pixels of every step-th row and column."""
+        h, w = self._sgrid_hw
+        return torch.arange(h * w, device=self.device).view(h, w)[::step, ::step].reshape(-1)
+
     def state_dict(self) -> dict:
         """Everything `add` and `sample` depend on, for a resume (load_state_dict)."""
         K = len(self.ids)

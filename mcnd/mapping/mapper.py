@@ -180,12 +180,15 @@ class Mapper:
                 self._hard = None
 
     @torch.no_grad()
-    def floater_pixels(self, margin_m: float, samples: int = 32, chunk: int = 65536):
+    def floater_pixels(self, margin_m: float, step: int = 1, samples: int = 32, chunk: int = 65536):
         """(N, 2) (slot, sample-grid pixel) of the keyframe pixels whose depth is valid and
         where the field's first surface along the ray (first_crossing from the renderer's
         near to far) lies more than margin_m in front of it: a floater the sensor saw
-        through, or a surface drawn too far forward."""
+        through, or a surface drawn too far forward. step: only every step-th row and column
+        of the sample grid is cast."""
         uv, depth = self.store.sample_pixels()
+        cast = self.store.sample_grid_pixels(step)
+        uv, depth = uv[cast], depth[:, cast]
         poses = self.store.poses_tensor().to(self.device)
         out = []
         for slot in range(len(self.store)):
@@ -201,7 +204,8 @@ class Mapper:
             out.append((dep > 0) & (z > 0) & (z < dep - margin_m))
         if not out:
             return torch.zeros(0, 2, dtype=torch.int64)
-        return torch.stack(out).nonzero()
+        hit = torch.stack(out).nonzero()
+        return torch.stack([hit[:, 0], cast[hit[:, 1]]], 1)
 
     def map(
         self,

@@ -84,6 +84,12 @@ def test_floater_pixels_are_where_the_first_surface_is_in_front_of_the_depth(one
     miss = (o + t[:, None] * d - torch.tensor([0.0, 0.0, 0.5])).norm(dim=-1)
     inside = set((miss < 0.05).nonzero()[:, 0].tolist())
     assert inside and inside <= set(hard[hard[:, 0] == 0][:, 1].tolist())
+    # every 3rd row and column (of the 7 x 10 grid): those rows' and columns' floater pixels,
+    # as indices into the whole grid
+    h, w = pipe.store._sgrid_hw
+    on_sub = {int(p) for p in hard[:, 1] if (p // w) % 3 == 0 and (p % w) % 3 == 0}
+    third = pipe.mapper.floater_pixels(0.05, step=3)
+    assert on_sub and {int(p) for p in third[:, 1]} == on_sub and len(third) < len(hard)
 
 
 def test_refine_draws_hard_frac_of_its_rays_from_the_hard_pixels(one_thread):
@@ -104,6 +110,6 @@ def test_refine_draws_hard_frac_of_its_rays_from_the_hard_pixels(one_thread):
     assert pipe.mapper._hard is None
     pipe.mapper.refine(1, 0.5)  # no hard list: all uniform
     assert calls["sample"][-1] == 64 and len(calls["pixels"]) == 2
-    pipe.mapper.floater_pixels = lambda margin: hard
+    pipe.mapper.floater_pixels = lambda margin, step=1: hard
     pipe.final_refine()
     assert pipe.report()["final_refine"]["hard_rays"] == 2 and calls["sample"][-1] == 48
