@@ -387,7 +387,7 @@ class Fusion:
         (M, h, w), 0 = no surface. Measured on a 300-frame agent (30 views): 64 samples and
         no refinement took 3.9 s CPU, 32 + 2 took 2.2 s; they differ by 0.15 cm (median),
         both 1.2 cm from the sensor depth."""
-        from mcnd.render.rays import first_crossing, pixel_rays
+        from mcnd.render.rays import first_surface, pixel_rays
 
         pf = self.peers[peer]
         ids = sorted(pf.kf_poses)
@@ -402,13 +402,7 @@ class Fusion:
         for k in ids:
             T = pf.kf_poses[k]
             o, d = pixel_rays(sub, K, torch.as_tensor(T, dtype=torch.float32))
-
-            def sdf_at(z, o=o, d=d):  # (R, S) depths along the rays -> (R, S) sdf
-                pts = (o[:, None, :] + z[..., None] * d[:, None, :]).reshape(-1, 3)
-                q = [pf.chain.query(c, None, with_color=False).sdf for c in pts.split(65536)]
-                return torch.cat(q).view(z.shape)
-
-            z = first_crossing(sdf_at, 0.1, far_m, len(o), samples, refine).view(hs, ws)
+            z = first_surface(pf.chain, o, d, 0.1, far_m, samples, refine).view(hs, ws)
             full = z.repeat_interleave(step, 0).repeat_interleave(step, 1)[:h, :w]
             c2w.append(T)
             depth.append(full.numpy())

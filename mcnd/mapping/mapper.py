@@ -30,7 +30,7 @@ from mcnd.geometry import se3
 from mcnd.mapping.adam import Adam
 from mcnd.mapping.keyframes import KeyframeStore, RaySample
 from mcnd.mapping.losses import LossTerms, LossWeights, mapping_loss
-from mcnd.render.rays import first_crossing, pixel_rays
+from mcnd.render.rays import first_surface, pixel_rays
 from mcnd.render.renderer import Renderer
 from mcnd.types import Frame
 
@@ -88,7 +88,6 @@ class Mapper:
         self._beta_opt: Adam | None = None
         self.loss_level: float | None = None  # running mean of keyframes' first losses
         self.total_iters = 0
-        self._hard: tuple[torch.Tensor, float] | None = None  # refine's hard rays
         self.last_terms: LossTerms | None = None
 
     def _optimizer(self, submap: int) -> Adam:
@@ -173,14 +172,11 @@ class Mapper:
         with ExitStack() as scaled:
             for k in range(len(self.chain)):
                 scaled.enter_context(self._optimizer(k).lr_scaled(lr_scale))
-            self._hard = (hard, hard_frac) if hard is not None and len(hard) else None
-            try:
-                return self.map(None, None, iters)
-            finally:
-                self._hard = None
+            use = hard is not None and len(hard) > 0 and hard_frac > 0
+            return self.map(None, None, iters, hard=hard if use else None, hard_frac=hard_frac)
 
     @torch.no_grad()
-    def floater_pixels(self, margin_m: float, step: int = 1, samples: int = 32, chunk: int = 65536):
+    def floater_pixels(self, margin_m: float, step: int = 1, samples: int = 32):
         """(N, 2) (slot, sample-grid pixel) of the keyframe pixels whose depth is valid and
         where the field's first surface along the ray (first_crossing from the renderer's
         near to far) lies more than margin_m in front of it: a floater the sensor saw
@@ -193,13 +189,7 @@ class Mapper:
         out = []
         for slot in range(len(self.store)):
             o, d = pixel_rays(uv, self.K, poses[slot])
-
-            def sdf_at(z, o=o, d=d):
-                pts = (o[:, None, :] + z[..., None] * d[:, None, :]).reshape(-1, 3)
-                q = [self.chain.query(c, None, with_color=False).sdf for c in pts.split(chunk)]
-                return torch.cat(q).view(z.shape)
-
-            z = first_crossing(sdf_at, self.renderer.near, self.renderer.far, len(o), samples)
+            z = first_surface(self.chain, o, d, self.renderer.near, self.renderer.far, samples)
             dep = depth[slot].float()
             out.append((dep > 0) & (z > 0) & (z < dep - margin_m))
         if not out:
@@ -214,11 +204,14 @@ class Mapper:
         iters: int,
         max_iters: int | None = None,
         pixel_weights: torch.Tensor | None = None,
+        hard: torch.Tensor | None = None,
+        hard_frac: float = 0.0,
     ) -> MapResult:
         """Run `iters` iterations (up to `max_iters` where the first loss says the map is
         new there) on every submap the rays reach; frame/pose: the current frame (None:
         every ray from the keyframe store, every submap trained); pixel_weights: (H * W,)
-        non-negative sampling weights of its pixels, or None."""
+        non-negative sampling weights of its pixels, or None; hard: (N, 2) (slot, sample-grid
+        pixel) pairs from which hard_frac of the keyframe rays are drawn (refine)."""
         t0, c0 = time.perf_counter(), time.process_time()
         slots = list(range(len(self.store)))
         train: list[int] | None = None
@@ -260,12 +253,11 @@ class Mapper:
                 o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
                 o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
             if n_kf:
-                hard = self._hard
-                n_h = int(round(n_kf * hard[1])) if hard is not None else 0
+                n_h = int(round(n_kf * hard_frac)) if hard is not None else 0
                 s = self.store.sample(n_kf - n_h, slots, self.gen)
                 if n_h:
-                    j = torch.randint(0, len(hard[0]), (n_h,), generator=self.gen)
-                    h = self.store.pixels(hard[0][j, 0], hard[0][j, 1])
+                    j = torch.randint(0, len(hard), (n_h,), generator=self.gen)
+                    h = self.store.pixels(hard[j, 0], hard[j, 1])
                     s = RaySample(
                         torch.cat([s.slot, h.slot]),
                         torch.cat([s.uv, h.uv]),

@@ -87,3 +87,25 @@ def first_crossing(
         z0, s0 = torch.where(front, z, z0), torch.where(front, sz, s0)
         z1, s1 = torch.where(front, z1, z), torch.where(front, s1, sz)
     return torch.where(has, z, torch.zeros_like(z))
+
+
+@torch.no_grad()
+def first_surface(
+    chain,
+    o: torch.Tensor,
+    d: torch.Tensor,
+    near: float,
+    far: float,
+    samples: int = 32,
+    refine: int = 2,
+    chunk: int = 65536,
+) -> torch.Tensor:
+    """Depth (R,) of the first surface of chain's SDF (SubmapChain.query) along R rays
+    o + z d (o, d (R, 3)): first_crossing with the field queried in chunks of points."""
+
+    def sdf_at(z):  # (R, S) depths -> (R, S) sdf
+        pts = (o[:, None, :] + z[..., None] * d[:, None, :]).reshape(-1, 3)
+        q = [chain.query(c, None, with_color=False).sdf for c in pts.split(chunk)]
+        return torch.cat(q).view(z.shape)
+
+    return first_crossing(sdf_at, near, far, len(o), samples, refine)

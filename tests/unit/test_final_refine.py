@@ -107,7 +107,8 @@ def test_refine_draws_hard_frac_of_its_rays_from_the_hard_pixels(one_thread):
     for s, p in calls["pixels"]:
         pairs = set(zip(s.tolist(), p.tolist(), strict=True))
         assert len(s) == 16 and pairs <= {(2, 5), (3, 7)}
-    assert pipe.mapper._hard is None
+    pipe.mapper.map(None, None, 1)  # the hard list is not kept for later mapping
+    assert calls["sample"][-1] == 64 and len(calls["pixels"]) == 2
     pipe.mapper.refine(1, 0.5)  # no hard list: all uniform
     assert calls["sample"][-1] == 64 and len(calls["pixels"]) == 2
     pipe.mapper.floater_pixels = lambda margin, step=1: hard
