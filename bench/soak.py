@@ -47,7 +47,9 @@ def sample_daemons(
     proc: subprocess.Popen, out: Path, n: int, every_s: float, log: Path | None = None
 ) -> dict:
     """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes,
-    rss_trimmed_mb), ...]} (the last: status.json's RSS after the daemon's last trim); log:
+    rss_trimmed_mb, data_mb, malloc_used_mb, data_by_kind_mb), ...]} (from rss_trimmed_mb
+    on: status.json's, taken at the daemon's last heap trim: the RSS then, the data in use
+    by design (mcnd.agent.memprobe.data_bytes), glibc's heap in use); log:
     each sample also appended there as a JSON line [agent, ...] (kept if the run is cut)."""
     from mcnd.agent.launch import read_status
 
@@ -64,7 +66,8 @@ def sample_daemons(
                 continue  # gone (or not yet the daemon's own status.json)
             t = time.monotonic() - t0
             x = (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"),
-                 st.get("rss_trimmed_mb"))  # fmt: skip
+                 st.get("rss_trimmed_mb"), st.get("data_mb"), st.get("malloc_used_mb"),
+                 st.get("data_by_kind_mb"))  # fmt: skip
             samples[k].append(x)
             if log is not None:
                 with open(log, "a") as f:
@@ -112,16 +115,33 @@ def rss_summary(s: list, warmup: int, n_frames: int) -> dict:
         f = np.array([x[1] for x in after], float)
         r = np.array([x[3] for x in after], float)
         res["slope_mb_per_100f"] = float(np.polyfit(f, r, 1)[0] * 100)
-    for name, i in (("bins", 3), ("trimmed_bins", 6)):  # medians of 100-frame bins, their slope
+
+    def col(x, i):  # i: an index into a sample, or a function of one
+        if callable(i):
+            return i(x)
+        return x[i] if len(x) > i else None
+
+    def minus(a, b):  # x[a] - x[b] when both were reported
+        return lambda x: None if col(x, a) is None or col(x, b) is None else x[a] - x[b]
+
+    cols = (("bins", 3), ("trimmed_bins", 6), ("data_bins", 7), ("trimmed_minus_data_bins",
+            minus(6, 7)), ("malloc_used_bins", 8), ("trimmed_minus_malloc_bins", minus(6, 8)))  # fmt: skip
+    for name, i in cols:  # medians of 100-frame bins, their slope
         bins = {}
         for lo in range(0, n_frames, 100):
-            b = [x[i] for x in run if lo <= x[1] < lo + 100 and len(x) > i and x[i] is not None]
+            b = [col(x, i) for x in run if lo <= x[1] < lo + 100]
+            b = [v for v in b if v is not None]
             if b:
                 bins[lo] = round(float(np.median(b)), 1)
         res[name] = bins
         late = [(lo + 50, m) for lo, m in bins.items() if lo >= warmup]
         if len(late) > 1:
             res[f"{name}_slope"] = float(np.polyfit(*zip(*late, strict=True), 1)[0] * 100)
+    kinds = [x for x in after if len(x) > 9 and x[9]]
+    if len(kinds) >= 2 and kinds[-1][1] > kinds[0][1]:  # data by kind: MB / 100 frames, MB at end
+        a, b, span = kinds[0][9], kinds[-1][9], (kinds[-1][1] - kinds[0][1]) / 100
+        res["data_kinds"] = {k: [round((b.get(k, 0) - a.get(k, 0)) / span, 3), b.get(k, 0)]
+                             for k in sorted({*a, *b})}  # fmt: skip
     curve = {}
     for at in range(0, n_frames + 1, 100):
         near = [x for x in run if x[1] >= at]
@@ -200,12 +220,20 @@ def report(doc: dict, warmup: int) -> None:
     print("  RSS medians of each 100-frame bin (robust to single samples; 'trimmed': the"
           " daemon's RSS after its last heap trim, in status.json), slope of the medians after"
           " warm-up, MB / 100 frames:")  # fmt: skip
+    print("  (data: what the map holds by design at that trim, memprobe.data_bytes; malloc_used:"
+          " glibc's heap in use; trimmed_minus_*: the RSS those do not explain)")  # fmt: skip
     for r in rows:
         s = rss[r["agent"]]
-        for name in ("bins", "trimmed_bins"):
+        for name in ("bins", "trimmed_bins", "data_bins", "trimmed_minus_data_bins",
+                     "malloc_used_bins", "trimmed_minus_malloc_bins"):  # fmt: skip
             if s.get(name):
                 meds = " ".join(f"{lo}:{m:.0f}" for lo, m in s[name].items())
-                print(f"  {r['agent']:>5} {name:>12} {f(s.get(name + '_slope'), '6.1f')}  {meds}")
+                print(f"  {r['agent']:>5} {name:>25} {f(s.get(name + '_slope'), '6.2f')}  {meds}")
+    for r in rows:
+        dk = rss[r["agent"]].get("data_kinds")
+        if dk:
+            print(f"  {r['agent']:>5} data by kind, MB / 100 frames after warm-up (MB at the end): "
+                  + ", ".join(f"{k} {g:+.3f} ({mb:.2f})" for k, (g, mb) in dk.items()))  # fmt: skip
     print(f"  fps spread: max/min {max(fps) / min(fps):.2f}" if fps else "  no fps",
           "(an agent STARVES: under half the fastest)" if starved else "(none starved)")  # fmt: skip
     held = all(

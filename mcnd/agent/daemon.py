@@ -308,6 +308,11 @@ class Daemon:
         self._trimmed: tuple[float, float] | None = None  # (monotonic s, RSS MB) of _trim_heap
         # memory.jsonl by attribute every N frames with MCND_MEMORY_EVERY=N (a diagnostic)
         self.memprobe = MemoryProbe.from_env(self.run_dir, os.environ)
+        self._trimmed_data: tuple[float, dict] | None = None  # (monotonic s, data_in_use)
+        if hasattr(pipeline, "data_probe"):  # the loops' descriptors count too
+            from mcnd.agent.memprobe import data_bytes
+
+            pipeline.data_probe = lambda: data_bytes(pipeline, self)
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -1384,6 +1389,9 @@ class Daemon:
 
         trim_heap()
         self._trimmed = (time.monotonic(), rss_mb())
+        if hasattr(self.pipeline, "data_in_use"):
+            got = self.pipeline.data_in_use()
+            self._trimmed_data = None if got is None else (self._trimmed[0], got)
 
     def _slam_stepping(self) -> bool:
         """Whether the SLAM loop is between its first and last frame."""
@@ -1395,6 +1403,24 @@ class Daemon:
         trims = [self._trimmed, getattr(self.pipeline, "last_trim", None)]
         trims = [tr for tr in trims if tr is not None]
         return max(trims)[1] if trims else None
+
+    def data_at_trim(self) -> dict:
+        """status.json's data in use, taken with rss_trimmed_mb (the same trim): data_mb
+        (memprobe.data_bytes' total), data_by_kind_mb, malloc_used_mb (glibc's heap in
+        use); {} before the first trim."""
+        p = self.pipeline
+        ts = [self._trimmed_data]
+        if getattr(p, "last_trim", None) is not None and getattr(p, "last_trim_data", None):
+            ts.append((p.last_trim[0], p.last_trim_data))
+        ts = [t for t in ts if t is not None]
+        if not ts:
+            return {}
+        d = max(ts, key=lambda t: t[0])[1]
+        return {
+            "data_mb": round(sum(d["data"].values()) / 1e6, 2),
+            "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},
+            "malloc_used_mb": round(d["malloc_used"] / 1e6, 1),
+        }
 
     def _memory_sample(self, final: bool = False, stage: str = "") -> None:
         try:
@@ -1462,6 +1488,7 @@ class Daemon:
             "rss_trimmed_mb": None
             if self.rss_trimmed_mb is None
             else round(self.rss_trimmed_mb, 1),
+            **self.data_at_trim(),
             "slam_s": None if slam_s is None else round(slam_s, 2),
         }
 

@@ -102,6 +102,67 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
     return total
 
 
+def _tensor_bytes(x: object) -> int:
+    """Bytes of a tensor's or array's own elements (0 for anything else)."""
+    import numpy as np
+    import torch
+
+    if isinstance(x, torch.Tensor):
+        return x.numel() * x.element_size()
+    if isinstance(x, np.ndarray):
+        return int(x.nbytes)
+    return 0
+
+
+def _records_bytes(seq) -> int:
+    """A list (or dict) of per-frame / per-keyframe records, estimated cheaply: its length
+    times held_bytes (py=True) of its last item, plus the list itself."""
+    if not seq:
+        return sys.getsizeof(seq) if seq is not None else 0
+    last = seq[next(reversed(seq))] if isinstance(seq, dict) else seq[-1]
+    return sys.getsizeof(seq) + len(seq) * held_bytes(last, py=True)
+
+
+RECORDS = (("pose_source", ("frames", "states", "_kf_frame")),
+           ("", ("steps", "_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
+
+
+def data_bytes(pipeline, daemon=None) -> dict[str, int]:
+    """The data a SLAM loop holds by design, by kind, in bytes, cheap enough to take at every
+    heap trim (no object-graph walk; O(keyframes + edges)): `keyframes` the mapper's
+    keyframe store (rows in use), `map` the fields' parameters, `optimiser` their Adam
+    moments, `tracker` its keyframes' arrays, edges and the G / z tensors, `records` the
+    per-frame and per-keyframe records (steps, trajectory, logs: length x the last one's
+    size), and with a daemon `loops` (its descriptors and features for loop search, a
+    walk of that one object). RSS minus these is what the process holds that the map
+    does not explain: code, libraries, the heap's free pages, the frame's temporaries."""
+    out: dict[str, int] = {}
+    out["keyframes"] = pipeline.store.nbytes()
+    out["map"] = pipeline.map_bytes()
+    mp = pipeline.mapper
+    opts = [*mp._opts.values(), *([mp._beta_opt] if mp._beta_opt is not None else [])]
+    out["optimiser"] = sum(
+        _tensor_bytes(t) for o in opts for st in list(o.state.values()) for t in st.values()
+    )
+    tr = pipeline.pose_source
+    n = 0
+    for kf in list(getattr(tr, "kfs", ())):
+        n += kf.nbytes()
+    for e in list(getattr(tr, "edges", {}).values()):
+        n += _tensor_bytes(e.target) + _tensor_bytes(e.weight) + _tensor_bytes(e.rel)
+    n += _tensor_bytes(getattr(tr, "G", None)) + _tensor_bytes(getattr(tr, "z", None))
+    out["tracker"] = n
+    rec = 0
+    for owner, names in RECORDS:
+        o = getattr(pipeline, owner) if owner else pipeline
+        for name in names:
+            rec += _records_bytes(getattr(o, name, None))
+    out["records"] = rec
+    if daemon is not None and getattr(daemon, "loops", None) is not None:
+        out["loops"] = held_bytes(daemon.loops)
+    return out
+
+
 def _objects(v: object) -> list[object] | None:
     """The values of a dict whose values are all plain objects (records, links), else None."""
     if isinstance(v, dict) and v and all(hasattr(x, "__dict__") for x in v.values()):

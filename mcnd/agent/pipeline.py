@@ -288,6 +288,9 @@ class Pipeline:
         self.steps: list[StepResult] = []
         # (monotonic s, RSS MB) just after this loop's last heap trim (heap_trim_every)
         self.last_trim: tuple[float, float] | None = None
+        # at that trim: {"data": {kind: bytes} (memprobe.data_bytes), "malloc_used": bytes}
+        self.last_trim_data: dict | None = None
+        self.data_probe = None  # () -> {kind: bytes}; None: memprobe.data_bytes(self)
 
     @classmethod
     def from_config(cls, cfg: Config, intrinsics: Intrinsics, pose_source: PoseSource) -> Pipeline:
@@ -366,7 +369,20 @@ class Pipeline:
         if every > 0 and len(self.steps) % every == 0:
             trim_heap()
             self.last_trim = (time.monotonic(), rss_mb())
+            self.last_trim_data = self.data_in_use()
         return res
+
+    def data_in_use(self) -> dict | None:
+        """What the loop holds by design ({kind: bytes}, mcnd.agent.memprobe.data_bytes) and
+        glibc's heap in use (bytes); None if the estimate fails (it is a report)."""
+        from mcnd.agent.memprobe import data_bytes, malloc_mb
+
+        try:
+            data = self.data_probe() if self.data_probe is not None else data_bytes(self)
+            return {"data": data, "malloc_used": int(malloc_mb()[0] * 1e6)}
+        except Exception:  # a report must not stop the loop
+            log.debug("data_in_use failed", exc_info=True)
+            return None
 
     def _track(self, frame: Frame) -> TrackResult:
         return self.pose_source.track(frame)

@@ -1,7 +1,9 @@
 """Keyframe database: downsampled pixels (RGB, depth) and the pose of each keyframe.
 
 Memory is bounded by `max_keyframes`: past it, a random keyframe other than
-the first and the newest is evicted. `nbytes()` reports what is held.
+the first and the newest is evicted. `nbytes()` reports what is held. On the CPU the
+pixel buffers are reserved once for max_keyframes + 1 rows (torch.empty: untouched
+pages are not resident), so a keyframe costs its own bytes and no copy of the store.
 
 With `sample_stride` s < stride S the store keeps the pixels of a denser grid (stride s,
 offset (S // 2) % s, of which the stride-S grid is a subset) and `sample` draws training
@@ -41,6 +43,10 @@ def _grid(intr: Intrinsics, offset: int, stride: int) -> tuple[tuple[int, int], 
     return (len(vs), len(us)), uv
 
 
+# the most address space the CPU store reserves at once (above: it grows by doubling)
+RESERVE_MAX_BYTES = 1 << 30
+
+
 class KeyframeStore:
     """Keyframes of one agent: pixels on a stride grid (offset stride // 2), poses, submaps;
     optionally the pixels of a denser grid (sample_stride) that training rays draw from."""
@@ -70,9 +76,9 @@ class KeyframeStore:
         self.ids: list[int] = []
         self.submaps: list[int] = []
         P = self._suv.shape[0]
-        # growing buffers (capacity doubles), rows in slot order
-        self._rgb = torch.zeros(0, P, 3, dtype=torch.uint8, device=self.device)
-        self._depth = torch.zeros(0, P, dtype=torch.float32, device=self.device)
+        # rows in slot order, the first len(ids) in use (see _reserve)
+        self._rgb = torch.empty(0, P, 3, dtype=torch.uint8, device=self.device)
+        self._depth = torch.empty(0, P, dtype=torch.float32, device=self.device)
         self._poses: list[np.ndarray] = []  # (4, 4) float64 c2w
         self.evicted = 0
         self._rng = np.random.default_rng(0)
@@ -86,11 +92,7 @@ class KeyframeStore:
         rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb[o::s, o::s])).reshape(-1, 3)
         dep = torch.from_numpy(np.ascontiguousarray(frame.depth[o::s, o::s], np.float32))
         n = len(self.ids)
-        if n == self._rgb.shape[0]:
-            cap = max(8, 2 * n)
-            P = self._suv.shape[0]
-            self._rgb = torch.cat([self._rgb, self._rgb.new_zeros(cap - n, P, 3)])
-            self._depth = torch.cat([self._depth, self._depth.new_zeros(cap - n, P)])
+        self._reserve(n + 1)
         self._rgb[n] = rgb.to(self.device)
         self._depth[n] = dep.reshape(-1).to(self.device)
         self.ids.append(int(kf_id))
@@ -100,10 +102,32 @@ class KeyframeStore:
             victim = int(self._rng.integers(1, len(self.ids) - 1))
             for lst in (self.ids, self.submaps, self._poses):
                 del lst[victim]
-            keep = [i for i in range(n + 1) if i != victim]
-            self._rgb[:n] = self._rgb[keep].clone()
-            self._depth[:n] = self._depth[keep].clone()
+            # the rows after it move up one (in place: no copy of the whole store)
+            self._rgb[victim:n] = self._rgb[victim + 1 : n + 1].clone()
+            self._depth[victim:n] = self._depth[victim + 1 : n + 1].clone()
             self.evicted += 1
+
+    def _reserve(self, rows: int) -> None:
+        """Room for `rows` keyframes. On the CPU the buffers are made once for
+        max_keyframes + 1 rows with torch.empty: a page is resident only once a keyframe
+        is written into it, so the RSS grows by the keyframes' bytes and never holds an
+        unused or a freed old copy (growing by torch.cat to a doubled capacity of zeros
+        held up to 2x the keyframes' bytes, and freed each old copy into the heap). On an
+        accelerator, whose memory is committed when allocated, the capacity doubles
+        (capped at max_keyframes + 1), as it does on the CPU past RESERVE_MAX_BYTES."""
+        cap = self._rgb.shape[0]
+        if rows <= cap:
+            return
+        full = self.max_keyframes + 1
+        P = self._suv.shape[0]
+        once = self.device.type == "cpu" and full * P * 7 <= RESERVE_MAX_BYTES
+        new = full if once else min(full, max(8, 2 * cap, rows))
+        new = max(new, rows)
+        n = min(len(self.ids), cap)  # the rows held (load_state_dict: none yet)
+        rgb = torch.empty(new, P, 3, dtype=torch.uint8, device=self.device)
+        dep = torch.empty(new, P, dtype=torch.float32, device=self.device)
+        rgb[:n], dep[:n] = self._rgb[:n], self._depth[:n]
+        self._rgb, self._depth = rgb, dep
 
     def slot_of(self, kf_id: int) -> int | None:
         try:
@@ -218,17 +242,26 @@ class KeyframeStore:
             raise ValueError(f"keyframe pixels {tuple(s['rgb'].shape)} do not match this store")
         self.ids, self.submaps = list(s["ids"]), list(s["submaps"])
         self._poses = [np.asarray(p, np.float64).copy() for p in s["poses"]]
-        self._rgb = s["rgb"].to(self.device).clone()
-        self._depth = s["depth"].to(self.device).clone()
+        P = self._suv.shape[0]
+        self._rgb = torch.empty(0, P, 3, dtype=torch.uint8, device=self.device)
+        self._depth = torch.empty(0, P, dtype=torch.float32, device=self.device)
+        self._reserve(len(self.ids))
+        K = len(self.ids)
+        self._rgb[:K] = s["rgb"].to(self.device)
+        self._depth[:K] = s["depth"].to(self.device)
         self.evicted = int(s["evicted"])
         self._rng.bit_generator.state = s["rng"]
 
     def nbytes(self) -> int:
-        """Bytes held by keyframe pixels and poses."""
-        return (
-            self._rgb.numel() * self._rgb.element_size()
-            + self._depth.numel() * self._depth.element_size()
-            + len(self._poses) * 16 * 8
+        """Bytes of the keyframes' pixels and poses (the rows in use: on the CPU the
+        reserved rows beyond them are not resident, see _reserve)."""
+        K, P = len(self.ids), self._suv.shape[0]
+        return K * P * (3 * self._rgb.element_size() + self._depth.element_size()) + K * 16 * 8
+
+    def reserved_bytes(self) -> int:
+        """Bytes of the pixel buffers as allocated (address space on the CPU)."""
+        return self._rgb.numel() * self._rgb.element_size() + (
+            self._depth.numel() * self._depth.element_size()
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -50,3 +50,9 @@ def test_rss_trimmed_is_the_latest_trim_and_slam_steps_trim_themselves(tmp_path)
     assert d._slam_stepping()
     d._slam_ended = time.monotonic()
     assert not d._slam_stepping()
+    assert d.data_at_trim() == {}  # a pipeline that reports no data
+    pipe.last_trim_data = {"data": {"keyframes": 2_000_000, "map": 500_000}, "malloc_used": 9e7}
+    pipe.last_trim = (time.monotonic(), 1.0)
+    u = d._usage()
+    assert u["rss_trimmed_mb"] == 1.0 and u["data_mb"] == 2.5 and u["malloc_used_mb"] == 90.0
+    assert u["data_by_kind_mb"] == {"keyframes": 2.0, "map": 0.5}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +40,50 @@ def test_store_bounded_and_samples():
     torch.testing.assert_close(s.depth, 1.0 + (ids % 200).float())
     assert st.set_pose(st.ids[2], np.diag([1.0, 1, 1, 1]) * 2) and not st.set_pose(999, np.eye(4))
     assert st.depth_images().shape == (5, 6, 8)
+    # after the evictions (rows moved up in place) each row is still its keyframe's
+    a = st.to_arrays()
+    for slot, kf in enumerate(st.ids):
+        assert (a["depth"][slot] == 1.0 + kf % 200).all() and (a["rgb"][slot] == kf % 200).all()
+    assert nb == 5 * 48 * 7 + 5 * 16 * 8  # the rows in use: 48 pixels of rgb + depth, poses
+
+
+def _resident_bytes(t: torch.Tensor) -> int:
+    """Bytes of t's storage in pages present in RAM (/proc/self/pagemap bit 63)."""
+    import os
+    import struct
+
+    page = os.sysconf("SC_PAGE_SIZE")
+    a = t.untyped_storage().data_ptr()
+    lo, hi = a // page, (a + t.untyped_storage().nbytes() - 1) // page
+    with open("/proc/self/pagemap", "rb") as f:
+        f.seek(lo * 8)
+        raw = f.read((hi - lo + 1) * 8)
+    return page * sum(v >> 63 for v in struct.unpack(f"{hi - lo + 1}Q", raw))
+
+
+@pytest.mark.skipif(not Path("/proc/self/pagemap").exists(), reason="Linux pagemap")
+def test_store_reserves_its_rows_once_and_only_written_rows_are_resident():
+    """On the CPU the pixel buffers are made once for max_keyframes + 1 rows with
+    torch.empty (no copy as keyframes come, nor on eviction), and only the rows written
+    are resident: the growth by torch.cat to a doubled capacity of zeros held up to 2x."""
+    intr = Intrinsics(320, 240, 200.0, 200.0, 159.5, 119.5)
+    st = KeyframeStore(intr, stride=2, max_keyframes=1000)  # 19200 pixels: 134 kB a row
+    row = 19200 * 4  # depth, float32
+    for i in range(33):
+        st.add(i, _frame(i, 240, 320), np.eye(4))
+        if i == 0:
+            ptr = st._depth.data_ptr()
+    assert st._depth.data_ptr() == ptr and st._depth.shape[0] == 1001
+    assert st.reserved_bytes() == 1001 * 19200 * 7
+    used = 33 * row
+    assert used <= _resident_bytes(st._depth) <= used + 2 * 4096 + row  # the 33 rows, not 64
+    assert _resident_bytes(st._rgb) <= 33 * 19200 * 3 + 3 * 4096
+    small = KeyframeStore(Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5), 4, max_keyframes=3)
+    for i in range(6):  # at the cap: evictions move rows in the same buffers
+        small.add(i, _frame(i), np.eye(4))
+        if i == 0:
+            ptr = small._rgb.data_ptr()
+    assert small._rgb.data_ptr() == ptr and small._rgb.shape[0] == 4 and len(small) == 3
 
 
 def test_checkpoint_round_trip_and_atomic(tmp_path):
@@ -86,7 +132,7 @@ def test_sample_stride_trains_on_a_denser_grid_and_shows_the_stride_grid():
         np.testing.assert_array_equal(a[k], b[k])
     box = [(np.array([-9.0, -9, 6.75]), np.array([9.0, 9, 9]))]  # only frame 4 is this deep
     assert st.slots_seeing(box) == ref.slots_seeing(box) == [st.ids.index(4)]
-    assert st.nbytes() > 3.5 * ref.nbytes() - 3 * 16 * 8
+    assert st.nbytes() - 3 * 16 * 8 == 4 * (ref.nbytes() - 3 * 16 * 8)  # 4x the pixels
     s = st.sample(4000, [0, 1, 2], torch.Generator().manual_seed(0))
     uv = s.uv.long()
     assert torch.equal((s.rgb[:, 0] * 255).round().long(), uv[:, 0] * 7)

@@ -193,3 +193,8 @@ def test_pipeline_trims_its_heap_every_n_frames_and_records_the_rss(one_thread):
     assert stamps[:2] == [None, None] and stamps[2] is not None
     assert stamps[3] == stamps[4] == stamps[2] and stamps[5][0] > stamps[2][0]
     assert stamps[5][1] > 10  # MB
+    # with each trim, the data in use by kind (memprobe.data_bytes) and glibc's heap in use
+    d = pipe.last_trim_data
+    assert d["malloc_used"] > 1e6 and d["data"]["keyframes"] == pipe.store.nbytes() > 0
+    assert d["data"]["map"] == pipe.map_bytes() and d["data"]["optimiser"] > 0
+    assert d["data"]["records"] > 0 and "loops" not in d["data"]  # (a GT pose source: tracker 0)
