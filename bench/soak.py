@@ -272,7 +272,8 @@ def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
               f" walks {walk:.1f} s), all attributes {total:+.2f} MB/100f,"
               f" RSS {samples[0]['rss_mb']:.0f} -> {last['rss_mb']:.0f} MB")  # fmt: skip
         cols = ("rss_mb", "rss_trimmed_mb", "rss_anon_mb", "malloc_used_mb", "malloc_free_mb",
-                "torch_live_mb", "held_mb", "py_objects", "os_threads")  # fmt: skip
+                "torch_live_mb", "held_mb", "pymalloc_arena_mb", "pymalloc_used_mb", "py_objects",
+                "os_threads")  # fmt: skip
         have = [c for c in cols if c in last]
         if have:  # what the RSS is made of, at each sample
             print(f"      {'frame':>5} " + " ".join(f"{c.replace('_mb', ''):>14}" for c in have))
@@ -280,6 +281,13 @@ def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
                 print(f"      {x['frame']:>5} " + " ".join(f"{x.get(c, 0):>14}" for c in have))
         for name, mb, now in rows[:top]:
             print(f"      {name:52s} {mb:+7.3f} {now / 1e6:8.2f}")
+        run = [x for x in samples if not x.get("final") and x["frame"] >= warmup]
+        if len(run) > 1 and run[0].get("py_types") and run[-1].get("py_types"):
+            a, b = run[0]["py_types"], run[-1]["py_types"]
+            d = sorted(((b.get(t, 0) - a.get(t, 0), t) for t in {*a, *b}), reverse=True)
+            print(f"      Python objects by type, frame {run[0]['frame']} -> {run[-1]['frame']}"
+                  " (types of 200 or more): "
+                  + ", ".join(f"{t} {n:+d}" for n, t in d[:8] if n))  # fmt: skip
         run = [x for x in samples if not x.get("final")]
         if run and last.get("final"):  # after the linger: what the peers' final state adds
             a, b = run[-1]["held"], last["held"]

@@ -611,6 +611,8 @@ class Daemon:
                 self._send_pose_updates(force=False)
                 done = i + 1
                 self._save_resume_state(done, force=False)
+                if self.memprobe is not None and self.memprobe.due(done):
+                    self._memory_sample()  # between two frames: none of a step's temporaries
             with self.lock:
                 self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
@@ -1440,8 +1442,6 @@ class Daemon:
                     # every thread's heap: a trim every report period would hand back the
                     # pages the next frame allocates again (3-6x the page faults, ~5 % CPU)
                     self._trim_heap()
-                if self.memprobe is not None and self.memprobe.due(self.progress.frame):
-                    self._memory_sample()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:

@@ -255,6 +255,58 @@ def py_objects() -> int:
         return len(gc.get_objects())
 
 
+def py_types(min_count: int = 200) -> dict[str, int]:
+    """The types of which the garbage collector tracks at least min_count objects:
+    {qualified type name: count} (what the growth of py_objects is made of)."""
+    from collections import Counter
+
+    with no_thread_switch():
+        objs = gc.get_objects()
+        c = Counter(type(o) for o in objs)
+        del objs  # before the other threads run again
+    return {f"{t.__module__}.{t.__qualname__}": n for t, n in c.most_common() if n >= min_count}
+
+
+def pymalloc_stats() -> dict[str, int]:
+    """CPython's small-object allocator (objects of 512 bytes or less live in its 1 MiB
+    arenas, outside glibc's malloc): {"arenas": arenas allocated now, "arena_bytes": their
+    bytes, "used_bytes": bytes in allocated blocks, "free_bytes": in free blocks of used
+    pools, "empty_pool_bytes": in unused pools} from sys._debugmallocstats (its report
+    goes to fd 2, caught in a temporary file for the ~2 ms it takes: call it with the
+    other threads held, no_thread_switch); {} where it is not CPython's."""
+    import os
+    import re
+    import tempfile
+
+    if not hasattr(sys, "_debugmallocstats"):
+        return {}
+    pats = {
+        "arenas": r"# arenas allocated current\s*=\s*([\d,]+)",
+        "arena_bytes": r"\d[\d,]* arenas \* \d+ bytes/arena\s*=\s*([\d,]+)",
+        "used_bytes": r"# bytes in allocated blocks\s*=\s*([\d,]+)",
+        "free_bytes": r"# bytes in available blocks\s*=\s*([\d,]+)",
+        "empty_pool_bytes": r"\d+ unused pools \* \d+ bytes\s*=\s*([\d,]+)",
+    }
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as f:
+            os.dup2(f.fileno(), 2)
+            try:
+                sys._debugmallocstats()
+            finally:
+                os.dup2(saved, 2)
+            f.seek(0)
+            txt = f.read().decode(errors="replace")
+    finally:
+        os.close(saved)
+    out = {}
+    for k, pat in pats.items():
+        m = re.search(pat, txt)
+        if m:
+            out[k] = int(m.group(1).replace(",", ""))
+    return out
+
+
 def torch_live_mb() -> float:
     """MB of the distinct torch storages alive in this process (through gc)."""
     import torch
@@ -326,6 +378,8 @@ class MemoryProbe:
         gc.collect()
         trim_heap()
         trimmed, status, (used, free) = rss_mb(), proc_status(), malloc_mb()  # before the walk
+        with no_thread_switch():
+            pym = pymalloc_stats()
         table = attribute_table(daemon, py=True, split=SPLIT)
         doc = {
             "frame": int(frame),
@@ -337,9 +391,14 @@ class MemoryProbe:
             **status,
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
+            **{
+                f"pymalloc_{k.replace('_bytes', '_mb')}": round(v / 1e6, 2) if k != "arenas" else v
+                for k, v in pym.items()
+            },  # CPython's small-object arenas (not in malloc)
             "mkl_pool_mb": round(mkl / 1e6, 2),  # MKL's work buffers (freed by the trim)
             "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
             "py_objects": py_objects(),
+            "py_types": py_types(),
             "threads": threading.active_count(),
             "keyframes": len(getattr(daemon, "my_kfs", ())),
             "held_mb": round(sum(table.values()) / 1e6, 2),

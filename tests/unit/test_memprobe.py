@@ -44,7 +44,14 @@ def test_the_gc_walks_keep_the_other_threads_out(monkeypatch):
     )
     before = sys.getswitchinterval()
     assert memprobe.py_objects() > 1000 and memprobe.torch_live_mb() >= 0
-    assert len(seen) == 2 and min(seen) >= 50 * before and min(seen) >= 1.0
+
+    class Marker:  # noqa: B903
+        pass
+
+    keep = [Marker() for _ in range(250)]
+    types = memprobe.py_types()
+    assert types[f"{__name__}.{Marker.__qualname__}"] == len(keep) and min(types.values()) >= 200
+    assert len(seen) == 3 and min(seen) >= 50 * before and min(seen) >= 1.0
     assert sys.getswitchinterval() == before
 
 
@@ -76,6 +83,7 @@ def test_the_probe_writes_samples_and_growth_ranks_what_grew(tmp_path):
     assert not probe.due(200) and probe.due(250)
     samples = [json.loads(s) for s in (tmp_path / "memory.jsonl").read_text().splitlines()]
     assert [s["frame"] for s in samples] == [50, 100, 200]
+    assert samples[0]["pymalloc_arenas"] > 0 and 0 < samples[0]["pymalloc_used_mb"] < 1e4
     rows = growth(samples, from_frame=100)
     name, mb_per_100, now = rows[0]
     assert name == "daemon.records[*].kf_poses"
