@@ -127,6 +127,14 @@ RECORDS = (("pose_source", ("frames", "states", "_kf_frame")),
            ("", ("steps", "_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
 
 
+def _store_unwritten(daemon) -> int:
+    """Bytes of the mapper's keyframe store reserved and not written (0 without one)."""
+    st = getattr(getattr(daemon, "pipeline", None), "store", None)
+    if st is None or not hasattr(st, "reserved_bytes"):
+        return 0
+    return st.reserved_bytes() - (st.nbytes() - 128 * len(st))
+
+
 def data_bytes(pipeline, daemon=None) -> dict[str, int]:
     """The data a SLAM loop holds by design, by kind, in bytes, cheap enough to take at every
     heap trim (no object-graph walk; O(keyframes + edges)): `keyframes` the mapper's
@@ -391,6 +399,8 @@ class MemoryProbe:
             **status,
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
+            # of malloc_used: the keyframe store's reserved rows not written (not resident)
+            "store_unwritten_mb": round(_store_unwritten(daemon) / 1e6, 1),
             **{
                 f"pymalloc_{k.replace('_bytes', '_mb')}": round(v / 1e6, 2) if k != "arenas" else v
                 for k, v in pym.items()

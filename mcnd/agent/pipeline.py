@@ -374,12 +374,15 @@ class Pipeline:
 
     def data_in_use(self) -> dict | None:
         """What the loop holds by design ({kind: bytes}, mcnd.agent.memprobe.data_bytes) and
-        glibc's heap in use (bytes); None if the estimate fails (it is a report)."""
+        glibc's heap in use (bytes), less the keyframe store's reserved rows not written
+        yet (allocated, so counted by glibc, but not resident); None if the estimate fails
+        (it is a report)."""
         from mcnd.agent.memprobe import data_bytes, malloc_mb
 
         try:
             data = self.data_probe() if self.data_probe is not None else data_bytes(self)
-            return {"data": data, "malloc_used": int(malloc_mb()[0] * 1e6)}
+            unwritten = self.store.reserved_bytes() - self.store.nbytes() + 128 * len(self.store)
+            return {"data": data, "malloc_used": int(malloc_mb()[0] * 1e6) - unwritten}
         except Exception:  # a report must not stop the loop
             log.debug("data_in_use failed", exc_info=True)
             return None
