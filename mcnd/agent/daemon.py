@@ -1170,15 +1170,18 @@ class Daemon:
 
                 poses = poses_as_matrices(msg.poses)
                 rec.desc_method = msg.method
-                for j, kf in enumerate(msg.kf_ids.tolist()):
+                ids = msg.kf_ids.tolist()
+                for j, kf in enumerate(ids):
                     rec.kf_desc[kf] = msg.descriptors[j].copy()
                     rec.kf_poses[kf] = poses[j]
                     rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
                 if self.loops is not None and msg.method == self.descriptor_method:
+                    # the record's arrays, shared (were views of the message's: a second
+                    # copy of every peer keyframe's descriptor, held for the whole run)
                     self.loops.add_peer_keyframes(
                         src,
-                        {int(k): msg.descriptors[j] for j, k in enumerate(msg.kf_ids)},
-                        {int(k): poses[j] for j, k in enumerate(msg.kf_ids)},
+                        {int(k): rec.kf_desc[k] for k in ids},
+                        {int(k): poses[j] for j, k in enumerate(ids)},
                     )
             elif isinstance(msg, PoseUpdates):
                 from protocol.messages import poses_as_matrices

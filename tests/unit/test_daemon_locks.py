@@ -69,3 +69,36 @@ def test_a_restart_unseen_by_liveliness_is_told_by_the_hello(tmp_path):
     finally:
         d.finished.set()
         links.close()
+
+
+def test_peer_descriptors_are_held_once(tmp_path):
+    """A peer's keyframe descriptors: the peer record's copies are the ones the loop
+    search gets (one array per keyframe, not the record's copy and a view of the message)."""
+    from types import SimpleNamespace
+
+    from mcnd.net.links import Links
+    from mcnd.net.memory import MemoryBus, MemoryTransport
+    from protocol import encode
+    from protocol.messages import KeyframeDescriptors
+
+    got = {}
+    loops = SimpleNamespace(add_peer_keyframes=lambda peer, descs, poses: got.update(descs))
+    t = MemoryTransport(MemoryBus(), "a")
+    d = Daemon(
+        agent=1, swarm="default", transport=t, links=Links(t, 1, float("inf"), 1e6),
+        pipeline=None, sequence=[], describe=None, descriptor_method="m",
+        delta_encoder=None, run_dir=tmp_path, loops=loops,
+    )  # fmt: skip
+    desc = np.arange(3 * 8, dtype=np.uint8).reshape(3, 8)
+    poses = np.repeat(np.eye(4)[None], 3, 0)
+    msg = KeyframeDescriptors(kf_ids=np.array([4, 5, 6]), frame_indices=np.array([0, 3, 6]),
+                              timestamps=np.zeros(3), descriptors=desc, poses=poses, method="m")  # fmt: skip
+    try:
+        d._on_message(2, "desc", encode(msg, src=2, seq=1))
+        rec = d.records[2]
+        assert sorted(got) == [4, 5, 6]
+        for j, k in enumerate([4, 5, 6]):
+            assert got[k] is rec.kf_desc[k] and got[k].base is None
+            assert np.array_equal(got[k], desc[j])
+    finally:
+        t.close()
