@@ -917,7 +917,7 @@ class Daemon:
         """Per-channel link rates and new inter-agent loop edges (report thread)."""
         now = self.elapsed()
         for l in self.links.all():
-            t = l.totals()
+            t = l.totals(series=False)
             sent = {c: v.sent_bytes for c, v in t.channels.items()}
             prev = self._view_prev.get(t.remote)
             if prev is not None and now > prev[0]:
@@ -1456,7 +1456,7 @@ class Daemon:
     def status_doc(self) -> dict:
         with self.lock:
             p = self.progress
-            tot = [l.totals() for l in self.links.all()]
+            tot = [l.totals(series=False) for l in self.links.all()]
             return {
                 "agent": self.agent,
                 "swarm": self.swarm,
@@ -1599,7 +1599,7 @@ class Daemon:
 
         links = []
         for l in self.links.all():
-            t = l.totals()
+            t = l.totals(series=False)
             links.append(
                 PeerLink(
                     peer=t.remote,

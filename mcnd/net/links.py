@@ -806,7 +806,10 @@ class Link:
         with self._cond:
             return not self._heap
 
-    def totals(self) -> LinkTotals:
+    def totals(self, series: bool = True) -> LinkTotals:
+        """The link's counters; series=False: without the cumulative send / receive series
+        (empty lists: the status and stats messages need only the counters, and the series
+        grow by a point a send, so each copy costs more the longer the run)."""
         self.expire()
         with self._cond:
             return LinkTotals(
@@ -829,11 +832,13 @@ class Link:
                 partial_msgs=len(self._partials),
                 partial_bytes=self._held,
                 channels={c: ChannelCounters(**vars(v)) for c, v in self.counters.items()},
-                series=[list(p) for p in self.series],
-                recv_series=[list(p) for p in self.recv_series],
+                series=[list(p) for p in self.series] if series else [],
+                recv_series=[list(p) for p in self.recv_series] if series else [],
                 channel_series={
                     c: [list(p) for p in s] for c, s in self.channel_series.items() if len(s) > 1
-                },
+                }
+                if series
+                else {},
                 channel_max_delay_s=dict(self.channel_max_delay_s),
                 channel_deferred_bytes=dict(self.channel_deferred_bytes),
                 stop_abandoned_bytes=self.stop_abandoned_bytes,

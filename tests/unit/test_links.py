@@ -155,6 +155,11 @@ def test_link_counts_bytes_by_channel_and_reassembles():
     assert r.recv_bytes == tot.sent_bytes
     assert r.channels["weights"].recv_msgs == 1 and r.channels["desc"].recv_msgs == 1
     assert tot.series[-1][1] == tot.sent_bytes
+    # without the series (status.json, the stats message): the same counters, no copies
+    bare = link.totals(series=False)
+    assert bare.series == bare.recv_series == [] and bare.channel_series == {}
+    assert bare.sent_bytes == tot.sent_bytes and bare.channels == tot.channels
+    assert len(tot.series) > 1 and tot.channel_series  # the full one still has them
     doc = links.report()
     assert doc["links"]["2"]["channels"]["weights"]["sent_bytes"] == w.sent_bytes
     links.close()
