@@ -89,3 +89,38 @@ def test_the_probe_writes_samples_and_growth_ranks_what_grew(tmp_path):
     assert name == "daemon.records[*].kf_poses"
     # 2 peers x 500 more 4x4 float64 poses, 128 B each plus its array and key objects
     assert now >= 2 * 600 * 128 and 2 * 500 * 128 / 1e6 <= mb_per_100 <= 2 * 500 * 400 / 1e6
+
+
+def test_data_bytes_by_kind_counts_what_the_daemon_shares_with_the_map_once():
+    """memprobe.data_bytes: the store's rows, the map, the Adam moments, the tracker, the
+    records (length x the last one), and a daemon's fusion / snapshot walks, where a
+    buffer the map holds (a peer reference to the own field) is not counted again."""
+    from types import SimpleNamespace as N
+
+    import numpy as np
+    import torch
+
+    from mcnd.agent.memprobe import data_bytes
+
+    class Store:
+        def nbytes(self):
+            return 1000
+
+    w = torch.zeros(100)  # the own field's parameter, 400 B
+    opt = N(state={w: {"exp_avg": torch.zeros(100), "exp_avg_sq": torch.zeros(100)}})
+    kf = N(nbytes=lambda: 300)
+    edge = N(target=torch.zeros(10, 2), weight=torch.zeros(10), rel=None)
+    tracker = N(kfs=[kf, kf], edges={(0, 1): edge}, G=torch.zeros(2, 4, 4, dtype=torch.float64),
+                z=None, frames=[(0, np.eye(4))] * 5, states=[], _kf_frame=[])  # fmt: skip
+    pipe = N(store=Store(), map_bytes=lambda: 400, mapper=N(_opts={0: opt}, _beta_opt=None),
+             chain=N(w=w), pose_source=tracker, steps=[], _stamps=[0.5] * 3, kf_log=[],
+             _kf_stamps={})  # fmt: skip
+    d = N(loops=None, fusion=N(ref=w, own=torch.zeros(50)), snapshot=(1, {"a": np.zeros(10)}),
+          _focus={})  # fmt: skip
+    got = data_bytes(pipe, d)
+    assert got["keyframes"] == 1000 and got["map"] == 400 and got["optimiser"] == 800
+    assert got["tracker"] == 2 * 300 + 10 * 2 * 4 + 10 * 4 + 2 * 16 * 8
+    assert got["records"] > 5 * 128 + 3 * 24  # the trajectory's poses and the stamps
+    assert got["fusion"] == 200 and got["snapshot"] == 80 and got["focus"] == 0
+    assert "loops" not in got  # no loop manager
+    assert data_bytes(pipe).keys() == {"keyframes", "map", "optimiser", "tracker", "records"}
