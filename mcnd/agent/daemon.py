@@ -308,6 +308,11 @@ class Daemon:
         self._trimmed: tuple[float, float] | None = None  # (monotonic s, RSS MB) of _trim_heap
         # memory.jsonl by attribute every N frames with MCND_MEMORY_EVERY=N (a diagnostic)
         self.memprobe = MemoryProbe.from_env(self.run_dir, os.environ)
+        self._trimmed_data: tuple[float, dict] | None = None  # (monotonic s, data_in_use)
+        if hasattr(pipeline, "data_probe"):  # the loops' descriptors count too
+            from mcnd.agent.memprobe import data_bytes
+
+            pipeline.data_probe = lambda: data_bytes(pipeline, self)
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -606,6 +611,8 @@ class Daemon:
                 self._send_pose_updates(force=False)
                 done = i + 1
                 self._save_resume_state(done, force=False)
+                if self.memprobe is not None and self.memprobe.due(done):
+                    self._memory_sample()  # between two frames: none of a step's temporaries
             with self.lock:
                 self._slam_ended = time.monotonic()
             self._save_resume_state(done, force=True)  # a stop or a crash from here on resumes here
@@ -910,7 +917,7 @@ class Daemon:
         """Per-channel link rates and new inter-agent loop edges (report thread)."""
         now = self.elapsed()
         for l in self.links.all():
-            t = l.totals()
+            t = l.totals(series=False)
             sent = {c: v.sent_bytes for c, v in t.channels.items()}
             prev = self._view_prev.get(t.remote)
             if prev is not None and now > prev[0]:
@@ -1163,15 +1170,18 @@ class Daemon:
 
                 poses = poses_as_matrices(msg.poses)
                 rec.desc_method = msg.method
-                for j, kf in enumerate(msg.kf_ids.tolist()):
+                ids = msg.kf_ids.tolist()
+                for j, kf in enumerate(ids):
                     rec.kf_desc[kf] = msg.descriptors[j].copy()
                     rec.kf_poses[kf] = poses[j]
                     rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
                 if self.loops is not None and msg.method == self.descriptor_method:
+                    # the record's arrays, shared (were views of the message's: a second
+                    # copy of every peer keyframe's descriptor, held for the whole run)
                     self.loops.add_peer_keyframes(
                         src,
-                        {int(k): msg.descriptors[j] for j, k in enumerate(msg.kf_ids)},
-                        {int(k): poses[j] for j, k in enumerate(msg.kf_ids)},
+                        {int(k): rec.kf_desc[k] for k in ids},
+                        {int(k): poses[j] for j, k in enumerate(ids)},
                     )
             elif isinstance(msg, PoseUpdates):
                 from protocol.messages import poses_as_matrices
@@ -1384,6 +1394,9 @@ class Daemon:
 
         trim_heap()
         self._trimmed = (time.monotonic(), rss_mb())
+        if hasattr(self.pipeline, "data_in_use"):
+            got = self.pipeline.data_in_use()
+            self._trimmed_data = None if got is None else (self._trimmed[0], got)
 
     def _slam_stepping(self) -> bool:
         """Whether the SLAM loop is between its first and last frame."""
@@ -1395,6 +1408,24 @@ class Daemon:
         trims = [self._trimmed, getattr(self.pipeline, "last_trim", None)]
         trims = [tr for tr in trims if tr is not None]
         return max(trims)[1] if trims else None
+
+    def data_at_trim(self) -> dict:
+        """status.json's data in use, taken with rss_trimmed_mb (the same trim): data_mb
+        (memprobe.data_bytes' total), data_by_kind_mb, malloc_used_mb (glibc's heap in
+        use); {} before the first trim."""
+        p = self.pipeline
+        ts = [self._trimmed_data]
+        if getattr(p, "last_trim", None) is not None and getattr(p, "last_trim_data", None):
+            ts.append((p.last_trim[0], p.last_trim_data))
+        ts = [t for t in ts if t is not None]
+        if not ts:
+            return {}
+        d = max(ts, key=lambda t: t[0])[1]
+        return {
+            "data_mb": round(sum(d["data"].values()) / 1e6, 2),
+            "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},
+            "malloc_used_mb": round(d["malloc_used"] / 1e6, 1),
+        }
 
     def _memory_sample(self, final: bool = False, stage: str = "") -> None:
         try:
@@ -1414,8 +1445,6 @@ class Daemon:
                     # every thread's heap: a trim every report period would hand back the
                     # pages the next frame allocates again (3-6x the page faults, ~5 % CPU)
                     self._trim_heap()
-                if self.memprobe is not None and self.memprobe.due(self.progress.frame):
-                    self._memory_sample()
                 if self.view is not None:
                     self._view_network()
                 if self.elapsed() >= next_stats:
@@ -1427,7 +1456,7 @@ class Daemon:
     def status_doc(self) -> dict:
         with self.lock:
             p = self.progress
-            tot = [l.totals() for l in self.links.all()]
+            tot = [l.totals(series=False) for l in self.links.all()]
             return {
                 "agent": self.agent,
                 "swarm": self.swarm,
@@ -1462,6 +1491,7 @@ class Daemon:
             "rss_trimmed_mb": None
             if self.rss_trimmed_mb is None
             else round(self.rss_trimmed_mb, 1),
+            **self.data_at_trim(),
             "slam_s": None if slam_s is None else round(slam_s, 2),
         }
 
@@ -1569,7 +1599,7 @@ class Daemon:
 
         links = []
         for l in self.links.all():
-            t = l.totals()
+            t = l.totals(series=False)
             links.append(
                 PeerLink(
                     peer=t.remote,

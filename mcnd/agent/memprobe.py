@@ -102,6 +102,88 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
     return total
 
 
+def _tensor_bytes(x: object) -> int:
+    """Bytes of a tensor's or array's own elements (0 for anything else)."""
+    import numpy as np
+    import torch
+
+    if isinstance(x, torch.Tensor):
+        return x.numel() * x.element_size()
+    if isinstance(x, np.ndarray):
+        return int(x.nbytes)
+    return 0
+
+
+def _records_bytes(seq) -> int:
+    """A list (or dict) of per-frame / per-keyframe records, estimated cheaply: its length
+    times held_bytes (py=True) of its last item, plus the list itself."""
+    if not seq:
+        return sys.getsizeof(seq) if seq is not None else 0
+    last = seq[next(reversed(seq))] if isinstance(seq, dict) else seq[-1]
+    return sys.getsizeof(seq) + len(seq) * held_bytes(last, py=True)
+
+
+RECORDS = (("pose_source", ("frames", "states", "_kf_frame")),
+           ("", ("steps", "_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
+
+
+def _store_unwritten(daemon) -> int:
+    """Bytes of the mapper's keyframe store reserved and not written (0 without one)."""
+    st = getattr(getattr(daemon, "pipeline", None), "store", None)
+    if st is None or not hasattr(st, "reserved_bytes"):
+        return 0
+    return st.reserved_bytes() - (st.nbytes() - 128 * len(st))
+
+
+def data_bytes(pipeline, daemon=None) -> dict[str, int]:
+    """The data a SLAM loop holds by design, by kind, in bytes, cheap enough to take at every
+    heap trim (O(keyframes + edges), no walk of the whole daemon): `keyframes` the
+    mapper's keyframe store (rows in use), `map` the fields' parameters, `optimiser`
+    their Adam moments, `tracker` its keyframes' arrays, edges and the G / z tensors,
+    `records` the per-frame and per-keyframe records (steps, trajectory, logs: length x
+    the last one's size), and with a daemon `loops` (descriptors and features for loop
+    search), `fusion` (peers' field references, the fusion's optimiser), `snapshot` (the
+    weights it serves) and `focus` (overlap rows), each a walk of that object (what the
+    map and the store hold not counted again). RSS minus these is what the process holds
+    that the data does not explain: code, libraries, the heaps' free pages, the Python
+    objects' own headers, a step's temporaries."""
+    out: dict[str, int] = {}
+    out["keyframes"] = pipeline.store.nbytes()
+    out["map"] = pipeline.map_bytes()
+    mp = pipeline.mapper
+    opts = [*mp._opts.values(), *([mp._beta_opt] if mp._beta_opt is not None else [])]
+    out["optimiser"] = sum(
+        _tensor_bytes(t) for o in opts for st in list(o.state.values()) for t in st.values()
+    )
+    tr = pipeline.pose_source
+    n = 0
+    for kf in list(getattr(tr, "kfs", ())):
+        n += kf.nbytes()
+    for e in list(getattr(tr, "edges", {}).values()):
+        n += _tensor_bytes(e.target) + _tensor_bytes(e.weight) + _tensor_bytes(e.rel)
+    n += _tensor_bytes(getattr(tr, "G", None)) + _tensor_bytes(getattr(tr, "z", None))
+    out["tracker"] = n
+    rec = 0
+    for owner, names in RECORDS:
+        o = getattr(pipeline, owner) if owner else pipeline
+        for name in names:
+            rec += _records_bytes(getattr(o, name, None))
+    out["records"] = rec
+    if daemon is not None:
+        # what a daemon holds with peers, each a walk of one object (a few hundred
+        # objects: descriptors and features, peers' field references and the fusion's
+        # optimiser, the weights snapshot it serves, the overlap rows it focuses on)
+        seen: set = set()
+        for v in (pipeline.chain, mp._opts, pipeline.store):  # counted above
+            held_bytes(v, seen=seen)
+        for kind, name in (("loops", "loops"), ("fusion", "fusion"), ("snapshot", "snapshot"),
+                           ("focus", "_focus")):  # fmt: skip
+            v = getattr(daemon, name, None)
+            if v is not None:
+                out[kind] = held_bytes(v, seen=seen)
+    return out
+
+
 def _objects(v: object) -> list[object] | None:
     """The values of a dict whose values are all plain objects (records, links), else None."""
     if isinstance(v, dict) and v and all(hasattr(x, "__dict__") for x in v.values()):
@@ -194,6 +276,58 @@ def py_objects() -> int:
         return len(gc.get_objects())
 
 
+def py_types(min_count: int = 200) -> dict[str, int]:
+    """The types of which the garbage collector tracks at least min_count objects:
+    {qualified type name: count} (what the growth of py_objects is made of)."""
+    from collections import Counter
+
+    with no_thread_switch():
+        objs = gc.get_objects()
+        c = Counter(type(o) for o in objs)
+        del objs  # before the other threads run again
+    return {f"{t.__module__}.{t.__qualname__}": n for t, n in c.most_common() if n >= min_count}
+
+
+def pymalloc_stats() -> dict[str, int]:
+    """CPython's small-object allocator (objects of 512 bytes or less live in its 1 MiB
+    arenas, outside glibc's malloc): {"arenas": arenas allocated now, "arena_bytes": their
+    bytes, "used_bytes": bytes in allocated blocks, "free_bytes": in free blocks of used
+    pools, "empty_pool_bytes": in unused pools} from sys._debugmallocstats (its report
+    goes to fd 2, caught in a temporary file for the ~2 ms it takes: call it with the
+    other threads held, no_thread_switch); {} where it is not CPython's."""
+    import os
+    import re
+    import tempfile
+
+    if not hasattr(sys, "_debugmallocstats"):
+        return {}
+    pats = {
+        "arenas": r"# arenas allocated current\s*=\s*([\d,]+)",
+        "arena_bytes": r"\d[\d,]* arenas \* \d+ bytes/arena\s*=\s*([\d,]+)",
+        "used_bytes": r"# bytes in allocated blocks\s*=\s*([\d,]+)",
+        "free_bytes": r"# bytes in available blocks\s*=\s*([\d,]+)",
+        "empty_pool_bytes": r"\d+ unused pools \* \d+ bytes\s*=\s*([\d,]+)",
+    }
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as f:
+            os.dup2(f.fileno(), 2)
+            try:
+                sys._debugmallocstats()
+            finally:
+                os.dup2(saved, 2)
+            f.seek(0)
+            txt = f.read().decode(errors="replace")
+    finally:
+        os.close(saved)
+    out = {}
+    for k, pat in pats.items():
+        m = re.search(pat, txt)
+        if m:
+            out[k] = int(m.group(1).replace(",", ""))
+    return out
+
+
 def torch_live_mb() -> float:
     """MB of the distinct torch storages alive in this process (through gc)."""
     import torch
@@ -265,6 +399,8 @@ class MemoryProbe:
         gc.collect()
         trim_heap()
         trimmed, status, (used, free) = rss_mb(), proc_status(), malloc_mb()  # before the walk
+        with no_thread_switch():
+            pym = pymalloc_stats()
         table = attribute_table(daemon, py=True, split=SPLIT)
         doc = {
             "frame": int(frame),
@@ -276,9 +412,16 @@ class MemoryProbe:
             **status,
             "malloc_used_mb": round(used, 1),  # glibc: handed out and not freed
             "malloc_free_mb": round(free, 1),  # glibc: free inside the arenas
+            # of malloc_used: the keyframe store's reserved rows not written (not resident)
+            "store_unwritten_mb": round(_store_unwritten(daemon) / 1e6, 1),
+            **{
+                f"pymalloc_{k.replace('_bytes', '_mb')}": round(v / 1e6, 2) if k != "arenas" else v
+                for k, v in pym.items()
+            },  # CPython's small-object arenas (not in malloc)
             "mkl_pool_mb": round(mkl / 1e6, 2),  # MKL's work buffers (freed by the trim)
             "torch_live_mb": round(torch_live_mb(), 1),  # every live storage, reachable or not
             "py_objects": py_objects(),
+            "py_types": py_types(),
             "threads": threading.active_count(),
             "keyframes": len(getattr(daemon, "my_kfs", ())),
             "held_mb": round(sum(table.values()) / 1e6, 2),

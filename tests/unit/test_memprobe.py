@@ -44,7 +44,14 @@ def test_the_gc_walks_keep_the_other_threads_out(monkeypatch):
     )
     before = sys.getswitchinterval()
     assert memprobe.py_objects() > 1000 and memprobe.torch_live_mb() >= 0
-    assert len(seen) == 2 and min(seen) >= 50 * before and min(seen) >= 1.0
+
+    class Marker:  # noqa: B903
+        pass
+
+    keep = [Marker() for _ in range(250)]
+    types = memprobe.py_types()
+    assert types[f"{__name__}.{Marker.__qualname__}"] == len(keep) and min(types.values()) >= 200
+    assert len(seen) == 3 and min(seen) >= 50 * before and min(seen) >= 1.0
     assert sys.getswitchinterval() == before
 
 
@@ -76,8 +83,44 @@ def test_the_probe_writes_samples_and_growth_ranks_what_grew(tmp_path):
     assert not probe.due(200) and probe.due(250)
     samples = [json.loads(s) for s in (tmp_path / "memory.jsonl").read_text().splitlines()]
     assert [s["frame"] for s in samples] == [50, 100, 200]
+    assert samples[0]["pymalloc_arenas"] > 0 and 0 < samples[0]["pymalloc_used_mb"] < 1e4
     rows = growth(samples, from_frame=100)
     name, mb_per_100, now = rows[0]
     assert name == "daemon.records[*].kf_poses"
     # 2 peers x 500 more 4x4 float64 poses, 128 B each plus its array and key objects
     assert now >= 2 * 600 * 128 and 2 * 500 * 128 / 1e6 <= mb_per_100 <= 2 * 500 * 400 / 1e6
+
+
+def test_data_bytes_by_kind_counts_what_the_daemon_shares_with_the_map_once():
+    """memprobe.data_bytes: the store's rows, the map, the Adam moments, the tracker, the
+    records (length x the last one), and a daemon's fusion / snapshot walks, where a
+    buffer the map holds (a peer reference to the own field) is not counted again."""
+    from types import SimpleNamespace as N
+
+    import numpy as np
+    import torch
+
+    from mcnd.agent.memprobe import data_bytes
+
+    class Store:
+        def nbytes(self):
+            return 1000
+
+    w = torch.zeros(100)  # the own field's parameter, 400 B
+    opt = N(state={w: {"exp_avg": torch.zeros(100), "exp_avg_sq": torch.zeros(100)}})
+    kf = N(nbytes=lambda: 300)
+    edge = N(target=torch.zeros(10, 2), weight=torch.zeros(10), rel=None)
+    tracker = N(kfs=[kf, kf], edges={(0, 1): edge}, G=torch.zeros(2, 4, 4, dtype=torch.float64),
+                z=None, frames=[(0, np.eye(4))] * 5, states=[], _kf_frame=[])  # fmt: skip
+    pipe = N(store=Store(), map_bytes=lambda: 400, mapper=N(_opts={0: opt}, _beta_opt=None),
+             chain=N(w=w), pose_source=tracker, steps=[], _stamps=[0.5] * 3, kf_log=[],
+             _kf_stamps={})  # fmt: skip
+    d = N(loops=None, fusion=N(ref=w, own=torch.zeros(50)), snapshot=(1, {"a": np.zeros(10)}),
+          _focus={})  # fmt: skip
+    got = data_bytes(pipe, d)
+    assert got["keyframes"] == 1000 and got["map"] == 400 and got["optimiser"] == 800
+    assert got["tracker"] == 2 * 300 + 10 * 2 * 4 + 10 * 4 + 2 * 16 * 8
+    assert got["records"] > 5 * 128 + 3 * 24  # the trajectory's poses and the stamps
+    assert got["fusion"] == 200 and got["snapshot"] == 80 and got["focus"] == 0
+    assert "loops" not in got  # no loop manager
+    assert data_bytes(pipe).keys() == {"keyframes", "map", "optimiser", "tracker", "records"}
