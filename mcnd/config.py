@@ -131,6 +131,7 @@ class MappingConfig:
     final_hard_frac: float = 0.0  # share of those iterations' rays from floater pixels (0 off)
     final_hard_margin_m: float = 0.05  # floater pixel: field's first surface this far before depth
     final_hard_step: int = 1  # the floater search casts every n-th row and column of the grid
+    final_rays: int = 0  # rays an iteration of those final iterations (<= 0: mapping.rays)
 
     @classmethod
     def for_preset(cls, name: str) -> MappingConfig:
@@ -146,6 +147,11 @@ class MappingConfig:
             # final_hard_step 2 (every 2nd grid row and column cast): daemon 1.098 -> 1.104,
             # union 1.136 -> 1.137 (no hard rays: 1.116 / 1.200), search 6.5 -> 2.0 CPU s
             # an agent; 17.2 s on the 7x6x3 m room's mcnd run (400 frames) at step 1
+            # final_rays 4096 (was rays, 1024): less gradient noise in the 50 final steps;
+            # bench/fusion.py 150 frames: daemon global Comp 1.099 -> 1.086 cm (1.21x -> 1.195x
+            # TSDF), Acc 0.913 -> 0.896, own Acc 0.950 / 0.970 -> 0.937 / 0.937; 300 frames,
+            # one run folder offline: 1.274 -> 1.256 (2048: 1.262, 8192: 1.254); the final
+            # refinement 2.6 -> 11 CPU s an agent
             return cls(
                 iters=10,
                 first_iters=100,
@@ -156,6 +162,7 @@ class MappingConfig:
                 final_lr_scale=0.5,
                 final_hard_frac=0.2,
                 final_hard_step=2,
+                final_rays=4096,
             )
         if name == "paper":
             return cls()

@@ -745,11 +745,13 @@ class Pipeline:
                 self.mcfg.final_hard_margin_m, self.mcfg.final_hard_step
             )
         mine_s = time.process_time() - c0
-        res = self.mapper.refine(n, self.mcfg.final_lr_scale, hard, self.mcfg.final_hard_frac)
+        rays = self.mcfg.final_rays if self.mcfg.final_rays > 0 else None
+        res = self.mapper.refine(n, self.mcfg.final_lr_scale, hard, self.mcfg.final_hard_frac, rays)
         self._version += 1
         self.final_log = {
             "iters": res.iters,
             "lr_scale": self.mcfg.final_lr_scale,
+            "rays": self.mapper.rays if rays is None else rays,
             "map_s": res.seconds,
             "map_cpu_s": res.cpu_seconds,
             "loss": res.loss,

@@ -161,19 +161,23 @@ class Mapper:
         lr_scale: float = 1.0,
         hard: torch.Tensor | None = None,
         hard_frac: float = 0.0,
+        rays: int | None = None,
     ) -> MapResult:
         """`iters` iterations on every submap with all the rays from the keyframe store
         (no current frame), at lr_scale times the encoders' and decoders' steps: the
         end-of-run refinement over all own keyframes. The Adam moments are kept.
         hard: (N, 2) (slot, sample-grid pixel) pairs (floater_pixels) from which hard_frac
-        of each iteration's rays are drawn, the rest uniformly."""
+        of each iteration's rays are drawn, the rest uniformly. rays: rays an iteration
+        (None: the mapper's `rays`)."""
         if iters <= 0 or not len(self.store):
             return MapResult(0, None, None, None, 0.0, 0.0)
         with ExitStack() as scaled:
             for k in range(len(self.chain)):
                 scaled.enter_context(self._optimizer(k).lr_scaled(lr_scale))
             use = hard is not None and len(hard) > 0 and hard_frac > 0
-            return self.map(None, None, iters, hard=hard if use else None, hard_frac=hard_frac)
+            return self.map(
+                None, None, iters, hard=hard if use else None, hard_frac=hard_frac, rays=rays
+            )
 
     @torch.no_grad()
     def floater_pixels(self, margin_m: float, step: int = 1, samples: int = 32):
@@ -206,12 +210,14 @@ class Mapper:
         pixel_weights: torch.Tensor | None = None,
         hard: torch.Tensor | None = None,
         hard_frac: float = 0.0,
+        rays: int | None = None,
     ) -> MapResult:
         """Run `iters` iterations (up to `max_iters` where the first loss says the map is
         new there) on every submap the rays reach; frame/pose: the current frame (None:
         every ray from the keyframe store, every submap trained); pixel_weights: (H * W,)
         non-negative sampling weights of its pixels, or None; hard: (N, 2) (slot, sample-grid
-        pixel) pairs from which hard_frac of the keyframe rays are drawn (refine)."""
+        pixel) pairs from which hard_frac of the keyframe rays are drawn (refine); rays: rays
+        an iteration (None: the mapper's `rays`)."""
         t0, c0 = time.perf_counter(), time.process_time()
         slots = list(range(len(self.store)))
         train: list[int] | None = None
@@ -222,11 +228,12 @@ class Mapper:
         stepped = list(range(len(self.chain))) if train is None else train
         opts = {k: self._optimizer(k) for k in stepped}
         beta_opt = self._beta_optimizer()
+        n_rays = self.rays if rays is None else int(rays)
         if frame is None:
             n_cur = 0
         else:
-            n_cur = int(round(self.rays * self.current_frac)) if slots else self.rays
-        n_kf = self.rays - n_cur if slots else 0
+            n_cur = int(round(n_rays * self.current_frac)) if slots else n_rays
+        n_kf = n_rays - n_cur if slots else 0
         pose_cur = (
             None if pose is None else torch.tensor(pose, dtype=torch.float32, device=self.device)
         )

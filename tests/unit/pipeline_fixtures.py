@@ -15,8 +15,9 @@ INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
 
 
 def two_box_pipeline(*overrides: str) -> Pipeline:
-    """The cpu preset at 64 rays plus overrides; keyframes 0, 1 over box 0, 2, 3 over box 1."""
-    cfg = load_config("cpu", overrides=["mapping.rays=64", *overrides])
+    """The cpu preset at 64 rays (the final refinement's too) plus overrides; keyframes 0, 1
+    over box 0, 2, 3 over box 1."""
+    cfg = load_config("cpu", overrides=["mapping.rays=64", "mapping.final_rays=0", *overrides])
     pipe = Pipeline.from_config(cfg, INTR, make_pose_source(cfg, INTR, True))
     pipe.chain.add(box_from_list([-1.0, -1.0, -0.3, 1.0, 1.0, 1.5]))
     pipe.chain.add(box_from_list([3.0, -1.0, -0.3, 5.0, 1.0, 1.5]))

@@ -114,3 +114,26 @@ def test_refine_draws_hard_frac_of_its_rays_from_the_hard_pixels(one_thread):
     pipe.mapper.floater_pixels = lambda margin, step=1: hard
     pipe.final_refine()
     assert pipe.report()["final_refine"]["hard_rays"] == 2 and calls["sample"][-1] == 48
+
+
+def test_final_rays_sets_the_refinements_rays_and_nothing_else(one_thread):
+    """mapping.rays=64 (the fixture's), final_rays 256: final_refine draws 256 keyframe rays
+    an iteration (192 uniform + 64 hard at final_hard_frac 0.25) and reports 256; a later
+    map() and refine() without it draw 64 again; final_rays 0 keeps mapping.rays."""
+    torch.manual_seed(0)
+    pipe = _pipe("mapping.final_iters=2", "mapping.final_rays=256", "mapping.final_hard_frac=0.25")
+    calls = []
+    sample = pipe.store.sample
+    pipe.store.sample = lambda n, *a: calls.append(n) or sample(n, *a)
+    pipe.mapper.floater_pixels = lambda margin, step=1: torch.tensor([[2, 5], [3, 7]])
+    assert pipe.final_refine().iters == 2
+    assert calls == [192, 192] and pipe.report()["final_refine"]["rays"] == 256
+    pipe.mapper.map(None, None, 1)
+    pipe.mapper.refine(1, 0.5)
+    assert calls[2:] == [64, 64]
+    off = _pipe("mapping.final_iters=1", "mapping.final_rays=0")
+    got = []
+    sample0 = off.store.sample
+    off.store.sample = lambda n, *a: got.append(n) or sample0(n, *a)
+    off.final_refine()
+    assert got == [64] and off.report()["final_refine"]["rays"] == 64
