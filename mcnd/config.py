@@ -149,9 +149,10 @@ class MappingConfig:
             # an agent; 17.2 s on the 7x6x3 m room's mcnd run (400 frames) at step 1
             # final_rays 4096 (was rays, 1024): less gradient noise in the 50 final steps;
             # bench/fusion.py 150 frames: daemon global Comp 1.099 -> 1.086 cm (1.21x -> 1.195x
-            # TSDF), Acc 0.913 -> 0.896, own Acc 0.950 / 0.970 -> 0.937 / 0.937; 300 frames,
-            # one run folder offline: 1.274 -> 1.256 (2048: 1.262, 8192: 1.254); the final
-            # refinement 2.6 -> 11 CPU s an agent
+            # TSDF), Acc 0.913 -> 0.896, own Acc 0.950 / 0.970 -> 0.937 / 0.937; 300 frames:
+            # 1.269 -> 1.258 (1.208x -> 1.198x), Acc 1.139 -> 1.130 (one run folder offline:
+            # 1.274 -> 1.256; 2048 rays 1.262, 8192 1.254); the final refinement 2.6 -> 11-12
+            # CPU s an agent
             return cls(
                 iters=10,
                 first_iters=100,
