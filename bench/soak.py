@@ -17,8 +17,8 @@ WORK/soak_N.samples.jsonl as it is taken: a cut run keeps its curve). At the end
   rss_trimmed_mb (the RSS after the daemon's last heap trim: what is in use, without
   the 50-150 MB of a frame's freed temporaries a sample may catch);
 - the exit code (from the launch's log);
-- per link (links.json): the most bytes sent in any 5 s window (sliding, on the
-  link's cumulative send series) against the budget's bound rate x 5 s + burst, and
+- per link (links.json): the most bytes sent in any 5 s window (sliding, the link's
+  exact max_5s_bytes, kept as it sends) against the budget's bound rate x 5 s + burst, and
   the fixed 5 s windows over rate x 5 s (a bucket may spend its burst in one);
 - starved: an agent whose fps is under half the fastest one's (issue #12's 2x rule).
 """
@@ -171,7 +171,9 @@ def link_windows(out: Path, n: int) -> list[dict]:
                     "sent_bytes": l["sent_bytes"],
                     "rate_Bps": rate,
                     "burst_bytes": burst,
-                    "max_5s_bytes": max_window_bytes(series, WINDOW_S),
+                    "max_5s_bytes": l["max_5s_bytes"]
+                    if "max_5s_bytes" in l
+                    else max_window_bytes(series, WINDOW_S),
                     "bound_5s_bytes": None if rate is None else rate * WINDOW_S + burst,
                     "mean_5s_bytes": sum(win) / len(win) if win else 0.0,
                     "windows": len(win),

@@ -23,8 +23,10 @@ ADHERENCE_SLACK = 1.05  # allowed rate slack over the budget in a window (timer 
 def max_window_bytes(series: list[list[float]], window_s: float) -> float:
     """Most bytes sent within any window of `window_s` seconds.
 
-    series: cumulative [[t_s, bytes], ...] with one point per send (as
-    links.json holds it); the bytes of point i are c_i - c_{i-1}.
+    series: cumulative [[t_s, bytes], ...] with one point per send; the bytes of point i
+    are c_i - c_{i-1}. links.json's series hold every send only for their last 10 s (older
+    points are binned, see mcnd.net.links.CumSeries): read a link's worst windows from its
+    exact `max_1s_bytes` / `max_5s_bytes` instead.
     """
     best, i = 0.0, 1
     for j in range(1, len(series)):
@@ -153,7 +155,12 @@ def build_report(run: str | Path) -> LinkReport:
             series = l.get("series", [])
             t_end_l = max(t_end, series[-1][0] if series else 0.0)
             budget = l.get("budget_Bps")
-            peak5 = max_window_bytes(series, 5.0)
+            # the link's exact worst windows (its series is decimated past its last 10 s);
+            # an older links.json without them: off the series, which then held every send
+            peak5 = l.get("max_5s_bytes")
+            peak5 = max_window_bytes(series, 5.0) if peak5 is None else float(peak5)
+            peak1 = l.get("max_1s_bytes")
+            peak1 = max_window_bytes(series, 1.0) if peak1 is None else float(peak1)
             within = None
             if budget is not None:
                 within = peak5 <= ADHERENCE_SLACK * budget * 5.0 + l.get("burst_bytes", 0.0)
@@ -171,7 +178,7 @@ def build_report(run: str | Path) -> LinkReport:
                     abandoned_bytes=int(l.get("abandoned_bytes", 0)),
                     expired_bytes=int(l.get("expired_bytes", 0)),
                     avg_Bps=l.get("sent_bytes", 0) / t_end_l if t_end_l > 0 else 0.0,
-                    peak_1s_Bps=max_window_bytes(series, 1.0),
+                    peak_1s_Bps=peak1,
                     peak_5s_bytes=peak5,
                     within_budget=within,
                     channels=[

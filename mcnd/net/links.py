@@ -52,6 +52,7 @@ import re
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +71,14 @@ CHUNK_HEADER = struct.Struct("<IHH")  # message id, chunk index, chunk count
 DEFAULT_CHUNK_BYTES = 16_000
 MIN_CHUNK_BYTES = 256  # a sender's smallest chunk: bounds the chunk count a channel allows
 SERIES_MIN_DT_S = 0.02
+# A cumulative series keeps every point of its last SERIES_RECENT_S seconds; older points are
+# decimated to the last one of each (k b, (k + 1) b] bin of b = SERIES_BIN_S, b widened (x 5,
+# then x 2) whenever more than SERIES_HIST_POINTS such points are held: bounded memory and
+# links.json size in a long run. The worst windows (1 s, 5 s) are kept exactly as sends happen.
+SERIES_RECENT_S = 10.0
+SERIES_BIN_S = 1.0
+SERIES_HIST_POINTS = 1024
+PEAK_WINDOWS_S = (1.0, 5.0)
 MiB = 1 << 20
 DEFAULT_MAX_LINKS = 256
 SEQ_WINDOW = 1024
@@ -333,6 +342,11 @@ class LinkTotals:
     series: list[list[float]]
     recv_series: list[list[float]]
     channel_series: dict[str, list[list[float]]] = field(default_factory=dict)  # sent, by channel
+    # the most bytes sent within any 1 s / 5 s window, from every send (exact; the series
+    # above are decimated past their last SERIES_RECENT_S seconds, to bins of series_bin_s)
+    max_1s_bytes: int = 0
+    max_5s_bytes: int = 0
+    series_bin_s: float = SERIES_BIN_S
     # by channel: the longest a message waited from its send to its last chunk, and the
     # bytes that had to wait for the budget (on a slow link urgent channels must not)
     channel_max_delay_s: dict[str, float] = field(default_factory=dict)
@@ -363,6 +377,9 @@ class LinkTotals:
             "partial_bytes": self.partial_bytes,
             "overhead_per_msg_bytes": WIRE_OVERHEAD_BYTES,
             "channels": {c: vars(v).copy() for c, v in self.channels.items()},
+            "max_1s_bytes": self.max_1s_bytes,
+            "max_5s_bytes": self.max_5s_bytes,
+            "series_bin_s": self.series_bin_s,
             "series": self.series,
             "recv_series": self.recv_series,
             "channel_series": self.channel_series,
@@ -428,9 +445,9 @@ class Link:
         self.send_errors = 0
         self._sent_total = 0
         self._recv_total = 0
-        self.series: list[list[float]] = [[0.0, 0]]
-        self.recv_series: list[list[float]] = [[0.0, 0]]
-        self.channel_series: dict[str, list[list[float]]] = {c: [[0.0, 0]] for c in CHANNELS}
+        self.series = CumSeries(PEAK_WINDOWS_S)
+        self.recv_series = CumSeries()
+        self.channel_series: dict[str, CumSeries] = {c: CumSeries() for c in CHANNELS}
         self._thread: threading.Thread | None = None  # started by the first send
 
     # ---- sending -------------------------------------------------------
@@ -586,8 +603,8 @@ class Link:
             c.sent_msgs += 1 if first else 0
             self._sent_total += n
             t = self.clock() - self.t0
-            _append(self.series, t, self._sent_total)
-            _append(self.channel_series[channel], t, c.sent_bytes)
+            self.series.append(t, self._sent_total)
+            self.channel_series[channel].append(t, c.sent_bytes)
 
     # ---- receiving -----------------------------------------------------
     def receive(self, channel: str, msg: Message) -> bytes | None:
@@ -604,7 +621,7 @@ class Link:
             c = self.counters[channel]
             c.recv_bytes += n
             self._recv_total += n
-            _append(self.recv_series, now - self.t0, self._recv_total)
+            self.recv_series.append(now - self.t0, self._recv_total)
             att = msg.attachment or b""
             if len(att) != CHUNK_HEADER.size:
                 self._drop(dropped, "no_chunk_header", f"{len(att)}-byte attachment on {msg.key}")
@@ -737,7 +754,7 @@ class Link:
             c.recv_bytes += nbytes + WIRE_OVERHEAD_BYTES
             c.recv_msgs += 1 if new_msg else 0
             self._recv_total += nbytes + WIRE_OVERHEAD_BYTES
-            _append(self.recv_series, self.clock() - self.t0, self._recv_total)
+            self.recv_series.append(self.clock() - self.t0, self._recv_total)
 
     # ---- lifetime ------------------------------------------------------
     @property
@@ -832,13 +849,14 @@ class Link:
                 partial_msgs=len(self._partials),
                 partial_bytes=self._held,
                 channels={c: ChannelCounters(**vars(v)) for c, v in self.counters.items()},
-                series=[list(p) for p in self.series] if series else [],
-                recv_series=[list(p) for p in self.recv_series] if series else [],
-                channel_series={
-                    c: [list(p) for p in s] for c, s in self.channel_series.items() if len(s) > 1
-                }
+                series=self.series.points() if series else [],
+                recv_series=self.recv_series.points() if series else [],
+                channel_series={c: s.points() for c, s in self.channel_series.items() if len(s) > 1}
                 if series
                 else {},
+                max_1s_bytes=self.series.peak(1.0),
+                max_5s_bytes=self.series.peak(5.0),
+                series_bin_s=self.series.bin_s,
                 channel_max_delay_s=dict(self.channel_max_delay_s),
                 channel_deferred_bytes=dict(self.channel_deferred_bytes),
                 stop_abandoned_bytes=self.stop_abandoned_bytes,
@@ -846,13 +864,86 @@ class Link:
             )
 
 
-def _append(series: list[list[float]], t: float, total: int) -> None:
-    """Cumulative series: one point per send, merged when closer than SERIES_MIN_DT_S."""
-    t = round(t, 4)
-    if len(series) >= 2 and t - series[-2][0] < SERIES_MIN_DT_S:
-        series[-1] = [t, total]
-    else:
-        series.append([t, total])
+class CumSeries:
+    """A cumulative [[t_s, bytes], ...] series, a point per event (merged when closer than
+    SERIES_MIN_DT_S), held bounded: every point of the last SERIES_RECENT_S seconds (a
+    ring), before that the last point of each (k b, (k + 1) b] bin (b = `bin_s`, widened
+    x 5 then x 2 to hold at most SERIES_HIST_POINTS such points). A cumulative value at a
+    multiple of `bin_s` is therefore exact, so rates binned by a multiple of `bin_s` are too.
+
+    `windows`: window lengths whose most bytes (c_j - c_{i-1} over the points i..j within
+    the window, as mcnd.eval.linkreport.max_window_bytes computes it off the whole series)
+    are tracked exactly as points are made (`peak`).
+    """
+
+    def __init__(self, windows: tuple[float, ...] = ()):
+        assert all(w <= SERIES_RECENT_S for w in windows)
+        self.ring: deque[list[float]] = deque([[0.0, 0]])
+        self.hist: list[list[float]] = []
+        self.bin_s = SERIES_BIN_S
+        self._best = {w: 0 for w in windows}
+        self._hist_key: int | None = None
+
+    def __len__(self) -> int:
+        return len(self.hist) + len(self.ring)
+
+    def append(self, t: float, total: int) -> None:
+        t = round(t, 4)
+        ring = self.ring
+        if len(ring) >= 2 and t - ring[-2][0] < SERIES_MIN_DT_S:
+            ring[-1] = [t, total]  # the last point is not final yet
+        else:
+            for w in self._best:  # the last point is final: its windows
+                self._best[w] = max(self._best[w], self._window_at_last(w))
+            ring.append([t, total])
+        # keep one point before the span (the c_{i-1} of a window starting in it)
+        while len(ring) >= 3 and ring[1][0] < t - SERIES_RECENT_S:
+            self._to_hist(ring.popleft())
+
+    def _window_at_last(self, w: float) -> int:
+        """Bytes of the window of `w` s ending at the ring's last point."""
+        ring = self.ring
+        tj, cj = ring[-1]
+        k = len(ring) - 1
+        while k >= 1 and tj - ring[k - 1][0] <= w:
+            k -= 1
+        # ring[k] is the first point within the window; before it ring[k - 1], or for the
+        # series' first point (0, 0) itself
+        if k == 0:
+            return cj - ring[0][1] if not self.hist else cj - self.hist[-1][1]
+        return cj - ring[k - 1][1]
+
+    def _key(self, t: float) -> int:
+        return math.ceil(t / self.bin_s)
+
+    def _to_hist(self, p: list[float]) -> None:
+        key = self._key(p[0])
+        if self.hist and key == self._hist_key:
+            self.hist[-1] = p
+        else:
+            self.hist.append(p)
+            self._hist_key = key
+        if len(self.hist) > SERIES_HIST_POINTS:
+            self.bin_s *= 5.0 if self.bin_s == SERIES_BIN_S else 2.0
+            kept: list[list[float]] = []
+            last = None
+            for q in self.hist:
+                k = self._key(q[0])
+                if kept and k == last:
+                    kept[-1] = q
+                else:
+                    kept.append(q)
+                last = k
+            self.hist = kept
+            self._hist_key = last
+
+    def peak(self, w: float) -> int:
+        """Most bytes in any window of `w` s, exact over every point made."""
+        return max(self._best[w], self._window_at_last(w))
+
+    def points(self) -> list[list[float]]:
+        """A copy: the decimated history then the recent points."""
+        return [list(p) for p in self.hist] + [list(p) for p in self.ring]
 
 
 @dataclass

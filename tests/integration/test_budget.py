@@ -6,7 +6,6 @@ import threading
 
 import pytest
 
-from mcnd.eval.linkreport import max_window_bytes
 from mcnd.net.links import Links
 from mcnd.net.session import open_session
 from tests.integration.netutil import free_ports, wait_for
@@ -52,7 +51,7 @@ def test_budget_holds_in_every_5s_window():
         recv = lb.get(1).totals()
         assert sum(got) == total
         assert recv.recv_bytes == sent.sent_bytes  # both ends count the same bytes
-        worst = max_window_bytes(sent.series, 5.0)
+        worst = sent.max_5s_bytes  # the link's own, exact (its series is binned past 10 s)
         bound = 1.05 * BUDGET * 5.0 + BURST
         print(f"max bytes in a 5 s window: {worst:.0f} (bound {bound:.0f}); sent {sent.sent_bytes}")
         assert worst <= bound

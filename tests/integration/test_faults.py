@@ -218,8 +218,6 @@ class _KernelCounter:
 
 
 def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
-    from mcnd.eval.linkreport import max_window_bytes
-
     link_Bps, budget, burst = 50_000, 25_000, 20_000
     data = synth_scene(overlap=OVERLAP)
     run = tmp_path / "run"
@@ -248,7 +246,7 @@ def test_50kBps_link_budget_in_every_5s_window(synth_scene, netns, tmp_path):
         side = SIDES[a]
         kernel = counter.max_window(side, 5.0)
         l = read_json(run / f"agent{a}" / "links.json")["links"][str(b)]
-        counted = max_window_bytes(l["series"], 5.0)
+        counted = l["max_5s_bytes"]  # exact (the series is binned past its last 10 s)
         delay, deferred = l["channel_max_delay_s"], l["channel_deferred_bytes"]
         rec = _rec(run, b, a)  # what b got from a
         sent = read_json(run / f"agent{a}" / "status.json")

@@ -10,6 +10,7 @@ import time
 import pytest
 
 from mcnd.errors import InputError
+from mcnd.eval.linkreport import max_window_bytes
 from mcnd.net.links import (
     CHUNK_HEADER,
     WIRE_OVERHEAD_BYTES,
@@ -155,6 +156,7 @@ def test_link_counts_bytes_by_channel_and_reassembles():
     assert r.recv_bytes == tot.sent_bytes
     assert r.channels["weights"].recv_msgs == 1 and r.channels["desc"].recv_msgs == 1
     assert tot.series[-1][1] == tot.sent_bytes
+    assert tot.max_5s_bytes == max_window_bytes(tot.series, 5.0) == tot.sent_bytes
     # without the series (status.json, the stats message): the same counters, no copies
     bare = link.totals(series=False)
     assert bare.series == bare.recv_series == [] and bare.channel_series == {}
