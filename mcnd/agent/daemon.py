@@ -1617,7 +1617,7 @@ class Daemon:
             state, frame, n_frames, kfs = p.state, p.frame, p.n_frames, p.keyframes
             started = self._slam_started
         steps = self.pipeline.steps
-        tracking = getattr(steps[-1], "track_state", "ok") if steps else ""
+        tracking = getattr(steps.last, "track_state", "ok") if steps else ""
         fps = frame / max(time.monotonic() - started, 1e-6) if started and frame else 0.0
         component = []
         if self.loops is not None:

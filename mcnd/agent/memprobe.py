@@ -123,8 +123,9 @@ def _records_bytes(seq) -> int:
     return sys.getsizeof(seq) + len(seq) * held_bytes(last, py=True)
 
 
+# (the pipeline's steps are a StepLog: running aggregates of a fixed size, not records)
 RECORDS = (("pose_source", ("frames", "states", "_kf_frame")),
-           ("", ("steps", "_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
+           ("", ("_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
 
 
 def _store_unwritten(daemon) -> int:

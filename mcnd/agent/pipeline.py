@@ -153,6 +153,57 @@ class StepResult:
     track_state: str = "ok"  # ok / weak / lost (TrackResult.state); only ok frames map
 
 
+class StepLog:
+    """The steps of a run as running aggregates (what report.json, status and the mapping
+    rule read: the count, the mean time a frame, the tracking states' counts and not-ok
+    stretches, the last step), not a StepResult a frame held for the whole run."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.total_s = 0.0
+        self.counts = {"ok": 0, "weak": 0, "lost": 0}
+        self.not_ok: list[list] = []  # [first, last, state] stretches (tracking_summary's)
+        self.last: StepResult | None = None
+
+    @classmethod
+    def from_steps(cls, steps: list[StepResult]) -> StepLog:
+        """From the list a resume state of an older version holds."""
+        log = cls()
+        for r in steps:
+            log.append(r)
+        return log
+
+    def __len__(self) -> int:
+        return self.n
+
+    def append(self, res: StepResult) -> None:
+        n, st = self.n, res.track_state
+        if st in self.counts:
+            self.counts[st] += 1
+        if st != "ok":
+            last = self.not_ok[-1] if self.not_ok else None
+            if last is not None and last[2] == st and last[1] == n - 1:
+                last[1] = n
+            else:
+                self.not_ok.append([n, n, st])
+        self.total_s += res.timings.total_s
+        self.n = n + 1
+        self.last = res
+
+    def mean_total_s(self) -> float | None:
+        return self.total_s / self.n if self.n else None
+
+    def tracking(self) -> dict:
+        """tracking_summary of every step's state."""
+        return {**self.counts, "not_ok": [list(x) for x in self.not_ok]}
+
+    def copy(self) -> StepLog:
+        out = StepLog()
+        out.n, out.total_s, out.last = self.n, self.total_s, self.last
+        out.counts, out.not_ok = dict(self.counts), [list(x) for x in self.not_ok]
+        return out
+
+
 @dataclass
 class EvalView:
     """A keyframe kept at full resolution for renders and PSNR on training views."""
@@ -285,7 +336,7 @@ class Pipeline:
         self.eval_views: list[EvalView] = []
         self.kf_log: list[dict] = []
         self.final_log: dict | None = None  # the end-of-run refinement (final_refine)
-        self.steps: list[StepResult] = []
+        self.steps = StepLog()  # running aggregates, a StepResult a frame is not held
         # (monotonic s, RSS MB) just after this loop's last heap trim (heap_trim_every)
         self.last_trim: tuple[float, float] | None = None
         # at that trim: {"data": {kind: bytes} (memprobe.data_bytes), "malloc_used": bytes}
@@ -559,7 +610,7 @@ class Pipeline:
             "kf_stamps": dict(self._kf_stamps),
             "eval_views": list(self.eval_views),
             "kf_log": list(self.kf_log),
-            "steps": list(self.steps),
+            "steps": self.steps.copy(),
             "capped": (self.capped, self._cap_warned),
             "torch_rng": torch.get_rng_state(),
         }
@@ -577,7 +628,8 @@ class Pipeline:
         self._version = int(s["version"])
         self._stamps, self._kf_stamps = list(s["stamps"]), dict(s["kf_stamps"])
         self.eval_views, self.kf_log = list(s["eval_views"]), list(s["kf_log"])
-        self.steps = list(s["steps"])
+        st = s["steps"]  # a list of StepResult in a resume state of an older version
+        self.steps = st.copy() if isinstance(st, StepLog) else StepLog.from_steps(list(st))
         self.capped, self._cap_warned = s["capped"]
         torch.set_rng_state(s["torch_rng"])
 
@@ -712,7 +764,6 @@ class Pipeline:
         map_s = [k["map_s"] for k in self.kf_log]
         later = [k["map_s"] for k in self.kf_log if not k["first"]]
         later_cpu = [k["map_cpu_s"] for k in self.kf_log if not k["first"]]
-        totals = [s.timings.total_s for s in self.steps]
         last = self.mapper_last_terms()
         rep = {
             "frames": len(self.steps),
@@ -730,7 +781,7 @@ class Pipeline:
             "map_size_mb": self.map_bytes() / 1e6,
             "keyframe_db_mb": self.store.nbytes() / 1e6,
             "keyframes_evicted": self.store.evicted,
-            "time_per_frame_s": float(np.mean(totals)) if totals else None,
+            "time_per_frame_s": self.steps.mean_total_s(),
             "map_time_per_keyframe_s": float(np.mean(map_s)) if map_s else None,
             "map_time_per_keyframe_s_excluding_first": float(np.mean(later)) if later else None,
             "map_cpu_time_per_keyframe_s_excluding_first": (
@@ -741,7 +792,7 @@ class Pipeline:
             "per_keyframe": self.kf_log,
             "final_refine": self.final_log,
             "device": str(self.chain.device),
-            "tracking": tracking_summary([s.track_state for s in self.steps]),
+            "tracking": self.steps.tracking(),
         }
         if views is not None:
             rep["psnr_db"] = float(np.mean([v["psnr_db"] for v in views])) if views else None
