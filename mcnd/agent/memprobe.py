@@ -141,7 +141,7 @@ def data_bytes(pipeline, daemon=None) -> dict[str, int]:
     heap trim (O(keyframes + edges), no walk of the whole daemon): `keyframes` the
     mapper's keyframe store (rows in use), `map` the fields' parameters, `optimiser`
     their Adam moments, `tracker` its keyframes' arrays, edges and the G / z tensors,
-    `records` the per-frame and per-keyframe records (steps, trajectory, logs: length x
+    `records` the per-frame and per-keyframe records (trajectory, stamps, logs: length x
     the last one's size), and with a daemon `loops` (descriptors and features for loop
     search), `fusion` (peers' field references, the fusion's optimiser), `snapshot` (the
     weights it serves) and `focus` (overlap rows), each a walk of that object (what the
