@@ -123,8 +123,9 @@ def _records_bytes(seq) -> int:
     return sys.getsizeof(seq) + len(seq) * held_bytes(last, py=True)
 
 
+# (the pipeline's steps are a StepLog: running aggregates of a fixed size, not records)
 RECORDS = (("pose_source", ("frames", "states", "_kf_frame")),
-           ("", ("steps", "_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
+           ("", ("_stamps", "kf_log", "_kf_stamps")))  # fmt: skip
 
 
 def _store_unwritten(daemon) -> int:
@@ -140,7 +141,7 @@ def data_bytes(pipeline, daemon=None) -> dict[str, int]:
     heap trim (O(keyframes + edges), no walk of the whole daemon): `keyframes` the
     mapper's keyframe store (rows in use), `map` the fields' parameters, `optimiser`
     their Adam moments, `tracker` its keyframes' arrays, edges and the G / z tensors,
-    `records` the per-frame and per-keyframe records (steps, trajectory, logs: length x
+    `records` the per-frame and per-keyframe records (trajectory, stamps, logs: length x
     the last one's size), and with a daemon `loops` (descriptors and features for loop
     search), `fusion` (peers' field references, the fusion's optimiser), `snapshot` (the
     weights it serves) and `focus` (overlap rows), each a walk of that object (what the
