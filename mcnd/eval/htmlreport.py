@@ -228,23 +228,23 @@ def figure_links(page: RunPage, bin_s: float = 1.0) -> list[tuple[str, str]]:
     out = []
     for l in page.links.links:
         fig, ax = plt.subplots(figsize=(7.5, 3.0))
-        t_end = l.duration_s
+        t_end, b = l.duration_s, l.plot_bin_s(bin_s)
         per_channel = l.channel_series or {}
         drawn = False
         for c in list(CHANNEL_ORDER) + sorted(set(per_channel) - set(CHANNEL_ORDER)):
             series = per_channel.get(c)
             if series and len(series) > 1 and series[-1][1] > 0:
-                x, y = binned_rate(series, bin_s, t_end)
+                x, y = binned_rate(series, b, t_end)
                 ax.step(x, [v / 1e3 for v in y], where="mid", label=c, lw=1.2)
                 drawn = True
         if not drawn:
-            x, y = binned_rate(l.series, bin_s, t_end)
+            x, y = binned_rate(l.series, b, t_end)
             if x:
                 ax.step(x, [v / 1e3 for v in y], where="mid", label="all channels", lw=1.2)
         if l.budget_Bps is not None:
             ax.axhline(l.budget_Bps / 1e3, color="k", ls="--", lw=1, label="budget")
         ax.set_xlabel("time (s)")
-        ax.set_ylabel(f"sent kB/s ({bin_s:g} s bins)")
+        ax.set_ylabel(f"sent kB/s ({b:g} s bins)")
         ax.set_title(f"link {l.src} -> {l.dst}", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")

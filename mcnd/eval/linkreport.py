@@ -89,6 +89,14 @@ class LinkRow:
     recv_series: list[list[float]] = field(repr=False, default_factory=list)
     # channel -> cumulative sent series [[t_s, bytes], ...] (links.json "channel_series")
     channel_series: dict[str, list[list[float]]] = field(repr=False, default_factory=dict)
+    # the series are exact at multiples of this (links.json "series_bin_s": old points
+    # decimated to bins, mcnd.net.links.CumSeries)
+    series_bin_s: float = 1.0
+
+    def plot_bin_s(self, bin_s: float) -> float:
+        """The bin width to plot this link's rates at: `bin_s`, or the series' own bins
+        where they are coarser (narrower bins would put a coarse bin's bytes in one)."""
+        return max(float(bin_s), self.series_bin_s)
 
     @property
     def bound_5s_bytes(self) -> float | None:
@@ -194,6 +202,7 @@ def build_report(run: str | Path) -> LinkReport:
                     series=series,
                     recv_series=l.get("recv_series", []),
                     channel_series=l.get("channel_series", {}) or {},
+                    series_bin_s=float(l.get("series_bin_s", 1.0)),
                 )
             )
     return LinkReport(Path(run), agents, rows)
@@ -266,18 +275,18 @@ def write_plots(rep: LinkReport, out_dir: str | Path, bin_s: float = 1.0) -> lis
     paths = []
     for l in rep.links:
         fig, ax = plt.subplots(figsize=(7, 3.2))
-        t_end = l.duration_s
+        t_end, b = l.duration_s, l.plot_bin_s(bin_s)
         for series, label in (
             (l.series, f"sent {l.src} -> {l.dst}"),
             (l.recv_series, f"received {l.dst} -> {l.src}"),
         ):
-            x, y = binned_rate(series, bin_s, t_end)
+            x, y = binned_rate(series, b, t_end)
             if x:
                 ax.step(x, [v / 1e3 for v in y], where="mid", label=label)
         if l.budget_Bps is not None:
             ax.axhline(l.budget_Bps / 1e3, color="k", linestyle="--", linewidth=1, label="budget")
         ax.set_xlabel("time (s)")
-        ax.set_ylabel(f"kB/s ({bin_s:g} s bins)")
+        ax.set_ylabel(f"kB/s ({b:g} s bins)")
         ax.set_title(f"link {l.src} -> {l.dst}")
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)

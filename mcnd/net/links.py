@@ -343,7 +343,8 @@ class LinkTotals:
     recv_series: list[list[float]]
     channel_series: dict[str, list[list[float]]] = field(default_factory=dict)  # sent, by channel
     # the most bytes sent within any 1 s / 5 s window, from every send (exact; the series
-    # above are decimated past their last SERIES_RECENT_S seconds, to bins of series_bin_s)
+    # above are decimated past their last SERIES_RECENT_S seconds, to bins of at most
+    # series_bin_s: the coarsest of the link's series, so rates binned by it are exact)
     max_1s_bytes: int = 0
     max_5s_bytes: int = 0
     series_bin_s: float = SERIES_BIN_S
@@ -856,7 +857,9 @@ class Link:
                 else {},
                 max_1s_bytes=self.series.peak(1.0),
                 max_5s_bytes=self.series.peak(5.0),
-                series_bin_s=self.series.bin_s,
+                series_bin_s=max(
+                    s.bin_s for s in (self.series, self.recv_series, *self.channel_series.values())
+                ),
                 channel_max_delay_s=dict(self.channel_max_delay_s),
                 channel_deferred_bytes=dict(self.channel_deferred_bytes),
                 stop_abandoned_bytes=self.stop_abandoned_bytes,

@@ -65,3 +65,39 @@ def test_worst_window_before_any_point_and_right_after_the_first():
     for t, c in ((2.0, 100), (3.0, 120), (7.0, 200)):
         cs.append(t, c)
     assert cs.peak(5.0) == 200 == max_window_bytes(cs.points(), 5.0)
+
+
+def test_plots_bin_at_the_series_coarsest_bins():
+    """A long link's links.json says the coarsest bin of its series; the report plots at it,
+    so the plotted rates equal those of the full series (1 s bins would pile a decimated
+    bin's bytes into one second)."""
+    from mcnd.eval.linkreport import LinkRow
+
+    rng = np.random.default_rng(1)
+    cs, ref = CumSeries(), [[0.0, 0]]
+    t, total = 0.0, 0
+    while cs.bin_s == 1.0 or t < 3000.0:  # ~17 min of sends widen the bins to 5 s
+        t += rng.exponential(0.2)
+        total += int(rng.integers(64, 30_000))
+        cs.append(t, total)
+        _append_all(ref, t, total)
+    assert cs.bin_s == 5.0
+    row = LinkRow(1, 2, None, 0.0, t, total, 0, 0, 0, 0, 0.0, 0.0, 0.0, None, [])
+    row.series_bin_s = cs.bin_s
+    b = row.plot_bin_s(1.0)
+    assert b == 5.0 and row.plot_bin_s(10.0) == 10.0
+    assert binned_rate(cs.points(), b, t) == binned_rate(ref, b, t)
+    assert binned_rate(cs.points(), 1.0, t) != binned_rate(ref, 1.0, t)  # why: 1 s is wrong
+
+
+def test_totals_say_the_coarsest_bin_of_the_links_series():
+    import math
+
+    from mcnd.net.links import Links
+    from mcnd.net.memory import MemoryBus, MemoryTransport
+
+    link = Links(MemoryTransport(MemoryBus(), "a"), 1, math.inf, 10_000).get(2)
+    assert link.totals().series_bin_s == 1.0
+    link.recv_series.bin_s = 5.0  # the received side decimated further (more points)
+    assert link.totals().series_bin_s == 5.0
+    assert link.totals().to_json()["series_bin_s"] == 5.0
