@@ -1,10 +1,12 @@
 """Mapping cost per keyframe over a long run (issue #12 item 3), beside the classical peer.
 
     .venv/bin/python bench/map_cost.py [--frames 1000] [--scene corridor] [--path loop]
-        [--size 320x240] [--bin 50] [--threads 1] [--set K=V ...] [--work DIR] [--json OUT]
+        [--length M] [--size 320x240] [--bin 50] [--threads 1] [--set K=V ...] [--work DIR] [--json OUT]
 
 A synthetic sequence (`mcnd synth`, one agent, kinect noise, seed 0, kept under --work;
-by default once around the corridor tour, so new content keeps arriving), full SLAM on it
+by default once around the corridor tour, so new content keeps arriving; --length M: a
+corridor M metres long, whose loop needs ~100 frames a metre: ~1000 mapped keyframes at
+55 m and 6000 frames), full SLAM on it
 (`mcnd run`, the tracker on, --threads torch threads, one BLAS thread), then from the
 run's report.json the mapper's CPU seconds of each mapped keyframe (Mapper.map's process
 time; the first keyframe excluded) in bins of --bin keyframes: mean CPU s a keyframe,
@@ -52,12 +54,16 @@ def _env() -> dict:
     return env
 
 
-def synth(work: Path, scene_kind: str, path: str, frames: int, size: str) -> Path:
-    scene = work / f"scene_{scene_kind}_{path}_{frames}_{size}"
+def synth(
+    work: Path, scene_kind: str, path: str, frames: int, size: str, length: float = 0.0
+) -> Path:
+    kind = f"{scene_kind}{length:g}m" if length else scene_kind
+    scene = work / f"scene_{kind}_{path}_{frames}_{size}"
     if not (scene / "agent1" / "traj.txt").is_file():
         cmd = [sys.executable, "-m", "cli.main", "synth", str(scene), "--agents", "1"]
         cmd += ["--frames", str(frames), "--size", size, "--scene", scene_kind]
         cmd += ["--noise", "kinect", "--path", path, "--seed", "0"]
+        cmd += ["--length", f"{length:g}"] if length else []
         subprocess.run(cmd, check=True, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL)
     return scene
 
@@ -134,6 +140,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--scene", default="corridor", help="room, apartment or corridor")
     ap.add_argument("--path", default="loop", help="loop (room, corridor) or out-and-back")
+    ap.add_argument("--length", type=float, default=0.0, help="corridor length (m); 0 = seed's")
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--bin", type=int, default=50, help="keyframes a bin")
     ap.add_argument("--threads", type=int, default=1)
@@ -150,7 +157,7 @@ def main() -> None:
     from bench.mapping import fmt
     from mcnd.data import open_sequence
 
-    scene = synth(a.work, a.scene, a.path, a.frames, a.size)
+    scene = synth(a.work, a.scene, a.path, a.frames, a.size, a.length)
     load = os.getloadavg()[0]
     rep, wall, cpu, peak_mb = run_slam(scene, a.work / "run", a.threads, a.sets)
     peer = None

@@ -68,6 +68,15 @@ def synth(
             "--room", metavar="WxD[xH]", help="Room size in metres for --scene room (3..12 m)."
         ),
     ] = "",
+    length: Annotated[
+        float,
+        typer.Option(
+            "--length",
+            metavar="M",
+            help="Corridor length in metres for --scene corridor (5..60; default random 9-11 m)."
+            " A long corridor's loop needs about 100 frames a metre.",
+        ),
+    ] = 0.0,
 ) -> None:
     """Render a procedural indoor scene for N agents in the Replica layout, with the GT mesh."""
     from mcnd.data.camera import parse_size
@@ -91,6 +100,7 @@ def synth(
         cut=_range(cut, "--cut"),
         speed_cm=speed,
         room_m=room_m,
+        corridor_m=length,
     ).validate()
     r = generate(out, spec)
     for d in r.agent_dirs:

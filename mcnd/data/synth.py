@@ -70,6 +70,7 @@ class SynthSpec:
     cut: tuple[int, int] | None = None  # frames removed: the camera jumps across them
     speed_cm: float = 0.0  # mean camera travel a frame (out-and-back); 0 = slowest within bounds
     room_m: tuple[float, ...] = ()  # room scene: (width, depth[, height]) metres; () = random
+    corridor_m: float = 0.0  # corridor scene: length in metres (5..60); 0 = random 9-11 m
 
     def validate(self) -> SynthSpec:
         if self.scene not in SCENES:
@@ -123,6 +124,11 @@ class SynthSpec:
                     "--room",
                     f"width and depth must be in 3..12 m, height in 2.2..4 m, got {self.room_m}",
                 )
+        if self.corridor_m:
+            if self.scene != "corridor":
+                raise InputError("--length", f"applies to --scene corridor only, not {self.scene}")
+            if not 5.0 <= self.corridor_m <= 60.0:
+                raise InputError("--length", f"must be in 5..60 m, got {self.corridor_m}")
 
     def intrinsics(self) -> Intrinsics:
         """Square-pixel pinhole with the given horizontal field of view, centred."""
@@ -920,8 +926,11 @@ def _layout_apartment(rng, mats, b):
     return rooms, tour
 
 
-def _layout_corridor(rng, mats, b):
+def _layout_corridor(rng, mats, b, length: float = 0.0):
     L, Wd, H = rng.uniform(9.0, 11.0), rng.uniform(2.3, 2.7), rng.uniform(2.6, 2.9)
+    # a given length: drawn first either way; the furniture and pictures scale with it
+    per = length / 10.0 if length else 1.0
+    L = length or L
     room = Room(0.0, 0.0, L, Wd, H)
     yc = Wd / 2
     amp = np.deg2rad(rng.uniform(30, 40))
@@ -950,10 +959,15 @@ def _layout_corridor(rng, mats, b):
     f = _Furnisher(b, mats, rng, tour.pos[:, :2])
     f.CLEARANCE = 0.55
     # shallow pieces along the walls: shelves, cabinets, columns; many pictures
-    for _ in range(int(rng.integers(8, 12))):
+    for _ in range(_scaled(int(rng.integers(8, 12)), per)):
         [f.shelf, f.cabinet, f.column, f.cabinet][int(rng.integers(4))](room)
-    f.pictures(room, int(rng.integers(6, 10)))
+    f.pictures(room, _scaled(int(rng.integers(6, 10)), per))
     return [room], tour
+
+
+def _scaled(n: int, per: float) -> int:
+    """n pieces per 10 m of corridor, for `per` x 10 m (n itself at per = 1)."""
+    return n if per == 1.0 else max(1, int(round(n * per)))
 
 
 def build_scene(spec: SynthSpec) -> Scene:
@@ -965,14 +979,25 @@ def build_scene(spec: SynthSpec) -> Scene:
     layout = {"room": _layout_room, "apartment": _layout_apartment, "corridor": _layout_corridor}
     if spec.room_m:
         rooms, tour = _layout_room(rng, mats, b, spec.room_m)
+    elif spec.corridor_m:
+        rooms, tour = _layout_corridor(rng, mats, b, spec.corridor_m)
     else:
         rooms, tour = layout[spec.scene](rng, mats, b)
     lights, light_rooms = [], []
     for r in rooms:
-        for _ in range(2):
+        # two lights a room; a corridor of a given length one in each 5 m stretch (at least 2)
+        n_lights = max(2, int(round((r.x1 - r.x0) / 5.0))) if spec.corridor_m else 2
+        for i in range(n_lights):
+            x0, x1 = r.x0 + 0.5, r.x1 - 0.5
+            if spec.corridor_m:
+                x0, x1 = (
+                    r.x0 + (r.x1 - r.x0) * i / n_lights,
+                    r.x0 + (r.x1 - r.x0) * (i + 1) / n_lights,
+                )
+                x0, x1 = max(x0, r.x0 + 0.5), min(x1, r.x1 - 0.5)
             lights.append(
                 [
-                    rng.uniform(r.x0 + 0.5, r.x1 - 0.5),
+                    rng.uniform(x0, x1),
                     rng.uniform(r.y0 + 0.5, r.y1 - 0.5),
                     r.height - 0.4,
                 ]
