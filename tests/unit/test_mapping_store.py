@@ -105,3 +105,44 @@ def test_sample_stride_trains_on_a_denser_grid_and_shows_the_stride_grid():
         ref.load_state_dict(st.state_dict())
     with pytest.raises(ValueError):
         KeyframeStore(intr, stride=4, max_keyframes=3, sample_stride=3)
+
+
+def _seeing_all(st: KeyframeStore, boxes, stride: int = 4) -> list[int]:
+    """slots_seeing's answer tested on every keyframe (no kept answers)."""
+    return [i for i, row in enumerate(st._inside(list(range(len(st))), boxes, stride)) if row.any()]
+
+
+def test_slots_seeing_keeps_answers_until_a_pose_changes_or_a_keyframe_goes():
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    st = KeyframeStore(intr, stride=4, max_keyframes=12)
+    rng = np.random.default_rng(0)
+    a = (np.array([-1.0, -1, 0]), np.array([1.5, 1, 3]))
+    b = (np.array([1.2, -1, 0]), np.array([4.0, 1, 3]))
+    calls = 0
+    for i in range(40):
+        T = np.eye(4)
+        T[0, 3] = 0.1 * i
+        f = _frame(i % 3)
+        st.add(i, Frame(i, i / 30, f.rgb, rng.uniform(0.5, 3, (24, 32)).astype(np.float32)), T)
+        if i % 4 == 1:  # a moved keyframe (tracker, loop closure) and one set to its own pose
+            k = st.ids[int(rng.integers(len(st)))]
+            Tk = np.eye(4)
+            Tk[0, 3] = rng.uniform(-1, 5)
+            st.set_pose(k, Tk)
+            st.set_pose(st.ids[0], st.pose(0))
+        for boxes in ([a], [b], [a, b], [(a[0], a[1] + 0.5 * (i % 2))]):  # a box that grows
+            got = st.slots_seeing(boxes)
+            assert got == _seeing_all(st, boxes)
+            calls += bool(got)
+    assert calls > 60 and st.evicted == 28
+    # the next call on the same boxes tests nothing again; a moved keyframe is tested again
+    seen = st.slots_seeing([a, b])
+    n_tested = []
+    orig = st._inside
+    st._inside = lambda slots, *x: n_tested.append(len(slots)) or orig(slots, *x)
+    assert st.slots_seeing([a, b]) == seen and n_tested == []
+    T = np.eye(4)
+    T[0, 3] = 10.0  # out of both boxes
+    st.set_pose(st.ids[3], T)
+    got = st.slots_seeing([a, b])
+    assert n_tested == [1] and 3 not in got and got == _seeing_all(st, [a, b])
