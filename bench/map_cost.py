@@ -82,22 +82,27 @@ def run_slam(
         cmd += ["--set", s]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL)
+    # exit 130: the run was interrupted (SIGINT to it, e.g. to stop a long run in time)
+    # and wrote what it had done: its report covers the frames until then
+    rc = subprocess.run(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL).returncode
+    if rc not in (0, 130):
+        raise subprocess.CalledProcessError(rc, cmd)
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     return json.loads((out / "report.json").read_text()), wall, cpu, r1.ru_maxrss / 1024
 
 
-def peer_frame_cpu(seq, voxel: float = 0.02) -> list[float]:
+def peer_frame_cpu(seq, voxel: float = 0.02, n: int | None = None) -> list[float]:
     """CPU seconds of Open3D's TSDF integration of each frame at its GT pose (frame reading
-    not counted: the time between the fusion's request for a frame and its next request)."""
+    not counted: the time between the fusion's request for a frame and its next request);
+    the first n frames (None: all)."""
     from mcnd.mesh.tsdf import tsdf_fusion
 
     times: list[float] = []
 
     def frames():
-        for i in range(len(seq)):
+        for i in range(len(seq) if n is None else min(n, len(seq))):
             f = seq.frame(i)
             c0 = time.process_time()
             yield f.rgb, f.depth, f.pose
@@ -165,7 +170,7 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(a.threads)
-        peer = peer_frame_cpu(open_sequence(scene / "agent1"))
+        peer = peer_frame_cpu(open_sequence(scene / "agent1"), n=rep["frames"])
     rows = bins(rep["per_keyframe"], a.bin, peer)
     from mcnd.eval.trajectory import ate, read_trajectory
 
@@ -177,7 +182,7 @@ def main() -> None:
     pworst = max((r.peer_ratio for r in later if r.peer_ratio is not None), default=None)
     print(
         f"== {a.scene} ({a.path}), {a.frames} frames {a.size}, {a.threads} thread(s), load {load:.1f}"
-        f" before: run {wall:.1f} s wall, {cpu:.1f} CPU s, peak RSS {peak_mb:.0f} MB; {rep['keyframes']} mapped keyframes,"
+        f" before: run{' (interrupted)' if rep['frames'] < a.frames else ''} {wall:.1f} s wall, {cpu:.1f} CPU s, peak RSS {peak_mb:.0f} MB; {rep['keyframes']} mapped keyframes,"
         f" {rep['submaps']} submaps, mesh {rep.get('mesh_s', 0):.1f} s; ATE {ate_cm:.3f} cm,"
         f" PSNR {rep.get('psnr_db', 0):.2f} dB"
     )
@@ -203,6 +208,7 @@ def main() -> None:
                 {
                     "scene": a.scene,
                     "frames": a.frames,
+                    "frames_run": rep["frames"],  # fewer: the run was interrupted
                     "wall_s": wall,
                     "cpu_s": cpu,
                     "ate_cm": ate_cm,
