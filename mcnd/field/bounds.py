@@ -95,6 +95,14 @@ def box_from_frame(
     return Box(lo, hi)
 
 
+def depths_inside(boxes: list[Box], x: torch.Tensor) -> torch.Tensor:
+    """(N, 3) world -> (B, N): each box's depth_inside, all boxes in one pass (the same
+    values: the same elementwise operations; in one pass, not B)."""
+    lo = torch.as_tensor(np.stack([b.lo for b in boxes]), dtype=x.dtype, device=x.device)
+    hi = torch.as_tensor(np.stack([b.hi for b in boxes]), dtype=x.dtype, device=x.device)
+    return torch.minimum(x[None] - lo[:, None], hi[:, None] - x[None]).min(-1).values
+
+
 def blend_weights(boxes: list[Box], x: torch.Tensor, ramp: float) -> torch.Tensor:
     """(N, 3) world points -> (B, N) non-negative weights, columns summing to 1 where a
     point lies inside some box (0 where it lies in none).
@@ -103,7 +111,12 @@ def blend_weights(boxes: list[Box], x: torch.Tensor, ramp: float) -> torch.Tenso
     falling linearly to zero at its faces, so crossing from one box into an
     overlapping one is continuous however wide the overlap.
     """
-    depths = torch.stack([b.depth_inside(x) for b in boxes], dim=0)  # (B, N)
+    return blend_from_depths(depths_inside(boxes, x), ramp)
+
+
+def blend_from_depths(depths: torch.Tensor, ramp: float) -> torch.Tensor:
+    """blend_weights from the boxes' (B, N) depths_inside; boxes that hold none of the
+    points (all depths < 0) may be left out: the others' weights stay the same."""
     w = (depths / max(ramp, 1e-6)).clamp(0, 1)
     inside = depths >= 0
     # a point exactly on a face of its only box still belongs to that box

@@ -15,7 +15,7 @@ from torch import nn
 
 from mcnd.config import FieldConfig
 from mcnd.errors import InputError
-from mcnd.field.bounds import Box, blend_weights
+from mcnd.field.bounds import Box, blend_from_depths, depths_inside
 from mcnd.field.decoders import ColorDecoder, GeometryDecoder
 from mcnd.field.hashgrid import HashGrid
 from mcnd.field.oneblob import oneblob
@@ -230,19 +230,24 @@ class SubmapChain(nn.Module):
         if len(self.boxes) == 1:
             with _grad_if(train is None or 0 in train):
                 return self._query_one(0, x, with_color, color_mask)
-        w = blend_weights(self.boxes, x, self.blend_m)  # (B, N)
+        # weights of only the boxes that hold any of the points (the others' are 0): with
+        # many submaps most boxes hold none of a batch (16 boxes along a corridor: 10 % of
+        # a run's time went to weighing all of them at every point)
+        depth = depths_inside(self.boxes, x)  # (B, N)
+        near = (depth >= 0).any(1).nonzero()[:, 0]
+        w = blend_from_depths(depth[near], self.blend_m)  # (len(near), N)
         N = x.shape[0]
         sdf = torch.zeros(N, dtype=x.dtype, device=x.device)
         rgb = torch.zeros(N, 3, dtype=x.dtype, device=x.device) if with_color else None
-        for k in range(len(self.boxes)):
-            m = w[k] > 0
+        for j, k in enumerate(near.tolist()):
+            m = w[j] > 0
             idx = m.nonzero()[:, 0]
             if idx.numel() == 0:
                 continue
             cm = color_mask[idx] if color_mask is not None else None
             with _grad_if(train is None or k in train):
                 out = self._query_one(k, x[idx], with_color, cm)
-            wk = w[k, idx]
+            wk = w[j, idx]
             sdf = sdf.index_add(0, idx, wk * out.sdf)
             if with_color:
                 rgb = rgb.index_add(0, idx, wk[:, None] * out.rgb)

@@ -336,3 +336,39 @@ def test_sphere_sdf_fit_gives_mesh_within_1cm(one_thread):
     rad = np.linalg.norm(mesh.vertices, axis=1)
     assert len(mesh.faces) > 1000
     assert np.abs(rad - r).mean() < 0.01 and np.percentile(np.abs(rad - r), 95) < 0.01
+
+
+def test_depths_inside_is_each_box_depth_inside():
+    from mcnd.field.bounds import depths_inside
+
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-5, 0, (16, 3))
+    boxes = [Box(a, a + rng.uniform(0.5, 6, 3)) for a in lo]
+    for dtype in (torch.float32, torch.float64):
+        x = torch.as_tensor(rng.uniform(-6, 6, (5000, 3)), dtype=dtype)
+        ref = torch.stack([b.depth_inside(x) for b in boxes])
+        got = depths_inside(boxes, x)
+        assert got.dtype == dtype and torch.equal(got, ref)
+        assert (got >= 0).any() and (got < 0).any()
+
+
+def test_chain_query_weighs_only_the_boxes_near_the_points():
+    """The blend over the boxes that hold any point equals the blend over all boxes."""
+    torch.manual_seed(0)
+    chain = SubmapChain(FieldConfig.for_preset("cpu"))
+    for x0 in (0.0, 1.5, 3.0, 8.0, 20.0):  # the last two hold none of the points
+        chain.add(Box(np.array([x0, 0, 0]), np.array([x0 + 2.0, 2, 2])))
+    x = torch.rand(3000, 3) * torch.tensor([5.5, 2.2, 2.2]) - 0.1  # some outside every box
+    got = chain.query(x)
+    w = blend_weights(chain.boxes, x, chain.blend_m)
+    sdf = torch.zeros(len(x))
+    rgb = torch.zeros(len(x), 3)
+    for k in range(len(chain)):
+        idx = (w[k] > 0).nonzero()[:, 0]
+        if len(idx):
+            out = chain._query_one(k, x[idx], True)
+            sdf = sdf.index_add(0, idx, w[k, idx] * out.sdf)
+            rgb = rgb.index_add(0, idx, w[k, idx, None] * out.rgb)
+    sdf = torch.where(w.sum(0) > 0, sdf, torch.ones_like(sdf))
+    assert torch.equal(got.sdf, sdf) and torch.equal(got.rgb, rgb)
+    assert (w.sum(0) == 0).any() and (w[3:] == 0).all() and ((w[:3] > 0).sum(0) > 1).any()
