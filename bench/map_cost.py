@@ -84,7 +84,17 @@ def run_slam(
     t0 = time.perf_counter()
     # exit 130: the run was interrupted (SIGINT to it, e.g. to stop a long run in time)
     # and wrote what it had done: its report covers the frames until then
-    rc = subprocess.run(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL).returncode
+    # (SIGINT restored in the child: a bench started in the background with & inherits it
+    # ignored, and then the run would not stop on it)
+    import signal
+
+    rc = subprocess.run(
+        cmd,
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    ).returncode
     if rc not in (0, 130):
         raise subprocess.CalledProcessError(rc, cmd)
     wall = time.perf_counter() - t0
