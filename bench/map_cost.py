@@ -1,10 +1,12 @@
 """Mapping cost per keyframe over a long run (issue #12 item 3), beside the classical peer.
 
     .venv/bin/python bench/map_cost.py [--frames 1000] [--scene corridor] [--path loop]
-        [--size 320x240] [--bin 50] [--threads 1] [--set K=V ...] [--work DIR] [--json OUT]
+        [--length M] [--size 320x240] [--bin 50] [--threads 1] [--set K=V ...] [--work DIR] [--json OUT]
 
 A synthetic sequence (`mcnd synth`, one agent, kinect noise, seed 0, kept under --work;
-by default once around the corridor tour, so new content keeps arriving), full SLAM on it
+by default once around the corridor tour, so new content keeps arriving; --length M: a
+corridor M metres long, whose loop needs ~100 frames a metre: ~1000 mapped keyframes at
+55 m and 6000 frames), full SLAM on it
 (`mcnd run`, the tracker on, --threads torch threads, one BLAS thread), then from the
 run's report.json the mapper's CPU seconds of each mapped keyframe (Mapper.map's process
 time; the first keyframe excluded) in bins of --bin keyframes: mean CPU s a keyframe,
@@ -52,12 +54,16 @@ def _env() -> dict:
     return env
 
 
-def synth(work: Path, scene_kind: str, path: str, frames: int, size: str) -> Path:
-    scene = work / f"scene_{scene_kind}_{path}_{frames}_{size}"
+def synth(
+    work: Path, scene_kind: str, path: str, frames: int, size: str, length: float = 0.0
+) -> Path:
+    kind = f"{scene_kind}{length:g}m" if length else scene_kind
+    scene = work / f"scene_{kind}_{path}_{frames}_{size}"
     if not (scene / "agent1" / "traj.txt").is_file():
         cmd = [sys.executable, "-m", "cli.main", "synth", str(scene), "--agents", "1"]
         cmd += ["--frames", str(frames), "--size", size, "--scene", scene_kind]
         cmd += ["--noise", "kinect", "--path", path, "--seed", "0"]
+        cmd += ["--length", f"{length:g}"] if length else []
         subprocess.run(cmd, check=True, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL)
     return scene
 
@@ -76,22 +82,37 @@ def run_slam(
         cmd += ["--set", s]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL)
+    # exit 130: the run was interrupted (SIGINT to it, e.g. to stop a long run in time)
+    # and wrote what it had done: its report covers the frames until then
+    # (SIGINT restored in the child: a bench started in the background with & inherits it
+    # ignored, and then the run would not stop on it)
+    import signal
+
+    rc = subprocess.run(
+        cmd,
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    ).returncode
+    if rc not in (0, 130):
+        raise subprocess.CalledProcessError(rc, cmd)
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     return json.loads((out / "report.json").read_text()), wall, cpu, r1.ru_maxrss / 1024
 
 
-def peer_frame_cpu(seq, voxel: float = 0.02) -> list[float]:
+def peer_frame_cpu(seq, voxel: float = 0.02, n: int | None = None) -> list[float]:
     """CPU seconds of Open3D's TSDF integration of each frame at its GT pose (frame reading
-    not counted: the time between the fusion's request for a frame and its next request)."""
+    not counted: the time between the fusion's request for a frame and its next request);
+    the first n frames (None: all)."""
     from mcnd.mesh.tsdf import tsdf_fusion
 
     times: list[float] = []
 
     def frames():
-        for i in range(len(seq)):
+        for i in range(len(seq) if n is None else min(n, len(seq))):
             f = seq.frame(i)
             c0 = time.process_time()
             yield f.rgb, f.depth, f.pose
@@ -134,6 +155,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--scene", default="corridor", help="room, apartment or corridor")
     ap.add_argument("--path", default="loop", help="loop (room, corridor) or out-and-back")
+    ap.add_argument("--length", type=float, default=0.0, help="corridor length (m); 0 = seed's")
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--bin", type=int, default=50, help="keyframes a bin")
     ap.add_argument("--threads", type=int, default=1)
@@ -150,7 +172,7 @@ def main() -> None:
     from bench.mapping import fmt
     from mcnd.data import open_sequence
 
-    scene = synth(a.work, a.scene, a.path, a.frames, a.size)
+    scene = synth(a.work, a.scene, a.path, a.frames, a.size, a.length)
     load = os.getloadavg()[0]
     rep, wall, cpu, peak_mb = run_slam(scene, a.work / "run", a.threads, a.sets)
     peer = None
@@ -158,7 +180,7 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(a.threads)
-        peer = peer_frame_cpu(open_sequence(scene / "agent1"))
+        peer = peer_frame_cpu(open_sequence(scene / "agent1"), n=rep["frames"])
     rows = bins(rep["per_keyframe"], a.bin, peer)
     from mcnd.eval.trajectory import ate, read_trajectory
 
@@ -170,7 +192,7 @@ def main() -> None:
     pworst = max((r.peer_ratio for r in later if r.peer_ratio is not None), default=None)
     print(
         f"== {a.scene} ({a.path}), {a.frames} frames {a.size}, {a.threads} thread(s), load {load:.1f}"
-        f" before: run {wall:.1f} s wall, {cpu:.1f} CPU s, peak RSS {peak_mb:.0f} MB; {rep['keyframes']} mapped keyframes,"
+        f" before: run{' (interrupted)' if rep['frames'] < a.frames else ''} {wall:.1f} s wall, {cpu:.1f} CPU s, peak RSS {peak_mb:.0f} MB; {rep['keyframes']} mapped keyframes,"
         f" {rep['submaps']} submaps, mesh {rep.get('mesh_s', 0):.1f} s; ATE {ate_cm:.3f} cm,"
         f" PSNR {rep.get('psnr_db', 0):.2f} dB"
     )
@@ -196,6 +218,7 @@ def main() -> None:
                 {
                     "scene": a.scene,
                     "frames": a.frames,
+                    "frames_run": rep["frames"],  # fewer: the run was interrupted
                     "wall_s": wall,
                     "cpu_s": cpu,
                     "ate_cm": ate_cm,
