@@ -116,22 +116,6 @@ def make_pose_source(cfg: Config, intrinsics: Intrinsics, gt_poses: bool) -> Pos
 # --------------------------------------------------------------------------- results
 
 
-def tracking_summary(states: list[str]) -> dict:
-    """Counts of ok / weak / lost frames and the [first, last] step numbers of each
-    stretch that was not ok, for report.json."""
-    out: dict = {k: states.count(k) for k in ("ok", "weak", "lost")}
-    stretches: list[list] = []
-    for n, st in enumerate(states):
-        if st == "ok":
-            continue
-        if stretches and stretches[-1][2] == st and stretches[-1][1] == n - 1:
-            stretches[-1][1] = n
-        else:
-            stretches.append([n, n, st])
-    out["not_ok"] = stretches
-    return out
-
-
 @dataclass
 class StepTimings:
     track_s: float = 0.0
@@ -162,7 +146,7 @@ class StepLog:
         self.n = 0
         self.total_s = 0.0
         self.counts = {"ok": 0, "weak": 0, "lost": 0}
-        self.not_ok: list[list] = []  # [first, last, state] stretches (tracking_summary's)
+        self.not_ok: list[list] = []  # [first, last, state] stretches of not-ok steps
         self.last: StepResult | None = None
 
     @classmethod
@@ -194,7 +178,8 @@ class StepLog:
         return self.total_s / self.n if self.n else None
 
     def tracking(self) -> dict:
-        """tracking_summary of every step's state."""
+        """Counts of ok / weak / lost frames and the [first, last] step numbers of each
+        stretch that was not ok (report.json's tracking)."""
         return {**self.counts, "not_ok": [list(x) for x in self.not_ok]}
 
     def copy(self) -> StepLog:

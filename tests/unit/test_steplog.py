@@ -7,7 +7,22 @@ import weakref
 
 import numpy as np
 
-from mcnd.agent.pipeline import StepLog, StepResult, StepTimings, tracking_summary
+from mcnd.agent.pipeline import StepLog, StepResult, StepTimings
+
+
+def tracking_summary(states: list[str]) -> dict:
+    """The summary report.json had over the whole list of steps (the reference)."""
+    out: dict = {k: states.count(k) for k in ("ok", "weak", "lost")}
+    stretches: list[list] = []
+    for n, st in enumerate(states):
+        if st == "ok":
+            continue
+        if stretches and stretches[-1][2] == st and stretches[-1][1] == n - 1:
+            stretches[-1][1] = n
+        else:
+            stretches.append([n, n, st])
+    out["not_ok"] = stretches
+    return out
 
 
 def _steps(n: int) -> list[StepResult]:
