@@ -150,24 +150,41 @@ def _vm_flags(addr: int) -> list[str]:
     return []
 
 
+_HUGEPAGES = """
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_heap import _vm_flags
+from mcnd.agent.malloc import numpy_hugepages
+if numpy_hugepages(True) is None:
+    print("no switch")
+    raise SystemExit
+on = np.ones((16 << 20) // 8)
+print("on", "hg" in _vm_flags(on.ctypes.data + (8 << 20)), numpy_hugepages(False))
+off = np.ones((16 << 20) // 8)
+print("off", "hg" in _vm_flags(off.ctypes.data + (8 << 20)), numpy_hugepages(False))
+"""
+
+
 @pytest.mark.skipif(
     not os.path.isdir("/sys/kernel/mm/transparent_hugepage"), reason="no transparent huge pages"
 )
 def test_numpy_hugepages_off_leaves_big_buffers_unmarked():
     """numpy madvises buffers >= 4 MB for huge pages (the VMA's 'hg' flag); with
     mapping.numpy_hugepages=false a daemon turns that off, so the heap range a freed buffer
-    leaves is not khugepaged's to collapse into resident huge pages again."""
-    from mcnd.agent.malloc import numpy_hugepages
+    leaves is not khugepaged's to collapse into resident huge pages again. Checked in a
+    fresh process, as a daemon sets it at its start: in this one a heap range that an
+    earlier test's buffer marked for good can hold the new buffer (after tests/e2e it did)."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    before = numpy_hugepages(True)
-    if before is None:
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-c", _HUGEPAGES, str(Path(__file__).parent)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    assert p.returncode == 0, p.stderr
+    if p.stdout.strip() == "no switch":
         pytest.skip("this numpy has no madvise switch")
-    try:
-        on = np.ones((16 << 20) // 8)
-        assert "hg" in _vm_flags(on.ctypes.data + (8 << 20))  # numpy's default marks it
-        assert numpy_hugepages(False) is True
-        off = np.ones((16 << 20) // 8)
-        assert "hg" not in _vm_flags(off.ctypes.data + (8 << 20))
-        assert numpy_hugepages(False) is False
-    finally:
-        numpy_hugepages(before)
+    # numpy's default marks it; the switch was on, then off; the next buffer is unmarked
+    assert p.stdout.split("\n")[:2] == ["on True True", "off False False"], p.stdout
