@@ -308,11 +308,6 @@ class Daemon:
         self._trimmed: tuple[float, float] | None = None  # (monotonic s, RSS MB) of _trim_heap
         # memory.jsonl by attribute every N frames with MCND_MEMORY_EVERY=N (a diagnostic)
         self.memprobe = MemoryProbe.from_env(self.run_dir, os.environ)
-        self._trimmed_data: tuple[float, dict] | None = None  # (monotonic s, data_in_use)
-        if hasattr(pipeline, "data_probe"):  # the loops' descriptors count too
-            from mcnd.agent.memprobe import data_bytes
-
-            pipeline.data_probe = lambda: data_bytes(pipeline, self)
         self._handles: list[Any] = []
         self._pullers: dict[int, threading.Thread] = {}
         self.peers: Peers | None = None
@@ -1394,9 +1389,10 @@ class Daemon:
 
         trim_heap()
         self._trimmed = (time.monotonic(), rss_mb())
-        if hasattr(self.pipeline, "data_in_use"):
-            got = self.pipeline.data_in_use()
-            self._trimmed_data = None if got is None else (self._trimmed[0], got)
+        # no data_in_use here: this is the report thread, and walking the map's, the
+        # store's or the fusion's tensors while the SLAM or net thread runs torch ops on
+        # them (the GIL released) crashed a daemon in libtorch_python (SIGSEGV at the end
+        # phase, test_launch_three_kill9_and_sigterm); the SLAM loop's own trims count it
 
     def _slam_stepping(self) -> bool:
         """Whether the SLAM loop is between its first and last frame."""
@@ -1410,17 +1406,13 @@ class Daemon:
         return max(trims)[1] if trims else None
 
     def data_at_trim(self) -> dict:
-        """status.json's data in use, taken with rss_trimmed_mb (the same trim): data_mb
-        (memprobe.data_bytes' total), data_by_kind_mb, malloc_used_mb (glibc's heap in
-        use); {} before the first trim."""
+        """status.json's data in use at the SLAM loop's last heap trim (its own thread,
+        between two frames): data_mb (memprobe.data_bytes' total of the pipeline),
+        data_by_kind_mb, malloc_used_mb (glibc's heap in use); {} before the first."""
         p = self.pipeline
-        ts = [self._trimmed_data]
-        if getattr(p, "last_trim", None) is not None and getattr(p, "last_trim_data", None):
-            ts.append((p.last_trim[0], p.last_trim_data))
-        ts = [t for t in ts if t is not None]
-        if not ts:
+        if getattr(p, "last_trim", None) is None or not getattr(p, "last_trim_data", None):
             return {}
-        d = max(ts, key=lambda t: t[0])[1]
+        d = p.last_trim_data
         return {
             "data_mb": round(sum(d["data"].values()) / 1e6, 2),
             "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},

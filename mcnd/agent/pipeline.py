@@ -326,7 +326,6 @@ class Pipeline:
         self.last_trim: tuple[float, float] | None = None
         # at that trim: {"data": {kind: bytes} (memprobe.data_bytes), "malloc_used": bytes}
         self.last_trim_data: dict | None = None
-        self.data_probe = None  # () -> {kind: bytes}; None: memprobe.data_bytes(self)
 
     @classmethod
     def from_config(cls, cfg: Config, intrinsics: Intrinsics, pose_source: PoseSource) -> Pipeline:
@@ -416,7 +415,7 @@ class Pipeline:
         from mcnd.agent.memprobe import data_bytes, malloc_mb
 
         try:
-            data = self.data_probe() if self.data_probe is not None else data_bytes(self)
+            data = data_bytes(self)  # this loop's own objects (not the daemon's threads')
             unwritten = self.store.reserved_bytes() - self.store.nbytes() + 128 * len(self.store)
             return {"data": data, "malloc_used": int(malloc_mb()[0] * 1e6) - unwritten}
         except Exception:  # a report must not stop the loop
