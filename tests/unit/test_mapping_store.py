@@ -47,11 +47,21 @@ def test_store_bounded_and_samples():
     assert nb == 5 * 48 * 7 + 5 * 16 * 8  # the rows in use: 48 pixels of rgb + depth, poses
 
 
-def _resident_bytes(t: torch.Tensor) -> int:
-    """Bytes of t's storage in pages present in RAM (/proc/self/pagemap bit 63)."""
-    import os
-    import struct
+_RESIDENCY = """
+import os
+import struct
+import sys
 
+import numpy as np
+import torch
+
+sys.path.insert(0, sys.argv[1])
+from test_mapping_store import _frame
+from mcnd.mapping.keyframes import KeyframeStore
+from mcnd.types import Intrinsics
+
+
+def resident(t):  # bytes of t's storage in pages present in RAM (/proc/self/pagemap bit 63)
     page = os.sysconf("SC_PAGE_SIZE")
     a = t.untyped_storage().data_ptr()
     lo, hi = a // page, (a + t.untyped_storage().nbytes() - 1) // page
@@ -61,23 +71,40 @@ def _resident_bytes(t: torch.Tensor) -> int:
     return page * sum(v >> 63 for v in struct.unpack(f"{hi - lo + 1}Q", raw))
 
 
+intr = Intrinsics(320, 240, 200.0, 200.0, 159.5, 119.5)
+st = KeyframeStore(intr, stride=2, max_keyframes=1000)  # 19200 pixels: 134 kB a row
+for i in range(33):
+    st.add(i, _frame(i, 240, 320), np.eye(4))
+    if i == 0:
+        ptr = st._depth.data_ptr()
+print(st._depth.data_ptr() == ptr, st._depth.shape[0], st.reserved_bytes())
+print(resident(st._depth), resident(st._rgb))
+"""
+
+
 @pytest.mark.skipif(not Path("/proc/self/pagemap").exists(), reason="Linux pagemap")
 def test_store_reserves_its_rows_once_and_only_written_rows_are_resident():
     """On the CPU the pixel buffers are made once for max_keyframes + 1 rows with
     torch.empty (no copy as keyframes come, nor on eviction), and only the rows written
-    are resident: the growth by torch.cat to a doubled capacity of zeros held up to 2x."""
-    intr = Intrinsics(320, 240, 200.0, 200.0, 159.5, 119.5)
-    st = KeyframeStore(intr, stride=2, max_keyframes=1000)  # 19200 pixels: 134 kB a row
+    are resident: the growth by torch.cat to a doubled capacity of zeros held up to 2x.
+    Residency is measured in a fresh process: in this one the buffers can land in heap
+    pages earlier tests made resident (the CI's full run saw 30 MB of the rgb rows)."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-c", _RESIDENCY, str(Path(__file__).parent)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    assert p.returncode == 0, p.stderr
+    same, rows, reserved = p.stdout.split("\n")[0].split()
+    depth, rgb = (int(v) for v in p.stdout.split("\n")[1].split())
+    assert same == "True" and int(rows) == 1001 and int(reserved) == 1001 * 19200 * 7
     row = 19200 * 4  # depth, float32
-    for i in range(33):
-        st.add(i, _frame(i, 240, 320), np.eye(4))
-        if i == 0:
-            ptr = st._depth.data_ptr()
-    assert st._depth.data_ptr() == ptr and st._depth.shape[0] == 1001
-    assert st.reserved_bytes() == 1001 * 19200 * 7
     used = 33 * row
-    assert used <= _resident_bytes(st._depth) <= used + 2 * 4096 + row  # the 33 rows, not 64
-    assert _resident_bytes(st._rgb) <= 33 * 19200 * 3 + 3 * 4096
+    assert used <= depth <= used + 2 * 4096 + row  # the 33 rows, not 64
+    assert rgb <= 33 * 19200 * 3 + 3 * 4096
     small = KeyframeStore(Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5), 4, max_keyframes=3)
     for i in range(6):  # at the cap: evictions move rows in the same buffers
         small.add(i, _frame(i), np.eye(4))
