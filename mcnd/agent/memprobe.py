@@ -136,18 +136,17 @@ def _store_unwritten(daemon) -> int:
     return st.reserved_bytes() - (st.nbytes() - 128 * len(st))
 
 
-def data_bytes(pipeline, daemon=None) -> dict[str, int]:
+def data_bytes(pipeline) -> dict[str, int]:
     """The data a SLAM loop holds by design, by kind, in bytes, cheap enough to take at every
     heap trim (O(keyframes + edges), no walk of the whole daemon): `keyframes` the
     mapper's keyframe store (rows in use), `map` the fields' parameters, `optimiser`
     their Adam moments, `tracker` its keyframes' arrays, edges and the G / z tensors,
     `records` the per-frame and per-keyframe records (trajectory, stamps, logs: length x
-    the last one's size), and with a daemon `loops` (descriptors and features for loop
-    search), `fusion` (peers' field references, the fusion's optimiser), `snapshot` (the
-    weights it serves) and `focus` (overlap rows), each a walk of that object (what the
-    map and the store hold not counted again). RSS minus these is what the process holds
-    that the data does not explain: code, libraries, the heaps' free pages, the Python
-    objects' own headers, a step's temporaries."""
+    the last one's size). Only the pipeline's own objects, which the SLAM loop that calls
+    this alone changes: a walk of the daemon's loops / fusion / snapshot raced the threads
+    that change them (memory.jsonl's diagnostic table has those). RSS minus these is what
+    the process holds that the data does not explain: code, libraries, the heaps' free
+    pages, the Python objects' own headers, a step's temporaries, the peers' data."""
     out: dict[str, int] = {}
     out["keyframes"] = pipeline.store.nbytes()
     out["map"] = pipeline.map_bytes()
@@ -170,18 +169,6 @@ def data_bytes(pipeline, daemon=None) -> dict[str, int]:
         for name in names:
             rec += _records_bytes(getattr(o, name, None))
     out["records"] = rec
-    if daemon is not None:
-        # what a daemon holds with peers, each a walk of one object (a few hundred
-        # objects: descriptors and features, peers' field references and the fusion's
-        # optimiser, the weights snapshot it serves, the overlap rows it focuses on)
-        seen: set = set()
-        for v in (pipeline.chain, mp._opts, pipeline.store):  # counted above
-            held_bytes(v, seen=seen)
-        for kind, name in (("loops", "loops"), ("fusion", "fusion"), ("snapshot", "snapshot"),
-                           ("focus", "_focus")):  # fmt: skip
-            v = getattr(daemon, name, None)
-            if v is not None:
-                out[kind] = held_bytes(v, seen=seen)
     return out
 
 

@@ -91,10 +91,9 @@ def test_the_probe_writes_samples_and_growth_ranks_what_grew(tmp_path):
     assert now >= 2 * 600 * 128 and 2 * 500 * 128 / 1e6 <= mb_per_100 <= 2 * 500 * 400 / 1e6
 
 
-def test_data_bytes_by_kind_counts_what_the_daemon_shares_with_the_map_once():
+def test_data_bytes_by_kind_counts_the_pipelines_data():
     """memprobe.data_bytes: the store's rows, the map, the Adam moments, the tracker, the
-    records (length x the last one), and a daemon's fusion / snapshot walks, where a
-    buffer the map holds (a peer reference to the own field) is not counted again."""
+    records (length x the last one), of the pipeline's own objects only."""
     from types import SimpleNamespace as N
 
     import numpy as np
@@ -115,12 +114,8 @@ def test_data_bytes_by_kind_counts_what_the_daemon_shares_with_the_map_once():
     pipe = N(store=Store(), map_bytes=lambda: 400, mapper=N(_opts={0: opt}, _beta_opt=None),
              chain=N(w=w), pose_source=tracker, steps=[], _stamps=[0.5] * 3, kf_log=[],
              _kf_stamps={})  # fmt: skip
-    d = N(loops=None, fusion=N(ref=w, own=torch.zeros(50)), snapshot=(1, {"a": np.zeros(10)}),
-          _focus={})  # fmt: skip
-    got = data_bytes(pipe, d)
+    got = data_bytes(pipe)
     assert got["keyframes"] == 1000 and got["map"] == 400 and got["optimiser"] == 800
     assert got["tracker"] == 2 * 300 + 10 * 2 * 4 + 10 * 4 + 2 * 16 * 8
     assert got["records"] > 5 * 128 + 3 * 24  # the trajectory's poses and the stamps
-    assert got["fusion"] == 200 and got["snapshot"] == 80 and got["focus"] == 0
-    assert "loops" not in got  # no loop manager
-    assert data_bytes(pipe).keys() == {"keyframes", "map", "optimiser", "tracker", "records"}
+    assert got.keys() == {"keyframes", "map", "optimiser", "tracker", "records"}
