@@ -104,7 +104,7 @@ def main() -> None:
         kb = [kf.nbytes() for kf in tr.kfs]
         w = tr.window
         old = kb[:-w] if len(kb) > w else []
-        edges = sum(e.target.nbytes + e.weight.nbytes for e in tr.edges.values())
+        edges = sum(e.nbytes() for e in tr.edges.values())
         print(
             f"frame {i + 1:4d} {time.perf_counter() - t0:6.0f} s: RSS {before:6.1f} MB, after"
             f" malloc_trim {after:6.1f} MB ({1e3 * t:.1f} ms); malloc in use {used:6.1f} MB;"

@@ -160,7 +160,7 @@ def data_bytes(pipeline) -> dict[str, int]:
     for kf in list(getattr(tr, "kfs", ())):
         n += kf.nbytes()
     for e in list(getattr(tr, "edges", {}).values()):
-        n += _tensor_bytes(e.target) + _tensor_bytes(e.weight) + _tensor_bytes(e.rel)
+        n += e.nbytes()  # in memory (spilled: on disk, not counted)
     n += _tensor_bytes(getattr(tr, "G", None)) + _tensor_bytes(getattr(tr, "z", None))
     out["tracker"] = n
     rec = 0

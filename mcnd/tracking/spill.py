@@ -30,6 +30,14 @@ class SpillFile:
         self._f = None
         self._end = 0
         self._lock = threading.Lock()
+        self._layouts: dict[tuple, tuple] = {}  # (dtype, shape) -> the one tuple all share
+
+    def layout(self, dtype: str, shape: tuple) -> tuple[str, tuple]:
+        """(dtype, shape) as one object shared by every buffer of that layout: a long run
+        spills ~8 arrays a keyframe, of a few layouts, and each handle held its own dtype
+        string and shape tuple (small Python objects for the whole run)."""
+        key = (dtype, tuple(shape))
+        return self._layouts.setdefault(key, key)
 
     def put(self, data: bytes | memoryview) -> tuple[int, int]:
         """Append data; its (offset, length)."""
@@ -104,7 +112,7 @@ class Spilled:
         """a: an array or a tensor (moved to the CPU)."""
         tensor = not isinstance(a, np.ndarray)
         a = np.ascontiguousarray(a.detach().cpu().numpy() if tensor else a)
-        return cls(store, *store.put(a.data.cast("B")), a.dtype.str, a.shape, tensor)
+        return cls(store, *store.put(a.data.cast("B")), *store.layout(a.dtype.str, a.shape), tensor)
 
     @property
     def data(self) -> bytes:

@@ -33,6 +33,12 @@ and depth (mm) as PNG, its small float32 depth and grid arrays (~88 kB at
 160x120 on the soak's scene, about 4x at 320x240; was ~140 kB), and its edges
 in the flow's float32 (3.6 kB an edge at 160x120, was 7.2); what is dropped is
 rebuilt bit for bit when a loop, the global BA or relocalisation needs it.
+With a spill file (tracking.spill, the default) those PNGs, the small depth, the
+per-point arrays (z_prior / prior_valid, the photometric points' ref / z / valid: one
+stack each) and the edges' flow (target and weight, one stack) are on disk, read back
+bit for bit on use: an old keyframe holds a few handles in memory, and the
+tracker's only per-keyframe memory is its row of G and z (~2.5 kB at 160x120).
+The records (_Keyframe, _PhotoFrame, _Edge) have __slots__ (no __dict__ each).
 The derived images of the keyframes just out of the window (which the next
 window BAs fix, joined by edges) stay in a small LRU (_RebuiltImages, 2 x
 window images, ~9 MB at 320x240) instead of being rebuilt in every BA.
@@ -55,7 +61,7 @@ interpolated between its two ends (TrackResult.interpolated says which).
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -143,67 +149,128 @@ def _nbytes(a) -> int:
     return 0 if a is None else int(a.nbytes)
 
 
-@dataclass
+def _slots_setstate(obj, state) -> None:
+    """__setstate__ of the slotted records below: a pickle of this version ((None, slots))
+    or of one before __slots__ (a plain __dict__ dict: a resume state written by an older
+    mcnd); fields it lacks keep their defaults."""
+    if isinstance(state, tuple) and len(state) == 2 and state[0] is None:
+        state = state[1]
+    if not isinstance(state, dict):
+        raise TypeError(f"{type(obj).__name__}: unknown pickled state {type(state).__name__}")
+    for f in fields(obj):
+        if f.name in state:
+            setattr(obj, f.name, state[f.name])
+        elif f.default is not MISSING:
+            setattr(obj, f.name, f.default)
+        else:
+            raise TypeError(f"{type(obj).__name__}: pickled state without {f.name}")
+
+
+def _rows(x, dev, n: int) -> tuple[torch.Tensor, ...]:
+    """The n rows of a spilled (or restored, in memory) stack of per-point arrays, on dev."""
+    t = x.value() if isinstance(x, Spilled) else x
+    t = t.to(dev)
+    return tuple(t[i] for i in range(n))
+
+
+@dataclass(slots=True)
 class _Keyframe:
     """A keyframe of the tracker. Out of the window (`pack`) it keeps only what loops, the
     global BA and relocalisation read, in compact form: no flow images (rebuilt from rgb),
     rgb and depth_mm as PNG, no derived images (see _PhotoFrame), no ICP cloud; with a
-    spill file those PNGs and depth_small are on disk (spill.Spilled), read back on use."""
+    spill file those PNGs, depth_small and its per-point arrays (z_prior, prior_valid, the
+    photometric points) are on disk (spill.Spilled), read back bit for bit on use: what
+    such a keyframe holds in memory is a few small handles, whatever the resolution."""
 
     frame_index: int
     image: FlowImage | None  # grey images for flow (None out of the window: Tracker._image)
     depth_small: np.ndarray | Spilled  # (h, w) float32 m at flow resolution (`depth()`)
-    z_prior: torch.Tensor  # (M,) inverse depth from the sensor
-    prior_valid: torch.Tensor  # (M,) bool
+    z_prior: torch.Tensor | None  # (M,) inverse depth from the sensor (None spilled: `prior`)
+    prior_valid: torch.Tensor | None  # (M,) bool (None when spilled)
     photo: _PhotoFrame | None = None
     orb: Features | None = None  # relocalisation features, made on first use
     cloud: object | None = None  # open3d cloud for the ICP fallback, made on first use
     texture: float = 1.0  # recovery.texture_share of its image
+    spilled_prior: Spilled | torch.Tensor | None = None  # (2, M) [z_prior; prior_valid]
+
+    __setstate__ = _slots_setstate
 
     def pack(self, spill: SpillFile | None = None) -> None:
         """It left the window: drop what is rebuilt, identical, on use; PNG its images
         (only with a photometric frame: the flow images come from its rgb); with a spill
-        file, move those PNGs and depth_small there (read back bit for bit on use)."""
+        file, move those PNGs, depth_small and the per-point arrays there (read back bit
+        for bit on use)."""
         if self.photo is not None:
             self.photo.pack(spill)
             self.image = None
         self.cloud = None
-        if spill is not None and isinstance(self.depth_small, np.ndarray):
+        if spill is None:
+            return
+        if isinstance(self.depth_small, np.ndarray):
             self.depth_small = Spilled.raw(spill, self.depth_small)
+        if self.z_prior is not None:  # float64 rows: the bools as 0 / 1, exact
+            zp = self.z_prior
+            self.spilled_prior = torch.stack([zp, self.prior_valid.to(zp.dtype)])
+            self.z_prior = self.prior_valid = None
+        if isinstance(self.spilled_prior, torch.Tensor):
+            self.spilled_prior = Spilled.raw(spill, self.spilled_prior)
+
+    def prior(self, dev) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_prior (M,), prior_valid (M,) bool) on dev (read back when spilled)."""
+        if self.z_prior is not None:
+            return self.z_prior, self.prior_valid
+        zp, pv = _rows(self.spilled_prior, dev, 2)
+        return zp, pv != 0
 
     def depth(self) -> np.ndarray:
         """depth_small as an array (read back when spilled)."""
         return _unpacked(self.depth_small)
 
     def nbytes(self) -> int:
-        """Bytes of the images and arrays it holds (its edges are the tracker's)."""
+        """Bytes of the images and arrays it holds in memory (its edges are the tracker's)."""
         n = _nbytes(self.depth_small) + _nbytes(self.z_prior) + _nbytes(self.prior_valid)
+        n += _nbytes(self.spilled_prior)
         if self.image is not None:
             n += _nbytes(self.image.small) + (
                 0 if self.image.full is self.image.small else _nbytes(self.image.full)
             )
-        p = self.photo
-        if p is not None:
-            n += sum(_nbytes(a) for a in (p.rgb, p.image, p.ref, p.z, p.valid, p.depth_mm, p.geo))
+        if self.photo is not None:
+            n += self.photo.nbytes()
         return n
 
 
-@dataclass
+@dataclass(slots=True)
 class _PhotoFrame:
     """A frame's data for the photometric term: rgb (H, W, 3) uint8, from which
     `image` (3, H * W) float32 [grey, du, dv] planes are derived (kept only while the
     keyframe is in the window: 4x the bytes of rgb; rebuilt, identical, when
     a loop or the global BA needs it); ref, z: (P,) grey and sensor inverse
     depth at the photometric points; valid (P,). Out of the window rgb and
-    depth_mm are PNG bytes (`pack`; `rgb_image()` reads either form)."""
+    depth_mm are PNG bytes (`pack`; `rgb_image()` reads either form) and, with a spill
+    file, ref, z and valid one spilled (3, P) stack (`points()` reads either form)."""
 
     rgb: np.ndarray | _Png | Spilled
     image: torch.Tensor | None
-    ref: torch.Tensor
-    z: torch.Tensor
-    valid: torch.Tensor
+    ref: torch.Tensor | None  # None when spilled (`points`)
+    z: torch.Tensor | None
+    valid: torch.Tensor | None
     depth_mm: np.ndarray | _Png | Spilled | None = None  # (H, W) uint16 sensor depth (mm)
     geo: torch.Tensor | None = None  # its depth_gradient_image, kept like `image`
+    spilled_points: Spilled | torch.Tensor | None = None  # (3, P) [ref; z; valid]
+
+    __setstate__ = _slots_setstate
+
+    def points(self, dev) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(ref, z, valid (bool)), each (P,), on dev (read back when spilled)."""
+        if self.ref is not None:
+            return self.ref, self.z, self.valid
+        ref, z, valid = _rows(self.spilled_points, dev, 3)
+        return ref, z, valid != 0
+
+    def nbytes(self) -> int:
+        """Bytes of the images and arrays it holds in memory."""
+        parts = (self.rgb, self.image, self.ref, self.z, self.valid, self.depth_mm, self.geo)
+        return sum(_nbytes(a) for a in parts) + _nbytes(self.spilled_points)
 
     def rgb_image(self) -> np.ndarray:
         return _unpacked(self.rgb)
@@ -221,6 +288,12 @@ class _PhotoFrame:
                 self.rgb = Spilled.png(spill, self.rgb.data)
             if isinstance(self.depth_mm, _Png):
                 self.depth_mm = Spilled.png(spill, self.depth_mm.data)
+            if self.ref is not None:  # float64 rows: valid as 0 / 1, exact
+                r = self.ref
+                self.spilled_points = torch.stack([r, self.z.to(r.dtype), self.valid.to(r.dtype)])
+                self.ref = self.z = self.valid = None
+            if isinstance(self.spilled_points, torch.Tensor):
+                self.spilled_points = Spilled.raw(spill, self.spilled_points)
 
     def geo_image(self, keep: bool = True) -> torch.Tensor | None:
         """The depth term's image of this frame (None without depth); keep: hold it for the
@@ -233,28 +306,40 @@ class _PhotoFrame:
         return g
 
 
-@dataclass
+@dataclass(slots=True)
 class _Edge:
     """A flow edge, target and weight in the flow's own dtype (float32 from DenseFlow:
-    half the bytes of the BA's float64; _stack_edges converts, exactly)."""
+    half the bytes of the BA's float64; _stack_edges converts, exactly); once both its
+    keyframes left the window, one spilled (M, 3) [target | weight] (`tensors`)."""
 
-    target: torch.Tensor | Spilled  # (M, 2)
-    weight: torch.Tensor | Spilled  # (M,)
+    target: torch.Tensor | None  # (M, 2) (None when spilled)
+    weight: torch.Tensor | None  # (M,)
     loop: bool = False
     rel: torch.Tensor | None = None  # loop edges: measured G_j G_i^-1 (4, 4)
+    spilled: Spilled | torch.Tensor | None = None  # (M, 3) target and weight, side by side
+
+    __setstate__ = _slots_setstate
 
     def pack(self, spill: SpillFile | None) -> None:
         """Both its keyframes left the window: target and weight to the spill file."""
-        if spill is not None and isinstance(self.target, torch.Tensor):
-            self.target, self.weight = (
-                Spilled.raw(spill, self.target),
-                Spilled.raw(spill, self.weight),
-            )
+        if spill is None:
+            return
+        if self.target is not None:
+            self.spilled = torch.cat([self.target, self.weight[:, None].to(self.target.dtype)], 1)
+            self.target = self.weight = None
+        if isinstance(self.spilled, torch.Tensor):
+            self.spilled = Spilled.raw(spill, self.spilled)
 
     def tensors(self, dev) -> tuple[torch.Tensor, torch.Tensor]:
         """(target, weight) in memory on dev (read back when spilled)."""
-        t = lambda a: a.value().to(dev) if isinstance(a, Spilled) else a  # noqa: E731
-        return t(self.target), t(self.weight)
+        if self.target is not None:
+            return self.target, self.weight
+        tw = (self.spilled.value() if isinstance(self.spilled, Spilled) else self.spilled).to(dev)
+        return tw[:, :2], tw[:, 2]
+
+    def nbytes(self) -> int:
+        """Bytes of the tensors it holds in memory."""
+        return sum(_nbytes(a) for a in (self.target, self.weight, self.rel, self.spilled))
 
 
 class _RebuiltImages:
@@ -565,7 +650,7 @@ class Tracker:
     # ------------------------------------------------------------------ failure and recovery
     def _inlier_share(self, k: int, f_kc: GridFlow) -> float:
         """Share of keyframe k's grid points with depth whose flow is confident."""
-        pv = self.kfs[k].prior_valid.cpu().numpy()
+        pv = self.kfs[k].prior(self.dev)[1].cpu().numpy()
         return float((f_kc.weight[pv] > 0.5).mean()) if pv.any() else 0.0
 
     def _elapsed_s(self, frame: Frame) -> float:
@@ -792,14 +877,15 @@ class Tracker:
             )
             for f, k in zip(frames, ids, strict=True)
         )
+        ref, z, valid = zip(*(f.points(self.dev) for f in frames), strict=True)
         return dba.PhotoTerm(
             self._planes(images, len(frames)),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
-            torch.stack([f.z for f in frames]),
-            torch.stack([f.ref for f in frames]),
-            torch.stack([f.valid for f in frames]),
+            torch.stack(z),
+            torch.stack(ref),
+            torch.stack(valid),
             ii,
             jj,
             self.photo_weight,
@@ -815,7 +901,7 @@ class Tracker:
             torch.tensor([0, 1], device=self.dev),
             torch.tensor([1, 0], device=self.dev),
             torch.stack([t(f_kc.target), t(f_ck.target)]),
-            torch.stack([t(f_kc.weight) * kf.prior_valid, t(f_ck.weight) * z_ok]),
+            torch.stack([t(f_kc.weight) * kf.prior(self.dev)[1], t(f_ck.weight) * z_ok]),
         )
         G = torch.stack([self.G[k], t(G_pred)])
         z = torch.stack([self.z[k], z_s])
@@ -865,13 +951,14 @@ class Tracker:
             else self._rebuilt.get("geo", i, lambda f=f: f.geo_image(False))
             for f, k, i in zip(frames, keeps, ids, strict=True)
         )
+        _, z, valid = zip(*(f.points(self.dev) for f in frames), strict=True)
         return dba.GeoTerm(
             self._planes(geo, len(frames)),
             self.intr.height,
             self.intr.width,
             self.photo_rays,
-            torch.stack([f.z for f in frames]),
-            torch.stack([f.valid for f in frames]),
+            torch.stack(z),
+            torch.stack(valid),
             ii,
             jj,
             self.geo_weight,
@@ -990,8 +1077,7 @@ class Tracker:
         idx = torch.tensor(ids, device=self.dev)
         fixed = torch.tensor([i in self._anchors for i in ids], device=self.dev)
         fixed[: len(hist) + 1] = True
-        zp = torch.stack([self.kfs[i].z_prior for i in ids])
-        pv = torch.stack([self.kfs[i].prior_valid for i in ids])
+        zp, pv = self._priors(ids)
         G, z, _ = dba.bundle_adjust(
             self.G[idx],
             self.z[idx],
@@ -1015,6 +1101,11 @@ class Tracker:
         )
         self.G[idx[len(hist) :]] = G[len(hist) :]
         self.z[idx] = z
+
+    def _priors(self, ids) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K, M) z_prior and (K, M) prior_valid of keyframes ids (read back where spilled)."""
+        zp, pv = zip(*(self.kfs[i].prior(self.dev) for i in ids), strict=True)
+        return torch.stack(zp), torch.stack(pv)
 
     def _window_photo(self, ids, keys, local) -> dba.PhotoTerm | None:
         """Photometric edges of the window BA: the same pairs as the flow edges."""
@@ -1093,7 +1184,7 @@ class Tracker:
         keys = [(h, k), (k, h)]
         edges = self._stack_edges(keys, {h: 0, k: 1})
         idx = torch.tensor([h, k], device=self.dev)
-        pv = torch.stack([self.kfs[h].prior_valid, self.kfs[k].prior_valid])
+        pv = torch.stack([self.kfs[h].prior(self.dev)[1], self.kfs[k].prior(self.dev)[1]])
         edges.weight = edges.weight * pv[edges.ii]
         fixed = torch.tensor([True, False], device=self.dev)
         G, _, _ = dba.bundle_adjust(
@@ -1121,8 +1212,7 @@ class Tracker:
         N = len(self.kfs)
         allkeys = list(self.edges)
         edges = self._stack_edges(allkeys, {i: i for i in range(N)})
-        zp = torch.stack([kf.z_prior for kf in self.kfs])
-        pv = torch.stack([kf.prior_valid for kf in self.kfs])
+        zp, pv = self._priors(range(N))
         photo = geo = None
         if self.photo_weight > 0 and self.global_ba_iters > 0:
             photo = self._photo_term(

@@ -108,7 +108,7 @@ def test_data_bytes_by_kind_counts_the_pipelines_data():
     w = torch.zeros(100)  # the own field's parameter, 400 B
     opt = N(state={w: {"exp_avg": torch.zeros(100), "exp_avg_sq": torch.zeros(100)}})
     kf = N(nbytes=lambda: 300)
-    edge = N(target=torch.zeros(10, 2), weight=torch.zeros(10), rel=None)
+    edge = N(nbytes=lambda: 10 * 2 * 4 + 10 * 4)  # an edge in memory: target, weight
     tracker = N(kfs=[kf, kf], edges={(0, 1): edge}, G=torch.zeros(2, 4, 4, dtype=torch.float64),
                 z=None, frames=[(0, np.eye(4))] * 5, states=[], _kf_frame=[])  # fmt: skip
     pipe = N(store=Store(), map_bytes=lambda: 400, mapper=N(_opts={0: opt}, _beta_opt=None),

@@ -248,9 +248,19 @@ def test_spilled_keyframes_give_the_same_trajectory_and_pickle_in_memory(tiny_sc
         assert a.photo.rgb.data == b.photo.rgb.data
         assert np.array_equal(a.photo.rgb_image(), b.photo.rgb_image())
         assert b.nbytes() < a.nbytes() - len(a.photo.rgb.data) - a.depth_small.nbytes + 1
+        # the per-point arrays too: one (2, M) and one (3, P) spilled stack, back exactly
+        assert b.z_prior is None and isinstance(b.spilled_prior, Spilled)
+        assert b.photo.ref is None and isinstance(b.photo.spilled_points, Spilled)
+        assert b.nbytes() == 0, b.nbytes()  # nothing of it in memory but handles
+        for x, y in [
+            *zip(a.prior(mem.dev), b.prior(disk.dev), strict=True),
+            *zip(a.photo.points(mem.dev), b.photo.points(disk.dev), strict=True),
+        ]:
+            assert x.dtype == y.dtype and torch.equal(x, y)
     n_old = len(disk.kfs) - disk.window
     for key, e in disk.edges.items():
-        assert isinstance(e.target, Spilled) == (max(key) < n_old), key
+        assert isinstance(e.spilled, Spilled) == (max(key) < n_old), key
+        assert (e.target is None) == (max(key) < n_old), key
         t, w = e.tensors(disk.dev)
         assert torch.equal(t, mem.edges[key].target) and torch.equal(w, mem.edges[key].weight)
     buf = io.BytesIO()
@@ -259,12 +269,65 @@ def test_spilled_keyframes_give_the_same_trajectory_and_pickle_in_memory(tiny_sc
     state = torch.load(buf, weights_only=False)
     kf = state.kfs[0]
     assert isinstance(kf.photo.rgb, _Png) and isinstance(kf.depth_small, np.ndarray)
-    assert all(isinstance(e.target, torch.Tensor) for e in state.edges.values())
+    assert all(
+        isinstance(e.target, torch.Tensor) or isinstance(e.spilled, torch.Tensor)
+        for e in state.edges.values()
+    )
     again = make_tracker(TrackingConfig(kf_flow_px=2.0, spill_dir=str(tmp_path)), seq.intrinsics)
     again.restore(state)
     assert all(isinstance(k.photo.rgb, Spilled) for k in again.kfs[: -again.window])
-    assert all(isinstance(e.target, Spilled) == (max(k) < n_old) for k, e in again.edges.items())
+    assert all(isinstance(e.spilled, Spilled) == (max(k) < n_old) for k, e in again.edges.items())
     assert np.array_equal(again.kfs[0].depth(), mem.kfs[0].depth())
+    assert isinstance(again.kfs[0].spilled_prior, Spilled)
+    assert all(
+        torch.equal(x, y)
+        for x, y in zip(again.kfs[0].prior(again.dev), mem.kfs[0].prior(mem.dev), strict=True)
+    )
+
+
+def test_slotted_records_load_pickles_of_this_and_the_dict_version():
+    """_Keyframe, _PhotoFrame and _Edge have __slots__ (no __dict__ a record: fewer long-lived
+    small objects, issue #11 soak). A resume state holds them pickled: this version's
+    pickles round-trip, and one written before __slots__ (state = the instance __dict__,
+    as copyreg pickled a plain dataclass; without the fields added since) still loads."""
+    import copyreg
+    import pickle
+
+    from mcnd.tracking.tracker import _Edge, _Keyframe, _PhotoFrame
+
+    class Old:  # pickles as a pre-__slots__ instance of cls did
+        def __init__(self, cls, state):
+            self.cls, self.state = cls, state
+
+        def __reduce__(self):
+            return copyreg._reconstructor, (self.cls, object, None), self.state
+
+    t, w = torch.arange(6.0).reshape(3, 2), torch.ones(3)
+    e = pickle.loads(
+        pickle.dumps(Old(_Edge, {"target": t, "weight": w, "loop": True, "rel": None}))
+    )
+    assert not hasattr(e, "__dict__") and e.loop and e.spilled is None
+    assert torch.equal(e.tensors("cpu")[0], t) and torch.equal(e.tensors("cpu")[1], w)
+    ph = {"rgb": np.zeros((2, 2, 3), np.uint8), "image": None, "ref": w, "z": w,
+          "valid": w > 0, "depth_mm": None, "geo": None}  # fmt: skip
+    kf = {"frame_index": 7, "image": None, "depth_small": np.ones((2, 2), np.float32),
+          "z_prior": w, "prior_valid": w > 0, "photo": Old(_PhotoFrame, ph), "orb": None,
+          "cloud": None, "texture": 0.5}  # fmt: skip
+    old = pickle.loads(pickle.dumps(Old(_Keyframe, kf)))
+    assert old.frame_index == 7 and old.texture == 0.5 and old.spilled_prior is None
+    assert torch.equal(old.prior("cpu")[0], w) and old.photo.spilled_points is None
+    new = pickle.loads(pickle.dumps(old))
+    assert not hasattr(new, "__dict__") and not hasattr(new.photo, "__dict__")
+    assert new.frame_index == 7 and np.array_equal(new.depth_small, old.depth_small)
+    assert torch.equal(new.photo.points("cpu")[2], w > 0)
+    old.pack(None)  # no spill file: the per-point arrays stay as they are
+    assert old.z_prior is not None and old.photo.ref is not None
+    try:
+        pickle.loads(pickle.dumps(Old(_Edge, {"weight": w})))
+    except TypeError as err:
+        assert "without target" in str(err)
+    else:
+        raise AssertionError("a state without a required field loaded")
 
 
 def test_the_keyframe_flow_threshold_scales_with_the_frame_width():
