@@ -117,6 +117,8 @@ def _tensor_bytes(x: object) -> int:
 def _records_bytes(seq) -> int:
     """A list (or dict) of per-frame / per-keyframe records, estimated cheaply: its length
     times held_bytes (py=True) of its last item, plus the list itself."""
+    if hasattr(seq, "nbytes") and callable(seq.nbytes):  # columnar (the tracker's frames)
+        return seq.nbytes()
     if not seq:
         return sys.getsizeof(seq) if seq is not None else 0
     last = seq[next(reversed(seq))] if isinstance(seq, dict) else seq[-1]

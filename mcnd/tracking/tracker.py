@@ -378,6 +378,70 @@ class _RebuiltImages:
         self._d.clear()
 
 
+class _FrameLog:
+    """Per tracked frame: its reference keyframe and G_t G_kf^-1 (w2c relative to that
+    keyframe's), in two arrays grown by doubling: (n,) int64 and (n, 4, 4) float64, no
+    Python objects a frame (a list of (int, array) tuples held two for the whole run).
+    log[i] -> (ref, rel) and log[i] = (ref, rel) as the list did; pickles as the arrays."""
+
+    __slots__ = ("n", "ref", "rel")
+
+    def __init__(self, ref: np.ndarray | None = None, rel: np.ndarray | None = None):
+        self.n = 0 if ref is None else len(ref)
+        self.ref = np.zeros(0, np.int64) if ref is None else np.array(ref, np.int64)
+        self.rel = np.zeros((0, 4, 4)) if rel is None else np.array(rel, np.float64)
+
+    @classmethod
+    def of(cls, frames) -> _FrameLog:
+        """From a _FrameLog or the list of (ref, rel) an older resume state holds."""
+        if isinstance(frames, _FrameLog):
+            return cls(*frames.arrays())
+        if not frames:
+            return cls()
+        return cls([k for k, _ in frames], np.stack([r for _, r in frames]))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _index(self, i: int) -> int:
+        j = i + self.n if i < 0 else i
+        if not 0 <= j < self.n:
+            raise IndexError(f"frame {i} of {self.n}")
+        return j
+
+    def __getitem__(self, i: int) -> tuple[int, np.ndarray]:
+        j = self._index(i)
+        return int(self.ref[j]), self.rel[j]
+
+    def __setitem__(self, i: int, v: tuple[int, np.ndarray]) -> None:
+        j = self._index(i)
+        self.ref[j], self.rel[j] = v
+
+    def append(self, item: tuple[int, np.ndarray]) -> None:
+        ref, rel = item
+        if self.n == len(self.ref):
+            cap = max(256, 2 * self.n)
+            self.ref = np.resize(self.ref, cap)
+            self.rel = np.concatenate([self.rel[: self.n], np.zeros((cap - self.n, 4, 4))])
+        self.ref[self.n], self.rel[self.n] = ref, rel
+        self.n += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) refs and (n, 4, 4) relative poses (views)."""
+        return self.ref[: self.n], self.rel[: self.n]
+
+    def nbytes(self) -> int:
+        """Bytes of the frames held (not the spare capacity)."""
+        return self.n * (self.ref.itemsize + 16 * self.rel.itemsize)
+
+    def __getstate__(self):
+        return self.arrays()
+
+    def __setstate__(self, state) -> None:
+        ref, rel = state
+        self.n, self.ref, self.rel = len(ref), np.array(ref, np.int64), np.array(rel, np.float64)
+
+
 def _cat_rows(parts, n: int, dev) -> torch.Tensor:
     """torch.cat along the last dimension of n equal-shaped (..., R) tensors (the images'
     (C, H * W) planes) from an iterator, on dev, filled one at a time: an image rebuilt for
@@ -434,7 +498,7 @@ class TrackerSnapshot:
     G: torch.Tensor  # (K, 4, 4) keyframe w2c
     z: torch.Tensor  # (K, M) keyframe inverse depths
     edges: dict[tuple[int, int], _Edge]
-    frames: list[tuple[int, np.ndarray]]  # (reference kf, G_t G_kf^-1) per frame
+    frames: _FrameLog | list[tuple[int, np.ndarray]]  # (reference kf, G_t G_kf^-1) a frame
     motion: MotionModel | None
     base_frame: int
     ref: int
@@ -554,7 +618,7 @@ class Tracker:
         self.G = torch.zeros(0, 4, 4, dtype=self.dt, device=self.dev)  # keyframe w2c
         self.z = torch.zeros(0, len(self.grid_np), dtype=self.dt, device=self.dev)
         self.edges: dict[tuple[int, int], _Edge] = {}
-        self.frames: list[tuple[int, np.ndarray]] = []  # (reference kf, G_t G_kf^-1)
+        self.frames = _FrameLog()  # per frame (reference kf, G_t G_kf^-1)
         self.motion: MotionModel | None = None
         self._base_frame = 0  # number of the frame that gave the motion base
         self._ref = 0  # the keyframe frames are tracked against
@@ -1252,7 +1316,7 @@ class Tracker:
             G=self.G,
             z=self.z,
             edges=dict(self.edges),
-            frames=list(self.frames),
+            frames=_FrameLog.of(self.frames),
             motion=self.motion,
             base_frame=self._base_frame,
             ref=self._ref,
@@ -1269,7 +1333,7 @@ class Tracker:
             raise InputError("tracker state", "keyframe grid does not match these settings")
         self.kfs = list(s.kfs)
         self.G, self.z = s.G.to(self.dev, self.dt), s.z.to(self.dev, self.dt)
-        self.edges, self.frames = dict(s.edges), list(s.frames)
+        self.edges, self.frames = dict(s.edges), _FrameLog.of(s.frames)
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
@@ -1292,7 +1356,8 @@ class Tracker:
         if not self.frames:
             return np.zeros((0, 4, 4))
         G = self.G.cpu().numpy()
-        return np.stack([np.linalg.inv(rel @ G[k]) for k, rel in self.frames])
+        ref, rel = self.frames.arrays()
+        return np.stack([np.linalg.inv(r @ G[k]) for k, r in zip(ref.tolist(), rel, strict=True)])
 
     def keyframe_poses(self) -> dict[int, np.ndarray]:
         """Keyframe id -> (4, 4) camera-to-world."""

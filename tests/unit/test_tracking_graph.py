@@ -330,6 +330,38 @@ def test_slotted_records_load_pickles_of_this_and_the_dict_version():
         raise AssertionError("a state without a required field loaded")
 
 
+def test_frame_log_holds_the_frames_in_two_arrays_and_loads_the_old_list():
+    """Tracker.frames is a _FrameLog: (ref, rel) a frame as the list of tuples was (append,
+    index, negative index, assignment), in two growing arrays (no objects a frame); an
+    older resume state's list loads via _FrameLog.of; it pickles as its arrays."""
+    import pickle
+
+    from mcnd.agent.memprobe import _records_bytes
+    from mcnd.tracking.tracker import _FrameLog
+
+    rng = np.random.default_rng(0)
+    frames = [(int(k), rng.normal(size=(4, 4))) for k in rng.integers(0, 9, 300)]
+    log = _FrameLog()
+    for f in frames:
+        log.append(f)
+    assert len(log) == 300 and log.ref.dtype == np.int64 and len(log.ref) == 512
+    log[5] = (7, frames[6][1])
+    frames[5] = (7, frames[6][1])
+    for a, b in ((log[-1], frames[-1]), (log[5], frames[5]), (log[0], frames[0])):
+        assert a[0] == b[0] and np.array_equal(a[1], b[1])
+    for other in (_FrameLog.of(frames), pickle.loads(pickle.dumps(log)), _FrameLog.of(log)):
+        assert len(other) == 300
+        assert all(np.array_equal(x, y) for x, y in zip(log.arrays(), other.arrays(), strict=True))
+    assert len(_FrameLog.of([])) == 0
+    assert _records_bytes(log) == 300 * (8 + 128)  # the frames held, not the capacity
+    try:
+        log[300]
+    except IndexError:
+        pass
+    else:
+        raise AssertionError("read past the last frame")
+
+
 def test_the_keyframe_flow_threshold_scales_with_the_frame_width():
     """tracking.kf_flow_px is in pixels of a 320-wide frame: the same camera motion makes
     a keyframe at any resolution."""
