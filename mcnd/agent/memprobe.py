@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import warnings
+from array import array
 from pathlib import Path
 
 ENV = "MCND_MEMORY_EVERY"
@@ -119,6 +120,8 @@ def _records_bytes(seq) -> int:
     times held_bytes (py=True) of its last item, plus the list itself."""
     if hasattr(seq, "nbytes") and callable(seq.nbytes):  # columnar (the tracker's frames)
         return seq.nbytes()
+    if isinstance(seq, array):  # the stamps: the buffer is all
+        return sys.getsizeof(seq)
     if not seq:
         return sys.getsizeof(seq) if seq is not None else 0
     last = seq[next(reversed(seq))] if isinstance(seq, dict) else seq[-1]

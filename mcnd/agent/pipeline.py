@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from array import array
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -316,7 +317,7 @@ class Pipeline:
         self.active = -1
         self._mapped_submaps: set[int] = set()
         self._version = 0
-        self._stamps: list[float] = []
+        self._stamps = array("d")  # per frame: its timestamp (no float object a frame)
         self._kf_stamps: dict[int, float] = {}
         self.eval_views: list[EvalView] = []
         self.kf_log: list[dict] = []
@@ -610,7 +611,7 @@ class Pipeline:
         self.pose_source.restore(s["pose_source"])
         self.active, self._mapped_submaps = int(s["active"]), set(s["mapped_submaps"])
         self._version = int(s["version"])
-        self._stamps, self._kf_stamps = list(s["stamps"]), dict(s["kf_stamps"])
+        self._stamps, self._kf_stamps = array("d", s["stamps"]), dict(s["kf_stamps"])
         self.eval_views, self.kf_log = list(s["eval_views"]), list(s["kf_log"])
         st = s["steps"]  # a list of StepResult in a resume state of an older version
         self.steps = st.copy() if isinstance(st, StepLog) else StepLog.from_steps(list(st))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from array import array
 from types import SimpleNamespace
 
 import numpy as np
@@ -112,7 +113,7 @@ def test_data_bytes_by_kind_counts_the_pipelines_data():
     tracker = N(kfs=[kf, kf], edges={(0, 1): edge}, G=torch.zeros(2, 4, 4, dtype=torch.float64),
                 z=None, frames=[(0, np.eye(4))] * 5, states=[], _kf_frame=[])  # fmt: skip
     pipe = N(store=Store(), map_bytes=lambda: 400, mapper=N(_opts={0: opt}, _beta_opt=None),
-             chain=N(w=w), pose_source=tracker, steps=[], _stamps=[0.5] * 3, kf_log=[],
+             chain=N(w=w), pose_source=tracker, steps=[], _stamps=array("d", [0.5] * 3), kf_log=[],
              _kf_stamps={})  # fmt: skip
     got = data_bytes(pipe)
     assert got["keyframes"] == 1000 and got["map"] == 400 and got["optimiser"] == 800
