@@ -394,3 +394,29 @@ def test_a_state_written_before_this_layout_still_loads(tmp_path):
     back = ck.load_state(p)
     assert np.array_equal(back["a"], a) and back["png"].data == png.data
     assert torch.equal(back["t"], torch.ones(3))
+
+
+def test_slotted_tracker_records_of_an_older_state_load_or_fail_in_one_line(tmp_path):
+    """The tracker's records have __slots__ now: a state holding them as the version
+    before pickled them (the instance __dict__) loads through load_state; one that lacks a
+    field this version needs is one InputError line naming the file, not a traceback."""
+    import copyreg
+
+    from mcnd.tracking.tracker import _Edge
+
+    class Old:  # pickles as a pre-__slots__ _Edge did
+        def __init__(self, state):
+            self.state = state
+
+        def __reduce__(self):
+            return copyreg._reconstructor, (_Edge, object, None), self.state
+
+    t, w = torch.zeros(300, 2), torch.ones(300)
+    p = tmp_path / "state.pt"
+    ck.save_state_atomic(p, {"format": 1, "e": Old({"target": t, "weight": w, "loop": False})})
+    e = ck.load_state(p)["e"]
+    assert type(e) is _Edge and e.rel is None and torch.equal(e.tensors("cpu")[1], w)
+    ck.save_state_atomic(p, {"format": 1, "e": Old({"loop": True})})
+    with pytest.raises(InputError, match="state.pt: unreadable resume state") as err:
+        ck.load_state(p)
+    assert "\n" not in str(err.value) and "without target" in str(err.value)
