@@ -324,8 +324,9 @@ class _Edge:
         """Both its keyframes left the window: target and weight to the spill file."""
         if spill is None:
             return
-        if self.target is not None:
-            self.spilled = torch.cat([self.target, self.weight[:, None].to(self.target.dtype)], 1)
+        if self.target is not None:  # both float32 from DenseFlow (else the wider one)
+            dt = torch.promote_types(self.target.dtype, self.weight.dtype)
+            self.spilled = torch.cat([self.target.to(dt), self.weight[:, None].to(dt)], 1)
             self.target = self.weight = None
         if isinstance(self.spilled, torch.Tensor):
             self.spilled = Spilled.raw(spill, self.spilled)
