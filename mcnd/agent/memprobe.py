@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import warnings
+from array import array
 from pathlib import Path
 
 ENV = "MCND_MEMORY_EVERY"
@@ -117,6 +118,10 @@ def _tensor_bytes(x: object) -> int:
 def _records_bytes(seq) -> int:
     """A list (or dict) of per-frame / per-keyframe records, estimated cheaply: its length
     times held_bytes (py=True) of its last item, plus the list itself."""
+    if hasattr(seq, "nbytes") and callable(seq.nbytes):  # columnar (the tracker's frames)
+        return seq.nbytes()
+    if isinstance(seq, array):  # the stamps: the buffer is all
+        return sys.getsizeof(seq)
     if not seq:
         return sys.getsizeof(seq) if seq is not None else 0
     last = seq[next(reversed(seq))] if isinstance(seq, dict) else seq[-1]
@@ -160,7 +165,7 @@ def data_bytes(pipeline) -> dict[str, int]:
     for kf in list(getattr(tr, "kfs", ())):
         n += kf.nbytes()
     for e in list(getattr(tr, "edges", {}).values()):
-        n += _tensor_bytes(e.target) + _tensor_bytes(e.weight) + _tensor_bytes(e.rel)
+        n += e.nbytes()  # in memory (spilled: on disk, not counted)
     n += _tensor_bytes(getattr(tr, "G", None)) + _tensor_bytes(getattr(tr, "z", None))
     out["tracker"] = n
     rec = 0
