@@ -23,6 +23,8 @@ from mcnd.field.bounds import (
     box_for_points,
     box_from_frame,
     box_from_list,
+    clip_to_free,
+    nearest_box,
     uncovered,
 )
 from mcnd.field.hybrid import SubmapChain, make_field
@@ -436,7 +438,8 @@ class Pipeline:
         The first box comes from the first frame. Later, a keyframe whose depth lies
         outside every box (more than `uncovered_frac` of it) grows the active box
         while that submap is untrained, else starts a submap around the uncovered
-        observations, overlapping its neighbours; so does a camera that left every box.
+        observations, overlapping its neighbours by a seam; so does a camera that left
+        every box.
         """
         if self.fixed_box is not None:  # a configured box is never chained
             if self.active < 0:
@@ -458,19 +461,28 @@ class Pipeline:
         return self.active
 
     def _cover(self, pts: np.ndarray, cam: np.ndarray, with_camera: bool) -> None:
-        """Grow the untrained active box, or start a submap, to hold `pts` (and the camera)."""
+        """Grow the untrained active box, or start a submap, to hold `pts` (and the camera).
+
+        The new box continues the box the points leave and is cut back out of every box
+        but a seam (`clip_to_free`): on a corridor turned from the frame's axes, boxes
+        drawn only beside the camera's box lay 2-4 deep, and every ray sample is
+        evaluated in each box it lies in."""
         lim = self.limits
         if with_camera or not len(pts):  # a camera inside no box needs one too
             pts = np.concatenate([pts, cam[None]]) if len(pts) else cam[None]
         k = self.active
+        min_extent = min(self.half_extent, lim.max_extent_m)
         box = box_for_points(
             pts,
             cam,
             self.margin,
             lim.overlap_m,
             lim.max_extent_m,
-            min_extent=self.half_extent,
-            continues=self.chain.boxes[k],
+            min_extent=min_extent,
+            continues=self.chain.boxes[nearest_box(self.chain.boxes, pts)],
+        )
+        box = clip_to_free(
+            box, self.chain.boxes, pts, lim.overlap_m, min_extent, cam if with_camera else None
         )
         if k not in self._mapped_submaps:  # untrained: grow, up to the largest box allowed
             old = self.chain.boxes[k]

@@ -3,9 +3,12 @@
 A box comes from config or from the first frame's back-projected depth plus
 a margin, grown to at least `half_extent` around the camera. For unbounded
 scenes a chain of boxes (submaps) is kept: observations outside every box
-start a new box around them (`box_for_points`) that overlaps its neighbours,
-and queries blend the submaps with weights that fall to zero at each box's
-faces (`blend_weights`), so there is no seam at a boundary.
+start a new box around them (`box_for_points`, continuing the box they leave,
+`nearest_box`), cut back out of every existing box but a seam's overlap
+(`clip_to_free`), so boxes tile space instead of stacking (each box a point lies
+in is one more field evaluation), and queries blend the submaps with weights
+that fall to zero at each box's faces (`blend_weights`), so there is no seam at
+a boundary.
 """
 
 from __future__ import annotations
@@ -132,6 +135,68 @@ def uncovered(boxes: list[Box], pts: np.ndarray, shrink: float = 0.0) -> np.ndar
     return out
 
 
+def nearest_box(boxes: list[Box], pts: np.ndarray) -> int:
+    """Index of the box the (M, 3) points `pts` lie nearest to (the largest median depth
+    inside: points just beyond one of its faces), e.g. the box they are leaving."""
+    d = depths_inside(boxes, torch.as_tensor(pts, dtype=torch.float64))  # (B, M)
+    return int(torch.argmax(d.median(1).values))
+
+
+def clip_to_free(
+    box: Box,
+    boxes: list[Box],
+    pts: np.ndarray,
+    overlap: float,
+    min_extent: float = 0.0,
+    hold: np.ndarray | None = None,
+) -> Box:
+    """`box` cut back out of the existing `boxes`, so that it reaches at most `overlap` into
+    any of them (a seam to blend over) and its volume is mostly space no box covers.
+
+    pts (M, 3): the observations the box is for (each outside every box). For each box it
+    still lies deep inside (more than `overlap` on every axis; largest overlap first),
+    one face moves to `overlap` inside that box's opposite face: the (axis, side) that
+    keeps `hold` (3,) (the camera, where the box is for it too), then the most points,
+    then the most volume; the face across is pushed out to `min_extent` (at least
+    2 * overlap) from it if the cut left it thinner. Points cut off stay uncovered (a
+    later keyframe starts a box for them)."""
+    lo, hi = box.lo.copy(), box.hi.copy()
+    keep = np.asarray(pts, np.float64)
+    hold = None if hold is None else np.asarray(hold, np.float64)[None]
+    thick = max(min_extent, 2 * overlap)
+    for _ in range(2 * len(boxes) + 1):
+        inter = [np.minimum(hi, b.hi) - np.maximum(lo, b.lo) for b in boxes]
+        deep = [k for k, t in enumerate(inter) if np.all(t > overlap + 1e-9)]
+        if not deep:
+            break
+        b = boxes[max(deep, key=lambda k: float(np.prod(inter[k])))]
+        best = None
+        for a in range(3):
+            for up in (True, False):
+                nlo, nhi = lo.copy(), hi.copy()
+                if up:
+                    nlo[a] = b.hi[a] - overlap
+                    nhi[a] = max(nhi[a], nlo[a] + thick)
+                else:
+                    nhi[a] = b.lo[a] + overlap
+                    nlo[a] = min(nlo[a], nhi[a] - thick)
+                score = (
+                    hold is None or bool(_inside(hold, nlo, nhi).all()),
+                    int(_inside(keep, nlo, nhi).sum()),
+                    float(np.prod(nhi - nlo)),
+                )
+                if best is None or score > best[0]:
+                    best = (score, nlo, nhi)
+        lo, hi = best[1], best[2]
+        keep = keep[_inside(keep, lo, hi)]
+    return Box(lo, hi)
+
+
+def _inside(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(M, 3) points -> (M,) bool: inside [lo, hi]."""
+    return np.all((p >= lo) & (p <= hi), axis=1)
+
+
 def box_for_points(
     pts: np.ndarray,
     cam: np.ndarray,
@@ -145,7 +210,7 @@ def box_for_points(
 
     The points' robust extent (0.5..99.5 percentiles) plus `margin` and `overlap`
     on every side (so the box reaches `overlap` into the neighbours it continues).
-    Beside `continues` (the box the camera is in), the points lie beyond one of its
+    Beside `continues` (the box they leave, `nearest_box`), the points lie beyond one of its
     faces (the axis they stick out of most): the new box reaches at least `overlap`
     back into it, grows to `min_extent` away from that face, and along the face it spans at least what `continues`
     spans, so one box holds the whole strip beyond the face (a wall just outside
