@@ -8,7 +8,14 @@ from data_fixtures import rot_y
 
 from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
-from mcnd.field.bounds import Box, backproject, box_from_list, clip_to_free, uncovered
+from mcnd.field.bounds import (
+    Box,
+    backproject,
+    box_from_list,
+    clip_to_free,
+    nearest_box,
+    uncovered,
+)
 from mcnd.types import Frame, Intrinsics
 
 INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
@@ -100,3 +107,12 @@ def test_clip_to_free_cuts_a_new_box_out_of_an_old_one():
     same = clip_to_free(seam, [old], pts, overlap=0.6, min_extent=4.0)
     np.testing.assert_array_equal(same.lo, seam.lo)
     np.testing.assert_array_equal(same.hi, seam.hi)
+
+
+def test_nearest_box_is_the_one_the_points_leave():
+    """Points 0.2-0.5 m beyond box 1's +x face: box 1, though box 0 (farther) holds the
+    camera that sees them."""
+    boxes = [box_from_list([-4, -4, -4, 4, 4, 4]), box_from_list([3.4, -4, -4, 7.4, 4, 4])]
+    pts = np.array([[7.6, 0.0, 0.0], [7.9, 1.0, 2.0], [7.7, -1.0, -3.0]])
+    assert nearest_box(boxes, pts) == 1
+    assert nearest_box(boxes[::-1], pts) == 0
