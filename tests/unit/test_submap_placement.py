@@ -94,7 +94,8 @@ def test_boxes_along_a_diagonal_corridor_do_not_pile_up(one_thread):
 def test_clip_to_free_cuts_a_new_box_out_of_an_old_one():
     """A box for points just beyond the +x face of an old box, drawn mostly inside it, is cut
     to reach `overlap` into the old box and grown outward to min_extent; it keeps its
-    points, and a box that only touches the old one by the overlap is left as it is."""
+    points (or the camera it must hold), and a box that only touches the old one by the
+    overlap is left as it is."""
     old = box_from_list([-4, -4, -4, 4, 4, 4])
     pts = np.array([[4.2, 0.0, 1.0], [4.5, 1.0, -2.0], [5.0, -1.0, 3.0]])
     drawn = box_from_list([0.0, -4, -4, 5.5, 4, 4])
@@ -103,6 +104,12 @@ def test_clip_to_free_cuts_a_new_box_out_of_an_old_one():
     np.testing.assert_array_equal(cut.lo[1:], drawn.lo[1:])
     np.testing.assert_array_equal(cut.hi[1:], drawn.hi[1:])
     assert uncovered([cut], pts).sum() == 0
+    # a box for a camera that left every box (beyond the +z face) too keeps the camera
+    cam = np.array([2.0, 0.0, 4.3])
+    wide = box_from_list([-1.0, -4, -4, 5.5, 4, 5])
+    assert clip_to_free(wide, [old], pts, 0.6, 4.0).lo[0] == 3.4  # the points' cut
+    held = clip_to_free(wide, [old], pts, 0.6, 4.0, hold=cam)
+    assert held.contains(cam) and held.lo[2] == 3.4 and held.hi[2] == 3.4 + 4.0
     seam = Box(np.array([3.4, -4.0, -4.0]), np.array([7.4, 4.0, 4.0]))
     same = clip_to_free(seam, [old], pts, overlap=0.6, min_extent=4.0)
     np.testing.assert_array_equal(same.lo, seam.lo)
