@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from fresh_process import run_fresh
 
 from mcnd.agent.pipeline import rss_mb, trim_heap
 
@@ -83,10 +84,6 @@ def test_tune_malloc_bounds_the_threads_arenas(arena_max):
     """mallopt(M_ARENA_MAX) at the start: threads allocating share at most that many arenas
     (glibc gives each new thread its own otherwise, each keeping its freed heap). "default":
     every preset's mapping.malloc_arena_max, 2: the main arena and one more (issue #11 soak)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     from mcnd.agent.malloc import tune_malloc
     from mcnd.config import PRESETS, make_config
 
@@ -97,10 +94,7 @@ def test_tune_malloc_bounds_the_threads_arenas(arena_max):
     assert tune_malloc() == {}  # nothing asked: nothing set
     with pytest.raises(ValueError):
         tune_malloc(arena_max=-1)
-    root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    cmd = [sys.executable, "-c", _ARENAS, str(arena_max)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    p = run_fresh(_ARENAS, str(arena_max))
     assert p.returncode == 0, p.stderr
     arenas = p.stderr.count("Arena ")
     if arenas == 0:
@@ -151,9 +145,7 @@ def _vm_flags(addr: int) -> list[str]:
 
 
 _HUGEPAGES = """
-import sys
 import numpy as np
-sys.path.insert(0, sys.argv[1])
 from test_heap import _vm_flags
 from mcnd.agent.malloc import numpy_hugepages
 if numpy_hugepages(True) is None:
@@ -175,14 +167,7 @@ def test_numpy_hugepages_off_leaves_big_buffers_unmarked():
     leaves is not khugepaged's to collapse into resident huge pages again. Checked in a
     fresh process, as a daemon sets it at its start: in this one a heap range that an
     earlier test's buffer marked for good can hold the new buffer (after tests/e2e it did)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    cmd = [sys.executable, "-c", _HUGEPAGES, str(Path(__file__).parent)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    p = run_fresh(_HUGEPAGES)
     assert p.returncode == 0, p.stderr
     if p.stdout.strip() == "no switch":
         pytest.skip("this numpy has no madvise switch")

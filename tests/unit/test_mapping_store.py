@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fresh_process import run_fresh
 
 from mcnd.agent.checkpoint import load_checkpoint, save_checkpoint, write_atomic
 from mcnd.mapping.keyframes import KeyframeStore
@@ -50,12 +51,10 @@ def test_store_bounded_and_samples():
 _RESIDENCY = """
 import os
 import struct
-import sys
 
 import numpy as np
 import torch
 
-sys.path.insert(0, sys.argv[1])
 from test_mapping_store import _frame
 from mcnd.mapping.keyframes import KeyframeStore
 from mcnd.types import Intrinsics
@@ -89,14 +88,7 @@ def test_store_reserves_its_rows_once_and_only_written_rows_are_resident():
     are resident: the growth by torch.cat to a doubled capacity of zeros held up to 2x.
     Residency is measured in a fresh process: in this one the buffers can land in heap
     pages earlier tests made resident (the CI's full run saw 30 MB of the rgb rows)."""
-    import os
-    import subprocess
-    import sys
-
-    root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    cmd = [sys.executable, "-c", _RESIDENCY, str(Path(__file__).parent)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    p = run_fresh(_RESIDENCY)
     assert p.returncode == 0, p.stderr
     same, rows, reserved = p.stdout.split("\n")[0].split()
     depth, rgb = (int(v) for v in p.stdout.split("\n")[1].split())
