@@ -356,6 +356,7 @@ class Pipeline:
             optimize_poses=m.optimize_poses,
             pose_lr=m.pose_lr,
             local=m.train_local,
+            local_rays=m.train_local_rays,
         )
         fixed = box_from_list(cfg.field.bounds) if cfg.field.bounds else None
         return cls(

@@ -219,23 +219,33 @@ class SubmapChain(nn.Module):
         with_color: bool = True,
         color_mask: torch.Tensor | None = None,
         train: Collection[int] | None = None,
+        within: Collection[int] | None = None,
     ):
         """(N, 3) world -> FieldOutput; `submap` forces one submap, else blend.
 
         Points outside every box get sdf = +1 (free space), rgb 0. With `train`, only
-        those submaps take part in autograd; the others are evaluated as constants.
+        those submaps take part in autograd; the others are evaluated as constants. With
+        `within`, only those submaps are consulted: a point in none of them is free space,
+        a point in several blends theirs alone.
         """
         if submap is not None:
             return self._query_one(submap, x, with_color, color_mask)
+        if within is not None and not set(within) & set(range(len(self.boxes))):
+            N = x.shape[0]
+            rgb = torch.zeros(N, 3, dtype=x.dtype, device=x.device) if with_color else None
+            return FieldOutput(torch.ones(N, dtype=x.dtype, device=x.device), rgb)
         if len(self.boxes) == 1:
             with _grad_if(train is None or 0 in train):
                 return self._query_one(0, x, with_color, color_mask)
         # weights of only the boxes that hold any of the points (the others' are 0): with
         # many submaps most boxes hold none of a batch (16 boxes along a corridor: 10 % of
         # a run's time went to weighing all of them at every point)
-        depth = depths_inside(self.boxes, x)  # (B, N)
-        near = (depth >= 0).any(1).nonzero()[:, 0]
-        w = blend_from_depths(depth[near], self.blend_m)  # (len(near), N)
+        ks = list(range(len(self.boxes))) if within is None else sorted(set(within))
+        depth = depths_inside([self.boxes[k] for k in ks], x)  # (len(ks), N)
+        near_j = (depth >= 0).any(1).nonzero()[:, 0]
+        near = torch.as_tensor(ks, dtype=torch.int64)[near_j]
+        depth = depth[near_j]
+        w = blend_from_depths(depth, self.blend_m)  # (len(near), N)
         N = x.shape[0]
         sdf = torch.zeros(N, dtype=x.dtype, device=x.device)
         rgb = torch.zeros(N, 3, dtype=x.dtype, device=x.device) if with_color else None

@@ -8,9 +8,13 @@ inactive submap the camera revisits. The number of iterations grows, up to
 `max_iters`, when the first iteration's loss is high against the running
 level of earlier keyframes' first losses (the map is new there). With `local` and
 several submaps, only the submaps the current frame observes (its depth and camera)
-are trained, from the keyframes that observe them: the other submaps are constants,
-and keep what they learnt (no gradient, no Adam step), so the cost of an iteration
-follows what the camera sees, not the size of the map. With `optimize_poses`,
+are trained, from the keyframes that observe them: the other submaps keep what they
+learnt (no gradient, no Adam step). With `local_rays` (the default) they are not
+consulted either: the keyframe rays are those whose surface lies in a trained submap,
+rendered through the trained submaps alone (the space before a surface the sensor saw
+is free), so the cost of an iteration follows the submaps the camera sees, not the
+ones its rays cross (a camera coming back along a mapped corridor looks through
+several). With `optimize_poses`,
 every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
 optimised jointly: the mapping-side bundle adjustment.
 """
@@ -74,6 +78,7 @@ class Mapper:
         optimize_poses: bool,
         pose_lr: float,
         local: bool = True,
+        local_rays: bool = True,
         seed: int = 0,
     ):
         self.chain, self.renderer, self.store, self.weights = chain, renderer, store, weights
@@ -82,7 +87,7 @@ class Mapper:
         self.rays, self.current_frac = int(rays), float(current_frame_frac)
         self.lr, self.decoder_lr = lr, decoder_lr
         self.optimize_poses, self.pose_lr = optimize_poses, pose_lr
-        self.local = bool(local)
+        self.local, self.local_rays = bool(local), bool(local_rays)
         self.gen = torch.Generator().manual_seed(seed)
         self._opts: dict[int, Adam] = {}
         self._beta_opt: Adam | None = None
@@ -148,6 +153,23 @@ class Mapper:
         rgb = torch.from_numpy(frame.rgb.reshape(-1, 3))[idx].float() / 255.0
         dep = torch.from_numpy(np.asarray(frame.depth, np.float32).reshape(-1))[idx]
         return torch.stack([u, v], -1), rgb, dep
+
+    def _rays_through(
+        self, n: int, slots: list[int], kf_poses: torch.Tensor, boxes: list
+    ) -> RaySample:
+        """Up to n keyframe rays from `slots` whose surface (sensor depth) lies in one of
+        `boxes` (the trained submaps'), drawn from 2n. Rendered within the trained submaps
+        alone (the others are not consulted), a ray that ends elsewhere would ask them for a
+        surface they do not hold; the space before a surface the sensor saw is free."""
+        s = self.store.sample(2 * n, slots, self.gen)
+        o, d = pixel_rays(s.uv, self.K, kf_poses[s.slot])
+        p = o + s.depth[:, None] * d
+        ok = torch.zeros(len(p), dtype=torch.bool, device=p.device)
+        for lo, hi in boxes:
+            lo_t, hi_t = (torch.as_tensor(v, dtype=p.dtype, device=p.device) for v in (lo, hi))
+            ok |= ((p >= lo_t) & (p <= hi_t)).all(-1)
+        keep = (ok & (s.depth > 0)).nonzero()[:, 0][:n]
+        return RaySample(s.slot[keep], s.uv[keep], s.rgb[keep], s.depth[keep])
 
     def observed_submaps(self, frame: Frame, pose: np.ndarray) -> list[int]:
         """Submaps whose boxes hold the camera or any of frame's depth points (stride 8)."""
@@ -226,6 +248,7 @@ class Mapper:
             boxes = [(self.chain.boxes[k].lo, self.chain.boxes[k].hi) for k in train]
             slots = self.store.slots_seeing(boxes)
         stepped = list(range(len(self.chain))) if train is None else train
+        within = train if self.local_rays else None  # the only submaps consulted
         opts = {k: self._optimizer(k) for k in stepped}
         beta_opt = self._beta_optimizer()
         n_rays = self.rays if rays is None else int(rays)
@@ -247,7 +270,7 @@ class Mapper:
         if len(self.store):
             fixed[0] = 0  # the first keyframe anchors the gauge
         query = lambda x, with_color=True, color_mask=None: self.chain.query(
-            x, None, with_color, color_mask, train
+            x, None, with_color, color_mask, train, within
         )
         last: LossTerms | None = None
         first_loss: float | None = None
@@ -261,7 +284,10 @@ class Mapper:
                 o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
             if n_kf:
                 n_h = int(round(n_kf * hard_frac)) if hard is not None else 0
-                s = self.store.sample(n_kf - n_h, slots, self.gen)
+                if within is None:
+                    s = self.store.sample(n_kf - n_h, slots, self.gen)
+                else:
+                    s = self._rays_through(n_kf - n_h, slots, kf_poses, boxes)
                 if n_h:
                     j = torch.randint(0, len(hard), (n_h,), generator=self.gen)
                     h = self.store.pixels(hard[j, 0], hard[j, 1])
