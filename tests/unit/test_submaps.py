@@ -12,6 +12,7 @@ from mcnd.config import load_config
 from mcnd.field.bounds import box_from_list
 from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
 from mcnd.mapping.mapper import adaptive_iters
+from mcnd.render.rays import pixel_rays
 from mcnd.types import Frame, Intrinsics
 
 INTR = Intrinsics(40, 30, 20.0, 20.0, 19.5, 14.5)
@@ -198,3 +199,48 @@ def test_pipeline_trims_its_heap_every_n_frames_and_records_the_rss(one_thread):
     assert d["malloc_used"] > 1e6 and d["data"]["keyframes"] == pipe.store.nbytes() > 0
     assert d["data"]["map"] == pipe.map_bytes() and d["data"]["optimiser"] > 0
     assert d["data"]["records"] > 0 and "loops" not in d["data"]  # (a GT pose source: tracker 0)
+
+
+def test_chain_query_within_consults_only_those_submaps(one_thread):
+    """Two boxes overlapping by a seam (x in [0.8, 1.0]): `within=[0]` leaves a point in box 1
+    alone free (sdf 1, rgb 0), gives a seam point box 0's own value (the full query blends
+    both there, so the test can fail) and changes nothing inside box 0 alone."""
+    torch.manual_seed(0)
+    pipe = two_box_pipeline()
+    chain = pipe.chain
+    chain.replace_box(1, box_from_list([0.8, -1.0, -0.3, 3.0, 1.0, 1.5]))
+    x = torch.tensor([[0.0, 0.1, 0.5], [0.9, 0.1, 0.5], [2.0, 0.1, 0.5]])
+    with torch.no_grad():
+        full = chain.query(x)
+        mine = chain.query(x, within=[0])
+        own0 = chain.query(x, submap=0)
+        none = chain.query(x, within=[])
+    assert torch.equal(mine.sdf[0], full.sdf[0]) and torch.equal(mine.rgb[0], full.rgb[0])
+    assert torch.allclose(mine.sdf[1], own0.sdf[1]) and torch.allclose(mine.rgb[1], own0.rgb[1])
+    assert not torch.allclose(full.sdf[1], own0.sdf[1])
+    assert mine.sdf[2] == 1 and torch.all(mine.rgb[2] == 0)
+    assert full.sdf[2] != 1
+    assert torch.all(none.sdf == 1) and torch.all(none.rgb == 0)
+
+
+def test_local_keyframe_rays_end_in_the_trained_submaps(one_thread):
+    """A keyframe at x = 1 sees x in [0, 2] at 1 m: half its pixels end in box 0 (x <= 1).
+    The rays drawn for training box 0 all end in it; those drawn plainly do not (so the
+    test can fail); for box 1 (x >= 3) it has none."""
+    pipe = two_box_pipeline()
+    T = down_pose(1.0, 0, 1)
+    depth = np.full((30, 40), 1.0, np.float32)
+    pipe.store.add(4, Frame(4, 4 / 30, np.full((30, 40, 3), 128, np.uint8), depth, T), T)
+    slot = pipe.store.slot_of(4)
+    poses = pipe.store.poses_tensor()
+    b0, b1 = pipe.chain.boxes[0], pipe.chain.boxes[1]
+    m = pipe.mapper
+    s = m._rays_through(200, [slot], poses, [(b0.lo, b0.hi)])
+    assert 0 < len(s.slot) <= 200
+    o, d = pixel_rays(s.uv, m.K, poses[s.slot])
+    p = (o + s.depth[:, None] * d).numpy()
+    assert np.all((p >= b0.lo - 1e-6) & (p <= b0.hi + 1e-6))
+    plain = pipe.store.sample(200, [slot], torch.Generator().manual_seed(0))
+    o, d = pixel_rays(plain.uv, m.K, poses[plain.slot])
+    assert ((o + plain.depth[:, None] * d)[:, 0] > b0.hi[0]).any()
+    assert len(m._rays_through(200, [slot], poses, [(b1.lo, b1.hi)]).slot) == 0
