@@ -15,7 +15,9 @@ keyframe 50 (the issue's target: within 1.5x from keyframe 50 on). The classical
 Open3D's scalable TSDF integration of every frame at the GT poses (mcnd.mesh.tsdf, one
 OpenMP thread per --threads), its CPU ms a frame over the same frame range as each bin,
 and the same ratio: how a classical map's cost grows over the same run. Mesh extraction
-is not part of either curve.
+is not part of either curve. wall/CPU is the mapper's wall over CPU seconds in the bin:
+about 1 where it had a core to itself; on a shared machine (2 vCPUs, other benches) the
+CPU seconds of a busy bin grow too, so compare bins of like wall/CPU.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class Bin:
     ratio: float | None  # map_cpu_s / that of the bin starting at keyframe 50
     peer_ms_per_frame: float | None  # Open3D TSDF integration, same frame range
     peer_ratio: float | None
+    wall_per_cpu: float | None = None  # mapper wall s / CPU s: 1 = a core to itself; more: shared
 
 
 def _env() -> dict:
@@ -140,7 +143,10 @@ def bins(per_kf: list[dict], width: int, peer: list[float] | None) -> list[Bin]:
         else:
             f1 = len(peer) if peer else ks[-1]["frame"] + 1
         pm = float(1e3 * np.mean(peer[f0:f1])) if peer and f1 > f0 else None
-        out.append(Bin(a, a + len(ks), f0, f1, cpu, it, 1e3 * cpu / max(it, 1e-9), None, pm, None))
+        wall = [k["map_s"] for k in ks if "map_s" in k]
+        share = float(np.sum(wall) / max(sum(k["map_cpu_s"] for k in ks), 1e-9)) if wall else None
+        b = Bin(a, a + len(ks), f0, f1, cpu, it, 1e3 * cpu / max(it, 1e-9), None, pm, None, share)
+        out.append(b)
     ref = next((b for b in out if b.kf_from >= 50), None)
     for b in out:
         if ref is not None:
@@ -198,13 +204,13 @@ def main() -> None:
     )
     print(
         f"  {'keyframes':>11} {'frames':>11} {'CPU s/kf':>8} {'iters':>6} {'ms/iter':>7}"
-        f" {'ratio':>6} | {'TSDF ms/frame':>13} {'ratio':>6}"
+        f" {'ratio':>6} {'wall/CPU':>8} | {'TSDF ms/frame':>13} {'ratio':>6}"
     )
     for r in rows:
         print(
             f"  {f'{r.kf_from}-{r.kf_to - 1}':>11} {f'{r.frame_from}-{r.frame_to - 1}':>11}"
             f" {r.map_cpu_s:8.3f} {r.iters:6.1f} {r.ms_per_iter:7.1f} {fmt(r.ratio, '6.2f')}"
-            f" | {fmt(r.peer_ms_per_frame, '13.2f')} {fmt(r.peer_ratio, '6.2f')}"
+            f" {fmt(r.wall_per_cpu, '8.2f')} | {fmt(r.peer_ms_per_frame, '13.2f')} {fmt(r.peer_ratio, '6.2f')}"
         )
     if worst is not None:
         verdict = "flat (within 1.5x)" if worst <= 1.5 else "NOT flat"
