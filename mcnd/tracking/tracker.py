@@ -443,6 +443,39 @@ class _FrameLog:
         self.n, self.ref, self.rel = len(ref), np.array(ref, np.int64), np.array(rel, np.float64)
 
 
+class _Rows:
+    """(K, ...) tensor rows in a buffer grown by doubling: `view()` the K rows (a view:
+    writes to it go to the buffer), `append(row)` copies one row in (the whole is copied
+    only when the capacity doubles; torch.cat'ing a row onto the tensor at every keyframe
+    copied all K rows each time), `set(t)` replaces all rows (copied in, same bits)."""
+
+    __slots__ = ("buf", "n")
+
+    def __init__(self, t: torch.Tensor):
+        self.buf, self.n = t, int(t.shape[0])
+
+    def view(self) -> torch.Tensor:
+        return self.buf[: self.n]
+
+    def set(self, t: torch.Tensor) -> None:
+        b = self.buf
+        same = t.shape[1:] == b.shape[1:] and t.dtype == b.dtype and t.device == b.device
+        if same and t.shape[0] <= b.shape[0]:
+            b[: t.shape[0]] = t
+            self.n = int(t.shape[0])
+        else:
+            self.buf, self.n = t, int(t.shape[0])
+
+    def append(self, row: torch.Tensor) -> None:
+        b = self.buf
+        if self.n == b.shape[0]:
+            nb = torch.empty((max(16, 2 * self.n), *b.shape[1:]), dtype=b.dtype, device=b.device)
+            nb[: self.n] = b[: self.n]
+            self.buf = b = nb
+        b[self.n] = row
+        self.n += 1
+
+
 def _cat_rows(parts, n: int, dev) -> torch.Tensor:
     """torch.cat along the last dimension of n equal-shaped (..., R) tensors (the images'
     (C, H * W) planes) from an iterator, on dev, filled one at a time: an image rebuilt for
@@ -616,8 +649,9 @@ class Tracker:
         self.flow_size = (fw, fh)
         self.K_small = intrinsics.scaled(fw, fh).K
         self.kfs: list[_Keyframe] = []
-        self.G = torch.zeros(0, 4, 4, dtype=self.dt, device=self.dev)  # keyframe w2c
-        self.z = torch.zeros(0, len(self.grid_np), dtype=self.dt, device=self.dev)
+        # keyframe w2c (K, 4, 4) and inverse depths (K, M): the G / z properties
+        self._G = _Rows(torch.zeros(0, 4, 4, dtype=self.dt, device=self.dev))
+        self._z = _Rows(torch.zeros(0, len(self.grid_np), dtype=self.dt, device=self.dev))
         self.edges: dict[tuple[int, int], _Edge] = {}
         self.frames = _FrameLog()  # per frame (reference kf, G_t G_kf^-1)
         self.motion: MotionModel | None = None
@@ -628,6 +662,24 @@ class Tracker:
         self._orb = cv2.ORB_create(nfeatures=500, fastThreshold=10)
         self._rebuilt = _RebuiltImages(2 * window)  # photometric + depth images of `window` KFs
         self.stats = TrackerStats()
+
+    @property
+    def G(self) -> torch.Tensor:
+        """(K, 4, 4) keyframe w2c (a view of a buffer grown by doubling, see _Rows)."""
+        return self._G.view()
+
+    @G.setter
+    def G(self, t: torch.Tensor) -> None:
+        self._G.set(t)
+
+    @property
+    def z(self) -> torch.Tensor:
+        """(K, M) keyframe inverse depths on the grid (a view, as G)."""
+        return self._z.view()
+
+    @z.setter
+    def z(self, t: torch.Tensor) -> None:
+        self._z.set(t)
 
     # ------------------------------------------------------------------ per frame
     def track(self, frame: Frame) -> TrackResult:
@@ -662,7 +714,7 @@ class Tracker:
         self._window_ba(kid)
         changed = (self.G[: len(before)] - before).abs().amax((1, 2)) > 1e-12
         updated = {int(i): self._c2w(int(i)) for i in changed.nonzero()[:, 0]}
-        return self._finish(self.G[kid].cpu().numpy(), kid, updated, loop_closed, frame, q)
+        return self._finish(self.G[kid].cpu().numpy().copy(), kid, updated, loop_closed, frame, q)
 
     def _first_frame(self, frame, image, z_s, z_ok, photo) -> TrackResult:
         """The first frame is keyframe 0 at the origin (or its GT pose with init="gt")."""
@@ -773,7 +825,7 @@ class Tracker:
         k = self._ref
         cands = [(G_flow, q_flow)] if self._acceptable(q_flow) else []
         if self.fallback and q_flow.depth_valid >= self.min_depth_valid:
-            Gk = self.G[k].cpu().numpy()
+            Gk = self.G[k].cpu().numpy().copy()
             kf = self.kfs[k]
             if kf.cloud is None:
                 kf.cloud = cloud(kf.depth(), self.K_small)
@@ -851,7 +903,7 @@ class Tracker:
             return None
         k, m = best
         kf = self.kfs[k]
-        Gk = self.G[k].cpu().numpy()
+        Gk = self.G[k].cpu().numpy().copy()
         G_ck = np.linalg.inv(m.T)  # m.T maps current camera points into keyframe k's
         T = rgbd_odometry(
             self._image(kf).small, kf.depth(), image.small, depth_small, self.K_small, G_ck
@@ -959,7 +1011,7 @@ class Tracker:
     def _motion_only(self, k, image, depth_small, z_s, z_ok, G_pred, photo=None):
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
-        Gk = self.G[k].cpu().numpy()
+        Gk = self.G[k].cpu().numpy().copy()
         f_kc, f_ck = self._flow(self._image(kf), image, kf.depth(), depth_small, Gk, G_pred)
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
@@ -1052,9 +1104,8 @@ class Tracker:
                 for (i, j), e in self.edges.items():
                     if max(i, j) == old:
                         e.pack(self.spill)
-        Gt = torch.as_tensor(G, dtype=self.dt, device=self.dev)[None]
-        self.G = torch.cat([self.G, Gt])
-        self.z = torch.cat([self.z, z_s[None]])
+        self._G.append(torch.as_tensor(G, dtype=self.dt, device=self.dev))
+        self._z.append(z_s)
         self.stats.keyframes += 1
         return len(self.kfs) - 1
 
@@ -1240,8 +1291,8 @@ class Tracker:
             self._image(b),
             a.depth(),
             b.depth(),
-            self.G[i].cpu().numpy(),
-            self.G[j].cpu().numpy(),
+            self.G[i].cpu().numpy().copy(),
+            self.G[j].cpu().numpy().copy(),
         )
 
     def _pair_pose(self, h: int, k: int) -> torch.Tensor:
@@ -1309,13 +1360,13 @@ class Tracker:
 
     # ------------------------------------------------------------------ resume
     def snapshot(self) -> TrackerSnapshot:
-        """Everything `track` reads and writes between frames (references, not copies:
-        serialise it before the next `track`). The OpenCV/Open3D helpers are not in it:
+        """Everything `track` reads and writes between frames (references, not copies, but
+        G / z: serialise it before the next `track`). The OpenCV/Open3D helpers are not in it:
         the flow and ORB are rebuilt with the tracker, keyframe clouds on first use."""
         return TrackerSnapshot(
             kfs=[replace(kf, cloud=None, photo=_without_image(kf.photo)) for kf in self.kfs],
-            G=self.G,
-            z=self.z,
+            G=self.G.clone(),  # the rows only (a view's pickle holds its whole buffer)
+            z=self.z.clone(),
             edges=dict(self.edges),
             frames=_FrameLog.of(self.frames),
             motion=self.motion,

@@ -405,3 +405,26 @@ def test_keyframe_png_is_lossless_up_filtered_and_compact():
         row = 1 + a.shape[1] * (a.size // (a.shape[0] * a.shape[1])) * a.itemsize
         assert len(raw) == a.shape[0] * row
         assert set(raw[::row]) == {2}, set(raw[::row])  # filter type 2: up
+
+
+def test_keyframe_rows_grow_by_doubling_not_a_copy_each():
+    """Tracker.G / z are views of _Rows buffers: a keyframe's row is copied in (torch.cat'ing
+    it copied all K rows each keyframe); the rows read as the cat's, bit for bit; writes
+    through the view land in the buffer; a whole replacement (the global solve) is copied in."""
+    from mcnd.tracking.tracker import Tracker, _Rows
+
+    g = torch.Generator().manual_seed(0)
+    rows = [torch.randn(7, dtype=torch.float64, generator=g) for _ in range(40)]
+    r, ref, buffers = _Rows(torch.zeros(0, 7, dtype=torch.float64)), torch.zeros(0, 7), set()
+    for x in rows:
+        r.append(x)
+        ref = torch.cat([ref.double(), x[None]])
+        buffers.add(r.buf.data_ptr())
+        assert torch.equal(r.view(), ref)
+    assert len(buffers) == 3 and r.buf.shape[0] == 64  # 16, 32, 64 rows: three allocations
+    r.view()[3] = 0.0
+    assert float(r.buf[3].abs().sum()) == 0.0
+    ptr, new = r.buf.data_ptr(), torch.randn(30, 7, dtype=torch.float64, generator=g)
+    r.set(new)
+    assert r.buf.data_ptr() == ptr and torch.equal(r.view(), new) and r.n == 30
+    assert isinstance(Tracker.G, property) and isinstance(Tracker.z, property)
