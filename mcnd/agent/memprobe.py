@@ -31,18 +31,74 @@ SPLIT = ("loops", "fusion", "links", "records", "endgame", "inbox", "peers", "bu
          "encoders")  # fmt: skip
 
 
-def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: bool = False) -> int:
+# the lock an object shares with the threads that change it (a LoopManager's `lock`, a
+# Link's `_cond`, an Inbox's `_lock`): a walk reads the object under it (see held_bytes)
+GUARDS = ("lock", "_lock", "_cond")
+GUARD_TIMEOUT_S = 2.0  # a lock not had by then: that object is left out (skips), not waited on
+_LOCK_TYPES = (type(threading.Lock()), type(threading.RLock()), threading.Condition)
+
+
+def _guard_of(o: object):
+    """o's own lock (a GUARDS attribute that is a Lock / RLock / Condition), else None."""
+    d = getattr(o, "__dict__", None)
+    if not isinstance(d, dict):
+        return None
+    for name in GUARDS:
+        g = d.get(name)
+        if isinstance(g, _LOCK_TYPES):
+            return g
+    return None
+
+
+@contextlib.contextmanager
+def holding(lock, held: set, skips: list | None, what: str = ""):
+    """Yields True with `lock` taken (or None given, or already taken by this walk: ids in
+    `held`), False when it could not be had within GUARD_TIMEOUT_S (what -> skips): a walk
+    waits on no lock for long, so it cannot deadlock with a thread holding one it needs."""
+    if lock is None or id(lock) in held:
+        yield True
+        return
+    if not lock.acquire(timeout=GUARD_TIMEOUT_S):
+        if skips is not None:
+            skips.append(what or type(lock).__name__)
+        yield False
+        return
+    held.add(id(lock))
+    try:
+        yield True
+    finally:
+        held.discard(id(lock))
+        lock.release()
+
+
+def held_bytes(
+    root: object,
+    max_depth: int = 12,
+    seen: set | None = None,
+    py: bool = False,
+    skips: list | None = None,
+    held: set | None = None,
+) -> int:
     """Bytes of numpy arrays (their base buffers), torch storages and bytes objects
     reachable from root through dicts, lists, tuples, sets, deques and objects' __dict__ /
     __slots__ (modules, classes, functions and threads not followed); buffers in `seen`
     (keys shared across calls) are not counted again, and a buffer an array and a tensor
     share (torch.from_numpy) is counted once: both are keyed by its address. py: also sys.getsizeof of each
-    container, object and scalar reached (once each)."""
+    container, object and scalar reached (once each). An object with its own lock (GUARDS:
+    one another thread changes it under) is walked with that lock taken (held: the ids of
+    those this walk holds); one whose lock is not had within GUARD_TIMEOUT_S is left out
+    and its type named in `skips`."""
+    seen = set() if seen is None else seen
+    held = set() if held is None else held
+    return _walk(root, 0, max_depth, seen, py, skips, held, None)
+
+
+def _walk(root, d0: int, max_depth: int, seen: set, py: bool, skips, held: set, inside) -> int:
+    """held_bytes from root at depth d0; `inside`: the guarded object whose lock is held."""
     import numpy as np
     import torch
 
-    seen = set() if seen is None else seen
-    total, stack = 0, [(root, 0)]
+    total, stack = 0, [(root, d0)]
     while stack:
         o, d = stack.pop()
         if isinstance(o, np.ndarray):
@@ -84,6 +140,14 @@ def held_bytes(root: object, max_depth: int = 12, seen: set | None = None, py: b
             or callable(o)
             and not hasattr(o, "__dict__")
         ):
+            continue
+        g = _guard_of(o) if o is not inside else None
+        if g is not None:  # another thread's object: read under its lock
+            with holding(g, held, skips, type(o).__name__) as ok:
+                if ok:
+                    total += _walk(o, d, max_depth, seen, py, skips, held, o)
+                else:
+                    seen.add(id(o))
             continue
         seen.add(id(o))
         if py:
@@ -184,46 +248,76 @@ def _objects(v: object) -> list[object] | None:
     return None
 
 
-def _split(v: object, prefix: str, seen: set, out: dict, py: bool, depth: int) -> None:
+def _split(v: object, prefix: str, seen: set, out: dict, py: bool, depth: int, w: tuple) -> None:
     """out[prefix.attr] per attribute of v (summed over the values of a dict of objects,
-    as prefix[*].attr), `depth` levels down; the rest of v under prefix itself."""
-    many = _objects(v)
-    if depth > 0 and many is not None:
-        for o in many:
-            for name, x in sorted(vars(o).items()):
-                key = f"{prefix}[*].{name}"
-                out[key] = out.get(key, 0) + held_bytes(x, seen=seen, py=py)
-        return
-    if depth > 0 and hasattr(v, "__dict__") and not isinstance(v, type | type(sys)):
-        for name, x in sorted(vars(v).items()):
-            sub = _objects(x)
-            if sub is not None and depth > 1:
-                _split(x, f"{prefix}.{name}", seen, out, py, depth - 1)
-            else:
-                out[f"{prefix}.{name}"] = held_bytes(x, seen=seen, py=py)
-        return
-    out[prefix] = out.get(prefix, 0) + held_bytes(v, seen=seen, py=py)
+    as prefix[*].attr), `depth` levels down; the rest of v under prefix itself. v and each
+    object of such a dict are read under their own lock (GUARDS) if they have one; w: the
+    walk's (skips, held) (see held_bytes)."""
+    skips, held = w
+    with holding(_guard_of(v), held, skips, prefix) as ok:
+        if not ok:
+            out.setdefault(prefix, 0)
+            return
+        many = _objects(v)
+        if depth > 0 and many is not None:
+            for o in many:
+                with holding(_guard_of(o), held, skips, f"{prefix}[*]") as ok_o:
+                    if not ok_o:
+                        continue
+                    for name, x in sorted(vars(o).items()):
+                        key = f"{prefix}[*].{name}"
+                        out[key] = out.get(key, 0) + held_bytes(
+                            x, seen=seen, py=py, skips=skips, held=held
+                        )
+            return
+        if depth > 0 and hasattr(v, "__dict__") and not isinstance(v, type | type(sys)):
+            for name, x in sorted(vars(v).items()):
+                sub = _objects(x)
+                if sub is not None and depth > 1:
+                    _split(x, f"{prefix}.{name}", seen, out, py, depth - 1, w)
+                else:
+                    out[f"{prefix}.{name}"] = held_bytes(
+                        x, seen=seen, py=py, skips=skips, held=held
+                    )
+            return
+        out[prefix] = out.get(prefix, 0) + held_bytes(v, seen=seen, py=py, skips=skips, held=held)
 
 
-def attribute_table(daemon, py: bool = False, split: tuple[str, ...] = ()) -> dict[str, int]:
+def attribute_table(
+    daemon, py: bool = False, split: tuple[str, ...] = (), skips: list | None = None
+) -> dict[str, int]:
     """Bytes held under each attribute of the pipeline, its pose source, and the daemon
     (the pipeline's first: a buffer reached from both counts under the pipeline); the
-    daemon's attributes named in `split` per their own attributes (two levels)."""
+    daemon's attributes named in `split` per their own attributes (two levels).
+
+    Called from the SLAM thread between two frames (the pipeline is its own, idle); the
+    daemon's attributes, which the net, loop and query threads change, are read under
+    the daemon's `lock` and, for objects with their own (the loop manager's, a link's,
+    the inbox's), under that one too; an attribute whose lock is not had within
+    GUARD_TIMEOUT_S is left out (0 bytes) and named in `skips`. A walk holds at most the
+    daemon's lock and the locks of the objects it is inside, and waits on none for long."""
     seen: set = set()
+    held: set = set()
     out: dict[str, int] = {}
+    w = (skips, held)
     p = daemon.pipeline
     for name, v in sorted(vars(p.pose_source).items()):
-        out[f"tracker.{name}"] = held_bytes(v, seen=seen, py=py)
+        out[f"tracker.{name}"] = held_bytes(v, seen=seen, py=py, skips=skips, held=held)
     for name, v in sorted(vars(p).items()):
         if name != "pose_source":
-            out[f"pipeline.{name}"] = held_bytes(v, seen=seen, py=py)
+            out[f"pipeline.{name}"] = held_bytes(v, seen=seen, py=py, skips=skips, held=held)
+    lock = getattr(daemon, "lock", None)
+    lock = lock if isinstance(lock, _LOCK_TYPES) else None
     for name, v in sorted(vars(daemon).items()):
         if name == "pipeline":
             continue
-        if name in split:
-            _split(v, f"daemon.{name}", seen, out, py, 2)
-        else:
-            out[f"daemon.{name}"] = held_bytes(v, seen=seen, py=py)
+        with holding(lock, held, skips, f"daemon.{name}") as ok:
+            if not ok:
+                out[f"daemon.{name}"] = 0
+            elif name in split:
+                _split(v, f"daemon.{name}", seen, out, py, 2, w)
+            else:
+                out[f"daemon.{name}"] = held_bytes(v, seen=seen, py=py, skips=skips, held=held)
     return out
 
 
@@ -365,7 +459,8 @@ class MemoryProbe:
     RssAnon / RssFile, glibc's in-use and free heap, MKL's buffer pool (before the trim
     frees it), every live torch storage, counts of Python objects and threads, and
     attribute_table (py=True, SPLIT) as held: {attribute: bytes} (rows of 10 kB and more).
-    The walk takes none of the daemon's locks: a sample is a little blurred, not wrong."""
+    The walk reads the daemon's objects under their locks (attribute_table): the other
+    threads wait for it (walk_s), what it could not lock in time is listed (walk_skipped)."""
 
     def __init__(self, path: Path, every: int):
         self.path, self.every = Path(path), int(every)
@@ -394,7 +489,8 @@ class MemoryProbe:
         trimmed, status, (used, free) = rss_mb(), proc_status(), malloc_mb()  # before the walk
         with no_thread_switch():
             pym = pymalloc_stats()
-        table = attribute_table(daemon, py=True, split=SPLIT)
+        skips: list[str] = []  # attributes whose lock the walk could not have (left out)
+        table = attribute_table(daemon, py=True, split=SPLIT, skips=skips)
         doc = {
             "frame": int(frame),
             "final": bool(final),
@@ -419,6 +515,7 @@ class MemoryProbe:
             "keyframes": len(getattr(daemon, "my_kfs", ())),
             "held_mb": round(sum(table.values()) / 1e6, 2),
             "walk_s": round(time.perf_counter() - t, 2),
+            "walk_skipped": skips,
             "held": {k: int(v) for k, v in sorted(table.items()) if v >= 10_000},
         }
         with open(self.path, "a") as f:

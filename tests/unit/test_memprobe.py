@@ -120,3 +120,81 @@ def test_data_bytes_by_kind_counts_the_pipelines_data():
     assert got["tracker"] == 2 * 300 + 10 * 2 * 4 + 10 * 4 + 2 * 16 * 8
     assert got["records"] > 5 * 128 + 3 * 24  # the trajectory's poses and the stamps
     assert got.keys() == {"keyframes", "map", "optimiser", "tracker", "records"}
+
+
+def _free_elsewhere(lock) -> bool:
+    """Could another thread take `lock` now (is it free of this one)?"""
+    import threading
+
+    got = []
+
+    def probe():
+        ok = lock.acquire(blocking=False)
+        got.append(ok)
+        if ok:
+            lock.release()
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return got[0]
+
+
+class _Spy(list):
+    """A list that notes, each time a walk reads it, which of `locks` were held then."""
+
+    def __init__(self, items, locks):
+        super().__init__(items)
+        self.locks, self.reads = locks, []
+
+    def __iter__(self):
+        self.reads.append([not _free_elsewhere(lk) for lk in self.locks])
+        return super().__iter__()
+
+
+def test_the_walk_reads_other_threads_objects_under_their_locks():
+    """memory.jsonl's walk runs in the SLAM thread while the net and loop threads change the
+    daemon's collaboration state (a crash was blamed on such a race): the daemon's
+    attributes are read under the daemon's lock, an object with its own lock (the loop
+    manager's) under that one too."""
+    import threading
+
+    d = _daemon(1, 2)
+    d.lock, d.loops.lock = threading.RLock(), threading.RLock()
+    d.sent = _Spy([np.zeros(10)], [d.lock, d.loops.lock])
+    d.loops._peer_desc = _Spy([np.zeros(20)], [d.lock, d.loops.lock])
+    d.pipeline.chain = _Spy([np.zeros(5)], [d.lock])
+    t = attribute_table(d, split=("loops",))
+    assert t["daemon.sent"] == 80 and t["daemon.loops._peer_desc"] == 160
+    assert d.sent.reads == [[True, False]]  # the daemon's lock
+    assert d.loops._peer_desc.reads == [[True, True]]  # and the loop manager's
+    assert d.pipeline.chain.reads == [[False]]  # the SLAM thread's own: no lock
+    assert _free_elsewhere(d.lock) and _free_elsewhere(d.loops.lock)  # all released
+
+
+def test_the_walk_leaves_out_what_it_cannot_lock_in_time(monkeypatch):
+    """An object whose lock another thread keeps is left out (named in skips), not waited on."""
+    import threading
+
+    from mcnd.agent import memprobe
+
+    monkeypatch.setattr(memprobe, "GUARD_TIMEOUT_S", 0.05)
+    busy = SimpleNamespace(_cond=threading.Condition(), data=np.zeros(100))
+    root = {"busy": busy, "free": np.zeros(10)}
+    taken, done = threading.Event(), threading.Event()
+
+    def keep():
+        with busy._cond:
+            taken.set()
+            done.wait(5)
+
+    th = threading.Thread(target=keep)
+    th.start()
+    taken.wait(5)
+    skips: list = []
+    try:
+        assert held_bytes(root, skips=skips) == 80 and skips == ["SimpleNamespace"]
+    finally:
+        done.set()
+        th.join()
+    assert held_bytes(root) == 880  # free again: counted
