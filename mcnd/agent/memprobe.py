@@ -36,6 +36,7 @@ SPLIT = ("loops", "fusion", "links", "records", "endgame", "inbox", "peers", "bu
 GUARDS = ("lock", "_lock", "_cond")
 GUARD_TIMEOUT_S = 2.0  # a lock not had by then: that object is left out (skips), not waited on
 _LOCK_TYPES = (type(threading.Lock()), type(threading.RLock()), threading.Condition)
+_SYNC_TYPES = (*_LOCK_TYPES, threading.Event, threading.Semaphore)
 
 
 def _guard_of(o: object):
@@ -136,11 +137,11 @@ def _walk(root, d0: int, max_depth: int, seen: set, py: bool, skips, held: set, 
         if d >= max_depth or id(o) in seen:
             continue
         if (
-            isinstance(o, type | type(sys) | threading.Thread)
+            isinstance(o, (type, type(sys), threading.Thread, *_SYNC_TYPES))
             or callable(o)
             and not hasattr(o, "__dict__")
         ):
-            continue
+            continue  # (locks and events hold no data; a Condition's own _lock is its lock)
         g = _guard_of(o) if o is not inside else None
         if g is not None:  # another thread's object: read under its lock
             with holding(g, held, skips, type(o).__name__) as ok:

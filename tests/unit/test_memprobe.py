@@ -198,3 +198,18 @@ def test_the_walk_leaves_out_what_it_cannot_lock_in_time(monkeypatch):
         done.set()
         th.join()
     assert held_bytes(root) == 880  # free again: counted
+
+
+def test_the_walk_does_not_wait_on_the_locks_it_holds(monkeypatch):
+    """Locks, conditions and events are not walked (no data): a Condition's own _lock is
+    the lock its owner's walk holds (a first version waited 2 s on each, twice a sample)."""
+    import threading
+
+    from mcnd.agent import memprobe
+
+    monkeypatch.setattr(memprobe, "GUARD_TIMEOUT_S", 0.05)
+    ev = threading.Event()
+    o = SimpleNamespace(_cond=threading.Condition(threading.Lock()), stop=ev, data=np.zeros(10))
+    skips: list = []
+    assert held_bytes({"o": o, "e": ev, "l": threading.Lock()}, skips=skips) == 80
+    assert skips == []
