@@ -116,7 +116,10 @@ class PeerRecord:
     msgs: dict[str, int] = field(default_factory=dict)
     bad_msgs: int = 0
     bad_reasons: list[str] = field(default_factory=list)
-    kf_desc: dict[int, np.ndarray] = field(default_factory=dict)
+    desc_bytes: int = 0  # of one descriptor
+    # the descriptors when no loop manager takes them (mcnd.collab.loops.PeerDescriptors;
+    # else the loop manager holds them, once)
+    kf_desc: Any = None
     kf_poses: dict[int, np.ndarray] = field(default_factory=dict)
     kf_frames: dict[int, tuple[int, float]] = field(default_factory=dict)
     desc_method: str = ""
@@ -147,11 +150,9 @@ class PeerRecord:
             "msgs": dict(self.msgs),
             "bad_msgs": self.bad_msgs,
             "bad_reasons": list(self.bad_reasons),
-            "keyframes": len(self.kf_desc),
+            "keyframes": len(self.kf_frames),
             "descriptor_method": self.desc_method,
-            "descriptor_bytes": int(next(iter(self.kf_desc.values())).nbytes)
-            if self.kf_desc
-            else 0,
+            "descriptor_bytes": self.desc_bytes,
             "pose_version": self.pose_version,
             "kf_poses": {str(k): np.asarray(v).round(6).tolist() for k, v in self.kf_poses.items()},
             "kf_frames": {str(k): list(v) for k, v in self.kf_frames.items()},
@@ -1167,17 +1168,23 @@ class Daemon:
                 rec.desc_method = msg.method
                 ids = msg.kf_ids.tolist()
                 for j, kf in enumerate(ids):
-                    rec.kf_desc[kf] = msg.descriptors[j].copy()
                     rec.kf_poses[kf] = poses[j]
                     rec.kf_frames[kf] = (int(msg.frame_indices[j]), float(msg.timestamps[j]))
+                if len(ids):
+                    rec.desc_bytes = int(msg.descriptors[0].nbytes)
+                descs = {int(k): msg.descriptors[j] for j, k in enumerate(ids)}
                 if self.loops is not None and msg.method == self.descriptor_method:
-                    # the record's arrays, shared (were views of the message's: a second
-                    # copy of every peer keyframe's descriptor, held for the whole run)
+                    # held once, by the loop manager (rows of one array a peer, copied
+                    # in; the record held an array a keyframe, shared with it)
                     self.loops.add_peer_keyframes(
-                        src,
-                        {int(k): rec.kf_desc[k] for k in ids},
-                        {int(k): poses[j] for j, k in enumerate(ids)},
+                        src, descs, {int(k): poses[j] for j, k in enumerate(ids)}
                     )
+                else:  # nobody searches them: the record keeps them (peers/*.npz)
+                    from mcnd.collab.loops import PeerDescriptors
+
+                    if rec.kf_desc is None:
+                        rec.kf_desc = PeerDescriptors()
+                    rec.kf_desc.update(descs)
             elif isinstance(msg, PoseUpdates):
                 from protocol.messages import poses_as_matrices
 
@@ -1566,15 +1573,18 @@ class Daemon:
         with self.lock:
             recs = list(self.records.values())
         for r in recs:
-            if r.kf_desc:
-                ids = sorted(r.kf_desc)
+            ids = desc = None
+            if self.loops is not None and r.desc_method == self.descriptor_method:
+                ids, desc = self.loops.peer_descriptors(r.agent)
+            elif r.kf_desc is not None:
+                with self.lock:
+                    ids, desc = r.kf_desc.stacked()
+            if ids is not None and len(ids):
+                with self.lock:
+                    poses = np.stack([r.kf_poses[k] for k in ids.tolist()])
                 save_npz_atomic(
                     self.run_dir / "peers" / f"agent{r.agent}_keyframes.npz",
-                    {
-                        "kf_ids": np.array(ids, dtype=np.int64),
-                        "descriptors": np.stack([r.kf_desc[k] for k in ids]),
-                        "poses": np.stack([r.kf_poses[k] for k in ids]),
-                    },
+                    {"kf_ids": ids, "descriptors": desc, "poses": poses},
                 )
             if r.weights is not None:
                 save_npz_atomic(

@@ -55,7 +55,14 @@ class LoopParams:
     asked (they show the same places); enough_edges: a pair with this many accepted
     edges asks for no more; announce_eps_m: a change of T own -> global that is
     announced again; guide_m, guide_deg: once a pair is registered, keyframe pairs
-    whose cameras are this close, with axes this close, are checked first."""
+    whose cameras are this close, with axes this close, are checked first.
+
+    Memory bounds (a long run): max_peer_keyframes: a peer's keyframe descriptors held
+    (PeerDescriptors); past it the oldest half of them is thinned to every second one,
+    so the whole history stays searchable at a coarser spacing (neighbouring keyframes
+    overlap) and the latest are all kept; kept_features: own keyframes' check features
+    computed by features_of and kept (least recently used dropped first; a dropped
+    one is computed again, from the same frame, if a check needs it again)."""
 
     retry_s: float = 2.0
     max_tries: int = 5
@@ -69,6 +76,8 @@ class LoopParams:
     announce_eps_m: float = 0.001
     overlap: OverlapParams = field(default_factory=OverlapParams)
     thresholds: CheckThresholds = field(default_factory=CheckThresholds)
+    max_peer_keyframes: int = 4000
+    kept_features: int = 48
 
 
 @dataclass
@@ -93,6 +102,7 @@ class LoopCounts:
     announcements_received: int = 0
     first_accept_s: float | None = None
     reject_reasons: dict[str, int] = field(default_factory=dict)
+    features_dropped: int = 0  # computed check features dropped (LoopParams.kept_features)
 
 
 @dataclass
@@ -106,6 +116,70 @@ class _Open:
     sent_at: float
     tries: int = 1
     result: object | None = None  # the AlignmentResult once sent, until acknowledged
+
+
+class PeerDescriptors:
+    """One peer's keyframe descriptors as rows of one array (grown by doubling) and their
+    ids, not a dict of one array each (an array object a peer keyframe, held for the
+    run); `stacked()` gives the (ids, rows) in id order the candidate search takes
+    (np.stack'ed anew from the dict at every search before). Dict-like reads: len, in,
+    iteration over the ids, [id] -> its row. At most `cap` rows (0: no cap): past it the
+    oldest half is thinned to every second keyframe (LoopParams.max_peer_keyframes)."""
+
+    __slots__ = ("ids", "rows", "n", "_pos", "cap", "thinned")
+
+    def __init__(self, cap: int = 0):
+        self.ids, self.rows, self.n = np.zeros(0, np.int64), None, 0
+        self._pos: dict[int, int] = {}
+        self.cap, self.thinned = int(cap), 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __contains__(self, k) -> bool:
+        return int(k) in self._pos
+
+    def __iter__(self):
+        return iter(self.ids[: self.n].tolist())
+
+    def __getitem__(self, k) -> np.ndarray:
+        return self.rows[self._pos[int(k)]]
+
+    def update(self, descs: dict) -> None:
+        for k, d in descs.items():
+            d = np.asarray(d)
+            if self.rows is None:
+                self.rows = np.zeros((16, *d.shape), d.dtype)
+                self.ids = np.zeros(16, np.int64)
+            i = self._pos.get(int(k))
+            if i is None:
+                if self.n == len(self.ids):
+                    cap = 2 * self.n
+                    self.ids = np.resize(self.ids, cap)
+                    self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+                i = self._pos[int(k)] = self.n
+                self.ids[i] = int(k)
+                self.n += 1
+            self.rows[i] = d
+        if self.cap and self.n > self.cap:
+            self._thin()
+
+    def _thin(self) -> None:
+        """Keep every second of the oldest half (by id) and all of the newer half."""
+        order = np.argsort(self.ids[: self.n], kind="stable")
+        half = self.n // 2
+        keep = np.concatenate([order[:half][::2], order[half:]])
+        keep.sort()  # rows keep their arrival order
+        self.thinned += self.n - len(keep)
+        self.ids[: len(keep)] = self.ids[keep]
+        self.rows[: len(keep)] = self.rows[keep]
+        self.n = len(keep)
+        self._pos = {int(k): i for i, k in enumerate(self.ids[: self.n].tolist())}
+
+    def stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids in increasing order, their rows): a copy, safe outside the lock."""
+        order = np.argsort(self.ids[: self.n], kind="stable")
+        return self.ids[order], self.rows[order]
 
 
 class LoopManager:
@@ -145,7 +219,8 @@ class LoopManager:
         self._own_ids: list[int] = []
         self._own_desc: dict[int, np.ndarray] = {}
         self._own_feats: dict[int, KeyframeFeatures] = {}  # given or computed (features_of)
-        self._peer_desc: dict[int, dict[int, np.ndarray]] = {}
+        self._peer_desc: dict[int, PeerDescriptors] = {}
+        self._given: set[int] = set()  # own keyframes whose features were given (kept)
         self._peer_pose: dict[int, dict[int, np.ndarray]] = {}
         self._live: set[int] = set()
         self._open: dict[int, _Open] = {}
@@ -180,16 +255,25 @@ class LoopManager:
             self._own_desc[kf_id] = np.asarray(desc)
             if feats is not None:
                 self._own_feats[kf_id] = feats
+                self._given.add(kf_id)
             else:
                 self._own_feats.pop(kf_id, None)  # a re-added keyframe: computed afresh
+                self._given.discard(kf_id)
 
     def _features(self, kf_id: int) -> KeyframeFeatures | None:
-        """Check features of an own keyframe: as given, else computed once by features_of."""
+        """Check features of an own keyframe: as given, else computed by features_of and
+        kept, at most p.kept_features of those (least recently used dropped first)."""
         f = self._own_feats.get(kf_id)
+        if f is not None and kf_id not in self._given:
+            self._own_feats[kf_id] = self._own_feats.pop(kf_id)  # most recently used: last
         if f is None and self.features_of is not None and kf_id in self._own_desc:
             f = self.features_of(kf_id)
             if f is not None:
                 self._own_feats[kf_id] = f
+                computed = [k for k in self._own_feats if k not in self._given]
+                for k in computed[: max(len(computed) - max(self.p.kept_features, 1), 0)]:
+                    del self._own_feats[k]
+                    self.counts.features_dropped += 1
         return f
 
     def _checkable(self, kf_id: int) -> bool:
@@ -203,9 +287,19 @@ class LoopManager:
     ) -> None:
         """Peer keyframe descriptors and (optionally) their poses in the peer's frame."""
         with self.lock:
-            self._peer_desc.setdefault(peer, {}).update(descs)
+            pd = self._peer_desc.get(peer)
+            if pd is None:
+                pd = self._peer_desc[peer] = PeerDescriptors(self.p.max_peer_keyframes)
+            pd.update(descs)
             if poses:
                 self.set_peer_poses(peer, poses)
+
+    def peer_descriptors(self, peer: int) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+        """(ids in increasing order, their descriptor rows) held of `peer` (copies), or
+        (None, None) if none."""
+        with self.lock:
+            pd = self._peer_desc.get(peer)
+            return pd.stacked() if pd else (None, None)
 
     def set_peer_poses(self, peer: int, poses: dict[int, np.ndarray]) -> None:
         """Latest camera-to-world poses of peer keyframes (peer's frame), e.g. pose updates."""
@@ -290,7 +384,7 @@ class LoopManager:
 
     def _next_candidate(self, peer: int):
         tried = self._tried.get(peer, set())
-        pd = self._peer_desc.get(peer, {})
+        pd = self._peer_desc.get(peer) or PeerDescriptors()
         own = [k for k in self._own_ids if self._checkable(k)]
         earned = 1 + min(len(own), len(pd)) // max(self.p.kfs_per_check, 1)
         done = self.progress() if self.progress is not None else None
@@ -311,12 +405,13 @@ class LoopManager:
         if not pd or not own:
             self._idle("no_keyframes")
             return None
-        pids = sorted(pd)
+        peer_ids, peer_rows = pd.stacked()
+        pids = peer_ids.tolist()
         args = (
             np.array(own),
             np.stack([self._own_desc[k] for k in own]),
-            np.array(pids),
-            np.stack([pd[k] for k in pids]),
+            peer_ids,
+            peer_rows,
         )
         # tiers, most trusted first: mutual NN with temporal support, mutual NN alone,
         # each side's top 3, then every pair by relative score; the check budget
@@ -628,6 +723,7 @@ class LoopManager:
         with self.lock:
             self._own_ids = list(s["own_ids"])
             self._own_desc, self._own_feats = dict(s["own_desc"]), dict(s["own_feats"])
+            self._given = set(self._own_feats)  # as given: kept (they may not be computable)
             self.graph.edges = {}
             for e in s["edges"]:
                 self.graph.add(e)

@@ -411,3 +411,49 @@ def test_a_pair_is_settled_once_no_check_can_follow(agents):
     more = {k: make(agents, k, clock, max_checks=100, enough_edges=100) for k in (1, 2)}
     run(more, clock, rounds=10)
     assert more[1].verified(2) and not more[1].settled(2) and not more[2].settled(1)
+
+
+def test_peer_descriptors_are_rows_of_one_array_and_thin_past_their_cap():
+    """A peer's descriptors: rows of one array (not an array object each), the search's
+    stack in id order as the dict's np.stack gave it; past the cap the oldest half is
+    thinned to every second keyframe, the newest all kept."""
+    from mcnd.collab.loops import PeerDescriptors
+
+    rng = np.random.default_rng(0)
+    descs = {int(k): rng.integers(0, 255, 32, dtype=np.uint8) for k in rng.permutation(40)}
+    pd = PeerDescriptors()
+    for k, d in descs.items():
+        pd.update({k: d})
+    ids, rows = pd.stacked()
+    assert ids.tolist() == sorted(descs) and len(pd) == 40 and 7 in pd and sorted(pd) == list(ids)
+    assert np.array_equal(rows, np.stack([descs[k] for k in sorted(descs)]))
+    pd.update({7: np.zeros(32, np.uint8)})  # a re-sent keyframe: its row replaced
+    assert len(pd) == 40 and not pd[7].any() and pd[7].base is not None  # a row of the array
+    capped = PeerDescriptors(cap=16)
+    for k in range(40):  # in arrival (= id) order, as a peer sends them
+        capped.update({k: descs[k]})
+        assert len(capped) <= 16
+    ids, rows = capped.stacked()
+    assert ids[-5:].tolist() == [35, 36, 37, 38, 39]  # the newest all kept
+    assert ids[0] < 8 and capped.thinned == 40 - len(capped)  # the oldest thinned, not all gone
+    assert np.array_equal(rows, np.stack([descs[k] for k in ids.tolist()]))
+
+
+def test_computed_check_features_are_kept_least_recently_used_within_the_cap(agents):
+    """Check features features_of computes are kept, at most kept_features (least recently
+    used dropped, computed again when needed); given ones are always kept."""
+    intr, poses, descs, feats, _ = agents[1]
+    calls = []
+    m = LoopManager(
+        1, intr, poses.get, LoopParams(kept_features=2), Clock(),
+        features_of=lambda k: calls.append(k) or feats[k],
+    )  # fmt: skip
+    ids = sorted(poses)[:4]
+    m.add_own_keyframe(ids[0], descs[ids[0]], feats[ids[0]])  # given
+    for k in ids[1:]:
+        m.add_own_keyframe(k, descs[k])
+    for k in (ids[1], ids[2], ids[1], ids[3], ids[1], ids[2], ids[0]):
+        assert m._features(k) is feats[k]
+    # ids[1] used again before ids[3] came: ids[2] was the least recent, dropped, recomputed
+    assert calls == [ids[1], ids[2], ids[3], ids[2]] and m.counts.features_dropped == 2
+    assert set(m._own_feats) == {ids[0], ids[1], ids[2]}

@@ -72,8 +72,9 @@ def test_a_restart_unseen_by_liveliness_is_told_by_the_hello(tmp_path):
 
 
 def test_peer_descriptors_are_held_once(tmp_path):
-    """A peer's keyframe descriptors: the peer record's copies are the ones the loop
-    search gets (one array per keyframe, not the record's copy and a view of the message)."""
+    """A peer's keyframe descriptors are held once: by the loop manager when it takes them
+    (rows of one array a peer, copied in: PeerDescriptors), the record keeps none; else
+    (no loop manager) by the record, in the same kind of table."""
     from types import SimpleNamespace
 
     from mcnd.net.links import Links
@@ -96,9 +97,13 @@ def test_peer_descriptors_are_held_once(tmp_path):
     try:
         d._on_message(2, "desc", encode(msg, src=2, seq=1))
         rec = d.records[2]
-        assert sorted(got) == [4, 5, 6]
+        assert sorted(got) == [4, 5, 6] and rec.kf_desc is None
         for j, k in enumerate([4, 5, 6]):
-            assert got[k] is rec.kf_desc[k] and got[k].base is None
             assert np.array_equal(got[k], desc[j])
+        assert rec.to_json()["keyframes"] == 3 and rec.to_json()["descriptor_bytes"] == 8
+        d.loops = None  # nobody searches them: the record's table
+        d._on_message(3, "desc", encode(msg, src=3, seq=1))
+        ids, rows = d.records[3].kf_desc.stacked()
+        assert ids.tolist() == [4, 5, 6] and np.array_equal(rows, desc)
     finally:
         t.close()
