@@ -424,10 +424,13 @@ class Daemon:
             self._set_state("lingering")
             log.info("agent %d: sequence done, serving for %.1f s", self.agent, self.linger_s)
             self._linger()
+        # from here on what a peer's leaving abandons was in flight at this agent's stop
+        # (counted apart), also while the diagnostic sample below walks (1-3 s: a soak's
+        # link 2->1 abandoned 115 bytes there, a peer leaving during agent 2's walk)
+        self.links.stopping()
         if self.memprobe is not None:  # what is held at the end, peers' final state in
             self._memory_sample(final=True, stage="linger")
         self._set_state("stopping")
-        self.links.stopping()
         self.finished.set()
         with self.lock:
             for r in self.records.values():
