@@ -444,10 +444,12 @@ class _FrameLog:
 
 
 class _Rows:
-    """(K, ...) tensor rows in a buffer grown by doubling: `view()` the K rows (a view:
-    writes to it go to the buffer), `append(row)` copies one row in (the whole is copied
-    only when the capacity doubles; torch.cat'ing a row onto the tensor at every keyframe
-    copied all K rows each time), `set(t)` replaces all rows (copied in, same bits)."""
+    """(K, ...) tensor rows in a buffer grown by an eighth (at least 64 rows): `view()` the
+    K rows (a view: writes to it go to the buffer), `append(row)` copies one row in (the
+    whole is copied only when the capacity grows: torch.cat'ing a row onto the tensor at
+    every keyframe copied all K rows each time; an eighth, not a doubling, keeps the spare
+    rows small: z is ~2.5 kB a keyframe at 160x120), `set(t)` replaces all rows (copied
+    in, same bits)."""
 
     __slots__ = ("buf", "n")
 
@@ -469,7 +471,8 @@ class _Rows:
     def append(self, row: torch.Tensor) -> None:
         b = self.buf
         if self.n == b.shape[0]:
-            nb = torch.empty((max(16, 2 * self.n), *b.shape[1:]), dtype=b.dtype, device=b.device)
+            cap = self.n + max(64, self.n // 8)
+            nb = torch.empty((cap, *b.shape[1:]), dtype=b.dtype, device=b.device)
             nb[: self.n] = b[: self.n]
             self.buf = b = nb
         b[self.n] = row
@@ -665,7 +668,7 @@ class Tracker:
 
     @property
     def G(self) -> torch.Tensor:
-        """(K, 4, 4) keyframe w2c (a view of a buffer grown by doubling, see _Rows)."""
+        """(K, 4, 4) keyframe w2c (a view of a buffer grown in steps, see _Rows)."""
         return self._G.view()
 
     @G.setter

@@ -407,21 +407,21 @@ def test_keyframe_png_is_lossless_up_filtered_and_compact():
         assert set(raw[::row]) == {2}, set(raw[::row])  # filter type 2: up
 
 
-def test_keyframe_rows_grow_by_doubling_not_a_copy_each():
+def test_keyframe_rows_grow_in_steps_not_a_copy_each():
     """Tracker.G / z are views of _Rows buffers: a keyframe's row is copied in (torch.cat'ing
     it copied all K rows each keyframe); the rows read as the cat's, bit for bit; writes
     through the view land in the buffer; a whole replacement (the global solve) is copied in."""
     from mcnd.tracking.tracker import Tracker, _Rows
 
     g = torch.Generator().manual_seed(0)
-    rows = [torch.randn(7, dtype=torch.float64, generator=g) for _ in range(40)]
+    rows = [torch.randn(7, dtype=torch.float64, generator=g) for _ in range(200)]
     r, ref, buffers = _Rows(torch.zeros(0, 7, dtype=torch.float64)), torch.zeros(0, 7), set()
     for x in rows:
         r.append(x)
         ref = torch.cat([ref.double(), x[None]])
         buffers.add(r.buf.data_ptr())
         assert torch.equal(r.view(), ref)
-    assert len(buffers) == 3 and r.buf.shape[0] == 64  # 16, 32, 64 rows: three allocations
+    assert len(buffers) == 4 and r.buf.shape[0] == 256  # 64, 128, 192, 256 rows
     r.view()[3] = 0.0
     assert float(r.buf[3].abs().sum()) == 0.0
     ptr, new = r.buf.data_ptr(), torch.randn(30, 7, dtype=torch.float64, generator=g)
