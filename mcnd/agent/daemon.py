@@ -695,8 +695,9 @@ class Daemon:
             if not moved:
                 return
             with self._pose_lock:
-                for k in moved:
-                    self.sent_poses[k] = np.asarray(current[k], dtype=np.float64).copy()
+                for k in moved:  # in place: no new small array a keyframe at every update
+                    # (made among a frame's temporaries, a long-lived one pins their pages)
+                    self.sent_poses[k][...] = current[k]
             self.pose_version += 1
             self.progress.pose_update_batches += 1
             msg = PoseUpdates(

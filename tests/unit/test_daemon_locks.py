@@ -107,3 +107,20 @@ def test_peer_descriptors_are_held_once(tmp_path):
         assert ids.tolist() == [4, 5, 6] and np.array_equal(rows, desc)
     finally:
         t.close()
+
+
+def test_pose_updates_write_the_sent_poses_in_place(tmp_path):
+    """A moved keyframe's pose as sent is written into its array (not a new array an update:
+    small long-lived allocations made among a frame's temporaries pin their pages)."""
+    from types import SimpleNamespace
+
+    d = _daemon(tmp_path)
+    d.resume.every_s = 0  # no issued.json
+    moved = np.eye(4)
+    moved[0, 3] = 0.5
+    d.pipeline = SimpleNamespace(keyframe_poses=lambda: {0: np.eye(4), 1: moved})
+    d.sent_poses = {0: np.eye(4), 1: np.eye(4)}
+    before = dict(d.sent_poses)
+    d._send_pose_updates(force=True)
+    assert d.pose_version == 1 and d.sent_poses[1] is before[1] and d.sent_poses[0] is before[0]
+    assert np.array_equal(d.sent_poses[1], moved) and np.array_equal(d.own_pose(1), moved)
