@@ -72,8 +72,9 @@ def test_a_restart_unseen_by_liveliness_is_told_by_the_hello(tmp_path):
 
 
 def test_peer_descriptors_are_held_once(tmp_path):
-    """A peer's keyframe descriptors: the peer record's copies are the ones the loop
-    search gets (one array per keyframe, not the record's copy and a view of the message)."""
+    """A peer's keyframe descriptors are held once: by the loop manager when it takes them
+    (rows of one array a peer, copied in: PeerDescriptors), the record keeps none; else
+    (no loop manager) by the record, in the same kind of table."""
     from types import SimpleNamespace
 
     from mcnd.net.links import Links
@@ -96,9 +97,30 @@ def test_peer_descriptors_are_held_once(tmp_path):
     try:
         d._on_message(2, "desc", encode(msg, src=2, seq=1))
         rec = d.records[2]
-        assert sorted(got) == [4, 5, 6]
+        assert sorted(got) == [4, 5, 6] and rec.kf_desc is None
         for j, k in enumerate([4, 5, 6]):
-            assert got[k] is rec.kf_desc[k] and got[k].base is None
             assert np.array_equal(got[k], desc[j])
+        assert rec.to_json()["keyframes"] == 3 and rec.to_json()["descriptor_bytes"] == 8
+        d.loops = None  # nobody searches them: the record's table
+        d._on_message(3, "desc", encode(msg, src=3, seq=1))
+        ids, rows = d.records[3].kf_desc.stacked()
+        assert ids.tolist() == [4, 5, 6] and np.array_equal(rows, desc)
     finally:
         t.close()
+
+
+def test_pose_updates_write_the_sent_poses_in_place(tmp_path):
+    """A moved keyframe's pose as sent is written into its array (not a new array an update:
+    small long-lived allocations made among a frame's temporaries pin their pages)."""
+    from types import SimpleNamespace
+
+    d = _daemon(tmp_path)
+    d.resume.every_s = 0  # no issued.json
+    moved = np.eye(4)
+    moved[0, 3] = 0.5
+    d.pipeline = SimpleNamespace(keyframe_poses=lambda: {0: np.eye(4), 1: moved})
+    d.sent_poses = {0: np.eye(4), 1: np.eye(4)}
+    before = dict(d.sent_poses)
+    d._send_pose_updates(force=True)
+    assert d.pose_version == 1 and d.sent_poses[1] is before[1] and d.sent_poses[0] is before[0]
+    assert np.array_equal(d.sent_poses[1], moved) and np.array_equal(d.own_pose(1), moved)
