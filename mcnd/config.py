@@ -111,7 +111,7 @@ class MappingConfig:
     max_iters_factor: float = 3.0  # iterations grow to iters x this where the first loss is high
     new_ray_gain: float = 3.0  # current-frame pixels showing new content are 1 + this more likely
     train_local: bool = True  # several submaps: train those the frame sees, from their keyframes
-    train_local_rays: bool = True  # kf rays: those ending in a trained submap, through those alone
+    train_local_rays: bool = True  # kf rays meeting a trained submap, through those alone
     device: str = "auto"  # auto (cuda when available), cpu, cuda
     threads: int = 0  # torch CPU threads; 0 = torch's default (1 is fastest on shared cores)
     heap_trim_every: int = 25  # frames between glibc malloc_trim calls (free heap to the OS; 0 off)

@@ -106,6 +106,33 @@ def depths_inside(boxes: list[Box], x: torch.Tensor) -> torch.Tensor:
     return torch.minimum(x[None] - lo[:, None], hi[:, None] - x[None]).min(-1).values
 
 
+def segments_hit(
+    boxes: list[tuple[np.ndarray, np.ndarray]],
+    o: torch.Tensor,
+    d: torch.Tensor,
+    t0: torch.Tensor | float,
+    t1: torch.Tensor | float,
+) -> torch.Tensor:
+    """Which ray segments meet any of the boxes (slab test).
+
+    boxes: (lo (3,), hi (3,)) pairs; o, d: (R, 3) origins and directions; t0, t1: (R,) or
+    scalars: the segment o + t d for t in [t0, t1]. Returns (R,) bool."""
+    R = o.shape[0]
+    t0 = torch.as_tensor(t0, dtype=o.dtype, device=o.device).expand(R)
+    t1 = torch.as_tensor(t1, dtype=o.dtype, device=o.device).expand(R)
+    tiny = torch.full_like(d, 1e-12)
+    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.where(d < 0, -tiny, tiny), d)
+    hit = torch.zeros(R, dtype=torch.bool, device=o.device)
+    for lo, hi in boxes:
+        lo_t = torch.as_tensor(lo, dtype=o.dtype, device=o.device)
+        hi_t = torch.as_tensor(hi, dtype=o.dtype, device=o.device)
+        ta, tb = (lo_t - o) * inv, (hi_t - o) * inv
+        enter = torch.maximum(torch.minimum(ta, tb).max(-1).values, t0)
+        leave = torch.minimum(torch.maximum(ta, tb).min(-1).values, t1)
+        hit |= enter <= leave
+    return hit
+
+
 def blend_weights(boxes: list[Box], x: torch.Tensor, ramp: float) -> torch.Tensor:
     """(N, 3) world points -> (B, N) non-negative weights, columns summing to 1 where a
     point lies inside some box (0 where it lies in none).

@@ -10,11 +10,11 @@ level of earlier keyframes' first losses (the map is new there). With `local` an
 several submaps, only the submaps the current frame observes (its depth and camera)
 are trained, from the keyframes that observe them: the other submaps keep what they
 learnt (no gradient, no Adam step). With `local_rays` (the default) they are not
-consulted either: the keyframe rays are those whose surface lies in a trained submap,
-rendered through the trained submaps alone (the space before a surface the sensor saw
-is free), so the cost of an iteration follows the submaps the camera sees, not the
-ones its rays cross (a camera coming back along a mapped corridor looks through
-several). With `optimize_poses`,
+consulted either: rays are rendered through the trained submaps alone, and a keyframe
+ray that ends in another submap supervises only the free space it crossed in them (no
+colour, depth or band terms: the surface is not theirs); rays that miss them are not
+drawn. The cost of an iteration then follows the submaps the camera sees, not the ones
+its rays cross (a camera coming back along a mapped corridor looks through several). With `optimize_poses`,
 every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
 optimised jointly: the mapping-side bundle adjustment.
 """
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from mcnd.field.bounds import backproject
+from mcnd.field.bounds import backproject, segments_hit
 from mcnd.field.hybrid import SubmapChain
 from mcnd.geometry import se3
 from mcnd.mapping.adam import Adam
@@ -48,6 +48,15 @@ class MapResult:
     seconds: float
     cpu_seconds: float
     pose_updates: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def _inside_any(boxes: list, p: torch.Tensor) -> torch.Tensor:
+    """(N, 3) points -> (N,) bool: inside any of the (lo, hi) boxes."""
+    ok = torch.zeros(len(p), dtype=torch.bool, device=p.device)
+    for lo, hi in boxes:
+        lo_t, hi_t = (torch.as_tensor(v, dtype=p.dtype, device=p.device) for v in (lo, hi))
+        ok |= ((p >= lo_t) & (p <= hi_t)).all(-1)
+    return ok
 
 
 def adaptive_iters(
@@ -156,20 +165,20 @@ class Mapper:
 
     def _rays_through(
         self, n: int, slots: list[int], kf_poses: torch.Tensor, boxes: list
-    ) -> RaySample:
-        """Up to n keyframe rays from `slots` whose surface (sensor depth) lies in one of
-        `boxes` (the trained submaps'), drawn from 2n. Rendered within the trained submaps
-        alone (the others are not consulted), a ray that ends elsewhere would ask them for a
-        surface they do not hold; the space before a surface the sensor saw is free."""
+    ) -> tuple[RaySample, torch.Tensor]:
+        """Up to n keyframe rays from `slots` (drawn from 2n) that reach one of `boxes` (the
+        trained submaps') before their sensor depth + truncation, and (R,) bool: which of
+        them end there (their surface lies in one). Rendered within the trained submaps
+        alone (the others are not consulted), a ray that ends elsewhere supervises only the
+        free space it crossed; a ray that misses them all would train nothing."""
         s = self.store.sample(2 * n, slots, self.gen)
         o, d = pixel_rays(s.uv, self.K, kf_poses[s.slot])
-        p = o + s.depth[:, None] * d
-        ok = torch.zeros(len(p), dtype=torch.bool, device=p.device)
-        for lo, hi in boxes:
-            lo_t, hi_t = (torch.as_tensor(v, dtype=p.dtype, device=p.device) for v in (lo, hi))
-            ok |= ((p >= lo_t) & (p <= hi_t)).all(-1)
-        keep = (ok & (s.depth > 0)).nonzero()[:, 0][:n]
-        return RaySample(s.slot[keep], s.uv[keep], s.rgb[keep], s.depth[keep])
+        valid = s.depth > 0
+        ends = _inside_any(boxes, o + s.depth[:, None] * d) & valid
+        r = self.renderer
+        meets = segments_hit(boxes, o, d, r.near, s.depth + r.truncation) & valid
+        keep = (ends | meets).nonzero()[:, 0][:n]
+        return RaySample(s.slot[keep], s.uv[keep], s.rgb[keep], s.depth[keep]), ends[keep]
 
     def observed_submaps(self, frame: Frame, pose: np.ndarray) -> list[int]:
         """Submaps whose boxes hold the camera or any of frame's depth points (stride 8)."""
@@ -277,18 +286,21 @@ class Mapper:
         total = iters
         it = 0
         while it < total:
-            o, d, rgb, dep = [], [], [], []
+            o, d, rgb, dep, ends = [], [], [], [], []
             if n_cur:
                 uv_c, rgb_c, dep_c = self._current_rays(frame, n_cur, pixel_weights)
                 o_c, d_c = pixel_rays(uv_c.to(self.device), self.K, pose_cur)
                 o, d, rgb, dep = [o_c], [d_c], [rgb_c.to(self.device)], [dep_c.to(self.device)]
+                ends.append(torch.ones(len(o_c), dtype=torch.bool, device=self.device))
             if n_kf:
                 n_h = int(round(n_kf * hard_frac)) if hard is not None else 0
                 if within is None:
                     s = self.store.sample(n_kf - n_h, slots, self.gen)
                 else:
-                    s = self._rays_through(n_kf - n_h, slots, kf_poses, boxes)
+                    s, e = self._rays_through(n_kf - n_h, slots, kf_poses, boxes)
+                    ends.append(e)
                 if n_h:
+                    ends.append(torch.ones(n_h, dtype=torch.bool, device=self.device))
                     j = torch.randint(0, len(hard), (n_h,), generator=self.gen)
                     h = self.store.pixels(hard[j, 0], hard[j, 1])
                     s = RaySample(
@@ -304,7 +316,8 @@ class Mapper:
                 o.append(o_k), d.append(d_k), rgb.append(s.rgb), dep.append(s.depth)
             o, d, rgb, dep = (torch.cat(a) for a in (o, d, rgb, dep))
             batch = self.renderer.render(query, o, d, dep, perturb=True)
-            loss, last = mapping_loss(batch, rgb, dep, self.weights)
+            surface = torch.cat(ends) if within is not None else None
+            loss, last = mapping_loss(batch, rgb, dep, self.weights, surface)
             if first_loss is None:
                 first_loss = last.total
                 total = adaptive_iters(iters, max_iters, first_loss, self.loss_level)

@@ -11,6 +11,7 @@ from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
 from mcnd.field.bounds import box_from_list
 from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
+from mcnd.mapping.losses import sdf_losses
 from mcnd.mapping.mapper import adaptive_iters
 from mcnd.render.rays import pixel_rays
 from mcnd.types import Frame, Intrinsics
@@ -223,24 +224,40 @@ def test_chain_query_within_consults_only_those_submaps(one_thread):
     assert torch.all(none.sdf == 1) and torch.all(none.rgb == 0)
 
 
-def test_local_keyframe_rays_end_in_the_trained_submaps(one_thread):
-    """A keyframe at x = 1 sees x in [0, 2] at 1 m: half its pixels end in box 0 (x <= 1).
-    The rays drawn for training box 0 all end in it; those drawn plainly do not (so the
-    test can fail); for box 1 (x >= 3) it has none."""
+def test_local_keyframe_rays_meet_the_trained_submaps(one_thread):
+    """A keyframe at x = 0.5 (inside box 0) sees x in [-0.5, 1.5] at 1 m: every ray crosses
+    box 0, three quarters end in it (x <= 1). The rays drawn for training box 0 are flagged `ends`
+    exactly where their surface lies in it (some are not: the test can fail); for box 1
+    (x >= 3), which none of them reaches, none is drawn."""
     pipe = two_box_pipeline()
-    T = down_pose(1.0, 0, 1)
+    T = down_pose(0.5, 0, 1)
     depth = np.full((30, 40), 1.0, np.float32)
     pipe.store.add(4, Frame(4, 4 / 30, np.full((30, 40, 3), 128, np.uint8), depth, T), T)
     slot = pipe.store.slot_of(4)
     poses = pipe.store.poses_tensor()
     b0, b1 = pipe.chain.boxes[0], pipe.chain.boxes[1]
     m = pipe.mapper
-    s = m._rays_through(200, [slot], poses, [(b0.lo, b0.hi)])
-    assert 0 < len(s.slot) <= 200
+    s, ends = m._rays_through(200, [slot], poses, [(b0.lo, b0.hi)])
+    assert len(s.slot) == 200
     o, d = pixel_rays(s.uv, m.K, poses[s.slot])
     p = (o + s.depth[:, None] * d).numpy()
-    assert np.all((p >= b0.lo - 1e-6) & (p <= b0.hi + 1e-6))
-    plain = pipe.store.sample(200, [slot], torch.Generator().manual_seed(0))
-    o, d = pixel_rays(plain.uv, m.K, poses[plain.slot])
-    assert ((o + plain.depth[:, None] * d)[:, 0] > b0.hi[0]).any()
-    assert len(m._rays_through(200, [slot], poses, [(b1.lo, b1.hi)]).slot) == 0
+    inside = np.all((p >= b0.lo) & (p <= b0.hi), 1)
+    assert np.array_equal(ends.numpy(), inside)
+    assert inside.any() and not inside.all()
+    s1, e1 = m._rays_through(200, [slot], poses, [(b1.lo, b1.hi)])
+    assert len(s1.slot) == 0 and len(e1) == 0
+
+
+def test_rays_that_only_pass_supervise_free_space_alone():
+    """sdf_losses / mapping_loss with surface False: the band terms, colour and depth leave
+    the ray out, the free-space term keeps it."""
+    t = torch.linspace(0.1, 1.1, 21)[None].repeat(2, 1)
+    depth = torch.tensor([1.0, 1.0])
+    sdf = torch.full((2, 21), 0.3)
+    both = sdf_losses(sdf, t, depth, 0.1)
+    first = sdf_losses(sdf[:1], t[:1], depth[:1], 0.1)
+    only = sdf_losses(sdf, t, depth, 0.1, torch.tensor([True, False]))
+    assert torch.allclose(only[0], first[0]) and torch.allclose(only[1], first[1])
+    assert torch.allclose(only[2], both[2])
+    none = sdf_losses(sdf, t, depth, 0.1, torch.tensor([False, False]))
+    assert none[0] == 0 and none[1] == 0 and torch.allclose(none[2], both[2])
