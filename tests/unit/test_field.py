@@ -372,3 +372,28 @@ def test_chain_query_weighs_only_the_boxes_near_the_points():
     sdf = torch.where(w.sum(0) > 0, sdf, torch.ones_like(sdf))
     assert torch.equal(got.sdf, sdf) and torch.equal(got.rgb, rgb)
     assert (w.sum(0) == 0).any() and (w[3:] == 0).all() and ((w[:3] > 0).sum(0) > 1).any()
+
+
+def test_segments_hit_is_a_dense_sample_test():
+    """segments_hit against sampling each segment densely: random segments and two boxes,
+    axis-parallel directions (a zero component) included."""
+    from mcnd.field.bounds import segments_hit
+
+    g = torch.Generator().manual_seed(0)
+    boxes = [(np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 1.0])),
+             (np.array([2.0, -1.0, 0.5]), np.array([3.0, 0.0, 1.5]))]  # fmt: skip
+    o = torch.rand(400, 3, generator=g, dtype=torch.float64) * 4 - 1
+    d = torch.randn(400, 3, generator=g, dtype=torch.float64)
+    d[:50, 1:] = 0  # along x only
+    t0, t1 = 0.1, torch.rand(400, generator=g, dtype=torch.float64) * 4
+    got = segments_hit(boxes, o, d, t0, t1)
+    s = torch.linspace(0, 1, 4001, dtype=torch.float64)
+    t = t0 + (t1[:, None] - t0).clamp(min=0) * s  # (R, S)
+    p = o[:, None] + t[..., None] * d[:, None]
+    want = torch.zeros(400, dtype=torch.bool)
+    for lo, hi in boxes:
+        lo_t, hi_t = torch.as_tensor(lo), torch.as_tensor(hi)
+        want |= ((p >= lo_t) & (p <= hi_t)).all(-1).any(-1)
+    want &= t1 >= t0
+    assert want.sum() > 20 and (~want).sum() > 20
+    assert torch.equal(got, want)
