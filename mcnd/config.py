@@ -196,6 +196,11 @@ class TrackingConfig:
     max_loop_edges: int = 200  # directed loop edges kept (two per keyframe pair)
     loop_spacing: int = 5  # no new loop edge within this many keyframes of one at both ends
     global_ba_iters: int = 2  # global BA iterations after the pose graph on loop closure
+    global_ba_max_keyframes: int = 1000  # over more keyframes the pose graph alone (BA is dense)
+    loop_appearance: int = 2  # loop candidates by keyframe descriptor when none covisible (0 off)
+    loop_drift: float = 0.03  # their reach: within this x the path travelled since them (m/m)
+    loop_max_angle_deg: float = 60.0  # and their optical axis within this angle of the new one's
+    loop_min_similarity: float = 0.0  # and their descriptor cosine similarity at least this
     photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points
     photo_depth_px: int = 1  # their depth: median of a (2r+1)^2 window on its side of an edge

@@ -1,11 +1,21 @@
 """Intra-agent loop closure: find historical keyframes covisible again, and
 the global correction (pose graph, then global DBA) when a loop edge
-disagrees with the current estimate."""
+disagrees with the current estimate.
+
+Two candidate searches: `loop_candidates`, keyframes covisible by the current pose
+estimates (mean rigid flow below a limit), which misses a loop whose drift has grown past
+that limit (43 cm at ~2 m depth is ~40 px at 320x240); and `appearance_candidates`,
+keyframes whose global descriptor (mcnd.collab.descriptors, VLAD, 512 bytes) is most
+similar, among those the drift could have put where the current keyframe is: within
+`drift` x the estimated path travelled since them and looking the same way (so a
+repeated texture far along the path is never proposed)."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from mcnd.collab.descriptors import similarity_matrix
 from mcnd.geometry import se3
 from mcnd.tracking import dba
 from mcnd.tracking.covisibility import rigid_flow, suppress_neighbours
@@ -43,6 +53,59 @@ def loop_candidates(
     return suppress_neighbours(cands, radius, limit)
 
 
+def keyframe_path(G: torch.Tensor) -> np.ndarray:
+    """(N,) estimated distance travelled (m) from keyframe 0 to each keyframe of the
+    (N, 4, 4) w2c poses: the cumulative sum of the steps between consecutive centres."""
+    c = camera_centres(G)
+    steps = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def camera_centres(G: torch.Tensor) -> np.ndarray:
+    """(N, 3) camera centres (world) of (N, 4, 4) w2c poses."""
+    g = G.detach().cpu().numpy()
+    return -np.einsum("nji,nj->ni", g[:, :3, :3], g[:, :3, 3])
+
+
+def appearance_candidates(
+    descriptors,
+    G: torch.Tensor,
+    path: np.ndarray,
+    new: int,
+    historical: list[int],
+    drift: float,
+    max_angle_deg: float,
+    min_similarity: float,
+    radius: int,
+    limit: int,
+) -> list[tuple[int, float]]:
+    """(keyframe id, similarity) of historical keyframes most similar to keyframe `new` by
+    descriptor, best first, neighbour-suppressed, among those within reach of the drift:
+    their estimated centre within drift x (path[new] - path[h]) m of new's, their optical
+    axis within max_angle_deg of new's, similarity >= min_similarity. descriptors(ids) ->
+    (len(ids), D) uint8 (collab.descriptors; asked only for `new` and the keyframes within
+    reach, so they can be made on demand); G: (N, 4, 4) w2c; path: (N,) keyframe_path.
+    Vectorised over the historical keyframes."""
+    if not historical:
+        return []
+    h = np.asarray(historical, dtype=np.int64)
+    g = G.detach().cpu().numpy()
+    c = camera_centres(G)
+    reach = drift * (path[new] - path[h])
+    near = np.linalg.norm(c[h] - c[new], axis=1) <= reach
+    axis = g[:, 2, :3]  # the optical axis in world: row 2 of R (w2c)
+    near &= axis[h] @ axis[new] >= np.cos(np.deg2rad(max_angle_deg))
+    h = h[near]
+    if not len(h):
+        return []
+    d = descriptors(np.concatenate([[new], h]))
+    sim = similarity_matrix(d[:1], d[1:])[0]
+    keep = sim >= min_similarity
+    scored = {int(k): float(s) for k, s in zip(h[keep], sim[keep], strict=True)}
+    picked = suppress_neighbours([(-s, k) for k, s in scored.items()], radius, limit)
+    return [(k, scored[k]) for k in picked]
+
+
 def loop_correction(G_new_meas: torch.Tensor, G_new: torch.Tensor) -> tuple[float, float]:
     """(metres, degrees) between a measured and the current (4, 4) pose."""
     D = se3.log(G_new_meas @ se3.inv(G_new))
@@ -54,14 +117,14 @@ def global_solve(
     z: torch.Tensor,
     rays: torch.Tensor,
     cam: dba.Camera,
-    edges: dba.Edges,
+    edges: dba.Edges | None,
     odom_ii: torch.Tensor,
     odom_jj: torch.Tensor,
     loop_ii: torch.Tensor,
     loop_jj: torch.Tensor,
     loop_Z: torch.Tensor,
-    z_prior: torch.Tensor,
-    prior_valid: torch.Tensor,
+    z_prior: torch.Tensor | None,
+    prior_valid: torch.Tensor | None,
     alpha: float,
     ba_iters: int,
     sigma_t: float = 0.01,
@@ -74,7 +137,8 @@ def global_solve(
 
     G: (N, 4, 4) w2c; odometry edges keep the current relative poses of
     (odom_ii, odom_jj); loop edges (loop_ii, loop_jj) carry measured relative
-    poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge. photo: the
+    poses loop_Z (L, 4, 4) = G_j G_i^-1. Keyframe 0 fixes the gauge. edges, z_prior,
+    prior_valid: the BA's (None with ba_iters 0: the pose graph alone). photo: the
     photometric pose term of the BA (give it whenever tracking uses one: flow alone
     under-estimates motion, and a global BA without it pulls the poses back to that bias);
     geo: the depth term, likewise.

@@ -79,7 +79,13 @@ from mcnd.tracking.flow import (
     photometric_image,
     rigid_dense_flow,
 )
-from mcnd.tracking.loop import global_solve, loop_candidates, loop_correction
+from mcnd.tracking.loop import (
+    appearance_candidates,
+    global_solve,
+    keyframe_path,
+    loop_candidates,
+    loop_correction,
+)
 from mcnd.tracking.recovery import (
     Features,
     MotionModel,
@@ -504,6 +510,8 @@ class TrackerStats:
     loop_closures: int = 0
     global_solves: int = 0
     loop_log: list[tuple[int, int, float, float]] = field(default_factory=list)
+    appearance_checks: int = 0  # descriptor candidates checked by ORB + RANSAC
+    appearance_loops: int = 0  # loop edge pairs those checks added
     ok: int = 0
     weak: int = 0
     lost: int = 0
@@ -544,6 +552,7 @@ class TrackerSnapshot:
     stats: TrackerStats
     anchors: set[int]
     kf_frame: list[int]
+    desc: np.ndarray | None = None  # (K, D) uint8 keyframe descriptors (None: an older state)
 
 
 class Tracker:
@@ -569,6 +578,11 @@ class Tracker:
         max_loop_edges: int = 200,
         loop_spacing: int = 1,
         global_ba_iters: int = 2,
+        global_ba_max_keyframes: int = 1000,
+        loop_appearance: int = 2,
+        loop_drift: float = 0.03,
+        loop_max_angle_deg: float = 60.0,
+        loop_min_similarity: float = 0.0,
         loop_min_correction: tuple[float, float] = (0.005, 0.2),
         photo_weight: float = 0.0,
         photo_stride: int = 4,
@@ -632,6 +646,12 @@ class Tracker:
         self.max_loop_edges = max_loop_edges
         self.loop_spacing = loop_spacing
         self.global_ba_iters = global_ba_iters
+        self.global_ba_max_keyframes = global_ba_max_keyframes
+        self.loop_appearance = loop_appearance  # descriptor candidates a keyframe (0: off)
+        self.loop_drift = loop_drift  # their reach: m per m of path travelled since them
+        self.loop_max_angle_deg = loop_max_angle_deg
+        self.loop_min_similarity = loop_min_similarity
+        self._desc = np.zeros((0, 0), np.uint8)  # (capacity, D) keyframe descriptors
         self.loop_min_correction = loop_min_correction
         self.dev = torch.device(device)
         self.dt = torch.float64
@@ -715,6 +735,9 @@ class Tracker:
         if self.loop_closure:
             loop_closed = self._close_loops(kid)
         self._window_ba(kid)
+        if loop_closed:  # the last accepted pose moved with its keyframe
+            ref, rel = self.frames[self._base_frame]
+            self.motion.base = rel @ self.G[ref].cpu().numpy()
         changed = (self.G[: len(before)] - before).abs().amax((1, 2)) > 1e-12
         updated = {int(i): self._c2w(int(i)) for i in changed.nonzero()[:, 0]}
         return self._finish(self.G[kid].cpu().numpy().copy(), kid, updated, loop_closed, frame, q)
@@ -1107,10 +1130,47 @@ class Tracker:
                 for (i, j), e in self.edges.items():
                     if max(i, j) == old:
                         e.pack(self.spill)
+        if photo is None:  # its rgb is not kept: described now (else on first use)
+            self._describe(len(self.kfs) - 1, frame.rgb)
         self._G.append(torch.as_tensor(G, dtype=self.dt, device=self.dev))
         self._z.append(z_s)
         self.stats.keyframes += 1
         return len(self.kfs) - 1
+
+    def _describe(self, kid: int, rgb: np.ndarray) -> None:
+        """Keyframe kid's global descriptor (collab.descriptors, 512 bytes) into the
+        (capacity, D) array, grown by doubling (a row of 128s: not made yet); only with the
+        appearance loop search."""
+        if self.loop_appearance <= 0 or not self.loop_closure:
+            return
+        from mcnd.collab.descriptors import default_model
+
+        self._grow_descriptors(kid + 1)
+        self._desc[kid] = default_model().describe(np.asarray(rgb, dtype=np.uint8))
+
+    def _grow_descriptors(self, n: int) -> None:
+        """Room for n descriptors (new rows: 128s, none yet), by doubling."""
+        from mcnd.collab.descriptors import default_model
+
+        dim = default_model().dim
+        if n <= len(self._desc) and self._desc.shape[1] == dim:
+            return
+        grown = np.full((max(256, 2 * n), dim), 128, np.uint8)
+        if self._desc.shape[1] == dim:
+            grown[: len(self._desc)] = self._desc
+        self._desc = grown
+
+    def _descriptors(self, ids: np.ndarray) -> np.ndarray:
+        """(len(ids), D) descriptors of keyframes ids, made on first use from their rgb (the
+        appearance search asks only for those within the drift's reach: most keyframes of a
+        path that never comes back are never described; one without rgb kept and without a
+        descriptor stays at 128s, similarity 0)."""
+        self._grow_descriptors(len(self.kfs))
+        for i in ids.tolist():
+            photo = self.kfs[i].photo
+            if photo is not None and (self._desc[i] == 128).all():
+                self._describe(i, photo.rgb_image())
+        return self._desc[ids]
 
     def _put_edge(self, i: int, j: int, f: GridFlow, loop: bool = False) -> None:
         t = lambda a: torch.as_tensor(np.asarray(a), device=self.dev)  # its dtype (see _Edge)
@@ -1237,7 +1297,8 @@ class Tracker:
 
     # ------------------------------------------------------------------ loops
     def _close_loops(self, kid: int) -> bool:
-        """Loop edges to covisible historical keyframes; a global solve when one disagrees."""
+        """Loop edges to covisible historical keyframes, else to keyframes found by
+        appearance (`_appearance_loops`); a global solve when one disagrees."""
         if self.stats.loop_edges >= self.max_loop_edges:
             return False
         win = set(self._window_ids(kid))
@@ -1256,7 +1317,7 @@ class Tracker:
             self.loop_radius,
             limit=2,
         )
-        need_global = False
+        need_global = added = False
         for h in self._unspaced(cands, kid):
             f_hk, f_kh = self._pair_edges_probe(h, kid)
             inl = min(float((f_hk.weight > 0.5).mean()), float((f_kh.weight > 0.5).mean()))
@@ -1264,6 +1325,7 @@ class Tracker:
                 continue
             self._put_edge(h, kid, f_hk, loop=True)
             self._put_edge(kid, h, f_kh, loop=True)
+            added = True
             # the new keyframe's pose as the loop edge alone measures it
             G_meas = self._pair_pose(h, kid)
             self.edges[(h, kid)].rel = G_meas @ se3.inv(self.G[h])
@@ -1271,10 +1333,88 @@ class Tracker:
             self.stats.loop_log.append((h, kid, dt_m, dr_deg))
             if dt_m > self.loop_min_correction[0] or dr_deg > self.loop_min_correction[1]:
                 need_global = True
+        if not added and self.loop_appearance > 0:
+            tried = set(cands)
+            need_global |= self._appearance_loops(kid, [h for h in hist if h not in tried])
         if need_global:
             self._global_solve()
             self.stats.loop_closures += 1
         return need_global
+
+    def _appearance_loops(self, kid: int, hist: list[int]) -> bool:
+        """Loop edges to historical keyframes whatever the drift of the current estimate
+        (the covisibility search needs the predicted flow below loop_max_flow_px): the
+        loop_appearance keyframes most similar by descriptor within the drift's reach
+        (loop.appearance_candidates), each checked by ORB matches with depth and a RANSAC
+        rigid fit (reloc_min_inliers), which measures the relative pose; the flow is then
+        made from that pose and must pass loop_min_inliers like any loop edge; the pose
+        the edge alone gives must agree in depth (ok_agreement) and move the keyframe by
+        at most the drift's reach. True when an accepted edge asks for a global solve."""
+        path = keyframe_path(self.G)
+        found = appearance_candidates(
+            self._descriptors,
+            self.G,
+            path,
+            kid,
+            hist,
+            self.loop_drift,
+            self.loop_max_angle_deg,
+            self.loop_min_similarity,
+            self.loop_radius,
+            self.loop_appearance,
+        )
+        found = [(h, sim) for h, sim in found if h in self._unspaced([h], kid)]
+        if not found:
+            return False
+        K = self.intr.K
+        kf = self.kfs[kid]
+        cur = orb_features(self._image(kf).full, kf.depth(), K, orb=self._orb)
+        need_global = False
+        for h, _sim in found:
+            self.stats.appearance_checks += 1
+            old = self.kfs[h]
+            img_h = self._image(old)
+            m = match_rigid(cur, orb_features(img_h.full, old.depth(), K, orb=self._orb))
+            if m is None or m.inliers < self.reloc_min_inliers:
+                continue
+            reach = self.loop_drift * float(path[kid] - path[h])
+            G0 = torch.as_tensor(np.linalg.inv(m.T), dtype=self.dt, device=self.dev) @ self.G[h]
+            if loop_correction(G0, self.G[kid])[0] > reach:
+                continue
+            f_hk, f_kh = self._flow(
+                img_h,
+                self._image(kf),
+                old.depth(),
+                kf.depth(),
+                self.G[h].cpu().numpy().copy(),
+                G0.cpu().numpy(),
+            )
+            inl = min(float((f_hk.weight > 0.5).mean()), float((f_kh.weight > 0.5).mean()))
+            if inl < self.loop_min_inliers:
+                continue
+            self._put_edge(h, kid, f_hk, loop=True)
+            self._put_edge(kid, h, f_kh, loop=True)
+            G_meas = self._pair_pose(h, kid, G0)
+            G_kh = (G_meas @ se3.inv(self.G[h])).cpu().numpy()
+            a = depth_agreement(old.depth(), kf.depth(), self.K_small, G_kh)
+            agree = a.agree if a.n * a.overlap * a.observed >= 50 else 0.0
+            dt_m, dr_deg = loop_correction(G_meas, self.G[kid])
+            if agree < self.ok_agreement or dt_m > reach:
+                self._drop_edges(h, kid)
+                continue
+            self.edges[(h, kid)].rel = G_meas @ se3.inv(self.G[h])
+            self.stats.loop_log.append((h, kid, dt_m, dr_deg))
+            self.stats.appearance_loops += 1
+            if dt_m > self.loop_min_correction[0] or dr_deg > self.loop_min_correction[1]:
+                need_global = True
+        return need_global
+
+    def _drop_edges(self, i: int, j: int) -> None:
+        """Remove the edge pair (i, j), (j, i)."""
+        for key in ((i, j), (j, i)):
+            e = self.edges.pop(key, None)
+            self.stats.loop_edges -= int(e is not None and e.loop)
+        self.stats.edges = len(self.edges)
 
     def _unspaced(self, cands: list[int], kid: int) -> list[int]:
         """Candidates with no loop edge yet near both (candidate, kid): a revisit keeps one
@@ -1298,16 +1438,18 @@ class Tracker:
             self.G[j].cpu().numpy().copy(),
         )
 
-    def _pair_pose(self, h: int, k: int) -> torch.Tensor:
-        """w2c pose of keyframe k from the (h, k) edges alone, h fixed."""
+    def _pair_pose(self, h: int, k: int, G_k: torch.Tensor | None = None) -> torch.Tensor:
+        """w2c pose of keyframe k from the (h, k) edges alone, h fixed, starting from G_k
+        (default: k's current pose)."""
         keys = [(h, k), (k, h)]
         edges = self._stack_edges(keys, {h: 0, k: 1})
         idx = torch.tensor([h, k], device=self.dev)
         pv = torch.stack([self.kfs[h].prior(self.dev)[1], self.kfs[k].prior(self.dev)[1]])
         edges.weight = edges.weight * pv[edges.ii]
         fixed = torch.tensor([True, False], device=self.dev)
+        G0 = self.G[idx] if G_k is None else torch.stack([self.G[h], G_k])
         G, _, _ = dba.bundle_adjust(
-            self.G[idx],
+            G0,
             self.z[idx],
             self.rays,
             self.cam,
@@ -1323,21 +1465,26 @@ class Tracker:
         return G[1]
 
     def _global_solve(self) -> None:
-        """Pose graph (loop edges measured, others at their current relative pose), then global BA."""
+        """Pose graph (loop edges measured, others at their current relative pose), then global
+        BA up to global_ba_max_keyframes keyframes (its reduced system is dense: (6N)^2 float64,
+        held a few times, 0.3 GB a copy at N = 1000 and a Cholesky of seconds; 8 GB and minutes
+        at the 2418 keyframes of a 6000-frame loop); over more, the pose graph alone (sparse),
+        and the window BAs refine around the loop."""
         odom = [k for k, e in self.edges.items() if not e.loop and k[0] < k[1]]
         loops = [k for k, e in self.edges.items() if e.loop and k[0] < k[1]]
         Z = torch.stack([self.edges[k].rel for k in loops])
         t = lambda ks, n: torch.tensor([k[n] for k in ks], dtype=torch.long, device=self.dev)
         N = len(self.kfs)
-        allkeys = list(self.edges)
-        edges = self._stack_edges(allkeys, {i: i for i in range(N)})
-        zp, pv = self._priors(range(N))
-        photo = geo = None
-        if self.photo_weight > 0 and self.global_ba_iters > 0:
+        ba_iters = self.global_ba_iters if N <= self.global_ba_max_keyframes else 0
+        edges = zp = pv = photo = geo = None
+        if ba_iters > 0:
+            edges = self._stack_edges(list(self.edges), {i: i for i in range(N)})
+            zp, pv = self._priors(range(N))
+        if self.photo_weight > 0 and ba_iters > 0:
             photo = self._photo_term(
                 [kf.photo for kf in self.kfs], edges.ii, edges.jj, list(range(N))
             )
-        if self.global_ba_iters > 0:  # without it the global BA pulls back to flow's bias
+        if ba_iters > 0:  # without it the global BA pulls back to flow's bias
             kfs = [kf.photo for kf in self.kfs]
             geo = self._geo_term(kfs, edges.ii, edges.jj, keep=False, ids=list(range(N)))
         self.G, self.z = global_solve(
@@ -1354,7 +1501,7 @@ class Tracker:
             zp,
             pv,
             self.alpha,
-            self.global_ba_iters,
+            ba_iters,
             huber_px=self.huber_px,
             photo=photo,
             geo=geo,
@@ -1380,6 +1527,7 @@ class Tracker:
             stats=self.stats,
             anchors=set(self._anchors),
             kf_frame=list(self._kf_frame),
+            desc=self._desc[: len(self.kfs)] if len(self._desc) >= len(self.kfs) else None,
         )
 
     def restore(self, s: TrackerSnapshot) -> None:
@@ -1392,6 +1540,8 @@ class Tracker:
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
+        desc = getattr(s, "desc", None)  # an older state has none: made again on use
+        self._desc = np.array(desc, np.uint8) if desc is not None else np.zeros((0, 0), np.uint8)
         self._rebuilt.clear()
         for kf in self.kfs[: -self.window] if self.spill is not None else ():
             kf.pack(self.spill)  # the state holds them in memory: back to the spill file
@@ -1452,6 +1602,11 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         max_loop_edges=cfg.max_loop_edges,
         loop_spacing=cfg.loop_spacing,
         global_ba_iters=cfg.global_ba_iters,
+        global_ba_max_keyframes=cfg.global_ba_max_keyframes,
+        loop_appearance=cfg.loop_appearance,
+        loop_drift=cfg.loop_drift,
+        loop_max_angle_deg=cfg.loop_max_angle_deg,
+        loop_min_similarity=cfg.loop_min_similarity,
         photo_weight=cfg.photo_weight,
         photo_stride=cfg.photo_stride,
         init=cfg.init,
