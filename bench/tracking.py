@@ -15,6 +15,8 @@ against the previous one, chained.
 
     .venv/bin/python bench/tracking.py [--frames 600] [--threads 2] [--work /tmp/mcnd_bench_tracking]
     .venv/bin/python bench/tracking.py --data SEQ   # any loader layout with GT poses
+    .venv/bin/python bench/tracking.py --data SEQ --frames 6000 --mcnd-only --threads 1
+        # the tracker with loop closure alone (no ablation, no Open3D): a long loop's row
     .venv/bin/python bench/tracking.py --sweep --threads 1   # speed x noise x texture x layout
 
 The sweep's rows report, beside ATE and fps, the frames the tracker flagged weak or
@@ -51,6 +53,7 @@ class Row:
     recovered: int = 0  # lost stretches that ended in an accepted frame
     longest_lost: int = 0
     max_step_cm: float = 0.0  # largest estimated camera step between two frames
+    last_cm: float = 0.0  # the last frame's position error, origin aligned (a loop's end)
 
     @property
     def fps(self) -> float:
@@ -65,6 +68,13 @@ def _ate(poses: np.ndarray, frames) -> tuple[float, float, float]:
     r = ate(Trajectory(poses), Trajectory(gt))
     o = ate(Trajectory(poses), Trajectory(gt), align="origin")
     return r.rmse_cm, r.max_cm, o.rmse_cm
+
+
+def _last_cm(poses: np.ndarray, frames) -> float:
+    """Position error (cm) of the last frame with the first estimate put on the first GT pose:
+    after one loop, how far from its start the tracker thinks it is back."""
+    A = frames[0].pose @ np.linalg.inv(poses[0])
+    return float(np.linalg.norm((A @ poses[-1])[:3, 3] - frames[-1].pose[:3, 3]) * 100)
 
 
 def _max_step_cm(poses: np.ndarray) -> float:
@@ -129,6 +139,7 @@ def run_mcnd(
         s.recoveries,
         s.longest_lost,
         _max_step_cm(traj),
+        _last_cm(traj, frames),
     )
 
 
@@ -150,6 +161,7 @@ def run_open3d(name: str, frames, intrinsics) -> Row:
         1000 * wall / n,
         1000 * cpu / n,
         max_step_cm=_max_step_cm(poses),
+        last_cm=_last_cm(poses, frames),
     )
 
 
@@ -187,6 +199,7 @@ def bench(
     skip_ablation: bool = False,
     photo_ablation: bool = False,
     base=None,
+    mcnd_only: bool = False,
 ) -> list[Row]:
     from mcnd.data import open_sequence
 
@@ -197,6 +210,8 @@ def bench(
     label = f"{name} ({seq.layout}, {len(fs)} fr, {seq.intrinsics.width}x{seq.intrinsics.height})"
     rows = [run_mcnd(label, fs, seq.intrinsics, True, base=base)]
     print(fmt_row(rows[-1]), flush=True)
+    if mcnd_only:
+        return rows
     if not skip_ablation:
         rows.append(run_mcnd(label, fs, seq.intrinsics, False, base=base))
         print(fmt_row(rows[-1]), flush=True)
@@ -211,7 +226,7 @@ def bench(
 
 HEADER = (
     "| sequence | method | ATE RMSE cm | ATE max cm | ATE origin cm | ms/frame | fps "
-    "| CPU ms/frame | KFs | loops | weak | lost | recovered | max step cm |"
+    "| CPU ms/frame | KFs | loops | weak | lost | recovered | max step cm | last cm |"
 )
 
 
@@ -223,7 +238,7 @@ def fmt_row(r: Row) -> str:
         f"{r.ms_per_frame:.1f} | {r.fps:.1f} | {r.cpu_ms_per_frame:.1f} | "
         f"{r.keyframes or '-'} | {r.loop_closures if mine else '-'} | "
         f"{r.weak if mine else '-'} | {r.lost if mine else '-'} | "
-        f"{r.recovered if mine else '-'} | {r.max_step_cm:.1f} |"
+        f"{r.recovered if mine else '-'} | {r.max_step_cm:.1f} | {r.last_cm:.1f} |"
     )
 
 
@@ -286,6 +301,9 @@ def main() -> None:
     ap.add_argument("--no-loop", action="store_true", help="skip the once-around-the-room sequence")
     ap.add_argument("--json", type=Path, help="also write the rows as JSON here")
     ap.add_argument(
+        "--mcnd-only", action="store_true", help="--data: only mcnd with loop closure (one row)"
+    )
+    ap.add_argument(
         "--set",
         dest="sets",
         action="append",
@@ -316,12 +334,12 @@ def main() -> None:
     cv2.setNumThreads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
     print(HEADER)
-    print("|" + "---|" * 10)
+    print("|" + "---|" * (HEADER.count("|") - 1))
     rows: list[Row] = []
     if args.sweep:
         rows += sweep(args, base)
     elif args.data is not None:
-        rows += bench(args.data.name, args.data, args.frames, base=base)
+        rows += bench(args.data.name, args.data, args.frames, base=base, mcnd_only=args.mcnd_only)
     else:
         rows += bench(
             "(a) synth room kinect",
