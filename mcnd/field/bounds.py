@@ -107,7 +107,7 @@ def depths_inside(boxes: list[Box], x: torch.Tensor) -> torch.Tensor:
 
 
 def segments_hit(
-    boxes: list[tuple[np.ndarray, np.ndarray]],
+    boxes: list[Box],
     o: torch.Tensor,
     d: torch.Tensor,
     t0: torch.Tensor | float,
@@ -115,17 +115,17 @@ def segments_hit(
 ) -> torch.Tensor:
     """Which ray segments meet any of the boxes (slab test).
 
-    boxes: (lo (3,), hi (3,)) pairs; o, d: (R, 3) origins and directions; t0, t1: (R,) or
-    scalars: the segment o + t d for t in [t0, t1]. Returns (R,) bool."""
+    o, d: (R, 3) origins and directions; t0, t1: (R,) or scalars: the segment o + t d for
+    t in [t0, t1]. Returns (R,) bool."""
     R = o.shape[0]
     t0 = torch.as_tensor(t0, dtype=o.dtype, device=o.device).expand(R)
     t1 = torch.as_tensor(t1, dtype=o.dtype, device=o.device).expand(R)
     tiny = torch.full_like(d, 1e-12)
     inv = 1.0 / torch.where(d.abs() < 1e-12, torch.where(d < 0, -tiny, tiny), d)
     hit = torch.zeros(R, dtype=torch.bool, device=o.device)
-    for lo, hi in boxes:
-        lo_t = torch.as_tensor(lo, dtype=o.dtype, device=o.device)
-        hi_t = torch.as_tensor(hi, dtype=o.dtype, device=o.device)
+    for b in boxes:
+        lo_t = torch.as_tensor(b.lo, dtype=o.dtype, device=o.device)
+        hi_t = torch.as_tensor(b.hi, dtype=o.dtype, device=o.device)
         ta, tb = (lo_t - o) * inv, (hi_t - o) * inv
         enter = torch.maximum(torch.minimum(ta, tb).max(-1).values, t0)
         leave = torch.minimum(torch.maximum(ta, tb).min(-1).values, t1)

@@ -14,8 +14,8 @@ consulted either: rays are rendered through the trained submaps alone, and a key
 ray that ends in another submap supervises only the free space it crossed in them (no
 colour, depth or band terms: the surface is not theirs); rays that miss them are not
 drawn. The cost of an iteration then follows the submaps the camera sees, not the ones
-its rays cross (a camera coming back along a mapped corridor looks through several). With `optimize_poses`,
-every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
+its rays cross (a camera coming back along a mapped corridor looks through several).
+With `optimize_poses`, every keyframe but the first gets an se(3) twist xi (pose <- exp(xi) pose)
 optimised jointly: the mapping-side bundle adjustment.
 """
 
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from mcnd.field.bounds import backproject, segments_hit
+from mcnd.field.bounds import Box, backproject, depths_inside, segments_hit
 from mcnd.field.hybrid import SubmapChain
 from mcnd.geometry import se3
 from mcnd.mapping.adam import Adam
@@ -48,15 +48,6 @@ class MapResult:
     seconds: float
     cpu_seconds: float
     pose_updates: dict[int, np.ndarray] = field(default_factory=dict)
-
-
-def _inside_any(boxes: list, p: torch.Tensor) -> torch.Tensor:
-    """(N, 3) points -> (N,) bool: inside any of the (lo, hi) boxes."""
-    ok = torch.zeros(len(p), dtype=torch.bool, device=p.device)
-    for lo, hi in boxes:
-        lo_t, hi_t = (torch.as_tensor(v, dtype=p.dtype, device=p.device) for v in (lo, hi))
-        ok |= ((p >= lo_t) & (p <= hi_t)).all(-1)
-    return ok
 
 
 def adaptive_iters(
@@ -164,7 +155,7 @@ class Mapper:
         return torch.stack([u, v], -1), rgb, dep
 
     def _rays_through(
-        self, n: int, slots: list[int], kf_poses: torch.Tensor, boxes: list
+        self, n: int, slots: list[int], kf_poses: torch.Tensor, boxes: list[Box]
     ) -> tuple[RaySample, torch.Tensor]:
         """Up to n keyframe rays from `slots` (drawn from 2n) that reach one of `boxes` (the
         trained submaps') before their sensor depth + truncation, and (R,) bool: which of
@@ -174,7 +165,7 @@ class Mapper:
         s = self.store.sample(2 * n, slots, self.gen)
         o, d = pixel_rays(s.uv, self.K, kf_poses[s.slot])
         valid = s.depth > 0
-        ends = _inside_any(boxes, o + s.depth[:, None] * d) & valid
+        ends = (depths_inside(boxes, o + s.depth[:, None] * d) >= 0).any(0) & valid
         r = self.renderer
         meets = segments_hit(boxes, o, d, r.near, s.depth + r.truncation) & valid
         keep = (ends | meets).nonzero()[:, 0][:n]
@@ -258,6 +249,7 @@ class Mapper:
             slots = self.store.slots_seeing(boxes)
         stepped = list(range(len(self.chain))) if train is None else train
         within = train if self.local_rays else None  # the only submaps consulted
+        trained = [self.chain.boxes[k] for k in within] if within is not None else []
         opts = {k: self._optimizer(k) for k in stepped}
         beta_opt = self._beta_optimizer()
         n_rays = self.rays if rays is None else int(rays)
@@ -297,7 +289,7 @@ class Mapper:
                 if within is None:
                     s = self.store.sample(n_kf - n_h, slots, self.gen)
                 else:
-                    s, e = self._rays_through(n_kf - n_h, slots, kf_poses, boxes)
+                    s, e = self._rays_through(n_kf - n_h, slots, kf_poses, trained)
                     ends.append(e)
                 if n_h:
                     ends.append(torch.ones(n_h, dtype=torch.bool, device=self.device))

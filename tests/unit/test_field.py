@@ -380,8 +380,8 @@ def test_segments_hit_is_a_dense_sample_test():
     from mcnd.field.bounds import segments_hit
 
     g = torch.Generator().manual_seed(0)
-    boxes = [(np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 1.0])),
-             (np.array([2.0, -1.0, 0.5]), np.array([3.0, 0.0, 1.5]))]  # fmt: skip
+    boxes = [box_from_list([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]),
+             box_from_list([2.0, -1.0, 0.5, 3.0, 0.0, 1.5])]  # fmt: skip
     o = torch.rand(400, 3, generator=g, dtype=torch.float64) * 4 - 1
     d = torch.randn(400, 3, generator=g, dtype=torch.float64)
     d[:50, 1:] = 0  # along x only
@@ -391,8 +391,8 @@ def test_segments_hit_is_a_dense_sample_test():
     t = t0 + (t1[:, None] - t0).clamp(min=0) * s  # (R, S)
     p = o[:, None] + t[..., None] * d[:, None]
     want = torch.zeros(400, dtype=torch.bool)
-    for lo, hi in boxes:
-        lo_t, hi_t = torch.as_tensor(lo), torch.as_tensor(hi)
+    for b in boxes:
+        lo_t, hi_t = torch.as_tensor(b.lo), torch.as_tensor(b.hi)
         want |= ((p >= lo_t) & (p <= hi_t)).all(-1).any(-1)
     want &= t1 >= t0
     assert want.sum() > 20 and (~want).sum() > 20

@@ -237,14 +237,14 @@ def test_local_keyframe_rays_meet_the_trained_submaps(one_thread):
     poses = pipe.store.poses_tensor()
     b0, b1 = pipe.chain.boxes[0], pipe.chain.boxes[1]
     m = pipe.mapper
-    s, ends = m._rays_through(200, [slot], poses, [(b0.lo, b0.hi)])
+    s, ends = m._rays_through(200, [slot], poses, [b0])
     assert len(s.slot) == 200
     o, d = pixel_rays(s.uv, m.K, poses[s.slot])
     p = (o + s.depth[:, None] * d).numpy()
     inside = np.all((p >= b0.lo) & (p <= b0.hi), 1)
     assert np.array_equal(ends.numpy(), inside)
     assert inside.any() and not inside.all()
-    s1, e1 = m._rays_through(200, [slot], poses, [(b1.lo, b1.hi)])
+    s1, e1 = m._rays_through(200, [slot], poses, [b1])
     assert len(s1.slot) == 0 and len(e1) == 0
 
 
