@@ -20,7 +20,10 @@ WORK/soak_N.samples.jsonl as it is taken: a cut run keeps its curve). At the end
 - per link (links.json): the most bytes sent in any 5 s window (sliding, the link's
   exact max_5s_bytes, kept as it sends) against the budget's bound rate x 5 s + burst, and
   the fixed 5 s windows over rate x 5 s (a bucket may spend its burst in one);
-- starved: an agent whose fps is under half the fastest one's (issue #12's 2x rule).
+- starved: an agent whose fps is under half the fastest one's (issue #12's 2x rule);
+- with --memory-every: memory.jsonl's attributes that grew most, and the growth after
+  warm-up by part (`growth_parts`: file-backed code pages, glibc's heap in use, CPython's
+  arenas and their unused pools, the anonymous rest), per 100 frames and per keyframe.
 """
 
 from __future__ import annotations
@@ -255,6 +258,38 @@ def report(doc: dict, warmup: int) -> None:
         )
 
 
+def growth_parts(samples: list[dict], warmup: int) -> dict:
+    """What the RSS growth after warm-up is made of, from memory.jsonl's running samples (gc
+    + heap trim before each): between the first at frame >= warmup and the last, per part
+    (MB / 100 frames, kB / keyframe): the trimmed RSS; file-backed pages (code and libraries
+    used for the first time: clean, shared by the daemons, not memory in use); anonymous;
+    of it glibc's heap in use (less the keyframe store's reserved rows not written yet),
+    CPython's arenas (live objects, free blocks, unused pools), and the anonymous rest
+    (heap pages freed but not given back, thread stacks, other mappings). {} with fewer
+    than two such samples or a sample without these fields."""
+    run = [x for x in samples if not x.get("final") and x["frame"] >= warmup]
+    need = ("rss_trimmed_mb", "rss_anon_mb", "rss_file_mb", "malloc_used_mb", "keyframes")
+    if len(run) < 2 or any(k not in x for x in (run[0], run[-1]) for k in need):
+        return {}
+
+    def parts(x: dict) -> dict:
+        heap = x["malloc_used_mb"] - x.get("store_unwritten_mb", 0.0)
+        arena = x.get("pymalloc_arena_mb", 0.0)
+        return {"trimmed": x["rss_trimmed_mb"], "file": x["rss_file_mb"],
+                "anon": x["rss_anon_mb"], "heap_in_use": heap, "arenas": arena,
+                "arena_live": x.get("pymalloc_used_mb", 0.0),
+                "arena_unused_pools": x.get("pymalloc_empty_pool_mb", 0.0),
+                "anon_rest": x["rss_anon_mb"] - heap - arena}  # fmt: skip
+
+    a, b = run[0], run[-1]
+    frames = b["frame"] - a["frame"]
+    kfs = b["keyframes"] - a["keyframes"]
+    pa, pb = parts(a), parts(b)
+    return {"frames": (a["frame"], b["frame"]), "keyframes": kfs,
+            "parts": {k: (100 * (pb[k] - pa[k]) / max(frames, 1),
+                          1e3 * (pb[k] - pa[k]) / max(kfs, 1)) for k in pa}}  # fmt: skip
+
+
 def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
     """Per agent, the attributes whose held bytes grew most (memory.jsonl, --memory-every):
     MB per 100 frames between the first sample at frame >= warmup and the last one."""
@@ -281,6 +316,11 @@ def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
             print(f"      {'frame':>5} " + " ".join(f"{c.replace('_mb', ''):>14}" for c in have))
             for x in samples:
                 print(f"      {x['frame']:>5} " + " ".join(f"{x.get(c, 0):>14}" for c in have))
+        parts = growth_parts(samples, warmup)
+        if parts:
+            print(f"      growth by part, frames {parts['frames'][0]} -> {parts['frames'][1]}"
+                  f" ({parts['keyframes']} keyframes), MB / 100 frames (kB / keyframe): "
+                  + ", ".join(f"{k} {v[0]:+.2f} ({v[1]:+.1f})" for k, v in parts["parts"].items()))  # fmt: skip
         for name, mb, now in rows[:top]:
             print(f"      {name:52s} {mb:+7.3f} {now / 1e6:8.2f}")
         run = [x for x in samples if not x.get("final") and x["frame"] >= warmup]

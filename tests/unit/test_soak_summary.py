@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.soak import rss_summary
+from bench.soak import growth_parts, rss_summary
 
 
 def test_rss_minus_data_is_flat_when_the_growth_is_the_data():
@@ -26,3 +26,25 @@ def test_rss_minus_data_is_flat_when_the_growth_is_the_data():
     old = [x[:7] for x in s]
     r = rss_summary(old, warmup=100, n_frames=600)
     assert "trimmed_bins_slope" in r and "data_bins_slope" not in r and "data_kinds" not in r
+
+
+def test_growth_parts_split_the_rss_after_warm_up():
+    def sample(frame, kf, arena, file, final=False):
+        heap = 100.0 + 0.01 * kf  # 10 kB a keyframe in use in glibc's heap
+        return {"frame": frame, "final": final, "keyframes": kf, "rss_file_mb": file,
+                "rss_anon_mb": heap - 5.0 + arena + 7.0, "malloc_used_mb": heap,
+                "store_unwritten_mb": 5.0, "pymalloc_arena_mb": arena,
+                "pymalloc_used_mb": arena - 1.0, "pymalloc_empty_pool_mb": 0.5,
+                "rss_trimmed_mb": heap - 5.0 + arena + 7.0 + file}  # fmt: skip
+
+    s = [sample(100, 40, 70.0, 140.0), sample(300, 140, 71.0, 143.0),  # warm-up: not counted
+         sample(600, 240, 72.0, 143.0), sample(1100, 440, 72.0, 143.0),
+         sample(1100, 440, 90.0, 150.0, final=True)]  # fmt: skip
+    r = growth_parts(s, warmup=300)
+    assert r["frames"] == (300, 1100) and r["keyframes"] == 300
+    p = r["parts"]
+    assert p["heap_in_use"][1] == pytest.approx(10.0)  # kB / keyframe
+    assert p["arenas"][0] == pytest.approx(100 * 1.0 / 800)  # MB / 100 frames
+    assert p["file"][0] == pytest.approx(0.0) and p["anon_rest"][0] == pytest.approx(0.0)
+    assert p["trimmed"][0] == pytest.approx(p["anon"][0] + p["file"][0])
+    assert growth_parts(s[:1], warmup=0) == {}
