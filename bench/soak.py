@@ -50,9 +50,10 @@ def sample_daemons(
     proc: subprocess.Popen, out: Path, n: int, every_s: float, log: Path | None = None
 ) -> dict:
     """Until proc ends: {agent: [(t_s, frame, state, rss_mb, cpu_s, keyframes,
-    rss_trimmed_mb, data_mb, malloc_used_mb, data_by_kind_mb), ...]} (from rss_trimmed_mb
-    on: status.json's, taken at the daemon's last heap trim: the RSS then, the data in use
-    by design (mcnd.agent.memprobe.data_bytes), glibc's heap in use); log:
+    rss_trimmed_mb, data_mb, malloc_used_mb, data_by_kind_mb, rss_anon_trimmed_mb), ...]}
+    (from rss_trimmed_mb on: status.json's, taken at the daemon's last heap trim: the RSS
+    then, the data in use by design (mcnd.agent.memprobe.data_bytes), glibc's heap in use,
+    the anonymous RSS: without the code pages a run touches first); log:
     each sample also appended there as a JSON line [agent, ...] (kept if the run is cut)."""
     from mcnd.agent.launch import read_status
 
@@ -70,7 +71,7 @@ def sample_daemons(
             t = time.monotonic() - t0
             x = (t, st.get("frame", 0), st.get("state"), rss, cpu, st.get("keyframes"),
                  st.get("rss_trimmed_mb"), st.get("data_mb"), st.get("malloc_used_mb"),
-                 st.get("data_by_kind_mb"))  # fmt: skip
+                 st.get("data_by_kind_mb"), st.get("rss_anon_trimmed_mb"))  # fmt: skip
             samples[k].append(x)
             if log is not None:
                 with open(log, "a") as f:
@@ -128,7 +129,8 @@ def rss_summary(s: list, warmup: int, n_frames: int) -> dict:
         return lambda x: None if col(x, a) is None or col(x, b) is None else x[a] - x[b]
 
     cols = (("bins", 3), ("trimmed_bins", 6), ("data_bins", 7), ("trimmed_minus_data_bins",
-            minus(6, 7)), ("malloc_used_bins", 8), ("trimmed_minus_malloc_bins", minus(6, 8)))  # fmt: skip
+            minus(6, 7)), ("malloc_used_bins", 8), ("trimmed_minus_malloc_bins", minus(6, 8)),
+            ("anon_bins", 10), ("anon_minus_data_bins", minus(10, 7)))  # fmt: skip
     for name, i in cols:  # medians of 100-frame bins, their slope
         bins = {}
         for lo in range(0, n_frames, 100):
@@ -226,11 +228,13 @@ def report(doc: dict, warmup: int) -> None:
           " daemon's RSS after its last heap trim, in status.json), slope of the medians after"
           " warm-up, MB / 100 frames:")  # fmt: skip
     print("  (data: what the map holds by design at that trim, memprobe.data_bytes; malloc_used:"
-          " glibc's heap in use; trimmed_minus_*: the RSS those do not explain)")  # fmt: skip
+          " glibc's heap in use; trimmed_minus_*: the RSS those do not explain; anon: the"
+          " trimmed RSS less file-backed pages, code and libraries first used as a run goes)")  # fmt: skip
     for r in rows:
         s = rss[r["agent"]]
         for name in ("bins", "trimmed_bins", "data_bins", "trimmed_minus_data_bins",
-                     "malloc_used_bins", "trimmed_minus_malloc_bins"):  # fmt: skip
+                     "malloc_used_bins", "trimmed_minus_malloc_bins", "anon_bins",
+                     "anon_minus_data_bins"):  # fmt: skip
             if s.get(name):
                 meds = " ".join(f"{lo}:{m:.0f}" for lo, m in s[name].items())
                 print(f"  {r['agent']:>5} {name:>25} {f(s.get(name + '_slope'), '6.2f')}  {meds}")

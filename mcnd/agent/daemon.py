@@ -1419,7 +1419,8 @@ class Daemon:
     def data_at_trim(self) -> dict:
         """status.json's data in use at the SLAM loop's last heap trim (its own thread,
         between two frames): data_mb (memprobe.data_bytes' total of the pipeline),
-        data_by_kind_mb, malloc_used_mb (glibc's heap in use); {} before the first."""
+        data_by_kind_mb, malloc_used_mb (glibc's heap in use), rss_anon_trimmed_mb (the
+        anonymous RSS then: without code pages); {} before the first."""
         p = self.pipeline
         if getattr(p, "last_trim", None) is None or not getattr(p, "last_trim_data", None):
             return {}
@@ -1428,6 +1429,7 @@ class Daemon:
             "data_mb": round(sum(d["data"].values()) / 1e6, 2),
             "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},
             "malloc_used_mb": round(d["malloc_used"] / 1e6, 1),
+            **({"rss_anon_trimmed_mb": round(d["rss_anon"], 1)} if "rss_anon" in d else {}),
         }
 
     def _memory_sample(self, final: bool = False, stage: str = "") -> None:

@@ -232,14 +232,16 @@ def trim_heap() -> bool:
     return True
 
 
-def rss_mb(pid: int | None = None) -> float:
+def rss_mb(pid: int | None = None, field: str = "VmRSS") -> float:
     """Resident set size (MB) of a process (default: this one), from /proc/PID/status;
-    OSError once it is gone (ProcessLookupError: exited, its status holds no VmRSS)."""
+    field: VmRSS (all of it), RssAnon (its private memory: heaps, arenas, stacks) or
+    RssFile (file-backed pages: code and libraries). OSError once it is gone
+    (ProcessLookupError: exited, its status holds no such line)."""
     with open(f"/proc/{pid or 'self'}/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
-    raise ProcessLookupError(f"/proc/{pid or 'self'}/status has no VmRSS: exited")
+    raise ProcessLookupError(f"/proc/{pid or 'self'}/status has no {field}: exited")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -327,7 +329,8 @@ class Pipeline:
         self.steps = StepLog()  # running aggregates, a StepResult a frame is not held
         # (monotonic s, RSS MB) just after this loop's last heap trim (heap_trim_every)
         self.last_trim: tuple[float, float] | None = None
-        # at that trim: {"data": {kind: bytes} (memprobe.data_bytes), "malloc_used": bytes}
+        # at that trim: {"data": {kind: bytes} (memprobe.data_bytes), "malloc_used": bytes,
+        # "rss_anon": MB}
         self.last_trim_data: dict | None = None
 
     @classmethod
@@ -414,14 +417,16 @@ class Pipeline:
     def data_in_use(self) -> dict | None:
         """What the loop holds by design ({kind: bytes}, mcnd.agent.memprobe.data_bytes) and
         glibc's heap in use (bytes), less the keyframe store's reserved rows not written
-        yet (allocated, so counted by glibc, but not resident); None if the estimate fails
-        (it is a report)."""
+        yet (allocated, so counted by glibc, but not resident), and the anonymous RSS (MB:
+        the RSS less code and library pages, which grow as code paths are first used);
+        None if the estimate fails (it is a report)."""
         from mcnd.agent.memprobe import data_bytes, malloc_mb
 
         try:
             data = data_bytes(self)  # this loop's own objects (not the daemon's threads')
             unwritten = self.store.reserved_bytes() - self.store.nbytes() + 128 * len(self.store)
-            return {"data": data, "malloc_used": int(malloc_mb()[0] * 1e6) - unwritten}
+            used = int(malloc_mb()[0] * 1e6) - unwritten
+            return {"data": data, "malloc_used": used, "rss_anon": rss_mb(field="RssAnon")}
         except Exception:  # a report must not stop the loop
             log.debug("data_in_use failed", exc_info=True)
             return None

@@ -56,3 +56,6 @@ def test_rss_trimmed_is_the_latest_trim_and_slam_steps_trim_themselves(tmp_path)
     u = d._usage()
     assert u["rss_trimmed_mb"] == 1.0 and u["data_mb"] == 2.5 and u["malloc_used_mb"] == 90.0
     assert u["data_by_kind_mb"] == {"keyframes": 2.0, "map": 0.5}
+    assert "rss_anon_trimmed_mb" not in u  # a pipeline that reports no anonymous RSS
+    pipe.last_trim_data["rss_anon"] = 123.44
+    assert d._usage()["rss_anon_trimmed_mb"] == 123.4

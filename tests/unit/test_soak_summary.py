@@ -22,6 +22,12 @@ def test_rss_minus_data_is_flat_when_the_growth_is_the_data():
     assert r["trimmed_minus_malloc_bins_slope"] == pytest.approx(3.0)
     assert r["data_kinds"]["keyframes"][0] == pytest.approx(2.0)
     assert r["data_kinds"]["tracker"][0] == pytest.approx(1.0)
+    assert "anon_bins_slope" not in r  # no anonymous RSS reported
+    # the anonymous RSS: the trimmed RSS less code pages first touched (+1 MB / 100 frames)
+    anon = [(*x, x[6] - 140.0 - 1.0 * x[1] / 100) for x in s]
+    r = rss_summary(anon, warmup=100, n_frames=600)
+    assert r["anon_bins_slope"] == pytest.approx(2.0)
+    assert r["anon_minus_data_bins_slope"] == pytest.approx(-1.0)
     # samples of a daemon that reports no data (the base): those columns are absent
     old = [x[:7] for x in s]
     r = rss_summary(old, warmup=100, n_frames=600)

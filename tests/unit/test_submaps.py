@@ -200,6 +200,7 @@ def test_pipeline_trims_its_heap_every_n_frames_and_records_the_rss(one_thread):
     assert d["malloc_used"] > 1e6 and d["data"]["keyframes"] == pipe.store.nbytes() > 0
     assert d["data"]["map"] == pipe.map_bytes() and d["data"]["optimiser"] > 0
     assert d["data"]["records"] > 0 and "loops" not in d["data"]  # (a GT pose source: tracker 0)
+    assert 1 < d["rss_anon"] < stamps[5][1]  # MB: the RSS less its code and library pages
 
 
 def test_chain_query_within_consults_only_those_submaps(one_thread):
