@@ -434,7 +434,7 @@ class Fusion:
         smp = store.sample(self.n_own_rays, list(range(len(store))), self.gen)
         T = store.poses_tensor().to(device)[smp.slot]
         o, d = pixel_rays(smp.uv, torch.as_tensor(self.K, dtype=torch.float32, device=device), T)
-        batch = renderer.render(own_q, o, d, smp.depth, perturb=True)
+        batch = renderer.render(own_q, o, d, smp.depth, perturb=True, generator=self.gen)
         loss, _ = mapping_loss(batch, smp.rgb, smp.depth, self.loss_weights)
         return loss
 

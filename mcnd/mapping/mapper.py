@@ -307,7 +307,7 @@ class Mapper:
                 o_k, d_k = pixel_rays(s.uv, self.K, T)
                 o.append(o_k), d.append(d_k), rgb.append(s.rgb), dep.append(s.depth)
             o, d, rgb, dep = (torch.cat(a) for a in (o, d, rgb, dep))
-            batch = self.renderer.render(query, o, d, dep, perturb=True)
+            batch = self.renderer.render(query, o, d, dep, perturb=True, generator=self.gen)
             surface = torch.cat(ends) if within is not None else None
             loss, last = mapping_loss(batch, rgb, dep, self.weights, surface)
             if first_loss is None:

@@ -24,6 +24,16 @@ def pixel_rays(uv: torch.Tensor, K: torch.Tensor, c2w: torch.Tensor):
     return c2w[:, :3, 3], dirs
 
 
+def _uniform(
+    shape: tuple[int, int], like: torch.Tensor, generator: torch.Generator | None
+) -> torch.Tensor:
+    """U[0, 1) of `shape`, dtype and device of `like`, drawn from `generator` on its own
+    device (a CPU generator serves a CUDA run: drawn there, then moved; None: the global
+    RNG of like's device)."""
+    dev = like.device if generator is None else generator.device
+    return torch.rand(shape, generator=generator, dtype=like.dtype, device=dev).to(like.device)
+
+
 def sample_depths(
     depth: torch.Tensor,
     n_stratified: int,
@@ -33,6 +43,7 @@ def sample_depths(
     far: float,
     truncation: float,
     perturb: bool = True,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """Sorted sample depths per ray.
 
@@ -40,22 +51,25 @@ def sample_depths(
     d + truncation] where depth is valid (else [near, far]); n_surface
     samples lie in [d - delta, d + delta] (at stratified positions for
     invalid rays). Returns t: (R, n_stratified + n_surface), ascending.
+    perturb: jittered positions drawn from `generator` (the caller's own seeded one, so
+    nothing else that draws torch's global RNG moves them; None: the global RNG), else
+    the bins' centres and no draw.
     """
     R = depth.shape[0]
     valid = depth > 0
     hi = torch.where(valid, depth + truncation, torch.full_like(depth, far)).clamp(min=near + 1e-3)
     bins = torch.linspace(0, 1, n_stratified + 1, dtype=depth.dtype, device=depth.device)
-    jitter = torch.rand(R, n_stratified, dtype=depth.dtype, device=depth.device) if perturb else 0.5
+    jitter = _uniform((R, n_stratified), depth, generator) if perturb else 0.5
     s = bins[:-1] + (bins[1:] - bins[:-1]) * jitter
     t_strat = near + (hi - near)[:, None] * s
     if n_surface > 0:
         if perturb:
-            off = (torch.rand(R, n_surface, dtype=depth.dtype, device=depth.device) * 2 - 1) * delta
+            off = (_uniform((R, n_surface), depth, generator) * 2 - 1) * delta
         else:
             off = torch.linspace(-delta, delta, n_surface, dtype=depth.dtype, device=depth.device)
             off = off.expand(R, n_surface)
         t_surf = (depth[:, None] + off).clamp(min=near)
-        u = torch.rand(R, n_surface, dtype=depth.dtype, device=depth.device) if perturb else 0.5
+        u = _uniform((R, n_surface), depth, generator) if perturb else 0.5
         t_fill = near + (hi - near)[:, None] * u
         t_surf = torch.where(valid[:, None], t_surf, t_fill)
         t = torch.cat([t_strat, t_surf], -1)

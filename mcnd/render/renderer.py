@@ -56,13 +56,16 @@ class Renderer(nn.Module):
         perturb: bool = True,
         with_color: bool = True,
         band_color: bool = True,
+        generator: torch.Generator | None = None,
     ) -> RayBatch:
         """origins, dirs: (R, 3); depth: (R,) sensor depth guiding the surface samples.
 
         query(points (M, 3), with_color, color_mask) -> FieldOutput (sdf in
         truncation units, rgb). With band_color, colour is decoded only for
         samples within the truncation band of rays with valid depth (and for
-        every sample of rays without depth): elsewhere the weights vanish.
+        every sample of rays without depth): elsewhere the weights vanish. perturb:
+        jittered samples (training) drawn from `generator`, the caller's own seeded one
+        (see sample_depths); without perturb nothing is drawn.
         """
         t = sample_depths(
             depth,
@@ -73,6 +76,7 @@ class Renderer(nn.Module):
             self.far,
             self.truncation,
             perturb,
+            generator,
         )
         R, S = t.shape
         pts = origins[:, None, :] + t[..., None] * dirs[:, None, :]

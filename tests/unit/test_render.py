@@ -90,3 +90,22 @@ def test_mapping_loss_gradients_reach_beta():
     loss, terms = mapping_loss(rb, torch.full((30, 3), 0.5), depth, w)
     loss.backward()
     assert r.log_beta.grad is not None and terms.total == pytest.approx(float(loss.detach()))
+
+
+def test_sample_depths_jitter_draws_the_given_generator_alone():
+    """Equal seeds give equal depths whatever else draws torch's global RNG meanwhile, which
+    sample_depths leaves as it was; another seed gives other depths."""
+    d = torch.tensor([0.0, 1.0, 3.0])
+
+    def t_of(seed: int) -> torch.Tensor:
+        return sample_depths(
+            d, 12, 8, 0.05, 0.1, 6.0, TR, generator=torch.Generator().manual_seed(seed)
+        )
+
+    torch.manual_seed(0)
+    a = t_of(5)
+    torch.rand(1000)  # another user of the global RNG
+    state = torch.get_rng_state()
+    b = t_of(5)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert torch.equal(a, b) and not torch.equal(a, t_of(6))
