@@ -201,8 +201,11 @@ class EvalView:
 
 
 def setup_torch(threads: int, seed: int = 0, where: str = "mapping.threads") -> None:
-    """torch's CPU threads (0 = torch's default) and its global RNG seed (the field's
-    initialisation and the ray jitter draw from it): one input, one result on one machine."""
+    """torch's CPU threads (0 = torch's default) and its global RNG seed. The map draws
+    none of it: a field's initialisation has a generator seeded with its submap index
+    (make_field) and the ray picks and jitter the mapper's own (Mapper's seed), so
+    whatever else draws the global RNG (a peer's field built when its weights arrive, a
+    library) leaves the map as it is: one input, one result on one machine."""
     if threads < 0:
         raise InputError(where, f"must be >= 0, got {threads}")
     if threads:
@@ -588,8 +591,9 @@ class Pipeline:
         """Everything `step` reads and writes between frames, and the pose source's
         (tracker's) state, for a resume: serialise it (checkpoint.save_state_atomic)
         before the next step, it holds references. Boxes are kept in float64, so the
-        restored fields normalise exactly as before; torch's global RNG (ray jitter)
-        is in it too, so a resumed run draws what the uninterrupted one would."""
+        restored fields normalise exactly as before; the mapper's generator (ray picks
+        and jitter) is in it, and torch's global RNG for whatever else draws it, so a
+        resumed run draws what the uninterrupted one would."""
         field = self.chain.state()
         for k, b in enumerate(self.chain.boxes):
             field[f"submap{k}.box"] = np.asarray(b.to_list(), np.float64)

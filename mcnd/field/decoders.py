@@ -2,18 +2,35 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 
-def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """Two hidden layers of `hidden` units with ReLU, linear output."""
+def linear(in_dim: int, out_dim: int, generator: torch.Generator | None = None) -> nn.Linear:
+    """nn.Linear with its default initialisation (weight kaiming-uniform with a = sqrt(5),
+    bias U(+-1 / sqrt(in_dim))) drawn from `generator` (None: torch's global RNG, the very
+    values of nn.Linear(in_dim, out_dim)); built without a draw of its own (skip_init)."""
+    lin = nn.utils.skip_init(nn.Linear, in_dim, out_dim)
+    with torch.no_grad():
+        nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=generator)
+        bound = 1 / math.sqrt(in_dim) if in_dim > 0 else 0.0
+        lin.bias.uniform_(-bound, bound, generator=generator)
+    return lin
+
+
+def mlp(
+    in_dim: int, hidden: int, out_dim: int, generator: torch.Generator | None = None
+) -> nn.Sequential:
+    """Two hidden layers of `hidden` units with ReLU, linear output; initialised from
+    `generator` (see linear)."""
     return nn.Sequential(
-        nn.Linear(in_dim, hidden),
+        linear(in_dim, hidden, generator),
         nn.ReLU(inplace=True),
-        nn.Linear(hidden, hidden),
+        linear(hidden, hidden, generator),
         nn.ReLU(inplace=True),
-        nn.Linear(hidden, out_dim),
+        linear(hidden, out_dim, generator),
     )
 
 
@@ -44,10 +61,16 @@ class GeometryDecoder(nn.Module):
     """[fixed, rest] (N, in_dim) -> sdf (N,) in [-1, 1] (tanh; units of the truncation),
     z (N, feature_dim); the two column groups as in mlp_split."""
 
-    def __init__(self, in_dim: int, hidden: int, feature_dim: int):
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: int,
+        feature_dim: int,
+        generator: torch.Generator | None = None,
+    ):
         super().__init__()
         self.feature_dim = feature_dim
-        self.net = mlp(in_dim, hidden, 1 + feature_dim)
+        self.net = mlp(in_dim, hidden, 1 + feature_dim, generator)
 
     def forward(
         self, fixed: torch.Tensor | None, rest: torch.Tensor
@@ -61,9 +84,9 @@ class GeometryDecoder(nn.Module):
 class ColorDecoder(nn.Module):
     """[fixed, rest] (N, in_dim) -> rgb (N, 3) in [0, 1] (sigmoid); see mlp_split."""
 
-    def __init__(self, in_dim: int, hidden: int):
+    def __init__(self, in_dim: int, hidden: int, generator: torch.Generator | None = None):
         super().__init__()
-        self.net = mlp(in_dim, hidden, 3)
+        self.net = mlp(in_dim, hidden, 3, generator)
 
     def forward(self, fixed: torch.Tensor | None, rest: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(mlp_split(self.net, fixed, rest))

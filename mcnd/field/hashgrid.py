@@ -232,7 +232,8 @@ def hash_encode(
 
 
 class HashGrid(nn.Module):
-    """Learnable hash grid: table (L, T, F), init U(-1e-4, 1e-4).
+    """Learnable hash grid: table (L, T, F), init U(-1e-4, 1e-4) drawn from `generator`
+    (None: torch's global RNG).
 
     forward(x: (N, 3) in [-1, 1]) -> (N, L * F).
     """
@@ -245,6 +246,7 @@ class HashGrid(nn.Module):
         base_res: int,
         finest_res: int,
         naive: bool = False,
+        generator: torch.Generator | None = None,
     ):
         super().__init__()
         T = 2**log2_size
@@ -255,7 +257,9 @@ class HashGrid(nn.Module):
             torch.tensor([(r + 1) ** 3 <= T for r in res], dtype=torch.bool),
             persistent=False,
         )
-        self.table = nn.Parameter(torch.empty(levels, T, features).uniform_(-1e-4, 1e-4))
+        self.table = nn.Parameter(
+            torch.empty(levels, T, features).uniform_(-1e-4, 1e-4, generator=generator)
+        )
         self.naive = naive
         self.out_dim = levels * features
 

@@ -36,7 +36,8 @@ class HybridField(nn.Module):
     Encodings (each can be switched off): tri-planes (geometry, colour),
     hash grids (geometry, colour), one-blob. Geometry decoder on [blob,
     tri geo, grid geo] -> sdf, z; colour decoder on [blob, z, tri colour,
-    tri geo, grid colour, grid geo] -> rgb.
+    tri geo, grid colour, grid geo] -> rgb. Initialised from `generator` (None: torch's
+    global RNG).
     """
 
     def __init__(
@@ -59,6 +60,7 @@ class HybridField(nn.Module):
         hidden: int,
         feature_dim: int,
         naive_hash: bool = False,
+        generator: torch.Generator | None = None,
     ):
         super().__init__()
         if not (use_triplane or use_hashgrid or use_oneblob):
@@ -70,13 +72,19 @@ class HybridField(nn.Module):
         tri = grid_g = grid_c = 0
         if use_triplane:
             res = tuple(int(math.ceil(e / triplane_cell_m)) + 1 for e in ext)
-            self.tri_geo = TriPlane(res, triplane_channels)
-            self.tri_col = TriPlane(res, triplane_channels)
+            self.tri_geo = TriPlane(res, triplane_channels, generator=generator)
+            self.tri_col = TriPlane(res, triplane_channels, generator=generator)
             tri = triplane_channels
         if use_hashgrid:
             finest = int(math.ceil(ext.max() / hash_finest_m))
             self.grid_geo = HashGrid(
-                hash_levels, hash_log2_size, hash_features, hash_base_res, finest, naive_hash
+                hash_levels,
+                hash_log2_size,
+                hash_features,
+                hash_base_res,
+                finest,
+                naive_hash,
+                generator,
             )
             grid_g = self.grid_geo.out_dim
             if hash_color_levels > 0:
@@ -87,10 +95,11 @@ class HybridField(nn.Module):
                     hash_base_res,
                     finest,
                     naive_hash,
+                    generator,
                 )
                 grid_c = self.grid_col.out_dim
-        self.geo = GeometryDecoder(blob + tri + grid_g, hidden, feature_dim)
-        self.col = ColorDecoder(blob + feature_dim + 2 * tri + grid_c + grid_g, hidden)
+        self.geo = GeometryDecoder(blob + tri + grid_g, hidden, feature_dim, generator)
+        self.col = ColorDecoder(blob + feature_dim + 2 * tri + grid_c + grid_g, hidden, generator)
 
     def _geometry(self, xn: torch.Tensor):
         """sdf (N,), z (N, feature_dim), blob (N, 3 bins) or None, geo (N, tri + grid):
@@ -154,8 +163,10 @@ class HybridField(nn.Module):
         return FieldOutput(sdf, rgb)
 
 
-def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False) -> HybridField:
-    """A HybridField for `box` from the field config section."""
+def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False, seed: int = 0) -> HybridField:
+    """A HybridField for `box` from the field config section, initialised from a generator
+    of its own seeded with `seed` (torch's global RNG is not drawn: building a field, e.g.
+    a peer's that load_state then overwrites, moves nothing else). Same seed, same field."""
     return HybridField(
         box.extent,
         use_triplane=cfg.use_triplane,
@@ -174,6 +185,7 @@ def make_field(cfg: FieldConfig, box: Box, naive_hash: bool = False) -> HybridFi
         hidden=cfg.hidden,
         feature_dim=cfg.feature_dim,
         naive_hash=naive_hash,
+        generator=torch.Generator().manual_seed(seed),
     )
 
 
@@ -195,15 +207,16 @@ class SubmapChain(nn.Module):
         self.fields = nn.ModuleList()
 
     def add(self, box: Box) -> int:
-        """Start a new submap on `box`; returns its index."""
+        """Start a new submap on `box`; returns its index k (its field seeded with k)."""
+        k = len(self.boxes)
         self.boxes.append(box)
-        self.fields.append(make_field(self.cfg, box).to(self.device))
-        return len(self.boxes) - 1
+        self.fields.append(make_field(self.cfg, box, seed=k).to(self.device))
+        return k
 
     def replace_box(self, k: int, box: Box) -> None:
         """Give submap k a new box and a fresh field (only sensible before it is trained)."""
         self.boxes[k] = box
-        self.fields[k] = make_field(self.cfg, box).to(self.device)
+        self.fields[k] = make_field(self.cfg, box, seed=k).to(self.device)
 
     def __len__(self) -> int:
         return len(self.boxes)

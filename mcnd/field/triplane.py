@@ -104,15 +104,23 @@ def triplane_sample(planes: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor
 class TriPlane(nn.Module):
     """Learnable tri-planes; `res` = grid vertices per axis (x, y, z).
 
-    forward(x: (N, 3) in [-1, 1]) -> (N, channels).
+    forward(x: (N, 3) in [-1, 1]) -> (N, channels). Init N(0, std^2) drawn from
+    `generator` (None: torch's global RNG).
     """
 
-    def __init__(self, res: tuple[int, int, int], channels: int, std: float = 0.01):
+    def __init__(
+        self,
+        res: tuple[int, int, int],
+        channels: int,
+        std: float = 0.01,
+        generator: torch.Generator | None = None,
+    ):
         super().__init__()
         rx, ry, rz = (max(2, int(r)) for r in res)
         shapes = [(ry, rx), (rz, rx), (rz, ry)]
         self.xy, self.xz, self.yz = (
-            nn.Parameter(torch.randn(1, channels, h, w) * std) for h, w in shapes
+            nn.Parameter(torch.randn(1, channels, h, w, generator=generator) * std)
+            for h, w in shapes
         )
         self.out_dim = channels
 

@@ -292,7 +292,8 @@ def test_mapping_rule_thins_dense_tracker_keyframes():
 
 
 def test_same_input_same_map(tiny_scene, one_thread):
-    """setup_torch seeds torch's global RNG (field init, ray jitter): two runs agree."""
+    """Same input, same map: field init (seeded by submap index) and ray jitter (the
+    mapper's generator) draw generators of their own: two runs agree."""
     from mcnd.agent.pipeline import setup_torch
 
     seq = open_sequence(tiny_scene / "agent1", max_frames=2)

@@ -397,3 +397,22 @@ def test_segments_hit_is_a_dense_sample_test():
     want &= t1 >= t0
     assert want.sum() > 20 and (~want).sum() > 20
     assert torch.equal(got, want)
+
+
+def test_building_fields_draws_no_global_rng_and_a_seed_gives_one_field():
+    """make_field's initialisation draws its own generator (same seed, same field; another,
+    another) and a chain's load_state of a peer's state (fields built, then overwritten)
+    leaves torch's global RNG as it was, so the own mapper's draws do not move."""
+    cfg = FieldConfig.for_preset("cpu")
+    box = box_from_list([0, 0, 0, 2, 2, 2])
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    a, b, c = make_field(cfg, box, seed=3), make_field(cfg, box, seed=3), make_field(cfg, box)
+    peer = SubmapChain(cfg)
+    peer.add(box)
+    peer.add(box_from_list([1.8, 0, 0, 4, 2, 2]))
+    SubmapChain(cfg).load_state(peer.state())
+    assert torch.equal(torch.get_rng_state(), state)
+    pa, pb, pc = (list(f.parameters()) for f in (a, b, c))
+    assert all(torch.equal(x, y) for x, y in zip(pa, pb, strict=True))
+    assert not any(torch.equal(x, y) for x, y in zip(pa, pc, strict=True))

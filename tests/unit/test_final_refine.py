@@ -135,5 +135,7 @@ def test_final_rays_sets_the_refinements_rays_and_nothing_else(one_thread):
     got = []
     sample0 = off.store.sample
     off.store.sample = lambda n, *a: got.append(n) or sample0(n, *a)
+    # no hard rays, whatever floaters the fresh field's initialisation happens to have
+    off.mapper.floater_pixels = lambda margin, step=1: torch.zeros(0, 2, dtype=torch.int64)
     off.final_refine()
     assert got == [64] and off.report()["final_refine"]["rays"] == 64

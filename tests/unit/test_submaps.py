@@ -10,6 +10,7 @@ from pipeline_fixtures import two_box_pipeline
 from mcnd.agent.pipeline import Pipeline, make_pose_source
 from mcnd.config import load_config
 from mcnd.field.bounds import box_from_list
+from mcnd.field.hybrid import SubmapChain
 from mcnd.mapping.coverage import Coverage, frame_points, pixel_weights
 from mcnd.mapping.losses import sdf_losses
 from mcnd.mapping.mapper import adaptive_iters
@@ -261,3 +262,28 @@ def test_rays_that_only_pass_supervise_free_space_alone():
     assert torch.allclose(only[2], both[2])
     none = sdf_losses(sdf, t, depth, 0.1, torch.tensor([False, False]))
     assert none[0] == 0 and none[1] == 0 and torch.allclose(none[2], both[2])
+
+
+def test_own_map_is_unchanged_by_peer_fields_and_global_rng_draws(one_thread):
+    """Two runs of the same frames from the same seed give a bit-identical map though one
+    builds a peer's chain (as Daemon._fuse does when its weights arrive) and draws torch's
+    global RNG between its map() calls, then starts a submap: the mapper's jitter and ray
+    picks draw its own generator, a field's initialisation one seeded with its index."""
+    depth = np.full((30, 40), 1.0, np.float32)
+    rgb = np.full((30, 40, 3), 200, np.uint8)
+    states = []
+    for burn in (False, True):
+        torch.manual_seed(0)
+        pipe = two_box_pipeline()
+        peer = two_box_pipeline().chain.state()
+        for i, x in enumerate([0.1, 4.1]):
+            if burn:
+                SubmapChain(pipe.chain.cfg).load_state(peer)
+                torch.rand(1000)
+            if i == 1:  # a submap started after them
+                pipe.chain.add(box_from_list([7.0, -1.0, -0.3, 9.0, 1.0, 1.5]))
+            T = down_pose(x, 0, 1)
+            pipe.mapper.map(Frame(9 + i, 0.3 + i / 30, rgb, depth, T), T, iters=3)
+        states.append(pipe.chain.state())
+    a, b = states
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
