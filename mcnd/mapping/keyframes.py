@@ -81,7 +81,9 @@ class KeyframeStore:
         # rows in slot order, the first len(ids) in use (see _reserve)
         self._rgb = torch.empty(0, P, 3, dtype=torch.uint8, device=self.device)
         self._depth = torch.empty(0, P, dtype=torch.float32, device=self.device)
-        self._poses: list[np.ndarray] = []  # (4, 4) float64 c2w
+        # (4, 4) float64 c2w of the slots, rows written in place (_reserve_poses): one
+        # buffer, not a small array a keyframe re-made at each pose update (issue #11)
+        self._poses = np.zeros((0, 4, 4))
         self.evicted = 0
         self._rng = np.random.default_rng(0)
         # slots_seeing's answers: box (lo, hi bytes) -> {kf_id: seen}; a keyframe's entries
@@ -102,12 +104,14 @@ class KeyframeStore:
         self._depth[n] = dep.reshape(-1).to(self.device)
         self.ids.append(int(kf_id))
         self.submaps.append(int(submap))
-        self._poses.append(np.asarray(pose, np.float64).copy())
+        self._reserve_poses(n + 1)
+        self._poses[n] = np.asarray(pose, np.float64)
         if len(self.ids) > self.max_keyframes:
             victim = int(self._rng.integers(1, len(self.ids) - 1))
             gone = self.ids[victim]
-            for lst in (self.ids, self.submaps, self._poses):
+            for lst in (self.ids, self.submaps):
                 del lst[victim]
+            self._poses[victim:n] = self._poses[victim + 1 : n + 1].copy()
             # the rows after it move up one (in place: the same rows as gathering all but
             # it, one copy of only those rows: ~60 ms less a keyframe at 2000 320x240 ones)
             self._rgb[victim:n] = self._rgb[victim + 1 : n + 1].clone()
@@ -137,6 +141,16 @@ class KeyframeStore:
         rgb[:n], dep[:n] = self._rgb[:n], self._depth[:n]
         self._rgb, self._depth = rgb, dep
 
+    def _reserve_poses(self, rows: int) -> None:
+        """Room for `rows` poses (the capacity doubles; the rows in use are copied)."""
+        cap = self._poses.shape[0]
+        if rows <= cap:
+            return
+        new = np.zeros((max(rows, 8, 2 * cap), 4, 4))
+        n = min(len(self.ids), cap)
+        new[:n] = self._poses[:n]
+        self._poses = new
+
     def slot_of(self, kf_id: int) -> int | None:
         try:
             return self.ids.index(int(kf_id))
@@ -144,7 +158,10 @@ class KeyframeStore:
             return None
 
     def pose(self, slot: int) -> np.ndarray:
-        return self._poses[slot]
+        """(4, 4) c2w of the slot (a copy: set_pose writes the row in place)."""
+        if not -len(self.ids) <= slot < len(self.ids):
+            raise IndexError(f"slot {slot} of {len(self.ids)}")
+        return self._poses[slot % len(self.ids)].copy()
 
     def set_pose(self, kf_id: int, pose: np.ndarray) -> bool:
         """Replace a keyframe's pose; False when it is not (or no longer) held."""
@@ -153,7 +170,7 @@ class KeyframeStore:
             return False
         pose = np.asarray(pose, np.float64)
         if not np.array_equal(pose, self._poses[slot]):
-            self._poses[slot] = pose.copy()
+            self._poses[slot] = pose
             self._forget(int(kf_id))
         return True
 
@@ -162,11 +179,12 @@ class KeyframeStore:
             d.pop(kf_id, None)
 
     def poses(self) -> dict[int, np.ndarray]:
-        return {k: p.copy() for k, p in zip(self.ids, self._poses, strict=True)}
+        return {k: self._poses[i].copy() for i, k in enumerate(self.ids)}
 
     def poses_tensor(self, dtype=torch.float32) -> torch.Tensor:
         """(K, 4, 4) c2w poses in slot order."""
-        return torch.tensor(np.stack(self._poses), dtype=dtype, device=self.device)
+        K = len(self.ids)
+        return torch.tensor(self._poses[:K], dtype=dtype, device=self.device)
 
     def _on_grid(self, x: torch.Tensor) -> torch.Tensor:
         """(K, P_sample, ...) rows -> (K, h, w, ...) on the stride grid."""
@@ -231,7 +249,7 @@ class KeyframeStore:
             [(uv[:, 0] - i.cx) / i.fx, (uv[:, 1] - i.cy) / i.fy, torch.ones_like(uv[:, 0])], -1
         )
         T = torch.as_tensor(
-            np.stack([self._poses[s] for s in slots]), dtype=torch.float64, device=self.device
+            self._poses[np.asarray(slots, np.int64)], dtype=torch.float64, device=self.device
         )
         pts = torch.einsum("kij,kpj->kpi", T[:, :3, :3], d[..., None] * ray[None])
         pts = torch.cat([pts + T[:, None, :3, 3], T[:, None, :3, 3]], 1)  # + the camera
@@ -276,7 +294,7 @@ class KeyframeStore:
         return {
             "ids": list(self.ids),
             "submaps": list(self.submaps),
-            "poses": [p.copy() for p in self._poses],
+            "poses": [p.copy() for p in self._poses[:K]],
             "rgb": self._rgb[:K].cpu().clone(),
             "depth": self._depth[:K].cpu().clone(),
             "evicted": self.evicted,
@@ -288,7 +306,13 @@ class KeyframeStore:
         if s["rgb"].shape[1:] != (self._suv.shape[0], 3):
             raise ValueError(f"keyframe pixels {tuple(s['rgb'].shape)} do not match this store")
         self.ids, self.submaps = list(s["ids"]), list(s["submaps"])
-        self._poses = [np.asarray(p, np.float64).copy() for p in s["poses"]]
+        poses = [np.asarray(p, np.float64) for p in s["poses"]]
+        if len(poses) != len(self.ids):
+            raise ValueError(f"{len(poses)} keyframe poses for {len(self.ids)} keyframes")
+        self._poses = np.zeros((0, 4, 4))
+        self._reserve_poses(len(poses))
+        for i, p in enumerate(poses):
+            self._poses[i] = p
         P = self._suv.shape[0]
         self._rgb = torch.empty(0, P, 3, dtype=torch.uint8, device=self.device)
         self._depth = torch.empty(0, P, dtype=torch.float32, device=self.device)
@@ -318,7 +342,7 @@ class KeyframeStore:
         return {
             "ids": np.asarray(self.ids, np.int64),
             "submaps": np.asarray(self.submaps, np.int64),
-            "poses": np.stack(self._poses) if K else np.zeros((0, 4, 4)),
+            "poses": self._poses[:K].copy(),
             "rgb": self._on_grid(self._rgb[:K]).reshape(K, -1, 3).cpu().numpy(),
             "depth": self._on_grid(self._depth[:K]).reshape(K, -1).cpu().numpy(),
             "uv": self.uv.cpu().numpy(),

@@ -211,3 +211,43 @@ def test_slots_seeing_keeps_answers_until_a_pose_changes_or_a_keyframe_goes():
     st.set_pose(st.ids[3], T)
     got = st.slots_seeing([a, b])
     assert n_tested == [1] and 3 not in got and got == _seeing_all(st, [a, b])
+
+
+def test_poses_are_rows_of_one_buffer_and_follow_adds_evictions_and_updates():
+    """The poses live in one (capacity, 4, 4) buffer written in place (not a small array a
+    slot re-made at each update, issue #11): every reader gives what a list of poses would,
+    through evictions, updates and a state round trip (whose "poses" stays a list)."""
+    intr = Intrinsics(32, 24, 20.0, 20.0, 15.5, 11.5)
+    st = KeyframeStore(intr, stride=4, max_keyframes=6)
+    rng = np.random.default_rng(3)
+    ref: dict[int, np.ndarray] = {}  # what the store must hold, by keyframe id
+    for i in range(40):
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(size=3)
+        st.add(i, _frame(i), T.astype(np.float32) if i % 3 == 0 else T)
+        ref[i] = T.astype(np.float32).astype(np.float64) if i % 3 == 0 else T.copy()
+        T[0, 3] = 99.0  # the caller's array is not held
+        if i % 4 == 1:  # an update of a held keyframe
+            k = st.ids[int(rng.integers(len(st)))]
+            P = rng.normal(size=(4, 4))
+            assert st.set_pose(k, P)
+            ref[k] = P
+        assert not st.set_pose(-1, np.eye(4))
+        want = np.stack([ref[k] for k in st.ids])
+        assert np.array_equal(np.stack([st.pose(s) for s in range(len(st))]), want)
+        assert np.array_equal(st.poses_tensor(torch.float64).numpy(), want)
+        assert all(np.array_equal(p, ref[k]) for k, p in st.poses().items())
+        assert np.array_equal(st.to_arrays()["poses"], want)
+    assert st.evicted == 34 and st._poses.shape[0] < 16
+    held = st.pose(0)
+    st.set_pose(st.ids[0], np.zeros((4, 4)))
+    assert np.array_equal(held, want[0])  # a pose handed out is a copy
+    s = st.state_dict()
+    assert isinstance(s["poses"], list) and len(s["poses"]) == len(st)
+    again = KeyframeStore(intr, stride=4, max_keyframes=6)
+    again.load_state_dict(s)
+    assert np.array_equal(again.to_arrays()["poses"], st.to_arrays()["poses"])
+    again.add(99, _frame(9), np.eye(4))
+    assert np.array_equal(again.pose(len(again) - 1), np.eye(4)) and len(again) == 6
+    with pytest.raises(IndexError):
+        st.pose(len(st))
