@@ -676,6 +676,7 @@ class Tracker:
         self._G = _Rows(torch.zeros(0, 4, 4, dtype=self.dt, device=self.dev))
         self._z = _Rows(torch.zeros(0, len(self.grid_np), dtype=self.dt, device=self.dev))
         self.edges: dict[tuple[int, int], _Edge] = {}
+        self._ids: list[int] = []  # keyframe id -> the one int object edge keys hold (_key)
         self.frames = _FrameLog()  # per frame (reference kf, G_t G_kf^-1)
         self.motion: MotionModel | None = None
         self._base_frame = 0  # number of the frame that gave the motion base
@@ -1172,10 +1173,20 @@ class Tracker:
                 self._describe(i, photo.rgb_image())
         return self._desc[ids]
 
+    def _key(self, i: int, j: int) -> tuple[int, int]:
+        """The edge key (i, j) of one shared int object a keyframe id: ids past 256 are
+        int objects, and each key held 2 of its own for the run (~4.5 edges a keyframe:
+        small long-lived objects that pin heap arenas, issue #11)."""
+        ids = self._ids
+        while len(ids) <= max(i, j):
+            ids.append(len(ids))
+        return ids[i], ids[j]
+
     def _put_edge(self, i: int, j: int, f: GridFlow, loop: bool = False) -> None:
         t = lambda a: torch.as_tensor(np.asarray(a), device=self.dev)  # its dtype (see _Edge)
-        prev = self.edges.get((i, j))
-        self.edges[(i, j)] = _Edge(t(f.target), t(f.weight), loop)
+        key = self._key(i, j)
+        prev = self.edges.get(key)
+        self.edges[key] = _Edge(t(f.target), t(f.weight), loop)
         self.stats.edges = len(self.edges)
         self.stats.loop_edges += int(loop) - int(prev is not None and prev.loop)
 
@@ -1536,7 +1547,8 @@ class Tracker:
             raise InputError("tracker state", "keyframe grid does not match these settings")
         self.kfs = list(s.kfs)
         self.G, self.z = s.G.to(self.dev, self.dt), s.z.to(self.dev, self.dt)
-        self.edges, self.frames = dict(s.edges), _FrameLog.of(s.frames)
+        self.edges = {self._key(i, j): e for (i, j), e in s.edges.items()}
+        self.frames = _FrameLog.of(s.frames)
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
         self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)

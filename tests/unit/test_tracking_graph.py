@@ -428,3 +428,22 @@ def test_keyframe_rows_grow_in_steps_not_a_copy_each():
     r.set(new)
     assert r.buf.data_ptr() == ptr and torch.equal(r.view(), new) and r.n == 30
     assert isinstance(Tracker.G, property) and isinstance(Tracker.z, property)
+
+
+def test_edge_keys_hold_one_int_object_a_keyframe():
+    """Edge keys (i, j) are made of one shared int a keyframe id (Tracker._key), also when
+    restored from a state (whose ints are each their own object): past id 256 a key held 2
+    ints of its own for the run (issue #11, long-lived small objects)."""
+    from mcnd.tracking.flow import DenseFlow
+    from mcnd.tracking.tracker import Tracker, TrackerSnapshot, _Edge
+    from mcnd.types import Intrinsics
+
+    tr = Tracker(Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5), DenseFlow())
+    a, b = tr._key(1000, int("1001")), tr._key(int("1001"), 1000)
+    assert a == (1000, 1001) and a[0] is b[1] and a[1] is b[0]
+    snap = tr.snapshot()
+    edges = {(int(f"{i}"), int(f"{j}")): _Edge(None, None) for i, j in [(300, 301), (301, 300)]}
+    assert isinstance(snap, TrackerSnapshot)
+    tr.restore(snap.__class__(**{**snap.__dict__, "edges": edges}))
+    (i, j), (k, m) = tr.edges
+    assert (i, j) == (300, 301) and i is m and j is k
