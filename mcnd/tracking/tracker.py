@@ -60,6 +60,7 @@ interpolated between its two ends (TrackResult.interpolated says which).
 
 from __future__ import annotations
 
+from array import array
 from collections import OrderedDict
 from dataclasses import MISSING, dataclass, field, fields, replace
 
@@ -621,7 +622,8 @@ class Tracker:
         self.motion_tol = motion_tol  # motion-only solve: stop once a step is this small
         self.reinit_after = reinit_after
         self._anchors: set[int] = set()  # keyframes made from weak frames: fixed, not mapped
-        self._kf_frame: list[int] = []  # keyframe -> number of the frame it was made from
+        # keyframe -> number of the frame it was made from (a column: no int object a keyframe)
+        self._kf_frame = array("q")
         if init not in ("identity", "gt"):
             raise ValueError(f"init must be identity or gt, got {init!r}")
         self.init = init
@@ -1551,7 +1553,7 @@ class Tracker:
         self.frames = _FrameLog.of(s.frames)
         self.motion, self._base_frame, self._ref = s.motion, s.base_frame, s.ref
         self._lost, self.states, self.stats = list(s.lost), list(s.states), s.stats
-        self._anchors, self._kf_frame = set(s.anchors), list(s.kf_frame)
+        self._anchors, self._kf_frame = set(s.anchors), array("q", s.kf_frame)
         desc = getattr(s, "desc", None)  # an older state has none: made again on use
         self._desc = np.array(desc, np.uint8) if desc is not None else np.zeros((0, 0), np.uint8)
         self._rebuilt.clear()
