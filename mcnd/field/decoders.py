@@ -11,8 +11,14 @@ from torch import nn
 def linear(in_dim: int, out_dim: int, generator: torch.Generator | None = None) -> nn.Linear:
     """nn.Linear with its default initialisation (weight kaiming-uniform with a = sqrt(5),
     bias U(+-1 / sqrt(in_dim))) drawn from `generator` (None: torch's global RNG, the very
-    values of nn.Linear(in_dim, out_dim)); built without a draw of its own (skip_init)."""
-    lin = nn.utils.skip_init(nn.Linear, in_dim, out_dim)
+    values of nn.Linear(in_dim, out_dim)). With a generator the layer's own draws at
+    construction go to a forked global RNG, restored after (fork_rng): the global RNG is
+    not moved. (nn.utils.skip_init would build it without a draw, but it builds on the
+    meta device, which imports sympy and ~480 modules: +35 MB of RSS a daemon.)"""
+    if generator is None:
+        return nn.Linear(in_dim, out_dim)
+    with torch.random.fork_rng(devices=[]):
+        lin = nn.Linear(in_dim, out_dim)
     with torch.no_grad():
         nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=generator)
         bound = 1 / math.sqrt(in_dim) if in_dim > 0 else 0.0

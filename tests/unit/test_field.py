@@ -416,3 +416,21 @@ def test_building_fields_draws_no_global_rng_and_a_seed_gives_one_field():
     pa, pb, pc = (list(f.parameters()) for f in (a, b, c))
     assert all(torch.equal(x, y) for x, y in zip(pa, pb, strict=True))
     assert not any(torch.equal(x, y) for x, y in zip(pa, pc, strict=True))
+
+
+def test_building_a_field_imports_no_symbolic_machinery():
+    """make_field builds its layers on the CPU: nn.utils.skip_init (the meta device) would
+    import sympy and ~480 modules into every daemon (+35 MB of RSS each, measured)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from mcnd.config import FieldConfig\n"
+        "from mcnd.field.bounds import box_from_list\n"
+        "from mcnd.field.hybrid import make_field\n"
+        "make_field(FieldConfig.for_preset('cpu'), box_from_list([0, 0, 0, 1, 1, 1]), seed=1)\n"
+        "print('sympy' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
