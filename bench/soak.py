@@ -262,16 +262,19 @@ def report(doc: dict, warmup: int) -> None:
         )
 
 
-def growth_parts(samples: list[dict], warmup: int) -> dict:
+def growth_parts(samples: list[dict], warmup: int, n_frames: int | None = None) -> dict:
     """What the RSS growth after warm-up is made of, from memory.jsonl's running samples (gc
     + heap trim before each): between the first at frame >= warmup and the last, per part
     (MB / 100 frames, kB / keyframe): the trimmed RSS; file-backed pages (code and libraries
     used for the first time: clean, shared by the daemons, not memory in use); anonymous;
     of it glibc's heap in use (less the keyframe store's reserved rows not written yet),
     CPython's arenas (live objects, free blocks, unused pools), and the anonymous rest
-    (heap pages freed but not given back, thread stacks, other mappings). {} with fewer
-    than two such samples or a sample without these fields."""
+    (heap pages freed but not given back, thread stacks, other mappings). The samples
+    from frame n_frames on are left out (as rss_summary does: the last frame's sample
+    holds the end-of-run phase's temporaries). {} with fewer than two such samples or a
+    sample without these fields."""
     run = [x for x in samples if not x.get("final") and x["frame"] >= warmup]
+    run = [x for x in run if n_frames is None or x["frame"] < n_frames]
     need = ("rss_trimmed_mb", "rss_anon_mb", "rss_file_mb", "malloc_used_mb", "keyframes")
     if len(run) < 2 or any(k not in x for x in (run[0], run[-1]) for k in need):
         return {}
@@ -294,7 +297,9 @@ def growth_parts(samples: list[dict], warmup: int) -> dict:
                           1e3 * (pb[k] - pa[k]) / max(kfs, 1)) for k in pa}}  # fmt: skip
 
 
-def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
+def memory_report(
+    out: Path, n: int, warmup: int, top: int = 12, n_frames: int | None = None
+) -> None:
     """Per agent, the attributes whose held bytes grew most (memory.jsonl, --memory-every):
     MB per 100 frames between the first sample at frame >= warmup and the last one."""
     print("\n  held by attribute (memory.jsonl: buffers and Python objects), growth after"
@@ -320,7 +325,7 @@ def memory_report(out: Path, n: int, warmup: int, top: int = 12) -> None:
             print(f"      {'frame':>5} " + " ".join(f"{c.replace('_mb', ''):>14}" for c in have))
             for x in samples:
                 print(f"      {x['frame']:>5} " + " ".join(f"{x.get(c, 0):>14}" for c in have))
-        parts = growth_parts(samples, warmup)
+        parts = growth_parts(samples, warmup, n_frames)
         if parts:
             print(f"      growth by part, frames {parts['frames'][0]} -> {parts['frames'][1]}"
                   f" ({parts['keyframes']} keyframes), MB / 100 frames (kB / keyframe): "
@@ -387,7 +392,7 @@ def main() -> None:
         a.json.write_text(json.dumps(doc, indent=1))
     report(doc, a.warmup)
     if a.memory_every > 0:
-        memory_report(out, n, a.warmup)
+        memory_report(out, n, a.warmup, n_frames=a.max_frames or a.frames)
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))
 

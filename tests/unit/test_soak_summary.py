@@ -54,3 +54,6 @@ def test_growth_parts_split_the_rss_after_warm_up():
     assert p["file"][0] == pytest.approx(0.0) and p["anon_rest"][0] == pytest.approx(0.0)
     assert p["trimmed"][0] == pytest.approx(p["anon"][0] + p["file"][0])
     assert growth_parts(s[:1], warmup=0) == {}
+    # the last frame's sample (the end-of-run phase begins) is left out given n_frames
+    end = growth_parts([*s[:4], sample(1200, 480, 99.0, 143.0)], warmup=300, n_frames=1200)
+    assert end["frames"] == (300, 1100) and end["parts"] == p
