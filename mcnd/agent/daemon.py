@@ -124,6 +124,9 @@ class PeerRecord:
     kf_frames: dict[int, tuple[int, float]] = field(default_factory=dict)
     desc_method: str = ""
     pose_version: int = 0
+    # pose_version when the peer last left (pose_version itself restarts at 0 then): what
+    # of its poses this agent held at the leave, e.g. its final ones at the endgame's end
+    pose_version_at_leave: int = 0
     weights: Any = None  # protocol.deltas.WeightsState
     weights_updates: int = 0
     weights_failures: int = 0
@@ -154,6 +157,7 @@ class PeerRecord:
             "descriptor_method": self.desc_method,
             "descriptor_bytes": self.desc_bytes,
             "pose_version": self.pose_version,
+            "pose_version_at_leave": self.pose_version_at_leave,
             "kf_poses": {str(k): np.asarray(v).round(6).tolist() for k, v in self.kf_poses.items()},
             "kf_frames": {str(k): list(v) for k, v in self.kf_frames.items()},
             "weights_version": int(w.version) if w is not None else 0,
@@ -1129,6 +1133,7 @@ class Daemon:
             done = self._done_with(ev.agent)  # before its pose version is forgotten
             with self.lock:
                 rec.live, rec.leaves = False, rec.leaves + 1
+                rec.pose_version_at_leave = rec.pose_version
                 rec.pose_version = 0  # a new process numbers its pose updates afresh
                 self.encoders.pop(ev.agent, None)  # it will ask from its own version again
             if self.loops is not None:

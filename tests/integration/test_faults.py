@@ -138,9 +138,13 @@ def test_partition_during_registration_then_heal(synth_scene, netns, tmp_path):
             return over and _rec(run, a, b)["weights_version"] >= st.get("map_version", 1) > 0
 
         def holds_poses(a: int, b: int) -> bool:
-            """a holds b's latest keyframe poses (b's PoseUpdates versions count its sends)."""
+            """a holds b's latest keyframe poses (b's PoseUpdates versions count its sends),
+            now or when b left: once both hold the other's final state the endgame ends the
+            linger, and b may be gone, a's live version of it reset, before this looks."""
             st = read_json(run / f"agent{b}" / "status.json") or {}
-            return _rec(run, a, b)["pose_version"] >= st.get("pose_update_batches", 1)
+            rec = _rec(run, a, b)
+            held = max(rec["pose_version"], rec.get("pose_version_at_leave", 0))
+            return held >= st.get("pose_update_batches", 1)
 
         wait_for(
             lambda: (

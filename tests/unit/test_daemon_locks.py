@@ -64,6 +64,7 @@ def test_a_restart_unseen_by_liveliness_is_told_by_the_hello(tmp_path):
         process(11, 150.0, 1)  # the new process, numbering from 1
         assert rec.restarts == 1 and rec.joins == 2 and rec.leaves == 1
         assert rec.bad_msgs == 2 and rec.hello["pid"] == 11 and rec.pose_version == 1
+        assert rec.pose_version_at_leave == 5  # what was held of the old one when it left
         process(9, 50.0, 2)  # an older process's hello replayed: not a restart
         assert rec.restarts == 1 and rec.hello["pid"] == 11
     finally:
