@@ -235,16 +235,14 @@ def trim_heap() -> bool:
     return True
 
 
-def rss_mb(pid: int | None = None, field: str = "VmRSS") -> float:
+def rss_mb(pid: int | None = None) -> float:
     """Resident set size (MB) of a process (default: this one), from /proc/PID/status;
-    field: VmRSS (all of it), RssAnon (its private memory: heaps, arenas, stacks) or
-    RssFile (file-backed pages: code and libraries). OSError once it is gone
-    (ProcessLookupError: exited, its status holds no such line)."""
+    OSError once it is gone (ProcessLookupError: exited, its status holds no VmRSS)."""
     with open(f"/proc/{pid or 'self'}/status") as f:
         for line in f:
-            if line.startswith(field + ":"):
+            if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
-    raise ProcessLookupError(f"/proc/{pid or 'self'}/status has no {field}: exited")
+    raise ProcessLookupError(f"/proc/{pid or 'self'}/status has no VmRSS: exited")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -423,13 +421,13 @@ class Pipeline:
         yet (allocated, so counted by glibc, but not resident), and the anonymous RSS (MB:
         the RSS less code and library pages, which grow as code paths are first used);
         None if the estimate fails (it is a report)."""
-        from mcnd.agent.memprobe import data_bytes, malloc_mb
+        from mcnd.agent.memprobe import data_bytes, malloc_mb, proc_status
 
         try:
             data = data_bytes(self)  # this loop's own objects (not the daemon's threads')
             unwritten = self.store.reserved_bytes() - self.store.nbytes() + 128 * len(self.store)
             used = int(malloc_mb()[0] * 1e6) - unwritten
-            return {"data": data, "malloc_used": used, "rss_anon": rss_mb(field="RssAnon")}
+            return {"data": data, "malloc_used": used, "rss_anon": proc_status()["rss_anon_mb"]}
         except Exception:  # a report must not stop the loop
             log.debug("data_in_use failed", exc_info=True)
             return None
