@@ -74,7 +74,9 @@ def load_checkpoint(ckpt_dir: str | Path):
 # storage records of their own (zero-copy tensors, not inline in data.pkl, which torch
 # builds in memory twice), and spilled buffers (mcnd.tracking.spill) are references into
 # the blob, into which they are copied from the spill file in the kernel. A state written
-# by plain torch.save (before this layout) still loads.
+# by plain torch.save (before this layout) still loads. The pickle has no memo (see
+# _StateSaver): an array, tensor, spilled buffer or PNG is _keep(index, how to make it)
+# the first time and _kept(index) after, resolved by load_state's unpickler.
 MAGIC = b"MCNDST\x00\x02"
 _HEAD = 64
 _BLOB_ALIGN = 4096
@@ -99,6 +101,35 @@ def _from_blob(pos: int, n: int, dtype, shape, tensor: bool):
     """What a state's spilled buffer pickles as; load_state's unpickler resolves it to
     _read_blob on the file being loaded (_unpickle_module), nothing else can."""
     raise ValueError("a resume state's spilled buffer read outside load_state")
+
+
+def _keep(idx: int, func, args, state=None):
+    """What the first reference to an array, tensor or buffer of a fast-mode state
+    pickles as (the object is func(*args), then state set); _kept(idx) the next ones.
+    load_state's unpickler resolves both to a table of that load (_unpickle_module)."""
+    raise ValueError("a resume state's shared object read outside load_state")
+
+
+def _kept(idx: int):
+    """See _keep."""
+    raise ValueError("a resume state's shared object read outside load_state")
+
+
+def _keep_into(table: dict, idx: int, func, args, state=None):
+    """_keep as load_state resolves it: the object made and put in the load's table."""
+    obj = func(*args)
+    if state is not None:
+        obj.__setstate__(state)
+    table[idx] = obj
+    return obj
+
+
+def _kept_from(table: dict, idx: int):
+    """_kept as load_state resolves it: the object _keep put in the table at idx."""
+    try:
+        return table[idx]
+    except KeyError:
+        raise ValueError(f"shared object {idx} referred to before it is defined") from None
 
 
 def _read_blob(src: tuple[int, int, int], pos: int, n: int, dtype, shape, tensor: bool):
@@ -141,16 +172,39 @@ def _pread_into(fd: int, view: memoryview, off: int) -> int:
 
 class _StateSaver:
     """One save's pickling rules (torch.save's pickle_module): see MAGIC above. `extents`
-    are the spilled buffers to copy into the blob: (store, offset, length, blob offset)."""
+    are the spilled buffers to copy into the blob: (store, offset, length, blob offset).
 
-    def __init__(self, arrays: bool = True):
+    `fast`: the pickler keeps no memo (pickle's fast mode). A memo holds every object
+    pickled, with the tuples, dicts and ints each reduce made for it, until the dump
+    ends: O(keyframes) small objects alive at once, a high-water of the CPython arenas
+    that stays after the save (a tracker's state at 138 keyframes: heap peak 2.80 MB
+    over the state with the memo, 1.69 without). Without it what a state holds twice
+    would be written twice and load as two objects, so the saver keeps identity itself
+    for the objects that are data (numpy arrays, tensors, spilled buffers, PNG bytes:
+    _keep / _kept, one table entry each) and the rest of a resume state is a tree (no
+    dict, list or record in it referenced twice: test_resume checks the parts of a
+    daemon's); a cycle is a ValueError (save_state_atomic then saves with the memo).
+    Strings, classes and dtypes are written again where the memo would refer back
+    (0.7 % more bytes on that state)."""
+
+    def __init__(self, arrays: bool = True, fast: bool = True):
         self.arrays = arrays  # False: numpy arrays pickled inline, as torch.save does
         self.extents: list[tuple[object, int, int, int]] = []
         self.blob_len = 0
         self._png = getattr(sys.modules.get("mcnd.tracking.tracker"), "_Png", None)
+        self.fast = fast
+        self._kept: dict[int, int] = {}  # id of an object written -> its index in _alive
+        self._alive: list[object] = []  # those objects, alive till the end (ids unique)
+        import torch
+
+        self._tensor = torch.Tensor
         saver = self
 
         class Pickler(pickle.Pickler):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **kwargs)
+                self.fast = fast
+
             def reducer_override(self, obj):
                 return saver.reduce(obj)
 
@@ -159,6 +213,23 @@ class _StateSaver:
 
     def reduce(self, obj):
         t = type(obj)
+        if not self.fast or not (
+            t is np.ndarray or t is Spilled or t is self._png or isinstance(obj, self._tensor)
+        ):
+            return self._reduce(obj, t)
+        idx = self._kept.get(id(obj))
+        if idx is not None:  # written before: a reference to it
+            return _kept, (idx,)
+        r = self._reduce(obj, t)
+        if r is NotImplemented:
+            r = obj.__reduce_ex__(2)  # torch.save's protocol
+            if not isinstance(r, tuple) or len(r) > 3:
+                return r  # not a form _keep rebuilds: no identity kept
+        idx = self._kept[id(obj)] = len(self._alive)
+        self._alive.append(obj)
+        return _keep, (idx, *r)
+
+    def _reduce(self, obj, t):
         if t is np.ndarray and self.arrays:
             return self._array(obj)
         if t is Spilled:
@@ -198,7 +269,11 @@ class _StateSaver:
         import torch
 
         f.write(bytes(_HEAD))
-        torch.save(state, f, pickle_module=self.module)
+        try:
+            torch.save(state, f, pickle_module=self.module)
+        finally:  # the saver is in a cycle (its Pickler's closure), freed only by the
+            self._kept.clear()  # cyclic GC: drop now what it holds (kept till then, the
+            self._alive.clear()  # savers of a run saving every 20 frames: +12 MB at 300)
         f.flush()
         zip_len = f.tell() - _HEAD
         blob_off = -(-f.tell() // _BLOB_ALIGN) * _BLOB_ALIGN
@@ -226,14 +301,20 @@ def save_state_atomic(path: str | Path, state: dict) -> None:
     351 MB process on the 7x6x3 m room at frame 382)."""
 
     def write(f) -> None:
-        try:
-            _StateSaver().write(state, f)
-        except RuntimeError as e:  # an array and a tensor of another dtype share memory
-            if "view the same data as different types" not in str(e):
-                raise
+        arrays = fast = True
+        while True:
+            try:
+                return _StateSaver(arrays, fast).write(state, f)
+            except RuntimeError as e:  # an array and a tensor of another dtype share memory
+                if not arrays or "view the same data as different types" not in str(e):
+                    raise
+                arrays = False
+            except ValueError as e:  # a cycle: fast mode cannot write it
+                if not fast or "fast mode" not in str(e):
+                    raise
+                fast = False
             f.seek(0)
             f.truncate()
-            _StateSaver(arrays=False).write(state, f)
 
     write_atomic_with(path, write)
 
@@ -242,10 +323,17 @@ def _unpickle_module(src: tuple[int, int, int]) -> types.ModuleType:
     """A pickle module for torch.load whose unpickler reads the spilled buffers of the
     state from the blob src = (fd, offset, length) of its file."""
 
+    table: dict[int, object] = {}  # _keep's objects, by index
+    own = {
+        "_from_blob": functools.partial(_read_blob, src),
+        "_keep": functools.partial(_keep_into, table),
+        "_kept": functools.partial(_kept_from, table),
+    }
+
     class Unpickler(pickle.Unpickler):
         def find_class(self, module, name):
-            if module == __name__ and name == "_from_blob":
-                return functools.partial(_read_blob, src)
+            if module == __name__ and name in own:
+                return own[name]
             return super().find_class(module, name)
 
     m = types.ModuleType("mcnd_state_unpickle")

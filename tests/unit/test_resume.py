@@ -97,6 +97,128 @@ def test_pipeline_restored_mid_sequence_gives_the_uninterrupted_field(
     assert resumed.report()["frames"] == N_FRAMES
 
 
+def shared_objects(state) -> dict[str, int]:
+    """The objects a state references more than once, by type: {} when it is a tree but
+    for immutable objects and those save_state_atomic keeps one of itself (arrays,
+    tensors, spilled buffers, PNG bytes). A save keeps no memo (fast mode): anything
+    else shared would load as two objects."""
+    import collections
+    import functools
+    import pickle
+    import types
+
+    from mcnd.tracking.spill import Spilled
+    from mcnd.tracking.tracker import _Png
+
+    atoms = (str, bytes, int, float, complex, bool, type(None), type, types.FunctionType)
+    atoms += (types.BuiltinFunctionType, functools.partial, np.dtype, torch.dtype)
+    atoms += (torch.device,)
+    kept = (np.ndarray, torch.Tensor, Spilled, _Png)
+
+    def immutable(o) -> bool:
+        if isinstance(o, (tuple, frozenset)):
+            return all(immutable(x) for x in o)
+        return isinstance(o, atoms)
+
+    saver, hits = ck._StateSaver(fast=False), collections.Counter()
+
+    class Counting(pickle._Pickler):  # the Python pickler: its memo is visible
+        def reducer_override(self, obj):
+            return saver.reduce(obj)
+
+        def persistent_id(self, obj):  # storages as torch.save writes them: by reference
+            return id(obj) if isinstance(obj, (torch.UntypedStorage, torch.TypedStorage)) else None
+
+        def save(self, obj, save_persistent_id=True):
+            if id(obj) in self.memo and not immutable(obj) and not isinstance(obj, kept):
+                hits[type(obj).__name__] += 1
+            super().save(obj, save_persistent_id)
+
+    class Sink:
+        def write(self, b):
+            return len(b)
+
+    Counting(Sink(), protocol=2).dump(state)
+    return dict(hits)
+
+
+def test_a_resume_state_is_a_tree_but_for_its_data(tiny_scene, tmp_path, one_thread):
+    """A pipeline's snapshot (field, optimiser, keyframe store, tracker with keyframes
+    spilled) and a loop manager's state with a peer in its graph share no object but
+    arrays and tensors: saved without a memo they load as they were (a shared dict or
+    record would come back as two; this fails then, before a resume does)."""
+    from mcnd.collab.frames import InterAgentEdge
+    from mcnd.collab.loops import LoopManager, LoopParams
+
+    seq = open_sequence(tiny_scene / "agent1")
+    cfg = load_config("cpu", overrides=CHEAP + ["mapping.kf_every=3", "tracking.window=3"])
+    pipe = Pipeline.from_config(cfg, seq.intrinsics, make_pose_source(cfg, seq.intrinsics, False))
+    for i in range(N_FRAMES):
+        pipe.step(seq.frame(i))
+    assert len(pipe.pose_source.kfs) > 3  # some keyframes out of the window: spilled
+    m = LoopManager(1, seq.intrinsics, lambda k: np.eye(4), LoopParams(), lambda: 0.0)
+    desc = np.ones(8, np.float32)
+    m.add_own_keyframe(0, desc, None)
+    m.graph.add(InterAgentEdge(1, 0, 2, 3, np.eye(4), 40, 0.01))
+    m._resolve()
+    state = {"pipeline": pipe.snapshot(), "loops": m.state_dict(), "kfs": {0: (0, 0.0, desc)}}
+    assert shared_objects(state) == {}
+    back = _roundtrip(tmp_path, state)
+    same = state["loops"]["own_desc"][0] is desc  # one array in both parts (or a copy)
+    assert (back["kfs"][0][2] is back["loops"]["own_desc"][0]) == same
+    assert shared_objects({"a": (d := {}), "b": d}) == {"dict": 1}  # the check can fail
+
+
+def test_a_save_holds_no_memo_of_every_object_yet_keeps_shared_data_one(tmp_path):
+    """Thousands of small records (a tracker's edges and keyframes): the save's heap peak
+    is well under the memo's (which keeps every object pickled and each reduce's tuples
+    alive until the dump ends); an array, tensor or spilled buffer held twice still
+    loads as one object; a cycle (fast mode cannot write it) is saved with the memo."""
+    import tracemalloc
+
+    from mcnd.tracking.spill import Spilled, SpillFile
+    from mcnd.tracking.tracker import _Edge
+
+    spill = SpillFile(tmp_path)
+    rows = lambda i: np.full((300, 3), i, np.float32)  # noqa: E731
+    edges = {
+        (i, i + 1): _Edge(None, None, spilled=Spilled.raw(spill, rows(i))) for i in range(2000)
+    }
+    small = [{"i": i, "a": np.arange(3.0) + i, "pose": (1.0, float(i))} for i in range(2000)]
+    state = {"format": 1, "edges": edges, "small": small}
+
+    def peak(fast: bool) -> int:
+        tracemalloc.start()
+        try:
+            base = tracemalloc.get_traced_memory()[0]
+            with open(tmp_path / f"{fast}.pt", "wb") as f:
+                ck._StateSaver(fast=fast).write(state, f)
+            return tracemalloc.get_traced_memory()[1] - base
+        finally:
+            tracemalloc.stop()
+
+    memo, fast = peak(False), peak(True)
+    assert fast < 0.6 * memo, (fast, memo)
+    spill.close()
+    for name in ("False.pt", "True.pt"):
+        back = ck.load_state(tmp_path / name)
+        e = back["edges"][(7, 8)]
+        assert type(e) is _Edge and np.array_equal(e.spilled, rows(7))
+        assert back["small"][5]["pose"] == (1.0, 5.0) and back["small"][5]["a"][0] == 5.0
+    t, a = torch.arange(3.0), np.zeros(5)
+    spill = SpillFile(tmp_path)
+    sp = Spilled.raw(spill, rows(1))
+    ck.save_state_atomic(tmp_path / "s.pt", {"format": 1, "x": [t, a, sp], "y": (t, a, sp)})
+    back = ck.load_state(tmp_path / "s.pt")
+    assert all(p is q for p, q in zip(back["x"], back["y"], strict=True))
+    loop: list = [t]
+    loop.append(loop)
+    ck.save_state_atomic(tmp_path / "c.pt", {"format": 1, "loop": loop})
+    back = ck.load_state(tmp_path / "c.pt")["loop"]
+    assert back[1] is back and torch.equal(back[0], t)
+    spill.close()
+
+
 def test_missing_or_corrupt_resume_state_names_the_file(tmp_path):
     p = tmp_path / "resume" / "state.pt"
     with pytest.raises(InputError, match="state.pt: no resume state"):
