@@ -19,6 +19,7 @@ import sys
 import time
 import types
 import warnings
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -170,6 +171,22 @@ def _pread_into(fd: int, view: memoryview, off: int) -> int:
     return done
 
 
+class _StatePickler(pickle.Pickler):
+    """torch.save's pickler: the rules of the saver a subclass made for one save refers
+    to (_StateSaver.write; weakly: a class is in a reference cycle of its own, freed by
+    the cyclic GC only), no memo when saver.fast."""
+
+    saver_ref: weakref.ref
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.saver = self.saver_ref()
+        self.fast = self.saver.fast
+
+    def reducer_override(self, obj):
+        return self.saver.reduce(obj)
+
+
 class _StateSaver:
     """One save's pickling rules (torch.save's pickle_module): see MAGIC above. `extents`
     are the spilled buffers to copy into the blob: (store, offset, length, blob offset).
@@ -198,18 +215,6 @@ class _StateSaver:
         import torch
 
         self._tensor = torch.Tensor
-        saver = self
-
-        class Pickler(pickle.Pickler):
-            def __init__(self, *args, **kwargs):
-                super().__init__(*args, **kwargs)
-                self.fast = fast
-
-            def reducer_override(self, obj):
-                return saver.reduce(obj)
-
-        self.module = types.ModuleType("mcnd_state_pickle")
-        self.module.Pickler = Pickler
 
     def reduce(self, obj):
         t = type(obj)
@@ -269,11 +274,12 @@ class _StateSaver:
         import torch
 
         f.write(bytes(_HEAD))
-        try:
-            torch.save(state, f, pickle_module=self.module)
-        finally:  # the saver is in a cycle (its Pickler's closure), freed only by the
-            self._kept.clear()  # cyclic GC: drop now what it holds (kept till then, the
-            self._alive.clear()  # savers of a run saving every 20 frames: +12 MB at 300)
+        # the saver in no reference cycle: what it holds goes when the save returns (a
+        # saver its pickler class referred to waited for the cyclic GC, which kept
+        # several: +12 MB of RSS at frame 300 of a run saving every 20 frames)
+        module = types.ModuleType("mcnd_state_pickle")
+        module.Pickler = type("Pickler", (_StatePickler,), {"saver_ref": weakref.ref(self)})
+        torch.save(state, f, pickle_module=module)
         f.flush()
         zip_len = f.tell() - _HEAD
         blob_off = -(-f.tell() // _BLOB_ALIGN) * _BLOB_ALIGN

@@ -219,6 +219,32 @@ def test_a_save_holds_no_memo_of_every_object_yet_keeps_shared_data_one(tmp_path
     spill.close()
 
 
+def test_a_saver_and_what_it_holds_go_when_the_save_returns(tmp_path, monkeypatch):
+    """No reference cycle through the saver: the spilled-buffer extents and the objects
+    it keeps (O(keyframes)) are freed at once, not when the cyclic GC gets to them (a
+    run saving every 20 frames held +12 MB at frame 300 while they waited)."""
+    import gc
+    import weakref
+
+    refs = []
+    init = ck._StateSaver.__init__
+
+    def tracked(self, *a, **k):
+        init(self, *a, **k)
+        refs.append(weakref.ref(self))
+
+    monkeypatch.setattr(ck._StateSaver, "__init__", tracked)
+    gc.collect()
+    gc.disable()
+    try:
+        state = {"format": 1, "t": [torch.ones(2000) * i for i in range(3)], "a": np.ones(9000)}
+        ck.save_state_atomic(tmp_path / "s.pt", state)
+        assert len(refs) == 1 and refs[0]() is None
+    finally:
+        gc.enable()
+    assert torch.equal(ck.load_state(tmp_path / "s.pt")["t"][2], state["t"][2])
+
+
 def test_missing_or_corrupt_resume_state_names_the_file(tmp_path):
     p = tmp_path / "resume" / "state.pt"
     with pytest.raises(InputError, match="state.pt: no resume state"):
