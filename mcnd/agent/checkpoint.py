@@ -195,14 +195,15 @@ class _StateSaver:
     pickled, with the tuples, dicts and ints each reduce made for it, until the dump
     ends: O(keyframes) small objects alive at once, a high-water of the CPython arenas
     that stays after the save (a tracker's state at 138 keyframes: heap peak 2.80 MB
-    over the state with the memo, 1.69 without). Without it what a state holds twice
-    would be written twice and load as two objects, so the saver keeps identity itself
-    for the objects that are data (numpy arrays, tensors, spilled buffers, PNG bytes:
-    _keep / _kept, one table entry each) and the rest of a resume state is a tree (no
-    dict, list or record in it referenced twice: test_resume checks the parts of a
-    daemon's); a cycle is a ValueError (save_state_atomic then saves with the memo).
-    Strings, classes and dtypes are written again where the memo would refer back
-    (0.7 % more bytes on that state)."""
+    over the state with the memo, 1.69 without; 1500 frames at 160x120 saving every 20:
+    arenas at the end 69.2 MB with the memo, 67.1 without, as with no saves). Without
+    it what a state holds twice would be written twice and load as two objects, so the
+    saver keeps identity itself for the objects that are data (numpy arrays, tensors,
+    spilled buffers, PNG bytes: _keep / _kept, one table entry each) and the rest of a
+    resume state is a tree (no dict, list or record in it referenced twice: test_resume
+    checks the parts of a daemon's); a cycle is a ValueError (save_state_atomic then
+    saves with the memo). Strings, classes and dtypes are written again where the memo
+    would refer back (0.7 % more bytes on that state)."""
 
     def __init__(self, arrays: bool = True, fast: bool = True):
         self.arrays = arrays  # False: numpy arrays pickled inline, as torch.save does
