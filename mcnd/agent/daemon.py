@@ -1425,11 +1425,20 @@ class Daemon:
         """status.json's data in use at the SLAM loop's last heap trim (its own thread,
         between two frames): data_mb (memprobe.data_bytes' total of the pipeline),
         data_by_kind_mb, malloc_used_mb (glibc's heap in use), rss_anon_trimmed_mb (the
-        anonymous RSS then: without code pages); {} before the first."""
+        anonymous RSS then: without code pages); {} before the first. The data count the
+        weights snapshot served to peers too (kind served_weights: a copy of the field the
+        daemon holds beside the pipeline's; read now, it changes only with the map's size)."""
         p = self.pipeline
         if getattr(p, "last_trim", None) is None or not getattr(p, "last_trim_data", None):
             return {}
         d = p.last_trim_data
+        with self.lock:
+            snap = self.snapshot
+        if snap is not None:
+            d = {
+                **d,
+                "data": {**d["data"], "served_weights": sum(v.nbytes for v in snap[1].values())},
+            }
         return {
             "data_mb": round(sum(d["data"].values()) / 1e6, 2),
             "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from mcnd.agent.daemon import Daemon
 
 
@@ -59,3 +61,7 @@ def test_rss_trimmed_is_the_latest_trim_and_slam_steps_trim_themselves(tmp_path)
     assert "rss_anon_trimmed_mb" not in u  # a pipeline that reports no anonymous RSS
     pipe.last_trim_data["rss_anon"] = 123.44
     assert d._usage()["rss_anon_trimmed_mb"] == 123.4
+    d.snapshot = (3, {"submap0.a": np.zeros(250_000, np.float32)})  # weights served to peers
+    u = d._usage()
+    assert u["data_by_kind_mb"] == {"keyframes": 2.0, "map": 0.5, "served_weights": 1.0}
+    assert u["data_mb"] == 3.5
