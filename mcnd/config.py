@@ -201,6 +201,10 @@ class TrackingConfig:
     loop_drift: float = 0.03  # their reach: within this x the path travelled since them (m/m)
     loop_max_angle_deg: float = 60.0  # and their optical axis within this angle of the new one's
     loop_min_similarity: float = 0.0  # and their descriptor cosine similarity at least this
+    revisit_candidates: int = 2  # keyframes tried before adding one: reuse one seeing the view
+    revisit_flow: float = 2.0  # ... out of the window, flow to the view below this x kf_flow_px
+    revisit_max_shift_m: float = 0.005  # and its pose this near the reference's (else: loops)
+    revisit_max_shift_deg: float = 0.2  # and this near in rotation (else a keyframe: loop closure)
     photo_weight: float = 0.25  # photometric pose term, per grey level^2 vs flow px^2; 0 = off
     photo_stride: int = 8  # pixel stride of the photometric points
     photo_depth_px: int = 1  # their depth: median of a (2r+1)^2 window on its side of an edge

@@ -98,7 +98,10 @@ class TrackResult:
     relocalised: this frame's pose came from relocalisation against an
     earlier keyframe; interpolated: numbers (0-based, in tracking order) of
     earlier lost frames whose poses this step re-solved by interpolation;
-    quality: the measurements behind the state (None for GT poses).
+    quality: the measurements behind the state (None for GT poses); revisit:
+    the older keyframe that answered this frame's keyframe decision (its view
+    already seen: the camera came back), which the frame is tracked against
+    from now on, or None.
     """
 
     pose: np.ndarray
@@ -109,6 +112,7 @@ class TrackResult:
     relocalised: bool = False
     interpolated: list[int] | None = None
     quality: TrackQuality | None = None
+    revisit: int | None = None
 
     @property
     def is_keyframe(self) -> bool:

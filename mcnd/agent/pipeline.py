@@ -530,14 +530,16 @@ class Pipeline:
     def _map(
         self, frame: Frame, tr: TrackResult, submap: int
     ) -> tuple[int, float | None, dict[int, np.ndarray]]:
-        if tr.keyframe_id is None:
+        if tr.keyframe_id is None and tr.revisit is None:
             return 0, None, {}
         first = submap not in self._mapped_submaps
         # The tracker makes a keyframe at every kf_flow_px of mean flow (half or more of
         # the frames of hand-held motion at 320x240); all of them enter the keyframe
         # store, but the field is optimised only at those the mapping rule selects, or
         # that show enough new content, so mapping cost follows the scene coverage, not
-        # the graph density.
+        # the graph density. A frame whose keyframe decision an older keyframe answered
+        # (tr.revisit) is mapped by the same rule, not stored: the field goes on learning
+        # from a camera that tours a room it has covered.
         n = len(self.steps)
         pix, pts = frame_points(frame.depth, self.intrinsics, tr.pose, NOVELTY_STRIDE)
         new = self.coverage.is_new(pts)
@@ -558,6 +560,7 @@ class Pipeline:
         self.kf_log.append(
             {
                 "kf_id": tr.keyframe_id,
+                "revisit": tr.revisit,
                 "frame": frame.index,
                 "submap": submap,
                 "iters": res.iters,
@@ -772,7 +775,8 @@ class Pipeline:
         last = self.mapper_last_terms()
         rep = {
             "frames": len(self.steps),
-            "keyframes": len(self.kf_log),
+            "keyframes": sum(k["kf_id"] is not None for k in self.kf_log),
+            "revisits_mapped": sum(k.get("revisit") is not None for k in self.kf_log),
             "submaps": len(self.chain),
             "boxes": [b.to_list() for b in self.chain.boxes],
             "submaps_capped": self.capped,

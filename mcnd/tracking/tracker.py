@@ -1,11 +1,15 @@
 """The camera tracker: DIS flow + dense bundle adjustment over a keyframe
 graph, with intra-agent loop closure. Implements mcnd.types.PoseSource.
 
-Per frame: flow between the last keyframe and the frame (initialised by the
-rigid flow of the predicted pose), a motion-only solve of the frame's pose,
-and a keyframe decision (mean flow >= kf_flow_px). A new keyframe gets flow
-edges to its covisible window neighbours, a window BA (oldest window
-keyframe fixed), and a loop check against historical keyframes.
+Per frame: flow between the reference keyframe and the frame (initialised by
+the rigid flow of the predicted pose), a motion-only solve of the frame's pose,
+and a keyframe decision (mean flow >= kf_flow_px). At a decision an older
+keyframe that already sees the view (the camera came back: rigid flow below
+revisit_flow x kf_flow_px, its own motion-only pose ok and within
+revisit_max_shift of the reference's) becomes the reference instead of a new
+keyframe (`_revisit`). A new keyframe gets flow edges to the reference and its
+covisible window neighbours, a window BA (oldest window keyframe fixed), and a
+loop check against historical keyframes.
 
 The flow (DIS, then Lucas-Kanade on the grid) underestimates motion by
 about 0.5 % on smooth textures, which biased translation by 1-1.5 %; a
@@ -26,18 +30,23 @@ the origin (identity), unless init="gt" asks for the first frame's GT pose
 (for comparisons in the GT frame; the evaluation's alignment makes it
 irrelevant otherwise).
 
-Memory: every keyframe is kept (loops, the global BA, relocalisation), no
-cap. In the window a keyframe holds its raw images and the derived float32
-ones (photometric, depth term: ~0.6 MB at 160x120); once out of it, its rgb
-and depth (mm) as PNG, its small float32 depth and grid arrays (~88 kB at
-160x120 on the soak's scene, about 4x at 320x240; was ~140 kB), and its edges
-in the flow's float32 (3.6 kB an edge at 160x120, was 7.2); what is dropped is
-rebuilt bit for bit when a loop, the global BA or relocalisation needs it.
-With a spill file (tracking.spill, the default) those PNGs, the small depth, the
-per-point arrays (z_prior / prior_valid, the photometric points' ref / z / valid: one
-stack each) and the edges' flow (target and weight, one stack) are on disk, read back
-bit for bit on use: an old keyframe holds a few handles in memory, and the
-tracker's only per-keyframe memory is its row of G and z (~2.5 kB at 160x120).
+Memory: every keyframe is kept (loops, the global BA, relocalisation), no cap;
+revisits keep their number to what covers the views at revisit_flow x
+kf_flow_px: a camera touring one room adds fewer on each lap (at revisit_flow 3
+none after the first on bench/soak.py's tours, but the mapper's keyframe store,
+which holds the tracker's keyframes, then covers less: map completion 1.47 ->
+1.77 cm on one of them; at 2, the default, 1.49). In the window a keyframe
+holds its raw images and the derived float32 ones (photometric, depth term:
+~0.6 MB at 160x120); once out of it, its rgb and depth (mm) as PNG, its small
+float32 depth and grid arrays (~88 kB at 160x120 on the soak's scene, about 4x
+at 320x240; was ~140 kB), and its edges in the flow's float32 (3.6 kB an edge
+at 160x120, was 7.2); what is dropped is rebuilt bit for bit when a loop, the
+global BA or relocalisation needs it. With a spill file (tracking.spill, the
+default) those PNGs, the small depth, the per-point arrays (z_prior /
+prior_valid, the photometric points' ref / z / valid: one stack each) and the
+edges' flow (target and weight, one stack) are on disk, read back bit for bit
+on use: an old keyframe holds a few handles in memory, and the tracker's only
+per-keyframe memory is its row of G and z (~2.5 kB at 160x120).
 The records (_Keyframe, _PhotoFrame, _Edge) have __slots__ (no __dict__ each).
 The derived images of the keyframes just out of the window (which the next
 window BAs fix, joined by edges) stay in a small LRU (_RebuiltImages, 2 x
@@ -522,6 +531,7 @@ class TrackerStats:
     interpolated: int = 0  # lost frames re-solved by interpolation
     longest_lost: int = 0  # frames in the longest lost stretch
     reinitialisations: int = 0  # restarts at the last accepted pose after a long loss
+    revisits: int = 0  # keyframe decisions answered by an older keyframe (no new one)
 
 
 def _depth_mm(depth: np.ndarray) -> np.ndarray:
@@ -585,6 +595,9 @@ class Tracker:
         loop_max_angle_deg: float = 60.0,
         loop_min_similarity: float = 0.0,
         loop_min_correction: tuple[float, float] = (0.005, 0.2),
+        revisit_candidates: int = 0,
+        revisit_flow: float = 2.0,
+        revisit_max_shift: tuple[float, float] = (0.005, 0.2),
         photo_weight: float = 0.0,
         photo_stride: int = 4,
         init: str = "identity",
@@ -655,6 +668,9 @@ class Tracker:
         self.loop_min_similarity = loop_min_similarity
         self._desc = np.zeros((0, 0), np.uint8)  # (capacity, D) keyframe descriptors
         self.loop_min_correction = loop_min_correction
+        self.revisit_candidates = revisit_candidates  # older keyframes tried before adding one
+        self.revisit_flow = revisit_flow  # their flow limit, x kf_flow_px
+        self.revisit_max_shift = revisit_max_shift  # (m, deg) their pose vs the reference's
         self.dev = torch.device(device)
         self.dt = torch.float64
         W, H = intrinsics.width, intrinsics.height
@@ -726,8 +742,13 @@ class Tracker:
         q.texture = min(texture, self.kfs[k].texture)
         if not self._is_ok(q):
             return self._recover(frame, image, depth_small, G_pred, G_cur, q, (z_s, z_ok, photo))
-        if f_kc.mean_flow(self.grid_np) < self.kf_flow_px:
+        if f_kc.mean_flow(self.grid_np) < self._kf_limit():
             return self._finish(G_cur, None, {}, False, frame, q)
+        revisit = self._revisit(k, G_cur, image, depth_small, z_s, z_ok, photo, frame, texture)
+        if revisit is not None:  # an older keyframe sees this view: track on against it
+            self._ref, G_j, q_j = revisit
+            self.stats.revisits += 1
+            return self._finish(G_j, None, {}, False, frame, q_j, revisit=self._ref)
         before = self.G.clone()
         kid = self._add_keyframe(frame, image, z_s, z_ok, G_cur, photo, depth_small, texture)
         if self._textured(k):  # flow to a blank anchor measures nothing
@@ -765,6 +786,7 @@ class Tracker:
         q: TrackQuality,
         state: str = "ok",
         relocalised: bool = False,
+        revisit: int | None = None,
     ) -> TrackResult:
         if kid is not None:
             self._ref = kid
@@ -791,7 +813,72 @@ class Tracker:
             relocalised=relocalised,
             interpolated=interpolated,
             quality=q,
+            revisit=revisit,
         )
+
+    def _kf_limit(self) -> float:
+        """Mean flow from the reference at which a keyframe decision is due: kf_flow_px, or
+        revisit_flow x that while the reference is an older keyframe taken on a revisit
+        (the latest keyframe is the reference otherwise)."""
+        reused = self._ref != len(self.kfs) - 1
+        return self.kf_flow_px * (self.revisit_flow if reused else 1.0)
+
+    def _revisit(self, k, G_cur, image, depth_small, z_s, z_ok, photo, frame, texture):
+        """(keyframe j, w2c pose, quality) when another keyframe j than the reference k
+        already sees this frame's view (the camera came back): the frame's pose against j
+        is ok, its flow from j below revisit_flow x kf_flow_px, and it agrees with G_cur
+        (tracked against k) within revisit_max_shift, so j becomes the reference and no
+        keyframe is added; the next decision is due at that wider flow (`_kf_limit`).
+        None: add one. In a room the camera keeps touring, the keyframes (and the memory
+        they hold) grow only where no view within that spacing is held yet; a pose farther
+        from j's than revisit_max_shift is left to the loop closure (a new keyframe, a
+        loop edge to j).
+
+        Candidates: the revisit_candidates keyframes of smallest rigid flow to the current
+        view, both ways (as loop_candidates), below the same limit, among those out of the
+        window (not anchors, textured): the window's are the path just come along, behind
+        the camera moving on (taking one would track against a farther view than the new
+        keyframe's, and cost accuracy on a path that never comes back); each costs one
+        motion-only solve, tried best first."""
+        n = len(self.kfs)
+        if self.revisit_candidates <= 0:
+            return None
+        recent = set(self._window_ids(n - 1))  # the way just come: older views of the path
+        ids = [
+            i
+            for i in range(n)
+            if i != k and i not in recent and i not in self._anchors and self._textured(i)
+        ]
+        if not ids:
+            return None
+        c = torch.tensor(ids, device=self.dev)
+        old, cur = torch.arange(len(ids), device=self.dev), torch.full_like(c, len(ids))
+        sub = slice(None, None, 4)  # every 4th grid point is plenty for a mean flow
+        G2 = torch.cat([self.G[c], torch.as_tensor(G_cur, dtype=self.dt, device=self.dev)[None]])
+        z2 = torch.cat([self.z[c][:, sub], z_s[None, sub]])
+        rays, grid = self.rays[sub], self.grid[sub]
+        w, h = self.intr.width, self.intr.height
+        fwd = rigid_flow(G2, z2, rays, grid, self.cam, old, cur, w, h)
+        bwd = rigid_flow(G2, z2, rays, grid, self.cam, cur, old, w, h)
+        score = torch.maximum(fwd.mean_flow, bwd.mean_flow)
+        limit = self.kf_flow_px * self.revisit_flow
+        order = [int(i) for i in torch.argsort(score).tolist() if score[i] < limit]
+        max_t, max_r = self.revisit_max_shift
+        for i in order[: self.revisit_candidates]:
+            j = ids[i]
+            G_j, f_jc, _ = self._motion_only(j, image, depth_small, z_s, z_ok, G_cur, photo)
+            if f_jc.mean_flow(self.grid_np) >= limit:
+                continue
+            q = self._assess(j, G_j, depth_small, frame, "flow", self._inlier_share(j, f_jc))
+            q.texture = min(texture, self.kfs[j].texture)
+            if not self._is_ok(q):
+                continue
+            dt_m, dr_deg = loop_correction(
+                torch.as_tensor(G_j, dtype=self.dt), torch.as_tensor(G_cur, dtype=self.dt)
+            )
+            if dt_m <= max_t and dr_deg <= max_r:
+                return j, G_j, q
+        return None
 
     # ------------------------------------------------------------------ failure and recovery
     def _inlier_share(self, k: int, f_kc: GridFlow) -> float:
@@ -992,9 +1079,13 @@ class Tracker:
             _depth_mm(frame.depth) if self.geo_weight > 0 else None,
         )
 
-    def _image(self, kf: _Keyframe) -> FlowImage:
-        """A keyframe's flow images (rebuilt from its rgb out of the window, identical)."""
-        return kf.image if kf.image is not None else self.flow.prepare(kf.photo.rgb_image())
+    def _image(self, kf: _Keyframe, kid: int | None = None) -> FlowImage:
+        """A keyframe's flow images (rebuilt from its rgb out of the window, identical; kid:
+        its id, which keeps the rebuild in the LRU: the reference taken on a revisit is
+        tracked against for many frames)."""
+        if kf.image is not None:
+            return kf.image
+        return self._rebuilt.get("flow", kid, lambda: self.flow.prepare(kf.photo.rgb_image()))
 
     def _photo_image(self, img: np.ndarray) -> torch.Tensor:
         """(3, H, W) photometric_image -> (3, H * W) float32 planes on the device."""
@@ -1041,7 +1132,7 @@ class Tracker:
         """Pose of the current frame against keyframe k with depths fixed."""
         kf = self.kfs[k]
         Gk = self.G[k].cpu().numpy().copy()
-        f_kc, f_ck = self._flow(self._image(kf), image, kf.depth(), depth_small, Gk, G_pred)
+        f_kc, f_ck = self._flow(self._image(kf, k), image, kf.depth(), depth_small, Gk, G_pred)
         t = lambda a: torch.as_tensor(a, dtype=self.dt, device=self.dev)
         edges = dba.Edges(
             torch.tensor([0, 1], device=self.dev),
@@ -1621,6 +1712,9 @@ def make_tracker(cfg: TrackingConfig, intrinsics: Intrinsics) -> Tracker:
         loop_drift=cfg.loop_drift,
         loop_max_angle_deg=cfg.loop_max_angle_deg,
         loop_min_similarity=cfg.loop_min_similarity,
+        revisit_candidates=cfg.revisit_candidates,
+        revisit_flow=cfg.revisit_flow,
+        revisit_max_shift=(cfg.revisit_max_shift_m, cfg.revisit_max_shift_deg),
         photo_weight=cfg.photo_weight,
         photo_stride=cfg.photo_stride,
         init=cfg.init,
