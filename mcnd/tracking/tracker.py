@@ -835,11 +835,11 @@ class Tracker:
         loop edge to j).
 
         Candidates: the revisit_candidates keyframes of smallest rigid flow to the current
-        view, both ways (as loop_candidates), below the same limit, among those out of the
-        window (not anchors, textured): the window's are the path just come along, behind
-        the camera moving on (taking one would track against a farther view than the new
-        keyframe's, and cost accuracy on a path that never comes back); each costs one
-        motion-only solve, tried best first."""
+        view, both ways (loop_candidates, no neighbour suppression), below the same limit,
+        among those out of the window (not anchors, textured): the window's are the path
+        just come along, behind the camera moving on (taking one would track against a
+        farther view than the new keyframe's, and cost accuracy on a path that never comes
+        back); each costs one motion-only solve, tried best first."""
         n = len(self.kfs)
         if self.revisit_candidates <= 0:
             return None
@@ -851,20 +851,16 @@ class Tracker:
         ]
         if not ids:
             return None
-        c = torch.tensor(ids, device=self.dev)
-        old, cur = torch.arange(len(ids), device=self.dev), torch.full_like(c, len(ids))
-        sub = slice(None, None, 4)  # every 4th grid point is plenty for a mean flow
+        c = torch.tensor(ids, device=self.dev)  # the frame as one more "keyframe", last
         G2 = torch.cat([self.G[c], torch.as_tensor(G_cur, dtype=self.dt, device=self.dev)[None]])
-        z2 = torch.cat([self.z[c][:, sub], z_s[None, sub]])
-        rays, grid = self.rays[sub], self.grid[sub]
-        w, h = self.intr.width, self.intr.height
-        fwd = rigid_flow(G2, z2, rays, grid, self.cam, old, cur, w, h)
-        bwd = rigid_flow(G2, z2, rays, grid, self.cam, cur, old, w, h)
-        score = torch.maximum(fwd.mean_flow, bwd.mean_flow)
+        z2 = torch.cat([self.z[c], z_s[None]])
         limit = self.kf_flow_px * self.revisit_flow
-        order = [int(i) for i in torch.argsort(score).tolist() if score[i] < limit]
+        order = loop_candidates(
+            G2, z2, self.rays, self.grid, self.cam, len(ids), list(range(len(ids))),
+            self.intr.width, self.intr.height, limit, 0, self.revisit_candidates,
+        )  # fmt: skip
         max_t, max_r = self.revisit_max_shift
-        for i in order[: self.revisit_candidates]:
+        for i in order:
             j = ids[i]
             G_j, f_jc, _ = self._motion_only(j, image, depth_small, z_s, z_ok, G_cur, photo)
             if f_jc.mean_flow(self.grid_np) >= limit:

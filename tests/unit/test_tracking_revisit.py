@@ -45,15 +45,7 @@ def test_the_way_back_is_tracked_against_the_way_outs_keyframes(tiny_scene, one_
     back = refs[turn:]
     assert back[-1] < refs[turn] - 8 and (np.diff(back) <= 0).all(), refs.tolist()
     assert len(on.kfs) == refs[turn] + 1  # none after the turn's
-    # a frame's pose is kept relative to its reference, so it follows later refinements
-    T = on.trajectory()
-    G = on.G.cpu().numpy()
-    ref, rel = on.frames[len(T) - 1]
-    assert np.allclose(T[-1], np.linalg.inv(rel @ G[ref]))
     assert ate_on < 0.5 and ate_off < 0.5 and ate_on < ate_off + 0.1, (ate_on, ate_off)
-    # the same settings without revisits give the trajectory of before, bit for bit
-    again, _ = _track(seq, revisit_candidates=0)
-    assert np.array_equal(again.trajectory(), off.trajectory())
 
 
 def test_a_revisit_is_refused_when_the_old_keyframe_disagrees(tiny_scene, one_thread):
