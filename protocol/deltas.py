@@ -275,6 +275,12 @@ class DeltaEncoder:
             return None
         return self._mirrors[max(self._mirrors) if version is None else version]
 
+    def held_arrays(self) -> list[np.ndarray]:
+        """The arrays of the mirrors this encoder holds (two versions share the tensors a
+        delta left unchanged: the same array may appear twice), for a memory count."""
+        with self._lock:
+            return [a for m in self._mirrors.values() for a in m.tensors.values()]
+
     def reset(self) -> None:
         """Forget the peer (it left): the next encode sends a full snapshot."""
         with self._lock:

@@ -1425,20 +1425,33 @@ class Daemon:
         """status.json's data in use at the SLAM loop's last heap trim (its own thread,
         between two frames): data_mb (memprobe.data_bytes' total of the pipeline),
         data_by_kind_mb, malloc_used_mb (glibc's heap in use), rss_anon_trimmed_mb (the
-        anonymous RSS then: without code pages); {} before the first. The data count the
-        weights snapshot served to peers too (kind served_weights: a copy of the field the
-        daemon holds beside the pipeline's; read now, it changes only with the map's size)."""
+        anonymous RSS then: without code pages); {} before the first. The data count, read
+        now, what the daemon holds by design beside the pipeline, each buffer once and
+        each kind only where there is some: served_weights (the snapshot of the field
+        served to peers), peer_weights (the peers' fields received; a fusion's copy of a
+        peer's field is built on these arrays), peer_mirrors (per peer, what it holds of
+        this agent's field: the delta encoder's base and newest version),
+        fusion_optimiser (the distillation's Adam moments, dropped after the last round)."""
+        from mcnd.agent.memprobe import unique_bytes
+
         p = self.pipeline
         if getattr(p, "last_trim", None) is None or not getattr(p, "last_trim_data", None):
             return {}
         d = p.last_trim_data
         with self.lock:
             snap = self.snapshot
-        if snap is not None:
-            d = {
-                **d,
-                "data": {**d["data"], "served_weights": sum(v.nbytes for v in snap[1].values())},
-            }
+            received = [r.weights for r in self.records.values() if r.weights is not None]
+            encoders = list(self.encoders.values())
+        seen: set[int] = set()
+        extra = {
+            "served_weights": unique_bytes(snap[1].values() if snap else (), seen),
+            "peer_weights": unique_bytes((a for w in received for a in w.tensors.values()), seen),
+            "peer_mirrors": unique_bytes((a for e in encoders for a in e.held_arrays()), seen),
+            "fusion_optimiser": unique_bytes(
+                self.fusion.optimizer_tensors() if self.fusion is not None else (), seen
+            ),
+        }
+        d = {**d, "data": {**d["data"], **{k: v for k, v in extra.items() if v}}}
         return {
             "data_mb": round(sum(d["data"].values()) / 1e6, 2),
             "data_by_kind_mb": {k: round(v / 1e6, 3) for k, v in sorted(d["data"].items())},

@@ -180,6 +180,31 @@ def _tensor_bytes(x: object) -> int:
     return 0
 
 
+def unique_bytes(xs, seen: set[int] | None = None) -> int:
+    """Bytes of the tensors and arrays xs, each buffer once: an array viewing another's
+    memory (numpy's base, a tensor sharing a storage) counts once, here and across calls
+    given the same `seen` (the buffers' ids, updated)."""
+    import numpy as np
+    import torch
+
+    seen = set() if seen is None else seen
+    n = 0
+    for x in xs:
+        if isinstance(x, torch.Tensor):
+            st = x.untyped_storage()
+            key, size = st.data_ptr(), st.nbytes()
+        elif isinstance(x, np.ndarray):
+            while isinstance(x.base, np.ndarray):
+                x = x.base
+            key, size = x.__array_interface__["data"][0], int(x.nbytes)
+        else:
+            continue
+        if size and key not in seen:
+            seen.add(key)
+            n += size
+    return n
+
+
 def _records_bytes(seq) -> int:
     """A list (or dict) of per-frame / per-keyframe records, estimated cheaply: its length
     times held_bytes (py=True) of its last item, plus the list itself."""

@@ -342,6 +342,14 @@ class Fusion:
             self._opt = (key, Adam(enc, lr=self.lr, warmup_steps=max(1, self.warmup_steps)))
         return self._opt[1]
 
+    def optimizer_tensors(self) -> list[torch.Tensor]:
+        """The distillation Adam's moment tensors (none before a round or after
+        drop_optimizer), for a memory count."""
+        opt = self._opt
+        if opt is None:
+            return []
+        return [t for st in list(opt[1].state.values()) for t in st.values()]
+
     def drop_optimizer(self) -> None:
         """Forget the distillation's Adam (its moments: two float32 copies of the own
         encodings, ~9 MB at the soak's size); a later round starts a fresh one, warm-up
