@@ -183,7 +183,7 @@ def _tensor_bytes(x: object) -> int:
 def unique_bytes(xs, seen: set[int] | None = None) -> int:
     """Bytes of the tensors and arrays xs, each buffer once: an array viewing another's
     memory (numpy's base, a tensor sharing a storage) counts once, here and across calls
-    given the same `seen` (the buffers' ids, updated)."""
+    given the same `seen` (the buffers' start addresses, updated)."""
     import numpy as np
     import torch
 
