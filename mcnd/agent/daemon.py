@@ -1431,7 +1431,9 @@ class Daemon:
         served to peers), peer_weights (the peers' fields received; a fusion's copy of a
         peer's field is built on these arrays), peer_mirrors (per peer, what it holds of
         this agent's field: the delta encoder's base and newest version),
-        fusion_optimiser (the distillation's Adam moments, dropped after the last round)."""
+        fusion_optimiser (the distillation's Adam moments, dropped after the last round),
+        loops (what the inter-agent loop closure works on: the own keyframes' descriptors
+        and check features, the peers' keyframe descriptors and poses)."""
         from mcnd.agent.memprobe import unique_bytes
 
         p = self.pipeline
@@ -1441,6 +1443,8 @@ class Daemon:
         with self.lock:
             snap = self.snapshot
             received = [r.weights for r in self.records.values() if r.weights is not None]
+            peer_kfs = [a for r in self.records.values() for a in r.kf_poses.values()]
+            peer_kfs += [a for r in self.records.values() if r.kf_desc for a in r.kf_desc.arrays()]
             encoders = list(self.encoders.values())
         seen: set[int] = set()
         extra = {
@@ -1449,6 +1453,9 @@ class Daemon:
             "peer_mirrors": unique_bytes((a for e in encoders for a in e.held_arrays()), seen),
             "fusion_optimiser": unique_bytes(
                 self.fusion.optimizer_tensors() if self.fusion is not None else (), seen
+            ),
+            "loops": unique_bytes(
+                [*(self.loops.held_arrays() if self.loops is not None else ()), *peer_kfs], seen
             ),
         }
         d = {**d, "data": {**d["data"], **{k: v for k, v in extra.items() if v}}}

@@ -176,6 +176,11 @@ class PeerDescriptors:
         self.n = len(keep)
         self._pos = {int(k): i for i, k in enumerate(self.ids[: self.n].tolist())}
 
+    def arrays(self) -> list[np.ndarray]:
+        """The arrays held (rows and ids as reserved: their capacity, not only n), for a
+        memory count."""
+        return [a for a in (self.ids, self.rows) if a is not None]
+
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids in increasing order, their rows): a copy, safe outside the lock."""
         order = np.argsort(self.ids[: self.n], kind="stable")
@@ -242,6 +247,19 @@ class LoopManager:
         self._cam_check: dict[tuple[int, int, int, int], np.ndarray] = {}
         self._cam: dict[tuple[int, int, int, int], np.ndarray] = {}
         self.refined: dict[tuple[int, int, int, int], dict] = {}  # key -> RefineResult json
+
+    def held_arrays(self) -> list[np.ndarray]:
+        """The arrays this manager holds for its checks, for a memory count: the own
+        keyframes' descriptors and check features, the peers' descriptors and keyframe
+        poses."""
+        with self.lock:
+            out = list(self._own_desc.values())
+            for f in self._own_feats.values():
+                out += [a for a in vars(f).values() if isinstance(a, np.ndarray)]
+            for d in self._peer_desc.values():
+                out += d.arrays()
+            out += [T for poses in self._peer_pose.values() for T in poses.values()]
+            return out
 
     # ------------------------------------------------------------------ inputs
     def add_own_keyframe(

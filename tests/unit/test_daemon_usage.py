@@ -114,3 +114,35 @@ def test_unique_bytes_counts_a_shared_buffer_once():
     seen: set[int] = set()
     assert unique_bytes([x], seen) == 4000 and unique_bytes([t, np.ones(10)], seen) == 80
     assert unique_bytes([torch.zeros(3, dtype=torch.float64), "not an array"]) == 24
+
+
+def test_data_count_what_the_loop_closure_holds(tmp_path):
+    """The loop manager's own descriptors and check features, the peers' keyframe poses
+    and, in a record, a peer's descriptors (where no loop manager takes them)."""
+    from types import SimpleNamespace
+
+    from mcnd.agent.daemon import PeerRecord
+    from mcnd.collab.checkpacket import KeyframeFeatures
+    from mcnd.collab.loops import LoopManager, LoopParams, PeerDescriptors
+    from mcnd.types import Intrinsics
+
+    intr = Intrinsics(160, 120, 100.0, 100.0, 80.0, 60.0)
+    loops = LoopManager(1, intr, {0: np.eye(4)}.get, LoopParams(), lambda: 0.0)
+    z = np.zeros
+    feats = KeyframeFeatures(z((100, 2), np.float32), z((100, 3), np.float32),
+                             z((100, 32), np.uint8), z((50, 3), np.float32), z((50, 3), np.float32))  # fmt: skip
+    loops.add_own_keyframe(0, z(1000, np.float32), feats)  # 4000 + 800 + 1200 + 3200 + 600 + 600
+    loops.set_peer_poses(2, {0: np.eye(4), 1: np.eye(4)})  # 2 x 128
+    assert sum(a.nbytes for a in loops.held_arrays()) == 4000 + 6400 + 256
+    pipe = SimpleNamespace(
+        last_trim=(time.monotonic(), 1.0), last_trim_data={"data": {}, "malloc_used": 0}
+    )
+    d = Daemon(
+        agent=1, swarm="default", transport=None, links=None, pipeline=pipe, sequence=[],
+        describe=None, descriptor_method="", delta_encoder=None, run_dir=tmp_path, loops=loops,
+    )  # fmt: skip
+    assert d._usage()["data_by_kind_mb"] == {"loops": 0.011}  # 10,656 bytes
+    desc = PeerDescriptors()
+    desc.update({0: np.zeros(1000, np.float32)})  # rows reserved for 16: 64,000 + 128 ids
+    d.records[3] = PeerRecord(3, kf_desc=desc, kf_poses={5: np.eye(4)})
+    assert d._usage()["data_by_kind_mb"] == {"loops": 0.075}  # + 64,256
