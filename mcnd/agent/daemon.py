@@ -1446,7 +1446,7 @@ class Daemon:
             peer_kfs = [a for r in self.records.values() for a in r.kf_poses.values()]
             peer_kfs += [a for r in self.records.values() if r.kf_desc for a in r.kf_desc.arrays()]
             encoders = list(self.encoders.values())
-        seen: set[int] = set()
+        seen: set = set()
         extra = {
             "served_weights": unique_bytes(snap[1].values() if snap else (), seen),
             "peer_weights": unique_bytes((a for w in received for a in w.tensors.values()), seen),

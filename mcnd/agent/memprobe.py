@@ -102,26 +102,12 @@ def _walk(root, d0: int, max_depth: int, seen: set, py: bool, skips, held: set, 
     total, stack = 0, [(root, d0)]
     while stack:
         o, d = stack.pop()
-        if isinstance(o, np.ndarray):
-            b = o
-            while isinstance(b.base, np.ndarray):
-                b = b.base
-            # by address: a tensor made by torch.from_numpy shares the buffer (counted once)
-            key = ("buf", b.__array_interface__["data"][0]) if b.nbytes else ("np", id(b))
-            if key not in seen:
-                seen.add(key)
-                total += b.nbytes
-            continue
-        if isinstance(o, torch.Tensor):
-            try:
-                s = o.untyped_storage()
-            except Exception:
-                continue
-            key = ("buf", s.data_ptr()) if s.nbytes() else ("t", id(s))
-            if key not in seen:
-                seen.add(key)
-                total += s.nbytes()
-            if o.grad is not None:
+        if isinstance(o, np.ndarray | torch.Tensor):
+            buf = _buffer(o)
+            if buf is not None and buf[0] not in seen:
+                seen.add(buf[0])
+                total += buf[1]
+            if isinstance(o, torch.Tensor) and o.grad is not None:
                 stack.append((o.grad, d))
             continue
         if isinstance(o, bytes | bytearray | memoryview):
@@ -180,28 +166,37 @@ def _tensor_bytes(x: object) -> int:
     return 0
 
 
-def unique_bytes(xs, seen: set[int] | None = None) -> int:
-    """Bytes of the tensors and arrays xs, each buffer once: an array viewing another's
-    memory (numpy's base, a tensor sharing a storage) counts once, here and across calls
-    given the same `seen` (the buffers' start addresses, updated)."""
+def _buffer(x) -> tuple[tuple, int] | None:
+    """(key, bytes) of the buffer an array (its base's) or a tensor (its storage's) holds,
+    keyed by address: a tensor made by torch.from_numpy shares the array's buffer, and
+    views share their base's, so each counts once; an empty one by its object. None for
+    anything else, or a tensor without a storage."""
     import numpy as np
     import torch
 
+    if isinstance(x, np.ndarray):
+        while isinstance(x.base, np.ndarray):
+            x = x.base
+        return ("buf", x.__array_interface__["data"][0]) if x.nbytes else ("np", id(x)), x.nbytes
+    if isinstance(x, torch.Tensor):
+        try:
+            s = x.untyped_storage()
+        except Exception:
+            return None
+        return ("buf", s.data_ptr()) if s.nbytes() else ("t", id(s)), s.nbytes()
+    return None
+
+
+def unique_bytes(xs, seen: set | None = None) -> int:
+    """Bytes of the tensors and arrays xs (anything else: none), each buffer once
+    (`_buffer`), here and across calls given the same `seen` (the buffers' keys, updated)."""
     seen = set() if seen is None else seen
     n = 0
     for x in xs:
-        if isinstance(x, torch.Tensor):
-            st = x.untyped_storage()
-            key, size = st.data_ptr(), st.nbytes()
-        elif isinstance(x, np.ndarray):
-            while isinstance(x.base, np.ndarray):
-                x = x.base
-            key, size = x.__array_interface__["data"][0], int(x.nbytes)
-        else:
-            continue
-        if size and key not in seen:
-            seen.add(key)
-            n += size
+        buf = _buffer(x)
+        if buf is not None and buf[0] not in seen:
+            seen.add(buf[0])
+            n += buf[1]
     return n
 
 

@@ -111,7 +111,7 @@ def test_unique_bytes_counts_a_shared_buffer_once():
     x = np.zeros(1000, np.float32)
     t = torch.from_numpy(x)
     assert unique_bytes([x, x[10:], x.reshape(10, 100), t]) == 4000
-    seen: set[int] = set()
+    seen: set = set()
     assert unique_bytes([x], seen) == 4000 and unique_bytes([t, np.ones(10)], seen) == 80
     assert unique_bytes([torch.zeros(3, dtype=torch.float64), "not an array"]) == 24
 
